@@ -1,0 +1,52 @@
+# soc_cli — make run: the paper's pipeline on configs/heat1d_paper.yaml; make test: the test suite.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+SOC    := $(BIN)/soc
+CONFIG ?= configs/heat1d_paper.yaml
+RUN    := runs/$(basename $(notdir $(CONFIG)))
+SMOKE  := configs/heat1d_smoke.yaml
+SMOKE_RUN := runs/heat1d_smoke
+
+.PHONY: run smoke test bench install dev clean
+
+# --- environments -------------------------------------------------------------------------
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e .
+	@touch $@
+
+$(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	@touch $@ $(VENV)/.installed
+
+install: $(VENV)/.installed
+dev: $(VENV)/.installed-dev
+
+# --- the pipeline, as file targets: a stage reruns when its config or upstream artifact changed
+$(RUN)/nominal.h5: $(CONFIG) $(VENV)/.installed
+	$(SOC) optimize --config $(CONFIG) --run-dir $(RUN)
+
+$(RUN)/rom.h5: $(RUN)/nominal.h5
+	$(SOC) identify --config $(CONFIG) --run-dir $(RUN)
+
+$(RUN)/gains.h5: $(RUN)/rom.h5
+	$(SOC) design --config $(CONFIG) --run-dir $(RUN)
+
+run: $(RUN)/gains.h5
+
+smoke: $(VENV)/.installed
+	$(SOC) run --config $(SMOKE) --run-dir $(SMOKE_RUN)
+
+# --- checks ----------------------------------------------------------------------------------
+test: $(VENV)/.installed-dev
+	$(BIN)/python -m pytest -q
+
+bench: $(VENV)/.installed-dev
+	$(BIN)/python bench/run.py --out runs/bench.json
+
+clean:
+	rm -rf $(VENV) runs/*/ .pytest_cache

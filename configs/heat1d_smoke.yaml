@@ -1,0 +1,27 @@
+# A small, fast version of the paper's experiment for CI and first tries: 20 grid points,
+# 40 steps (10 s), a short hold window. The whole pipeline runs in seconds.
+model:
+  name: heat1d
+  params:
+    n: 20
+horizon:
+  steps: 40
+noise:
+  process_cov: 1.0
+  measurement_cov: 1.0
+  initial_cov: 1.0
+cost:
+  hold_start: 6.0
+optimize:
+  method: lbfgsb
+  max_iter: 30
+  ensemble_size: 16
+  seed: 0
+identify:
+  impulse: 0.01
+  p: 6
+  q: 6
+evaluate:
+  runs: 200
+  seed: 1
+  controllers: [closed_loop, open_loop, oracle]

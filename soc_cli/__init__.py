@@ -1,0 +1,21 @@
+"""soc_cli: data-based stochastic control of large, partially observed systems.
+
+The separation-based method of Yu, Rafieisakhaei and Chakravorty: open-loop trajectory
+optimization in belief space (EnKF over a black box), time-varying ERA identification of a
+reduced-order LTV model around the nominal, and LQG feedback designed on that model.
+
+Python API::
+
+    from soc_cli import load_config, build_model, optimize
+    cfg = load_config("configs/heat1d_paper.yaml")
+    model = build_model(cfg.model)
+    result = optimize(cfg, "runs/heat1d_paper")
+"""
+
+__version__ = "0.1.0"
+
+from .config import Config, load_config  # noqa: E402
+from .models import build_model  # noqa: E402
+from .stages import optimize, run_pipeline  # noqa: E402
+
+__all__ = ["__version__", "Config", "load_config", "build_model", "optimize", "run_pipeline"]

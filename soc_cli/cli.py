@@ -1,0 +1,174 @@
+"""The ``soc`` command line: parse, call one stage function, map errors to exit codes.
+
+Exit codes: 0 success; 2 bad input (config, argument, artifact, model), one line on stderr;
+1 an internal failure (a bug) — the traceback with ``--debug``.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from functools import wraps
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+
+from . import __version__
+from .config import Config, load_config
+from .errors import ConfigError, SocError
+from .progress import Progress
+
+__all__ = ["cli", "main"]
+
+
+class _Group(click.Group):
+    """A click group whose usage errors are one line on stderr (exit 2), like our own errors."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            rv = super().main(args=args, prog_name=prog_name or "soc", complete_var=complete_var,
+                              standalone_mode=False, **extra)
+        except click.exceptions.Exit as exc:
+            sys.exit(exc.exit_code)
+        except click.UsageError as exc:
+            where = exc.ctx.command_path if exc.ctx is not None else "soc"
+            click.echo(f"{where}: error: {exc.format_message()} (see '{where} --help')", err=True)
+            sys.exit(2)
+        except click.ClickException as exc:
+            click.echo(f"soc: error: {exc.format_message()}", err=True)
+            sys.exit(2)
+        except click.Abort:
+            click.echo("soc: aborted", err=True)
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _guard(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn SocError into exit 2 and anything else into exit 1 (traceback with --debug)."""
+
+    @wraps(fn)
+    def wrapper(*args: Any, debug: bool = False, **kwargs: Any) -> int:
+        try:
+            fn(*args, **kwargs)
+        except SocError as err:
+            if debug:
+                traceback.print_exc()
+            click.echo(f"soc: error: {err}", err=True)
+            return 2
+        except KeyboardInterrupt:
+            click.echo("soc: interrupted", err=True)
+            return 130
+        except Exception as err:  # a bug: say so, keep the traceback for --debug
+            if debug:
+                traceback.print_exc()
+            click.echo(f"soc: internal error: {type(err).__name__}: {err} (rerun with --debug for the traceback)", err=True)
+            return 1
+        return 0
+
+    return click.option("--debug", is_flag=True, help="Show tracebacks.")(wrapper)
+
+
+_config_option = click.option(
+    "--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path),
+    help="Experiment config (YAML).",
+)
+_run_dir_option = click.option(
+    "--run-dir", type=click.Path(path_type=Path), default=None,
+    help="Where artifacts go [default: runs/<config file stem>/].",
+)
+_quiet_option = click.option("--quiet", is_flag=True, help="No progress output on stderr.")
+
+
+def _load(config_path: Path, run_dir: Path | None, **overrides: Any) -> tuple[Config, Path]:
+    cfg = load_config(config_path)
+    if overrides:
+        cfg = cfg.with_overrides(**overrides)
+    return cfg, run_dir if run_dir is not None else Path("runs") / config_path.stem
+
+
+def _progress(quiet: bool) -> Progress:
+    return Progress(enabled=not quiet)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="soc")
+def cli() -> None:
+    """Data-based stochastic control of large, partially observed systems.
+
+    The separation-based pipeline: optimize -> identify -> design -> evaluate, each stage
+    reading the config and the artifacts upstream of it in the run directory.
+    """
+
+
+@cli.command()
+@_config_option
+@_run_dir_option
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Override optimize.seed.")
+@_quiet_option
+@_guard
+def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: bool) -> None:
+    """Open-loop trajectory optimization in belief space -> nominal.h5."""
+    from .stages.optimize import optimize as stage
+
+    cfg, run_dir = _load(config_path, run_dir, **({"optimize.seed": seed} if seed is not None else {}))
+    click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
+
+
+@cli.command()
+@_config_option
+@_run_dir_option
+@_quiet_option
+@_guard
+def identify(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
+    """Impulse experiments and time-varying ERA -> rom.h5."""
+    from .stages.identify import identify as stage
+
+    cfg, run_dir = _load(config_path, run_dir)
+    click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
+
+
+@cli.command()
+@_config_option
+@_run_dir_option
+@_quiet_option
+@_guard
+def design(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
+    """Time-varying LQR and Kalman gains on the ROM -> gains.h5."""
+    from .stages.design import design as stage
+
+    cfg, run_dir = _load(config_path, run_dir)
+    click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
+
+
+@cli.command()
+@_config_option
+@_run_dir_option
+@_quiet_option
+@_guard
+def run(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
+    """Run every stage in order, skipping those whose artifact is fresh."""
+    from .stages.pipeline import run_pipeline
+
+    cfg, run_dir = _load(config_path, run_dir)
+    for name, result in run_pipeline(cfg, run_dir, progress=_progress(quiet)):
+        click.echo(f"{name}: fresh, skipped" if result is None else result.summary)
+
+
+@cli.command()
+@click.argument("artifact", type=click.Path(path_type=Path))
+@click.option("--config-yaml/--no-config-yaml", default=True, help="Show the resolved config stored in it.")
+@_guard
+def inspect(artifact: Path, config_yaml: bool) -> None:
+    """Human-readable summary of any artifact."""
+    from .report.inspect import describe
+
+    click.echo(describe(artifact, show_config=config_yaml))
+
+
+def main() -> None:
+    cli(prog_name="soc")
+
+
+if __name__ == "__main__":
+    main()

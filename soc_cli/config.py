@@ -1,0 +1,305 @@
+"""YAML config -> validated, typed config objects.
+
+Every default of the tool lives here (model-specific cost defaults live with the model and are
+merged in :func:`resolve_cost`). Unknown keys, wrong types and impossible values are
+:class:`~soc_cli.errors.ConfigError` naming the dotted key path and what was expected.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from .errors import ConfigError
+
+__all__ = [
+    "Config",
+    "load_config",
+    "config_from_dict",
+    "section_hash",
+    "STAGE_SECTIONS",
+    "resolve_matrix",
+]
+
+PosInt = Annotated[int, Field(gt=0, strict=True)]
+NonNegInt = Annotated[int, Field(ge=0, strict=True)]
+PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+# A covariance or weight: scalar (times I), list (diagonal) or full matrix; shape checked later,
+# when the model's dimensions are known (resolve_matrix).
+MatrixSpec = Union[Finite, list[Finite], list[list[Finite]]]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+
+class ModelSection(_Section):
+    name: str | None = None
+    factory: str | None = None
+    params: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _one_source(self) -> "ModelSection":
+        if self.name is not None and self.factory is not None:
+            raise ValueError("give either 'name' or 'factory', not both")
+        if self.name is None and self.factory is None:
+            object.__setattr__(self, "name", "heat1d")
+        if self.factory is not None and ":" not in self.factory:
+            raise ValueError(f"factory must look like 'package.module:callable', got {self.factory!r}")
+        return self
+
+
+class HorizonSection(_Section):
+    steps: PosInt = 250
+
+
+class NoiseSection(_Section):
+    process_cov: MatrixSpec = 1.0
+    measurement_cov: MatrixSpec = 1.0
+    initial_cov: MatrixSpec = 0.0
+
+
+class CostSection(_Section):
+    """The belief-space cost (see README "Cost").
+
+    Keys left out take the model's default (heat1d has its own, other models the generic one);
+    ``null`` for ``u_lower``, ``u_upper`` or ``band`` means "none".
+    """
+
+    target: Finite | list[Finite] | Literal["initial"] | None = None
+    hold_start: NonNegFloat | None = None
+    transient_weight: NonNegFloat | None = None
+    hold_weight: NonNegFloat | None = None
+    control_weight: NonNegFloat | None = None
+    covariance_weight: NonNegFloat | None = None
+    u_lower: Finite | list[Finite] | None = None
+    u_upper: Finite | list[Finite] | None = None
+    band: PosFloat | None = None
+
+
+class OptimizeSection(_Section):
+    method: Literal["lbfgsb", "gd"] = "lbfgsb"
+    max_iter: NonNegInt = 100
+    ensemble_size: Annotated[int, Field(ge=2, strict=True)] = 50
+    seed: NonNegInt = 0
+    # Control parameterization: knots every `knot_spacing` steps, linear in between.
+    # null = the method's own: 1 (every control variable) for gd, 10 for lbfgsb.
+    knot_spacing: PosInt | None = None
+    initial_control: Finite | list[Finite] = 0.0
+    fd_step: PosFloat = 1.0e-3          # h of the finite-difference gradient
+    step_size: PosFloat = 1.0e-4        # alpha of gd
+    tol: NonNegFloat = 1.0e-6           # gd: stop when ||grad|| < tol; lbfgsb: projected-gradient tol
+    batch_size: PosInt | None = None    # max rollouts per model.step call; null = from a memory budget
+
+
+class IdentifySection(_Section):
+    impulse: PosFloat = 0.01
+    p: PosInt = 15
+    q: PosInt = 15
+    order: PosInt | Literal["auto"] = "auto"
+    rank_tol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1.0e-8
+    difference: Literal["forward", "central"] = "forward"
+    batch_size: PosInt | None = None
+
+
+class DesignSection(_Section):
+    output_weight: MatrixSpec = 1.0
+    control_weight: MatrixSpec = 1.0
+    terminal_weight: MatrixSpec = 1.0
+    initial_cov: NonNegFloat = 0.0
+
+
+Controller = Literal["closed_loop", "open_loop", "oracle"]
+
+
+class EvaluateSection(_Section):
+    runs: PosInt = 1000
+    seed: NonNegInt = 1
+    controllers: list[Controller] = Field(default_factory=lambda: ["closed_loop", "open_loop"])
+    batch_size: PosInt | None = None
+    oracle_max_states: PosInt = 2000
+    figures: StrictBool = True
+
+    @field_validator("controllers")
+    @classmethod
+    def _unique(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("list at least one controller")
+        if len(set(v)) != len(v):
+            raise ValueError(f"controllers are listed twice: {v}")
+        return v
+
+
+class ExecutorSection(_Section):
+    kind: Literal["local"] = "local"
+    address: str | None = None
+
+
+class Config(_Section):
+    model: ModelSection = Field(default_factory=ModelSection)
+    horizon: HorizonSection = Field(default_factory=HorizonSection)
+    noise: NoiseSection = Field(default_factory=NoiseSection)
+    cost: CostSection = Field(default_factory=CostSection)
+    optimize: OptimizeSection = Field(default_factory=OptimizeSection)
+    identify: IdentifySection = Field(default_factory=IdentifySection)
+    design: DesignSection = Field(default_factory=DesignSection)
+    evaluate: EvaluateSection = Field(default_factory=EvaluateSection)
+    executor: ExecutorSection = Field(default_factory=ExecutorSection)
+
+    def to_yaml(self) -> str:
+        """The resolved config (defaults filled in) as YAML."""
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+    def with_overrides(self, **dotted: Any) -> "Config":
+        """A copy with ``{"optimize.seed": 3}``-style overrides, validated like the file."""
+        data = self.model_dump(mode="json")
+        for key, value in dotted.items():
+            if value is None:
+                continue
+            section, name = key.split(".")
+            data[section][name] = value
+        return config_from_dict(data, source="command line")
+
+
+# Which config sections feed each stage (their hash is recorded in the stage's artifact).
+STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
+    "optimize": ("model", "horizon", "noise", "cost", "optimize"),
+    "identify": ("model", "horizon", "identify"),
+    "design": ("noise", "design"),
+    "evaluate": ("noise", "cost", "design", "evaluate"),
+}
+
+
+def section_hash(cfg: Config, stage: str) -> str:
+    """sha256 of the canonical JSON of the sections that feed ``stage``."""
+    data = cfg.model_dump(mode="json")
+    blob = json.dumps({s: data[s] for s in STAGE_SECTIONS[stage]}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    loc = [str(p) for p in first["loc"] if not str(p).startswith(("function-", "union", "list[", "float", "int", "literal"))]
+    # Union members show up in the location as their type names; keep the user's key path.
+    loc = [p for p in loc if p not in {"constrained-float", "constrained-int", "str", "bool"}]
+    path = ".".join(loc) or "(top level)"
+    kind = first["type"]
+    if kind == "extra_forbidden":
+        parent = Config
+        for part in loc[:-1]:
+            field = parent.model_fields.get(part) if isinstance(parent, type) else None
+            parent = field.annotation if field is not None else None
+        expected = sorted(parent.model_fields) if isinstance(parent, type) and issubclass(parent, BaseModel) else []
+        close = difflib.get_close_matches(loc[-1], expected, n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        msg = f"{path}: unknown key{hint}; expected one of: {', '.join(expected)}"
+    elif kind == "missing":
+        msg = f"{path}: required key is missing"
+    else:
+        text = first["msg"]
+        if text.startswith("Value error, "):
+            text = text[len("Value error, "):]
+        text = text[0].lower() + text[1:]
+        got = first.get("input")
+        msg = f"{path}: {text}, got {got!r}" if not isinstance(got, dict) else f"{path}: {text}"
+    more = len(err.errors()) - 1
+    if more:
+        msg += f" (and {more} more problem{'s' if more > 1 else ''})"
+    return f"{source}: {msg}"
+
+
+def config_from_dict(data: Any, source: str = "config") -> Config:
+    """Validate a plain mapping (as YAML gives it) into a :class:`Config`."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: the top level must be a mapping of sections, got {type(data).__name__}")
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_error(err, source)) from None
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a YAML config file.
+
+    Raises
+    ------
+    ConfigError
+        The file is missing, not YAML, or does not validate (the message names the key).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: cannot read the config file ({err})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}: not valid YAML{where}") from None
+    if data is None:
+        raise ConfigError(f"{path}: the config file is empty; expected sections such as 'model' and 'horizon'")
+    return config_from_dict(data, source=str(path))
+
+
+def resolve_matrix(spec: Any, n: int, key: str, *, definite: Literal["pd", "psd"] = "psd") -> np.ndarray:
+    """Turn a scalar / diagonal list / full matrix spec into an ``(n, n)`` array.
+
+    Only for small ``n`` (inputs, outputs, ROM order); the state-sized initial covariance is
+    never formed as a matrix (see :func:`resolve_diagonal`).
+    """
+    arr = np.asarray(spec, dtype=float)
+    if arr.ndim == 0:
+        mat = float(arr) * np.eye(n)
+    elif arr.ndim == 1:
+        if arr.shape[0] != n:
+            raise ConfigError(f"{key}: expected a scalar, a list of {n} diagonal entries or a {n}x{n} matrix, got a list of {arr.shape[0]}")
+        mat = np.diag(arr)
+    elif arr.ndim == 2 and arr.shape == (n, n):
+        if not np.allclose(arr, arr.T, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(arr).max())):
+            raise ConfigError(f"{key}: the matrix must be symmetric")
+        mat = 0.5 * (arr + arr.T)
+    else:
+        raise ConfigError(f"{key}: expected a scalar, a list of {n} or a {n}x{n} matrix, got shape {arr.shape}")
+    eig = np.linalg.eigvalsh(mat) if n else np.zeros(0)
+    scale = max(1.0, float(np.abs(mat).max())) if n else 1.0
+    if definite == "pd" and (eig <= 1e-12 * scale).any():
+        raise ConfigError(f"{key}: must be positive definite (smallest eigenvalue {eig.min():.3g})")
+    if definite == "psd" and (eig < -1e-12 * scale).any():
+        raise ConfigError(f"{key}: must be positive semi-definite (smallest eigenvalue {eig.min():.3g})")
+    return mat
+
+
+def resolve_diagonal(spec: Any, n: int, key: str) -> np.ndarray:
+    """A state-sized covariance as its diagonal ``(n,)``: scalar or list only (no n x n matrix)."""
+    arr = np.asarray(spec, dtype=float)
+    if arr.ndim == 0:
+        diag = np.full(n, float(arr))
+    elif arr.ndim == 1 and arr.shape[0] == n:
+        diag = arr.copy()
+    else:
+        raise ConfigError(f"{key}: expected a scalar or a list of {n} variances (one per state), got shape {arr.shape}")
+    if (diag < 0).any():
+        raise ConfigError(f"{key}: variances must be non-negative, got min {diag.min():.3g}")
+    return diag

@@ -1,0 +1,171 @@
+"""The paper's nonlinear heat slab (Sec. IV), batched over rollouts.
+
+``dT/dt = K(x, T) d2T/dx2 - eta T + sum_i b_i(x) u_i`` on ``[0, L]``; ``dT/dx = 0`` at ``x = 0``
+(ghost node), ``T(L) = T_right`` (Dirichlet node, not a state). Unknowns at ``x_i = i L / n``,
+``i = 0..n-1``. Backward Euler in time with ``K`` lagged at the old temperature: every rollout
+has its own tridiagonal matrix, and all of them are solved by one LAPACK ``gtsv`` call on the
+block-diagonal stack (blocks are uncoupled, so each rollout's bits do not depend on the batch).
+Unconditionally stable for any ``K >= 0`` and ``dt``.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+from scipy.linalg import lapack
+
+from ..errors import ModelError
+
+__all__ = ["Heat1D"]
+
+
+class Heat1D:
+    """1-D nonlinear heat slab with Gaussian heaters and point sensors.
+
+    Parameters
+    ----------
+    n : int
+        Number of unknowns (grid points ``x_i = i L/n``; ``x = L`` is the Dirichlet node).
+    length : float
+        Slab length ``L`` [m].
+    dt : float
+        Time step [s].
+    T_initial, T_right : float
+        Initial temperature and the fixed temperature at ``x = L`` [F].
+    K0, K_x, K_T, T_ref, T_scale, K_floor : float
+        Diffusivity ``K = K0 (1 + K_x x/L) max(K_floor, 1 + K_T (T - T_ref)/T_scale)`` [m^2/s].
+    eta : float
+        Convective loss coefficient [1/s].
+    heater_nodes : sequence of int, optional
+        Grid nodes of the heater centres; default the nodes nearest ``(0.1, 0.3, ..., 0.9) n``.
+    heater_sigma : float
+        Width of each Gaussian heater [m].
+    heater_peak : float
+        Peak heating rate per unit input [F/s].
+    sensor_nodes : sequence of int, optional
+        Grid nodes read by the sensors; default the heater nodes.
+    """
+
+    def __init__(
+        self,
+        n: int = 100,
+        length: float = 0.6,
+        dt: float = 0.25,
+        T_initial: float = 100.0,
+        T_right: float = 150.0,
+        K0: float = 1.5e-3,
+        K_x: float = 0.5,
+        K_T: float = 0.6,
+        T_ref: float = 100.0,
+        T_scale: float = 50.0,
+        K_floor: float = 0.2,
+        eta: float = 0.005,
+        heater_nodes: Sequence[int] | None = None,
+        heater_sigma: float = 0.02,
+        heater_peak: float = 4.0,
+        sensor_nodes: Sequence[int] | None = None,
+    ) -> None:
+        def positive(name: str, value: float, allow_zero: bool = False) -> float:
+            value = float(value)
+            if not np.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+                bound = ">= 0" if allow_zero else "> 0"
+                raise ModelError(f"model.params.{name}: must be a finite number {bound}, got {value!r}")
+            return value
+
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 3:
+            raise ModelError(f"model.params.n: must be an integer >= 3, got {n!r}")
+        self.n = int(n)
+        self.length = positive("length", length)
+        self.dt = positive("dt", dt)
+        self.T_initial = float(T_initial)
+        self.T_right = float(T_right)
+        self.K0 = positive("K0", K0, allow_zero=True)
+        self.K_x = float(K_x)
+        self.K_T = float(K_T)
+        self.T_ref = float(T_ref)
+        self.T_scale = positive("T_scale", T_scale)
+        self.K_floor = positive("K_floor", K_floor, allow_zero=True)
+        self.eta = positive("eta", eta, allow_zero=True)
+        self.heater_sigma = positive("heater_sigma", heater_sigma)
+        self.heater_peak = float(heater_peak)
+        if 1 + self.K_x < 0:
+            raise ModelError(f"model.params.K_x: diffusivity would be negative at x = L (K_x = {self.K_x})")
+
+        self.dx = self.length / self.n
+        self.coords = np.arange(self.n) * self.dx
+        if heater_nodes is None:
+            heater_nodes = [int(round(f * self.n)) for f in (0.1, 0.3, 0.5, 0.7, 0.9)]
+        self.heater_nodes = self._nodes("heater_nodes", heater_nodes)
+        self.sensor_nodes = self._nodes("sensor_nodes", self.heater_nodes if sensor_nodes is None else sensor_nodes)
+
+        self.n_x = self.n
+        self.n_u = len(self.heater_nodes)
+        self.n_y = len(self.sensor_nodes)
+        centres = self.coords[self.heater_nodes]
+        # (n_x, n_u): heating rate at each node per unit of each input.
+        self.heater_profile = self.heater_peak * np.exp(
+            -0.5 * ((self.coords[:, None] - centres[None, :]) / self.heater_sigma) ** 2
+        )
+        self._K_space = self.K0 * (1.0 + self.K_x * self.coords / self.length)
+        self.input_names = [f"heater@{c:.3f}m" for c in centres]
+        self.output_names = [f"T@{self.coords[i]:.3f}m" for i in self.sensor_nodes]
+        self.u_lower = np.zeros(self.n_u)
+        self.u_upper = np.full(self.n_u, 20.0)
+
+    def _nodes(self, name: str, nodes: Sequence[int]) -> np.ndarray:
+        arr = np.asarray(list(nodes))
+        if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
+            raise ModelError(f"model.params.{name}: expected a non-empty list of grid indices, got {list(nodes)!r}")
+        if (arr < 0).any() or (arr >= self.n).any():
+            raise ModelError(f"model.params.{name}: indices must be in 0..{self.n - 1}, got {arr.tolist()}")
+        return arr.astype(int)
+
+    # -- the black box -------------------------------------------------------------------
+
+    def initial_state(self) -> np.ndarray:
+        """``(n_x,)`` uniform initial temperature."""
+        return np.full(self.n_x, self.T_initial)
+
+    def diffusivity(self, T: np.ndarray) -> np.ndarray:
+        """``K(x, T)``, ``(B, n_x)`` for ``T`` of shape ``(B, n_x)``."""
+        factor = np.maximum(self.K_floor, 1.0 + self.K_T * (T - self.T_ref) / self.T_scale)
+        return self._K_space * factor
+
+    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        """One backward-Euler step: ``(B, n_x), (B, n_u) -> (B, n_x)``."""
+        B, n = x.shape
+        r = (self.dt / self.dx**2) * self.diffusivity(x)
+        diag = (1.0 + self.eta * self.dt) + 2.0 * r
+        lower = -r                   # coefficient of T_{i-1} in row i
+        upper = -r                   # coefficient of T_{i+1} in row i (a second array)
+        upper[:, 0] *= 2.0           # ghost node T_{-1} = T_1 (insulated end)
+        lower[:, 0] = 0.0            # no coupling between the blocks of different rollouts
+        upper[:, -1] = 0.0
+        rhs = x + self.dt * (u @ self.heater_profile.T)
+        rhs[:, -1] += r[:, -1] * self.T_right
+        _, _, _, sol, info = lapack.dgtsv(
+            lower.ravel()[1:], diag.ravel(), upper.ravel()[:-1], rhs.ravel(),
+            overwrite_dl=1, overwrite_d=1, overwrite_du=1, overwrite_b=1,
+        )
+        if info != 0:  # cannot happen for K >= 0 (the matrix is diagonally dominant)
+            raise ModelError(f"heat1d: tridiagonal solve failed at k={k} (LAPACK info {info})")
+        return sol.reshape(B, n)
+
+    def observe(self, x: np.ndarray) -> np.ndarray:
+        """Sensor temperatures, ``(B, n_x) -> (B, n_y)``."""
+        return x[:, self.sensor_nodes]
+
+    def default_cost(self) -> dict:
+        """The paper's task: 150 F everywhere by 37.5 s, held until the end, heaters in [0, 20]."""
+        return {
+            "target": 150.0,
+            "hold_start": 37.5,
+            "transient_weight": 0.01,
+            "hold_weight": 1.0,
+            "control_weight": 0.01,
+            "covariance_weight": 0.1,
+            "u_lower": 0.0,
+            "u_upper": 20.0,
+            "band": 3.0,
+        }

@@ -1,0 +1,195 @@
+"""Ensemble Kalman filter belief propagation over a black box (paper Appendix A, Sec. III.B).
+
+The belief is carried by ``m`` ensemble members (anomalies only: no ``n_x x n_x`` matrix is
+ever formed). The measurement update uses the noise-free nominal observations
+``ybar_{k+1} = h(f(x_k, u_k, 0))`` (paper eq. for the nominal observations), so that, with the
+ensemble's noise drawn once (common random numbers), the belief trajectory — and the cost — is a
+smooth deterministic function of the controls, and finite differences of it make sense.
+
+Many candidate control sequences are propagated in one batch. Candidates that share a prefix
+with the first one (a perturbation at time ``s`` leaves ``u_0..u_{s-1}`` unchanged) join the
+batch only at their start time ``s``, copying the first candidate's state there: a forward
+difference costs ``N - s`` steps instead of ``N``.
+
+Details that matter (the paper leaves them implicit): sample covariances with ``1/(m-1)``;
+each draw of initial, process and measurement noise is centred across the members, or the belief
+mean is biased by the sampling error (about 1 F at m = 16 for heat1d).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..errors import NumericalError
+
+__all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate"]
+
+
+@dataclass(frozen=True)
+class EnsembleNoise:
+    """Common random numbers of one EnKF: drawn once, reused for every candidate control.
+
+    Attributes
+    ----------
+    x0 : (m, n_x) array
+        Initial anomalies, centred (``Sigma_0^{1/2} z``).
+    w : (N, m, n_u) array
+        Process noise on the controls, centred across members at each k.
+    v : (N+1, m, n_y) array
+        Measurement noise, centred across members at each k (row 0 unused).
+    """
+
+    x0: np.ndarray
+    w: np.ndarray
+    v: np.ndarray
+
+    @property
+    def m(self) -> int:
+        return self.x0.shape[0]
+
+
+def _centred(z: np.ndarray) -> np.ndarray:
+    return z - z.mean(axis=-2, keepdims=True)
+
+
+def draw_noise(rng: np.random.Generator, m: int, N: int, initial_std: np.ndarray,
+               W_sqrt: np.ndarray, V_sqrt: np.ndarray) -> EnsembleNoise:
+    """Draw the ensemble's noise.
+
+    Parameters
+    ----------
+    rng : np.random.Generator
+    m, N : int
+        Ensemble size and horizon.
+    initial_std : (n_x,) array
+        Square roots of the diagonal of ``Sigma_0`` (a state-sized covariance is diagonal here).
+    W_sqrt : (n_u, n_u) array
+        A square root of ``W`` (``W = W_sqrt W_sqrt'``); likewise ``V_sqrt (n_y, n_y)``.
+    """
+    n_x, n_u, n_y = initial_std.shape[0], W_sqrt.shape[0], V_sqrt.shape[0]
+    x0 = _centred(rng.standard_normal((m, n_x))) * initial_std
+    w = _centred(rng.standard_normal((N, m, n_u))) @ W_sqrt.T
+    v = _centred(rng.standard_normal((N + 1, m, n_y))) @ V_sqrt.T
+    return EnsembleNoise(x0, w, v)
+
+
+@dataclass
+class BeliefRollout:
+    """What :func:`propagate` returns.
+
+    Attributes
+    ----------
+    cost : (C,) array
+        Belief-space cost of each candidate.
+    model_steps : int
+        Black-box state-steps used (sum of the batch sizes of all ``step`` calls).
+    mean, std, x : (N+1, n_x) arrays or None
+        Belief mean, belief standard deviation per state and the noise-free state of the first
+        candidate (only with ``keep_first=True``).
+    """
+
+    cost: np.ndarray
+    model_steps: int
+    mean: np.ndarray | None = None
+    std: np.ndarray | None = None
+    x: np.ndarray | None = None
+
+
+StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+
+
+def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_cost: StageCost,
+              control_cost: Callable[[np.ndarray], np.ndarray], start: np.ndarray | None = None,
+              keep_first: bool = False) -> BeliefRollout:
+    """Propagate the EnKF belief along each candidate control sequence (paper Algorithm 2).
+
+    Parameters
+    ----------
+    model : object with ``step`` and ``observe`` (the black box)
+    U : (C, N, n_u) array
+        Candidate control sequences. Candidate 0 is the reference.
+    x0 : (n_x,) array
+        Initial belief mean ``mu_0``.
+    noise : EnsembleNoise
+    state_cost : callable ``(k, mu (C, n_x), trace (C,)) -> (C,)``
+        Cost of the belief at time ``k`` (k = 1..N).
+    control_cost : callable ``(u (C, n_u)) -> (C,)``
+    start : (C,) int array, optional
+        ``start[c]``: candidate ``c`` equals candidate 0 before this time (``U[c, :start[c]] ==
+        U[0, :start[c]]``, the caller's promise), so it joins the batch at ``start[c]``.
+        Must be non-decreasing with ``start[0] == 0``. Default: all zero.
+    keep_first : bool
+        Also return the belief and noise-free trajectory of candidate 0.
+    """
+    C, N, n_u = U.shape
+    n_x = x0.shape[0]
+    m = noise.m
+    start = np.zeros(C, dtype=int) if start is None else np.asarray(start, dtype=int)
+    if start.shape != (C,) or start[0] != 0 or np.any(np.diff(start) < 0) or start[-1] > N:
+        raise ValueError("propagate: start must be non-decreasing, start[0] = 0 and start <= N")
+
+    # Members and the noise-free nominal of each candidate ride in one batch: (C, m + 1, n_x),
+    # row m is the nominal.
+    X = np.empty((C, m + 1, n_x))
+    X[0, :m] = x0 + noise.x0
+    X[0, m] = x0
+    cost = np.zeros(C)
+    cost_prefix = np.zeros(N + 1)  # cost of candidate 0 accumulated up to each k
+    steps = 0
+    keep = keep_first
+    mean = np.empty((N + 1, n_x)) if keep else None
+    std = np.empty((N + 1, n_x)) if keep else None
+    xs = np.empty((N + 1, n_x)) if keep else None
+    if keep:
+        mean[0] = X[0, :m].mean(axis=0)
+        std[0] = X[0, :m].std(axis=0, ddof=1)
+        xs[0] = x0
+    active = 1
+    for k in range(N):
+        joining = int(np.searchsorted(start, k, side="right"))
+        if joining > active:
+            X[active:joining] = X[0]
+            cost[active:joining] = cost_prefix[k]
+            active = joining
+        Xa = X[:active]
+        u = U[:active, k]                                     # (a, n_u)
+        inputs = np.empty((active, m + 1, n_u))
+        inputs[:, :m] = u[:, None, :] + noise.w[k]
+        inputs[:, m] = u
+        flat = model.step(Xa.reshape(-1, n_x), inputs.reshape(-1, n_u), k)
+        steps += flat.shape[0]
+        Xf = flat.reshape(active, m + 1, n_x)
+        Y = model.observe(flat).reshape(active, m + 1, -1)
+        y_bar = Y[:, m]                                       # noise-free nominal observation
+        Ym = Y[:, :m] + noise.v[k + 1]
+        Ex = Xf[:, :m]
+        Ax = Ex - Ex.mean(axis=1, keepdims=True)              # (a, m, n_x) anomalies
+        Ay = Ym - Ym.mean(axis=1, keepdims=True)              # (a, m, n_y)
+        Pxy = np.swapaxes(Ax, 1, 2) @ Ay / (m - 1)            # (a, n_x, n_y)
+        Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1)             # (a, n_y, n_y)
+        innov = y_bar[:, None, :] - Ym                        # (a, m, n_y)
+        try:
+            gain_in = np.linalg.solve(Py, np.swapaxes(innov, 1, 2))  # (a, n_y, m)
+        except np.linalg.LinAlgError:
+            raise NumericalError(
+                f"optimize: EnKF innovation covariance is singular at k={k + 1} "
+                "(increase noise.measurement_cov or optimize.ensemble_size)"
+            ) from None
+        Xf[:, :m] = Ex + np.swapaxes(Pxy @ gain_in, 1, 2)
+        X[:active] = Xf
+        post = Xf[:, :m]
+        mu = post.mean(axis=1)
+        dev = post - mu[:, None, :]
+        trace = np.einsum("amn,amn->a", dev, dev) / (m - 1)
+        cost[:active] += control_cost(u) + state_cost(k + 1, mu, trace)
+        cost_prefix[k + 1] = cost[0]
+        if keep:
+            mean[k + 1] = mu[0]
+            std[k + 1] = np.sqrt(np.einsum("mn,mn->n", dev[0], dev[0]) / (m - 1))
+            xs[k + 1] = Xf[0, m]
+    if active < C:  # candidates that start at N differ from candidate 0 in nothing that was run
+        cost[active:] = cost_prefix[N]
+    return BeliefRollout(cost, steps, mean, std, xs)

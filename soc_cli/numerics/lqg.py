@@ -1,0 +1,319 @@
+"""Time-varying LQR and Kalman filter on a (reduced-order) linear model.
+
+Implements the recursions of DESIGN.md, "Conventions of the linear stages" (the standard,
+correct forms of the method paper's Appendix B, eqs. (r_1)-(k_3); the paper's text drops a
+transpose in (r_2) and mixes filtered and predicted covariances in (k_2)). The model is
+
+    da_{k+1} = A_k da_k + B_k (du_k + w_k),   dy_k = C_k da_k + v_k,
+
+with ``w_k ~ N(0, W)``, ``v_k ~ N(0, V)`` (paper eq. (rom)). Shapes: ``A`` (N, r, r),
+``B`` (N, r, n_u), ``C`` (N+1, n_y, r). The matrices may carry zero-padded rows and columns
+(a time-varying order stored at the largest order ``r``); with ``R > 0`` and ``V > 0`` every
+step stays well defined and the padded coordinates stay exactly zero.
+
+Breakdowns (non-finite values, a singular ``R + B'SB`` or innovation covariance, an
+indefinite ``S`` or ``P``) raise :class:`~soc_cli.errors.NumericalError` naming the routine,
+the time step, the quantity and a hint; wrong shapes raise ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+from soc_cli.errors import NumericalError
+
+__all__ = ["kalman_gains", "kalman_step", "lqr_gains"]
+
+# Relative tolerance on the most negative eigenvalue of a covariance or cost-to-go matrix.
+# The Riccati updates subtract two PSD terms of size ~scale; round-off leaves negative
+# eigenvalues of order eps * cond * scale, so 1e-8 flags only genuine indefiniteness.
+_PSD_TOL = 1e-8
+
+_LQR = "LQR (lqr_gains)"
+_KF = "Kalman filter (kalman_gains)"
+
+
+def _matrix(routine: str, name: str, x: object, shape: tuple[int, ...]) -> np.ndarray:
+    """``x`` as a float array of exactly ``shape``, else ``ValueError`` naming ``name``."""
+    a = np.asarray(x, dtype=float)
+    if a.shape != shape:
+        raise ValueError(f"{routine}: {name} must have shape {shape}, found {a.shape}")
+    return a
+
+
+def _per_step(routine: str, name: str, x: object, N: int, shape: tuple[int, int]) -> np.ndarray:
+    """A weight given once ``shape`` or per step ``(N,) + shape``, as a ``(N,) + shape`` view."""
+    a = np.asarray(x, dtype=float)
+    if a.shape == shape:
+        return np.broadcast_to(a, (N,) + shape)
+    if a.shape == (N,) + shape:
+        return a
+    raise ValueError(
+        f"{routine}: {name} must have shape {shape} or {(N,) + shape}, found {a.shape}"
+    )
+
+
+def _system(routine: str, A: object, B: object) -> tuple[np.ndarray, np.ndarray, int, int, int]:
+    A = np.asarray(A, dtype=float)
+    if A.ndim != 3 or A.shape[1] != A.shape[2] or A.shape[0] < 1:
+        raise ValueError(f"{routine}: A must have shape (N, r, r) with N >= 1, found {A.shape}")
+    N, r = A.shape[:2]
+    B = np.asarray(B, dtype=float)
+    if B.ndim != 3 or B.shape[:2] != (N, r):
+        raise ValueError(f"{routine}: B must have shape ({N}, {r}, n_u), found {B.shape}")
+    return A, B, N, r, B.shape[2]
+
+
+def _finite(routine: str, name: str, x: np.ndarray, per_step: bool) -> None:
+    """Raise ``NumericalError`` naming the first time step where ``x`` is not finite."""
+    if np.all(np.isfinite(x)):
+        return
+    if per_step:
+        k = int(np.argmax(~np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)))
+        where = f"{name}[k={k}]"
+    else:
+        where = name
+    raise NumericalError(
+        f"{routine}: {where} is not finite; the model (ROM or linearization) is corrupt, "
+        "re-run the stage that produced it"
+    )
+
+
+def _check_psd(routine: str, k: int, name: str, X: np.ndarray, scale: float, hint: str) -> None:
+    """``NumericalError`` unless the symmetric ``X`` is finite and PSD up to ``_PSD_TOL * scale``."""
+    if not np.all(np.isfinite(X)):
+        raise NumericalError(f"{routine}: breakdown at k={k}: {name} is not finite; {hint}")
+    w_min = float(np.linalg.eigvalsh(X)[0]) if X.size else 0.0
+    if w_min < -_PSD_TOL * scale:
+        raise NumericalError(
+            f"{routine}: breakdown at k={k}: {name} is indefinite (min eigenvalue {w_min:.3g}, "
+            f"scale {scale:.3g}); {hint}"
+        )
+
+
+def _factor_pd(routine: str, k: int, name: str, G: np.ndarray, hint: str):
+    """Cholesky factor of the symmetric ``G``, or ``NumericalError`` if it is not safely PD."""
+    if not np.all(np.isfinite(G)):
+        raise NumericalError(f"{routine}: breakdown at k={k}: {name} is not finite; {hint}")
+    w = np.linalg.eigvalsh(G)
+    # Positive but below eps * size * largest means the solve returns noise, not a gain.
+    if not w[0] > G.shape[0] * np.finfo(float).eps * max(abs(w[-1]), abs(w[0])):
+        raise NumericalError(
+            f"{routine}: breakdown at k={k}: {name} is singular or indefinite "
+            f"(min eigenvalue {w[0]:.3g}, max {w[-1]:.3g}); {hint}"
+        )
+    return cho_factor(G, lower=True)
+
+
+def lqr_gains(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, Q_N: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Time-varying LQR gains by the backward Riccati recursion (paper eqs. (r_1), (r_2)).
+
+    Minimizes ``sum_{k<N} (da_k' Q_k da_k + du_k' R_k du_k) + da_N' Q_N da_N`` with
+    ``du_k = -L_k da_k``::
+
+        S_N = Q_N
+        L_k = (R_k + B_k' S_{k+1} B_k)^{-1} B_k' S_{k+1} A_k,     k = N-1 ... 0
+        S_k = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, r, r)
+    B : ndarray, shape (N, r, n_u)
+    Q : ndarray, shape (N, r, r) or (r, r)
+        State weights for ``k < N`` (one matrix is used at every step).
+    R : ndarray, shape (N, n_u, n_u) or (n_u, n_u)
+        Control weights.
+    Q_N : ndarray, shape (r, r)
+        Terminal weight.
+
+    Returns
+    -------
+    L : ndarray, shape (N, n_u, r)
+        Feedback gains.
+    S : ndarray, shape (N+1, r, r)
+        Cost-to-go matrices, symmetric PSD; ``S[N] = Q_N``.
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes.
+    NumericalError
+        Non-finite input, ``R_k + B_k' S_{k+1} B_k`` not positive definite, or ``S_k``
+        non-finite or indefinite.
+    """
+    A, B, N, r, n_u = _system("lqr_gains", A, B)
+    Q = _per_step("lqr_gains", "Q", Q, N, (r, r))
+    R = _per_step("lqr_gains", "R", R, N, (n_u, n_u))
+    Q_N = _matrix("lqr_gains", "Q_N", Q_N, (r, r))
+    for name, x in (("A", A), ("B", B), ("Q", Q), ("R", R)):
+        _finite(_LQR, name, x, per_step=True)
+    _finite(_LQR, "Q_N", Q_N, per_step=False)
+
+    L = np.zeros((N, n_u, r))
+    S = np.zeros((N + 1, r, r))
+    S[N] = 0.5 * (Q_N + Q_N.T)
+    _check_psd(_LQR, N, "S_N = Q_N", S[N], np.linalg.norm(S[N]),
+               "the terminal weight (design.terminal_weight) must be positive semi-definite")
+    for k in range(N - 1, -1, -1):
+        SB = S[k + 1] @ B[k]
+        G = R[k] + B[k].T @ SB
+        factor = _factor_pd(
+            _LQR, k, "R + B'S B", 0.5 * (G + G.T),
+            "increase design.control_weight (R must be positive definite)",
+        )
+        L[k] = cho_solve(factor, SB.T @ A[k])
+        ASA = A[k].T @ S[k + 1] @ A[k]
+        S_k = Q[k] + ASA - (A[k].T @ SB) @ L[k]  # = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+        S[k] = 0.5 * (S_k + S_k.T)
+        _check_psd(
+            _LQR, k, "cost-to-go S", S[k], np.linalg.norm(Q[k]) + np.linalg.norm(ASA),
+            "the state weights (design.output_weight) must be positive semi-definite; "
+            "otherwise the ROM is too ill-conditioned (lower the order or raise rank_tol)",
+        )
+    return L, S
+
+
+def kalman_gains(
+    A: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    W: np.ndarray,
+    V: np.ndarray,
+    P_0: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Time-varying Kalman filter gains and covariances (paper eqs. (k_1)-(k_3), corrected).
+
+    Measurements arrive at ``k = 1 .. N``; the initial state is known up to ``P_0``::
+
+        P[0] = P_0,  K[0] = 0
+        P_minus  = A_k P[k] A_k' + B_k W B_k'
+        K[k+1]   = P_minus C_{k+1}' (C_{k+1} P_minus C_{k+1}' + V)^{-1}
+        P[k+1]   = (I - K[k+1] C_{k+1}) P_minus
+
+    ``P[k]`` is the filtered covariance ``Cov(da_k | dy_1 .. dy_k)``.
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, r, r)
+    B : ndarray, shape (N, r, n_u)
+        Noise enters through the control channels (paper eq. (rom)).
+    C : ndarray, shape (N+1, n_y, r)
+    W : ndarray, shape (n_u, n_u)
+        Process noise covariance.
+    V : ndarray, shape (n_y, n_y)
+        Measurement noise covariance.
+    P_0 : ndarray, shape (r, r)
+        Initial covariance (0 when the initial state is known).
+
+    Returns
+    -------
+    K : ndarray, shape (N+1, r, n_y)
+        Filter gains; ``K[0] = 0``.
+    P : ndarray, shape (N+1, r, r)
+        Filtered covariances, symmetric PSD.
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes.
+    NumericalError
+        Non-finite input, a singular innovation covariance ``C P_minus C' + V``, or ``P``
+        non-finite or indefinite.
+    """
+    A, B, N, r, n_u = _system("kalman_gains", A, B)
+    C = np.asarray(C, dtype=float)
+    if C.ndim != 3 or C.shape[0] != N + 1 or C.shape[2] != r:
+        raise ValueError(f"kalman_gains: C must have shape ({N + 1}, n_y, {r}), found {C.shape}")
+    n_y = C.shape[1]
+    W = _matrix("kalman_gains", "W", W, (n_u, n_u))
+    V = _matrix("kalman_gains", "V", V, (n_y, n_y))
+    P_0 = _matrix("kalman_gains", "P_0", P_0, (r, r))
+    for name, x in (("A", A), ("B", B), ("C", C)):
+        _finite(_KF, name, x, per_step=True)
+    for name, x in (("W", W), ("V", V), ("P_0", P_0)):
+        _finite(_KF, name, x, per_step=False)
+    W = 0.5 * (W + W.T)
+    V = 0.5 * (V + V.T)
+
+    K = np.zeros((N + 1, r, n_y))
+    P = np.zeros((N + 1, r, r))
+    P[0] = 0.5 * (P_0 + P_0.T)
+    _check_psd(_KF, 0, "P_0", P[0], np.linalg.norm(P[0]),
+               "the initial covariance (design.initial_cov) must be positive semi-definite")
+    for k in range(N):
+        P_minus = A[k] @ P[k] @ A[k].T + B[k] @ W @ B[k].T
+        P_minus = 0.5 * (P_minus + P_minus.T)
+        CP = C[k + 1] @ P_minus
+        S_y = CP @ C[k + 1].T + V
+        factor = _factor_pd(
+            _KF, k + 1, "innovation covariance C P C' + V", 0.5 * (S_y + S_y.T),
+            "noise.measurement_cov must be positive definite (the sensors may see no state "
+            "at this step)",
+        )
+        # S_y is symmetric, so P_minus C' S_y^{-1} = (S_y^{-1} C P_minus)'.
+        K[k + 1] = cho_solve(factor, CP).T
+        P_next = P_minus - K[k + 1] @ CP
+        P[k + 1] = 0.5 * (P_next + P_next.T)
+        _check_psd(
+            _KF, k + 1, "covariance P", P[k + 1], np.linalg.norm(P_minus),
+            "noise.process_cov must be positive semi-definite; otherwise the ROM is too "
+            "ill-conditioned (lower the order or raise rank_tol)",
+        )
+    return K, P
+
+
+def kalman_step(
+    da_hat: np.ndarray,
+    du: np.ndarray,
+    dy_next: np.ndarray,
+    A_k: np.ndarray,
+    B_k: np.ndarray,
+    C_next: np.ndarray,
+    K_next: np.ndarray,
+) -> np.ndarray:
+    """One filter update for a batch of runs (paper eq. (k_1))::
+
+        da_minus     = A_k da_hat_k + B_k du_k
+        da_hat_{k+1} = da_minus + K[k+1] (dy_{k+1} - C_{k+1} da_minus)
+
+    Parameters
+    ----------
+    da_hat : ndarray, shape (R, r)
+        Estimates at time ``k``, one row per run.
+    du : ndarray, shape (R, n_u)
+        Control deviations applied at time ``k``.
+    dy_next : ndarray, shape (R, n_y)
+        Measured output deviations at time ``k+1``.
+    A_k : ndarray, shape (r, r)
+    B_k : ndarray, shape (r, n_u)
+    C_next : ndarray, shape (n_y, r)
+        ``C[k+1]``.
+    K_next : ndarray, shape (r, n_y)
+        ``K[k+1]`` from :func:`kalman_gains`.
+
+    Returns
+    -------
+    ndarray, shape (R, r)
+        Estimates at time ``k+1``.
+    """
+    da_hat = np.asarray(da_hat, dtype=float)
+    if da_hat.ndim != 2:
+        raise ValueError(f"kalman_step: da_hat must have shape (R, r), found {da_hat.shape}")
+    runs, r = da_hat.shape
+    if np.ndim(B_k) != 2 or np.ndim(C_next) != 2:
+        raise ValueError(
+            f"kalman_step: B_k must have shape ({r}, n_u) and C_next shape (n_y, {r}), "
+            f"found {np.shape(B_k)} and {np.shape(C_next)}"
+        )
+    n_u, n_y = np.shape(B_k)[1], np.shape(C_next)[0]
+    A_k = _matrix("kalman_step", "A_k", A_k, (r, r))
+    B_k = _matrix("kalman_step", "B_k", B_k, (r, n_u))
+    C_next = _matrix("kalman_step", "C_next", C_next, (n_y, r))
+    K_next = _matrix("kalman_step", "K_next", K_next, (r, n_y))
+    du = _matrix("kalman_step", "du", du, (runs, n_u))
+    dy_next = _matrix("kalman_step", "dy_next", dy_next, (runs, n_y))
+    da_minus = da_hat @ A_k.T + du @ B_k.T
+    return da_minus + (dy_next - da_minus @ C_next.T) @ K_next.T

@@ -1,0 +1,228 @@
+"""Open-loop trajectory optimization in belief space (paper Sec. III.B, Algorithm 1).
+
+The controls are ``U = Phi z``: ``z`` holds the values at knots every ``s`` steps, linear in
+between (``s = 1``: every control variable is free, as in the paper). Gradients are forward
+differences, every parameter perturbed by ``h``, all perturbed rollouts in one batched call
+(:func:`soc_cli.numerics.enkf.propagate`), each joining the batch at the first time its
+perturbation touches, so the unperturbed prefix is not recomputed.
+
+Methods
+-------
+gd
+    The paper's Algorithm 1: ``U <- U - alpha grad``, stop when ``||grad|| < epsilon`` or after
+    ``max_iter`` iterations. With bounds, the step is projected onto them (heaters can't cool);
+    without bounds it is the paper's iteration exactly.
+lbfgsb
+    L-BFGS-B (scipy) on the knot values with the control bounds; same finite-difference gradient.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.optimize import minimize
+
+__all__ = ["KnotBasis", "Objective", "OptimizeResult", "gradient_descent", "lbfgsb"]
+
+
+@dataclass(frozen=True)
+class KnotBasis:
+    """Piecewise-linear control parameterization on ``N`` steps.
+
+    Knots at ``t = 0, s, 2s, ...`` and always at ``N - 1``; ``U[k] = sum_j phi_j(k) z_j``.
+    """
+
+    N: int
+    spacing: int
+
+    @property
+    def knots(self) -> np.ndarray:
+        knots = np.arange(0, self.N, self.spacing)
+        if knots[-1] != self.N - 1:
+            knots = np.append(knots, self.N - 1)
+        return knots
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """``Phi``, ``(N, n_knots)``: hat functions (identity for spacing 1)."""
+        knots = self.knots
+        t = np.arange(self.N)
+        Phi = np.zeros((self.N, knots.size))
+        for j, kj in enumerate(knots):
+            e = np.zeros(knots.size)
+            e[j] = 1.0
+            Phi[:, j] = np.interp(t, knots, e)
+        return Phi
+
+    @property
+    def first_touch(self) -> np.ndarray:
+        """For each knot, the first time step its hat function is non-zero."""
+        knots = self.knots
+        return np.concatenate([[0], knots[:-1] + 1])
+
+    def fit(self, U: np.ndarray) -> np.ndarray:
+        """Knot values that reproduce ``U (N, n_u)`` at the knots."""
+        return U[self.knots]
+
+
+@dataclass
+class Objective:
+    """The nominal cost as a function of knot values, with its finite-difference gradient.
+
+    Parameters
+    ----------
+    evaluate : callable ``(U (C, N, n_u), start (C,)) -> (cost (C,), model_steps)``
+        Batched belief-space cost (candidate 0 is the reference, see ``enkf.propagate``).
+    basis : KnotBasis
+    n_u : int
+    h : float
+        Finite-difference step.
+    lower, upper : (n_u,) arrays or None
+        Bounds; at an upper bound the difference is taken backwards so no rollout leaves them.
+    """
+
+    evaluate: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
+    basis: KnotBasis
+    n_u: int
+    h: float
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    model_steps: int = 0
+    evaluations: int = 0
+    _Phi: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._Phi = self.basis.matrix
+
+    def controls(self, z: np.ndarray) -> np.ndarray:
+        """``(n_knots, n_u) -> (N, n_u)``."""
+        return self._Phi @ z
+
+    def value_and_grad(self, z: np.ndarray) -> tuple[float, np.ndarray]:
+        """Cost at ``z (n_knots, n_u)`` and its forward-difference gradient (same shape)."""
+        n_k = z.shape[0]
+        P = n_k * self.n_u
+        step = np.full(z.shape, self.h)
+        if self.upper is not None:
+            step = np.where(z + self.h > self.upper, -self.h, step)
+        # Candidate 0 is z itself; candidate 1 + (j * n_u + i) perturbs knot j, input i. Ordered by
+        # knot, so starts are non-decreasing.
+        Z = np.repeat(z[None], P + 1, axis=0)
+        jj, ii = np.divmod(np.arange(P), self.n_u)
+        Z[1 + np.arange(P), jj, ii] += step[jj, ii]
+        U = self._Phi @ Z                                     # (P+1, N, n_u)
+        start = np.concatenate([[0], self.basis.first_touch[jj]])
+        cost, steps = self.evaluate(U, start)
+        self.model_steps += steps
+        self.evaluations += 1
+        grad = ((cost[1:] - cost[0]) / step[jj, ii]).reshape(n_k, self.n_u)
+        return float(cost[0]), grad
+
+    def value(self, z: np.ndarray) -> float:
+        cost, steps = self.evaluate(self.controls(z)[None], np.zeros(1, dtype=int))
+        self.model_steps += steps
+        return float(cost[0])
+
+
+@dataclass
+class OptimizeResult:
+    """Outcome of an optimizer run.
+
+    Attributes
+    ----------
+    z : (n_knots, n_u) array
+        Final knot values; ``U = Phi z``.
+    cost : float
+    iterations : int
+    converged : bool
+    message : str
+    cost_history, steps_history : (iterations+1,) arrays
+        Cost after each iteration (entry 0: the initial guess) and the cumulative black-box
+        state-steps when it was reached.
+    """
+
+    z: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    message: str
+    cost_history: np.ndarray
+    steps_history: np.ndarray
+
+
+Progress = Callable[[int, float, float], None]
+
+
+def gradient_descent(obj: Objective, z0: np.ndarray, alpha: float, tol: float, max_iter: int,
+                     progress: Progress | None = None) -> OptimizeResult:
+    """The paper's Algorithm 1 (projected onto the bounds when there are any).
+
+    Each iteration costs one gradient (``n_knots * n_u + 1`` rollouts, one batch).
+    """
+    lo = -np.inf if obj.lower is None else obj.lower
+    hi = np.inf if obj.upper is None else obj.upper
+    z = np.clip(z0, lo, hi)
+    J, g = obj.value_and_grad(z)
+    costs, steps = [J], [obj.model_steps]
+    converged, it = False, 0
+    while True:
+        gnorm = float(np.linalg.norm(g))
+        if progress is not None:
+            progress(it, J, gnorm)
+        if gnorm < tol:
+            converged = True
+            break
+        if it >= max_iter:
+            break
+        z = np.clip(z - alpha * g, lo, hi)
+        J, g = obj.value_and_grad(z)
+        it += 1
+        costs.append(J)
+        steps.append(obj.model_steps)
+        if not np.isfinite(J):
+            break
+    message = "gradient norm below tol" if converged else f"stopped at max_iter = {max_iter}"
+    return OptimizeResult(z, J, it, converged, message, np.array(costs), np.array(steps, dtype=np.int64))
+
+
+def lbfgsb(obj: Objective, z0: np.ndarray, tol: float, max_iter: int,
+           progress: Progress | None = None) -> OptimizeResult:
+    """L-BFGS-B on the knot values with the control bounds.
+
+    ``max_iter`` counts L-BFGS-B iterations; a line search may take more than one gradient in
+    an iteration, and every one is counted in ``model_steps``.
+    """
+    shape = z0.shape
+    lo = np.full(shape, -np.inf) if obj.lower is None else np.broadcast_to(obj.lower, shape)
+    hi = np.full(shape, np.inf) if obj.upper is None else np.broadcast_to(obj.upper, shape)
+    bounds = [(None if not np.isfinite(a) else float(a), None if not np.isfinite(b) else float(b))
+              for a, b in zip(lo.ravel(), hi.ravel())]
+    z_start = np.clip(z0, lo, hi)
+
+    def fun(flat: np.ndarray) -> tuple[float, np.ndarray]:
+        J, g = obj.value_and_grad(flat.reshape(shape))
+        return J, g.ravel()
+
+    J0, g0 = fun(z_start.ravel())
+    costs, steps = [J0], [obj.model_steps]
+    if progress is not None:
+        progress(0, J0, float(np.linalg.norm(g0)))
+
+    def callback(intermediate_result) -> None:
+        costs.append(float(intermediate_result.fun))
+        steps.append(obj.model_steps)
+        if progress is not None:
+            progress(len(costs) - 1, costs[-1], float("nan"))
+
+    if max_iter == 0:
+        return OptimizeResult(z_start, J0, 0, False, "max_iter = 0", np.array(costs), np.array(steps, dtype=np.int64))
+    res = minimize(fun, z_start.ravel(), jac=True, method="L-BFGS-B", bounds=bounds, callback=callback,
+                   options={"maxiter": max_iter, "gtol": tol, "ftol": 1e-12, "maxcor": 20})
+    z = res.x.reshape(shape)
+    iterations = len(costs) - 1
+    converged = bool(res.success)
+    message = str(res.message)
+    return OptimizeResult(z, float(res.fun), iterations, converged, message,
+                          np.array(costs), np.array(steps, dtype=np.int64))

@@ -1,0 +1,461 @@
+"""Time-varying eigensystem realization algorithm (TV-ERA).
+
+Builds a reduced-order linear time-varying model ``(A[k], B[k], C[k])`` from the generalized
+Markov parameters of impulse experiments, as in Sec. III.C of the method paper (eqs. (hankel),
+(svd), (ltv_id)) and Majji, Juang & Junkins (2010), "Time-varying eigensystem realization
+algorithm", J. Guid. Control Dyn. 33(1).
+
+Conventions (DESIGN.md, "Conventions of the linear stages"):
+
+- ``markov`` has shape ``(K+1, N, n_y, n_u)``; ``markov[k, j]`` is ``h[k, j] = dy_k / du_j``
+  for ``j < k`` (entries with ``j >= k`` are never read). ``N`` is the control horizon
+  (impulses at ``j = 0 .. N-1``) and ``K >= N + p - 1`` the last output time of the
+  experiments, so that the Hankel matrices up to ``k = N`` are complete.
+- The generalized Hankel matrix ``H_k^(p,q)`` is ``(p n_y, q n_u)`` with block ``(r, c)``
+  equal to ``h[k+r, k-1-c]``; blocks with ``k-1-c < 0`` are zero because no input acts
+  before time 0. It factors as ``H_k = O_k R_{k-1}``.
+- The order ``n_k`` varies with time (``n_0 = 0``: nothing is reachable before the first
+  input). ``A[k]`` is ``n_{k+1} x n_k``, ``B[k]`` is ``n_{k+1} x n_u`` and ``C[k]`` is
+  ``n_y x n_k``; all are stored zero-padded to ``r = max_k n_k``.
+"""
+
+from __future__ import annotations
+
+import operator
+from dataclasses import dataclass
+
+import numpy as np
+
+from soc_cli.errors import NumericalError
+
+__all__ = [
+    "Realization",
+    "hankel",
+    "markov_rel_error",
+    "rom_markov",
+    "roundoff_floor",
+    "select_order",
+    "tvera",
+]
+
+
+@dataclass(frozen=True)
+class Realization:
+    """A time-varying reduced-order model identified by :func:`tvera`.
+
+    Attributes
+    ----------
+    A : ndarray, shape (N, r, r)
+        ``A[k]``, time ``k`` to ``k+1``; the block ``[:order[k+1], :order[k]]`` is used, the
+        rest is zero.
+    B : ndarray, shape (N, r, n_u)
+        ``B[k]``; rows beyond ``order[k+1]`` are zero.
+    C : ndarray, shape (N+1, n_y, r)
+        ``C[k]``; columns beyond ``order[k]`` are zero.
+    order : ndarray of int, shape (N+1,)
+        ``n_k``, the order kept at each time ``k`` (``order[0] == 0``).
+    singular_values : ndarray, shape (N+1, min(p n_y, q n_u))
+        Singular values of ``H_k^(p,q)`` at each ``k``, in decreasing order.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    order: np.ndarray
+    singular_values: np.ndarray
+
+
+def _positive_int(routine: str, name: str, value: object) -> int:
+    try:
+        n = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{routine}: {name} must be an integer, found {value!r}") from None
+    if n < 1:
+        raise ValueError(f"{routine}: {name} must be >= 1, found {n}")
+    return n
+
+
+def _check_markov(routine: str, markov: object, N: int, p: int, rows_needed: int) -> np.ndarray:
+    """Return ``markov`` as a float array after checking its shape against ``N`` and ``p``.
+
+    ``rows_needed`` is the number of output times (``K+1``) the caller reads.
+    """
+    h = np.asarray(markov, dtype=float)
+    if h.ndim != 4:
+        raise ValueError(
+            f"{routine}: markov must have shape (K+1, N, n_y, n_u), found {h.shape} "
+            f"({h.ndim} dimensions instead of 4)"
+        )
+    if h.shape[1] < N:
+        raise ValueError(
+            f"{routine}: markov must have at least N = {N} impulse columns (axis 1), "
+            f"found shape {h.shape}"
+        )
+    if h.shape[0] < rows_needed:
+        raise ValueError(
+            f"{routine}: markov must have K+1 >= {rows_needed} output times (axis 0) for "
+            f"N = {N}, p = {p} (outputs up to k = N + p - 1 = {rows_needed - 1}), "
+            f"found shape {h.shape}"
+        )
+    if h.shape[2] < 1 or h.shape[3] < 1:
+        raise ValueError(f"{routine}: markov must have n_y, n_u >= 1, found shape {h.shape}")
+    return h
+
+
+def _hankels(h: np.ndarray, ks: np.ndarray, p: int, q: int, shift: int) -> np.ndarray:
+    """Stack of generalized Hankel matrices, shape ``(len(ks), p n_y, q n_u)``.
+
+    Block ``(r, c)`` of entry ``i`` is ``h[ks[i] + shift + r, ks[i] - 1 - c]``, zero when the
+    column index is negative. The caller guarantees that every index is in range.
+    """
+    n_y, n_u = h.shape[2:]
+    rows = ks[:, None] + shift + np.arange(p)[None, :]
+    cols = ks[:, None] - 1 - np.arange(q)[None, :]
+    blocks = h[rows[:, :, None], np.maximum(cols, 0)[:, None, :]]
+    blocks = blocks * (cols >= 0)[:, None, :, None, None]
+    return blocks.transpose(0, 1, 3, 2, 4).reshape(len(ks), p * n_y, q * n_u)
+
+
+def hankel(markov: np.ndarray, k: int, p: int, q: int, shift: int = 0) -> np.ndarray:
+    """Generalized Hankel matrix ``H_k^(p,q)`` of paper eq. (hankel).
+
+    Parameters
+    ----------
+    markov : ndarray, shape (K+1, N, n_y, n_u)
+        Generalized Markov parameters, ``markov[k, j] = h[k, j]``.
+    k : int
+        Time index, ``0 <= k <= N``.
+    p, q : int
+        Block rows and block columns.
+    shift : int, optional
+        Row shift: ``shift = 1`` gives the shifted Hankel matrix ``O_{k+1} A_k R_{k-1}``
+        used to compute ``A_k``.
+
+    Returns
+    -------
+    ndarray, shape (p n_y, q n_u)
+        Block ``(r, c)`` is ``h[k + shift + r, k - 1 - c]`` (zero where ``k - 1 - c < 0``).
+    """
+    p = _positive_int("hankel", "p", p)
+    q = _positive_int("hankel", "q", q)
+    k = operator.index(k)
+    shift = operator.index(shift)
+    h = np.asarray(markov, dtype=float)
+    if h.ndim != 4:
+        raise ValueError(f"hankel: markov must have shape (K+1, N, n_y, n_u), found {h.shape}")
+    if not 0 <= k <= h.shape[1]:
+        raise ValueError(f"hankel: k must be in [0, N = {h.shape[1]}], found {k}")
+    if k + shift < 0 or k + shift + p - 1 > h.shape[0] - 1:
+        raise ValueError(
+            f"hankel: rows k + shift .. k + shift + p - 1 = {k + shift} .. {k + shift + p - 1} "
+            f"must lie in [0, K = {h.shape[0] - 1}] (markov shape {h.shape})"
+        )
+    return _hankels(h, np.array([k]), p, q, shift)[0]
+
+
+def roundoff_floor(
+    y_scale: float,
+    impulse: float,
+    p: int,
+    q: int,
+    n_y: int,
+    n_u: int,
+    safety: float = 100.0,
+) -> float:
+    """Singular-value floor below which a Hankel direction is round-off, not response.
+
+    A Markov parameter is estimated as ``(y_impulse - y_nominal) / impulse``: the difference
+    of two simulated outputs of magnitude about ``y_scale``, each rounded to relative machine
+    precision, divided by the impulse. Each entry therefore carries an absolute error of
+    about ``eps * y_scale / impulse`` (cancellation). A ``(p n_y) x (q n_u)`` matrix whose
+    entries are bounded by ``e`` has spectral norm at most ``sqrt(p n_y q n_u) * e`` (the
+    Frobenius bound), so no singular value of pure round-off exceeds that. The safety factor
+    covers the round-off accumulated by the simulator itself over hundreds of time steps and
+    solves (the outputs are not correctly rounded, only accurate to some multiple of eps);
+    100 leaves about two decades of margin, while a genuine response direction of a
+    well-scaled experiment lies many decades above it.
+
+    Parameters
+    ----------
+    y_scale : float
+        Typical magnitude of the outputs, e.g. ``max |y|`` over the nominal trajectory.
+    impulse : float
+        Size of the input impulse of the experiments (> 0).
+    p, q : int
+        Hankel block rows and columns.
+    n_y, n_u : int
+        Numbers of outputs and inputs.
+    safety : float, optional
+        Multiplier for accumulated simulation round-off (default 100).
+
+    Returns
+    -------
+    float
+        ``safety * eps * y_scale / impulse * sqrt(p n_y q n_u)``.
+    """
+    for name, value in (("p", p), ("q", q), ("n_y", n_y), ("n_u", n_u)):
+        _positive_int("roundoff_floor", name, value)
+    if not (np.isfinite(y_scale) and y_scale >= 0):
+        raise ValueError(f"roundoff_floor: y_scale must be finite and >= 0, found {y_scale!r}")
+    if not (np.isfinite(impulse) and impulse > 0):
+        raise ValueError(f"roundoff_floor: impulse must be finite and > 0, found {impulse!r}")
+    if not (np.isfinite(safety) and safety > 0):
+        raise ValueError(f"roundoff_floor: safety must be finite and > 0, found {safety!r}")
+    eps = np.finfo(float).eps
+    return float(safety * eps * y_scale / impulse * np.sqrt(p * n_y * q * n_u))
+
+
+def select_order(s: np.ndarray, rank_tol: float, floor: float, cap: int | None = None) -> int:
+    """Number of leading Hankel singular values to keep (DESIGN.md, "Order selection").
+
+    Keeps ``s_i > rank_tol * s_max`` and ``s_i > floor``, at most ``cap`` of them. The result
+    never exceeds ``len(s) = min(p n_y, q n_u)``; an all-zero ``s`` gives 0.
+
+    Parameters
+    ----------
+    s : ndarray, shape (m,)
+        Singular values in non-increasing order.
+    rank_tol : float
+        Relative threshold, ``0 <= rank_tol < 1``.
+    floor : float
+        Absolute threshold (the round-off floor), ``>= 0``.
+    cap : int or None, optional
+        Largest order allowed; ``None`` for no cap.
+
+    Returns
+    -------
+    int
+        The order ``n``.
+    """
+    s = np.asarray(s, dtype=float)
+    if s.ndim != 1:
+        raise ValueError(f"select_order: s must have shape (m,), found {s.shape}")
+    if not np.all(np.isfinite(s)) or np.any(s < 0) or np.any(np.diff(s) > 0):
+        raise ValueError("select_order: s must be finite, non-negative and non-increasing")
+    if not (np.isfinite(rank_tol) and 0 <= rank_tol < 1):
+        raise ValueError(f"select_order: rank_tol must be in [0, 1), found {rank_tol!r}")
+    if not (np.isfinite(floor) and floor >= 0):
+        raise ValueError(f"select_order: floor must be finite and >= 0, found {floor!r}")
+    if s.size == 0:
+        return 0
+    n = int(np.count_nonzero((s > rank_tol * s[0]) & (s > floor)))
+    if cap is not None:
+        cap = operator.index(cap)
+        if cap < 0:
+            raise ValueError(f"select_order: cap must be >= 0 or None, found {cap}")
+        n = min(n, cap)
+    return n
+
+
+def tvera(
+    markov: np.ndarray,
+    N: int,
+    p: int,
+    q: int,
+    rank_tol: float = 1e-8,
+    floor: float = 0.0,
+    order: int | None = None,
+) -> Realization:
+    """Identify a time-varying ROM from generalized Markov parameters (TV-ERA).
+
+    For ``k = 0 .. N`` the Hankel matrix ``H_k = U_k S_k V_k'`` (paper eqs. (hankel), (svd))
+    is truncated to ``n_k`` singular values (:func:`select_order`), giving
+    ``O_k = U_n S_n^{1/2}`` and ``R_{k-1} = S_n^{1/2} V_n'``. Then ``C_k`` is the first
+    ``n_y`` rows of ``O_k`` and ``B_k`` the first ``n_u`` columns of ``R_k`` (eq. (ltv_id)).
+    ``A_k`` comes from the shifted Hankel matrix ``H_k^shift = O_{k+1} A_k R_{k-1}``
+    (blocks ``h[k+1+r, k-1-c]``) as ``A_k = S_{k+1}^{-1/2} U_{k+1}' H_k^shift V_k
+    S_k^{-1/2}``. This replaces the paper's ``(O_{k+1}^down)^+ O_k^up``, which needs ``p-1``
+    block rows to observe the state; the shifted form uses all ``p``. Because every ``A_k``
+    maps the SVD coordinates of time ``k`` to those of time ``k+1``, the products
+    ``C_k A_{k-1} ... A_{j+1} B_j`` reproduce ``h[k, j]`` (Majji et al. 2010).
+
+    Parameters
+    ----------
+    markov : ndarray, shape (K+1, N', n_y, n_u)
+        ``markov[k, j] = h[k, j]`` for ``j < k``, with ``K >= N + p - 1`` and ``N' >= N``
+        (impulse columns beyond ``N`` are ignored).
+    N : int
+        Control horizon.
+    p, q : int
+        Hankel block rows and block columns.
+    rank_tol : float, optional
+        Relative singular-value threshold at each ``k``.
+    floor : float, optional
+        Absolute singular-value threshold, e.g. :func:`roundoff_floor`.
+    order : int or None, optional
+        Cap on the order at every ``k``; ``None`` for automatic selection. Must not exceed
+        ``min(p n_y, q n_u)``.
+
+    Returns
+    -------
+    Realization
+        ``A`` (N, r, r), ``B`` (N, r, n_u), ``C`` (N+1, n_y, r), ``order`` (N+1,),
+        ``singular_values`` (N+1, min(p n_y, q n_u)), with ``r = max_k n_k``.
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes or arguments (including ``K < N + p - 1``).
+    NumericalError
+        A non-finite Markov parameter, a failed SVD, or no response at all (order 0 at
+        every ``k``).
+    """
+    N = _positive_int("tvera", "N", N)
+    p = _positive_int("tvera", "p", p)
+    q = _positive_int("tvera", "q", q)
+    h = _check_markov("tvera", markov, N, p, rows_needed=N + p)
+    n_y, n_u = h.shape[2:]
+    m = min(p * n_y, q * n_u)
+    if order is not None:
+        order = operator.index(order)
+        if order < 1:
+            raise ValueError(f"tvera: order must be >= 1 or None, found {order}")
+        if order > m:
+            raise ValueError(
+                f"tvera: order = {order} exceeds min(p n_y, q n_u) = min({p * n_y}, {q * n_u}) "
+                f"= {m}, the largest rank a Hankel matrix can have; increase p or q"
+            )
+    if not (np.isfinite(rank_tol) and 0 <= rank_tol < 1):
+        raise ValueError(f"tvera: rank_tol must be in [0, 1), found {rank_tol!r}")
+    if not (np.isfinite(floor) and floor >= 0):
+        raise ValueError(f"tvera: floor must be finite and >= 0, found {floor!r}")
+
+    # Only j < k is meaningful, and only outputs up to N + p - 1 and impulses up to N - 1 are
+    # read; whatever the caller stored elsewhere does not matter.
+    used = h[: N + p, :N]
+    k_idx, j_idx = np.nonzero(~np.all(np.isfinite(used), axis=(2, 3)))
+    bad = j_idx < k_idx
+    if np.any(bad):
+        k_bad, j_bad = int(k_idx[bad][0]), int(j_idx[bad][0])
+        raise NumericalError(
+            f"TV-ERA (tvera): Markov parameter h[k={k_bad}, j={j_bad}] is not finite; "
+            "the impulse experiment diverged (reduce the impulse or check the model)"
+        )
+
+    ks = np.arange(N + 1)
+    H = _hankels(h, ks, p, q, shift=0)
+    H_shift = _hankels(h, ks[:N], p, q, shift=1)
+    U, s, Vt = _svd(H)
+
+    n = np.array([select_order(s[k], rank_tol, floor, order) for k in ks], dtype=int)
+    r = int(n.max())
+    if r == 0:
+        raise NumericalError(
+            "TV-ERA (tvera): every Hankel matrix is below the thresholds (order 0 at all k); "
+            "the experiments show no input-output response above round-off (increase the "
+            "impulse, lower identify.rank_tol, or check that the sensors see the actuators)"
+        )
+
+    # O_k = U_n S_n^{1/2}, R_{k-1} = S_n^{1/2} V_n'; only kept singular values (> 0) are
+    # inverted, so the zero Hankel matrix at k = 0 needs no special case.
+    root = [np.sqrt(s[k, : n[k]]) for k in ks]
+    A = np.zeros((N, r, r))
+    B = np.zeros((N, r, n_u))
+    C = np.zeros((N + 1, n_y, r))
+    for k in ks:
+        C[k, :, : n[k]] = U[k, :n_y, : n[k]] * root[k]
+    for k in ks[:N]:
+        n0, n1 = n[k], n[k + 1]
+        B[k, :n1] = root[k + 1][:, None] * Vt[k + 1, :n1, :n_u]
+        core = U[k + 1, :, :n1].T @ H_shift[k] @ Vt[k, :n0].T
+        A[k, :n1, :n0] = core / root[k + 1][:, None] / root[k][None, :]
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        raise NumericalError(
+            "TV-ERA (tvera): non-finite ROM matrices; singular values too close to zero were "
+            "kept (raise identify.rank_tol or use the round-off floor)"
+        )
+    return Realization(A=A, B=B, C=C, order=n, singular_values=s)
+
+
+def _svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batched thin SVD; on failure, locate the offending ``k`` for the message."""
+    try:
+        return np.linalg.svd(H, full_matrices=False)
+    except np.linalg.LinAlgError:
+        for k, H_k in enumerate(H):
+            try:
+                np.linalg.svd(H_k, full_matrices=False)
+            except np.linalg.LinAlgError:
+                raise NumericalError(
+                    f"TV-ERA (tvera): SVD of the Hankel matrix H_k did not converge at k={k}; "
+                    "the Markov parameters are badly scaled (check the impulse size)"
+                ) from None
+        raise
+
+
+def rom_markov(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Markov parameters of a time-varying model, ``C_k A_{k-1} ... A_{j+1} B_j``.
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, r, r)
+    B : ndarray, shape (N, r, n_u)
+    C : ndarray, shape (N+1, n_y, r)
+
+    Returns
+    -------
+    ndarray, shape (N+1, N, n_y, n_u)
+        Entry ``[k, j]`` is ``C_k A_{k-1} ... A_{j+1} B_j`` for ``j < k`` (``C_k B_{k-1}`` for
+        ``j = k-1``) and zero for ``j >= k``, as in paper eq. (input_output).
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    C = np.asarray(C, dtype=float)
+    if A.ndim != 3 or A.shape[1] != A.shape[2]:
+        raise ValueError(f"rom_markov: A must have shape (N, r, r), found {A.shape}")
+    N, r = A.shape[:2]
+    if B.ndim != 3 or B.shape[:2] != (N, r):
+        raise ValueError(f"rom_markov: B must have shape ({N}, {r}, n_u), found {B.shape}")
+    if C.ndim != 3 or C.shape[0] != N + 1 or C.shape[2] != r:
+        raise ValueError(f"rom_markov: C must have shape ({N + 1}, n_y, {r}), found {C.shape}")
+    n_u, n_y = B.shape[2], C.shape[1]
+    out = np.zeros((N + 1, N, n_y, n_u))
+    # Phi[j] = A_{k-1} ... A_{j+1} B_j for the current k: one batched product per step
+    # instead of re-multiplying every chain, O(N^2 r^2 n_u) in total.
+    Phi = np.zeros((N, r, n_u))
+    for k in range(N):
+        Phi[:k] = A[k] @ Phi[:k]
+        Phi[k] = B[k]
+        out[k + 1, : k + 1] = C[k + 1] @ Phi[: k + 1]
+    return out
+
+
+def markov_rel_error(markov_rom: np.ndarray, markov_exp: np.ndarray, N: int) -> float:
+    """Relative Frobenius error of ROM Markov parameters against the experiments.
+
+    ``||ROM - exp||_F / ||exp||_F`` over ``k = 0 .. N`` and ``j < min(k, N)``.
+
+    Parameters
+    ----------
+    markov_rom : ndarray, shape (N+1, N, n_y, n_u)
+        From :func:`rom_markov`.
+    markov_exp : ndarray, shape (K+1, N', n_y, n_u)
+        Experiments, ``K >= N``, ``N' >= N``; only ``[:N+1, :N]`` is used.
+    N : int
+        Control horizon.
+
+    Returns
+    -------
+    float
+        The relative error; 0 if both are zero, ``inf`` if only the experiments are zero.
+    """
+    N = _positive_int("markov_rel_error", "N", N)
+    rom = np.asarray(markov_rom, dtype=float)
+    if rom.ndim != 4 or rom.shape[:2] != (N + 1, N):
+        raise ValueError(
+            f"markov_rel_error: markov_rom must have shape ({N + 1}, {N}, n_y, n_u), "
+            f"found {rom.shape}"
+        )
+    exp = np.asarray(markov_exp, dtype=float)
+    if exp.ndim != 4 or exp.shape[0] < N + 1 or exp.shape[1] < N or exp.shape[2:] != rom.shape[2:]:
+        raise ValueError(
+            f"markov_rel_error: markov_exp must have shape (K+1 >= {N + 1}, >= {N}, "
+            f"{rom.shape[2]}, {rom.shape[3]}), found {exp.shape}"
+        )
+    exp = exp[: N + 1, :N]
+    below = np.tril(np.ones((N + 1, N), dtype=bool), k=-1)
+    num = np.linalg.norm((rom - exp)[below])
+    den = np.linalg.norm(exp[below])
+    if num == 0:
+        return 0.0
+    return float(num / den) if den > 0 else float("inf")

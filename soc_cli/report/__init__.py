@@ -1,0 +1,1 @@
+"""Figures, the markdown report, summary.json and the artifact inspector."""

@@ -1,0 +1,87 @@
+"""Stage 2, ``soc identify``: impulse experiments and time-varying ERA -> rom.h5."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..artifacts import FILENAMES, write_artifact
+from ..config import Config
+from ..errors import ConfigError
+from ..models import build_model
+from ..numerics.markov import impulse_experiments
+from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera
+from ..progress import QUIET, Progress
+from .common import StageResult, batch_limit, load_upstream, prepare_run_dir, provenance
+
+__all__ = ["identify"]
+
+
+def check_identify_settings(cfg: Config, n_u: int, n_y: int) -> None:
+    """Refuse settings that cannot work together, before any experiment runs."""
+    ident = cfg.identify
+    N = cfg.horizon.steps
+    limit = min(ident.p * n_y, ident.q * n_u)
+    if ident.order != "auto" and ident.order > limit:
+        raise ConfigError(
+            f"identify.order: {ident.order} is above what the Hankel blocks allow, "
+            f"min(p n_y, q n_u) = min({ident.p}*{n_y}, {ident.q}*{n_u}) = {limit}; lower it or raise p, q"
+        )
+    if ident.q > N:
+        raise ConfigError(f"identify.q: must not exceed horizon.steps = {N}, got {ident.q}")
+
+
+def identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
+    """Run the identify stage: reads ``nominal.h5``, writes ``rom.h5``."""
+    t0 = time.perf_counter()
+    run_dir = prepare_run_dir(run_dir)
+    up = load_upstream(cfg, run_dir, "identify")
+    nominal = up["nominal"]
+    model = build_model(cfg.model)
+    ident = cfg.identify
+    N = cfg.horizon.steps
+    u = np.asarray(nominal["u"], float)
+    if u.shape != (N, model.n_u):
+        raise ConfigError(f"{nominal.path}: u has shape {u.shape}, expected ({N}, {model.n_u}) from the config")
+    check_identify_settings(cfg, model.n_u, model.n_y)
+    K = N + ident.p - 1
+    note = progress.task("identify", 2)
+    note.update(0, f"{model.n_u * N * (2 if ident.difference == 'central' else 1)} impulse experiments")
+    exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K,
+                              central=ident.difference == "central",
+                              max_rollouts=batch_limit(ident.batch_size, model.n_x))
+    y_scale = float(np.abs(exp.y_nominal).max())
+    floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u)
+    note.update(1, "time-varying ERA")
+    rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor,
+               order=None if ident.order == "auto" else ident.order)
+    markov = exp.markov[: N + 1]
+    err = markov_rel_error(rom_markov(rz.A, rz.B, rz.C), markov, N)
+    note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
+    note.close()
+    seconds = time.perf_counter() - t0
+    path = run_dir / FILENAMES["rom"]
+    datasets = {
+        "markov": (markov, "time,time,output,input"),
+        "A": (rz.A, "time,rom,rom"),
+        "B": (rz.B, "time,rom,input"),
+        "C": (rz.C, "time,output,rom"),
+        "order": (rz.order.astype(np.int64), "time"),
+        "singular_values": (rz.singular_values, "time,index"),
+        "y_nominal": (exp.y_nominal, "time,output"),
+    }
+    attrs = {
+        "p": ident.p, "q": ident.q, "impulse": ident.impulse, "difference": ident.difference,
+        "order_setting": str(ident.order), "rank_tol": ident.rank_tol, "roundoff_floor": floor,
+        "markov_rel_error": err, "model_steps": int(exp.model_steps), "wall_time_s": float(seconds),
+        "experiment_horizon": K,
+    }
+    write_artifact(path, "rom", datasets, attrs, provenance(cfg, "identify", up, None))
+    how = f"auto, rank_tol {ident.rank_tol:g}" if ident.order == "auto" else f"cap {ident.order}"
+    summary = (
+        f"identify: {model.n_u * N} impulse experiments ({exp.model_steps:,} model steps), "
+        f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
+    )
+    return StageResult(path, summary, seconds)

@@ -1,0 +1,145 @@
+"""Stage 1, ``soc optimize``: open-loop trajectory optimization in belief space -> nominal.h5."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..artifacts import FILENAMES, write_artifact
+from ..config import Config, resolve_diagonal
+from ..errors import ConfigError, NumericalError
+from ..models import CheckedModel, build_model
+from ..numerics import enkf
+from ..numerics.optimize import KnotBasis, Objective, gradient_descent, lbfgsb
+from ..progress import QUIET, Progress
+from .common import StageResult, batch_limit, matrix_sqrt, prepare_run_dir, provenance, resolve_cost
+
+__all__ = ["optimize", "make_evaluator", "belief_setup", "belief_state_cost"]
+
+DEFAULT_KNOT_SPACING = {"gd": 1, "lbfgsb": 10}
+
+
+def belief_setup(cfg: Config, model: CheckedModel):
+    """The cost, the ensemble's common random numbers and the initial mean of a config."""
+    cost = resolve_cost(cfg, model)
+    N = cfg.horizon.steps
+    rng = np.random.default_rng(cfg.optimize.seed)
+    initial_std = np.sqrt(resolve_diagonal(cfg.noise.initial_cov, model.n_x, "noise.initial_cov"))
+    W_sqrt = matrix_sqrt(cfg.noise.process_cov, model.n_u, "noise.process_cov")
+    V_sqrt = matrix_sqrt(cfg.noise.measurement_cov, model.n_y, "noise.measurement_cov")
+    noise = enkf.draw_noise(rng, cfg.optimize.ensemble_size, N, initial_std, W_sqrt, V_sqrt)
+    return cost, noise, model.initial_state()
+
+
+def make_evaluator(model: CheckedModel, cost, noise, x0: np.ndarray, max_rollouts: int):
+    """``(U (C, N, n_u), start (C,)) -> (cost (C,), model_steps)``, chunked over candidates.
+
+    Every chunk carries candidate 0 along (its prefix is what the others copy), so a chunk of
+    ``c`` candidates runs ``c + 1`` belief rollouts of ``m + 1`` trajectories each.
+    """
+    per_candidate = noise.m + 1
+    chunk = max(1, max_rollouts // per_candidate - 1)
+    state_cost = belief_state_cost(cost, model.n_x)
+
+    def evaluate(U: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
+        C = U.shape[0]
+        out = np.empty(C)
+        steps = 0
+        if C == 1:
+            res = enkf.propagate(model, U, x0, noise, state_cost, cost.control_term, start)
+            return res.cost, res.model_steps
+        for lo in range(1, C, chunk):
+            idx = np.concatenate([[0], np.arange(lo, min(C, lo + chunk))])
+            res = enkf.propagate(model, U[idx], x0, noise, state_cost, cost.control_term, start[idx])
+            out[0] = res.cost[0]
+            out[idx[1:]] = res.cost[1:]
+            steps += res.model_steps
+        return out, steps
+
+    return evaluate
+
+
+def belief_state_cost(cost, n_x: int):
+    """The belief-state part of the cost at time k: mean term plus the covariance term."""
+
+    def state_cost(k: int, mu: np.ndarray, trace: np.ndarray) -> np.ndarray:
+        return cost.state_term(k, mu) + cost.covariance_weight * trace / n_x
+
+    return state_cost
+
+
+def optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
+    """Run the optimize stage and write ``nominal.h5`` into ``run_dir``."""
+    t0 = time.perf_counter()
+    run_dir = prepare_run_dir(run_dir)
+    model = build_model(cfg.model)
+    opt = cfg.optimize
+    N = cfg.horizon.steps
+    if N < 2:
+        raise ConfigError("horizon.steps: must be at least 2")
+    cost, noise, x0 = belief_setup(cfg, model)
+    spacing = opt.knot_spacing or DEFAULT_KNOT_SPACING[opt.method]
+    if spacing >= N:
+        raise ConfigError(f"optimize.knot_spacing: must be below horizon.steps = {N}, got {spacing}")
+    basis = KnotBasis(N, spacing)
+    u_init = np.asarray(opt.initial_control, float)
+    if u_init.ndim == 1 and u_init.shape != (model.n_u,):
+        raise ConfigError(f"optimize.initial_control: expected a scalar or a list of {model.n_u}, got {u_init.size}")
+    z0 = cost.clip(np.broadcast_to(u_init, (basis.knots.size, model.n_u)).copy())
+    evaluate = make_evaluator(model, cost, noise, x0, batch_limit(opt.batch_size, model.n_x))
+    obj = Objective(evaluate, basis, model.n_u, opt.fd_step, cost.u_lower, cost.u_upper)
+
+    task = progress.task("optimize", opt.max_iter)
+
+    def report(it: int, J: float, gnorm: float) -> None:
+        info = f"cost {J:.6g}" + ("" if not np.isfinite(gnorm) else f" |grad| {gnorm:.3g}")
+        task.update(it, info)
+
+    if opt.method == "gd":
+        result = gradient_descent(obj, z0, opt.step_size, opt.tol, opt.max_iter, report)
+    else:
+        result = lbfgsb(obj, z0, opt.tol, opt.max_iter, report)
+    task.close()
+    if not np.isfinite(result.cost):
+        raise NumericalError(
+            f"optimize: the cost became non-finite at iteration {result.iterations} "
+            "(reduce optimize.step_size or add control bounds)"
+        )
+
+    U = obj.controls(result.z)
+    final = enkf.propagate(model, U[None], x0, noise, belief_state_cost(cost, model.n_x),
+                           cost.control_term, keep_first=True)
+    model_steps = obj.model_steps + final.model_steps
+    y = model.observe(final.x)
+    path = run_dir / FILENAMES["nominal"]
+    datasets = {
+        "u": (U, "time,input"),
+        "x": (final.x, "time,state"),
+        "y": (y, "time,output"),
+        "belief_mean": (final.mean, "time,state"),
+        "belief_std": (final.std, "time,state"),
+        "cost_history": (result.cost_history, "iteration"),
+        "steps_history": (result.steps_history, "iteration"),
+        "knots": (basis.knots, "knot"),
+    }
+    seconds = time.perf_counter() - t0
+    attrs = {
+        "cost": float(final.cost[0]),
+        "iterations": int(result.iterations),
+        "converged": bool(result.converged),
+        "message": result.message,
+        "method": opt.method,
+        "knot_spacing": int(spacing),
+        "model_steps": int(model_steps),
+        "wall_time_s": float(seconds),
+        "dt": model.dt,
+    }
+    write_artifact(path, "nominal", datasets, attrs, provenance(cfg, "optimize", {}, opt.seed))
+    summary = (
+        f"optimize: {opt.method}, {result.iterations} iterations "
+        f"({'converged' if result.converged else result.message}), cost {result.cost_history[0]:.6g} -> "
+        f"{final.cost[0]:.6g}, {model_steps:,} model steps, {seconds:.1f} s -> {path}"
+    )
+    return StageResult(path, summary, seconds)

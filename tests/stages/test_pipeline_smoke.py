@@ -1,0 +1,61 @@
+"""End to end on the smoke config: every stage through the CLI, artifacts valid and fresh."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from soc_cli.artifacts import read_artifact
+from soc_cli.cli import cli
+from soc_cli.config import load_config
+from soc_cli.numerics.tvera import rom_markov
+
+SMOKE = "configs/heat1d_smoke.yaml"
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("smoke")
+    runner = CliRunner()
+    result = runner.invoke(cli, ["run", "--config", SMOKE, "--run-dir", str(run_dir), "--quiet"])
+    assert result.exit_code == 0, result.output
+    return run_dir, result
+
+
+def test_run_writes_every_artifact(smoke_run):
+    run_dir, result = smoke_run
+    for name in ("nominal.h5", "rom.h5", "gains.h5"):
+        assert (run_dir / name).is_file(), result.output
+
+
+def test_nominal_reaches_the_band(smoke_run):
+    """The optimized belief mean holds the smoke task's band (150 +/- 3 F) over its hold window."""
+    run_dir, _ = smoke_run
+    nominal = read_artifact(run_dir / "nominal.h5", "nominal")
+    dt = nominal.attrs["dt"]
+    hold = np.arange(nominal["belief_mean"].shape[0]) * dt >= load_config(SMOKE).cost.hold_start - 1e-9
+    assert np.abs(nominal["belief_mean"][hold] - 150.0).max() < 3.0
+    assert nominal.attrs["cost"] < nominal["cost_history"][0] / 10
+
+
+def test_rom_reproduces_its_experiments(smoke_run):
+    """TV-ERA's ROM must reproduce the experiments' Markov parameters, edges included."""
+    run_dir, _ = smoke_run
+    rom = read_artifact(run_dir / "rom.h5", "rom")
+    N = rom["A"].shape[0]
+    h_rom = rom_markov(rom["A"], rom["B"], rom["C"])
+    h_exp = rom["markov"]
+    err = np.linalg.norm(h_rom - h_exp) / np.linalg.norm(h_exp)
+    assert err == pytest.approx(rom.attrs["markov_rel_error"], rel=1e-9)
+    assert err < 1e-3
+    # The last time step (k = N) is reproduced as well as the middle.
+    edge = np.linalg.norm(h_rom[N] - h_exp[N]) / np.linalg.norm(h_exp[N])
+    assert edge < 1e-3
+
+
+def test_second_run_skips_fresh_stages(smoke_run):
+    run_dir, _ = smoke_run
+    before = {p.name: p.stat().st_mtime_ns for p in run_dir.glob("*.h5")}
+    result = CliRunner().invoke(cli, ["run", "--config", SMOKE, "--run-dir", str(run_dir), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert result.output.count("fresh, skipped") == len(before)
+    assert before == {p.name: p.stat().st_mtime_ns for p in run_dir.glob("*.h5")}
