@@ -25,3 +25,4 @@ evaluate:
   runs: 200
   seed: 1
   controllers: [closed_loop, open_loop, oracle]
+  figures: false

@@ -6,16 +6,17 @@ reduced-order LTV model around the nominal, and LQG feedback designed on that mo
 
 Python API::
 
-    from soc_cli import load_config, build_model, optimize
+    from soc_cli import load_config, build_model, run_optimize
     cfg = load_config("configs/heat1d_paper.yaml")
     model = build_model(cfg.model)
-    result = optimize(cfg, "runs/heat1d_paper")
+    result = run_optimize(cfg, "runs/heat1d_paper")
 """
 
 __version__ = "0.1.0"
 
 from .config import Config, load_config  # noqa: E402
 from .models import build_model  # noqa: E402
-from .stages import optimize, run_pipeline  # noqa: E402
+from .stages import run_design, run_evaluate, run_identify, run_optimize, run_pipeline  # noqa: E402
 
-__all__ = ["__version__", "Config", "load_config", "build_model", "optimize", "run_pipeline"]
+__all__ = ["__version__", "Config", "load_config", "build_model", "run_optimize", "run_identify",
+           "run_design", "run_evaluate", "run_pipeline"]

@@ -109,7 +109,7 @@ def cli() -> None:
 @_guard
 def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: bool) -> None:
     """Open-loop trajectory optimization in belief space -> nominal.h5."""
-    from .stages.optimize import optimize as stage
+    from .stages.optimize import run_optimize as stage
 
     cfg, run_dir = _load(config_path, run_dir, **({"optimize.seed": seed} if seed is not None else {}))
     click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
@@ -122,7 +122,7 @@ def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: b
 @_guard
 def identify(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
     """Impulse experiments and time-varying ERA -> rom.h5."""
-    from .stages.identify import identify as stage
+    from .stages.identify import run_identify as stage
 
     cfg, run_dir = _load(config_path, run_dir)
     click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
@@ -135,9 +135,24 @@ def identify(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
 @_guard
 def design(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
     """Time-varying LQR and Kalman gains on the ROM -> gains.h5."""
-    from .stages.design import design as stage
+    from .stages.design import run_design as stage
 
     cfg, run_dir = _load(config_path, run_dir)
+    click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
+
+
+@cli.command()
+@_config_option
+@_run_dir_option
+@click.option("--runs", type=click.IntRange(min=1), default=None, help="Override evaluate.runs.")
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Override evaluate.seed.")
+@_quiet_option
+@_guard
+def evaluate(config_path: Path, run_dir: Path | None, runs: int | None, seed: int | None, quiet: bool) -> None:
+    """Monte Carlo closed-loop runs on the true simulator -> evaluation.h5, summary.json, report.md."""
+    from .stages.evaluate import run_evaluate as stage
+
+    cfg, run_dir = _load(config_path, run_dir, **{"evaluate.runs": runs, "evaluate.seed": seed})
     click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
 
 

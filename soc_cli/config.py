@@ -114,6 +114,13 @@ class IdentifySection(_Section):
     p: PosInt = 15
     q: PosInt = 15
     order: PosInt | Literal["auto"] = "auto"
+
+    @field_validator("order", mode="before")
+    @classmethod
+    def _order(cls, v: Any) -> Any:
+        if isinstance(v, bool) or not (v == "auto" or isinstance(v, int)):
+            raise ValueError("must be a positive integer or 'auto'")
+        return v
     rank_tol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1.0e-8
     difference: Literal["forward", "central"] = "forward"
     batch_size: PosInt | None = None
@@ -163,13 +170,23 @@ class Config(_Section):
     evaluate: EvaluateSection = Field(default_factory=EvaluateSection)
     executor: ExecutorSection = Field(default_factory=ExecutorSection)
 
+    def resolved(self) -> dict[str, Any]:
+        """Plain data of the config, defaults filled in.
+
+        The cost section lists only the keys the user gave: the others come from the model
+        (heat1d's own cost, or the generic default), and ``null`` there means "none".
+        """
+        data = self.model_dump(mode="json")
+        data["cost"] = self.cost.model_dump(mode="json", exclude_unset=True)
+        return data
+
     def to_yaml(self) -> str:
         """The resolved config (defaults filled in) as YAML."""
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        return yaml.safe_dump(self.resolved(), sort_keys=False)
 
     def with_overrides(self, **dotted: Any) -> "Config":
-        """A copy with ``{"optimize.seed": 3}``-style overrides, validated like the file."""
-        data = self.model_dump(mode="json")
+        """A copy with ``{"optimize.seed": 3}``-style overrides (None = no override)."""
+        data = self.resolved()
         for key, value in dotted.items():
             if value is None:
                 continue
@@ -189,25 +206,42 @@ STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
 
 def section_hash(cfg: Config, stage: str) -> str:
     """sha256 of the canonical JSON of the sections that feed ``stage``."""
-    data = cfg.model_dump(mode="json")
+    data = cfg.resolved()
     blob = json.dumps({s: data[s] for s in STAGE_SECTIONS[stage]}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
+def _key_path(loc: tuple) -> tuple[list[str], type[BaseModel] | None]:
+    """The user's key path of a pydantic error location, and the model that holds its last key.
+
+    Walks the config's own structure, so pydantic's union tags (``float``, ``list[float]``,
+    ...) never hide, or are mistaken for, a key the user wrote.
+    """
+    path: list[str] = []
+    current: type[BaseModel] | None = Config
+    holder: type[BaseModel] | None = None
+    for part in loc:
+        if isinstance(part, int):
+            path.append(f"[{part}]")
+            continue
+        if current is None:
+            continue  # inside a value: union member tags
+        holder = current
+        path.append(str(part))
+        field = current.model_fields.get(str(part))
+        annotation = field.annotation if field is not None else None
+        current = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+    return path, holder
+
+
 def _format_error(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
-    loc = [str(p) for p in first["loc"] if not str(p).startswith(("function-", "union", "list[", "float", "int", "literal"))]
-    # Union members show up in the location as their type names; keep the user's key path.
-    loc = [p for p in loc if p not in {"constrained-float", "constrained-int", "str", "bool"}]
-    path = ".".join(loc) or "(top level)"
+    parts, holder = _key_path(first["loc"])
+    path = "".join(p if p.startswith("[") else f".{p}" for p in parts).lstrip(".") or "(top level)"
     kind = first["type"]
     if kind == "extra_forbidden":
-        parent = Config
-        for part in loc[:-1]:
-            field = parent.model_fields.get(part) if isinstance(parent, type) else None
-            parent = field.annotation if field is not None else None
-        expected = sorted(parent.model_fields) if isinstance(parent, type) and issubclass(parent, BaseModel) else []
-        close = difflib.get_close_matches(loc[-1], expected, n=1)
+        expected = sorted(holder.model_fields) if holder is not None else []
+        close = difflib.get_close_matches(parts[-1], expected, n=1)
         hint = f" (did you mean '{close[0]}'?)" if close else ""
         msg = f"{path}: unknown key{hint}; expected one of: {', '.join(expected)}"
     elif kind == "missing":
@@ -219,7 +253,7 @@ def _format_error(err: ValidationError, source: str) -> str:
         text = text[0].lower() + text[1:]
         got = first.get("input")
         msg = f"{path}: {text}, got {got!r}" if not isinstance(got, dict) else f"{path}: {text}"
-    more = len(err.errors()) - 1
+    more = len({tuple(_key_path(e["loc"])[0]) for e in err.errors()}) - 1
     if more:
         msg += f" (and {more} more problem{'s' if more > 1 else ''})"
     return f"{source}: {msg}"
@@ -269,7 +303,10 @@ def resolve_matrix(spec: Any, n: int, key: str, *, definite: Literal["pd", "psd"
     Only for small ``n`` (inputs, outputs, ROM order); the state-sized initial covariance is
     never formed as a matrix (see :func:`resolve_diagonal`).
     """
-    arr = np.asarray(spec, dtype=float)
+    try:
+        arr = np.asarray(spec, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: expected a scalar, a list of {n} or a {n}x{n} matrix with rows of equal length") from None
     if arr.ndim == 0:
         mat = float(arr) * np.eye(n)
     elif arr.ndim == 1:
@@ -293,7 +330,10 @@ def resolve_matrix(spec: Any, n: int, key: str, *, definite: Literal["pd", "psd"
 
 def resolve_diagonal(spec: Any, n: int, key: str) -> np.ndarray:
     """A state-sized covariance as its diagonal ``(n,)``: scalar or list only (no n x n matrix)."""
-    arr = np.asarray(spec, dtype=float)
+    try:
+        arr = np.asarray(spec, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: expected a scalar or a list of {n} variances") from None
     if arr.ndim == 0:
         diag = np.full(n, float(arr))
     elif arr.ndim == 1 and arr.shape[0] == n:

@@ -142,7 +142,11 @@ class Heat1D:
         upper[:, 0] *= 2.0           # ghost node T_{-1} = T_1 (insulated end)
         lower[:, 0] = 0.0            # no coupling between the blocks of different rollouts
         upper[:, -1] = 0.0
-        rhs = x + self.dt * (u @ self.heater_profile.T)
+        # Sum over the few heaters elementwise (not a BLAS matmul, whose kernels depend on the
+        # batch size): each rollout's bits are independent of the batch it is stepped in.
+        rhs = x.copy()
+        for i in range(self.n_u):
+            rhs += (self.dt * u[:, i : i + 1]) * self.heater_profile[:, i]
         rhs[:, -1] += r[:, -1] * self.T_right
         _, _, _, sol, info = lapack.dgtsv(
             lower.ravel()[1:], diag.ravel(), upper.ravel()[:-1], rhs.ravel(),

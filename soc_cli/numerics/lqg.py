@@ -315,5 +315,8 @@ def kalman_step(
     K_next = _matrix("kalman_step", "K_next", K_next, (r, n_y))
     du = _matrix("kalman_step", "du", du, (runs, n_u))
     dy_next = _matrix("kalman_step", "dy_next", dy_next, (runs, n_y))
-    da_minus = da_hat @ A_k.T + du @ B_k.T
-    return da_minus + (dy_next - da_minus @ C_next.T) @ K_next.T
+    # einsum's own loops, not BLAS: each run's bits do not depend on how many runs share the
+    # batch (BLAS picks kernels by matrix size), so Monte Carlo results are batch-size invariant.
+    da_minus = np.einsum("rj,ij->ri", da_hat, A_k) + np.einsum("rj,ij->ri", du, B_k)
+    innov = dy_next - np.einsum("rj,ij->ri", da_minus, C_next)
+    return da_minus + np.einsum("rj,ij->ri", innov, K_next)

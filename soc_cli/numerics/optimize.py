@@ -159,7 +159,8 @@ def gradient_descent(obj: Objective, z0: np.ndarray, alpha: float, tol: float, m
                      progress: Progress | None = None) -> OptimizeResult:
     """The paper's Algorithm 1 (projected onto the bounds when there are any).
 
-    Each iteration costs one gradient (``n_knots * n_u + 1`` rollouts, one batch).
+    Each iteration costs one gradient (``n_knots * n_u + 1`` rollouts, one batch). The stopping
+    test uses the projected gradient (the plain gradient without bounds, as in the paper).
     """
     lo = -np.inf if obj.lower is None else obj.lower
     hi = np.inf if obj.upper is None else obj.upper
@@ -168,7 +169,11 @@ def gradient_descent(obj: Objective, z0: np.ndarray, alpha: float, tol: float, m
     costs, steps = [J], [obj.model_steps]
     converged, it = False, 0
     while True:
-        gnorm = float(np.linalg.norm(g))
+        # Projected gradient: at an active bound the outward component cannot be followed.
+        at_lo = np.isfinite(lo) & (z <= lo + 1e-12 * np.maximum(1.0, np.abs(np.nan_to_num(lo))))
+        at_hi = np.isfinite(hi) & (z >= hi - 1e-12 * np.maximum(1.0, np.abs(np.nan_to_num(hi))))
+        g_free = np.where((at_lo & (g > 0)) | (at_hi & (g < 0)), 0.0, g)
+        gnorm = float(np.linalg.norm(g_free))
         if progress is not None:
             progress(it, J, gnorm)
         if gnorm < tol:

@@ -1,6 +1,18 @@
-"""Stages: bind config and artifacts to the numerics (load -> compute -> write)."""
+"""Stages: bind config and artifacts to the numerics (load -> compute -> write).
 
-from .optimize import optimize
+One function per stage, each taking a config and a run directory::
+
+    run_optimize(cfg, run_dir)   -> nominal.h5
+    run_identify(cfg, run_dir)   -> rom.h5
+    run_design(cfg, run_dir)     -> gains.h5
+    run_evaluate(cfg, run_dir)   -> evaluation.h5, summary.json, report.md, figures/
+    run_pipeline(cfg, run_dir)   -> the stages in order, skipping fresh ones
+"""
+
+from .design import run_design
+from .evaluate import run_evaluate
+from .identify import run_identify
+from .optimize import run_optimize
 from .pipeline import run_pipeline
 
-__all__ = ["optimize", "run_pipeline"]
+__all__ = ["run_optimize", "run_identify", "run_design", "run_evaluate", "run_pipeline"]

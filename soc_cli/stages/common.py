@@ -81,7 +81,7 @@ def _changed_sections(artifact: Artifact, cfg: Config, stage: str) -> list[str]:
         old = yaml.safe_load(artifact.attrs["config_yaml"]) or {}
     except yaml.YAMLError:
         return list(STAGE_SECTIONS[stage])
-    new = cfg.model_dump(mode="json")
+    new = cfg.resolved()
     return [s for s in STAGE_SECTIONS[stage] if old.get(s) != new.get(s)]
 
 

@@ -13,7 +13,7 @@ from ..numerics.lqg import kalman_gains, lqr_gains
 from ..progress import QUIET, Progress
 from .common import StageResult, load_upstream, prepare_run_dir, provenance
 
-__all__ = ["design", "design_weights"]
+__all__ = ["run_design", "design_weights"]
 
 
 def design_weights(cfg: Config, n_u: int, n_y: int):
@@ -26,7 +26,7 @@ def design_weights(cfg: Config, n_u: int, n_y: int):
     return Q_y, R, Q_f, W, V
 
 
-def design(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
+def run_design(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
     """Run the design stage: reads ``rom.h5``, writes ``gains.h5``."""
     t0 = time.perf_counter()
     run_dir = prepare_run_dir(run_dir)

@@ -16,7 +16,7 @@ from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera
 from ..progress import QUIET, Progress
 from .common import StageResult, batch_limit, load_upstream, prepare_run_dir, provenance
 
-__all__ = ["identify"]
+__all__ = ["run_identify"]
 
 
 def check_identify_settings(cfg: Config, n_u: int, n_y: int) -> None:
@@ -33,7 +33,7 @@ def check_identify_settings(cfg: Config, n_u: int, n_y: int) -> None:
         raise ConfigError(f"identify.q: must not exceed horizon.steps = {N}, got {ident.q}")
 
 
-def identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
+def run_identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
     """Run the identify stage: reads ``nominal.h5``, writes ``rom.h5``."""
     t0 = time.perf_counter()
     run_dir = prepare_run_dir(run_dir)

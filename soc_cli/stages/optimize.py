@@ -16,7 +16,7 @@ from ..numerics.optimize import KnotBasis, Objective, gradient_descent, lbfgsb
 from ..progress import QUIET, Progress
 from .common import StageResult, batch_limit, matrix_sqrt, prepare_run_dir, provenance, resolve_cost
 
-__all__ = ["optimize", "make_evaluator", "belief_setup", "belief_state_cost"]
+__all__ = ["run_optimize", "make_evaluator", "belief_setup", "belief_state_cost"]
 
 DEFAULT_KNOT_SPACING = {"gd": 1, "lbfgsb": 10}
 
@@ -70,7 +70,7 @@ def belief_state_cost(cost, n_x: int):
     return state_cost
 
 
-def optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
+def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
     """Run the optimize stage and write ``nominal.h5`` into ``run_dir``."""
     t0 = time.perf_counter()
     run_dir = prepare_run_dir(run_dir)

@@ -10,17 +10,19 @@ from ..config import Config
 from ..errors import ArtifactError
 from ..progress import QUIET, Progress
 from .common import StageResult, check_fresh, prepare_run_dir
-from .design import design
-from .identify import identify
-from .optimize import optimize
+from .design import run_design
+from .evaluate import run_evaluate
+from .identify import run_identify
+from .optimize import run_optimize
 
 __all__ = ["STAGES", "run_pipeline", "is_fresh"]
 
 # (stage name, artifact kind, stage function), in pipeline order.
 STAGES: list[tuple[str, str, Callable[..., StageResult]]] = [
-    ("optimize", "nominal", optimize),
-    ("identify", "rom", identify),
-    ("design", "gains", design),
+    ("optimize", "nominal", run_optimize),
+    ("identify", "rom", run_identify),
+    ("design", "gains", run_design),
+    ("evaluate", "evaluation", run_evaluate),
 ]
 
 

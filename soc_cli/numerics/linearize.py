@@ -1,0 +1,48 @@
+"""Jacobians of a black box along a trajectory, by central finite differences.
+
+For the ``oracle`` baseline only: it forms ``n_x x n_x`` matrices, so it is meant for small
+``n_x`` (the evaluate stage refuses above ``evaluate.oracle_max_states``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["jacobians"]
+
+
+def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """``A_k = df/dx``, ``B_k = df/du`` at ``(x_k, u_k)`` and ``C_k = dh/dx`` at ``x_k``.
+
+    Parameters
+    ----------
+    model : black box with ``step`` and ``observe``
+    x : (N+1, n_x) trajectory; ``u`` : (N, n_u) controls
+    rel_step : float
+        Perturbation ``eps = rel_step * max(1, max|x|)`` (central differences: O(eps^2)).
+
+    Returns
+    -------
+    A (N, n_x, n_x), B (N, n_x, n_u), C (N+1, n_y, n_x), model_steps
+    """
+    N, n_u = u.shape
+    n_x = x.shape[1]
+    eps = rel_step * max(1.0, float(np.abs(x).max()))
+    I_x = np.eye(n_x) * eps
+    I_u = np.eye(n_u) * eps
+    A = np.empty((N, n_x, n_x))
+    B = np.empty((N, n_x, n_u))
+    C = np.empty((N + 1, model.n_y, n_x))
+    steps = 0
+    for k in range(N + 1):
+        xs = np.concatenate([x[k] + I_x, x[k] - I_x])
+        C[k] = ((model.observe(xs[:n_x]) - model.observe(xs[n_x:])) / (2 * eps)).T
+        if k == N:
+            break
+        X = np.concatenate([xs, np.repeat(x[k][None], 2 * n_u, axis=0)])
+        U = np.concatenate([np.repeat(u[k][None], 2 * n_x, axis=0), u[k] + I_u, u[k] - I_u])
+        F = model.step(X, U, k)
+        steps += X.shape[0]
+        A[k] = ((F[:n_x] - F[n_x:2 * n_x]) / (2 * eps)).T
+        B[k] = ((F[2 * n_x:2 * n_x + n_u] - F[2 * n_x + n_u:]) / (2 * eps)).T
+    return A, B, C, steps

@@ -1,0 +1,291 @@
+"""Artifacts: round trips, provenance, atomic writes (simulated and real crashes), validating reads."""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from soc_cli import __version__
+from soc_cli.artifacts import (
+    Provenance,
+    clean_temporaries,
+    file_sha256,
+    read_artifact,
+    write_artifact,
+    write_text_atomic,
+)
+from soc_cli.errors import ArtifactError
+
+N, R, N_U, N_Y = 6, 3, 2, 4
+PROV = Provenance(
+    config_yaml="model:\n  name: heat1d\n",
+    config_sha256="ab" * 32,
+    seed=7,
+    upstream_sha256={"rom.h5": "cd" * 32},
+)
+
+
+def _gains(seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        "L": (rng.standard_normal((N, N_U, R)), "time,input,rom"),
+        "K": (rng.standard_normal((N + 1, R, N_Y)), "time,rom,output"),
+        "S": (rng.standard_normal((N + 1, R, R)), "time,rom,rom"),
+        "P": (rng.standard_normal((N + 1, R, R)), "time,rom,rom"),
+    }
+
+
+def _write_gains(path, seed=0, marker="old"):
+    return write_artifact(path, "gains", _gains(seed), {"marker": marker, "order": 3}, PROV)
+
+
+def _temporaries(directory):
+    return [p for p in Path(directory).iterdir() if ".tmp." in p.name]
+
+
+# --- round trip ---------------------------------------------------------------------------
+
+
+def test_gains_round_trip_with_provenance(tmp_path):
+    path = tmp_path / "gains.h5"
+    data = _gains(1)
+    assert write_artifact(path, "gains", data, {"marker": "x", "order": 3}, PROV) == path
+    art = read_artifact(path, "gains")
+    assert art.kind == "gains" and art.path == path
+    for name, (array, _) in data.items():
+        assert art[name].dtype == np.float64
+        np.testing.assert_array_equal(art[name], array)
+    a = art.attrs
+    assert a["schema"] == "soc/gains/1"
+    assert a["soc_version"] == __version__
+    assert a["config_yaml"] == PROV.config_yaml and a["config_sha256"] == PROV.config_sha256
+    assert a["seed"] == 7 and a["marker"] == "x" and a["order"] == 3
+    assert art.upstream == {"rom.h5": "cd" * 32}
+    created = np.datetime64(a["created"].replace("+00:00", ""))
+    assert abs(created - np.datetime64("now")) < np.timedelta64(5, "m")
+    with h5py.File(path, "r") as fh:
+        for name, (_, dims) in data.items():
+            assert fh[name].attrs["dims"] == dims
+
+
+def test_arrays_are_stored_as_float64_and_groups_round_trip(tmp_path):
+    path = tmp_path / "evaluation.h5"
+    x = np.arange(12, dtype=np.float32).reshape(4, 3)
+    datasets = {"closed_loop": {"state_mean": (x, "time,state"),
+                                "in_band": (np.array([True, False]), "run")}}
+    write_artifact(path, "evaluation", datasets, {}, Provenance("a: 1\n", "0" * 64, None, {}))
+    art = read_artifact(path, "evaluation")
+    group = art["closed_loop"]
+    assert group["state_mean"].dtype == np.float64
+    np.testing.assert_array_equal(group["state_mean"], x)
+    np.testing.assert_array_equal(group["in_band"], [True, False])
+    assert art.attrs["seed"] == -1 and art.upstream == {}
+    with h5py.File(path, "r") as fh:
+        assert fh["closed_loop/state_mean"].attrs["dims"] == "time,state"
+        assert fh["closed_loop/in_band"].attrs["dims"] == "run"
+
+
+def test_file_sha256_is_the_hash_of_the_bytes(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5")
+    assert file_sha256(path) == hashlib.sha256(path.read_bytes()).hexdigest()
+    big = tmp_path / "big.bin"
+    big.write_bytes(os.urandom(3 * (1 << 20) + 17))  # several read blocks
+    assert file_sha256(big) == hashlib.sha256(big.read_bytes()).hexdigest()
+
+
+# --- atomicity ----------------------------------------------------------------------------
+
+
+def test_failure_while_writing_keeps_the_old_file_and_no_temporary(tmp_path, monkeypatch):
+    path = _write_gains(tmp_path / "gains.h5")
+    old = path.read_bytes()
+    real = h5py.Group.create_dataset
+    calls = []
+
+    def failing(self, name, *args, **kwargs):
+        calls.append(name)
+        if len(calls) == 2:
+            raise RuntimeError("disk on fire")
+        return real(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", failing)
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        _write_gains(path, seed=5, marker="new")
+    assert len(calls) == 2
+    assert path.read_bytes() == old
+    assert _temporaries(tmp_path) == []
+
+
+def test_bad_dims_fail_the_write_without_touching_the_old_file(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5")
+    old = path.read_bytes()
+    data = _gains(2)
+    data["K"] = (data["K"][0][0], "time,rom,output")  # a 2-d array with 3 dims
+    with pytest.raises(ValueError, match="dims"):
+        write_artifact(path, "gains", data, {}, PROV)
+    assert path.read_bytes() == old and _temporaries(tmp_path) == []
+
+
+def test_failed_rename_of_text_keeps_old_text(tmp_path, monkeypatch):
+    path = tmp_path / "summary.json"
+    write_text_atomic(path, '{"a": 1}')
+    assert json.loads(path.read_text()) == {"a": 1}
+
+    def broken_replace(src, dst):
+        raise OSError("rename failed")
+
+    monkeypatch.setattr(os, "replace", broken_replace)
+    with pytest.raises(OSError):
+        write_text_atomic(path, '{"a": 2}')
+    assert path.read_text() == '{"a": 1}' and _temporaries(tmp_path) == []
+    monkeypatch.undo()
+    write_text_atomic(path, '{"a": 3}')
+    assert path.read_text() == '{"a": 3}' and _temporaries(tmp_path) == []
+
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    from collections.abc import Mapping
+    import numpy as np
+    from soc_cli.artifacts import Provenance, write_artifact
+
+    class Slow(Mapping):
+        # 40 datasets of 2 MB, a pause before each: the write takes about 2 s
+        names = [f"D{i}" for i in range(40)] + ["L", "K", "S", "P"]
+        def __iter__(self):
+            return iter(self.names)
+        def __len__(self):
+            return len(self.names)
+        def __getitem__(self, name):
+            time.sleep(0.05)
+            return np.full((1000, 256), 1.0), "time,index"
+
+    prov = Provenance("a: 1\\n", "0" * 64, 1, {})
+    write_artifact(sys.argv[1], "gains", Slow(), {"marker": "new"}, prov)
+    """
+)
+
+
+def test_sigkill_mid_write_leaves_the_old_file_and_a_removable_temporary(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5")
+    old = path.read_bytes()
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(path)])
+    tmp = tmp_path / f".gains.h5.tmp.{proc.pid}"
+    try:
+        deadline = time.monotonic() + 30
+        while not (tmp.exists() and tmp.stat().st_size > 4 << 20):
+            assert proc.poll() is None, "the writer ended before it could be killed"
+            assert time.monotonic() < deadline, "the writer never started writing"
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()  # reaped: its pid no longer exists
+    assert proc.returncode == -signal.SIGKILL
+    assert path.read_bytes() == old
+    assert read_artifact(path, "gains").attrs["marker"] == "old"
+    assert tmp.exists()
+    (tmp_path / "notes.txt").write_text("not a temporary")
+    removed = clean_temporaries(tmp_path)
+    assert removed == [tmp] and not tmp.exists()
+    assert path.read_bytes() == old and (tmp_path / "notes.txt").exists()
+
+
+def test_clean_temporaries_keeps_those_of_live_writers(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        live = tmp_path / f".gains.h5.tmp.{proc.pid}"
+        live.write_bytes(b"in progress")
+        assert clean_temporaries(tmp_path) == []
+        assert live.exists()
+    finally:
+        proc.kill()
+        proc.wait()
+    assert clean_temporaries(tmp_path) == [live]
+    assert clean_temporaries(tmp_path / "missing") == []
+
+
+def test_completed_write_replaces_the_old_file(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5", seed=0, marker="old")
+    _write_gains(path, seed=1, marker="new")
+    art = read_artifact(path, "gains")
+    assert art.attrs["marker"] == "new"
+    np.testing.assert_array_equal(art["L"], _gains(1)["L"][0])
+    assert _temporaries(tmp_path) == []
+
+
+# --- read errors --------------------------------------------------------------------------
+
+
+def test_read_missing_file(tmp_path):
+    with pytest.raises(ArtifactError, match=r"gains\.h5.*not found.*soc design"):
+        read_artifact(tmp_path / "gains.h5", "gains")
+
+
+def test_read_a_directory(tmp_path):
+    (tmp_path / "gains.h5").mkdir()
+    with pytest.raises(ArtifactError, match="not a file"):
+        read_artifact(tmp_path / "gains.h5", "gains")
+
+
+def test_read_truncated_file(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ArtifactError, match=r"gains\.h5"):
+        read_artifact(path, "gains")
+
+
+def test_read_not_hdf5(tmp_path):
+    path = tmp_path / "gains.h5"
+    path.write_text("model:\n  name: heat1d\n")
+    with pytest.raises(ArtifactError, match=r"gains\.h5.*not a readable HDF5"):
+        read_artifact(path, "gains")
+
+
+def test_read_another_kind(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5")
+    with pytest.raises(ArtifactError, match=r"expected a rom artifact.*soc/gains/1"):
+        read_artifact(path, "rom")
+
+
+def test_read_other_schema_version(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5")
+    with h5py.File(path, "r+") as fh:
+        fh.attrs["schema"] = "soc/gains/2"
+    with pytest.raises(ArtifactError, match=r"soc/gains/2.*not supported"):
+        read_artifact(path, "gains")
+
+
+def test_read_missing_dataset(tmp_path):
+    path = tmp_path / "gains.h5"
+    data = _gains()
+    del data["S"]
+    write_artifact(path, "gains", data, {}, PROV)
+    with pytest.raises(ArtifactError, match=r"dataset 'S' is missing"):
+        read_artifact(path, "gains")
+
+
+def test_read_wrong_dims(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5")
+    with h5py.File(path, "r+") as fh:
+        fh["K"].attrs["dims"] = "time,output,rom"
+    with pytest.raises(ArtifactError, match=r"'K' has dims"):
+        read_artifact(path, "gains")
+
+
+def test_read_missing_provenance(tmp_path):
+    path = _write_gains(tmp_path / "gains.h5")
+    with h5py.File(path, "r+") as fh:
+        del fh.attrs["config_sha256"]
+    with pytest.raises(ArtifactError, match="config_sha256"):
+        read_artifact(path, "gains")
