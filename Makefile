@@ -36,10 +36,14 @@ $(RUN)/rom.h5: $(RUN)/nominal.h5
 $(RUN)/gains.h5: $(RUN)/rom.h5
 	$(SOC) design --config $(CONFIG) --run-dir $(RUN)
 
-run: $(RUN)/gains.h5
+$(RUN)/evaluation.h5: $(RUN)/gains.h5
+	$(SOC) evaluate --config $(CONFIG) --run-dir $(RUN)
+
+run: $(RUN)/evaluation.h5
+	@echo "report: $(RUN)/report.md"
 
 smoke: $(VENV)/.installed
-	$(SOC) run --config $(SMOKE) --run-dir $(SMOKE_RUN)
+	$(MAKE) run CONFIG=$(SMOKE)
 
 # --- checks ----------------------------------------------------------------------------------
 test: $(VENV)/.installed-dev

@@ -25,4 +25,3 @@ evaluate:
   runs: 200
   seed: 1
   controllers: [closed_loop, open_loop, oracle]
-  figures: false

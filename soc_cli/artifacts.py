@@ -28,7 +28,7 @@ from .errors import ArtifactError
 
 __all__ = [
     "SCHEMAS", "FILENAMES", "Provenance", "Artifact", "write_artifact", "read_artifact",
-    "file_sha256", "write_text_atomic", "clean_temporaries", "schema_of",
+    "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries", "schema_of",
 ]
 
 SCHEMA_VERSION = 1
@@ -189,11 +189,16 @@ def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], att
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
     """Write a text file atomically (same temporary-rename protocol as the artifacts)."""
+    return write_bytes_atomic(path, text.encode())
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    """Write a file atomically (same temporary-rename protocol as the artifacts)."""
     path = Path(path)
     tmp = _temporary(path)
     try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
+        with open(tmp, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)

@@ -14,6 +14,7 @@ every file is written to a temporary name and renamed, as the artifacts are.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -27,7 +28,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from ..artifacts import Artifact, clean_temporaries, read_artifact, write_text_atomic
+from ..artifacts import Artifact, clean_temporaries, read_artifact, write_bytes_atomic, write_text_atomic
 from ..errors import ArtifactError
 from ..numerics.tvera import rom_markov
 
@@ -413,14 +414,9 @@ FIGURES: dict[str, Callable[[_Run], Any]] = {
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    try:
-        fig.savefig(tmp, format="png", dpi=DPI)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
+    return write_bytes_atomic(path, buffer.getvalue())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,8 +23,6 @@ from .design import design_weights
 
 __all__ = ["run_evaluate", "summary_dict"]
 
-LABELS = {"closed_loop": "ROM-LQG (closed loop)", "open_loop": "open loop", "oracle": "full-order LQG (oracle)"}
-
 
 def _oracle(model, nominal, cost, cfg: Config, W, V, R):
     """Full-order LQG on the finite-difference linearization along the nominal."""
