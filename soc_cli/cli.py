@@ -16,7 +16,7 @@ import click
 
 from . import __version__
 from .config import Config, load_config
-from .errors import ConfigError, SocError
+from .errors import SocError
 from .progress import Progress
 
 __all__ = ["cli", "main"]
@@ -54,7 +54,8 @@ def _guard(fn: Callable[..., Any]) -> Callable[..., Any]:
         except SocError as err:
             if debug:
                 traceback.print_exc()
-            click.echo(f"soc: error: {err}", err=True)
+            where = click.get_current_context().command_path
+            click.echo(f"{where}: error: {err}", err=True)
             return 2
         except KeyboardInterrupt:
             click.echo("soc: interrupted", err=True)

@@ -141,7 +141,7 @@ class EvaluateSection(_Section):
     seed: NonNegInt = 1
     controllers: list[Controller] = Field(default_factory=lambda: ["closed_loop", "open_loop"])
     batch_size: PosInt | None = None
-    oracle_max_states: PosInt = 2000
+    oracle_max_states: PosInt = 500
     figures: StrictBool = True
 
     @field_validator("controllers")

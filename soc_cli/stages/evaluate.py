@@ -21,7 +21,7 @@ from .common import (StageResult, batch_limit, load_upstream, matrix_sqrt, prepa
                      resolve_cost)
 from .design import design_weights
 
-__all__ = ["run_evaluate", "summary_dict"]
+__all__ = ["run_evaluate", "summary_dict", "check_evaluate_settings"]
 
 
 def _oracle(model, nominal, cost, cfg: Config, W, V, R):
@@ -58,6 +58,17 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
     }
 
 
+def check_evaluate_settings(cfg: Config, model) -> None:
+    """Refuse an oracle too large to form (it needs n_x x n_x matrices at every step)."""
+    ev = cfg.evaluate
+    if "oracle" in ev.controllers and model.n_x > ev.oracle_max_states:
+        raise ConfigError(
+            f"evaluate.controllers: the oracle forms {model.n_x} x {model.n_x} matrices at every step; "
+            f"n_x = {model.n_x} is above evaluate.oracle_max_states = {ev.oracle_max_states} "
+            "(drop oracle, or raise the limit if memory allows)"
+        )
+
+
 def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
     """Run the evaluate stage: reads nominal.h5, rom.h5, gains.h5; writes evaluation.h5,
     summary.json, report.md and figures/."""
@@ -67,12 +78,7 @@ def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     nominal, rom, gains = up["nominal"], up["rom"], up["gains"]
     model = build_model(cfg.model)
     ev = cfg.evaluate
-    if "oracle" in ev.controllers and model.n_x > ev.oracle_max_states:
-        raise ConfigError(
-            f"evaluate.controllers: the oracle forms {model.n_x} x {model.n_x} matrices at every step; "
-            f"n_x = {model.n_x} is above evaluate.oracle_max_states = {ev.oracle_max_states} "
-            "(drop oracle, or raise the limit if memory allows)"
-        )
+    check_evaluate_settings(cfg, model)
     cost = resolve_cost(cfg, model)
     _, R, _, W, V = design_weights(cfg, model.n_u, model.n_y)
     W_sqrt = matrix_sqrt(cfg.noise.process_cov, model.n_u, "noise.process_cov")

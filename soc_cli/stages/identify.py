@@ -16,7 +16,7 @@ from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera
 from ..progress import QUIET, Progress
 from .common import StageResult, batch_limit, load_upstream, prepare_run_dir, provenance
 
-__all__ = ["run_identify"]
+__all__ = ["run_identify", "check_identify_settings"]
 
 
 def check_identify_settings(cfg: Config, n_u: int, n_y: int) -> None:

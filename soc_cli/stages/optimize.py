@@ -16,7 +16,7 @@ from ..numerics.optimize import KnotBasis, Objective, gradient_descent, lbfgsb
 from ..progress import QUIET, Progress
 from .common import StageResult, batch_limit, matrix_sqrt, prepare_run_dir, provenance, resolve_cost
 
-__all__ = ["run_optimize", "make_evaluator", "belief_setup", "belief_state_cost"]
+__all__ = ["run_optimize", "make_evaluator", "belief_setup", "belief_state_cost", "check_optimize_settings"]
 
 DEFAULT_KNOT_SPACING = {"gd": 1, "lbfgsb": 10}
 
@@ -70,6 +70,21 @@ def belief_state_cost(cost, n_x: int):
     return state_cost
 
 
+def check_optimize_settings(cfg: Config, model: CheckedModel) -> tuple[KnotBasis, np.ndarray]:
+    """The control parameterization and initial guess, or a ConfigError."""
+    opt = cfg.optimize
+    N = cfg.horizon.steps
+    if N < 2:
+        raise ConfigError("horizon.steps: must be at least 2")
+    spacing = opt.knot_spacing or DEFAULT_KNOT_SPACING[opt.method]
+    if spacing >= N:
+        raise ConfigError(f"optimize.knot_spacing: must be below horizon.steps = {N}, got {spacing}")
+    u_init = np.asarray(opt.initial_control, float)
+    if u_init.ndim == 1 and u_init.shape != (model.n_u,):
+        raise ConfigError(f"optimize.initial_control: expected a scalar or a list of {model.n_u}, got {u_init.size}")
+    return KnotBasis(N, spacing), u_init
+
+
 def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
     """Run the optimize stage and write ``nominal.h5`` into ``run_dir``."""
     t0 = time.perf_counter()
@@ -77,16 +92,8 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     model = build_model(cfg.model)
     opt = cfg.optimize
     N = cfg.horizon.steps
-    if N < 2:
-        raise ConfigError("horizon.steps: must be at least 2")
     cost, noise, x0 = belief_setup(cfg, model)
-    spacing = opt.knot_spacing or DEFAULT_KNOT_SPACING[opt.method]
-    if spacing >= N:
-        raise ConfigError(f"optimize.knot_spacing: must be below horizon.steps = {N}, got {spacing}")
-    basis = KnotBasis(N, spacing)
-    u_init = np.asarray(opt.initial_control, float)
-    if u_init.ndim == 1 and u_init.shape != (model.n_u,):
-        raise ConfigError(f"optimize.initial_control: expected a scalar or a list of {model.n_u}, got {u_init.size}")
+    basis, u_init = check_optimize_settings(cfg, model)
     z0 = cost.clip(np.broadcast_to(u_init, (basis.knots.size, model.n_u)).copy())
     evaluate = make_evaluator(model, cost, noise, x0, batch_limit(opt.batch_size, model.n_x))
     obj = Objective(evaluate, basis, model.n_u, opt.fd_step, cost.u_lower, cost.u_upper)
@@ -131,7 +138,7 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
         "converged": bool(result.converged),
         "message": result.message,
         "method": opt.method,
-        "knot_spacing": int(spacing),
+        "knot_spacing": int(basis.spacing),
         "model_steps": int(model_steps),
         "wall_time_s": float(seconds),
         "dt": model.dt,

@@ -10,12 +10,13 @@ from ..config import Config
 from ..errors import ArtifactError
 from ..progress import QUIET, Progress
 from .common import StageResult, check_fresh, prepare_run_dir
-from .design import run_design
-from .evaluate import run_evaluate
-from .identify import run_identify
-from .optimize import run_optimize
+from ..models import build_model
+from .design import design_weights, run_design
+from .evaluate import check_evaluate_settings, run_evaluate
+from .identify import check_identify_settings, run_identify
+from .optimize import belief_setup, check_optimize_settings, run_optimize
 
-__all__ = ["STAGES", "run_pipeline", "is_fresh"]
+__all__ = ["STAGES", "run_pipeline", "is_fresh", "preflight"]
 
 # (stage name, artifact kind, stage function), in pipeline order.
 STAGES: list[tuple[str, str, Callable[..., StageResult]]] = [
@@ -38,8 +39,22 @@ def is_fresh(cfg: Config, run_dir: Path, kind: str) -> bool:
     return True
 
 
+def preflight(cfg: Config) -> None:
+    """Every check of every stage's settings that needs no artifact, before any work starts.
+
+    A typo in the evaluate section must not cost a user the optimize stage's hours.
+    """
+    model = build_model(cfg.model)
+    belief_setup(cfg, model)                              # cost, noise and initial covariance
+    check_optimize_settings(cfg, model)
+    check_identify_settings(cfg, model.n_u, model.n_y)
+    design_weights(cfg, model.n_u, model.n_y)
+    check_evaluate_settings(cfg, model)
+
+
 def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> list[tuple[str, StageResult | None]]:
     """Run every stage whose artifact is missing or stale (and all below it)."""
+    preflight(cfg)
     run_dir = prepare_run_dir(run_dir)
     results: list[tuple[str, StageResult | None]] = []
     rerun = False

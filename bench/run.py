@@ -1,0 +1,143 @@
+"""Benchmarks of soc_cli's hot paths; writes a JSON report (``make bench``).
+
+Speed and memory are measured here, never asserted in unit tests. Each case reports wall time
+(best of a few repeats), black-box state-steps per second where it applies, and the peak of
+numpy's traced allocations (tracemalloc sees numpy's buffers) — the number that shows memory
+grows like ``m * n_x`` and never like ``n_x**2``.
+
+Usage: python bench/run.py [--out runs/bench.json] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+from soc_cli import __version__, build_model, load_config
+from soc_cli.numerics import enkf
+from soc_cli.numerics.markov import impulse_experiments
+from soc_cli.numerics.optimize import KnotBasis, Objective
+from soc_cli.numerics.tvera import roundoff_floor, tvera
+from soc_cli.stages.optimize import belief_setup, make_evaluator
+
+
+def measure(fn, repeats: int = 3) -> tuple[float, int]:
+    """Best wall time over ``repeats`` and the peak traced allocation of one call."""
+    fn()  # warm-up (imports, caches)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    tracemalloc.start()
+    fn()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return best, peak
+
+
+def bench_heat1d_step(n: int, batch: int) -> dict:
+    model = build_model({"name": "heat1d", "params": {"n": n}})
+    rng = np.random.default_rng(0)
+    x = rng.uniform(100.0, 150.0, (batch, n))
+    u = rng.uniform(0.0, 5.0, (batch, model.n_u))
+    seconds, peak = measure(lambda: model.step(x, u, 0))
+    return {"case": "heat1d.step", "n_x": n, "batch": batch, "seconds": seconds,
+            "ns_per_state_step": seconds / (batch * n) * 1e9, "peak_bytes": peak,
+            "peak_bytes_per_rollout_state": peak / (batch * n)}
+
+
+def bench_enkf(n: int, m: int, N: int) -> dict:
+    """One belief rollout (m members + the nominal) at state size n."""
+    cfg = load_config("configs/heat1d_paper.yaml").with_overrides(
+        **{"horizon.steps": N, "optimize.ensemble_size": m, "cost.hold_start": 0.0})
+    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"params": {"n": n}})})
+    model = build_model(cfg.model)
+    cost, noise, x0 = belief_setup(cfg, model)
+    U = np.full((1, N, model.n_u), 1.0)
+    state_cost = lambda k, mu, tr: cost.state_term(k, mu)  # noqa: E731
+    seconds, peak = measure(lambda: enkf.propagate(model, U, x0, noise, state_cost, cost.control_term), repeats=1)
+    steps = N * (m + 1)
+    return {"case": "enkf.propagate", "n_x": n, "ensemble_size": m, "N": N, "seconds": seconds,
+            "state_steps_per_s": steps / seconds, "peak_bytes": peak,
+            "peak_bytes_over_m_nx": peak / ((m + 1) * n * 8)}
+
+
+def bench_gradient(spacing: int) -> dict:
+    """One finite-difference gradient of the paper's optimize problem (all rollouts batched)."""
+    cfg = load_config("configs/heat1d_paper.yaml")
+    model = build_model(cfg.model)
+    cost, noise, x0 = belief_setup(cfg, model)
+    evaluate = make_evaluator(model, cost, noise, x0, 10**6)
+    basis = KnotBasis(cfg.horizon.steps, spacing)
+    obj = Objective(evaluate, basis, model.n_u, cfg.optimize.fd_step, cost.u_lower, cost.u_upper)
+    z = np.full((basis.knots.size, model.n_u), 1.0)
+    seconds, peak = measure(lambda: obj.value_and_grad(z), repeats=1)
+    steps = obj.model_steps // obj.evaluations
+    return {"case": "optimize.gradient", "knot_spacing": spacing, "parameters": int(z.size),
+            "seconds": seconds, "model_steps": int(steps), "state_steps_per_s": steps / seconds,
+            "peak_bytes": peak}
+
+
+def bench_identify() -> dict:
+    """Impulse experiments + TV-ERA at the paper's size, around a constant control."""
+    cfg = load_config("configs/heat1d_paper.yaml")
+    model = build_model(cfg.model)
+    N, p, q = cfg.horizon.steps, cfg.identify.p, cfg.identify.q
+    u = np.full((N, model.n_u), 1.0)
+    out = {}
+
+    def run():
+        exp = impulse_experiments(model, model.initial_state(), u, 0.01, N + p - 1)
+        floor = roundoff_floor(float(np.abs(exp.y_nominal).max()), 0.01, p, q, model.n_y, model.n_u)
+        out["rz"] = tvera(exp.markov, N, p, q, 1e-8, floor)
+        out["steps"] = exp.model_steps
+
+    seconds, peak = measure(run, repeats=1)
+    return {"case": "identify", "N": N, "p": p, "q": q, "seconds": seconds, "model_steps": int(out["steps"]),
+            "order": int(out["rz"].order.max()), "peak_bytes": peak}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="runs/bench.json")
+    parser.add_argument("--quick", action="store_true", help="smaller cases only")
+    args = parser.parse_args()
+    cases = [
+        lambda: bench_heat1d_step(100, 1000),
+        lambda: bench_heat1d_step(100, 10000),
+        lambda: bench_heat1d_step(10_000, 51),
+        lambda: bench_enkf(1_000, 50, 20),
+        lambda: bench_enkf(10_000, 50, 10),
+        lambda: bench_identify(),
+        lambda: bench_gradient(10),
+    ]
+    if not args.quick:
+        cases += [
+            lambda: bench_heat1d_step(1_000_000, 8),
+            lambda: bench_enkf(100_000, 20, 5),
+            lambda: bench_gradient(25),
+        ]
+    results = []
+    for case in cases:
+        res = case()
+        print(json.dumps(res))
+        results.append(res)
+    report = {
+        "soc_version": __version__, "python": platform.python_version(), "numpy": np.__version__,
+        "machine": platform.machine(), "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "results": results,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
