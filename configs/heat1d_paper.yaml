@@ -22,6 +22,13 @@ identify:
   q: 15
   order: auto
   rank_tol: 1.0e-8
+design:
+  # The task weighs the mean square of all n_x states (weight 1 over the hold window) and
+  # 0.01 ||u||^2; the ROM sees n_y sensors, so Q_y = 1/n_y per sensor and R = 0.01 carry the
+  # task's own weights to the outputs (the oracle uses the same R).
+  output_weight: 0.2
+  control_weight: 0.01
+  terminal_weight: 0.2
 evaluate:
   runs: 1000
   seed: 1

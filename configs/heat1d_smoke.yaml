@@ -21,6 +21,13 @@ identify:
   impulse: 0.01
   p: 6
   q: 6
+design:
+  # The task weighs the mean square of all n_x states (weight 1 over the hold window) and
+  # 0.01 ||u||^2; the ROM sees n_y sensors, so Q_y = 1/n_y per sensor and R = 0.01 carry the
+  # task's own weights to the outputs (the oracle uses the same R).
+  output_weight: 0.2
+  control_weight: 0.01
+  terminal_weight: 0.2
 evaluate:
   runs: 200
   seed: 1
