@@ -1,0 +1,133 @@
+"""Monte Carlo and the oracle's linearization against exact linear-Gaussian results."""
+
+import numpy as np
+import pytest
+
+from soc_cli.numerics.cost import TaskCost
+from soc_cli.numerics.linearize import jacobians
+from soc_cli.numerics.lqg import kalman_gains, lqr_gains
+from soc_cli.numerics.montecarlo import BLOCK, LQGController, OpenLoop, simulate
+from tests.plugins.linear import LinearChain
+
+N = 20
+
+
+@pytest.fixture(scope="module")
+def chain():
+    m = LinearChain(n=4, n_u=2, n_y=2, decay=0.8, seed=3)
+    u = np.full((N, m.n_u), 0.5)
+    x = np.empty((N + 1, m.n_x))
+    x[0] = m.x0
+    for k in range(N):
+        x[k + 1] = m.step(x[k:k + 1], u[k:k + 1], k)[0]
+    return m, x, u, m.observe(x)
+
+
+def task_cost(m, x_nom, band=None):
+    return TaskCost.build(target=x_nom[-1], N=N, dt=m.dt, hold_start=0.0, transient_weight=1.0,
+                          hold_weight=1.0, control_weight=0.1, covariance_weight=0.0, band=band,
+                          u_lower=None, u_upper=None)
+
+
+def exact_lqg_moments(A, B, C, L, K, W, V, x_dev0_cov):
+    """Covariance of (dx_k, dx_hat_k) of the closed loop, propagated exactly."""
+    n = A.shape[1]
+    Sigma = np.zeros((2 * n, 2 * n))
+    Sigma[:n, :n] = x_dev0_cov
+    out = [Sigma]
+    for k in range(N):
+        # dx' = A dx - B L xh + B w;  xh' = (I - K C)(A - B L) xh + K (C dx' + v)
+        #     = K C A dx + [(I - K C)(A - B L) - K C B L] xh + K C B w + K v
+        Kc, Cn = K[k + 1], C[k + 1]
+        M = np.block([[A[k], -B[k] @ L[k]],
+                      [Kc @ Cn @ A[k], (np.eye(n) - Kc @ Cn) @ (A[k] - B[k] @ L[k]) - Kc @ Cn @ B[k] @ L[k]]])
+        G = np.block([[B[k], np.zeros((n, V.shape[0]))], [Kc @ Cn @ B[k], Kc]])
+        noise = np.block([[W, np.zeros((W.shape[0], V.shape[0]))], [np.zeros((V.shape[0], W.shape[0])), V]])
+        Sigma = M @ Sigma @ M.T + G @ noise @ G.T
+        out.append(Sigma)
+    return np.array(out)
+
+
+def test_open_loop_spread_matches_the_exact_covariance(chain):
+    """Open loop on a linear model: dx_{k+1} = A dx_k + B w_k, so Cov dx_k is known exactly."""
+    m, x, u, y = chain
+    W = np.diag([0.04, 0.09])
+    runs = 4000
+    st = simulate(m, OpenLoop(m.n_u), x, u, y, task_cost(m, x), runs, 5, np.zeros(m.n_x),
+                  np.sqrt(W), 0.1 * np.eye(m.n_y), batch=1000)
+    P = np.zeros((m.n_x, m.n_x))
+    stds = [np.zeros(m.n_x)]
+    for k in range(N):
+        P = m.A @ P @ m.A.T + m.B @ W @ m.B.T
+        stds.append(np.sqrt(np.diag(P)))
+    stds = np.array(stds)
+    # Sample standard deviation of 4000 Gaussian draws: relative error ~ 1/sqrt(2 * 4000) = 1.1 %.
+    np.testing.assert_allclose(st.error_std[1:], stds[1:], rtol=0.05)
+    assert np.abs(st.error_mean[1:]).max() < 5 * stds[1:].max() / np.sqrt(runs)
+
+
+def test_lqg_cost_matches_the_exact_expectation(chain):
+    """The realized mean cost of the closed loop equals the exact expectation from the moments."""
+    m, x, u, y = chain
+    W, V = 0.05 * np.eye(m.n_u), 0.02 * np.eye(m.n_y)
+    A = np.repeat(m.A[None], N, 0)
+    B = np.repeat(m.B[None], N, 0)
+    C = np.repeat(m.C[None], N + 1, 0)
+    Q = np.repeat(np.eye(m.n_x)[None], N, 0) / m.n_x
+    R = 0.1 * np.eye(m.n_u)
+    L, _ = lqr_gains(A, B, Q, R, np.eye(m.n_x) / m.n_x)
+    K, _ = kalman_gains(A, B, C, W, V, np.zeros((m.n_x, m.n_x)))
+    cost = task_cost(m, x)
+    runs = 4000
+    st = simulate(m, LQGController(A, B, C, L, K), x, u, y, cost, runs, 11, np.zeros(m.n_x),
+                  np.sqrt(W), np.sqrt(V), batch=1000)
+    Sig = exact_lqg_moments(A, B, C, L, K, W, V, np.zeros((m.n_x, m.n_x)))
+    n = m.n_x
+    expected = 0.0
+    for k in range(N):
+        # Nominal part plus the variance parts: E||x - t||^2 = ||x_nom - t||^2 + tr Cov dx;
+        # u = u_nom - L xh: E||u||^2 = ||u_nom||^2 + tr(L Cov xh L').
+        dev = x[k + 1] - cost.target
+        expected += cost.weights[k + 1] * (dev @ dev + np.trace(Sig[k + 1][:n, :n])) / n
+        expected += cost.control_weight * (u[k] @ u[k] + np.trace(L[k] @ Sig[k][n:, n:] @ L[k].T))
+    se = st.cost.std(ddof=1) / np.sqrt(runs)
+    assert abs(st.cost.mean() - expected) < 4 * se
+    # The filter is unbiased: the mean error stays at zero within the sampling error.
+    assert np.abs(st.error_mean).max() < 5 * st.error_std.max() / np.sqrt(runs)
+
+
+def test_results_do_not_depend_on_the_batch_size(chain):
+    m, x, u, y = chain
+    cost = TaskCost.build(target=x[-1], N=N, dt=m.dt, hold_start=(N - 3) * m.dt, transient_weight=1.0,
+                          hold_weight=1.0, control_weight=0.1, covariance_weight=0.0, band=0.4,
+                          u_lower=None, u_upper=None)
+    args = (m, OpenLoop(m.n_u), x, u, y, cost, 3 * BLOCK + 7, 2, np.full(m.n_x, 0.1),
+            0.2 * np.eye(m.n_u), 0.1 * np.eye(m.n_y))
+    a = simulate(*args, batch=BLOCK)
+    b = simulate(*args, batch=10 * BLOCK)
+    for name in ("cost", "in_band", "error_mean", "error_std", "first_run_error", "control_mean"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert 0 < a.in_band.mean() < 1
+
+
+def test_jacobians_of_a_linear_model_are_its_matrices(chain):
+    m, x, u, _ = chain
+    A, B, C, steps = jacobians(m, x, u)
+    assert np.abs(A - m.A).max() < 1e-8
+    assert np.abs(B - m.B).max() < 1e-8
+    assert np.abs(C - m.C).max() < 1e-8
+    assert steps == N * 2 * (m.n_x + m.n_u)
+
+
+def test_jacobians_of_heat1d_match_a_directional_derivative():
+    """Nonlinear check: A_k v equals (f(x + t v) - f(x - t v)) / 2t for a random direction."""
+    from soc_cli.models.heat1d import Heat1D
+
+    m = Heat1D(n=12)
+    x = np.linspace(100.0, 150.0, m.n_x)[None].repeat(3, 0)
+    u = np.ones((2, m.n_u))
+    A, B, _, _ = jacobians(m, x, u)
+    v = np.random.default_rng(0).standard_normal(m.n_x)
+    t = 1e-4
+    fd = (m.step(x[:1] + t * v, u[:1], 0) - m.step(x[:1] - t * v, u[:1], 0))[0] / (2 * t)
+    np.testing.assert_allclose(A[0] @ v, fd, rtol=1e-6, atol=1e-8)
