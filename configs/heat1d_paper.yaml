@@ -12,8 +12,8 @@ noise:
   initial_cov: 1.0      # Sigma_0 = 1 F^2 I
 cost: {}                # heat1d's own: 150 F, hold window from 37.5 s, heaters in [0, 20]
 optimize:
-  method: lbfgsb
-  max_iter: 100
+  method: gauss_newton  # bounded Gauss-Newton on knots every 10 steps; gd = the paper's Algorithm 1
+  max_iter: 50
   ensemble_size: 50
   seed: 0
 identify:

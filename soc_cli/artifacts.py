@@ -51,6 +51,16 @@ DATASETS: dict[str, dict[str, str]] = {
     "evaluation": {},
 }
 
+# Shapes of each kind's datasets in symbols; "N1" is N + 1. A symbol must take one value.
+SHAPES: dict[str, dict[str, tuple[str, ...]]] = {
+    "nominal": {"u": ("N", "n_u"), "x": ("N1", "n_x"), "y": ("N1", "n_y"), "belief_mean": ("N1", "n_x"),
+                "belief_std": ("N1", "n_x"), "cost_history": ("I",), "steps_history": ("I",)},
+    "rom": {"markov": ("N1", "N", "n_y", "n_u"), "A": ("N", "r", "r"), "B": ("N", "r", "n_u"),
+            "C": ("N1", "n_y", "r"), "order": ("N1",), "singular_values": ("N1", "s")},
+    "gains": {"L": ("N", "n_u", "r"), "K": ("N1", "r", "n_y"), "S": ("N1", "r", "r"), "P": ("N1", "r", "r")},
+    "evaluation": {},
+}
+
 _TMP = re.compile(r"^\.(?P<name>.+)\.tmp\.(?P<pid>\d+)$")
 
 
@@ -224,6 +234,29 @@ def _read_group(group: h5py.Group) -> dict[str, Any]:
     return out
 
 
+def _check_contents(path: Path, kind: str, data: dict[str, Any]) -> None:
+    """Numeric, finite datasets whose shapes agree with each other (a damaged or foreign file
+    is refused here, naming the dataset, rather than failing deep inside a stage)."""
+    sizes: dict[str, tuple[int, str]] = {}
+    producer = STAGE_OF[kind]
+    for name, symbols in SHAPES[kind].items():
+        arr = data[name]
+        if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiub":
+            raise ArtifactError(f"{path}: dataset {name!r} is not numeric; rerun `soc {producer}`")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            raise ArtifactError(f"{path}: dataset {name!r} has non-finite values; rerun `soc {producer}`")
+        if arr.ndim != len(symbols):
+            raise ArtifactError(f"{path}: dataset {name!r} has {arr.ndim} dimensions, expected {len(symbols)}")
+        for sym, n in zip(symbols, arr.shape):
+            key, n_val = ("N", n - 1) if sym == "N1" else (sym, n)
+            seen, where = sizes.setdefault(key, (n_val, name))
+            if seen != n_val:
+                raise ArtifactError(
+                    f"{path}: datasets {where!r} {data[where].shape} and {name!r} {arr.shape} disagree on "
+                    f"{key} ({seen} vs {n_val}); rerun `soc {producer}`"
+                )
+
+
 def read_artifact(path: str | Path, kind: str, *, stage_hint: str | None = None) -> Artifact:
     """Read and validate an artifact of ``kind``.
 
@@ -257,6 +290,7 @@ def read_artifact(path: str | Path, kind: str, *, stage_hint: str | None = None)
                 if found != dims:
                     raise ArtifactError(f"{path}: dataset {name!r} has dims {found!r}, expected {dims!r}")
             data = _read_group(fh)
+        _check_contents(path, kind, data)
     except ArtifactError:
         raise
     except (OSError, KeyError, ValueError) as err:

@@ -61,9 +61,14 @@ class ModelSection(_Section):
             raise ValueError("give either 'name' or 'factory', not both")
         if self.name is None and self.factory is None:
             object.__setattr__(self, "name", "heat1d")
-        if self.factory is not None and ":" not in self.factory:
-            raise ValueError(f"factory must look like 'package.module:callable', got {self.factory!r}")
         return self
+
+    @field_validator("factory")
+    @classmethod
+    def _factory_form(cls, v: str | None) -> str | None:
+        if v is not None and (":" not in v or not all(v.partition(":")[::2])):
+            raise ValueError("must look like 'package.module:callable'")
+        return v
 
 
 class HorizonSection(_Section):
@@ -95,17 +100,17 @@ class CostSection(_Section):
 
 
 class OptimizeSection(_Section):
-    method: Literal["lbfgsb", "gd"] = "lbfgsb"
+    method: Literal["gauss_newton", "lbfgsb", "gd"] = "gauss_newton"
     max_iter: NonNegInt = 100
     ensemble_size: Annotated[int, Field(ge=2, strict=True)] = 50
     seed: NonNegInt = 0
     # Control parameterization: knots every `knot_spacing` steps, linear in between.
-    # null = the method's own: 1 (every control variable) for gd, 10 for lbfgsb.
+    # null = the method's own: 1 (every control variable) for gd, 10 for gauss_newton and lbfgsb.
     knot_spacing: PosInt | None = None
     initial_control: Finite | list[Finite] = 0.0
     fd_step: PosFloat = 1.0e-3          # h of the finite-difference gradient
     step_size: PosFloat = 1.0e-4        # alpha of gd
-    tol: NonNegFloat = 1.0e-6           # gd: stop when ||grad|| < tol; lbfgsb: projected-gradient tol
+    tol: NonNegFloat = 1.0e-6           # gd: stop when ||projected grad|| < tol; others: their gradient tol
     batch_size: PosInt | None = None    # max rollouts per model.step call; null = from a memory budget
 
 
@@ -234,8 +239,20 @@ def _key_path(loc: tuple) -> tuple[list[str], type[BaseModel] | None]:
     return path, holder
 
 
+def _most_specific(errors: list[dict]) -> dict:
+    """The error to show: value errors before type mismatches, then the deepest location.
+
+    For a union such as a covariance (scalar | list | matrix), pydantic reports every branch;
+    the branch whose value is wrong (``[1, nan, 1]``: entry 1 is not finite) says more than
+    "not a number" from the scalar branch.
+    """
+    first_key = _key_path(errors[0]["loc"])[0]
+    same = [e for e in errors if _key_path(e["loc"])[0][: len(first_key)] == first_key]
+    return min(same, key=lambda e: (e["type"].endswith("_type"), -len(e["loc"])))
+
+
 def _format_error(err: ValidationError, source: str) -> str:
-    first = err.errors()[0]
+    first = _most_specific(err.errors())
     parts, holder = _key_path(first["loc"])
     path = "".join(p if p.startswith("[") else f".{p}" for p in parts).lstrip(".") or "(top level)"
     kind = first["type"]
@@ -271,6 +288,19 @@ def config_from_dict(data: Any, source: str = "config") -> Config:
         raise ConfigError(_format_error(err, source)) from None
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.safe_load that refuses a key given twice (YAML would keep the last silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise ConfigError(f"line {key_node.start_mark.line + 1}: key {key!r} is given twice")
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_config(path: str | Path) -> Config:
     """Read and validate a YAML config file.
 
@@ -287,7 +317,9 @@ def load_config(path: str | Path) -> Config:
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path}: cannot read the config file ({err})") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 — a SafeLoader subclass
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""

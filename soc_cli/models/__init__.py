@@ -116,13 +116,21 @@ class CheckedModel:
 
     def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """``(B, n_x), (B, n_u) -> (B, n_x)``; checked."""
+        if not np.isfinite(u).all():
+            raise NumericalError(
+                f"the controls given to model {self.label} at k={k} are not finite "
+                "(a corrupt upstream artifact, or gains that blew up; rerun the stage that made them)"
+            )
         out = self._call(f"step(x, u, k={k})", self.inner.step, x, u, k)
+        self._last_k = k + 1  # observe() has no k; name the time of the state it is given
         return self._check(out, x.shape, f"step(x, u, k={k})", k)
+
+    _last_k: int | None = None
 
     def observe(self, x: np.ndarray) -> np.ndarray:
         """``(B, n_x) -> (B, n_y)``; checked."""
         out = self._call("observe(x)", self.inner.observe, x)
-        return self._check(out, (x.shape[0], self.n_y), "observe(x)", None)
+        return self._check(out, (x.shape[0], self.n_y), "observe(x)", self._last_k)
 
     def default_cost(self) -> dict | None:
         fn = getattr(self.inner, "default_cost", None)

@@ -66,9 +66,16 @@ class Heat1D:
         heater_peak: float = 4.0,
         sensor_nodes: Sequence[int] | None = None,
     ) -> None:
+        def number(name: str, value) -> float:
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ModelError(f"model.params.{name}: expected a number, got {value!r}")
+            if not np.isfinite(value):
+                raise ModelError(f"model.params.{name}: must be finite, got {value!r}")
+            return float(value)
+
         def positive(name: str, value: float, allow_zero: bool = False) -> float:
-            value = float(value)
-            if not np.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+            value = number(name, value)
+            if value < 0 or (value == 0 and not allow_zero):
                 bound = ">= 0" if allow_zero else "> 0"
                 raise ModelError(f"model.params.{name}: must be a finite number {bound}, got {value!r}")
             return value
@@ -78,17 +85,17 @@ class Heat1D:
         self.n = int(n)
         self.length = positive("length", length)
         self.dt = positive("dt", dt)
-        self.T_initial = float(T_initial)
-        self.T_right = float(T_right)
+        self.T_initial = number("T_initial", T_initial)
+        self.T_right = number("T_right", T_right)
         self.K0 = positive("K0", K0, allow_zero=True)
-        self.K_x = float(K_x)
-        self.K_T = float(K_T)
-        self.T_ref = float(T_ref)
+        self.K_x = number("K_x", K_x)
+        self.K_T = number("K_T", K_T)
+        self.T_ref = number("T_ref", T_ref)
         self.T_scale = positive("T_scale", T_scale)
         self.K_floor = positive("K_floor", K_floor, allow_zero=True)
         self.eta = positive("eta", eta, allow_zero=True)
         self.heater_sigma = positive("heater_sigma", heater_sigma)
-        self.heater_peak = float(heater_peak)
+        self.heater_peak = number("heater_peak", heater_peak)
         if 1 + self.K_x < 0:
             raise ModelError(f"model.params.K_x: diffusivity would be negative at x = L (K_x = {self.K_x})")
 
@@ -114,6 +121,8 @@ class Heat1D:
         self.u_upper = np.full(self.n_u, 20.0)
 
     def _nodes(self, name: str, nodes: Sequence[int]) -> np.ndarray:
+        if isinstance(nodes, (str, bytes)) or not hasattr(nodes, "__iter__"):
+            raise ModelError(f"model.params.{name}: expected a list of grid indices, got {nodes!r}")
         arr = np.asarray(list(nodes))
         if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
             raise ModelError(f"model.params.{name}: expected a non-empty list of grid indices, got {list(nodes)!r}")

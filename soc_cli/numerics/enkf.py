@@ -89,6 +89,9 @@ class BeliefRollout:
     mean, std, x : (N+1, n_x) arrays or None
         Belief mean, belief standard deviation per state and the noise-free state of the first
         candidate (only with ``keep_first=True``).
+    means, traces : (C, N, n_x) and (C, N) arrays or None
+        Belief mean and ``tr(Sigma)`` at ``k = 1..N`` of every candidate (only with
+        ``keep_all=True``; for least-squares methods).
     """
 
     cost: np.ndarray
@@ -96,6 +99,8 @@ class BeliefRollout:
     mean: np.ndarray | None = None
     std: np.ndarray | None = None
     x: np.ndarray | None = None
+    means: np.ndarray | None = None
+    traces: np.ndarray | None = None
 
 
 StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -103,7 +108,7 @@ StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
 def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_cost: StageCost,
               control_cost: Callable[[np.ndarray], np.ndarray], start: np.ndarray | None = None,
-              keep_first: bool = False) -> BeliefRollout:
+              keep_first: bool = False, keep_all: bool = False) -> BeliefRollout:
     """Propagate the EnKF belief along each candidate control sequence (paper Algorithm 2).
 
     Parameters
@@ -123,6 +128,9 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         Must be non-decreasing with ``start[0] == 0``. Default: all zero.
     keep_first : bool
         Also return the belief and noise-free trajectory of candidate 0.
+    keep_all : bool
+        Also return the belief mean and trace of every candidate at every time (memory
+        ``C N n_x``).
     """
     C, N, n_u = U.shape
     n_x = x0.shape[0]
@@ -143,6 +151,8 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     mean = np.empty((N + 1, n_x)) if keep else None
     std = np.empty((N + 1, n_x)) if keep else None
     xs = np.empty((N + 1, n_x)) if keep else None
+    means = np.empty((C, N, n_x)) if keep_all else None
+    traces = np.empty((C, N)) if keep_all else None
     if keep:
         mean[0] = X[0, :m].mean(axis=0)
         std[0] = X[0, :m].std(axis=0, ddof=1)
@@ -153,6 +163,9 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         if joining > active:
             X[active:joining] = X[0]
             cost[active:joining] = cost_prefix[k]
+            if keep_all:  # the shared prefix
+                means[active:joining, :k] = means[0, :k]
+                traces[active:joining, :k] = traces[0, :k]
             active = joining
         Xa = X[:active]
         u = U[:active, k]                                     # (a, n_u)
@@ -186,10 +199,16 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         trace = np.einsum("amn,amn->a", dev, dev) / (m - 1)
         cost[:active] += control_cost(u) + state_cost(k + 1, mu, trace)
         cost_prefix[k + 1] = cost[0]
+        if keep_all:
+            means[:active, k] = mu
+            traces[:active, k] = trace
         if keep:
             mean[k + 1] = mu[0]
             std[k + 1] = np.sqrt(np.einsum("mn,mn->n", dev[0], dev[0]) / (m - 1))
             xs[k + 1] = Xf[0, m]
     if active < C:  # candidates that start at N differ from candidate 0 in nothing that was run
         cost[active:] = cost_prefix[N]
-    return BeliefRollout(cost, steps, mean, std, xs)
+        if keep_all:
+            means[active:] = means[0]
+            traces[active:] = traces[0]
+    return BeliefRollout(cost, steps, mean, std, xs, means, traces)

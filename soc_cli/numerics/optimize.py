@@ -24,7 +24,8 @@ from typing import Callable
 import numpy as np
 from scipy.optimize import minimize
 
-__all__ = ["KnotBasis", "Objective", "OptimizeResult", "gradient_descent", "lbfgsb"]
+__all__ = ["KnotBasis", "Objective", "ResidualObjective", "OptimizeResult", "gradient_descent", "lbfgsb",
+           "gauss_newton"]
 
 
 @dataclass(frozen=True)
@@ -230,4 +231,117 @@ def lbfgsb(obj: Objective, z0: np.ndarray, tol: float, max_iter: int,
     converged = bool(res.success)
     message = str(res.message)
     return OptimizeResult(z, float(res.fun), iterations, converged, message,
+                          np.array(costs), np.array(steps, dtype=np.int64))
+
+
+@dataclass
+class ResidualObjective:
+    """The nominal cost as a sum of squares ``J(z) = ||r(z)||^2``, with a finite-difference Jacobian.
+
+    Parameters
+    ----------
+    evaluate : callable ``(U (C, N, n_u), start (C,)) -> (residuals (C, n_r), model_steps)``
+        Batched residual vectors (candidate 0 is the reference).
+    basis, n_u, h, lower, upper : as in :class:`Objective`.
+    """
+
+    evaluate: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
+    basis: KnotBasis
+    n_u: int
+    h: float
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    model_steps: int = 0
+    jacobians: int = 0
+    _Phi: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._Phi = self.basis.matrix
+
+    def controls(self, z: np.ndarray) -> np.ndarray:
+        return self._Phi @ z
+
+    def residual(self, z: np.ndarray) -> np.ndarray:
+        r, steps = self.evaluate(self.controls(z)[None], np.zeros(1, dtype=int))
+        self.model_steps += steps
+        return r[0]
+
+    def residual_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``r (n_r,)`` and ``dr/dz (n_r, n_knots * n_u)`` by forward differences (one batch)."""
+        n_k = z.shape[0]
+        P = n_k * self.n_u
+        step = np.full(z.shape, self.h)
+        if self.upper is not None:
+            step = np.where(z + self.h > self.upper, -self.h, step)
+        Z = np.repeat(z[None], P + 1, axis=0)
+        jj, ii = np.divmod(np.arange(P), self.n_u)
+        Z[1 + np.arange(P), jj, ii] += step[jj, ii]
+        start = np.concatenate([[0], self.basis.first_touch[jj]])
+        R, steps = self.evaluate(self._Phi @ Z, start)
+        self.model_steps += steps
+        self.jacobians += 1
+        return R[0], ((R[1:] - R[0]) / step[jj, ii][:, None]).T
+
+
+class _IterationLimit(Exception):
+    pass
+
+
+def gauss_newton(obj: ResidualObjective, z0: np.ndarray, tol: float, max_iter: int,
+                 progress: Progress | None = None) -> OptimizeResult:
+    """Bounded Gauss-Newton (scipy's trust-region-reflective least squares) on ``||r(z)||^2``.
+
+    The cost of the belief-space problem is a sum of squares, so the finite-difference Jacobian
+    of the residuals — the same perturbed rollouts a gradient needs — gives a Gauss-Newton model
+    of the cost; on nearly quadratic problems it converges in a handful of iterations where a
+    gradient method needs a hundred. ``max_iter`` counts Jacobian evaluations (iterations).
+    """
+    from scipy.optimize import least_squares
+
+    shape = z0.shape
+    lo = np.full(shape, -np.inf) if obj.lower is None else np.broadcast_to(obj.lower, shape)
+    hi = np.full(shape, np.inf) if obj.upper is None else np.broadcast_to(obj.upper, shape)
+    z_start = np.clip(z0, lo, hi)
+    costs: list[float] = []
+    steps: list[int] = []
+    best: dict[str, object] = {}
+    cache: dict[bytes, np.ndarray] = {}
+
+    def note(z: np.ndarray, r: np.ndarray) -> float:
+        J = float(r @ r)
+        if "J" not in best or J < best["J"]:
+            best["J"], best["z"] = J, z.reshape(shape).copy()
+        return J
+
+    def fun(flat: np.ndarray) -> np.ndarray:
+        key = flat.tobytes()
+        if key in cache:
+            return cache[key]
+        r = obj.residual(flat.reshape(shape))
+        note(flat, r)
+        return r
+
+    def jac(flat: np.ndarray) -> np.ndarray:
+        if obj.jacobians >= max_iter + 1:
+            raise _IterationLimit
+        r, Jm = obj.residual_and_jacobian(flat.reshape(shape))
+        cache.clear()
+        cache[flat.tobytes()] = r
+        costs.append(note(flat, r))
+        steps.append(obj.model_steps)
+        if progress is not None:
+            progress(len(costs) - 1, costs[-1], float(np.linalg.norm(2 * Jm.T @ r)))
+        return Jm
+
+    # least_squares evaluates r at the start, then the Jacobian there: entry 0 of the history
+    # is the initial guess.
+    converged, message = False, f"stopped at max_iter = {max_iter}"
+    try:
+        res = least_squares(fun, z_start.ravel(), jac=jac, bounds=(lo.ravel(), hi.ravel()), method="dogbox",
+                            x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=tol, max_nfev=50 * (max_iter + 1))
+        converged = bool(res.status > 0)
+        message = str(res.message)
+    except _IterationLimit:
+        pass
+    return OptimizeResult(best["z"], float(best["J"]), len(costs) - 1, converged, message,
                           np.array(costs), np.array(steps, dtype=np.int64))

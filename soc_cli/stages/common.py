@@ -16,7 +16,7 @@ from ..errors import ArtifactError, ConfigError
 from ..models import CheckedModel
 from ..numerics.cost import TaskCost
 
-__all__ = ["prepare_run_dir", "provenance", "load_upstream", "resolve_cost", "GENERIC_COST",
+__all__ = ["expect_shapes", "prepare_run_dir", "provenance", "load_upstream", "resolve_cost", "GENERIC_COST",
            "matrix_sqrt", "batch_limit", "UPSTREAM"]
 
 # Which artifacts each stage reads.
@@ -111,6 +111,19 @@ def load_upstream(cfg: Config, run_dir: Path, stage: str) -> dict[str, Artifact]
         check_fresh(art, cfg, run_dir)
         out[kind] = art
     return out
+
+
+def expect_shapes(artifact: Artifact, shapes: dict[str, tuple[int, ...]], source: str) -> None:
+    """Refuse an artifact whose datasets do not fit the config, the model or another artifact."""
+    from ..artifacts import STAGE_OF
+
+    for name, shape in shapes.items():
+        found = tuple(np.shape(artifact[name]))
+        if found != tuple(shape):
+            raise ArtifactError(
+                f"{artifact.path}: dataset {name!r} has shape {found}, expected {tuple(shape)} from {source}; "
+                f"rerun `soc {STAGE_OF[artifact.kind]}`"
+            )
 
 
 def _vector(value, n: int, key: str) -> np.ndarray | None:

@@ -11,7 +11,7 @@ from ..artifacts import FILENAMES, write_artifact
 from ..config import Config, resolve_matrix
 from ..numerics.lqg import kalman_gains, lqr_gains
 from ..progress import QUIET, Progress
-from .common import StageResult, load_upstream, prepare_run_dir, provenance
+from .common import StageResult, expect_shapes, load_upstream, prepare_run_dir, provenance
 
 __all__ = ["run_design", "design_weights"]
 
@@ -35,6 +35,7 @@ def run_design(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> 
     A, B, C = (np.asarray(rom[k], float) for k in ("A", "B", "C"))
     n_y, r = C.shape[1], C.shape[2]
     n_u = B.shape[2]
+    expect_shapes(rom, {"A": (cfg.horizon.steps, r, r)}, "horizon.steps")
     Q_y, R, Q_f, W, V = design_weights(cfg, n_u, n_y)
     # Q_k = C_k' Q_y C_k (k < N), Q_N = C_N' Q_f C_N: the output weights pulled back to the ROM.
     Q = np.swapaxes(C[:-1], 1, 2) @ Q_y @ C[:-1]

@@ -17,8 +17,8 @@ from ..numerics.linearize import jacobians
 from ..numerics.lqg import kalman_gains, lqr_gains
 from ..numerics.montecarlo import LQGController, MonteCarloStats, OpenLoop, simulate
 from ..progress import QUIET, Progress
-from .common import (StageResult, batch_limit, load_upstream, matrix_sqrt, prepare_run_dir, provenance,
-                     resolve_cost)
+from .common import (StageResult, batch_limit, expect_shapes, load_upstream, matrix_sqrt, prepare_run_dir,
+                     provenance, resolve_cost)
 from .design import design_weights
 
 __all__ = ["run_evaluate", "summary_dict", "check_evaluate_settings"]
@@ -79,13 +79,18 @@ def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     model = build_model(cfg.model)
     ev = cfg.evaluate
     check_evaluate_settings(cfg, model)
+    N = cfg.horizon.steps
+    n_x, n_u, n_y = model.n_x, model.n_u, model.n_y
+    r = np.shape(rom["A"])[1]
+    expect_shapes(nominal, {"u": (N, n_u), "x": (N + 1, n_x), "y": (N + 1, n_y)}, "the config and the model")
+    expect_shapes(rom, {"A": (N, r, r), "B": (N, r, n_u), "C": (N + 1, n_y, r)}, "the config and the model")
+    expect_shapes(gains, {"L": (N, n_u, r), "K": (N + 1, r, n_y)}, "rom.h5 and the model")
     cost = resolve_cost(cfg, model)
     _, R, _, W, V = design_weights(cfg, model.n_u, model.n_y)
     W_sqrt = matrix_sqrt(cfg.noise.process_cov, model.n_u, "noise.process_cov")
     V_sqrt = matrix_sqrt(cfg.noise.measurement_cov, model.n_y, "noise.measurement_cov")
     initial_std = np.sqrt(resolve_diagonal(cfg.noise.initial_cov, model.n_x, "noise.initial_cov"))
     x_nom, u_nom, y_nom = (np.asarray(nominal[k], float) for k in ("x", "u", "y"))
-    N = cfg.horizon.steps
     # Per run the batch holds a few state-sized arrays; the budget bounds their total.
     batch = batch_limit(ev.batch_size, model.n_x)
 

@@ -14,7 +14,7 @@ from ..models import build_model
 from ..numerics.markov import impulse_experiments
 from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera
 from ..progress import QUIET, Progress
-from .common import StageResult, batch_limit, load_upstream, prepare_run_dir, provenance
+from .common import StageResult, batch_limit, expect_shapes, load_upstream, prepare_run_dir, provenance
 
 __all__ = ["run_identify", "check_identify_settings"]
 
@@ -42,9 +42,8 @@ def run_identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     model = build_model(cfg.model)
     ident = cfg.identify
     N = cfg.horizon.steps
+    expect_shapes(nominal, {"u": (N, model.n_u), "x": (N + 1, model.n_x)}, "the config and the model")
     u = np.asarray(nominal["u"], float)
-    if u.shape != (N, model.n_u):
-        raise ConfigError(f"{nominal.path}: u has shape {u.shape}, expected ({N}, {model.n_u}) from the config")
     check_identify_settings(cfg, model.n_u, model.n_y)
     K = N + ident.p - 1
     note = progress.task("identify", 2)

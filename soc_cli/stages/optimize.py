@@ -12,13 +12,14 @@ from ..config import Config, resolve_diagonal
 from ..errors import ConfigError, NumericalError
 from ..models import CheckedModel, build_model
 from ..numerics import enkf
-from ..numerics.optimize import KnotBasis, Objective, gradient_descent, lbfgsb
+from ..numerics.optimize import KnotBasis, Objective, ResidualObjective, gauss_newton, gradient_descent, lbfgsb
 from ..progress import QUIET, Progress
 from .common import StageResult, batch_limit, matrix_sqrt, prepare_run_dir, provenance, resolve_cost
 
 __all__ = ["run_optimize", "make_evaluator", "belief_setup", "belief_state_cost", "check_optimize_settings"]
 
-DEFAULT_KNOT_SPACING = {"gd": 1, "lbfgsb": 10}
+DEFAULT_KNOT_SPACING = {"gd": 1, "lbfgsb": 10, "gauss_newton": 10}
+GAUSS_NEWTON_BYTES = 4 * 2**30
 
 
 def belief_setup(cfg: Config, model: CheckedModel):
@@ -33,32 +34,50 @@ def belief_setup(cfg: Config, model: CheckedModel):
     return cost, noise, model.initial_state()
 
 
-def make_evaluator(model: CheckedModel, cost, noise, x0: np.ndarray, max_rollouts: int):
+def make_evaluator(model: CheckedModel, cost, noise, x0: np.ndarray, max_rollouts: int,
+                   residuals: bool = False):
     """``(U (C, N, n_u), start (C,)) -> (cost (C,), model_steps)``, chunked over candidates.
 
-    Every chunk carries candidate 0 along (its prefix is what the others copy), so a chunk of
-    ``c`` candidates runs ``c + 1`` belief rollouts of ``m + 1`` trajectories each.
+    With ``residuals=True`` it returns the residual vectors ``(C, n_r)`` whose squared norm is
+    the cost (:func:`cost_residuals`) instead. Every chunk carries candidate 0 along (its
+    prefix is what the others copy), so a chunk of ``c`` candidates runs ``c + 1`` belief
+    rollouts of ``m + 1`` trajectories each.
     """
     per_candidate = noise.m + 1
     chunk = max(1, max_rollouts // per_candidate - 1)
     state_cost = belief_state_cost(cost, model.n_x)
 
+    def run(U: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
+        res = enkf.propagate(model, U, x0, noise, state_cost, cost.control_term, start, keep_all=residuals)
+        out = cost_residuals(cost, res.means, res.traces, U) if residuals else res.cost
+        return out, res.model_steps
+
     def evaluate(U: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
         C = U.shape[0]
-        out = np.empty(C)
-        steps = 0
         if C == 1:
-            res = enkf.propagate(model, U, x0, noise, state_cost, cost.control_term, start)
-            return res.cost, res.model_steps
+            return run(U, start)
+        parts, steps = [], 0
         for lo in range(1, C, chunk):
             idx = np.concatenate([[0], np.arange(lo, min(C, lo + chunk))])
-            res = enkf.propagate(model, U[idx], x0, noise, state_cost, cost.control_term, start[idx])
-            out[0] = res.cost[0]
-            out[idx[1:]] = res.cost[1:]
-            steps += res.model_steps
-        return out, steps
+            out, s = run(U[idx], start[idx])
+            parts.append(out if lo == 1 else out[1:])
+            steps += s
+        return np.concatenate(parts), steps
 
     return evaluate
+
+
+def cost_residuals(cost, means: np.ndarray, traces: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Residuals ``r`` with ``||r||^2 = J``: ``(C, N n_x + N + N n_u)``.
+
+    ``sqrt(w_k / n_x) (mu_k - target)``, ``sqrt(covariance_weight tr(Sigma_k) / n_x)`` and
+    ``sqrt(control_weight) u_k``.
+    """
+    C, N, n_x = means.shape
+    state = (np.sqrt(cost.weights[1:] / n_x)[None, :, None] * (means - cost.target)).reshape(C, -1)
+    cov = np.sqrt(cost.covariance_weight * np.maximum(traces, 0.0) / n_x)
+    ctrl = np.sqrt(cost.control_weight) * U.reshape(C, -1)
+    return np.concatenate([state, cov, ctrl], axis=1)
 
 
 def belief_state_cost(cost, n_x: int):
@@ -82,7 +101,17 @@ def check_optimize_settings(cfg: Config, model: CheckedModel) -> tuple[KnotBasis
     u_init = np.asarray(opt.initial_control, float)
     if u_init.ndim == 1 and u_init.shape != (model.n_u,):
         raise ConfigError(f"optimize.initial_control: expected a scalar or a list of {model.n_u}, got {u_init.size}")
-    return KnotBasis(N, spacing), u_init
+    basis = KnotBasis(N, spacing)
+    if opt.method == "gauss_newton":
+        # The residual Jacobian is held whole: (parameters + 1) x N (n_x + 1 + n_u) floats.
+        size = (basis.knots.size * model.n_u + 1) * N * (model.n_x + 1 + model.n_u) * 8
+        if size > GAUSS_NEWTON_BYTES:
+            raise ConfigError(
+                f"optimize.method: gauss_newton would hold a {size / 2**30:.1f} GiB residual Jacobian "
+                f"(limit {GAUSS_NEWTON_BYTES / 2**30:.0f} GiB) for n_x = {model.n_x}; use method: lbfgsb "
+                "(memory m n_x) or a larger optimize.knot_spacing"
+            )
+    return basis, u_init
 
 
 def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
@@ -95,8 +124,13 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     cost, noise, x0 = belief_setup(cfg, model)
     basis, u_init = check_optimize_settings(cfg, model)
     z0 = cost.clip(np.broadcast_to(u_init, (basis.knots.size, model.n_u)).copy())
-    evaluate = make_evaluator(model, cost, noise, x0, batch_limit(opt.batch_size, model.n_x))
-    obj = Objective(evaluate, basis, model.n_u, opt.fd_step, cost.u_lower, cost.u_upper)
+    limit = batch_limit(opt.batch_size, model.n_x)
+    if opt.method == "gauss_newton":
+        obj = ResidualObjective(make_evaluator(model, cost, noise, x0, limit, residuals=True), basis, model.n_u,
+                                opt.fd_step, cost.u_lower, cost.u_upper)
+    else:
+        obj = Objective(make_evaluator(model, cost, noise, x0, limit), basis, model.n_u, opt.fd_step,
+                        cost.u_lower, cost.u_upper)
 
     task = progress.task("optimize", opt.max_iter)
 
@@ -106,6 +140,8 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
 
     if opt.method == "gd":
         result = gradient_descent(obj, z0, opt.step_size, opt.tol, opt.max_iter, report)
+    elif opt.method == "gauss_newton":
+        result = gauss_newton(obj, z0, opt.tol, opt.max_iter, report)
     else:
         result = lbfgsb(obj, z0, opt.tol, opt.max_iter, report)
     task.close()

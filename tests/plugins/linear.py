@@ -64,3 +64,135 @@ def raises(**params):
 
 def not_a_model(**params):
     return {"n_x": 3}
+
+
+# --- misbehaving models for tests/test_bad_inputs.py ----------------------------------------
+
+
+class _WrongObserve(LinearChain):
+    def observe(self, x):
+        return x @ self.C.T[:, :1]
+
+
+class _NonFiniteAtK(LinearChain):
+    """Fine until k = 5, then +inf in one state."""
+
+    def step(self, x, u, k):
+        out = x @ self.A.T + u @ self.B.T
+        if k == 5:
+            out[:, -1] = np.inf
+        return out
+
+
+class _RaisesAtK(LinearChain):
+    def step(self, x, u, k):
+        if k == 4:
+            raise ValueError("negative density in cell 3")
+        return x @ self.A.T + u @ self.B.T
+
+
+class _WrongInitialState(LinearChain):
+    def initial_state(self):
+        return np.ones(self.n_x + 1)
+
+
+class _ObjectDtype(LinearChain):
+    def step(self, x, u, k):
+        return (x @ self.A.T + u @ self.B.T).astype(object)
+
+
+class _ComplexDtype(LinearChain):
+    def step(self, x, u, k):
+        return (x @ self.A.T + u @ self.B.T) + 0j
+
+
+class _ReturnsList(LinearChain):
+    def step(self, x, u, k):
+        return (x @ self.A.T + u @ self.B.T).tolist()
+
+
+class _ObserveNaN(LinearChain):
+    def observe(self, x):
+        y = x @ self.C.T
+        y[:, 0] = np.nan
+        return y
+
+
+class _NoStates:
+    n_x, n_u, n_y, dt = 0, 1, 1, 0.1
+
+    def initial_state(self):
+        return np.zeros(0)
+
+    def step(self, x, u, k):
+        return x
+
+    def observe(self, x):
+        return np.zeros((x.shape[0], 1))
+
+
+class _BadDt(LinearChain):
+    def __init__(self, **params):
+        super().__init__(**params)
+        self.dt = -0.1
+
+
+class _NoObserve:
+    n_x, n_u, n_y, dt = 2, 1, 1, 0.1
+
+    def initial_state(self):
+        return np.zeros(2)
+
+    def step(self, x, u, k):
+        return x
+
+
+def wrong_observe(**params):
+    return _WrongObserve(**params)
+
+
+def nonfinite_at_k5(**params):
+    return _NonFiniteAtK(**params)
+
+
+def raises_at_k4(**params):
+    return _RaisesAtK(**params)
+
+
+def wrong_initial_state(**params):
+    return _WrongInitialState(**params)
+
+
+def object_dtype(**params):
+    return _ObjectDtype(**params)
+
+
+def complex_dtype(**params):
+    return _ComplexDtype(**params)
+
+
+def returns_list(**params):
+    return _ReturnsList(**params)
+
+
+def observe_nan(**params):
+    return _ObserveNaN(**params)
+
+
+def no_states(**params):
+    return _NoStates()
+
+
+def bad_dt(**params):
+    return _BadDt(**params)
+
+
+def no_observe(**params):
+    return _NoObserve()
+
+
+def constructor_fails(**params):
+    raise RuntimeError("licence server unreachable")
+
+
+not_callable = 42
