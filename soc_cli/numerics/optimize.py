@@ -338,7 +338,8 @@ def gauss_newton(obj: ResidualObjective, z0: np.ndarray, tol: float, max_iter: i
     converged, message = False, f"stopped at max_iter = {max_iter}"
     try:
         res = least_squares(fun, z_start.ravel(), jac=jac, bounds=(lo.ravel(), hi.ravel()), method="dogbox",
-                            x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=tol, max_nfev=50 * (max_iter + 1))
+                            x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=max(tol, 1e-15),
+                            max_nfev=50 * (max_iter + 1))
         converged = bool(res.status > 0)
         message = str(res.message)
     except _IterationLimit:
