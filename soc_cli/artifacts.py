@@ -11,6 +11,7 @@ the real name, so a crash at any moment leaves either the old file or the new on
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -172,9 +173,7 @@ def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], att
     attrs : extra root attributes (numbers, strings, bools)
     provenance : Provenance
     """
-    path = Path(path)
-    tmp = _temporary(path)
-    try:
+    with _atomic(path) as tmp:
         with h5py.File(tmp, "w", track_order=True) as fh:
             fh.attrs["schema"] = SCHEMAS[kind]
             fh.attrs["soc_version"] = __version__
@@ -187,14 +186,7 @@ def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], att
                 fh.attrs[key] = value
             _write_group(fh, datasets)
             fh.flush()
-        with open(tmp, "rb+") as raw:
-            os.fsync(raw.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
@@ -204,19 +196,29 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
     """Write a file atomically (same temporary-rename protocol as the artifacts)."""
+    with _atomic(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+    return Path(path)
+
+
+@contextlib.contextmanager
+def _atomic(path: str | Path):
+    """Yield a temporary path beside ``path``; on success fsync it and rename it over ``path``.
+
+    On any failure the temporary is removed and ``path`` is untouched.
+    """
     path = Path(path)
     tmp = _temporary(path)
     try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+        yield tmp
+        with open(tmp, "rb+") as raw:
+            os.fsync(raw.fileno())
         os.replace(tmp, path)
         _fsync_dir(path.parent)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return path
 
 
 def _decode(value: Any) -> Any:

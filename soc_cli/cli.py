@@ -6,6 +6,7 @@ Exit codes: 0 success; 2 bad input (config, argument, artifact, model), one line
 
 from __future__ import annotations
 
+import importlib
 import sys
 import traceback
 from functools import wraps
@@ -83,7 +84,7 @@ _quiet_option = click.option("--quiet", is_flag=True, help="No progress output o
 
 def _load(config_path: Path, run_dir: Path | None, **overrides: Any) -> tuple[Config, Path]:
     cfg = load_config(config_path)
-    if overrides:
+    if any(v is not None for v in overrides.values()):
         cfg = cfg.with_overrides(**overrides)
     return cfg, run_dir if run_dir is not None else Path("runs") / config_path.stem
 
@@ -102,6 +103,13 @@ def cli() -> None:
     """
 
 
+def _stage(name: str, config_path: Path, run_dir: Path | None, quiet: bool, **overrides: Any) -> None:
+    """Load the config, run one stage, print its summary."""
+    module = importlib.import_module(f".stages.{name}", __package__)
+    cfg, run_dir = _load(config_path, run_dir, **overrides)
+    click.echo(getattr(module, f"run_{name}")(cfg, run_dir, progress=_progress(quiet)).summary)
+
+
 @cli.command()
 @_config_option
 @_run_dir_option
@@ -110,10 +118,7 @@ def cli() -> None:
 @_guard
 def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: bool) -> None:
     """Open-loop trajectory optimization in belief space -> nominal.h5."""
-    from .stages.optimize import run_optimize as stage
-
-    cfg, run_dir = _load(config_path, run_dir, **({"optimize.seed": seed} if seed is not None else {}))
-    click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
+    _stage("optimize", config_path, run_dir, quiet, **{"optimize.seed": seed})
 
 
 @cli.command()
@@ -123,10 +128,7 @@ def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: b
 @_guard
 def identify(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
     """Impulse experiments and time-varying ERA -> rom.h5."""
-    from .stages.identify import run_identify as stage
-
-    cfg, run_dir = _load(config_path, run_dir)
-    click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
+    _stage("identify", config_path, run_dir, quiet)
 
 
 @cli.command()
@@ -136,10 +138,7 @@ def identify(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
 @_guard
 def design(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
     """Time-varying LQR and Kalman gains on the ROM -> gains.h5."""
-    from .stages.design import run_design as stage
-
-    cfg, run_dir = _load(config_path, run_dir)
-    click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
+    _stage("design", config_path, run_dir, quiet)
 
 
 @cli.command()
@@ -151,10 +150,7 @@ def design(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
 @_guard
 def evaluate(config_path: Path, run_dir: Path | None, runs: int | None, seed: int | None, quiet: bool) -> None:
     """Monte Carlo closed-loop runs on the true simulator -> evaluation.h5, summary.json, report.md."""
-    from .stages.evaluate import run_evaluate as stage
-
-    cfg, run_dir = _load(config_path, run_dir, **{"evaluate.runs": runs, "evaluate.seed": seed})
-    click.echo(stage(cfg, run_dir, progress=_progress(quiet)).summary)
+    _stage("evaluate", config_path, run_dir, quiet, **{"evaluate.runs": runs, "evaluate.seed": seed})
 
 
 @cli.command()

@@ -68,8 +68,53 @@ class KnotBasis:
         return U[self.knots]
 
 
+def perturbations(z: np.ndarray, h: float, upper: np.ndarray | None, basis: KnotBasis,
+                  Phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The candidates of one forward-difference gradient or Jacobian.
+
+    Candidate 0 is ``z`` itself; candidate ``1 + (j n_u + i)`` perturbs knot ``j``, input ``i``
+    by ``h`` (by ``-h`` where ``+h`` would cross the upper bound). Ordered by knot, so their
+    start times (the first step each perturbation touches) are non-decreasing.
+
+    Returns
+    -------
+    U : (P+1, N, n_u) controls; start : (P+1,) int; step : (P,) signed perturbation sizes
+    """
+    n_u = z.shape[1]
+    P = z.size
+    step = np.full(z.shape, h)
+    if upper is not None:
+        step = np.where(z + h > upper, -h, step)
+    Z = np.repeat(z[None], P + 1, axis=0)
+    jj, ii = np.divmod(np.arange(P), n_u)
+    Z[1 + np.arange(P), jj, ii] += step[jj, ii]
+    start = np.concatenate([[0], basis.first_touch[jj]])
+    return Phi @ Z, start, step[jj, ii]
+
+
 @dataclass
-class Objective:
+class _Perturbed:
+    """What a finite-difference problem holds: the batched evaluator, the basis, the bounds."""
+
+    evaluate: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
+    basis: KnotBasis
+    n_u: int
+    h: float
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    model_steps: int = 0
+    _Phi: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._Phi = self.basis.matrix
+
+    def controls(self, z: np.ndarray) -> np.ndarray:
+        """``(n_knots, n_u) -> (N, n_u)``."""
+        return self._Phi @ z
+
+
+@dataclass
+class Objective(_Perturbed):
     """The nominal cost as a function of knot values, with its finite-difference gradient.
 
     Parameters
@@ -84,42 +129,15 @@ class Objective:
         Bounds; at an upper bound the difference is taken backwards so no rollout leaves them.
     """
 
-    evaluate: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
-    basis: KnotBasis
-    n_u: int
-    h: float
-    lower: np.ndarray | None = None
-    upper: np.ndarray | None = None
-    model_steps: int = 0
     evaluations: int = 0
-    _Phi: np.ndarray = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        self._Phi = self.basis.matrix
-
-    def controls(self, z: np.ndarray) -> np.ndarray:
-        """``(n_knots, n_u) -> (N, n_u)``."""
-        return self._Phi @ z
 
     def value_and_grad(self, z: np.ndarray) -> tuple[float, np.ndarray]:
         """Cost at ``z (n_knots, n_u)`` and its forward-difference gradient (same shape)."""
-        n_k = z.shape[0]
-        P = n_k * self.n_u
-        step = np.full(z.shape, self.h)
-        if self.upper is not None:
-            step = np.where(z + self.h > self.upper, -self.h, step)
-        # Candidate 0 is z itself; candidate 1 + (j * n_u + i) perturbs knot j, input i. Ordered by
-        # knot, so starts are non-decreasing.
-        Z = np.repeat(z[None], P + 1, axis=0)
-        jj, ii = np.divmod(np.arange(P), self.n_u)
-        Z[1 + np.arange(P), jj, ii] += step[jj, ii]
-        U = self._Phi @ Z                                     # (P+1, N, n_u)
-        start = np.concatenate([[0], self.basis.first_touch[jj]])
+        U, start, step = perturbations(z, self.h, self.upper, self.basis, self._Phi)
         cost, steps = self.evaluate(U, start)
         self.model_steps += steps
         self.evaluations += 1
-        grad = ((cost[1:] - cost[0]) / step[jj, ii]).reshape(n_k, self.n_u)
-        return float(cost[0]), grad
+        return float(cost[0]), ((cost[1:] - cost[0]) / step).reshape(z.shape)
 
     def value(self, z: np.ndarray) -> float:
         cost, steps = self.evaluate(self.controls(z)[None], np.zeros(1, dtype=int))
@@ -235,7 +253,7 @@ def lbfgsb(obj: Objective, z0: np.ndarray, tol: float, max_iter: int,
 
 
 @dataclass
-class ResidualObjective:
+class ResidualObjective(_Perturbed):
     """The nominal cost as a sum of squares ``J(z) = ||r(z)||^2``, with a finite-difference Jacobian.
 
     Parameters
@@ -245,21 +263,7 @@ class ResidualObjective:
     basis, n_u, h, lower, upper : as in :class:`Objective`.
     """
 
-    evaluate: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
-    basis: KnotBasis
-    n_u: int
-    h: float
-    lower: np.ndarray | None = None
-    upper: np.ndarray | None = None
-    model_steps: int = 0
     jacobians: int = 0
-    _Phi: np.ndarray = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        self._Phi = self.basis.matrix
-
-    def controls(self, z: np.ndarray) -> np.ndarray:
-        return self._Phi @ z
 
     def residual(self, z: np.ndarray) -> np.ndarray:
         r, steps = self.evaluate(self.controls(z)[None], np.zeros(1, dtype=int))
@@ -268,19 +272,11 @@ class ResidualObjective:
 
     def residual_and_jacobian(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``r (n_r,)`` and ``dr/dz (n_r, n_knots * n_u)`` by forward differences (one batch)."""
-        n_k = z.shape[0]
-        P = n_k * self.n_u
-        step = np.full(z.shape, self.h)
-        if self.upper is not None:
-            step = np.where(z + self.h > self.upper, -self.h, step)
-        Z = np.repeat(z[None], P + 1, axis=0)
-        jj, ii = np.divmod(np.arange(P), self.n_u)
-        Z[1 + np.arange(P), jj, ii] += step[jj, ii]
-        start = np.concatenate([[0], self.basis.first_touch[jj]])
-        R, steps = self.evaluate(self._Phi @ Z, start)
+        U, start, step = perturbations(z, self.h, self.upper, self.basis, self._Phi)
+        R, steps = self.evaluate(U, start)
         self.model_steps += steps
         self.jacobians += 1
-        return R[0], ((R[1:] - R[0]) / step[jj, ii][:, None]).T
+        return R[0], ((R[1:] - R[0]) / step[:, None]).T
 
 
 class _IterationLimit(Exception):
