@@ -13,7 +13,10 @@ difference costs ``N - s`` steps instead of ``N``.
 
 Details that matter (the paper leaves them implicit): sample covariances with ``1/(m-1)``;
 each draw of initial, process and measurement noise is centred across the members, or the belief
-mean is biased by the sampling error (about 1 F at m = 16 for heat1d).
+mean is biased by the sampling error (about 1 F at m = 16 for heat1d). The innovation
+covariance is ``P^y = cov(h(x)) + V`` with the exact ``V`` (the members are still perturbed by
+their own ``v``): a sampled ``V`` has rank ``m - 1``, singular whenever the ensemble is not
+larger than the number of sensors.
 """
 
 from __future__ import annotations
@@ -40,11 +43,14 @@ class EnsembleNoise:
         Process noise on the controls, centred across members at each k.
     v : (N+1, m, n_y) array
         Measurement noise, centred across members at each k (row 0 unused).
+    V : (n_y, n_y) array
+        The measurement noise covariance itself (the innovation covariance uses it exactly).
     """
 
     x0: np.ndarray
     w: np.ndarray
     v: np.ndarray
+    V: np.ndarray
 
     @property
     def m(self) -> int:
@@ -73,7 +79,7 @@ def draw_noise(rng: np.random.Generator, m: int, N: int, initial_std: np.ndarray
     x0 = _centred(rng.standard_normal((m, n_x))) * initial_std
     w = _centred(rng.standard_normal((N, m, n_u))) @ W_sqrt.T
     v = _centred(rng.standard_normal((N + 1, m, n_y))) @ V_sqrt.T
-    return EnsembleNoise(x0, w, v)
+    return EnsembleNoise(x0, w, v, V_sqrt @ V_sqrt.T)
 
 
 @dataclass
@@ -177,13 +183,13 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         Xf = flat.reshape(active, m + 1, n_x)
         Y = model.observe(flat).reshape(active, m + 1, -1)
         y_bar = Y[:, m]                                       # noise-free nominal observation
-        Ym = Y[:, :m] + noise.v[k + 1]
+        Yh = Y[:, :m]
         Ex = Xf[:, :m]
         Ax = Ex - Ex.mean(axis=1, keepdims=True)              # (a, m, n_x) anomalies
-        Ay = Ym - Ym.mean(axis=1, keepdims=True)              # (a, m, n_y)
+        Ay = Yh - Yh.mean(axis=1, keepdims=True)              # (a, m, n_y)
         Pxy = np.swapaxes(Ax, 1, 2) @ Ay / (m - 1)            # (a, n_x, n_y)
-        Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1)             # (a, n_y, n_y)
-        innov = y_bar[:, None, :] - Ym                        # (a, m, n_y)
+        Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + noise.V   # (a, n_y, n_y)
+        innov = y_bar[:, None, :] - (Yh + noise.v[k + 1])     # (a, m, n_y), perturbed observations
         try:
             gain_in = np.linalg.solve(Py, np.swapaxes(innov, 1, 2))  # (a, n_y, m)
         except np.linalg.LinAlgError:

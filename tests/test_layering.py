@@ -1,0 +1,72 @@
+"""Dependencies point one way (STYLE.md): cli -> stages -> (numerics | artifacts | config | models | report).
+
+numerics never touches files, configs or click; only artifacts imports h5py. Checked on the
+source with ast, so a wrong-way import fails here before it spreads.
+"""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "soc_cli"
+
+# For each layer, the soc_cli layers it must not import.
+FORBIDDEN = {
+    "numerics": {"cli", "stages", "artifacts", "config", "models", "report", "progress"},
+    "models": {"cli", "stages", "artifacts", "config", "report"},
+    "artifacts": {"cli", "stages", "numerics", "models", "config", "report"},
+    "config": {"cli", "stages", "numerics", "models", "artifacts", "report"},
+    "report": {"cli", "stages"},
+    "stages": {"cli"},
+}
+
+
+def layer_of(path: Path) -> str:
+    rel = path.relative_to(PACKAGE)
+    return rel.parts[0].removesuffix(".py") if len(rel.parts) > 1 else rel.stem
+
+
+def soc_imports(path: Path) -> set[tuple[str, str]]:
+    """``(layer imported, external module)`` pairs of one file."""
+    tree = ast.parse(path.read_text())
+    depth_pkg = path.relative_to(PACKAGE).parts[:-1]
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = list(depth_pkg[: len(depth_pkg) - (node.level - 1)]) if node.level > 1 else list(depth_pkg)
+                parts = base + (node.module.split(".") if node.module else [])
+                if not parts:  # "from . import x" at the top: x is the layer
+                    parts = [alias.name for alias in node.names]
+                found.add(("soc_cli", parts[0]))
+            elif node.module:
+                found.add(("ext", node.module.split(".")[0]))
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                found.add(("ext", alias.name.split(".")[0]))
+    return found
+
+
+FILES = sorted(p for p in PACKAGE.rglob("*.py"))
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_imports_point_one_way(path):
+    layer = layer_of(path)
+    imports = soc_imports(path)
+    wrong = {name for kind, name in imports if kind == "soc_cli" and name in FORBIDDEN.get(layer, set())}
+    assert not wrong, f"{path.name} ({layer}) imports {sorted(wrong)}"
+    if layer != "artifacts":
+        assert ("ext", "h5py") not in imports, f"{path.name}: only artifacts.py may import h5py"
+    if layer == "numerics":
+        external = {name for kind, name in imports if kind == "ext"}
+        assert not external & {"click", "yaml", "pydantic", "h5py", "matplotlib"}, external
+    if layer != "cli":
+        assert ("ext", "click") not in imports, f"{path.name}: only cli.py may import click"
+
+
+def test_the_checker_sees_relative_imports():
+    """The check must be able to fail: stages/optimize.py imports numerics and artifacts."""
+    imports = soc_imports(PACKAGE / "stages" / "optimize.py")
+    assert ("soc_cli", "numerics") in imports and ("soc_cli", "artifacts") in imports
