@@ -187,7 +187,6 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         Ex = Xf[:, :m]
         Ax = Ex - Ex.mean(axis=1, keepdims=True)              # (a, m, n_x) anomalies
         Ay = Yh - Yh.mean(axis=1, keepdims=True)              # (a, m, n_y)
-        Pxy = np.swapaxes(Ax, 1, 2) @ Ay / (m - 1)            # (a, n_x, n_y)
         Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + noise.V   # (a, n_y, n_y)
         innov = y_bar[:, None, :] - (Yh + noise.v[k + 1])     # (a, m, n_y), perturbed observations
         try:
@@ -195,9 +194,12 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         except np.linalg.LinAlgError:
             raise NumericalError(
                 f"optimize: EnKF innovation covariance is singular at k={k + 1} "
-                "(increase noise.measurement_cov or optimize.ensemble_size)"
+                "(noise.measurement_cov must be positive definite)"
             ) from None
-        Xf[:, :m] = Ex + np.swapaxes(Pxy @ gain_in, 1, 2)
+        # x_j += P^xy (P^y)^{-1} innov_j with P^xy = Ax' Ay / (m-1), applied as the m x m
+        # weights (Ay (P^y)^{-1} innov') on the anomalies: no n_x x n_y matrix, one contiguous matmul.
+        weights = Ay @ gain_in / (m - 1)                      # (a, m, m)
+        Xf[:, :m] = Ex + np.swapaxes(weights, 1, 2) @ Ax
         X[:active] = Xf
         post = Xf[:, :m]
         mu = post.mean(axis=1)
