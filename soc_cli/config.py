@@ -128,6 +128,9 @@ class IdentifySection(_Section):
         return v
     rank_tol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1.0e-8
     difference: Literal["forward", "central"] = "forward"
+    # Refuse a ROM whose Markov parameters miss the experiments by more than this (relative,
+    # Frobenius over all k, j); null accepts any.
+    max_markov_error: PosFloat | None = 0.1
     batch_size: PosInt | None = None
 
 

@@ -197,3 +197,29 @@ def test_internal_error_is_exit_1(monkeypatch, tmp_path):
     result = invoke("optimize", "--config", SMOKE, "--run-dir", tmp_path)
     assert result.exit_code == 1
     assert "internal error" in result.output and "--debug" in result.output
+
+
+def _example_config(tmp_path, p):
+    data = yaml.safe_load(open("configs/example_plugin.yaml"))
+    data["horizon"]["steps"] = 60
+    data["cost"]["hold_start"] = 3.0
+    data["identify"].update(p=p, q=p)
+    data["evaluate"].update(runs=50, figures=False)
+    return write_config(tmp_path / "example.yaml", data)
+
+
+def test_example_plugin_from_the_working_directory(tmp_path):
+    """examples/ is importable from the repository root although it is not installed."""
+    result = invoke("run", "--config", _example_config(tmp_path, 30), "--run-dir", tmp_path / "run", "--quiet")
+    assert result.exit_code == 0, result.output
+    rom = read_artifact(tmp_path / "run" / "rom.h5", "rom")
+    assert rom.attrs["markov_rel_error"] < 1e-3
+
+
+def test_a_rom_that_misses_its_experiments_is_refused(tmp_path):
+    """A Hankel window shorter than the transport delay gives a useless ROM: exit 2, with a hint."""
+    run_dir = tmp_path / "run"
+    result = invoke("run", "--config", _example_config(tmp_path, 5), "--run-dir", run_dir, "--quiet")
+    assert result.exit_code == 2, result.output
+    assert "identify.p" in result.output and "max_markov_error" in result.output
+    assert not (run_dir / "rom.h5").exists()

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import os
+import sys
 from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
@@ -152,6 +154,20 @@ def _construct(factory: Callable[..., Any], params: Mapping[str, Any], label: st
         raise ModelError(f"model {label}: constructing it raised {type(err).__name__}: {err}") from err
 
 
+def _import_from_here(module_name: str):
+    """Import a factory's module; also from the working directory, as a user expects of
+    ``factory: "mymodels.slab:make"`` next to their config (the console script's own path does
+    not include it)."""
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        here = os.getcwd()
+        if err.name != module_name.split(".")[0] or here in sys.path:
+            raise
+        sys.path.append(here)
+        return importlib.import_module(module_name)
+
+
 def build_model(spec: Any) -> CheckedModel:
     """Build a model from a ``model`` config section (or a plain dict of it).
 
@@ -168,7 +184,7 @@ def build_model(spec: Any) -> CheckedModel:
         if not module_name or not attr:
             raise ModelError(f"model.factory: expected 'package.module:callable', got {factory_path!r}")
         try:
-            module = importlib.import_module(module_name)
+            module = _import_from_here(module_name)
         except Exception as err:
             raise ModelError(f"model.factory: cannot import module {module_name!r} ({type(err).__name__}: {err})") from None
         factory = getattr(module, attr, None)

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..artifacts import FILENAMES, write_artifact
 from ..config import Config
-from ..errors import ConfigError
+from ..errors import ConfigError, NumericalError
 from ..models import build_model
 from ..numerics.markov import impulse_experiments
 from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera
@@ -60,6 +60,13 @@ def run_identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     err = markov_rel_error(rom_markov(rz.A, rz.B, rz.C), markov, N)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
     note.close()
+    if ident.max_markov_error is not None and not err <= ident.max_markov_error:
+        raise NumericalError(
+            f"identify: the order-{int(rz.order.max())} ROM misses the experiments' Markov parameters by "
+            f"{err:.3g} (relative; identify.max_markov_error = {ident.max_markov_error:g}); the Hankel "
+            f"window p = {ident.p}, q = {ident.q} steps is likely shorter than the system's memory: "
+            "raise identify.p and identify.q (or the order)"
+        )
     seconds = time.perf_counter() - t0
     path = run_dir / FILENAMES["rom"]
     datasets = {
