@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import NumericalError
 
-__all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate"]
+__all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "member_update"]
 
 
 @dataclass(frozen=True)
@@ -107,6 +107,27 @@ class BeliefRollout:
     x: np.ndarray | None = None
     means: np.ndarray | None = None
     traces: np.ndarray | None = None
+
+
+def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str | None = None) -> np.ndarray:
+    """``P^xy (P^y)^{-1} innov_j`` for every member, ``(a, m, n_x)``, with ``P^xy = Ax' Ay / (m-1)``.
+
+    Parameters
+    ----------
+    Ax : (a, m, n_x) state anomalies; Ay : (a, m, n_y) output anomalies
+    gain_in : (a, n_y, m) ``(P^y)^{-1} innov'``
+    via : "outputs" (``2 m n_y n_x`` flops through ``Ay' Ax``), "members" (``m^2 n_x`` through
+        m x m weights) or None for the cheaper. Both keep the state axis contiguous and never
+        form the ``n_x x n_y`` gain by a transposed product.
+    """
+    m, n_y = Ay.shape[1], Ay.shape[2]
+    if via is None:
+        via = "outputs" if 2 * n_y < m else "members"
+    if via == "outputs":
+        S = np.swapaxes(Ay, 1, 2) @ Ax / (m - 1)              # (a, n_y, n_x)
+        return np.swapaxes(gain_in, 1, 2) @ S
+    weights = Ay @ gain_in / (m - 1)                          # (a, m, m)
+    return np.swapaxes(weights, 1, 2) @ Ax
 
 
 StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -196,10 +217,7 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
                 f"optimize: EnKF innovation covariance is singular at k={k + 1} "
                 "(noise.measurement_cov must be positive definite)"
             ) from None
-        # x_j += P^xy (P^y)^{-1} innov_j with P^xy = Ax' Ay / (m-1), applied as the m x m
-        # weights (Ay (P^y)^{-1} innov') on the anomalies: no n_x x n_y matrix, one contiguous matmul.
-        weights = Ay @ gain_in / (m - 1)                      # (a, m, m)
-        Xf[:, :m] = Ex + np.swapaxes(weights, 1, 2) @ Ax
+        Xf[:, :m] = Ex + member_update(Ax, Ay, gain_in)
         X[:active] = Xf
         post = Xf[:, :m]
         mu = post.mean(axis=1)

@@ -225,3 +225,18 @@ def test_draw_noise_same_seed_same_bits():
     a = draw_noise(np.random.default_rng(12), 5, 4, SIGMA0_STD, np.sqrt(W), np.sqrt(V))
     b = draw_noise(np.random.default_rng(12), 5, 4, SIGMA0_STD, np.sqrt(W), np.sqrt(V))
     assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("x0", "w", "v"))
+
+
+def test_member_update_orders_agree_with_the_explicit_gain():
+    """Both evaluation orders equal P^xy (P^y)^{-1} innov with the gain formed explicitly."""
+    from soc_cli.numerics.enkf import member_update
+
+    rng = np.random.default_rng(3)
+    a, m, n_x, n_y = 2, 7, 11, 3
+    Ax = rng.standard_normal((a, m, n_x))
+    Ay = rng.standard_normal((a, m, n_y))
+    gain_in = rng.standard_normal((a, n_y, m))
+    Pxy = np.einsum("amx,amy->axy", Ax, Ay) / (m - 1)
+    explicit = np.einsum("axy,aym->amx", Pxy, gain_in)
+    for via in ("outputs", "members", None):
+        np.testing.assert_allclose(member_update(Ax, Ay, gain_in, via), explicit, rtol=1e-12, atol=1e-12)
