@@ -8,7 +8,7 @@ RUN    := runs/$(basename $(notdir $(CONFIG)))
 SMOKE  := configs/heat1d_smoke.yaml
 SMOKE_RUN := runs/heat1d_smoke
 
-.PHONY: run smoke test bench install dev clean
+.PHONY: run smoke test test-paper bench install dev clean
 
 # --- environments -------------------------------------------------------------------------
 $(BIN)/python:
@@ -48,6 +48,9 @@ smoke: $(VENV)/.installed
 # --- checks ----------------------------------------------------------------------------------
 test: $(VENV)/.installed-dev
 	$(BIN)/python -m pytest -q
+
+test-paper: $(VENV)/.installed-dev
+	$(BIN)/python -m pytest -q -m slow
 
 bench: $(VENV)/.installed-dev
 	$(BIN)/python bench/run.py --out runs/bench.json
