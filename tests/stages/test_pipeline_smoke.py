@@ -59,3 +59,31 @@ def test_second_run_skips_fresh_stages(smoke_run):
     assert result.exit_code == 0, result.output
     assert result.output.count("fresh, skipped") == len(before)
     assert before == {p.name: p.stat().st_mtime_ns for p in run_dir.glob("*.h5")}
+
+
+@pytest.mark.parametrize(
+    "section, key, value, rerun",
+    [
+        ("evaluate", "runs", 100, ["evaluate"]),
+        ("design", "control_weight", 0.02, ["design", "evaluate"]),
+        ("identify", "p", 5, ["identify", "design", "evaluate"]),
+        ("optimize", "max_iter", 3, ["optimize", "identify", "design", "evaluate"]),
+    ],
+)
+def test_run_reruns_exactly_the_stale_stages(smoke_run, tmp_path, section, key, value, rerun):
+    import shutil
+
+    import yaml
+
+    run_dir, _ = smoke_run
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    data = yaml.safe_load(open(SMOKE))
+    data.setdefault(section, {})[key] = value
+    cfg = tmp_path / "changed.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    result = CliRunner().invoke(cli, ["run", "--config", str(cfg), "--run-dir", str(copy), "--quiet"])
+    assert result.exit_code == 0, result.output
+    ran = [line.split(":")[0] for line in result.output.splitlines() if line and not line.startswith(" ")
+           and "fresh, skipped" not in line]
+    assert ran == rerun, result.output
