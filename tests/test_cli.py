@@ -223,3 +223,13 @@ def test_a_rom_that_misses_its_experiments_is_refused(tmp_path):
     assert result.exit_code == 2, result.output
     assert "identify.p" in result.output and "max_markov_error" in result.output
     assert not (run_dir / "rom.h5").exists()
+
+
+def test_a_batch_larger_than_memory_is_refused_before_work(tmp_path):
+    data = yaml.safe_load(open(SMOKE))
+    data["evaluate"]["batch_size"] = 10**12
+    cfg = write_config(tmp_path / "big.yaml", data)
+    result = invoke("run", "--config", cfg, "--run-dir", tmp_path / "run")
+    assert result.exit_code == 2
+    assert "evaluate.batch_size" in result.output and "GiB" in result.output
+    assert not (tmp_path / "run" / "nominal.h5").exists()

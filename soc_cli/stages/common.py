@@ -44,12 +44,30 @@ GENERIC_COST = {
 _BATCH_BYTES = 512 * 2**20
 
 
-def batch_limit(configured: int | None, n_x: int) -> int:
-    """Rollouts per ``model.step`` call: the configured value, or what fits the budget."""
-    if configured is not None:
-        return int(configured)
+def _memory_bytes() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def batch_limit(configured: int | None, n_x: int, key: str = "batch_size") -> int:
+    """Rollouts per ``model.step`` call: the configured value, or what fits the budget.
+
+    A configured value whose batch could not fit in this machine's memory is refused up front
+    (``key`` names it), rather than failing hours later.
+    """
     # A few state-sized temporaries per rollout (the model's own work and the stage's copies).
-    return max(1, _BATCH_BYTES // (8 * n_x * 8))
+    per_rollout = 8 * n_x * 8
+    if configured is None:
+        return max(1, _BATCH_BYTES // per_rollout)
+    memory = _memory_bytes()
+    if memory is not None and configured * per_rollout > memory:
+        raise ConfigError(
+            f"{key}: {configured} rollouts of {n_x} states need about {configured * per_rollout / 2**30:.0f} GiB, "
+            f"more than this machine's {memory / 2**30:.0f} GiB; lower it or leave it null (automatic)"
+        )
+    return int(configured)
 
 
 def prepare_run_dir(run_dir: str | Path) -> Path:

@@ -61,6 +61,7 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
 def check_evaluate_settings(cfg: Config, model) -> None:
     """Refuse an oracle too large to form (it needs n_x x n_x matrices at every step)."""
     ev = cfg.evaluate
+    batch_limit(ev.batch_size, model.n_x, "evaluate.batch_size")
     if "oracle" in ev.controllers and model.n_x > ev.oracle_max_states:
         raise ConfigError(
             f"evaluate.controllers: the oracle forms {model.n_x} x {model.n_x} matrices at every step; "
@@ -92,7 +93,7 @@ def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     initial_std = np.sqrt(resolve_diagonal(cfg.noise.initial_cov, model.n_x, "noise.initial_cov"))
     x_nom, u_nom, y_nom = (np.asarray(nominal[k], float) for k in ("x", "u", "y"))
     # Per run the batch holds a few state-sized arrays; the budget bounds their total.
-    batch = batch_limit(ev.batch_size, model.n_x)
+    batch = batch_limit(ev.batch_size, model.n_x, "evaluate.batch_size")
 
     stats: dict[str, MonteCarloStats] = {}
     for name in ev.controllers:

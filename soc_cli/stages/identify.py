@@ -50,7 +50,7 @@ def run_identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     note.update(0, f"{model.n_u * N * (2 if ident.difference == 'central' else 1)} impulse experiments")
     exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K,
                               central=ident.difference == "central",
-                              max_rollouts=batch_limit(ident.batch_size, model.n_x))
+                              max_rollouts=batch_limit(ident.batch_size, model.n_x, "identify.batch_size"))
     y_scale = float(np.abs(exp.y_nominal).max())
     floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u)
     note.update(1, "time-varying ERA")

@@ -102,6 +102,7 @@ def check_optimize_settings(cfg: Config, model: CheckedModel) -> tuple[KnotBasis
     if u_init.ndim == 1 and u_init.shape != (model.n_u,):
         raise ConfigError(f"optimize.initial_control: expected a scalar or a list of {model.n_u}, got {u_init.size}")
     basis = KnotBasis(N, spacing)
+    batch_limit(opt.batch_size, model.n_x, "optimize.batch_size")
     if opt.method == "gauss_newton":
         # The residual Jacobian is held whole: (parameters + 1) x N (n_x + 1 + n_u) floats.
         size = (basis.knots.size * model.n_u + 1) * N * (model.n_x + 1 + model.n_u) * 8
@@ -124,7 +125,7 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     cost, noise, x0 = belief_setup(cfg, model)
     basis, u_init = check_optimize_settings(cfg, model)
     z0 = cost.clip(np.broadcast_to(u_init, (basis.knots.size, model.n_u)).copy())
-    limit = batch_limit(opt.batch_size, model.n_x)
+    limit = batch_limit(opt.batch_size, model.n_x, "optimize.batch_size")
     if opt.method == "gauss_newton":
         obj = ResidualObjective(make_evaluator(model, cost, noise, x0, limit, residuals=True), basis, model.n_u,
                                 opt.fd_step, cost.u_lower, cost.u_upper)

@@ -9,7 +9,7 @@ from ..artifacts import FILENAMES, read_artifact
 from ..config import Config
 from ..errors import ArtifactError
 from ..progress import QUIET, Progress
-from .common import StageResult, check_fresh, prepare_run_dir
+from .common import StageResult, batch_limit, check_fresh, prepare_run_dir
 from ..models import build_model
 from .design import design_weights, run_design
 from .evaluate import check_evaluate_settings, run_evaluate
@@ -50,6 +50,7 @@ def preflight(cfg: Config) -> None:
     check_identify_settings(cfg, model.n_u, model.n_y)
     design_weights(cfg, model.n_u, model.n_y)
     check_evaluate_settings(cfg, model)
+    batch_limit(cfg.identify.batch_size, model.n_x, "identify.batch_size")
 
 
 def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> list[tuple[str, StageResult | None]]:
