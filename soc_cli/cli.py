@@ -17,7 +17,7 @@ import click
 
 from . import __version__
 from .config import Config, load_config
-from .errors import SocError
+from .errors import ArtifactError, SocError
 from .progress import Progress
 
 __all__ = ["cli", "main"]
@@ -176,6 +176,19 @@ def inspect(artifact: Path, config_yaml: bool) -> None:
     from .report.inspect import describe
 
     click.echo(describe(artifact, show_config=config_yaml))
+
+
+@cli.command()
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@_guard
+def report(run_dir: Path) -> None:
+    """Redraw figures/ and report.md of a run directory from its artifacts."""
+    from .report.render import render_report
+
+    if not run_dir.is_dir():
+        raise ArtifactError(f"{run_dir}: not a run directory")
+    paths = render_report(run_dir)
+    click.echo(f"report: {len(paths) - 1} figures and {paths[-1]}")
 
 
 def main() -> None:

@@ -233,3 +233,14 @@ def test_a_batch_larger_than_memory_is_refused_before_work(tmp_path):
     assert result.exit_code == 2
     assert "evaluate.batch_size" in result.output and "GiB" in result.output
     assert not (tmp_path / "run" / "nominal.h5").exists()
+
+
+def test_report_redraws_from_artifacts(tmp_path):
+    run_dir = tmp_path / "run"
+    assert invoke("run", "--config", SMOKE, "--run-dir", run_dir, "--quiet").exit_code == 0
+    (run_dir / "report.md").unlink()
+    result = invoke("report", run_dir)
+    assert result.exit_code == 0, result.output
+    assert (run_dir / "report.md").is_file() and "figures" in result.output
+    missing = invoke("report", tmp_path / "nowhere")
+    assert missing.exit_code == 2 and "nowhere" in missing.output
