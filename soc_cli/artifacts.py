@@ -118,6 +118,19 @@ def _temporary(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp.{os.getpid()}")
 
 
+def _writer_alive(pid: int) -> bool:
+    """Whether another process with this pid exists (ours never has a write in flight here)."""
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def clean_temporaries(run_dir: str | Path) -> list[Path]:
     """Remove temporary files left by writers that died (their process is gone)."""
     removed = []
@@ -128,21 +141,13 @@ def clean_temporaries(run_dir: str | Path) -> list[Path]:
         match = _TMP.match(entry.name)
         if not match:
             continue
-        pid = int(match["pid"])
-        alive = pid != os.getpid()
-        if alive:
-            try:
-                os.kill(pid, 0)
-            except ProcessLookupError:
-                alive = False
-            except PermissionError:
-                alive = True
-        if not alive or pid == os.getpid():
-            try:
-                entry.unlink()
-                removed.append(entry)
-            except OSError:
-                pass
+        if _writer_alive(int(match["pid"])):
+            continue
+        try:
+            entry.unlink()
+            removed.append(entry)
+        except OSError:
+            pass
     return removed
 
 

@@ -51,7 +51,7 @@ class KnotBasis:
         knots = self.knots
         t = np.arange(self.N)
         Phi = np.zeros((self.N, knots.size))
-        for j, kj in enumerate(knots):
+        for j in range(knots.size):
             e = np.zeros(knots.size)
             e[j] = 1.0
             Phi[:, j] = np.interp(t, knots, e)

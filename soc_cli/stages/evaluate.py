@@ -107,7 +107,7 @@ def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
             ctrl, extra_steps = _oracle(model, nominal, cost, cfg, W, V, R)
         task = progress.task(name, ev.runs)
         st = simulate(model, ctrl, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, initial_std, W_sqrt, V_sqrt,
-                      batch, progress=lambda done: task.update(done))
+                      batch, progress=task.update)
         task.close()
         st.model_steps += extra_steps
         st.extra["seconds"] = time.perf_counter() - t_c

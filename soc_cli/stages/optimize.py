@@ -121,7 +121,6 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     run_dir = prepare_run_dir(run_dir)
     model = build_model(cfg.model)
     opt = cfg.optimize
-    N = cfg.horizon.steps
     cost, noise, x0 = belief_setup(cfg, model)
     basis, u_init = check_optimize_settings(cfg, model)
     z0 = cost.clip(np.broadcast_to(u_init, (basis.knots.size, model.n_u)).copy())

@@ -57,7 +57,7 @@ def test_open_loop_spread_matches_the_exact_covariance(chain):
                   np.sqrt(W), 0.1 * np.eye(m.n_y), batch=1000)
     P = np.zeros((m.n_x, m.n_x))
     stds = [np.zeros(m.n_x)]
-    for k in range(N):
+    for _ in range(N):
         P = m.A @ P @ m.A.T + m.B @ W @ m.B.T
         stds.append(np.sqrt(np.diag(P)))
     stds = np.array(stds)
