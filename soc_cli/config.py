@@ -100,12 +100,13 @@ class CostSection(_Section):
 
 
 class OptimizeSection(_Section):
-    method: Literal["gauss_newton", "lbfgsb", "gd"] = "gauss_newton"
+    # auto = gauss_newton when its residual Jacobian fits in memory, else lbfgsb.
+    method: Literal["auto", "gauss_newton", "lbfgsb", "gd"] = "auto"
     max_iter: NonNegInt = 100
     ensemble_size: Annotated[int, Field(ge=2, strict=True)] = 50
     seed: NonNegInt = 0
     # Control parameterization: knots every `knot_spacing` steps, linear in between.
-    # null = the method's own: 1 (every control variable) for gd, 10 for gauss_newton and lbfgsb.
+    # null = the method's own: 1 (every control variable) for gd, 10 for the others.
     knot_spacing: PosInt | None = None
     initial_control: Finite | list[Finite] = 0.0
     fd_step: PosFloat = 1.0e-3          # h of the finite-difference gradient

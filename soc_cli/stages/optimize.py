@@ -18,7 +18,7 @@ from .common import StageResult, batch_limit, matrix_sqrt, prepare_run_dir, prov
 
 __all__ = ["run_optimize", "make_evaluator", "belief_setup", "belief_state_cost", "check_optimize_settings"]
 
-DEFAULT_KNOT_SPACING = {"gd": 1, "lbfgsb": 10, "gauss_newton": 10}
+DEFAULT_KNOT_SPACING = {"gd": 1, "lbfgsb": 10, "gauss_newton": 10, "auto": 10}
 GAUSS_NEWTON_BYTES = 4 * 2**30
 
 
@@ -89,8 +89,18 @@ def belief_state_cost(cost, n_x: int):
     return state_cost
 
 
-def check_optimize_settings(cfg: Config, model: CheckedModel) -> tuple[KnotBasis, np.ndarray]:
-    """The control parameterization and initial guess, or a ConfigError."""
+def gauss_newton_bytes(basis: KnotBasis, model: CheckedModel) -> int:
+    """Memory of the residual Jacobian, (parameters + 1) x N (n_x + 1 + n_u) floats, and its
+    assembly from chunks (twice)."""
+    return 2 * (basis.knots.size * model.n_u + 1) * basis.N * (model.n_x + 1 + model.n_u) * 8
+
+
+def check_optimize_settings(cfg: Config, model: CheckedModel) -> tuple[KnotBasis, np.ndarray, str]:
+    """The control parameterization, the initial guess and the method to use, or a ConfigError.
+
+    ``method: auto`` is ``gauss_newton`` when its residual Jacobian fits the memory budget and
+    ``lbfgsb`` (memory ``m n_x``) otherwise.
+    """
     opt = cfg.optimize
     N = cfg.horizon.steps
     if N < 2:
@@ -103,16 +113,17 @@ def check_optimize_settings(cfg: Config, model: CheckedModel) -> tuple[KnotBasis
         raise ConfigError(f"optimize.initial_control: expected a scalar or a list of {model.n_u}, got {u_init.size}")
     basis = KnotBasis(N, spacing)
     batch_limit(opt.batch_size, model.n_x, "optimize.batch_size")
-    if opt.method == "gauss_newton":
-        # The residual Jacobian is held whole: (parameters + 1) x N (n_x + 1 + n_u) floats.
-        size = (basis.knots.size * model.n_u + 1) * N * (model.n_x + 1 + model.n_u) * 8
-        if size > GAUSS_NEWTON_BYTES:
-            raise ConfigError(
-                f"optimize.method: gauss_newton would hold a {size / 2**30:.1f} GiB residual Jacobian "
-                f"(limit {GAUSS_NEWTON_BYTES / 2**30:.0f} GiB) for n_x = {model.n_x}; use method: lbfgsb "
-                "(memory m n_x) or a larger optimize.knot_spacing"
-            )
-    return basis, u_init
+    method = opt.method
+    fits = gauss_newton_bytes(basis, model) <= GAUSS_NEWTON_BYTES
+    if method == "auto":
+        method = "gauss_newton" if fits else "lbfgsb"
+    elif method == "gauss_newton" and not fits:
+        raise ConfigError(
+            f"optimize.method: gauss_newton would hold {gauss_newton_bytes(basis, model) / 2**30:.1f} GiB of "
+            f"residual Jacobian (limit {GAUSS_NEWTON_BYTES / 2**30:.0f} GiB) for n_x = {model.n_x}; use "
+            "method: lbfgsb or auto (memory m n_x), or a larger optimize.knot_spacing"
+        )
+    return basis, u_init, method
 
 
 def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
@@ -122,10 +133,10 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     model = build_model(cfg.model)
     opt = cfg.optimize
     cost, noise, x0 = belief_setup(cfg, model)
-    basis, u_init = check_optimize_settings(cfg, model)
+    basis, u_init, method = check_optimize_settings(cfg, model)
     z0 = cost.clip(np.broadcast_to(u_init, (basis.knots.size, model.n_u)).copy())
     limit = batch_limit(opt.batch_size, model.n_x, "optimize.batch_size")
-    if opt.method == "gauss_newton":
+    if method == "gauss_newton":
         obj = ResidualObjective(make_evaluator(model, cost, noise, x0, limit, residuals=True), basis, model.n_u,
                                 opt.fd_step, cost.u_lower, cost.u_upper)
     else:
@@ -138,9 +149,9 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
         info = f"cost {J:.6g}" + ("" if not np.isfinite(gnorm) else f" |grad| {gnorm:.3g}")
         task.update(it, info)
 
-    if opt.method == "gd":
+    if method == "gd":
         result = gradient_descent(obj, z0, opt.step_size, opt.tol, opt.max_iter, report)
-    elif opt.method == "gauss_newton":
+    elif method == "gauss_newton":
         result = gauss_newton(obj, z0, opt.tol, opt.max_iter, report)
     else:
         result = lbfgsb(obj, z0, opt.tol, opt.max_iter, report)
@@ -173,7 +184,8 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
         "iterations": int(result.iterations),
         "converged": bool(result.converged),
         "message": result.message,
-        "method": opt.method,
+        "method": method,
+        "method_setting": opt.method,
         "knot_spacing": int(basis.spacing),
         "model_steps": int(model_steps),
         "wall_time_s": float(seconds),
@@ -181,7 +193,7 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
     }
     write_artifact(path, "nominal", datasets, attrs, provenance(cfg, "optimize", {}, opt.seed))
     summary = (
-        f"optimize: {opt.method}, {result.iterations} iterations "
+        f"optimize: {method}, {result.iterations} iterations "
         f"({'converged' if result.converged else result.message}), cost {result.cost_history[0]:.6g} -> "
         f"{final.cost[0]:.6g}, {model_steps:,} model steps, {seconds:.1f} s -> {path}"
     )

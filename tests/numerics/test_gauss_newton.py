@@ -88,3 +88,17 @@ def test_squared_residuals_are_the_belief_cost():
     J, _ = make_evaluator(model, cost, noise, x0, 10**6)(U, start)
     R, _ = make_evaluator(model, cost, noise, x0, 10**6, residuals=True)(U, start)
     np.testing.assert_allclose(np.sum(R * R, axis=1), J, rtol=1e-12)
+
+
+def test_auto_falls_back_to_lbfgsb_when_the_jacobian_does_not_fit(monkeypatch):
+    import soc_cli.stages.optimize as stage
+    from soc_cli.errors import ConfigError
+
+    cfg = load_config("configs/heat1d_smoke.yaml")
+    model = build_model(cfg.model)
+    auto = cfg.with_overrides(**{"optimize.method": "auto"})
+    assert stage.check_optimize_settings(auto, model)[2] == "gauss_newton"
+    monkeypatch.setattr(stage, "GAUSS_NEWTON_BYTES", 1000)
+    assert stage.check_optimize_settings(auto, model)[2] == "lbfgsb"
+    with pytest.raises(ConfigError, match="optimize.method"):
+        stage.check_optimize_settings(cfg, model)   # gauss_newton asked for explicitly
