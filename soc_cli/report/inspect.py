@@ -35,6 +35,8 @@ def _nominal(art) -> list[str]:
     ]
     picks = sorted(set(np.linspace(0, ch.size - 1, min(ch.size, 8)).astype(int)))
     lines += [f"  {i:4d}: {ch[i]:.6g}  {int(sh[i]):,}" for i in picks]
+    if "cost_resolved" in a:
+        lines.append(f"cost in force (config over the model's default): {a['cost_resolved']}")
     return lines
 
 

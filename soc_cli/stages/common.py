@@ -16,7 +16,7 @@ from ..errors import ArtifactError, ConfigError
 from ..models import CheckedModel
 from ..numerics.cost import TaskCost
 
-__all__ = ["expect_shapes", "prepare_run_dir", "provenance", "load_upstream", "resolve_cost", "GENERIC_COST",
+__all__ = ["cost_settings", "expect_shapes", "prepare_run_dir", "provenance", "load_upstream", "resolve_cost", "GENERIC_COST",
            "matrix_sqrt", "batch_limit", "UPSTREAM"]
 
 # Which artifacts each stage reads.
@@ -155,14 +155,21 @@ def _vector(value, n: int, key: str) -> np.ndarray | None:
     return arr
 
 
-def resolve_cost(cfg: Config, model: CheckedModel) -> TaskCost:
-    """The config's cost section over the model's default (or the generic default)."""
+def cost_settings(cfg: Config, model: CheckedModel) -> dict:
+    """The cost keys in force: the config's cost section over the model's default (or the
+    generic default). Stored in the artifacts as ``cost_resolved``."""
     base = model.default_cost() or dict(GENERIC_COST)
     unknown = set(base) - set(GENERIC_COST)
     if unknown:
         raise ConfigError(f"model {model.label}: default_cost() has unknown keys {sorted(unknown)}")
     merged = {**GENERIC_COST, **base}
     merged.update({k: getattr(cfg.cost, k) for k in cfg.cost.model_fields_set})
+    return merged
+
+
+def resolve_cost(cfg: Config, model: CheckedModel) -> TaskCost:
+    """The task cost in force (:func:`cost_settings`), resolved against the model's sizes."""
+    merged = cost_settings(cfg, model)
     for key in ("target", "hold_start", "transient_weight", "hold_weight", "control_weight", "covariance_weight"):
         if merged[key] is None:
             raise ConfigError(f"cost.{key}: must be given (null is only for u_lower, u_upper and band)")

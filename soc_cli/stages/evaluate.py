@@ -17,8 +17,8 @@ from ..numerics.linearize import jacobians
 from ..numerics.lqg import kalman_gains, lqr_gains
 from ..numerics.montecarlo import LQGController, MonteCarloStats, OpenLoop, simulate
 from ..progress import QUIET, Progress
-from .common import (StageResult, batch_limit, expect_shapes, load_upstream, matrix_sqrt, prepare_run_dir,
-                     provenance, resolve_cost)
+from .common import (StageResult, batch_limit, cost_settings, expect_shapes, load_upstream, matrix_sqrt,
+                     prepare_run_dir, provenance, resolve_cost)
 from .design import design_weights
 
 __all__ = ["run_evaluate", "summary_dict", "check_evaluate_settings"]
@@ -152,6 +152,7 @@ def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
         "input_names": json.dumps(model.input_names),
         "output_names": json.dumps(model.output_names),
         "model_label": model.label,
+        "cost_resolved": json.dumps(cost_settings(cfg, model)),
     }
     path = run_dir / FILENAMES["evaluation"]
     write_artifact(path, "evaluation", datasets, attrs, provenance(cfg, "evaluate", up, ev.seed))

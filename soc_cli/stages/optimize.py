@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from ..models import CheckedModel, build_model
 from ..numerics import enkf
 from ..numerics.optimize import KnotBasis, Objective, ResidualObjective, gauss_newton, gradient_descent, lbfgsb
 from ..progress import QUIET, Progress
-from .common import StageResult, batch_limit, matrix_sqrt, prepare_run_dir, provenance, resolve_cost
+from .common import StageResult, batch_limit, cost_settings, matrix_sqrt, prepare_run_dir, provenance, resolve_cost
 
 __all__ = ["run_optimize", "make_evaluator", "belief_setup", "belief_state_cost", "check_optimize_settings"]
 
@@ -190,6 +191,7 @@ def run_optimize(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
         "model_steps": int(model_steps),
         "wall_time_s": float(seconds),
         "dt": model.dt,
+        "cost_resolved": json.dumps(cost_settings(cfg, model)),
     }
     write_artifact(path, "nominal", datasets, attrs, provenance(cfg, "optimize", {}, opt.seed))
     summary = (
