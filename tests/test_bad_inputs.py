@@ -30,19 +30,10 @@ import yaml
 from click.testing import CliRunner
 
 from soc_cli.cli import cli
+from tests.tiny import tiny_config
 from soc_cli.models.heat1d import Heat1D
 
-# The smoke config, smaller: the whole pipeline runs in about a second.
-TINY: dict[str, Any] = {
-    "model": {"name": "heat1d", "params": {"n": 10}},
-    "horizon": {"steps": 16},
-    "noise": {"process_cov": 1.0, "measurement_cov": 1.0, "initial_cov": 1.0},
-    "cost": {"hold_start": 2.0},
-    "optimize": {"method": "lbfgsb", "max_iter": 3, "ensemble_size": 6, "seed": 0},
-    "identify": {"impulse": 0.01, "p": 3, "q": 3},
-    "evaluate": {"runs": 50, "seed": 1, "controllers": ["closed_loop", "open_loop", "oracle"],
-                 "figures": False},
-}
+TINY: dict[str, Any] = tiny_config()
 # heat1d with n = 10: n_x = 10, n_u = n_y = 5.
 N_U = N_Y = 5
 

@@ -23,18 +23,11 @@ from click.testing import CliRunner
 
 from soc_cli.artifacts import clean_temporaries, read_artifact
 from soc_cli.cli import cli
+from tests.tiny import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
-TINY = {
-    "model": {"name": "heat1d", "params": {"n": 10}},
-    "horizon": {"steps": 16},
-    "noise": {"process_cov": 1.0, "measurement_cov": 1.0, "initial_cov": 1.0},
-    "cost": {"hold_start": 2.0},
-    "optimize": {"method": "lbfgsb", "max_iter": 3, "ensemble_size": 6, "seed": 0},
-    "identify": {"impulse": 0.01, "p": 3, "q": 3},
-    "evaluate": {"runs": 50, "seed": 1, "figures": False},
-}
+TINY = tiny_config()
 
 # Runs `python -m soc_cli ARGS...` with one slow point in the artifact write; touches MARKER on
 # reaching it.

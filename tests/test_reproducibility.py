@@ -20,19 +20,11 @@ import yaml
 from click.testing import CliRunner
 
 from soc_cli.cli import cli
+from tests.tiny import tiny_config
 from soc_cli.config import load_config
 from soc_cli.stages import run_optimize, run_pipeline
 
-TINY = {
-    "model": {"name": "heat1d", "params": {"n": 10}},
-    "horizon": {"steps": 16},
-    "noise": {"process_cov": 1.0, "measurement_cov": 1.0, "initial_cov": 1.0},
-    "cost": {"hold_start": 2.0},
-    "optimize": {"method": "lbfgsb", "max_iter": 3, "ensemble_size": 6, "seed": 0},
-    "identify": {"impulse": 0.01, "p": 3, "q": 3},
-    "evaluate": {"runs": 120, "seed": 1, "controllers": ["closed_loop", "open_loop", "oracle"],
-                 "figures": False},
-}
+TINY = tiny_config(evaluate={"runs": 120})
 M = TINY["optimize"]["ensemble_size"]
 KINDS = ("nominal", "rom", "gains", "evaluation")
 
