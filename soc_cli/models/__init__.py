@@ -70,6 +70,7 @@ class CheckedModel:
             if not callable(getattr(inner, name, None)):
                 raise ModelError(f"model {label}: has no method {name}() (see the model plugin interface in README)")
         self.n_x, self.n_u, self.n_y, self.dt = int(inner.n_x), int(inner.n_u), int(inner.n_y), float(dt)
+        self._last_k: int | None = None  # time of the state observe() is given, for messages
         x0 = self._call("initial_state()", inner.initial_state)
         self._x0 = self._check(x0, (self.n_x,), "initial_state()", None)
         self._x0.setflags(write=False)
@@ -126,8 +127,6 @@ class CheckedModel:
         out = self._call(f"step(x, u, k={k})", self.inner.step, x, u, k)
         self._last_k = k + 1  # observe() has no k; name the time of the state it is given
         return self._check(out, x.shape, f"step(x, u, k={k})", k)
-
-    _last_k: int | None = None
 
     def observe(self, x: np.ndarray) -> np.ndarray:
         """``(B, n_x) -> (B, n_y)``; checked."""

@@ -174,13 +174,12 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     cost = np.zeros(C)
     cost_prefix = np.zeros(N + 1)  # cost of candidate 0 accumulated up to each k
     steps = 0
-    keep = keep_first
-    mean = np.empty((N + 1, n_x)) if keep else None
-    std = np.empty((N + 1, n_x)) if keep else None
-    xs = np.empty((N + 1, n_x)) if keep else None
+    mean = np.empty((N + 1, n_x)) if keep_first else None
+    std = np.empty((N + 1, n_x)) if keep_first else None
+    xs = np.empty((N + 1, n_x)) if keep_first else None
     means = np.empty((C, N, n_x)) if keep_all else None
     traces = np.empty((C, N)) if keep_all else None
-    if keep:
+    if keep_first:
         mean[0] = X[0, :m].mean(axis=0)
         std[0] = X[0, :m].std(axis=0, ddof=1)
         xs[0] = x0
@@ -228,7 +227,7 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         if keep_all:
             means[:active, k] = mu
             traces[:active, k] = trace
-        if keep:
+        if keep_first:
             mean[k + 1] = mu[0]
             std[k + 1] = np.sqrt(np.einsum("mn,mn->n", dev[0], dev[0]) / (m - 1))
             xs[k + 1] = Xf[0, m]

@@ -13,7 +13,7 @@ before ``step``, measurement noise ``v ~ N(0, V)`` to the output of ``observe``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -113,7 +113,6 @@ class MonteCarloStats:
     control_mean: np.ndarray
     control_std: np.ndarray
     model_steps: int = 0
-    extra: dict = field(default_factory=dict)
 
     @property
     def rms_error(self) -> float:
@@ -189,9 +188,13 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
             band_all[lo:hi] = inside
         if progress is not None:
             progress(hi)
-    mean = err_sum / runs
-    var = np.maximum(err_sq / runs - mean**2, 0.0) * (runs / max(runs - 1, 1))
-    u_mean = u_sum / runs
-    u_var = np.maximum(u_sq / runs - u_mean**2, 0.0) * (runs / max(runs - 1, 1))
-    return MonteCarloStats(cost_all, band_all, mean, np.sqrt(var), float(err_sq.sum()), first,
-                           u_mean, np.sqrt(u_var), steps)
+    mean, std = _mean_std(err_sum, err_sq, runs)
+    u_mean, u_std = _mean_std(u_sum, u_sq, runs)
+    return MonteCarloStats(cost_all, band_all, mean, std, float(err_sq.sum()), first, u_mean, u_std, steps)
+
+
+def _mean_std(total: np.ndarray, squares: np.ndarray, runs: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and sample standard deviation over runs from the sums of values and squares."""
+    mean = total / runs
+    var = np.maximum(squares / runs - mean**2, 0.0) * (runs / max(runs - 1, 1))
+    return mean, np.sqrt(var)

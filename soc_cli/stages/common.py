@@ -133,8 +133,6 @@ def load_upstream(cfg: Config, run_dir: Path, stage: str) -> dict[str, Artifact]
 
 def expect_shapes(artifact: Artifact, shapes: dict[str, tuple[int, ...]], source: str) -> None:
     """Refuse an artifact whose datasets do not fit the config, the model or another artifact."""
-    from ..artifacts import STAGE_OF
-
     for name, shape in shapes.items():
         found = tuple(np.shape(artifact[name]))
         if found != tuple(shape):

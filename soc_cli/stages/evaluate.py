@@ -97,7 +97,6 @@ def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
 
     stats: dict[str, MonteCarloStats] = {}
     for name in ev.controllers:
-        t_c = time.perf_counter()
         extra_steps = 0
         if name == "closed_loop":
             ctrl = LQGController(*(np.asarray(a, float) for a in (rom["A"], rom["B"], rom["C"], gains["L"], gains["K"])))
@@ -110,7 +109,6 @@ def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
                       batch, progress=task.update)
         task.close()
         st.model_steps += extra_steps
-        st.extra["seconds"] = time.perf_counter() - t_c
         stats[name] = st
 
     seconds = time.perf_counter() - t0
