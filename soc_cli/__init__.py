@@ -6,17 +6,22 @@ reduced-order LTV model around the nominal, and LQG feedback designed on that mo
 
 Python API::
 
-    from soc_cli import load_config, build_model, run_optimize
+    from soc_cli import load_config, build_model, run_optimize, load_artifact
     cfg = load_config("configs/heat1d_paper.yaml")
+    cfg = cfg.with_overrides({"optimize.seed": 3})     # validated; recorded in the artifacts
     model = build_model(cfg.model)
-    result = run_optimize(cfg, "runs/heat1d_paper")
+    result = run_optimize(cfg, "runs/heat1d_paper")   # a StageResult: path, summary, seconds
+    nominal = load_artifact(result.path)              # nominal["u"], nominal["cost"], nominal.attrs
 """
 
 __version__ = "0.1.0"
 
+from .artifacts import load_artifact  # noqa: E402
 from .config import Config, load_config  # noqa: E402
 from .models import build_model  # noqa: E402
-from .stages import run_design, run_evaluate, run_identify, run_optimize, run_pipeline  # noqa: E402
+from .progress import Progress  # noqa: E402
+from .stages import (StageResult, run_design, run_evaluate, run_identify, run_optimize,  # noqa: E402
+                     run_pipeline)
 
-__all__ = ["__version__", "Config", "load_config", "build_model", "run_optimize", "run_identify",
-           "run_design", "run_evaluate", "run_pipeline"]
+__all__ = ["__version__", "Config", "load_config", "build_model", "load_artifact", "Progress", "StageResult",
+           "run_optimize", "run_identify", "run_design", "run_evaluate", "run_pipeline"]

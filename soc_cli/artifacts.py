@@ -17,7 +17,7 @@ import hashlib
 import json
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -26,41 +26,12 @@ import numpy as np
 
 from . import __version__
 from .errors import ArtifactError
+from .facts import BY_KIND
 
 __all__ = [
-    "SCHEMAS", "FILENAMES", "Provenance", "Artifact", "write_artifact", "read_artifact",
-    "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries", "schema_of",
+    "Provenance", "Artifact", "Header", "write_artifact", "read_artifact", "read_header", "load_artifact",
+    "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries", "schema_of", "kind_of_schema",
 ]
-
-SCHEMA_VERSION = 1
-SCHEMAS = {kind: f"soc/{kind}/{SCHEMA_VERSION}" for kind in ("nominal", "rom", "gains", "evaluation")}
-FILENAMES = {kind: f"{kind}.h5" for kind in SCHEMAS}
-STAGE_OF = {"nominal": "optimize", "rom": "identify", "gains": "design", "evaluation": "evaluate"}
-
-# Required datasets of each kind and their dims (validated on read). Evaluation groups are
-# checked by the evaluate stage itself (their names depend on the controllers).
-DATASETS: dict[str, dict[str, str]] = {
-    "nominal": {
-        "u": "time,input", "x": "time,state", "y": "time,output", "belief_mean": "time,state",
-        "belief_std": "time,state", "cost_history": "iteration", "steps_history": "iteration",
-    },
-    "rom": {
-        "markov": "time,time,output,input", "A": "time,rom,rom", "B": "time,rom,input",
-        "C": "time,output,rom", "order": "time", "singular_values": "time,index",
-    },
-    "gains": {"L": "time,input,rom", "K": "time,rom,output", "S": "time,rom,rom", "P": "time,rom,rom"},
-    "evaluation": {},
-}
-
-# Shapes of each kind's datasets in symbols; "N1" is N + 1. A symbol must take one value.
-SHAPES: dict[str, dict[str, tuple[str, ...]]] = {
-    "nominal": {"u": ("N", "n_u"), "x": ("N1", "n_x"), "y": ("N1", "n_y"), "belief_mean": ("N1", "n_x"),
-                "belief_std": ("N1", "n_x"), "cost_history": ("I",), "steps_history": ("I",)},
-    "rom": {"markov": ("N1", "N", "n_y", "n_u"), "A": ("N", "r", "r"), "B": ("N", "r", "n_u"),
-            "C": ("N1", "n_y", "r"), "order": ("N1",), "singular_values": ("N1", "s")},
-    "gains": {"L": ("N", "n_u", "r"), "K": ("N1", "r", "n_y"), "S": ("N1", "r", "r"), "P": ("N1", "r", "r")},
-    "evaluation": {},
-}
 
 _TMP = re.compile(r"^\.(?P<name>.+)\.tmp\.(?P<pid>\d+)$")
 
@@ -73,6 +44,8 @@ class Provenance:
     config_sha256: str
     seed: int | None
     upstream_sha256: Mapping[str, str]
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    forced: tuple[str, ...] = ()
 
 
 @dataclass
@@ -85,7 +58,23 @@ class Artifact:
     attrs: dict[str, Any]         # root attributes (provenance decoded)
 
     def __getitem__(self, name: str) -> Any:
-        return self.data[name]
+        if name in self.data:
+            return self.data[name]
+        if name in self.attrs:
+            return self.attrs[name]
+        raise KeyError(f"{self.path.name} has no dataset or attribute {name!r}; datasets: "
+                       f"{', '.join(self.data)}; attributes: {', '.join(self.attrs)}")
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.data or name in self.attrs
+
+    def keys(self) -> list[str]:
+        """Dataset (and group) names, then attribute names."""
+        return list(self.data) + [k for k in self.attrs if k not in self.data]
+
+    @property
+    def arrays(self) -> dict[str, Any]:
+        return self.data
 
     @property
     def upstream(self) -> dict[str, str]:
@@ -173,20 +162,25 @@ def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], att
     Parameters
     ----------
     path : path of the artifact
-    kind : one of ``SCHEMAS``
+    kind : an artifact kind of :data:`soc_cli.facts.STAGES` (``nominal``, ``rom``, ...)
     datasets : mapping name -> ``(array, dims)`` or name -> mapping (an HDF5 group)
     attrs : extra root attributes (numbers, strings, bools)
     provenance : Provenance
     """
     with _atomic(path) as tmp:
         with h5py.File(tmp, "w", track_order=True) as fh:
-            fh.attrs["schema"] = SCHEMAS[kind]
+            fh.attrs["schema"] = BY_KIND[kind].schema
             fh.attrs["soc_version"] = __version__
             fh.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
             fh.attrs["config_yaml"] = provenance.config_yaml
             fh.attrs["config_sha256"] = provenance.config_sha256
             fh.attrs["upstream_sha256"] = json.dumps(dict(provenance.upstream_sha256), sort_keys=True)
-            fh.attrs["seed"] = -1 if provenance.seed is None else int(provenance.seed)
+            if provenance.seed is not None:
+                fh.attrs["seed"] = int(provenance.seed)
+            if provenance.overrides:
+                fh.attrs["overrides"] = json.dumps(dict(provenance.overrides), sort_keys=True)
+            if provenance.forced:
+                fh.attrs["forced"] = json.dumps(list(provenance.forced))
             for key, value in attrs.items():
                 fh.attrs[key] = value
             _write_group(fh, datasets)
@@ -245,26 +239,113 @@ def _check_contents(path: Path, kind: str, data: dict[str, Any]) -> None:
     """Numeric, finite datasets whose shapes agree with each other (a damaged or foreign file
     is refused here, naming the dataset, rather than failing deep inside a stage)."""
     sizes: dict[str, tuple[int, str]] = {}
-    producer = STAGE_OF[kind]
-    for name, symbols in SHAPES[kind].items():
+    facts = BY_KIND[kind]
+    for name, spec in facts.datasets.items():
         arr = data[name]
         if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiub":
-            raise ArtifactError(f"{path}: dataset {name!r} is not numeric; rerun `soc {producer}`")
+            raise ArtifactError(f"{path}: dataset {name!r} is not numeric; rerun `{facts.command}`")
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-            raise ArtifactError(f"{path}: dataset {name!r} has non-finite values; rerun `soc {producer}`")
-        if arr.ndim != len(symbols):
-            raise ArtifactError(f"{path}: dataset {name!r} has {arr.ndim} dimensions, expected {len(symbols)}")
-        for sym, n in zip(symbols, arr.shape):
+            raise ArtifactError(f"{path}: dataset {name!r} has non-finite values; rerun `{facts.command}`")
+        if arr.ndim != len(spec.shape):
+            raise ArtifactError(f"{path}: dataset {name!r} has {arr.ndim} dimensions, expected {len(spec.shape)}")
+        for sym, n in zip(spec.shape, arr.shape):
             key, n_val = ("N", n - 1) if sym == "N1" else (sym, n)
             seen, where = sizes.setdefault(key, (n_val, name))
             if seen != n_val:
                 raise ArtifactError(
                     f"{path}: datasets {where!r} {data[where].shape} and {name!r} {arr.shape} disagree on "
-                    f"{key} ({seen} vs {n_val}); rerun `soc {producer}`"
+                    f"{key} ({seen} vs {n_val}); rerun `{facts.command}`"
                 )
 
 
-def read_artifact(path: str | Path, kind: str, *, stage_hint: str | None = None) -> Artifact:
+@dataclass(frozen=True)
+class Header:
+    """An artifact's provenance, read without its datasets (cheap at any size).
+
+    ``overrides``: the command-line overrides it was made with (dotted key -> value);
+    ``forced``: the stale upstream artifacts a ``--force`` run accepted.
+    """
+
+    path: Path
+    kind: str
+    attrs: dict[str, Any]
+    config_sha256: str
+    upstream: dict[str, str]
+    overrides: dict[str, Any]
+    forced: list[str]
+
+    @property
+    def seed(self) -> int | None:
+        seed = self.attrs.get("seed")
+        return None if seed is None or seed < 0 else int(seed)
+
+
+def _open(path: Path, kind: str):
+    facts = BY_KIND[kind]
+    if not path.exists():
+        raise ArtifactError(f"{path}: not found; run `{facts.command}` first (or `soc run`)")
+    if not path.is_file():
+        raise ArtifactError(f"{path}: is not a file")
+    try:
+        return h5py.File(path, "r")
+    except OSError:
+        raise ArtifactError(f"{path}: not a readable HDF5 file (truncated or corrupt); rerun `{facts.command}`") from None
+
+
+def _attrs(path: Path, kind: str, fh) -> dict[str, Any]:
+    """Root attributes, schema checked, provenance decoded."""
+    facts = BY_KIND[kind]
+    attrs = {k: _decode(v) for k, v in fh.attrs.items()}
+    schema = attrs.get("schema")
+    if schema != facts.schema:
+        if isinstance(schema, str) and schema.rsplit("/", 1)[0] == f"soc/{kind}":
+            raise ArtifactError(f"{path}: schema {schema!r} is not supported (expected {facts.schema!r}); rerun `{facts.command}`")
+        raise ArtifactError(f"{path}: expected a {kind} artifact (schema {facts.schema!r}), found schema {schema!r}")
+    for key, default in (("upstream_sha256", "{}"), ("overrides", "{}"), ("forced", "[]")):
+        try:
+            attrs[key] = json.loads(attrs.get(key, default))
+        except (TypeError, json.JSONDecodeError):
+            raise ArtifactError(f"{path}: attribute {key} is not valid JSON; rerun `{facts.command}`") from None
+    for key in ("config_yaml", "config_sha256"):
+        if not isinstance(attrs.get(key), str):
+            raise ArtifactError(f"{path}: provenance attribute {key!r} is missing; rerun `{facts.command}`")
+    return attrs
+
+
+def _check_datasets(path: Path, kind: str, fh) -> None:
+    facts = BY_KIND[kind]
+    for name, spec in facts.datasets.items():
+        if name not in fh:
+            raise ArtifactError(f"{path}: dataset {name!r} is missing; rerun `{facts.command}`")
+        found = _decode(fh[name].attrs.get("dims"))
+        if found != spec.dims:
+            raise ArtifactError(f"{path}: dataset {name!r} has dims {found!r}, expected {spec.dims!r}")
+
+
+def read_header(path: str | Path, kind: str) -> Header:
+    """An artifact's schema-checked provenance, without reading its datasets' values (their
+    presence and dims are checked).
+
+    Raises
+    ------
+    ArtifactError
+        Missing, not HDF5, of another kind or schema version, or without provenance.
+    """
+    path = Path(path)
+    fh = _open(path, kind)
+    try:
+        with fh:
+            attrs = _attrs(path, kind, fh)
+            _check_datasets(path, kind, fh)
+    except ArtifactError:
+        raise
+    except (OSError, KeyError, ValueError) as err:
+        raise ArtifactError(f"{path}: cannot be read ({err}); rerun `{BY_KIND[kind].command}`") from None
+    return Header(path, kind, attrs, attrs["config_sha256"], attrs["upstream_sha256"], attrs["overrides"],
+                  attrs["forced"])
+
+
+def read_artifact(path: str | Path, kind: str) -> Artifact:
     """Read and validate an artifact of ``kind``.
 
     Raises
@@ -273,43 +354,44 @@ def read_artifact(path: str | Path, kind: str, *, stage_hint: str | None = None)
         Missing, not HDF5, truncated, of another kind or schema version, or missing datasets.
     """
     path = Path(path)
-    producer = stage_hint or STAGE_OF[kind]
-    if not path.exists():
-        raise ArtifactError(f"{path}: not found; run `soc {producer}` first")
-    if not path.is_file():
-        raise ArtifactError(f"{path}: is not a file")
-    try:
-        fh = h5py.File(path, "r")
-    except OSError:
-        raise ArtifactError(f"{path}: not a readable HDF5 file (truncated or corrupt); rerun `soc {producer}`") from None
+    facts = BY_KIND[kind]
+    fh = _open(path, kind)
     try:
         with fh:
-            attrs = {k: _decode(v) for k, v in fh.attrs.items()}
-            schema = attrs.get("schema")
-            if schema != SCHEMAS[kind]:
-                if isinstance(schema, str) and schema.rsplit("/", 1)[0] == f"soc/{kind}":
-                    raise ArtifactError(f"{path}: schema {schema!r} is not supported (expected {SCHEMAS[kind]!r}); rerun `soc {producer}`")
-                raise ArtifactError(f"{path}: expected a {kind} artifact (schema {SCHEMAS[kind]!r}), found schema {schema!r}")
-            for name, dims in DATASETS[kind].items():
-                if name not in fh:
-                    raise ArtifactError(f"{path}: dataset {name!r} is missing; rerun `soc {producer}`")
-                found = _decode(fh[name].attrs.get("dims"))
-                if found != dims:
-                    raise ArtifactError(f"{path}: dataset {name!r} has dims {found!r}, expected {dims!r}")
+            attrs = _attrs(path, kind, fh)
+            _check_datasets(path, kind, fh)
             data = _read_group(fh)
         _check_contents(path, kind, data)
     except ArtifactError:
         raise
     except (OSError, KeyError, ValueError) as err:
-        raise ArtifactError(f"{path}: cannot be read ({err}); rerun `soc {producer}`") from None
-    try:
-        attrs["upstream_sha256"] = json.loads(attrs.get("upstream_sha256", "{}"))
-    except (TypeError, json.JSONDecodeError):
-        raise ArtifactError(f"{path}: attribute upstream_sha256 is not valid JSON") from None
-    for key in ("config_yaml", "config_sha256"):
-        if not isinstance(attrs.get(key), str):
-            raise ArtifactError(f"{path}: provenance attribute {key!r} is missing")
+        raise ArtifactError(f"{path}: cannot be read ({err}); rerun `{facts.command}`") from None
     return Artifact(path, kind, data, attrs)
+
+
+def kind_of_schema(schema: Any) -> str | None:
+    """The artifact kind whose schema is ``schema``, or None."""
+    return next((k for k, f in BY_KIND.items() if f.schema == schema), None)
+
+
+def load_artifact(path: str | Path) -> Artifact:
+    """Read any soc artifact, its kind taken from its schema (the Python API's reader).
+
+    ``art["u"]`` is a dataset (an array; a group is a dict of arrays), ``art["cost"]`` an
+    attribute when no dataset has that name; ``art.arrays`` and ``art.attrs`` hold them apart.
+
+    Raises
+    ------
+    ArtifactError
+        Not found, not HDF5, not a soc artifact, or damaged.
+    """
+    path = Path(path)
+    schema = schema_of(path)
+    kind = kind_of_schema(schema)
+    if kind is None:
+        known = ", ".join(f.schema for f in BY_KIND.values())
+        raise ArtifactError(f"{path}: schema {schema!r} is not a soc artifact schema (known: {known})")
+    return read_artifact(path, kind)
 
 
 def schema_of(path: str | Path) -> str | None:

@@ -6,7 +6,6 @@ Exit codes: 0 success; 2 bad input (config, argument, artifact, model), one line
 
 from __future__ import annotations
 
-import importlib
 import sys
 import traceback
 from functools import wraps
@@ -18,6 +17,7 @@ import click
 from . import __version__
 from .config import Config, load_config
 from .errors import ArtifactError, SocError
+from .facts import STAGES
 from .progress import Progress
 
 __all__ = ["cli", "main"]
@@ -80,12 +80,16 @@ _run_dir_option = click.option(
     help="Where artifacts go [default: runs/<config file stem>/].",
 )
 _quiet_option = click.option("--quiet", is_flag=True, help="No progress output on stderr.")
+_force_option = click.option(
+    "--force", is_flag=True,
+    help="Go on even when an upstream artifact is stale (a warning says which; the artifact records it).",
+)
 
 
 def _load(config_path: Path, run_dir: Path | None, **overrides: Any) -> tuple[Config, Path]:
     cfg = load_config(config_path)
     if any(v is not None for v in overrides.values()):
-        cfg = cfg.with_overrides(**overrides)
+        cfg = cfg.with_overrides(overrides)
     return cfg, run_dir if run_dir is not None else Path("runs") / config_path.stem
 
 
@@ -103,42 +107,47 @@ def cli() -> None:
     """
 
 
-def _stage(name: str, config_path: Path, run_dir: Path | None, quiet: bool, **overrides: Any) -> None:
+def _stage(name: str, config_path: Path, run_dir: Path | None, quiet: bool, force: bool, **overrides: Any) -> None:
     """Load the config, run one stage, print its summary."""
-    module = importlib.import_module(f".stages.{name}", __package__)
+    from .stages.pipeline import stage_module
+
     cfg, run_dir = _load(config_path, run_dir, **overrides)
-    click.echo(getattr(module, f"run_{name}")(cfg, run_dir, progress=_progress(quiet)).summary)
+    click.echo(stage_module(name).run(cfg, run_dir, progress=_progress(quiet), force=force).summary)
 
 
 @cli.command()
 @_config_option
 @_run_dir_option
-@click.option("--seed", type=click.IntRange(min=0), default=None, help="Override optimize.seed.")
+@click.option("--seed", type=click.IntRange(min=0), default=None,
+              help="Override optimize.seed (recorded in nominal.h5; later stages accept it).")
 @_quiet_option
+@_force_option
 @_guard
-def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: bool) -> None:
+def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: bool, force: bool) -> None:
     """Open-loop trajectory optimization in belief space -> nominal.h5."""
-    _stage("optimize", config_path, run_dir, quiet, **{"optimize.seed": seed})
+    _stage("optimize", config_path, run_dir, quiet, force, **{"optimize.seed": seed})
 
 
 @cli.command()
 @_config_option
 @_run_dir_option
 @_quiet_option
+@_force_option
 @_guard
-def identify(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
+def identify(config_path: Path, run_dir: Path | None, quiet: bool, force: bool) -> None:
     """Impulse experiments and time-varying ERA -> rom.h5."""
-    _stage("identify", config_path, run_dir, quiet)
+    _stage("identify", config_path, run_dir, quiet, force)
 
 
 @cli.command()
 @_config_option
 @_run_dir_option
 @_quiet_option
+@_force_option
 @_guard
-def design(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
+def design(config_path: Path, run_dir: Path | None, quiet: bool, force: bool) -> None:
     """Time-varying LQR and Kalman gains on the ROM -> gains.h5."""
-    _stage("design", config_path, run_dir, quiet)
+    _stage("design", config_path, run_dir, quiet, force)
 
 
 @cli.command()
@@ -147,24 +156,29 @@ def design(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
 @click.option("--runs", type=click.IntRange(min=1), default=None, help="Override evaluate.runs.")
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Override evaluate.seed.")
 @_quiet_option
+@_force_option
 @_guard
-def evaluate(config_path: Path, run_dir: Path | None, runs: int | None, seed: int | None, quiet: bool) -> None:
+def evaluate(config_path: Path, run_dir: Path | None, runs: int | None, seed: int | None, quiet: bool,
+             force: bool) -> None:
     """Monte Carlo closed-loop runs on the true simulator -> evaluation.h5, summary.json, report.md."""
-    _stage("evaluate", config_path, run_dir, quiet, **{"evaluate.runs": runs, "evaluate.seed": seed})
+    _stage("evaluate", config_path, run_dir, quiet, force, **{"evaluate.runs": runs, "evaluate.seed": seed})
 
 
 @cli.command()
 @_config_option
 @_run_dir_option
 @_quiet_option
+@click.option("--force", is_flag=True, help="Rerun every stage (from --from on), fresh or not.")
+@click.option("--from", "start", type=click.Choice([s.name for s in STAGES]), default=None,
+              help="Rerun this stage and those after it (the ones before must be fresh, unless --force).")
 @_guard
-def run(config_path: Path, run_dir: Path | None, quiet: bool) -> None:
+def run(config_path: Path, run_dir: Path | None, quiet: bool, force: bool, start: str | None) -> None:
     """Run every stage in order, skipping those whose artifact is fresh."""
     from .stages.pipeline import run_pipeline
 
     cfg, run_dir = _load(config_path, run_dir)
-    for name, result in run_pipeline(cfg, run_dir, progress=_progress(quiet)):
-        click.echo(f"{name}: fresh, skipped" if result is None else result.summary)
+    for step in run_pipeline(cfg, run_dir, progress=_progress(quiet), force=force, start=start):
+        click.echo(step.summary)
 
 
 @cli.command()

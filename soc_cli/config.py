@@ -1,7 +1,9 @@
 """YAML config -> validated, typed config objects.
 
 Every default of the tool lives here (model-specific cost defaults live with the model and are
-merged in :func:`resolve_cost`). Unknown keys, wrong types and impossible values are
+merged by :func:`soc_cli.stages.problem.cost_settings`). Choices that name an extension
+(``optimize.method``, ``evaluate.controllers``) are checked against its registry
+(:data:`soc_cli.numerics.optimize.OPTIMIZERS`, :data:`soc_cli.numerics.controllers.CONTROLLERS`). Unknown keys, wrong types and impossible values are
 :class:`~soc_cli.errors.ConfigError` naming the dotted key path and what was expected.
 """
 
@@ -19,6 +21,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PrivateAttr,
     StrictBool,
     ValidationError,
     field_validator,
@@ -26,14 +29,15 @@ from pydantic import (
 )
 
 from .errors import ConfigError
+from .facts import STAGE
 
 __all__ = [
     "Config",
     "load_config",
     "config_from_dict",
     "section_hash",
-    "STAGE_SECTIONS",
     "resolve_matrix",
+    "resolve_diagonal",
 ]
 
 PosInt = Annotated[int, Field(gt=0, strict=True)]
@@ -66,8 +70,8 @@ class ModelSection(_Section):
     @field_validator("factory")
     @classmethod
     def _factory_form(cls, v: str | None) -> str | None:
-        if v is not None and (":" not in v or not all(v.partition(":")[::2])):
-            raise ValueError("must look like 'package.module:callable'")
+        if v is not None and (":" not in v or not all(v.rpartition(":")[::2])):
+            raise ValueError("must look like 'package.module:callable' or 'path/to/file.py:callable'")
         return v
 
 
@@ -99,9 +103,18 @@ class CostSection(_Section):
     band: PosFloat | None = None
 
 
+def _choice(value: str, names, what: str) -> str:
+    """``value`` if it is one of ``names``, else a ValueError listing them (and the closest)."""
+    if value not in names:
+        close = difflib.get_close_matches(value, list(names), n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        raise ValueError(f"unknown {what} {value!r}{hint}; expected one of: {', '.join(names)}")
+    return value
+
+
 class OptimizeSection(_Section):
-    # auto = gauss_newton when its residual Jacobian fits in memory, else lbfgsb.
-    method: Literal["auto", "gauss_newton", "lbfgsb", "gd"] = "auto"
+    # auto = the registered method ranked first whose memory fits (numerics.optimize.select_method).
+    method: str = "auto"
     max_iter: NonNegInt = 100
     ensemble_size: Annotated[int, Field(ge=2, strict=True)] = 50
     seed: NonNegInt = 0
@@ -113,6 +126,13 @@ class OptimizeSection(_Section):
     step_size: PosFloat = 1.0e-4        # alpha of gd
     tol: NonNegFloat = 1.0e-6           # gd: stop when ||projected grad|| < tol; others: their gradient tol
     batch_size: PosInt | None = None    # max rollouts per model.step call; null = from a memory budget
+
+    @field_validator("method")
+    @classmethod
+    def _method(cls, v: str) -> str:
+        from .numerics.optimize import OPTIMIZERS
+
+        return _choice(v, ["auto", *OPTIMIZERS], "method")
 
 
 class IdentifySection(_Section):
@@ -142,13 +162,10 @@ class DesignSection(_Section):
     initial_cov: NonNegFloat = 0.0
 
 
-Controller = Literal["closed_loop", "open_loop", "oracle"]
-
-
 class EvaluateSection(_Section):
     runs: PosInt = 1000
     seed: NonNegInt = 1
-    controllers: list[Controller] = Field(default_factory=lambda: ["closed_loop", "open_loop"])
+    controllers: list[str] = Field(default_factory=lambda: ["closed_loop", "open_loop"])
     batch_size: PosInt | None = None
     oracle_max_states: PosInt = 500
     figures: StrictBool = True
@@ -156,10 +173,14 @@ class EvaluateSection(_Section):
     @field_validator("controllers")
     @classmethod
     def _unique(cls, v: list[str]) -> list[str]:
+        from .numerics.controllers import CONTROLLERS
+
         if not v:
             raise ValueError("list at least one controller")
         if len(set(v)) != len(v):
             raise ValueError(f"controllers are listed twice: {v}")
+        for name in v:
+            _choice(name, list(CONTROLLERS), "controller")
         return v
 
 
@@ -179,6 +200,28 @@ class Config(_Section):
     evaluate: EvaluateSection = Field(default_factory=EvaluateSection)
     executor: ExecutorSection = Field(default_factory=ExecutorSection)
 
+    # Not config data (never hashed or stored): where the file was, for plugins beside it, and
+    # the command-line overrides applied to it (recorded in every artifact made from it).
+    _base_dir: Path | None = PrivateAttr(default=None)
+    _overrides: dict[str, Any] = PrivateAttr(default_factory=dict)
+
+    def __eq__(self, other: object) -> bool:
+        """Configs are equal when their settings are (where they came from does not count)."""
+        return isinstance(other, Config) and self.model_dump() == other.model_dump()
+
+    def __hash__(self) -> int:
+        return hash(json.dumps(self.model_dump(mode="json"), sort_keys=True))
+
+    @property
+    def base_dir(self) -> Path | None:
+        """The directory of the config file (None for a config built in code)."""
+        return self._base_dir
+
+    @property
+    def overrides(self) -> dict[str, Any]:
+        """The ``section.key -> value`` overrides applied by :meth:`with_overrides`."""
+        return dict(self._overrides)
+
     def resolved(self) -> dict[str, Any]:
         """Plain data of the config, defaults filled in.
 
@@ -193,30 +236,33 @@ class Config(_Section):
         """The resolved config (defaults filled in) as YAML."""
         return yaml.safe_dump(self.resolved(), sort_keys=False)
 
-    def with_overrides(self, **dotted: Any) -> "Config":
-        """A copy with ``{"optimize.seed": 3}``-style overrides (None = no override)."""
+    def with_overrides(self, overrides: dict[str, Any] | None = None, /, **dotted: Any) -> "Config":
+        """A validated copy with settings changed: ``cfg.with_overrides({"optimize.seed": 3})``.
+
+        Keys are ``section.key`` (a dict, or keyword arguments with ``__`` for the dot:
+        ``with_overrides(optimize__seed=3)``); a value of None leaves the key as it is. The copy
+        is validated like a file (a bad value raises ConfigError naming the key) and remembers
+        the overrides, which every artifact made from it records.
+        """
+        changes = dict(overrides or {})
+        changes.update({k.replace("__", "."): v for k, v in dotted.items()})
+        changes = {k: v for k, v in changes.items() if v is not None}
         data = self.resolved()
-        for key, value in dotted.items():
-            if value is None:
-                continue
-            section, name = key.split(".")
+        for key, value in changes.items():
+            section, dot, name = key.partition(".")
+            if not dot or section not in data or not isinstance(data[section], dict) or "." in name:
+                raise ConfigError(f"override {key!r}: expected 'section.key' with a section of: {', '.join(data)}")
             data[section][name] = value
-        return config_from_dict(data, source="command line")
-
-
-# Which config sections feed each stage (their hash is recorded in the stage's artifact).
-STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
-    "optimize": ("model", "horizon", "noise", "cost", "optimize"),
-    "identify": ("model", "horizon", "identify"),
-    "design": ("noise", "design"),
-    "evaluate": ("noise", "cost", "design", "evaluate"),
-}
+        out = config_from_dict(data, source="override" if changes else "config")
+        out._base_dir = self._base_dir
+        out._overrides = {**self._overrides, **changes}
+        return out
 
 
 def section_hash(cfg: Config, stage: str) -> str:
-    """sha256 of the canonical JSON of the sections that feed ``stage``."""
+    """sha256 of the canonical JSON of the sections that feed ``stage`` (:data:`soc_cli.facts.STAGES`)."""
     data = cfg.resolved()
-    blob = json.dumps({s: data[s] for s in STAGE_SECTIONS[stage]}, sort_keys=True)
+    blob = json.dumps({s: data[s] for s in STAGE[stage].sections}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -330,7 +376,9 @@ def load_config(path: str | Path) -> Config:
         raise ConfigError(f"{path}: not valid YAML{where}") from None
     if data is None:
         raise ConfigError(f"{path}: the config file is empty; expected sections such as 'model' and 'horizon'")
-    return config_from_dict(data, source=str(path))
+    cfg = config_from_dict(data, source=str(path))
+    cfg._base_dir = path.resolve().parent
+    return cfg
 
 
 def resolve_matrix(spec: Any, n: int, key: str, *, definite: Literal["pd", "psd"] = "psd") -> np.ndarray:

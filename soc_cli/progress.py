@@ -1,10 +1,15 @@
-"""Progress on stderr: a bar on a terminal, sparse plain lines otherwise, nothing with --quiet."""
+"""Progress on stderr: a bar on a terminal, sparse plain lines otherwise, nothing with --quiet.
+
+From Python, pass ``Progress()`` to a stage for the same output, or
+``Progress(callback=fn)`` to receive every update as ``fn(task, done, total, info)`` (for a
+notebook widget, a log, a tqdm bar); ``Progress(enabled=False, callback=fn)`` keeps stderr quiet.
+"""
 
 from __future__ import annotations
 
 import sys
 import time
-from typing import TextIO
+from typing import Callable, TextIO
 
 __all__ = ["Progress", "QUIET"]
 
@@ -18,6 +23,10 @@ class _Task:
 
     def update(self, done: int, info: str = "") -> None:
         self.done = min(int(done), self.total)
+        if self.owner.callback is not None:
+            self.owner.callback(self.name, self.done, self.total, info)
+        if not self.owner.enabled:
+            return
         out = self.owner.stream
         frac = self.done / self.total
         elapsed = time.perf_counter() - self.t0
@@ -33,7 +42,7 @@ class _Task:
             self._last_line = elapsed
 
     def close(self) -> None:
-        if self.owner.tty:
+        if self.owner.enabled and self.owner.tty:
             self.owner.stream.write("\n")
             self.owner.stream.flush()
 
@@ -56,16 +65,20 @@ class Progress:
     stream : text stream (stderr by default)
     every_s : float
         Minimum seconds between plain lines when the stream is not a terminal.
+    callback : callable ``(task, done, total, info)`` or None
+        Called on every update (also when ``enabled`` is False).
     """
 
-    def __init__(self, enabled: bool = True, stream: TextIO | None = None, every_s: float = 10.0) -> None:
+    def __init__(self, enabled: bool = True, stream: TextIO | None = None, every_s: float = 10.0,
+                 callback: Callable[[str, int, int, str], None] | None = None) -> None:
         self.enabled = enabled
+        self.callback = callback
         self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.every_s = every_s
 
     def task(self, name: str, total: int) -> _Task | _NullTask:
-        return _Task(self, name, total) if self.enabled else _NullTask()
+        return _Task(self, name, total) if self.enabled or self.callback is not None else _NullTask()
 
     def note(self, text: str) -> None:
         if self.enabled:

@@ -88,7 +88,7 @@ def test_arrays_are_stored_as_float64_and_groups_round_trip(tmp_path):
     assert group["state_mean"].dtype == np.float64
     np.testing.assert_array_equal(group["state_mean"], x)
     np.testing.assert_array_equal(group["in_band"], [True, False])
-    assert art.attrs["seed"] == -1 and art.upstream == {}
+    assert "seed" not in art.attrs and art.upstream == {}  # no seed given: none recorded (never -1)
     with h5py.File(path, "r") as fh:
         assert fh["closed_loop/state_mean"].attrs["dims"] == "time,state"
         assert fh["closed_loop/in_band"].attrs["dims"] == "run"

@@ -314,8 +314,8 @@ CASES: list[Case] = [
       config=setkey("design.terminal_weight", [[1.0, 0.0], [0.0]])),
     C("measurement-cov-0-design", "design", ("noise.measurement_cov", "positive definite"),
       config=setkey("noise.measurement_cov", 0.0)),
-    C("control-weight-0-evaluate", "evaluate", ("gains.h5", "soc design"),
-      # design's sections changed: gains.h5 is stale; either message is fine, but exit 2
+    C("control-weight-0-evaluate", "evaluate", ("design.control_weight", "positive definite"),
+      # gains.h5 is stale too, but the bad value is named first (it needs no artifact)
       config=setkey("design.control_weight", 0.0)),
     # --- the model section ----------------------------------------------------------------------
     C("model-unknown-name", "optimize", ("model.name", "heat2d"), config=setkey("model.name", "heat2d")),

@@ -193,7 +193,7 @@ def test_internal_error_is_exit_1(monkeypatch, tmp_path):
     def boom(*args, **kwargs):
         raise ZeroDivisionError("oops")
 
-    monkeypatch.setattr(stage, "run_optimize", boom)
+    monkeypatch.setattr(stage, "run", boom)
     result = invoke("optimize", "--config", SMOKE, "--run-dir", tmp_path)
     assert result.exit_code == 1
     assert "internal error" in result.output and "--debug" in result.output

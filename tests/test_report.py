@@ -1,19 +1,28 @@
-"""The report: figures and report.md rendered from a synthetic run directory (no pipeline run)."""
+"""The report: figures and report.md rendered from synthetic run directories (no pipeline run), and
+``soc inspect``'s text."""
 
 import json
 import re
 import shutil
+from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
+from matplotlib.colors import to_hex
 
-from soc_cli.artifacts import Provenance, write_artifact
+from soc_cli.artifacts import Artifact, Provenance, read_artifact, write_artifact
 from soc_cli.errors import ArtifactError
 from soc_cli.numerics.tvera import rom_markov
+from soc_cli.report.fig_fields import MAX_PIXELS
+from soc_cli.report.inspect import describe
+from soc_cli.report.load import build_run, load_run
+from soc_cli.report.render import FIGURES as BUILDERS
 from soc_cli.report.render import error_state, render_report
 
 N, N_X, N_U, N_Y, R, RUNS, DT = 12, 8, 2, 2, 3, 20, 0.5
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# The figures of a 1-D run, in the report's order (their file names are users' links).
 FIGURES = ["nominal_belief", "nominal_control", "markov_comparison", "mean_vs_nominal", "error_at_0.4L",
            "error_at_0.9L", "hankel_singular_values", "in_band_fraction"]
 STAGES = {"optimize": 1.2345, "identify": 0.0567, "design": 0.00891, "evaluate": 3.21}
@@ -39,6 +48,8 @@ METRICS = {
                   ("234.6 ± 45.7", "25.0%", "1.99")),
     "oracle": ({"expected_cost": 120.0, "cost_std": 3.0, "in_band_fraction": 0.9, "rms_error": 0.1},
                ("120 ± 3", "90.0%", "0.1")),
+    "mpc": ({"expected_cost": 110.0, "cost_std": 2.0, "in_band_fraction": 0.95, "rms_error": 0.09},
+            ("110 ± 2", "95.0%", "0.09")),
 }
 
 
@@ -50,12 +61,24 @@ def _ltv(rng):
     return A, B, C
 
 
-def _write_run(run_dir, *, band=True, controllers=("closed_loop", "open_loop", "oracle"), metric_scale=1.0):
+def _write_run(run_dir, *, band=True, controllers=("closed_loop", "open_loop", "oracle"), metric_scale=1.0,
+               grid=None, attrs=None, extra_metrics=None, timing=None):
+    """A synthetic run directory. ``grid=(rows, cols)``: a 2-D model whose state i = row * cols + col
+    sits at (x, y) = (0.1 col, 0.2 row) and varies along both axes; ``attrs``: extra (new) root
+    attributes of evaluation.h5; ``extra_metrics``: controller -> more summary.json entries."""
     rng = np.random.default_rng(0)
     prov = Provenance(config_yaml=CONFIG_YAML, config_sha256="x", seed=0, upstream_sha256={})
     t = np.arange(N + 1) * DT
-    coords = np.arange(N_X) * 0.075 if band else np.arange(N_X, dtype=float)
-    x = 100.0 + 50.0 * (1 - np.exp(-t[:, None] / 2.0)) * np.ones(N_X)
+    if grid is None:
+        n_x = N_X
+        coords = np.arange(n_x) * 0.075 if band else np.arange(n_x, dtype=float)
+        shape = np.zeros(n_x)
+    else:
+        n_x = grid[0] * grid[1]
+        row, col = np.divmod(np.arange(n_x), grid[1])
+        coords = np.stack([0.1 * col, 0.2 * row], axis=1)
+        shape = 10.0 * row + col
+    x = 100.0 + 50.0 * (1 - np.exp(-t[:, None] / 2.0)) * np.ones(n_x) + shape
     u = np.abs(rng.standard_normal((N, N_U)))
     y = x[:, [2, 6]]
     history = 1000.0 / (1.0 + np.arange(6)) ** 2
@@ -88,18 +111,21 @@ def _write_run(run_dir, *, band=True, controllers=("closed_loop", "open_loop", "
 
     summary = {
         "controllers": {}, "rom": {"order": R, "markov_rel_error": 1.5e-15}, "runs": RUNS, "seed": 3,
-        "timing_s": STAGES,
+        "timing_s": dict(timing or STAGES),
     }
-    datasets = {"time": (t, "time"), "coords": (coords, "state"), "target": (np.full(N_X, 150.0), "state")}
+    datasets = {"time": (t, "time"), "target": (np.full(n_x, 150.0), "state"),
+                "coords": (coords, "state" if coords.ndim == 1 else "state,dim")}
     for n, name in enumerate(controllers):
         metrics = dict(METRICS[name][0])
         metrics["expected_cost"] *= metric_scale
         if not band:
             metrics["in_band_fraction"] = None
+        metrics.update((extra_metrics or {}).get(name, {}))
         summary["controllers"][name] = metrics
         spread = 0.5 * (n + 1)
         group = {
-            "state_mean": (x + 0.1 * spread, "time,state"), "state_std": (np.full_like(x, spread), "time,state"),
+            "state_mean": (x + 0.1 * spread, "time,state"),
+            "state_std": (np.full_like(x, spread) + shape, "time,state"),
             "error_mean": (np.full_like(x, 0.1 * spread), "time,state"),
             "error_std": (np.full_like(x, spread), "time,state"),
             "first_run_error": (spread * rng.standard_normal(x.shape), "time,state"),
@@ -115,6 +141,7 @@ def _write_run(run_dir, *, band=True, controllers=("closed_loop", "open_loop", "
         "output_names": json.dumps(["sensor A", "sensor B"]), "model_label": "toy", "runs": RUNS,
         "controllers": json.dumps(list(controllers)), "summary_json": json.dumps(summary),
         "model_steps": 4321, "wall_time_s": STAGES["evaluate"],
+        **({} if grid is None else {"grid_shape": json.dumps(list(grid))}), **(attrs or {}),
     }, prov)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return run_dir
@@ -127,14 +154,22 @@ def full_run(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def reduced_run(tmp_path_factory):
-    """No band (in_band absent, band nan), index coordinates, no oracle."""
-    run_dir = _write_run(tmp_path_factory.mktemp("reduced"), band=False, controllers=("closed_loop", "open_loop"))
+def reduced_run(field_run, tmp_path_factory):
+    """No band (in_band absent, band nan), index coordinates, no oracle; written over a copy of
+    the plate's rendered run directory, so it also shows a re-render (test_rerender_...)."""
+    run_dir = tmp_path_factory.mktemp("reduced") / "run"
+    shutil.copytree(field_run[0], run_dir)
+    _write_run(run_dir, band=False, controllers=("closed_loop", "open_loop"), metric_scale=2.0)
     return run_dir, render_report(run_dir)
 
 
 def _report(run_dir):
     return (run_dir / "report.md").read_text()
+
+
+def _inlined(run_dir):
+    """The images report.md shows, in order (captions may hold brackets: "[K]")."""
+    return re.findall(r"^!\[.+\]\((figures/[^)]+)\)$", _report(run_dir), flags=re.M)
 
 
 @pytest.mark.parametrize("which", ["full_run", "reduced_run"])
@@ -151,14 +186,15 @@ def test_every_figure_is_a_valid_png(which, request):
 @pytest.mark.parametrize("which", ["full_run", "reduced_run"])
 def test_inlined_figures_exist(which, request):
     run_dir, _ = request.getfixturevalue(which)
-    inlined = re.findall(r"!\[[^\]]+\]\(([^)]+)\)", _report(run_dir))
+    inlined = _inlined(run_dir)
     assert sorted(inlined) == sorted(f"figures/{name}.png" for name in FIGURES)
     assert all((run_dir / path).is_file() for path in inlined)
 
 
 def test_metrics_table_shows_the_summary(full_run):
     text = _report(full_run[0])
-    for name, (_, (cost, in_band, rms)) in METRICS.items():
+    for name in ("closed_loop", "open_loop", "oracle"):
+        _, (cost, in_band, rms) = METRICS[name]
         row = next(line for line in text.splitlines() if line.startswith("|") and f"`{name}`" in line)
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert cells[1:] == [cost, in_band, rms], row
@@ -207,24 +243,249 @@ def test_error_state_at_paper_positions():
     assert error_state(coords, 0.9) == 90
 
 
-def test_rerender_overwrites_cleanly(tmp_path):
-    run_dir = _write_run(tmp_path, controllers=("closed_loop", "oracle"))
-    first = render_report(run_dir)
-    # The run is evaluated again with other numbers and without open loop; the report follows.
-    _write_run(run_dir, controllers=("oracle",), metric_scale=2.0)
-    (run_dir / "figures" / "error_at_0.4L.png").write_bytes(PNG_MAGIC + b"stale")
-    second = render_report(run_dir)
-    assert set(second) < set(first)
-    assert not (run_dir / "figures" / "error_at_0.4L.png").exists()   # nothing to show: removed
-    text = _report(run_dir)
-    assert "`closed_loop`" not in text and "240 ± 3" in text
-    leftovers = [p.name for d in (run_dir, run_dir / "figures") for p in d.iterdir() if ".tmp." in p.name]
-    assert leftovers == []
-
-
 def test_missing_artifact_is_reported(full_run, tmp_path):
     run_dir = tmp_path / "copy"
     shutil.copytree(full_run[0], run_dir)
     (run_dir / "rom.h5").unlink()
     with pytest.raises(ArtifactError, match="rom.h5"):
         render_report(run_dir)
+
+
+# --- labels, units and controllers from the model ---------------------------------------------
+
+NEW_ATTRS = ("state_name", "state_unit", "input_name", "controller_labels", "grid_shape")
+LABELLED = {
+    "state_name": "concentration", "state_unit": "mol/L", "input_name": "inflow", "coords_unit": "cm",
+    "controller_labels": json.dumps({"mpc": "MPC (receding horizon)", "closed_loop": "ROM feedback",
+                                     "open_loop": "nominal only"}),
+}
+
+
+@pytest.fixture(scope="module")
+def labelled_run(tmp_path_factory):
+    """A model that names its state, units and controllers; a new controller (mpc) listed first;
+    per-controller Monte Carlo time and saturation; the oracle's linearization timed."""
+    run_dir = _write_run(
+        tmp_path_factory.mktemp("labelled"), controllers=("mpc", "closed_loop", "open_loop"), attrs=LABELLED,
+        extra_metrics={"mpc": {"seconds": 2.5, "saturated_fraction": 0.125}, "closed_loop": {"seconds": 0.0123}},
+        timing={**STAGES, "oracle_linearization": 0.789})
+    return run_dir, render_report(run_dir)
+
+
+def _rows(text, section):
+    body = text.split(f"## {section}", 1)[1].split("\n##", 1)[0]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in body.splitlines() if line.startswith("|")]
+
+
+def _legend(ax):
+    return [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_labels_and_units_come_from_the_evaluation(labelled_run):
+    run_dir, written = labelled_run
+    text = _report(run_dir)
+    assert "°F" not in text and "temperature" not in text.lower()
+    assert "every state to 150 ± 3 mol/L" in text
+    assert "of concentration [mol/L] over position and time" in text
+    rows = {r[0]: r[1:] for r in _rows(text, "Results")}
+    assert rows["controller"] == ["expected cost ± std", "in band", "rms error", "time [s]", "saturated"]
+    assert rows["MPC (receding horizon) (`mpc`)"] == ["110 ± 2", "95.0%", "0.09", "2.5", "12.5%"]
+    assert rows["ROM feedback (`closed_loop`)"] == ["123.5 ± 4.57", "87.5%", "0.123", "0.0123", "n/a"]
+    assert rows["nominal only (`open_loop`)"][-2:] == ["n/a", "n/a"]
+    reading = text.split("## Reading the results", 1)[1]
+    assert "the expected cost of MPC (receding horizon) is 110 (-10.9%" in reading   # 110 / 123.456789 - 1
+
+
+def test_figures_use_the_labels_and_the_listed_colours(labelled_run):
+    run = load_run(labelled_run[0])
+    fig, _ = BUILDERS["mean_vs_nominal"](run)
+    ax = fig.axes[0]
+    assert ax.get_ylabel() == "concentration [mol/L]" and ax.get_xlabel() == "position [cm]"
+    mpc = next(line for line in ax.get_lines() if line.get_label().startswith("MPC (receding horizon), mean"))
+    assert to_hex(mpc.get_color()) == to_hex("C0")          # mpc is listed first
+    fig, _ = BUILDERS["error_at_0.4L"](run)
+    ax = fig.axes[0]
+    assert ax.get_ylabel() == "concentration error [mol/L]" and "x = 0.225 cm" in ax.get_title()
+    assert {"MPC (receding horizon): one run", "nominal only: one run"} <= set(_legend(ax))
+    fig, _ = BUILDERS["nominal_control"](run)
+    assert fig.axes[0].get_ylabel() == "inflow u"
+    fig, _ = BUILDERS["in_band_fraction"](run)
+    ticks = [t.get_text() for t in fig.axes[0].get_xticklabels()]
+    assert ticks == ["MPC\n(receding horizon)", "ROM feedback", "nominal only"]
+    assert [to_hex(p.get_facecolor()) for p in fig.axes[0].patches] == [to_hex(f"C{i}") for i in range(3)]
+
+
+def test_oracle_linearization_is_a_line_under_evaluate(labelled_run):
+    rows = _rows(_report(labelled_run[0]), "Timing")
+    names = [r[0] for r in rows]
+    i = names.index("evaluate")
+    assert names[i + 1] == "└ oracle linearization" and rows[i + 1][1:] == ["0.789", "—"]
+    assert dict((r[0], r[1:]) for r in rows)["total"] == ["4.51", "4,898"]    # not counted twice
+
+
+def test_an_old_evaluation_falls_back_to_generic_labels(full_run):
+    run_dir, _ = full_run
+    attrs = read_artifact(run_dir / "evaluation.h5", "evaluation").attrs
+    assert not set(NEW_ATTRS) & set(attrs)                  # written as before these attributes
+    run = load_run(run_dir)
+    fig, _ = BUILDERS["mean_vs_nominal"](run)
+    assert fig.axes[0].get_ylabel() == "state"
+    assert "closed_loop, mean of 20" in _legend(fig.axes[0])
+    fig, _ = BUILDERS["error_at_0.9L"](run)
+    assert fig.axes[0].get_ylabel() == "state error x - x_nominal"
+    assert "closed_loop: one run" in _legend(fig.axes[0])
+    assert BUILDERS["nominal_control"](run)[0].axes[0].get_ylabel() == "input u"
+    text = _report(run_dir)
+    assert "| `closed_loop` |" in text and "of state over position and time" in text
+    assert not list((run_dir / "figures").glob("field_*"))
+
+
+# --- a 2-D model: field maps ------------------------------------------------------------------
+
+GRID = (3, 4)
+
+
+@pytest.fixture(scope="module")
+def field_run(tmp_path_factory):
+    """A plate; its figures/ holds a stale 1-D figure that the plate cannot show."""
+    run_dir = _write_run(tmp_path_factory.mktemp("field"), grid=GRID, attrs={"state_name": "temperature",
+                                                                            "state_unit": "K"})
+    (run_dir / "figures").mkdir()
+    (run_dir / "figures" / "nominal_belief.png").write_bytes(PNG_MAGIC + b"stale")
+    return run_dir, render_report(run_dir)
+
+
+def test_a_plate_gets_field_maps_instead_of_profiles(field_run):
+    run_dir, written = field_run
+    shown = [name for name in BUILDERS if name not in ("nominal_belief", "mean_vs_nominal")]
+    assert [p.stem for p in written[:-1]] == shown
+    assert {"field_nominal", "field_mean", "field_std"} <= set(shown)
+    for path in written[:-1]:
+        assert path.read_bytes()[:8] == PNG_MAGIC, path
+    inlined = _inlined(run_dir)
+    assert inlined == [f"figures/{name}.png" for name in shown]
+    assert not (run_dir / "figures" / "nominal_belief.png").exists()      # stale: removed
+
+
+def test_rerender_overwrites_cleanly(field_run, reduced_run):
+    """The plate's run evaluated again on a rod, with other numbers and without the oracle: the
+    report follows, and the figures the run cannot show any more are removed."""
+    run_dir, written = reduced_run
+    assert {p.stem for p in field_run[1]} - {p.stem for p in written} == {"field_nominal", "field_mean", "field_std"}
+    assert not list((run_dir / "figures").glob("field_*"))
+    text = _report(run_dir)
+    assert "`oracle`" not in text and "246.9 ± 4.57" in text           # 2 x 123.456789
+    leftovers = [p.name for d in (run_dir, run_dir / "figures") for p in d.iterdir() if ".tmp." in p.name]
+    assert leftovers == []
+
+
+def _maps(fig):
+    return [ax for ax in fig.axes if ax.images]
+
+
+@pytest.mark.parametrize("name, dataset, colorbar", [
+    ("field_nominal", ("x",), "temperature [K]"),
+    ("field_mean", ("closed_loop", "state_mean"), "mean temperature [K]"),
+    ("field_std", ("closed_loop", "state_std"), "std of temperature [K]"),
+])
+def test_field_maps_are_the_states_on_the_grid(field_run, name, dataset, colorbar):
+    """Row = y, column = x (C order), at t = 0, the hold start and the end, extent from coords."""
+    run_dir, _ = field_run
+    kind = "nominal" if dataset == ("x",) else "evaluation"
+    data = read_artifact(run_dir / f"{kind}.h5", kind).data
+    for key in dataset:
+        data = data[key]
+    fig, caption = BUILDERS[name](load_run(run_dir))
+    maps = _maps(fig)
+    assert [ax.get_title() for ax in maps] == ["t = 0 s", "t = 3 s", "t = 6 s"]
+    for ax, k in zip(maps, (0, 6, 12)):
+        image = ax.images[0]
+        np.testing.assert_array_equal(image.get_array(), data[k].reshape(GRID))
+        assert image.origin == "lower"
+        np.testing.assert_allclose(image.get_extent(), [-0.05, 0.35, -0.1, 0.5])
+    assert maps[0].get_xlabel() == "x [m]" and maps[0].get_ylabel() == "y [m]"
+    bars = [ax for ax in fig.axes if not ax.images]
+    assert [ax.get_ylabel() for ax in bars] == [colorbar]
+
+
+def test_error_positions_on_a_plate(field_run):
+    """x = 0.1 col over 4 columns spans [0, 0.4], y = 0.2 row over 3 rows [0, 0.6]: 0.4 of the
+    domain is (0.16, 0.24) -> (col 2, row 1), 0.9 is (0.36, 0.54) -> (col 3, row 2)."""
+    run = load_run(field_run[0])
+    assert error_state(run.coords, 0.4) == 1 * 4 + 2
+    assert error_state(run.coords, 0.9) == 2 * 4 + 3
+    fig, _ = BUILDERS["error_at_0.4L"](run)
+    assert "(x, y) = (0.2, 0.2) m" in fig.axes[0].get_title()
+
+
+def _memory_run(rows, cols, steps=2, positions=True):
+    """A plate's Run built in memory (no files): what the field maps read, and little else."""
+    n_x = rows * cols
+    row, col = np.divmod(np.arange(n_x), cols)
+    state = np.stack([np.sin(row / 50.0) + col / cols + k for k in range(steps)])
+    small = {"u": np.zeros((steps - 1, 1)), "y": np.zeros((steps, 1))}
+    nominal = Artifact(Path("nominal.h5"), "nominal", {"x": state, **small}, {})
+    coords = np.stack([col * 1e-3, row * 1e-3], axis=1) if positions else np.arange(n_x, dtype=float)
+    evaluation = Artifact(Path("evaluation.h5"), "evaluation", {
+        "time": np.arange(steps) * 1.0, "coords": coords, "target": np.zeros(n_x),
+        "closed_loop": {"state_mean": state + 1.0, "state_std": np.abs(state)},
+    }, {"grid_shape": json.dumps([rows, cols]), "coords_unit": "m" if positions else "index",
+        "controllers": '["closed_loop"]'})
+    summary = {"controllers": {"closed_loop": {"expected_cost": 1.0, "cost_std": 0.0}}}
+    return build_run(Path("."), {"nominal": nominal, "rom": None, "gains": None, "evaluation": evaluation}, summary)
+
+
+def test_field_maps_of_a_large_grid_are_thinned():
+    """A 1000 x 1000 plate: each drawn map is a strided view of one time step."""
+    run = _memory_run(1000, 1000)
+    fig, _ = BUILDERS["field_mean"](run)
+    fig.canvas.draw()
+    mean = run.group("closed_loop")["state_mean"]
+    for ax, k in zip(_maps(fig), (0, 1)):
+        drawn = ax.images[0].get_array()
+        assert max(drawn.shape) <= MAX_PIXELS
+        np.testing.assert_array_equal(drawn, mean[k].reshape(1000, 1000)[::3, ::3])
+
+
+def test_a_grid_without_positions_is_mapped_on_its_indices():
+    run = _memory_run(3, 4, positions=False)
+    assert run.is_field
+    fig, _ = BUILDERS["field_nominal"](run)
+    ax = _maps(fig)[0]
+    np.testing.assert_allclose(ax.images[0].get_extent(), [-0.5, 3.5, -0.5, 2.5])
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("column index", "row index")
+    assert error_state(run.coords, 0.9) == 2 * 4 + 3
+
+
+# --- soc inspect ------------------------------------------------------------------------------
+
+def test_inspect_reports_the_sample_std_of_the_cost(full_run):
+    path = full_run[0] / "evaluation.h5"
+    groups = read_artifact(path, "evaluation").data
+    lines = describe(path, show_config=False).splitlines()
+    for name in ("closed_loop", "open_loop", "oracle"):
+        cost = groups[name]["cost"]
+        sample, population = f"{np.std(cost, ddof=1):.3g}", f"{np.std(cost):.3g}"
+        assert sample != population                          # the check tells them apart
+        line = next(line for line in lines if line.startswith(f"{name}:"))
+        assert f"+/- {sample} " in line, line
+
+
+def test_inspect_seed_and_overrides(full_run, tmp_path):
+    run_dir = tmp_path / "copy"
+    shutil.copytree(full_run[0], run_dir)
+    assert "; seed 0" in describe(run_dir / "nominal.h5", show_config=False)
+    path = run_dir / "gains.h5"
+    with h5py.File(path, "r+") as fh:            # as written before a missing seed meant "none"
+        fh.attrs["seed"] = -1
+    text = describe(path, show_config=False)
+    assert "seed -1" not in text and "; seed: none (this stage draws no random numbers)" in text
+    assert "overrides" not in text
+    with h5py.File(path, "r+") as fh:
+        del fh.attrs["seed"]
+        fh.attrs["overrides"] = json.dumps({"optimize.seed": 5, "evaluate.controllers": ["mpc"]})
+    lines = describe(path, show_config=False).splitlines()
+    assert any(line.endswith("; seed: none (this stage draws no random numbers)") for line in lines)
+    line = next(line for line in lines if line.startswith("overrides"))
+    assert line.startswith("overrides (command line): ")
+    assert "optimize.seed = 5" in line and 'evaluate.controllers = ["mpc"]' in line

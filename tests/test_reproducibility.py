@@ -94,6 +94,9 @@ def test_batch_sizes_do_not_change_a_bit(runs, variant):
     assert np.all(s_other >= s_ref)
     # the summary's headline numbers come from the same bits
     summary = [json.loads((runs[n] / "summary.json").read_text()) for n in ("default", variant)]
+    for part in summary:  # wall times differ from run to run
+        for metrics in part["controllers"].values():
+            metrics.pop("seconds")
     assert summary[0]["controllers"] == summary[1]["controllers"]
     assert summary[0]["rom"] == summary[1]["rom"]
 

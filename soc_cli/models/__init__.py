@@ -8,22 +8,59 @@ A model is a noise-free simulator, batch-first (DESIGN.md "Model plugin interfac
     observe(x (B, n_x)) -> (B, n_y)
 
 :func:`build_model` returns a :class:`CheckedModel`, which checks shapes, dtype and finiteness of
-everything the model returns and turns a model's own exception into a :class:`ModelError`
-naming the call and the time step. Stages only ever see a ``CheckedModel``.
+everything the model returns, turns a model's own exception into a :class:`ModelError` naming
+the call and the time step, and validates the optional metadata once. Stages only ever see a
+``CheckedModel``.
+
+Model sources
+-------------
+``{"name": NAME, "params": {...}}``
+    A built-in of :data:`BUILTIN_MODELS`, constructed with ``params``.
+``{"factory": "package.module:callable", "params": {...}}``
+    ``package.module`` is imported from the installed packages (``sys.path``); when its
+    top-level package is not there, from beside the config file (``base_dir``), then from the
+    working directory. That directory is put first on ``sys.path`` while the module is
+    imported and the factory called, and taken off again.
+``{"factory": "path/to/file.py:callable", "params": {...}}``
+    The part before the last colon ends in ``.py``: a file. A relative path is looked up
+    beside the config file, then in the working directory; an absolute one is taken as given.
+    The file is loaded under a name derived from its resolved path (the same file always gives
+    the same module, registered in ``sys.modules`` so dataclasses and pickle work); its own
+    directory is first on ``sys.path`` while it is imported and the factory called, so it can
+    import its sibling modules.
+
+Either way ``callable(**params)`` must return a model. Without ``base_dir`` (a spec that comes
+from no config file) the search is the installed packages, then the working directory.
+
+Errors
+------
+Every failure is a :class:`~soc_cli.errors.ModelError` of one line, for example::
+
+    model.factory: cannot import module 'heat2d' (looked in the installed packages,
+        /abs/configs (beside the config) and /abs/cwd (the working directory))
+    model.factory: file 'plugins/plate.py' not found (looked in /abs/configs (beside the
+        config) and /abs/cwd (the working directory))
+    model.factory: importing 'plate' (/abs/configs/plugins/plate.py) raised
+        ModuleNotFoundError: No module named 'foo'
+    model.factory: module 'plate' (/abs/configs/plugins/plate.py) has no callable 'make'
+
+(each on one line). A module name, unlike a file, is cached by Python under that name: once
+``mymodels`` is imported, another config's ``mymodels`` resolves to the same module.
 """
 
 from __future__ import annotations
 
-import importlib
 import inspect
 import os
-import sys
+from contextlib import ExitStack
 from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..errors import ModelError, NumericalError
+from ..errors import ModelError
+from .checked import CheckedModel
 from .heat1d import Heat1D
+from .loading import load_factory
 
 __all__ = ["Model", "CheckedModel", "build_model", "BUILTIN_MODELS"]
 
@@ -45,99 +82,6 @@ class Model(Protocol):
 BUILTIN_MODELS: Mapping[str, Callable[..., Any]] = {"heat1d": Heat1D}
 
 
-class CheckedModel:
-    """A model wrapped with the framework's checks (shapes, dtype, finiteness, exceptions).
-
-    Parameters
-    ----------
-    inner : object
-        Anything with the attributes and methods of :class:`Model`.
-    label : str
-        How messages name the model (``heat1d`` or the factory string).
-    """
-
-    def __init__(self, inner: Any, label: str) -> None:
-        self.inner = inner
-        self.label = label
-        for attr in ("n_x", "n_u", "n_y"):
-            value = getattr(inner, attr, None)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-                raise ModelError(f"model {label}: attribute {attr} must be a positive integer, got {value!r}")
-        dt = getattr(inner, "dt", None)
-        if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating)) or not np.isfinite(dt) or dt <= 0:
-            raise ModelError(f"model {label}: attribute dt must be a positive finite number, got {dt!r}")
-        for name in ("initial_state", "step", "observe"):
-            if not callable(getattr(inner, name, None)):
-                raise ModelError(f"model {label}: has no method {name}() (see the model plugin interface in README)")
-        self.n_x, self.n_u, self.n_y, self.dt = int(inner.n_x), int(inner.n_u), int(inner.n_y), float(dt)
-        self._last_k: int | None = None  # time of the state observe() is given, for messages
-        x0 = self._call("initial_state()", inner.initial_state)
-        self._x0 = self._check(x0, (self.n_x,), "initial_state()", None)
-        self._x0.setflags(write=False)
-        self.coords = self._optional_vector("coords", self.n_x)
-        self.u_lower = self._optional_vector("u_lower", self.n_u)
-        self.u_upper = self._optional_vector("u_upper", self.n_u)
-        self.input_names = list(getattr(inner, "input_names", None) or [f"u{i}" for i in range(self.n_u)])
-        self.output_names = list(getattr(inner, "output_names", None) or [f"y{i}" for i in range(self.n_y)])
-
-    def _optional_vector(self, name: str, n: int) -> np.ndarray | None:
-        value = getattr(self.inner, name, None)
-        if value is None:
-            return None
-        arr = np.asarray(value, dtype=float)
-        if arr.shape != (n,):
-            raise ModelError(f"model {self.label}: optional attribute {name} must have shape ({n},), got {arr.shape}")
-        return arr
-
-    def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
-        try:
-            return fn(*args)
-        except ModelError:
-            raise
-        except Exception as err:  # a plugin's own failure is bad input, not our bug
-            raise ModelError(f"model {self.label}: {what} raised {type(err).__name__}: {err}") from err
-
-    def _check(self, out: Any, shape: tuple[int, ...], what: str, k: int | None) -> np.ndarray:
-        if not isinstance(out, np.ndarray):
-            raise ModelError(f"model {self.label}: {what} must return a numpy array of shape {shape}, got {type(out).__name__}")
-        if out.shape != shape:
-            raise ModelError(f"model {self.label}: {what} returned shape {out.shape}, expected {shape}")
-        if out.dtype != np.float64:
-            if not np.issubdtype(out.dtype, np.number) or np.iscomplexobj(out):
-                raise ModelError(f"model {self.label}: {what} returned dtype {out.dtype}, expected float64")
-            out = out.astype(np.float64)
-        if not np.isfinite(out).all():
-            where = f" at k={k}" if k is not None else ""
-            raise NumericalError(
-                f"model {self.label}: {what} returned non-finite values{where} "
-                "(the simulation diverged; try smaller controls, bounds or noise)"
-            )
-        return out
-
-    def initial_state(self) -> np.ndarray:
-        return self._x0.copy()
-
-    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """``(B, n_x), (B, n_u) -> (B, n_x)``; checked."""
-        if not np.isfinite(u).all():
-            raise NumericalError(
-                f"the controls given to model {self.label} at k={k} are not finite "
-                "(a corrupt upstream artifact, or gains that blew up; rerun the stage that made them)"
-            )
-        out = self._call(f"step(x, u, k={k})", self.inner.step, x, u, k)
-        self._last_k = k + 1  # observe() has no k; name the time of the state it is given
-        return self._check(out, x.shape, f"step(x, u, k={k})", k)
-
-    def observe(self, x: np.ndarray) -> np.ndarray:
-        """``(B, n_x) -> (B, n_y)``; checked."""
-        out = self._call("observe(x)", self.inner.observe, x)
-        return self._check(out, (x.shape[0], self.n_y), "observe(x)", self._last_k)
-
-    def default_cost(self) -> dict | None:
-        fn = getattr(self.inner, "default_cost", None)
-        return dict(fn()) if callable(fn) else None
-
-
 def _construct(factory: Callable[..., Any], params: Mapping[str, Any], label: str) -> Any:
     try:
         inspect.signature(factory).bind(**params)
@@ -153,47 +97,46 @@ def _construct(factory: Callable[..., Any], params: Mapping[str, Any], label: st
         raise ModelError(f"model {label}: constructing it raised {type(err).__name__}: {err}") from err
 
 
-def _import_from_here(module_name: str):
-    """Import a factory's module; also from the working directory, as a user expects of
-    ``factory: "mymodels.slab:make"`` next to their config (the console script's own path does
-    not include it)."""
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        here = os.getcwd()
-        if err.name != module_name.split(".")[0] or here in sys.path:
-            raise
-        sys.path.append(here)
-        return importlib.import_module(module_name)
-
-
-def build_model(spec: Any) -> CheckedModel:
+def build_model(spec: Any, base_dir: str | os.PathLike[str] | None = None) -> CheckedModel:
     """Build a model from a ``model`` config section (or a plain dict of it).
 
-    ``{"name": "heat1d", "params": {...}}`` takes a built-in; ``{"factory": "pkg.mod:fn",
-    "params": {...}}`` imports ``pkg.mod`` and calls ``fn(**params)``.
+    Parameters
+    ----------
+    spec : ModelSection or mapping
+        ``{"name": "heat1d", "params": {...}}`` for a built-in, or ``{"factory": "pkg.mod:fn"
+        | "path/to/file.py:fn", "params": {...}}`` for a plugin (module docstring).
+    base_dir : str or path-like, optional
+        The directory of the config file: a factory is looked up there before the working
+        directory. None: the installed packages, then the working directory.
+
+    Returns
+    -------
+    CheckedModel
+        With ``spec`` (a plain copy of the section) and ``base_dir`` (absolute, or None), so that
+        ``build_model(m.spec, base_dir=m.base_dir)`` rebuilds the same model.
+
+    Raises
+    ------
+    ModelError
+        The factory cannot be found or imported, the parameters do not fit, or the model breaks
+        the plugin interface.
     """
     if hasattr(spec, "model_dump"):
         spec = spec.model_dump()
     spec = dict(spec)
     params = dict(spec.get("params") or {})
-    factory_path = spec.get("factory")
-    if factory_path:
-        module_name, _, attr = factory_path.partition(":")
-        if not module_name or not attr:
-            raise ModelError(f"model.factory: expected 'package.module:callable', got {factory_path!r}")
-        try:
-            module = _import_from_here(module_name)
-        except Exception as err:
-            raise ModelError(f"model.factory: cannot import module {module_name!r} ({type(err).__name__}: {err})") from None
-        factory = getattr(module, attr, None)
-        if not callable(factory):
-            raise ModelError(f"model.factory: module {module_name!r} has no callable {attr!r}")
-        label = factory_path
-    else:
-        name = spec.get("name") or "heat1d"
-        if name not in BUILTIN_MODELS:
-            raise ModelError(f"model.name: unknown model {name!r}; built-ins are {', '.join(sorted(BUILTIN_MODELS))} (or use model.factory)")
-        factory, label = BUILTIN_MODELS[name], name
-    inner = _construct(factory, params, label)
-    return CheckedModel(inner, label)
+    base = None if base_dir is None else os.path.abspath(os.fspath(base_dir))
+    if base is not None and os.path.isfile(base):
+        raise ValueError(f"build_model: base_dir must be the config file's directory, got the file {base}")
+    with ExitStack() as stack:  # a plugin's directory stays on sys.path until it is built
+        factory_text = spec.get("factory")
+        if factory_text:
+            factory, label = load_factory(factory_text, base, stack), factory_text
+        else:
+            name = spec.get("name") or "heat1d"
+            if name not in BUILTIN_MODELS:
+                raise ModelError(f"model.name: unknown model {name!r}; built-ins are "
+                                 f"{', '.join(sorted(BUILTIN_MODELS))} (or use model.factory)")
+            factory, label = BUILTIN_MODELS[name], name
+        inner = _construct(factory, params, label)
+        return CheckedModel(inner, label, spec=spec, base_dir=base)

@@ -45,7 +45,18 @@ class Heat1D:
         Peak heating rate per unit input [F/s].
     sensor_nodes : sequence of int, optional
         Grid nodes read by the sensors; default the heater nodes.
+
+    Attributes
+    ----------
+    coords : ndarray
+        ``(n_x,)`` grid positions [m]; with ``coords_unit``, ``state_name``, ``state_unit`` and
+        ``input_name`` the optional metadata of the plugin interface (labels of plots and artifacts).
     """
+
+    state_name = "temperature"
+    state_unit = "°F"
+    input_name = "heater input"
+    coords_unit = "m"
 
     def __init__(
         self,

@@ -72,18 +72,6 @@ class TaskCost:
         """``control_weight ||u||^2`` for ``u (B, n_u)`` -> ``(B,)``."""
         return self.control_weight * np.sum(u * u, axis=-1)
 
-    def trajectory_cost(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Realized task cost of trajectories ``x (B, N+1, n_x)``, ``u (B, N, n_u)`` -> ``(B,)``."""
-        dev = np.mean((x[:, 1:] - self.target) ** 2, axis=-1)
-        return dev @ self.weights[1:] + self.control_weight * np.sum(u * u, axis=(1, 2))
-
-    def in_band(self, x: np.ndarray) -> np.ndarray | None:
-        """Whether each trajectory ``x (B, N+1, n_x)`` stays in the band over the hold window."""
-        if self.band is None:
-            return None
-        dev = np.abs(x[:, self.hold] - self.target)
-        return np.all(dev <= self.band, axis=(1, 2))
-
     def clip(self, u: np.ndarray) -> np.ndarray:
         """Project controls onto the bounds (no-op without bounds)."""
         lo = -np.inf if self.u_lower is None else self.u_lower

@@ -213,8 +213,8 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
             gain_in = np.linalg.solve(Py, np.swapaxes(innov, 1, 2))  # (a, n_y, m)
         except np.linalg.LinAlgError:
             raise NumericalError(
-                f"optimize: EnKF innovation covariance is singular at k={k + 1} "
-                "(noise.measurement_cov must be positive definite)"
+                f"EnKF: the innovation covariance cov(h(x)) + V is singular at k={k + 1} "
+                "(V must be positive definite)"
             ) from None
         Xf[:, :m] = Ex + member_update(Ax, Ay, gain_in)
         X[:active] = Xf

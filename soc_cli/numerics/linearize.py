@@ -1,17 +1,20 @@
 """Jacobians of a black box along a trajectory, by central finite differences.
 
 For the ``oracle`` baseline only: it forms ``n_x x n_x`` matrices, so it is meant for small
-``n_x`` (the evaluate stage refuses above ``evaluate.oracle_max_states``).
+``n_x`` (the evaluate stage refuses it above a state limit).
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import numpy as np
 
 __all__ = ["jacobians"]
 
 
-def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6,
+              progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """``A_k = df/dx``, ``B_k = df/du`` at ``(x_k, u_k)`` and ``C_k = dh/dx`` at ``x_k``.
 
     Parameters
@@ -20,6 +23,8 @@ def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6) -> tu
     x : (N+1, n_x) trajectory; ``u`` : (N, n_u) controls
     rel_step : float
         Perturbation ``eps = rel_step * max(1, max|x|)`` (central differences: O(eps^2)).
+    progress : callable ``(k)`` or None
+        Called after each time step (``2 (n_x + n_u)`` rollout-steps each).
 
     Returns
     -------
@@ -45,4 +50,8 @@ def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6) -> tu
         steps += X.shape[0]
         A[k] = ((F[:n_x] - F[n_x:2 * n_x]) / (2 * eps)).T
         B[k] = ((F[2 * n_x:2 * n_x + n_u] - F[2 * n_x + n_u:]) / (2 * eps)).T
+        if progress is not None:
+            progress(k + 1)
+    if progress is not None:
+        progress(N + 1)
     return A, B, C, steps

@@ -156,13 +156,13 @@ def lqr_gains(
     S = np.zeros((N + 1, r, r))
     S[N] = 0.5 * (Q_N + Q_N.T)
     _check_psd(_LQR, N, "S_N = Q_N", S[N], np.linalg.norm(S[N]),
-               "the terminal weight (design.terminal_weight) must be positive semi-definite")
+               "the terminal weight Q_N must be positive semi-definite")
     for k in range(N - 1, -1, -1):
         SB = S[k + 1] @ B[k]
         G = R[k] + B[k].T @ SB
         factor = _factor_pd(
             _LQR, k, "R + B'S B", 0.5 * (G + G.T),
-            "increase design.control_weight (R must be positive definite)",
+            "R must be positive definite (increase it)",
         )
         L[k] = cho_solve(factor, SB.T @ A[k])
         ASA = A[k].T @ S[k + 1] @ A[k]
@@ -170,8 +170,8 @@ def lqr_gains(
         S[k] = 0.5 * (S_k + S_k.T)
         _check_psd(
             _LQR, k, "cost-to-go S", S[k], np.linalg.norm(Q[k]) + np.linalg.norm(ASA),
-            "the state weights (design.output_weight) must be positive semi-definite; "
-            "otherwise the ROM is too ill-conditioned (lower the order or raise rank_tol)",
+            "the state weights Q must be positive semi-definite; "
+            "otherwise the model is too ill-conditioned (for a ROM: lower its order)",
         )
     return L, S
 
@@ -242,7 +242,7 @@ def kalman_gains(
     P = np.zeros((N + 1, r, r))
     P[0] = 0.5 * (P_0 + P_0.T)
     _check_psd(_KF, 0, "P_0", P[0], np.linalg.norm(P[0]),
-               "the initial covariance (design.initial_cov) must be positive semi-definite")
+               "the initial covariance P_0 must be positive semi-definite")
     for k in range(N):
         P_minus = A[k] @ P[k] @ A[k].T + B[k] @ W @ B[k].T
         P_minus = 0.5 * (P_minus + P_minus.T)
@@ -250,7 +250,7 @@ def kalman_gains(
         S_y = CP @ C[k + 1].T + V
         factor = _factor_pd(
             _KF, k + 1, "innovation covariance C P C' + V", 0.5 * (S_y + S_y.T),
-            "noise.measurement_cov must be positive definite (the sensors may see no state "
+            "V must be positive definite (the sensors may see no state "
             "at this step)",
         )
         # S_y is symmetric, so P_minus C' S_y^{-1} = (S_y^{-1} C P_minus)'.
@@ -259,8 +259,8 @@ def kalman_gains(
         P[k + 1] = 0.5 * (P_next + P_next.T)
         _check_psd(
             _KF, k + 1, "covariance P", P[k + 1], np.linalg.norm(P_minus),
-            "noise.process_cov must be positive semi-definite; otherwise the ROM is too "
-            "ill-conditioned (lower the order or raise rank_tol)",
+            "W must be positive semi-definite; otherwise the model is too "
+            "ill-conditioned (for a ROM: lower its order)",
         )
     return K, P
 

@@ -17,49 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .lqg import kalman_step
-
-__all__ = ["OpenLoop", "LQGController", "RunNoise", "MonteCarloStats", "simulate", "BLOCK"]
+__all__ = ["RunNoise", "MonteCarloStats", "simulate", "BLOCK"]
 
 BLOCK = 50  # runs per statistics block (batch sizes are rounded to a multiple of it)
-
-
-class OpenLoop:
-    """The nominal control alone: ``du = 0``."""
-
-    def __init__(self, n_u: int) -> None:
-        self.n_u = n_u
-
-    def reset(self, runs: int) -> None:
-        self.runs = runs
-
-    def control(self, k: int) -> np.ndarray:
-        return np.zeros((self.runs, self.n_u))
-
-    def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
-        pass
-
-
-class LQGController:
-    """``du_k = -L_k da_hat_k`` with the Kalman update of DESIGN.md (eq. (k_1)).
-
-    Parameters
-    ----------
-    A : (N, r, r); B : (N, r, n_u); C : (N+1, n_y, r); L : (N, n_u, r); K : (N+1, r, n_y)
-    """
-
-    def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, L: np.ndarray, K: np.ndarray) -> None:
-        self.A, self.B, self.C, self.L, self.K = A, B, C, L, K
-
-    def reset(self, runs: int) -> None:
-        self.da_hat = np.zeros((runs, self.A.shape[1]))
-
-    def control(self, k: int) -> np.ndarray:
-        # einsum, not BLAS: batch-size-invariant bits (see lqg.kalman_step).
-        return -np.einsum("rj,ij->ri", self.da_hat, self.L[k])
-
-    def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
-        self.da_hat = kalman_step(self.da_hat, du, dy_next, self.A[k], self.B[k], self.C[k + 1], self.K[k + 1])
 
 
 @dataclass(frozen=True)
@@ -127,7 +87,7 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
     Parameters
     ----------
     model : black box (``step``, ``observe``)
-    controller : OpenLoop or LQGController (``reset``, ``control``, ``update``)
+    controller : a :class:`soc_cli.numerics.controllers.Controller` (``reset``, ``control``, ``update``)
     x_nom : (N+1, n_x) noise-free nominal state; ``u_nom (N, n_u)``; ``y_nom (N+1, n_y)``
     cost : TaskCost (``state_term``, ``control_term``, ``band``, ``hold``, ``target``)
     runs, seed : int

@@ -14,18 +14,25 @@ gd
     without bounds it is the paper's iteration exactly.
 lbfgsb
     L-BFGS-B (scipy) on the knot values with the control bounds; same finite-difference gradient.
+gauss_newton
+    Bounded Gauss-Newton on the residuals whose squared norm is the cost.
+
+Every method is one entry of :data:`OPTIMIZERS` (its run function, the objective it needs, its
+default knot spacing, its memory); the config's ``optimize.method``, the preflight and the
+optimize stage all read that table. ``auto`` is :func:`select_method`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 from scipy.optimize import minimize
 
 __all__ = ["KnotBasis", "Objective", "ResidualObjective", "OptimizeResult", "gradient_descent", "lbfgsb",
-           "gauss_newton"]
+           "gauss_newton", "Settings", "OptimizerSpec", "OPTIMIZERS", "OBJECTIVES", "MEMORY_BUDGET",
+           "select_method", "n_parameters"]
 
 
 @dataclass(frozen=True)
@@ -62,10 +69,6 @@ class KnotBasis:
         """For each knot, the first time step its hat function is non-zero."""
         knots = self.knots
         return np.concatenate([[0], knots[:-1] + 1])
-
-    def fit(self, U: np.ndarray) -> np.ndarray:
-        """Knot values that reproduce ``U (N, n_u)`` at the knots."""
-        return U[self.knots]
 
 
 def perturbations(z: np.ndarray, h: float, upper: np.ndarray | None, basis: KnotBasis,
@@ -138,11 +141,6 @@ class Objective(_Perturbed):
         self.model_steps += steps
         self.evaluations += 1
         return float(cost[0]), ((cost[1:] - cost[0]) / step).reshape(z.shape)
-
-    def value(self, z: np.ndarray) -> float:
-        cost, steps = self.evaluate(self.controls(z)[None], np.zeros(1, dtype=int))
-        self.model_steps += steps
-        return float(cost[0])
 
 
 @dataclass
@@ -342,3 +340,87 @@ def gauss_newton(obj: ResidualObjective, z0: np.ndarray, tol: float, max_iter: i
         pass
     return OptimizeResult(best["z"], float(best["J"]), len(costs) - 1, converged, message,
                           np.array(costs), np.array(steps, dtype=np.int64))
+
+
+# -- the registry ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What a method may read of ``optimize.*``: iterations, tolerance, gd's step size."""
+
+    max_iter: int
+    tol: float
+    step_size: float
+
+
+@dataclass(frozen=True)
+class OptimizerSpec:
+    """One optimizer: how to run it and the facts the preflight needs.
+
+    Attributes
+    ----------
+    run : ``(objective, z0 (n_knots, n_u), Settings, progress) -> OptimizeResult``
+    objective : ``"scalar"`` (:class:`Objective`: cost and gradient) or ``"residual"``
+        (:class:`ResidualObjective`: residuals and their Jacobian); see :data:`OBJECTIVES`.
+    knot_spacing : its default control parameterization (``optimize.knot_spacing: null``)
+    memory_bytes : ``(P, N, n_x, n_u) -> bytes`` the method holds beyond the rollouts, for
+        ``P`` parameters; the preflight refuses a method above :data:`MEMORY_BUDGET`
+    auto_rank : ``auto`` takes the lowest-ranked method whose memory fits (None: never)
+    summary : one line for the docs and messages
+    """
+
+    run: Callable[..., OptimizeResult]
+    objective: Literal["scalar", "residual"]
+    knot_spacing: int
+    memory_bytes: Callable[[int, int, int, int], int]
+    auto_rank: int | None
+    summary: str
+
+
+def _jacobian_bytes(P: int, N: int, n_x: int, n_u: int) -> int:
+    """The residual Jacobian, (P + 1) x N (n_x + 1 + n_u) floats, held twice while assembled."""
+    return 2 * (P + 1) * N * (n_x + 1 + n_u) * 8
+
+
+OPTIMIZERS: dict[str, OptimizerSpec] = {
+    "gauss_newton": OptimizerSpec(
+        run=lambda obj, z0, s, progress: gauss_newton(obj, z0, s.tol, s.max_iter, progress),
+        objective="residual", knot_spacing=10, memory_bytes=_jacobian_bytes, auto_rank=0,
+        summary="bounded Gauss-Newton (scipy least_squares, dogbox) on the EnKF cost's residuals",
+    ),
+    "lbfgsb": OptimizerSpec(
+        run=lambda obj, z0, s, progress: lbfgsb(obj, z0, s.tol, s.max_iter, progress),
+        objective="scalar", knot_spacing=10, memory_bytes=lambda P, N, n_x, n_u: 43 * P * 8, auto_rank=1,
+        summary="L-BFGS-B on the knot values with the control bounds",
+    ),
+    "gd": OptimizerSpec(
+        run=lambda obj, z0, s, progress: gradient_descent(obj, z0, s.step_size, s.tol, s.max_iter, progress),
+        objective="scalar", knot_spacing=1, memory_bytes=lambda P, N, n_x, n_u: 3 * P * 8, auto_rank=None,
+        summary="the paper's Algorithm 1 (projected gradient descent), the reference",
+    ),
+}
+
+# The objective each kind of method optimizes.
+OBJECTIVES: dict[str, type[_Perturbed]] = {"scalar": Objective, "residual": ResidualObjective}
+
+MEMORY_BUDGET = 4 * 2**30
+
+
+def n_parameters(N: int, n_u: int, spacing: int) -> int:
+    """Knot values of the control parameterization: ``n_knots * n_u``."""
+    return KnotBasis(N, spacing).knots.size * n_u
+
+
+def select_method(N: int, n_x: int, n_u: int, spacing: int | None, budget: int = MEMORY_BUDGET) -> str:
+    """``auto``: the lowest-ranked registered method whose memory fits ``budget``.
+
+    ``spacing``: the configured knot spacing, or None for each method's own.
+    """
+    ranked = sorted((spec.auto_rank, name) for name, spec in OPTIMIZERS.items() if spec.auto_rank is not None)
+    for _, name in ranked:
+        spec = OPTIMIZERS[name]
+        P = n_parameters(N, n_u, spacing or spec.knot_spacing)
+        if spec.memory_bytes(P, N, n_x, n_u) <= budget:
+            return name
+    raise ValueError(f"select_method: no registered method fits {budget} bytes for n_x = {n_x}, N = {N}")

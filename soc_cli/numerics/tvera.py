@@ -343,7 +343,7 @@ def tvera(
         raise NumericalError(
             "TV-ERA (tvera): every Hankel matrix is below the thresholds (order 0 at all k); "
             "the experiments show no input-output response above round-off (increase the "
-            "impulse, lower identify.rank_tol, or check that the sensors see the actuators)"
+            "impulse, lower rank_tol, or check that the sensors see the actuators)"
         )
 
     # O_k = U_n S_n^{1/2}, R_{k-1} = S_n^{1/2} V_n'; only kept singular values (> 0) are
@@ -362,7 +362,7 @@ def tvera(
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
         raise NumericalError(
             "TV-ERA (tvera): non-finite ROM matrices; singular values too close to zero were "
-            "kept (raise identify.rank_tol or use the round-off floor)"
+            "kept (raise rank_tol or use the round-off floor)"
         )
     return Realization(A=A, B=B, C=C, order=n, singular_values=s)
 

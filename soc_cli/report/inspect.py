@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ..artifacts import SCHEMAS, read_artifact, schema_of
-from ..errors import ArtifactError
+from ..artifacts import load_artifact
 
 __all__ = ["describe"]
 
@@ -78,8 +79,10 @@ def _evaluation(art) -> list[str]:
     for name, group in art.data.items():
         if not isinstance(group, dict) or "cost" not in group:
             continue
-        cost = np.asarray(group["cost"])
-        line = f"{name}: expected cost {cost.mean():.6g} +/- {cost.std():.3g} over {cost.size} runs"
+        cost = np.asarray(group["cost"], float)
+        # The sample std, as summary.json reports it.
+        std = cost.std(ddof=1) if cost.size > 1 else 0.0
+        line = f"{name}: expected cost {cost.mean():.6g} +/- {std:.3g} (std) over {cost.size} runs"
         if "in_band" in group:
             line += f", in band {np.mean(group['in_band']):.1%}"
         lines.append(line)
@@ -89,23 +92,50 @@ def _evaluation(art) -> list[str]:
 _DETAIL = {"nominal": _nominal, "rom": _rom, "gains": _gains, "evaluation": _evaluation}
 
 
+def _seed(value: Any) -> str:
+    # Artifacts of a stage without randomness carry no seed (older ones: -1).
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0:
+        return f"seed {int(value)}"
+    return "seed: none (this stage draws no random numbers)"
+
+
+def _overrides(value: Any) -> str | None:
+    """The command-line overrides line, or None when there were none."""
+    if isinstance(value, str):
+        try:
+            value = json.loads(value)
+        except ValueError:
+            return f"overrides (command line): {value}"
+    if not value:
+        return None
+    if not isinstance(value, dict):
+        return f"overrides (command line): {value}"
+    shown = (f"{key} = {v if isinstance(v, str) else json.dumps(v)}" for key, v in value.items())
+    return "overrides (command line): " + ", ".join(shown)
+
+
 def describe(path: str | Path, show_config: bool = True) -> str:
-    """A text summary of the artifact at ``path`` (any kind)."""
+    """A text summary of the artifact at ``path`` (any kind).
+
+    Raises
+    ------
+    ArtifactError
+        Not found, not HDF5, not a soc artifact, or damaged.
+    """
     path = Path(path)
-    schema = schema_of(path)
-    kind = next((k for k, s in SCHEMAS.items() if s == schema), None)
-    if kind is None:
-        raise ArtifactError(f"{path}: schema {schema!r} is not a soc artifact schema (known: {', '.join(SCHEMAS.values())})")
-    art = read_artifact(path, kind)
+    art = load_artifact(path)
     a = art.attrs
     lines = [
-        f"{path}: {schema}",
-        f"created {a.get('created')} by soc {a.get('soc_version')}; seed {a.get('seed')}",
+        f"{path}: {a.get('schema')}",
+        f"created {a.get('created')} by soc {a.get('soc_version')}; {_seed(a.get('seed'))}",
         f"config_sha256 {a.get('config_sha256')}",
     ]
+    overrides = _overrides(a.get("overrides"))
+    if overrides:
+        lines.append(overrides)
     for name, sha in art.upstream.items():
         lines.append(f"upstream {name} sha256 {sha}")
-    lines += _DETAIL[kind](art)
+    lines += _DETAIL[art.kind](art)
     lines.append("datasets:")
     lines += [_fmt_array(name, value) for name, value in art.data.items()]
     if show_config:

@@ -1,4 +1,4 @@
-"""Stages: bind config and artifacts to the numerics (load -> compute -> write).
+"""Stages: bind config and artifacts to the numerics (check -> load -> compute -> write).
 
 One function per stage, each taking a config and a run directory::
 
@@ -7,12 +7,18 @@ One function per stage, each taking a config and a run directory::
     run_design(cfg, run_dir)     -> gains.h5
     run_evaluate(cfg, run_dir)   -> evaluation.h5, summary.json, report.md, figures/
     run_pipeline(cfg, run_dir)   -> the stages in order, skipping fresh ones
+
+Each takes ``progress=Progress()`` (stderr output; default silent) and ``force=False`` (go on
+past a stale upstream artifact, with a warning) and returns a :class:`StageResult`.
 """
 
+from .common import StageResult
 from .design import run_design
 from .evaluate import run_evaluate
 from .identify import run_identify
 from .optimize import run_optimize
-from .pipeline import run_pipeline
+from .pipeline import PipelineStep, run_pipeline
+from .problem import Problem, build_problem
 
-__all__ = ["run_optimize", "run_identify", "run_design", "run_evaluate", "run_pipeline"]
+__all__ = ["run_optimize", "run_identify", "run_design", "run_evaluate", "run_pipeline", "StageResult",
+           "PipelineStep", "Problem", "build_problem"]

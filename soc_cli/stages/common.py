@@ -1,47 +1,60 @@
-"""What every stage shares: run directories, provenance, upstream checks, cost resolution."""
+"""What every stage shares: the order of its checks, run directories, the upstream chain,
+provenance.
+
+A stage runs in this order (:func:`run_stage`), so that each mistake is reported as itself:
+
+1. the model is built and the config resolved against it (:func:`~.problem.build_problem`),
+   and the stage's own settings are checked — no artifact is opened yet;
+2. the run directory must exist (optimize creates it, and removes it again if it fails before
+   writing anything into a directory it created);
+3. every artifact upstream of the stage, transitively, is checked against the config and
+   against the files it was made from (:func:`check_chain`); the first stale one is named with
+   the command that refreshes it (``--force`` goes on with a warning instead);
+4. the stage computes and writes its artifact atomically.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
-from dataclasses import dataclass
+import re
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import yaml
 
-from ..artifacts import (FILENAMES, STAGE_OF, Artifact, Provenance, clean_temporaries, file_sha256,
-                         read_artifact)
-from ..config import STAGE_SECTIONS, Config, resolve_matrix, section_hash
-from ..errors import ArtifactError, ConfigError
-from ..models import CheckedModel
-from ..numerics.cost import TaskCost
+from ..artifacts import Artifact, Header, Provenance, clean_temporaries, file_sha256, read_artifact, read_header
+from ..config import Config, section_hash
+from ..errors import ArtifactError, ConfigError, NumericalError
+from ..facts import BY_KIND, STAGE, STAGES, StageFacts, ancestors
+from ..models import CheckedModel, build_model
+from ..progress import QUIET, Progress
+from .problem import Problem, build_problem
 
-__all__ = ["cost_settings", "expect_shapes", "prepare_run_dir", "provenance", "load_upstream", "resolve_cost", "GENERIC_COST",
-           "matrix_sqrt", "batch_limit", "UPSTREAM"]
-
-# Which artifacts each stage reads.
-UPSTREAM: dict[str, tuple[str, ...]] = {
-    "optimize": (),
-    "identify": ("nominal",),
-    "design": ("rom",),
-    "evaluate": ("nominal", "rom", "gains"),
-}
-
-# A plugin model without a cost of its own (DESIGN.md "Cost defaults"): hold the initial state.
-GENERIC_COST = {
-    "target": "initial",
-    "hold_start": 0.0,
-    "transient_weight": 1.0,
-    "hold_weight": 1.0,
-    "control_weight": 1.0e-3,
-    "covariance_weight": 0.0,
-    "u_lower": None,
-    "u_upper": None,
-    "band": None,
-}
+__all__ = ["StageResult", "StageContext", "run_stage", "check_chain", "staleness", "expect_shapes",
+           "batch_limit", "naming", "run_directory"]
 
 # Memory budget of one batched model call when a stage's batch_size is not set.
 _BATCH_BYTES = 512 * 2**20
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What a stage function returns.
+
+    Attributes
+    ----------
+    path : Path of the artifact it wrote
+    summary : str, the paragraph ``soc`` prints on stdout
+    seconds : float, wall time of the stage
+    """
+
+    path: Path
+    summary: str
+    seconds: float
 
 
 def _memory_bytes() -> int | None:
@@ -70,65 +83,128 @@ def batch_limit(configured: int | None, n_x: int, key: str = "batch_size") -> in
     return int(configured)
 
 
-def prepare_run_dir(run_dir: str | Path) -> Path:
-    """Create the run directory if needed; refuse one that is a file or not writable."""
+@contextlib.contextmanager
+def naming(keys: dict[str, str], what: str = "") -> Iterator[None]:
+    """Add the config keys behind the quantities a numerical error names.
+
+    The numerics speak of ``R``, ``V``, ``P_0``; the stage knows which key fed each:
+    ``naming({"R": "design.control_weight"})`` turns "R must be positive definite" into
+    "R must be positive definite (R = design.control_weight)"; ``what`` prefixes the message
+    (e.g. the controller being built).
+    """
+    try:
+        yield
+    except NumericalError as err:
+        text = str(err)
+        named = [f"{sym} = {key}" for sym, key in keys.items()
+                 if re.search(rf"(?<![\w']){re.escape(sym)}(?![\w'])", text)]
+        prefix = f"{what}: " if what else ""
+        raise NumericalError(prefix + text + (f" ({'; '.join(named)})" if named else "")) from err
+
+
+@contextlib.contextmanager
+def run_directory(run_dir: str | Path, create: bool) -> Iterator[Path]:
+    """The run directory, checked; created only when ``create`` (and removed again, with any
+    parent it created, if the stage fails before leaving a file in it)."""
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise ConfigError(f"--run-dir {run_dir}: exists and is not a directory")
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(f"--run-dir {run_dir}: cannot be created ({err.strerror})") from None
+    made: list[Path] = []
+    if not run_dir.exists():
+        if not create:
+            raise ArtifactError(f"--run-dir {run_dir}: the directory does not exist; run `soc optimize` "
+                                f"with this --run-dir first (or `soc run`)")
+        missing = [p for p in [run_dir, *run_dir.parents] if not p.exists()]
+        try:
+            run_dir.mkdir(parents=True)
+        except OSError as err:
+            raise ConfigError(f"--run-dir {run_dir}: cannot be created ({err.strerror})") from None
+        made = missing  # innermost first
     if not os.access(run_dir, os.W_OK | os.X_OK):
         raise ConfigError(f"--run-dir {run_dir}: is not writable")
     clean_temporaries(run_dir)
-    return run_dir
-
-
-def provenance(cfg: Config, stage: str, upstream: dict[str, Artifact], seed: int | None) -> Provenance:
-    return Provenance(
-        config_yaml=cfg.to_yaml(),
-        config_sha256=section_hash(cfg, stage),
-        seed=seed,
-        upstream_sha256={a.path.name: file_sha256(a.path) for a in upstream.values()},
-    )
-
-
-def _changed_sections(artifact: Artifact, cfg: Config, stage: str) -> list[str]:
     try:
-        old = yaml.safe_load(artifact.attrs["config_yaml"]) or {}
+        yield run_dir
+    except BaseException:
+        for directory in made:
+            try:
+                directory.rmdir()  # only if empty
+            except OSError:
+                break
+        raise
+
+
+def _changed_sections(header: Header, cfg: Config, stage: str) -> list[str]:
+    sections = list(STAGE[stage].sections)
+    try:
+        old = yaml.safe_load(header.attrs["config_yaml"]) or {}
     except yaml.YAMLError:
-        return list(STAGE_SECTIONS[stage])
+        return sections
     new = cfg.resolved()
-    return [s for s in STAGE_SECTIONS[stage] if old.get(s) != new.get(s)]
+    return [s for s in sections if old.get(s) != new.get(s)] or sections
 
 
-def check_fresh(artifact: Artifact, cfg: Config, run_dir: Path) -> None:
-    """Refuse an artifact made from other config sections or other upstream artifacts."""
-    stage = STAGE_OF[artifact.kind]
-    if artifact.attrs["config_sha256"] != section_hash(cfg, stage):
-        changed = _changed_sections(artifact, cfg, stage) or list(STAGE_SECTIONS[stage])
-        raise ArtifactError(
-            f"{artifact.path}: stale — config section{'s' if len(changed) > 1 else ''} "
-            f"{', '.join(changed)} changed since it was made; rerun `soc {stage}` (or `soc run`)"
-        )
-    for name, sha in artifact.upstream.items():
+def staleness(cfg: Config, run_dir: Path, header: Header, hashes: dict[Path, str] | None = None) -> str | None:
+    """Why an artifact is stale against ``cfg`` and the files in ``run_dir``, or None if fresh.
+
+    An artifact made with command-line overrides (``soc optimize --seed 5``) is fresh when the
+    config with those same overrides is the one it was made from.
+    """
+    stage = BY_KIND[header.kind].name
+    hashes = {} if hashes is None else hashes
+    made_from = cfg
+    if header.overrides:
+        try:
+            made_from = cfg.with_overrides(header.overrides)
+        except ConfigError:
+            return f"its command-line overrides {_overrides_text(header.overrides)} no longer apply to this config"
+    if header.config_sha256 != section_hash(made_from, stage):
+        changed = _changed_sections(header, made_from, stage)
+        return f"config section{'s' if len(changed) > 1 else ''} {', '.join(changed)} changed since it was made"
+    for name, sha in header.upstream.items():
         up = run_dir / name
-        if not up.is_file() or file_sha256(up) != sha:
-            raise ArtifactError(
-                f"{artifact.path}: stale — it was made from another {name} than the one in {run_dir}; "
-                f"rerun `soc {stage}` (or `soc run`)"
-            )
+        if up not in hashes:
+            hashes[up] = file_sha256(up) if up.is_file() else ""
+        if hashes[up] != sha:
+            return f"it was made from another {name} than the one in {run_dir}"
+    return None
 
 
-def load_upstream(cfg: Config, run_dir: Path, stage: str) -> dict[str, Artifact]:
-    """Read and freshness-check every artifact ``stage`` depends on."""
-    out = {}
-    for kind in UPSTREAM[stage]:
-        art = read_artifact(run_dir / FILENAMES[kind], kind)
-        check_fresh(art, cfg, run_dir)
-        out[kind] = art
-    return out
+def _overrides_text(overrides: dict[str, Any]) -> str:
+    return ", ".join(f"{k} = {v!r}" for k, v in overrides.items())
+
+
+def _refresh_hint(stale: StageFacts, stage: str) -> str:
+    """`soc optimize`, then `soc identify`: what refreshes ``stale`` before ``stage`` can run."""
+    between = [s for s in STAGES if stale in ancestors(s.name) and s in ancestors(stage)]
+    hint = f"rerun `{stale.command}`"
+    if between:
+        hint += ", then " + ", ".join(f"`{s.command}`" for s in between)
+    return hint + " (or `soc run`)"
+
+
+def check_chain(cfg: Config, run_dir: Path, stage: str, force: bool = False,
+                progress: Progress = QUIET) -> tuple[dict[str, Header], list[str]]:
+    """Check every artifact ``stage`` depends on, transitively, furthest upstream first.
+
+    Returns the headers by kind and the staleness messages that ``force`` accepted. Without
+    ``force`` the first stale artifact is an ArtifactError naming it and the command that
+    refreshes it. Missing or damaged artifacts are refused even with ``force``.
+    """
+    headers: dict[str, Header] = {}
+    forced: list[str] = []
+    hashes: dict[Path, str] = {}
+    for facts in ancestors(stage):
+        header = read_header(run_dir / facts.filename, facts.kind)
+        why = staleness(cfg, run_dir, header, hashes)
+        if why is not None:
+            message = f"{header.path}: stale — {why}"
+            if not force:
+                raise ArtifactError(f"{message}; {_refresh_hint(facts, stage)}, or pass --force to use it anyway")
+            progress.note(f"soc {stage}: warning: {message}; --force: using it anyway")
+            forced.append(message)
+        headers[facts.kind] = header
+    return headers, forced
 
 
 def expect_shapes(artifact: Artifact, shapes: dict[str, tuple[int, ...]], source: str) -> None:
@@ -138,71 +214,76 @@ def expect_shapes(artifact: Artifact, shapes: dict[str, tuple[int, ...]], source
         if found != tuple(shape):
             raise ArtifactError(
                 f"{artifact.path}: dataset {name!r} has shape {found}, expected {tuple(shape)} from {source}; "
-                f"rerun `soc {STAGE_OF[artifact.kind]}`"
+                f"rerun `{BY_KIND[artifact.kind].command}`"
             )
 
 
-def _vector(value, n: int, key: str) -> np.ndarray | None:
-    if value is None:
-        return None
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim == 0:
-        return np.full(n, float(arr))
-    if arr.shape != (n,):
-        raise ConfigError(f"{key}: expected a scalar or a list of {n}, got a list of {arr.size}")
-    return arr
+@dataclass
+class StageContext:
+    """What a stage's compute step is given (after every check has passed)."""
+
+    stage: str
+    cfg: Config
+    run_dir: Path
+    model: CheckedModel
+    problem: Problem
+    progress: Progress
+    headers: dict[str, Header]
+    forced: list[str]
+    t0: float
+    _read: dict[str, Artifact] = field(default_factory=dict)
+
+    @property
+    def path(self) -> Path:
+        """Where this stage's artifact goes."""
+        return self.run_dir / STAGE[self.stage].filename
+
+    def read(self, kind: str) -> Artifact:
+        """An upstream artifact, read and validated (once)."""
+        if kind not in self._read:
+            self._read[kind] = read_artifact(self.run_dir / BY_KIND[kind].filename, kind)
+        return self._read[kind]
+
+    def provenance(self, seed: int | None) -> Provenance:
+        """Provenance of this stage's artifact; ``seed`` None = the seed of the chain above."""
+        if seed is None:
+            seed = next((h.seed for h in self.headers.values() if h.seed is not None), None)
+        direct = STAGE[self.stage].upstream
+        return Provenance(
+            config_yaml=self.cfg.to_yaml(),
+            config_sha256=section_hash(self.cfg, self.stage),
+            seed=seed,
+            upstream_sha256={BY_KIND[k].filename: file_sha256(self.run_dir / BY_KIND[k].filename) for k in direct},
+            overrides=self.cfg.overrides,
+            forced=tuple(self.forced),
+        )
+
+    def seconds(self) -> float:
+        return time.perf_counter() - self.t0
 
 
-def cost_settings(cfg: Config, model: CheckedModel) -> dict:
-    """The cost keys in force: the config's cost section over the model's default (or the
-    generic default). Stored in the artifacts as ``cost_resolved``."""
-    base = model.default_cost() or dict(GENERIC_COST)
-    unknown = set(base) - set(GENERIC_COST)
-    if unknown:
-        raise ConfigError(f"model {model.label}: default_cost() has unknown keys {sorted(unknown)}")
-    merged = {**GENERIC_COST, **base}
-    merged.update({k: getattr(cfg.cost, k) for k in cfg.cost.model_fields_set})
-    return merged
+Check = Callable[[Config, Problem], None]
+Compute = Callable[[StageContext], StageResult]
 
 
-def resolve_cost(cfg: Config, model: CheckedModel) -> TaskCost:
-    """The task cost in force (:func:`cost_settings`), resolved against the model's sizes."""
-    merged = cost_settings(cfg, model)
-    for key in ("target", "hold_start", "transient_weight", "hold_weight", "control_weight", "covariance_weight"):
-        if merged[key] is None:
-            raise ConfigError(f"cost.{key}: must be given (null is only for u_lower, u_upper and band)")
-    target = merged["target"]
-    if isinstance(target, str):  # "initial"
-        target_vec = model.initial_state()
-    else:
-        target_vec = _vector(target, model.n_x, "cost.target")
-    lower = _vector(merged["u_lower"], model.n_u, "cost.u_lower")
-    upper = _vector(merged["u_upper"], model.n_u, "cost.u_upper")
-    if lower is not None and upper is not None and np.any(lower > upper):
-        raise ConfigError("cost.u_lower: must not exceed cost.u_upper")
-    N = cfg.horizon.steps
-    hold_start = merged["hold_start"]
-    if hold_start > N * model.dt:
-        raise ConfigError(f"cost.hold_start: must be within the horizon [0, {N * model.dt:g}] s, got {hold_start!r}")
-    return TaskCost.build(
-        target=target_vec, N=N, dt=model.dt, hold_start=float(hold_start),
-        transient_weight=merged["transient_weight"], hold_weight=merged["hold_weight"],
-        control_weight=merged["control_weight"], covariance_weight=merged["covariance_weight"],
-        band=merged["band"], u_lower=lower, u_upper=upper,
-    )
+def prepare(cfg: Config, checks: list[Check]) -> Problem:
+    """Build the model and the problem and run ``checks`` (no artifact is opened)."""
+    model = build_model(cfg.model, base_dir=cfg.base_dir)
+    problem = build_problem(cfg, model)
+    for check in checks:
+        check(cfg, problem)
+    return problem
 
 
-def matrix_sqrt(spec, n: int, key: str) -> np.ndarray:
-    """A square root ``S`` with ``S S' = M`` of a PSD covariance spec (eigen-decomposition)."""
-    M = resolve_matrix(spec, n, key, definite="psd")
-    vals, vecs = np.linalg.eigh(M)
-    return vecs * np.sqrt(np.clip(vals, 0.0, None))
+def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, force: bool,
+              check: Check, compute: Compute, problem: Problem | None = None) -> StageResult:
+    """Run one stage in the order of this module's docstring.
 
-
-@dataclass(frozen=True)
-class StageResult:
-    """What a stage function returns: where it wrote, and a one-paragraph summary for stdout."""
-
-    path: Path
-    summary: str
-    seconds: float
+    ``problem``: an already prepared problem (``soc run`` prepares it once for every stage).
+    """
+    t0 = time.perf_counter()
+    if problem is None:
+        problem = prepare(cfg, [check])
+    with run_directory(run_dir, create=not STAGE[stage].upstream) as run_dir:
+        headers, forced = check_chain(cfg, run_dir, stage, force, progress)
+        return compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced, t0))

@@ -9,37 +9,27 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import FILENAMES, write_artifact, write_text_atomic
-from ..config import Config, resolve_diagonal
+from ..artifacts import write_artifact, write_text_atomic
+from ..config import Config
 from ..errors import ConfigError
-from ..models import build_model
-from ..numerics.linearize import jacobians
-from ..numerics.lqg import kalman_gains, lqr_gains
-from ..numerics.montecarlo import LQGController, MonteCarloStats, OpenLoop, simulate
+from ..numerics.controllers import CONTROLLERS, ControllerInputs
+from ..numerics.montecarlo import MonteCarloStats, simulate
 from ..progress import QUIET, Progress
-from .common import (StageResult, batch_limit, cost_settings, expect_shapes, load_upstream, matrix_sqrt,
-                     prepare_run_dir, provenance, resolve_cost)
-from .design import design_weights
+from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .problem import Problem
 
-__all__ = ["run_evaluate", "summary_dict", "check_evaluate_settings"]
+__all__ = ["run_evaluate", "run", "check", "summary_dict"]
 
-
-def _oracle(model, nominal, cost, cfg: Config, W, V, R):
-    """Full-order LQG on the finite-difference linearization along the nominal."""
-    x, u = np.asarray(nominal["x"]), np.asarray(nominal["u"])
-    A, B, C, steps = jacobians(model, x, u)
-    n_x = model.n_x
-    eye = np.eye(n_x)
-    # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx.
-    Q = cost.weights[:-1, None, None] * eye / n_x
-    Q_N = cost.weights[-1] * eye / n_x
-    L, _ = lqr_gains(A, B, Q, R, Q_N)
-    P_0 = np.diag(resolve_diagonal(cfg.noise.initial_cov, n_x, "noise.initial_cov"))
-    K, _ = kalman_gains(A, B, C, W, V, P_0)
-    return LQGController(A, B, C, L, K), steps
+# The config keys behind what a controller's build names in its errors (the oracle's Riccati
+# recursions: its Q is the cost's state term, its R the design's, its P_0 the initial spread).
+_KEYS = {
+    "Q": "cost.transient_weight/hold_weight", "Q_N": "cost.hold_weight", "R": "design.control_weight",
+    "P_0": "noise.initial_cov", "W": "noise.process_cov", "V": "noise.measurement_cov",
+}
 
 
-def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: dict[str, float]) -> dict:
+def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: dict[str, float],
+                 seconds: dict[str, float]) -> dict:
     """The machine-readable headline metrics (DESIGN.md "summary.json")."""
     controllers = {}
     for name, st in stats.items():
@@ -48,6 +38,7 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
             "cost_std": float(st.cost.std(ddof=1)) if st.cost.size > 1 else 0.0,
             "in_band_fraction": None if st.in_band is None else float(st.in_band.mean()),
             "rms_error": st.rms_error,
+            "seconds": float(seconds[name]),
         }
     return {
         "controllers": controllers,
@@ -58,61 +49,64 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
     }
 
 
-def check_evaluate_settings(cfg: Config, model) -> None:
-    """Refuse an oracle too large to form (it needs n_x x n_x matrices at every step)."""
+def check(cfg: Config, problem: Problem) -> None:
+    """Refuse a full-order controller too large to form, and batches that cannot fit."""
     ev = cfg.evaluate
-    batch_limit(ev.batch_size, model.n_x, "evaluate.batch_size")
-    if "oracle" in ev.controllers and model.n_x > ev.oracle_max_states:
-        raise ConfigError(
-            f"evaluate.controllers: the oracle forms {model.n_x} x {model.n_x} matrices at every step; "
-            f"n_x = {model.n_x} is above evaluate.oracle_max_states = {ev.oracle_max_states} "
-            "(drop oracle, or raise the limit if memory allows)"
-        )
+    n_x = problem.model.n_x
+    batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
+    for name in ev.controllers:
+        if CONTROLLERS[name].full_order and n_x > ev.oracle_max_states:
+            raise ConfigError(
+                f"evaluate.controllers: {name} forms {n_x} x {n_x} matrices at every step; "
+                f"n_x = {n_x} is above evaluate.oracle_max_states = {ev.oracle_max_states} "
+                f"(drop {name}, or raise the limit if memory allows)"
+            )
 
 
-def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
-    """Run the evaluate stage: reads nominal.h5, rom.h5, gains.h5; writes evaluation.h5,
-    summary.json, report.md and figures/."""
-    t0 = time.perf_counter()
-    run_dir = prepare_run_dir(run_dir)
-    up = load_upstream(cfg, run_dir, "evaluate")
-    nominal, rom, gains = up["nominal"], up["rom"], up["gains"]
-    model = build_model(cfg.model)
-    ev = cfg.evaluate
-    check_evaluate_settings(cfg, model)
+def _compute(ctx: StageContext) -> StageResult:
+    cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
+    ev, cost = cfg.evaluate, problem.cost
     N = cfg.horizon.steps
     n_x, n_u, n_y = model.n_x, model.n_u, model.n_y
+    nominal, rom, gains = ctx.read("nominal"), ctx.read("rom"), ctx.read("gains")
     r = np.shape(rom["A"])[1]
     expect_shapes(nominal, {"u": (N, n_u), "x": (N + 1, n_x), "y": (N + 1, n_y)}, "the config and the model")
     expect_shapes(rom, {"A": (N, r, r), "B": (N, r, n_u), "C": (N + 1, n_y, r)}, "the config and the model")
     expect_shapes(gains, {"L": (N, n_u, r), "K": (N + 1, r, n_y)}, "rom.h5 and the model")
-    cost = resolve_cost(cfg, model)
-    _, R, _, W, V = design_weights(cfg, model.n_u, model.n_y)
-    W_sqrt = matrix_sqrt(cfg.noise.process_cov, model.n_u, "noise.process_cov")
-    V_sqrt = matrix_sqrt(cfg.noise.measurement_cov, model.n_y, "noise.measurement_cov")
-    initial_std = np.sqrt(resolve_diagonal(cfg.noise.initial_cov, model.n_x, "noise.initial_cov"))
     x_nom, u_nom, y_nom = (np.asarray(nominal[k], float) for k in ("x", "u", "y"))
     # Per run the batch holds a few state-sized arrays; the budget bounds their total.
-    batch = batch_limit(ev.batch_size, model.n_x, "evaluate.batch_size")
+    batch = batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
 
     stats: dict[str, MonteCarloStats] = {}
+    seconds: dict[str, float] = {}
+    timing: dict[str, float] = {}
     for name in ev.controllers:
-        extra_steps = 0
-        if name == "closed_loop":
-            ctrl = LQGController(*(np.asarray(a, float) for a in (rom["A"], rom["B"], rom["C"], gains["L"], gains["K"])))
-        elif name == "open_loop":
-            ctrl = OpenLoop(model.n_u)
-        else:
-            ctrl, extra_steps = _oracle(model, nominal, cost, cfg, W, V, R)
-        task = progress.task(name, ev.runs)
-        st = simulate(model, ctrl, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, initial_std, W_sqrt, V_sqrt,
-                      batch, progress=task.update)
+        spec = CONTROLLERS[name]
+        t_build = time.perf_counter()
+        build_task = ctx.progress.task(spec.build_task, N + 1) if spec.build_task else None
+        inputs = ControllerInputs(
+            model=model, x_nom=x_nom, u_nom=u_nom, y_nom=y_nom,
+            rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C")},
+            gains={k: np.asarray(gains[k], float) for k in ("L", "K")},
+            state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
+            progress=None if build_task is None else (lambda done, total: build_task.update(done)),
+        )
+        with naming(_KEYS, what=name):
+            controller, build_steps = spec.build(inputs)
+        if build_task is not None:
+            build_task.close()
+            timing[spec.build_task] = time.perf_counter() - t_build
+        t_run = time.perf_counter()
+        task = ctx.progress.task(name, ev.runs)
+        st = simulate(model, controller, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, problem.initial_std,
+                      problem.W_sqrt, problem.V_sqrt, batch, progress=task.update)
         task.close()
-        st.model_steps += extra_steps
+        st.model_steps += build_steps
         stats[name] = st
+        seconds[name] = time.perf_counter() - t_run
 
-    seconds = time.perf_counter() - t0
-    datasets = {}
+    wall = ctx.seconds()
+    datasets: dict = {}
     for name, st in stats.items():
         group = {
             "state_mean": (x_nom + st.error_mean, "time,state"),
@@ -128,41 +122,56 @@ def run_evaluate(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
             group["in_band"] = (st.in_band, "run")
         datasets[name] = group
     t_grid = np.arange(N + 1) * model.dt
-    coords = model.coords if model.coords is not None else np.arange(model.n_x, dtype=float)
+    coords = model.coords if model.coords is not None else np.arange(n_x, dtype=float)
     datasets["time"] = (t_grid, "time")
-    datasets["coords"] = (coords, "state")
+    datasets["coords"] = (coords, "state" if coords.ndim == 1 else "state,dim")
     datasets["target"] = (cost.target, "state")
     timing = {
         "optimize": float(nominal.attrs.get("wall_time_s", float("nan"))),
         "identify": float(rom.attrs.get("wall_time_s", float("nan"))),
         "design": float(gains.attrs.get("wall_time_s", float("nan"))),
-        "evaluate": float(seconds),
+        "evaluate": float(wall),
+        **timing,
     }
-    summary = summary_dict(cfg, stats, rom, timing)
+    summary = summary_dict(cfg, stats, rom, timing, seconds)
     attrs = {
         "runs": ev.runs, "controllers": json.dumps(list(ev.controllers)),
-        "model_steps": int(sum(st.model_steps for st in stats.values())), "wall_time_s": float(seconds),
+        "controller_labels": json.dumps({name: CONTROLLERS[name].label for name in ev.controllers}),
+        "model_steps": int(sum(st.model_steps for st in stats.values())), "wall_time_s": float(wall),
         "summary_json": json.dumps(summary),
         "band": float("nan") if cost.band is None else cost.band,
         "hold_start": float(t_grid[np.argmax(cost.hold)]) if cost.hold.any() else float("nan"),
         "dt": model.dt,
-        "coords_unit": "m" if model.coords is not None else "index",
+        "coords_unit": model.coords_unit,
+        "grid_shape": json.dumps(list(model.grid_shape) if model.grid_shape is not None else []),
+        "state_name": model.state_name,
+        "state_unit": model.state_unit,
+        "input_name": model.input_name,
         "input_names": json.dumps(model.input_names),
         "output_names": json.dumps(model.output_names),
         "model_label": model.label,
-        "cost_resolved": json.dumps(cost_settings(cfg, model)),
+        "cost_resolved": json.dumps(problem.cost_settings),
     }
-    path = run_dir / FILENAMES["evaluation"]
-    write_artifact(path, "evaluation", datasets, attrs, provenance(cfg, "evaluate", up, ev.seed))
-    write_text_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    path = write_artifact(ctx.path, "evaluation", datasets, attrs, ctx.provenance(ev.seed))
+    write_text_atomic(ctx.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     if ev.figures:
         from ..report.render import render_report
 
-        render_report(run_dir, progress=progress)
+        render_report(ctx.run_dir, progress=ctx.progress)
 
-    lines = [f"evaluate: {ev.runs} runs per controller, {seconds:.1f} s -> {path}"]
+    lines = [f"evaluate: {ev.runs} runs per controller, {wall:.1f} s -> {path}"]
     for name, m in summary["controllers"].items():
         band = "n/a" if m["in_band_fraction"] is None else f"{m['in_band_fraction']:.1%}"
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
                      f"in band {band}, rms error {m['rms_error']:.3g}")
-    return StageResult(path, "\n".join(lines), seconds)
+    return StageResult(path, "\n".join(lines), wall)
+
+
+def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
+        problem: Problem | None = None) -> StageResult:
+    """Run the evaluate stage: reads nominal.h5, rom.h5, gains.h5; writes evaluation.h5,
+    summary.json, report.md and figures/."""
+    return run_stage("evaluate", cfg, run_dir, progress, force, check, _compute, problem)
+
+
+run_evaluate = run

@@ -2,60 +2,60 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import FILENAMES, write_artifact
+from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
-from ..models import build_model
 from ..numerics.markov import impulse_experiments
 from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera
 from ..progress import QUIET, Progress
-from .common import StageResult, batch_limit, expect_shapes, load_upstream, prepare_run_dir, provenance
+from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .problem import Problem
 
-__all__ = ["run_identify", "check_identify_settings"]
+__all__ = ["run_identify", "run", "check"]
+
+_KEYS = {"rank_tol": "identify.rank_tol", "impulse": "identify.impulse"}
 
 
-def check_identify_settings(cfg: Config, n_u: int, n_y: int) -> None:
+def check(cfg: Config, problem: Problem) -> None:
     """Refuse settings that cannot work together, before any experiment runs."""
     ident = cfg.identify
+    model = problem.model
     N = cfg.horizon.steps
-    limit = min(ident.p * n_y, ident.q * n_u)
+    limit = min(ident.p * model.n_y, ident.q * model.n_u)
     if ident.order != "auto" and ident.order > limit:
         raise ConfigError(
             f"identify.order: {ident.order} is above what the Hankel blocks allow, "
-            f"min(p n_y, q n_u) = min({ident.p}*{n_y}, {ident.q}*{n_u}) = {limit}; lower it or raise p, q"
+            f"min(p n_y, q n_u) = min({ident.p}*{model.n_y}, {ident.q}*{model.n_u}) = {limit}; lower it or raise p, q"
         )
     if ident.q > N:
         raise ConfigError(f"identify.q: must not exceed horizon.steps = {N}, got {ident.q}")
+    batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
 
 
-def run_identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> StageResult:
-    """Run the identify stage: reads ``nominal.h5``, writes ``rom.h5``."""
-    t0 = time.perf_counter()
-    run_dir = prepare_run_dir(run_dir)
-    up = load_upstream(cfg, run_dir, "identify")
-    nominal = up["nominal"]
-    model = build_model(cfg.model)
+def _compute(ctx: StageContext) -> StageResult:
+    cfg, model = ctx.cfg, ctx.model
     ident = cfg.identify
     N = cfg.horizon.steps
+    nominal = ctx.read("nominal")
     expect_shapes(nominal, {"u": (N, model.n_u), "x": (N + 1, model.n_x)}, "the config and the model")
     u = np.asarray(nominal["u"], float)
-    check_identify_settings(cfg, model.n_u, model.n_y)
     K = N + ident.p - 1
-    note = progress.task("identify", 2)
-    note.update(0, f"{model.n_u * N * (2 if ident.difference == 'central' else 1)} impulse experiments")
+    note = ctx.progress.task("identify", 2)
+    n_experiments = model.n_u * N * (2 if ident.difference == "central" else 1)
+    note.update(0, f"{n_experiments} impulse experiments")
     exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K,
                               central=ident.difference == "central",
                               max_rollouts=batch_limit(ident.batch_size, model.n_x, "identify.batch_size"))
     y_scale = float(np.abs(exp.y_nominal).max())
     floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u)
     note.update(1, "time-varying ERA")
-    rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor,
-               order=None if ident.order == "auto" else ident.order)
+    with naming(_KEYS):
+        rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor,
+                   order=None if ident.order == "auto" else ident.order)
     markov = exp.markov[: N + 1]
     err = markov_rel_error(rom_markov(rz.A, rz.B, rz.C), markov, N)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
@@ -67,8 +67,7 @@ def run_identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
             f"window p = {ident.p}, q = {ident.q} steps is likely shorter than the system's memory: "
             "raise identify.p and identify.q (or the order)"
         )
-    seconds = time.perf_counter() - t0
-    path = run_dir / FILENAMES["rom"]
+    seconds = ctx.seconds()
     datasets = {
         "markov": (markov, "time,time,output,input"),
         "A": (rz.A, "time,rom,rom"),
@@ -84,10 +83,19 @@ def run_identify(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -
         "markov_rel_error": err, "model_steps": int(exp.model_steps), "wall_time_s": float(seconds),
         "experiment_horizon": K,
     }
-    write_artifact(path, "rom", datasets, attrs, provenance(cfg, "identify", up, None))
+    path = write_artifact(ctx.path, "rom", datasets, attrs, ctx.provenance(None))
     how = f"auto, rank_tol {ident.rank_tol:g}" if ident.order == "auto" else f"cap {ident.order}"
     summary = (
-        f"identify: {model.n_u * N} impulse experiments ({exp.model_steps:,} model steps), "
+        f"identify: {n_experiments} impulse experiments ({exp.model_steps:,} model steps), "
         f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
     )
     return StageResult(path, summary, seconds)
+
+
+def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
+        problem: Problem | None = None) -> StageResult:
+    """Run the identify stage: reads ``nominal.h5``, writes ``rom.h5``."""
+    return run_stage("identify", cfg, run_dir, progress, force, check, _compute, problem)
+
+
+run_identify = run

@@ -1,68 +1,104 @@
-"""``soc run``: the stages in order, skipping those whose artifact is fresh."""
+"""``soc run``: the stages in order, skipping those whose artifact is fresh.
+
+Each stage module (named after its entry in :data:`soc_cli.facts.STAGES`) offers
+``check(cfg, problem)`` — its settings checks that need no artifact — and
+``run(cfg, run_dir, progress, force, problem)``.
+"""
 
 from __future__ import annotations
 
+import importlib
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from types import ModuleType
 
-from ..artifacts import FILENAMES, read_artifact
+from ..artifacts import read_header
 from ..config import Config
-from ..errors import ArtifactError
+from ..errors import ArtifactError, ConfigError
+from ..facts import STAGE, STAGES
 from ..progress import QUIET, Progress
-from .common import StageResult, batch_limit, check_fresh, prepare_run_dir
-from ..models import build_model
-from .design import design_weights, run_design
-from .evaluate import check_evaluate_settings, run_evaluate
-from .identify import check_identify_settings, run_identify
-from .optimize import belief_setup, check_optimize_settings, run_optimize
+from .common import StageResult, check_chain, prepare, run_directory, staleness
+from .problem import Problem
 
-__all__ = ["STAGES", "run_pipeline", "is_fresh", "preflight"]
-
-# (stage name, artifact kind, stage function), in pipeline order.
-STAGES: list[tuple[str, str, Callable[..., StageResult]]] = [
-    ("optimize", "nominal", run_optimize),
-    ("identify", "rom", run_identify),
-    ("design", "gains", run_design),
-    ("evaluate", "evaluation", run_evaluate),
-]
+__all__ = ["run_pipeline", "preflight", "stage_module", "freshness", "PipelineStep"]
 
 
-def is_fresh(cfg: Config, run_dir: Path, kind: str) -> bool:
-    """Whether the artifact of ``kind`` exists, is valid and was made from this config and upstream."""
-    path = run_dir / FILENAMES[kind]
-    if not path.exists():
-        return False
-    try:
-        check_fresh(read_artifact(path, kind), cfg, run_dir)
-    except ArtifactError:
-        return False
-    return True
+def stage_module(name: str) -> ModuleType:
+    """The module of stage ``name`` (``soc_cli.stages.<name>``)."""
+    return importlib.import_module(f"{__package__}.{name}")
 
 
-def preflight(cfg: Config) -> None:
-    """Every check of every stage's settings that needs no artifact, before any work starts.
+def preflight(cfg: Config) -> Problem:
+    """Every check of every stage that needs no artifact, before any work starts.
 
     A typo in the evaluate section must not cost a user the optimize stage's hours.
     """
-    model = build_model(cfg.model)
-    belief_setup(cfg, model)                              # cost, noise and initial covariance
-    check_optimize_settings(cfg, model)
-    check_identify_settings(cfg, model.n_u, model.n_y)
-    design_weights(cfg, model.n_u, model.n_y)
-    check_evaluate_settings(cfg, model)
-    batch_limit(cfg.identify.batch_size, model.n_x, "identify.batch_size")
+    return prepare(cfg, [stage_module(s.name).check for s in STAGES])
 
 
-def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET) -> list[tuple[str, StageResult | None]]:
-    """Run every stage whose artifact is missing or stale (and all below it)."""
-    preflight(cfg)
-    run_dir = prepare_run_dir(run_dir)
-    results: list[tuple[str, StageResult | None]] = []
-    rerun = False
-    for name, kind, fn in STAGES:
-        if not rerun and is_fresh(cfg, run_dir, kind):
-            results.append((name, None))
-            continue
-        rerun = True
-        results.append((name, fn(cfg, run_dir, progress=progress)))
-    return results
+def freshness(cfg: Config, run_dir: Path, name: str) -> tuple[bool, str]:
+    """Whether stage ``name``'s artifact is fresh, and why not (or, if fresh, how it was made)."""
+    facts = STAGE[name]
+    path = run_dir / facts.filename
+    if not path.exists():
+        return False, "not made yet"
+    try:
+        header = read_header(path, facts.kind)
+    except ArtifactError as err:
+        return False, str(err)
+    why = staleness(cfg, run_dir, header)
+    if why is not None:
+        return False, why
+    if header.overrides:
+        made = ", ".join(f"{k} = {v!r}" for k, v in header.overrides.items())
+        return True, f"made with the command-line override {made}; `soc run --from {name}` remakes it from the config"
+    return True, ""
+
+
+@dataclass(frozen=True)
+class PipelineStep:
+    """What ``soc run`` did with one stage: ran it (``result``) or kept its artifact (``note``)."""
+
+    name: str
+    result: StageResult | None
+    note: str = ""
+
+    @property
+    def summary(self) -> str:
+        if self.result is not None:
+            return self.result.summary
+        return f"{self.name}: fresh, skipped" + (f" ({self.note})" if self.note else "")
+
+
+def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
+                 start: str | None = None) -> list[PipelineStep]:
+    """Run every stage whose artifact is missing or stale, and every stage after it.
+
+    Parameters
+    ----------
+    force : rerun every stage (from ``start`` on), fresh or not; with ``start``, go on even
+        when a stage before it is stale (with a warning)
+    start : a stage name: rerun it and the stages after it; the stages before it are kept
+        (and must be fresh, unless ``force``)
+    """
+    if start is not None and start not in STAGE:
+        raise ConfigError(f"--from {start}: unknown stage; expected one of: {', '.join(STAGE)}")
+    problem = preflight(cfg)
+    first = [s.name for s in STAGES].index(start) if start is not None else 0
+    steps: list[PipelineStep] = []
+    with run_directory(run_dir, create=True) as run_dir:
+        if first:
+            # The stages before --from are kept as they are: the first one run checks them.
+            check_chain(cfg, run_dir, start, force, progress)
+            steps += [PipelineStep(s.name, None, "kept: before --from") for s in STAGES[:first]]
+        rerun = force or start is not None
+        for facts in STAGES[first:]:
+            if not rerun:
+                fresh, note = freshness(cfg, run_dir, facts.name)
+                if fresh:
+                    steps.append(PipelineStep(facts.name, None, note))
+                    continue
+                rerun = True
+            result = stage_module(facts.name).run(cfg, run_dir, progress=progress, force=force, problem=problem)
+            steps.append(PipelineStep(facts.name, result))
+    return steps

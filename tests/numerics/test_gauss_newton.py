@@ -6,7 +6,9 @@ from scipy.optimize import lsq_linear
 
 from soc_cli import build_model, load_config
 from soc_cli.numerics.optimize import KnotBasis, ResidualObjective, gauss_newton
-from soc_cli.stages.optimize import belief_setup, make_evaluator
+from soc_cli.numerics.belief import make_evaluator
+from soc_cli.stages.optimize import ensemble_noise
+from soc_cli.stages.problem import build_problem
 
 N, N_U = 12, 2
 
@@ -82,7 +84,8 @@ def test_squared_residuals_are_the_belief_cost():
     """The residual form and the scalar EnKF cost are the same function of the controls."""
     cfg = load_config("configs/heat1d_smoke.yaml")
     model = build_model(cfg.model)
-    cost, noise, x0 = belief_setup(cfg, model)
+    problem = build_problem(cfg, model)
+    cost, noise, x0 = problem.cost, ensemble_noise(cfg, problem), model.initial_state()
     U = np.random.default_rng(0).uniform(0, 10, (3, cfg.horizon.steps, model.n_u))
     start = np.zeros(3, dtype=int)
     J, _ = make_evaluator(model, cost, noise, x0, 10**6)(U, start)
@@ -95,10 +98,11 @@ def test_auto_falls_back_to_lbfgsb_when_the_jacobian_does_not_fit(monkeypatch):
     from soc_cli.errors import ConfigError
 
     cfg = load_config("configs/heat1d_smoke.yaml")
-    model = build_model(cfg.model)
-    auto = cfg.with_overrides(**{"optimize.method": "auto"})
-    assert stage.check_optimize_settings(auto, model)[2] == "gauss_newton"
-    monkeypatch.setattr(stage, "GAUSS_NEWTON_BYTES", 1000)
-    assert stage.check_optimize_settings(auto, model)[2] == "lbfgsb"
+    problem = build_problem(cfg, build_model(cfg.model))
+    auto = cfg.with_overrides({"optimize.method": "auto"})
+    assert stage.plan(auto, problem).method == "gauss_newton"
+    # a budget where the Jacobian does not fit and L-BFGS-B's few vectors do
+    monkeypatch.setattr(stage, "MEMORY_BUDGET", 1000 * 43 * 8)
+    assert stage.plan(auto, problem).method == "lbfgsb"
     with pytest.raises(ConfigError, match="optimize.method"):
-        stage.check_optimize_settings(cfg, model)   # gauss_newton asked for explicitly
+        stage.plan(cfg, problem)   # gauss_newton asked for explicitly

@@ -236,7 +236,7 @@ def test_singular_control_hessian_names_k():
     B[2] = 0.0
     R = sys["R"].copy()
     R[2] = 0.0
-    with pytest.raises(NumericalError, match=r"lqr_gains.*k=2.*R \+ B'S B.*control_weight"):
+    with pytest.raises(NumericalError, match=r"lqr_gains.*k=2.*R \+ B'S B.*R must be positive definite"):
         lqr_gains(sys["A"], B, sys["Q"], R, sys["Q_N"])
 
 

@@ -6,7 +6,8 @@ import pytest
 from soc_cli.numerics.cost import TaskCost
 from soc_cli.numerics.linearize import jacobians
 from soc_cli.numerics.lqg import kalman_gains, lqr_gains
-from soc_cli.numerics.montecarlo import BLOCK, LQGController, OpenLoop, simulate
+from soc_cli.numerics.controllers import LQGController, OpenLoop
+from soc_cli.numerics.montecarlo import BLOCK, simulate
 from tests.plugins.linear import LinearChain
 
 N = 20

@@ -81,21 +81,21 @@ def test_knot_basis_is_a_partition_of_unity_of_hat_functions(N_, spacing):
         assert np.all(Phi[: first[j], j] == 0) and Phi[first[j], j] > 0
 
 
-def test_knot_basis_spacing_one_is_identity_and_fit_reproduces():
+def test_knot_basis_spacing_one_is_identity_and_knot_values_reproduce():
     np.testing.assert_array_equal(KnotBasis(N, 1).matrix, np.eye(N))
     rng = np.random.default_rng(0)
     U = rng.standard_normal((N, N_U))
-    np.testing.assert_array_equal(KnotBasis(N, 1).fit(U), U)
+    np.testing.assert_array_equal(KnotBasis(N, 1).matrix @ U, U)
     basis = KnotBasis(23, 5)  # knots 0, 5, 10, 15, 20, 22
     assert basis.knots.tolist() == [0, 5, 10, 15, 20, 22]
     assert basis.first_touch.tolist() == [0, 1, 6, 11, 16, 21]
     U = rng.standard_normal((23, 3))
-    z = basis.fit(U)
+    z = U[basis.knots]
     np.testing.assert_array_equal((basis.matrix @ z)[basis.knots], U[basis.knots])
     # a control linear between the knots is reproduced everywhere
     knots = basis.knots
     lin = np.stack([np.interp(np.arange(23), knots, rng.standard_normal(knots.size)) for _ in range(3)], axis=1)
-    np.testing.assert_allclose(basis.matrix @ basis.fit(lin), lin, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(basis.matrix @ lin[basis.knots], lin, rtol=0, atol=1e-13)
 
 
 def test_perturbing_a_knot_leaves_controls_before_first_touch_unchanged():
@@ -166,10 +166,9 @@ def test_objective_counts_evaluations_and_model_steps():
     obj = Objective(q, basis, N_U, h=1e-4)
     z = np.zeros((basis.knots.size, N_U))
     obj.value_and_grad(z)
-    obj.value(z)
-    # one reference (N steps) + one candidate per (knot, input) from its first touch, then one value
-    expected = N + N_U * int(np.sum(N - basis.first_touch)) + N
-    assert q.reported == [expected - N, N]
+    # one reference (N steps) + one candidate per (knot, input) from its first touch
+    expected = N + N_U * int(np.sum(N - basis.first_touch))
+    assert q.reported == [expected]
     assert obj.model_steps == expected and obj.evaluations == 1
 
 

@@ -1,0 +1,114 @@
+"""The pipeline's facts, in one table: which stage writes which artifact, what it holds, and
+what feeds it.
+
+Every other module asks this table: artifacts (schemas, datasets, shapes), config (which sections
+a stage's freshness hash covers), the stages (upstream checks, preflight order), the command line
+and the report. A new stage or dataset is one edit here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping
+
+__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "after"]
+
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A required dataset: its ``dims`` attribute and its shape in symbols (``N1`` is N + 1)."""
+
+    dims: str
+    shape: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class StageFacts:
+    """One stage of the pipeline.
+
+    Attributes
+    ----------
+    name : the stage and its command (``soc optimize``)
+    kind : the artifact it writes (``nominal`` -> ``nominal.h5``, schema ``soc/nominal/1``)
+    sections : config sections whose hash makes its artifact fresh or stale
+    upstream : artifact kinds it reads (their file hashes are recorded in its artifact)
+    datasets : required datasets, validated on every read
+    """
+
+    name: str
+    kind: str
+    sections: tuple[str, ...]
+    upstream: tuple[str, ...]
+    datasets: Mapping[str, Dataset] = field(default_factory=dict)
+
+    @property
+    def filename(self) -> str:
+        return f"{self.kind}.h5"
+
+    @property
+    def schema(self) -> str:
+        return f"soc/{self.kind}/{SCHEMA_VERSION}"
+
+    @property
+    def command(self) -> str:
+        return f"soc {self.name}"
+
+
+STAGES: tuple[StageFacts, ...] = (
+    StageFacts(
+        "optimize", "nominal", ("model", "horizon", "noise", "cost", "optimize"), (),
+        {
+            "u": Dataset("time,input", ("N", "n_u")),
+            "x": Dataset("time,state", ("N1", "n_x")),
+            "y": Dataset("time,output", ("N1", "n_y")),
+            "belief_mean": Dataset("time,state", ("N1", "n_x")),
+            "belief_std": Dataset("time,state", ("N1", "n_x")),
+            "cost_history": Dataset("iteration", ("I",)),
+            "steps_history": Dataset("iteration", ("I",)),
+        },
+    ),
+    StageFacts(
+        "identify", "rom", ("model", "horizon", "identify"), ("nominal",),
+        {
+            "markov": Dataset("time,time,output,input", ("N1", "N", "n_y", "n_u")),
+            "A": Dataset("time,rom,rom", ("N", "r", "r")),
+            "B": Dataset("time,rom,input", ("N", "r", "n_u")),
+            "C": Dataset("time,output,rom", ("N1", "n_y", "r")),
+            "order": Dataset("time", ("N1",)),
+            "singular_values": Dataset("time,index", ("N1", "s")),
+        },
+    ),
+    StageFacts(
+        "design", "gains", ("noise", "design"), ("rom",),
+        {
+            "L": Dataset("time,input,rom", ("N", "n_u", "r")),
+            "K": Dataset("time,rom,output", ("N1", "r", "n_y")),
+            "S": Dataset("time,rom,rom", ("N1", "r", "r")),
+            "P": Dataset("time,rom,rom", ("N1", "r", "r")),
+        },
+    ),
+    # Evaluation groups are named after the controllers: checked by the evaluate stage.
+    StageFacts("evaluate", "evaluation", ("noise", "cost", "design", "evaluate"), ("nominal", "rom", "gains")),
+)
+
+STAGE: Mapping[str, StageFacts] = {s.name: s for s in STAGES}
+BY_KIND: Mapping[str, StageFacts] = {s.kind: s for s in STAGES}
+
+
+def ancestors(stage: str) -> list[StageFacts]:
+    """Every stage whose artifact ``stage`` depends on, directly or not, in pipeline order."""
+    needed: set[str] = set()
+    todo = list(STAGE[stage].upstream)
+    while todo:
+        kind = todo.pop()
+        if kind not in needed:
+            needed.add(kind)
+            todo.extend(BY_KIND[kind].upstream)
+    return [s for s in STAGES if s.kind in needed]
+
+
+def after(stage: str) -> list[StageFacts]:
+    """The stages downstream of ``stage`` (that depend on it), in pipeline order."""
+    return [s for s in STAGES if STAGE[stage] in ancestors(s.name)]

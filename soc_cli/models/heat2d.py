@@ -1,0 +1,325 @@
+"""The heat1d physics on a square plate, batched over rollouts.
+
+``dT/dt = K(x, y, T) (T_xx + T_yy) - eta T + sum_i b_i(x, y) u_i`` on ``[0, L] x [0, L]`` with
+``K = K0 (1 + K_x x/L) max(K_floor, 1 + K_T (T - T_ref)/T_scale)``; ``T = T_right`` on ``x = L``
+(Dirichlet nodes, not states), zero normal derivative on ``x = 0``, ``y = 0`` and ``y = L``
+(ghost nodes mirrored about the edge).
+
+Grid. ``n`` points per side: ``x_i = i L/n`` (``i = 0..n-1``, as heat1d; ``x = L`` is the
+Dirichlet column) and ``y_j = j L/(n-1)`` (``j = 0..n-1``: both insulated edges are nodes, so
+the grid is mirror-symmetric in ``y``, ``j <-> n-1-j``). State ``T[j, i]`` is ``x[j * n + i]``:
+the C order of a ``(n, n)`` array whose rows are ``y`` and columns ``x`` (``grid_shape``).
+
+Time stepping: the Douglas ADI scheme (Douglas-Rachford, theta = 1), with ``K`` lagged at the
+old temperature so that each step is linear. With ``A_x = K D_xx - eta`` and ``A_y = K D_yy``
+(``K`` frozen at ``T^n``; ``g`` the heaters and the Dirichlet edge)::
+
+    (I - dt A_x) T*      = T^n + dt (A_y T^n + g)          tridiagonal solves along x
+    (I - dt A_y) T^{n+1} = T* - dt A_y T^n                 tridiagonal solves along y
+
+i.e. ``(I - dt A_x)(I - dt A_y) T^{n+1} = T^n + dt g + dt^2 A_x A_y T^n``: backward Euler plus
+the splitting term ``dt^2 A_x A_y (T^{n+1} - T^n)``, so a steady state of the scheme is exactly
+one of the semi-discrete problem and the scheme is first order in ``dt`` (as heat1d's backward
+Euler; the lagged ``K`` makes any scheme first order without an extrapolation of ``K``).
+
+Why Douglas and not Peaceman-Rachford. With a variable ``K(x, y)``, ``A_x`` and ``A_y`` do not
+commute, but both are self-adjoint and negative semi-definite in the inner product weighted by
+``1/K`` (and the half weights of the mirrored edges); then both schemes are unconditionally
+stable for frozen ``K`` (Douglas' step is similar to ``(I + R_x R_y)/2``, Peaceman-Rachford's
+to ``R_x R_y``, with ``R`` the Cayley transforms, contractions in that norm). Peaceman-Rachford
+is second order only for coefficients frozen at the half step, which the lagged ``K`` is not,
+and it damps modes that are stiff in one direction by a factor near -1 per step: at the
+default grid ``dt K / dx^2 ~ 10`` (~1000 at n = 1000), so it rings and breaks the maximum
+principle. Douglas' Fourier factor ``(1 + a_x a_y) / ((1 + a_x)(1 + a_y))`` lies in (0, 1]:
+no ringing, and any mode stiff in one direction is damped as by backward Euler. Its weak spot:
+modes stiff in both directions (checkerboards) decay by only ``~1 - 2/a`` per step.
+
+Each half step is ``B * n`` independent tridiagonal systems of size ``n``, stacked as one
+block-diagonal system and solved by one LAPACK ``gtsv`` call (the y sweep on the transposed
+layout); blocks are uncoupled, so each rollout's bits do not depend on the batch.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+from scipy.linalg import lapack
+
+from ..errors import ModelError
+
+__all__ = ["Heat2D"]
+
+
+def _solve_rows(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve ``R`` independent tridiagonal systems of size ``n`` in one call.
+
+    Parameters
+    ----------
+    lower, diag, upper, rhs : (R, n) arrays, C-contiguous float64
+        Row ``r``, equation ``i``: ``lower[r, i] s[r, i-1] + diag[r, i] s[r, i]
+        + upper[r, i] s[r, i+1] = rhs[r, i]``. ``lower[:, 0]`` and ``upper[:, -1]`` are ignored
+        (set to zero here). All four arrays may be overwritten.
+
+    Returns
+    -------
+    (R, n) array
+        The solutions. Row ``r`` depends on row ``r`` of the inputs only (bitwise: the blocks
+        of the stacked system are uncoupled, and partial pivoting never crosses a zero).
+    """
+    R, n = diag.shape
+    lower[:, 0] = 0.0
+    upper[:, -1] = 0.0
+    _, _, _, sol, info = lapack.dgtsv(
+        lower.ravel()[1:], diag.ravel(), upper.ravel()[:-1], rhs.ravel(),
+        overwrite_dl=1, overwrite_d=1, overwrite_du=1, overwrite_b=1,
+    )
+    if info != 0:  # cannot happen for K >= 0 (the matrices are diagonally dominant)
+        raise ModelError(f"heat2d: tridiagonal solve failed (LAPACK info {info})")
+    return sol.reshape(R, n)
+
+
+class Heat2D:
+    """2-D nonlinear heat plate with Gaussian heaters and point sensors.
+
+    Parameters
+    ----------
+    n : int
+        Points per side (``n_x = n^2``); ``x_i = i L/n``, ``y_j = j L/(n-1)``.
+    length : float
+        Side ``L`` of the square plate [m].
+    dt : float
+        Time step [s].
+    T_initial, T_right : float
+        Initial temperature and the fixed temperature on the edge ``x = L`` [F].
+    K0, K_x, K_T, T_ref, T_scale, K_floor : float
+        Diffusivity ``K = K0 (1 + K_x x/L) max(K_floor, 1 + K_T (T - T_ref)/T_scale)`` [m^2/s].
+    eta : float
+        Loss coefficient [1/s].
+    heaters_per_side : int, optional
+        ``m``: an ``m x m`` grid of heaters centred at the nodes nearest ``(2a+1)/(2m)`` of the
+        side in ``x`` and ``y`` (default 3: at 1/6, 1/2, 5/6). Not with ``heater_nodes``.
+    heater_nodes : sequence of (ix, iy) pairs, optional
+        Grid nodes of the heater centres, instead of ``heaters_per_side``.
+    heater_sigma : float
+        Width of each Gaussian heater [m].
+    heater_peak : float
+        Peak heating rate per unit input [F/s].
+    sensor_nodes : sequence of (ix, iy) pairs, optional
+        Grid nodes read by the sensors; default the heater nodes.
+
+    Inputs are ordered as ``heater_nodes`` (the default grid in C order: ``a = ay * m + ax``).
+    """
+
+    state_name = "temperature"
+    state_unit = "°F"
+    input_name = "heater input"
+    coords_unit = "m"
+
+    def __init__(
+        self,
+        n: int = 100,
+        length: float = 0.6,
+        dt: float = 0.25,
+        T_initial: float = 100.0,
+        T_right: float = 150.0,
+        K0: float = 1.5e-3,
+        K_x: float = 0.5,
+        K_T: float = 0.6,
+        T_ref: float = 100.0,
+        T_scale: float = 50.0,
+        K_floor: float = 0.2,
+        eta: float = 0.005,
+        heaters_per_side: int | None = None,
+        heater_nodes: Sequence[Sequence[int]] | None = None,
+        heater_sigma: float = 0.05,
+        heater_peak: float = 2.0,
+        sensor_nodes: Sequence[Sequence[int]] | None = None,
+    ) -> None:
+        def number(name: str, value) -> float:
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise ModelError(f"model.params.{name}: expected a number, got {value!r}")
+            if not np.isfinite(value):
+                raise ModelError(f"model.params.{name}: must be finite, got {value!r}")
+            return float(value)
+
+        def positive(name: str, value: float, allow_zero: bool = False) -> float:
+            value = number(name, value)
+            if value < 0 or (value == 0 and not allow_zero):
+                bound = ">= 0" if allow_zero else "> 0"
+                raise ModelError(f"model.params.{name}: must be a finite number {bound}, got {value!r}")
+            return value
+
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 3:
+            raise ModelError(f"model.params.n: must be an integer >= 3, got {n!r}")
+        self.n = int(n)
+        self.length = positive("length", length)
+        self.dt = positive("dt", dt)
+        self.T_initial = number("T_initial", T_initial)
+        self.T_right = number("T_right", T_right)
+        self.K0 = positive("K0", K0, allow_zero=True)
+        self.K_x = number("K_x", K_x)
+        self.K_T = number("K_T", K_T)
+        self.T_ref = number("T_ref", T_ref)
+        self.T_scale = positive("T_scale", T_scale)
+        self.K_floor = positive("K_floor", K_floor, allow_zero=True)
+        self.eta = positive("eta", eta, allow_zero=True)
+        self.heater_sigma = positive("heater_sigma", heater_sigma)
+        self.heater_peak = number("heater_peak", heater_peak)
+        if 1 + self.K_x < 0:
+            raise ModelError(f"model.params.K_x: diffusivity would be negative at x = L (K_x = {self.K_x})")
+
+        n = self.n
+        self.dx = self.length / n
+        self.dy = self.length / (n - 1)
+        self.x_grid = np.arange(n) * self.dx          # (n,) column positions
+        self.y_grid = np.arange(n) * self.dy          # (n,) row positions
+        self.grid_shape = (n, n)
+        yy, xx = np.meshgrid(self.y_grid, self.x_grid, indexing="ij")
+        self.coords = np.stack([xx.ravel(), yy.ravel()], axis=1)  # (n_x, 2): (x, y) of state j*n+i
+
+        if heater_nodes is not None and heaters_per_side is not None:
+            raise ModelError("model.params.heater_nodes: give either heater_nodes or heaters_per_side, not both")
+        if heater_nodes is None:
+            m = 3 if heaters_per_side is None else heaters_per_side
+            if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 1 <= m <= n:
+                raise ModelError(f"model.params.heaters_per_side: must be an integer in 1..{n}, got {m!r}")
+            heater_nodes = self._default_nodes(int(m))
+        self.heater_nodes = self._nodes("heater_nodes", heater_nodes)
+        self.sensor_nodes = self._nodes("sensor_nodes", self.heater_nodes if sensor_nodes is None else sensor_nodes)
+        self._sensor_index = self.sensor_nodes[:, 1] * n + self.sensor_nodes[:, 0]
+
+        self.n_x = n * n
+        self.n_u = len(self.heater_nodes)
+        self.n_y = len(self.sensor_nodes)
+        cx = self.x_grid[self.heater_nodes[:, 0]]
+        cy = self.y_grid[self.heater_nodes[:, 1]]
+        # The Gaussians are separable: b_a(x, y) = peak gx_a(x) gy_a(y), (n_u, n) each, so that
+        # the profiles cost 2 n, not n^2, numbers per heater. Heaters in one column (same ix)
+        # share gx: their sum is one outer product per column (3, not 9, by default).
+        self._gx = np.exp(-0.5 * ((self.x_grid[None, :] - cx[:, None]) / self.heater_sigma) ** 2)
+        self._gy = self.heater_peak * np.exp(-0.5 * ((self.y_grid[None, :] - cy[:, None]) / self.heater_sigma) ** 2)
+        self._columns = [np.flatnonzero(self.heater_nodes[:, 0] == ix) for ix in np.unique(self.heater_nodes[:, 0])]
+        self._K_space = self.K0 * (1.0 + self.K_x * self.x_grid / self.length)  # (n,) along x
+        self.input_names = [f"heater@({a:.3f},{b:.3f})m" for a, b in zip(cx, cy)]
+        self.output_names = [f"T@({self.coords[i, 0]:.3f},{self.coords[i, 1]:.3f})m" for i in self._sensor_index]
+        self.u_lower = np.zeros(self.n_u)
+        self.u_upper = np.full(self.n_u, 20.0)
+
+    def _default_nodes(self, m: int) -> list[tuple[int, int]]:
+        """Nodes nearest ``(2a+1)/(2m) L`` (ties up; integer arithmetic, no float rounding), the
+        ``y`` indices mirrored (``iy[m-1-a] = n-1 - iy[a]``) so that the layout is symmetric."""
+        n, a = self.n, np.arange(m)
+        ix = np.minimum(((2 * a + 1) * n + m) // (2 * m), n - 1)
+        iy = ((2 * a + 1) * (n - 1) + m) // (2 * m)
+        upper = a > (m - 1) / 2
+        iy[upper] = (n - 1) - iy[m - 1 - a[upper]]
+        return [(int(i), int(j)) for j in iy for i in ix]
+
+    def _nodes(self, name: str, nodes) -> np.ndarray:
+        expected = f"model.params.{name}: expected a non-empty list of [ix, iy] grid index pairs"
+        if isinstance(nodes, (str, bytes)) or not hasattr(nodes, "__iter__"):
+            raise ModelError(f"{expected}, got {nodes!r}")
+        pairs = list(nodes)
+        if not pairs or any(isinstance(p, (str, bytes)) or not hasattr(p, "__len__") or len(p) != 2 for p in pairs):
+            raise ModelError(f"{expected}, got {nodes!r}")
+        if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) for p in pairs for v in p):
+            raise ModelError(f"{expected}, got {nodes!r}")
+        arr = np.array([[int(p[0]), int(p[1])] for p in pairs])
+        if (arr < 0).any() or (arr >= self.n).any():
+            raise ModelError(f"model.params.{name}: indices must be in 0..{self.n - 1}, got {arr.tolist()}")
+        return arr
+
+    # -- the black box -------------------------------------------------------------------
+
+    def initial_state(self) -> np.ndarray:
+        """``(n_x,)`` uniform initial temperature."""
+        return np.full(self.n_x, self.T_initial)
+
+    def diffusivity(self, T: np.ndarray) -> np.ndarray:
+        """``K(x, y, T)``, ``(B, n_x)`` for ``T`` of shape ``(B, n_x)``."""
+        factor = np.maximum(self.K_floor, 1.0 + self.K_T * (T - self.T_ref) / self.T_scale)
+        return (factor.reshape(-1, self.n, self.n) * self._K_space).reshape(T.shape)
+
+    def heater_profile(self, a: int) -> np.ndarray:
+        """``(n_x,)`` heating rate [F/s] of heater ``a`` per unit input."""
+        return (self._gy[a][:, None] * self._gx[a][None, :]).ravel()
+
+    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        """One Douglas ADI step: ``(B, n_x), (B, n_u) -> (B, n_x)``.
+
+        Large batches are cut into blocks of rollouts of about ``2^16`` unknowns (heat1d's
+        cache blocking); a rollout larger than that is one block.
+        """
+        B = x.shape[0]
+        rows = max(1, self._BLOCK_UNKNOWNS // self.n_x)
+        if B <= rows:
+            return self._step_block(x, u, k)
+        out = np.empty_like(x)
+        for lo in range(0, B, rows):
+            out[lo:lo + rows] = self._step_block(x[lo:lo + rows], u[lo:lo + rows], k)
+        return out
+
+    _BLOCK_UNKNOWNS = 1 << 16
+
+    def _step_block(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        B, n, dt = x.shape[0], self.n, self.dt
+        T = x.reshape(B, n, n)                                   # [b, j (y), i (x)]
+        rx = (dt / self.dx**2) * self.diffusivity(x).reshape(B, n, n)
+        ry = rx * (self.dx**2 / self.dy**2)
+        # dt A_y T^n, mirrored ghost rows at y = 0 and y = L.
+        Ay = np.empty_like(T)
+        Ay[:, 1:-1] = (T[:, :-2] + T[:, 2:]) - 2.0 * T[:, 1:-1]
+        Ay[:, 0] = 2.0 * (T[:, 1] - T[:, 0])
+        Ay[:, -1] = 2.0 * (T[:, -2] - T[:, -1])
+        Ay *= ry
+
+        rhs = T + Ay
+        # Sum over the few heaters elementwise (not a BLAS matmul, whose kernels depend on the
+        # batch size): each rollout's bits are independent of the batch it is stepped in.
+        for col in self._columns:
+            profile_y = (dt * u[:, col[0], None]) * self._gy[col[0]]          # (B, n) along y
+            for a in col[1:]:
+                profile_y += (dt * u[:, a, None]) * self._gy[a]
+            rhs += profile_y[:, :, None] * self._gx[col[0]]
+        rhs[:, :, -1] += rx[:, :, -1] * self.T_right
+        # x sweep: rows (b, j), ghost column T[:, :, -1] = T[:, :, 1] at x = 0.
+        upper = -rx
+        upper[:, :, 0] *= 2.0
+        diag = (1.0 + self.eta * dt) + 2.0 * rx
+        lower = np.negative(rx, out=rx)
+        Ts = _solve_rows(lower.reshape(B * n, n), diag.reshape(B * n, n), upper.reshape(B * n, n),
+                         rhs.reshape(B * n, n)).reshape(B, n, n)
+        del lower, diag, upper, rhs, rx
+        # y sweep on the transposed layout: rows (b, i), ghost rows mirrored at both edges.
+        rhs = np.ascontiguousarray((Ts - Ay).transpose(0, 2, 1))
+        del Ts, Ay
+        ryt = np.ascontiguousarray(ry.transpose(0, 2, 1))
+        del ry
+        upper = -ryt
+        upper[:, :, 0] *= 2.0
+        lower = -ryt
+        lower[:, :, -1] *= 2.0
+        diag = np.multiply(ryt, 2.0, out=ryt)
+        diag += 1.0
+        sol = _solve_rows(lower.reshape(B * n, n), diag.reshape(B * n, n), upper.reshape(B * n, n),
+                          rhs.reshape(B * n, n))
+        return np.ascontiguousarray(sol.reshape(B, n, n).transpose(0, 2, 1)).reshape(B, self.n_x)
+
+    def observe(self, x: np.ndarray) -> np.ndarray:
+        """Sensor temperatures, ``(B, n_x) -> (B, n_y)``."""
+        return x[:, self._sensor_index]
+
+    def default_cost(self) -> dict:
+        """150 F everywhere by ``hold_start``, held until the end, heaters in [0, 20]."""
+        return {
+            "target": 150.0,
+            "hold_start": 37.5,
+            "transient_weight": 0.01,
+            "hold_weight": 1.0,
+            "control_weight": 0.01,
+            "covariance_weight": 0.1,
+            "u_lower": 0.0,
+            "u_upper": 20.0,
+            "band": 3.0,
+        }

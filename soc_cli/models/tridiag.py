@@ -1,0 +1,234 @@
+"""Batched tridiagonal solves: ``R`` independent systems of size ``n``, one per row.
+
+Row ``k`` of the ``(R, n)`` arrays ``lower, diag, upper, rhs`` is the system
+``lower[k, i] s[k, i-1] + diag[k, i] s[k, i] + upper[k, i] s[k, i+1] = rhs[k, i]``, ``i = 0..n-1``;
+``lower[:, 0]`` and ``upper[:, -1]`` are ignored.
+
+Two kernels compute the same thing; ``KERNELS`` is the table, :func:`kernel` the one in force.
+
+``"numba"``
+    Gaussian elimination without pivoting (the Thomas algorithm) written in the arithmetic of
+    LAPACK's ``dgtsv`` when it does not pivot (``fact = l_i / d'_{i-1}``, ``d'_i = d_i - fact
+    u_{i-1}``, ``b'_i = b_i - fact b'_{i-1}``, ``s_i = (b'_i - u_i s_{i+1}) / d'_i``), compiled by
+    numba. Blocks of rows are swept together, one row per SIMD lane: a row's arithmetic is the
+    same scalar IEEE sequence in every lane (no fastmath, so no reassociation and no FMA
+    contraction), so its bits do not depend on the block, the batch or the machine's vector width.
+``"lapack"``
+    One ``scipy.linalg.lapack.dgtsv`` call on the block-diagonal stack of all rows. The zero
+    couplings between blocks make every block's elimination exact and separate, so here too a
+    row's bits do not depend on the batch.
+
+No pivoting: the numba kernel requires the matrices to be diagonally dominant,
+``|diag_i| >= |lower_i| + |upper_i|``, which the implicit heat schemes guarantee
+(``diag = 1 + eta dt + 2 r`` against off-diagonals ``-r``, ``-2 r`` at a mirrored ghost node,
+``r >= 0``); it does not detect a zero pivot (the result is then inf/nan, which callers check).
+Under dominance ``dgtsv`` never interchanges rows either, so the two kernels run the same
+operations in the same order: they agree bitwise where LAPACK is built without FMA contraction
+(as scipy's OpenBLAS is on x86-64), and to rounding otherwise (the tests allow 1e-12 relative).
+
+Which kernel: the environment variable ``SOC_KERNEL`` = ``auto`` (default: numba when it can be
+imported, else lapack, silently), ``numba`` or ``lapack``, read at the first solve; it is not a
+model parameter, so it changes no config hash. :func:`use_kernel` switches for a block of code
+(tests, benchmarks).
+
+Threads: the compiled kernels are serial on purpose. ``prange`` over blocks of rows gains ~2x
+on two idle cores, but on shared cores numba's workqueue threads collapse (measured 13-130 M
+state updates/s against ~150-250 serial while other processes ran), the workqueue layer aborts
+the process on concurrent calls from two Python threads, and parallelism belongs to the
+executors, which run one model per process. Nothing here starts a thread.
+
+Compilation: numba is imported at the first numba solve, not at import (a process that never
+steps a model does not pay ~0.25 s for it); each kernel compiles at its first call (~1-2 s) and
+is cached next to this file (``__pycache__``, or ``NUMBA_CACHE_DIR``), so later processes load it
+in a few tens of ms.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+from typing import Callable, Iterator
+
+import numpy as np
+from scipy.linalg import lapack
+
+from ..errors import ModelError, NumericalError
+
+__all__ = ["KERNELS", "kernel", "use_kernel", "solve_rows", "compiled", "lanes_for"]
+
+KERNELS = ("numba", "lapack")
+_ENV = "SOC_KERNEL"
+_active: str | None = None  # resolved from the environment at the first solve
+
+
+@functools.cache
+def _numba():
+    """The numba module, or ``None`` with the reason when it cannot be imported here."""
+    try:
+        import numba
+    except Exception as err:  # not installed, or no build for this platform/numpy: use LAPACK
+        return None, f"{type(err).__name__}: {err}"
+    return numba, None
+
+
+def _resolve(value: str | None) -> str:
+    """The kernel named by a value of ``SOC_KERNEL`` (``None``: unset)."""
+    name = (value or "auto").strip().lower()
+    if name == "auto":
+        return "numba" if _numba()[0] is not None else "lapack"
+    if name not in KERNELS:
+        raise ModelError(f"{_ENV}={value!r}: expected one of auto, {', '.join(KERNELS)}")
+    if name == "numba" and _numba()[0] is None:
+        raise ModelError(f"{_ENV}=numba, but numba cannot be imported ({_numba()[1]})")
+    return name
+
+
+def kernel() -> str:
+    """The kernel in force, one of :data:`KERNELS`."""
+    global _active
+    if _active is None:
+        _active = _resolve(os.environ.get(_ENV))
+    return _active
+
+
+@contextlib.contextmanager
+def use_kernel(name: str) -> Iterator[str]:
+    """Use kernel ``name`` (``auto``, ``numba`` or ``lapack``) inside the ``with`` block."""
+    global _active
+    previous, _active = _active, _resolve(name)
+    try:
+        yield _active
+    finally:
+        _active = previous
+
+
+_compiled: dict[Callable, Callable] = {}
+
+
+def compiled(py_func: Callable) -> Callable:
+    """``py_func`` compiled by numba (once per process; machine code cached on disk).
+
+    Serial, IEEE (no fastmath) and with numpy's error model: a float division is a plain
+    division (inf/nan), not a zero test with an exception path, which would keep LLVM from
+    vectorizing the loops over lanes. Call only when :func:`kernel` is ``"numba"``.
+    """
+    fn = _compiled.get(py_func)
+    if fn is None:
+        numba = _numba()[0]
+        fn = _compiled[py_func] = numba.njit(cache=True, error_model="numpy", nogil=True)(py_func)
+    return fn
+
+
+def lanes_for(n: int, rows_per_node: int) -> int:
+    """Rows swept together: a workspace of ``rows_per_node * n`` rows of lanes stays ~256 KiB.
+
+    Any value gives the same bits; 32 lanes fill the vector units at ``n = 100`` (a row per lane
+    is latency-bound: each node waits for the previous one's division).
+    """
+    return int(min(32, max(1, (1 << 15) // (rows_per_node * max(n, 1)))))
+
+
+def _thomas_rows(lower, diag, upper, rhs, out, work):  # pragma: no cover - compiled by numba
+    """The numba kernel of :func:`solve_rows`; ``work`` is ``(4 n, lanes)``.
+
+    ``work`` rows: ``[0, n)`` rhs, then ``b'``, then the solution; ``[n, 2n)`` ``d'``;
+    ``[2n, 3n)`` upper; ``[3n, 4n)`` lower. Lane ``g`` holds row ``r0 + g``. The inner loops run
+    over lanes (independent rows) and are the ones LLVM vectorizes.
+    """
+    R, n = rhs.shape
+    lanes = work.shape[1]
+    for r0 in range(0, R, lanes):
+        m = min(lanes, R - r0)
+        for g in range(m):
+            for i in range(n):
+                work[i, g] = rhs[r0 + g, i]
+                work[n + i, g] = diag[r0 + g, i]
+                work[2 * n + i, g] = upper[r0 + g, i]
+                work[3 * n + i, g] = lower[r0 + g, i]
+        for i in range(1, n):
+            for g in range(m):
+                fact = work[3 * n + i, g] / work[n + i - 1, g]
+                work[n + i, g] = work[n + i, g] - fact * work[2 * n + i - 1, g]
+                work[i, g] = work[i, g] - fact * work[i - 1, g]
+        for g in range(m):
+            work[n - 1, g] = work[n - 1, g] / work[2 * n - 1, g]
+        for i in range(n - 2, -1, -1):
+            for g in range(m):
+                work[i, g] = (work[i, g] - work[2 * n + i, g] * work[i + 1, g]) / work[n + i, g]
+        for g in range(m):
+            for i in range(n):
+                out[r0 + g, i] = work[i, g]
+    return out
+
+
+def _validate(lower, diag, upper, rhs, out) -> tuple[np.ndarray, ...]:
+    arrays = []
+    shape = np.shape(rhs)
+    for name, a in (("lower", lower), ("diag", diag), ("upper", upper), ("rhs", rhs)):
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        if a.ndim != 2 or a.shape != shape or a.shape[1] == 0:
+            raise ValueError(f"solve_rows: {name} must have shape (R, n) = {shape} with n >= 1, got {a.shape}")
+        arrays.append(a)
+    if out is not None and (not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float64
+                            or not out.flags.c_contiguous or not out.flags.writeable):
+        raise ValueError(f"solve_rows: out must be a writable C-contiguous float64 array of shape {shape}")
+    return tuple(arrays)
+
+
+def solve_rows(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray,
+               out: np.ndarray | None = None) -> np.ndarray:
+    """Solve ``R`` independent tridiagonal systems, one per row, by the kernel in force.
+
+    Parameters
+    ----------
+    lower, diag, upper, rhs : (R, n) arrays
+        Row ``k``, equation ``i``: ``lower[k, i] s[k, i-1] + diag[k, i] s[k, i]
+        + upper[k, i] s[k, i+1] = rhs[k, i]``; ``lower[:, 0]`` and ``upper[:, -1]`` are ignored.
+        Each row's matrix must be diagonally dominant (no pivoting). Not modified.
+    out : (R, n) array, optional
+        Writable C-contiguous float64 array for the result; may be ``rhs`` itself.
+
+    Returns
+    -------
+    (R, n) array
+        ``s``. Row ``k`` depends on row ``k`` of the inputs only, bitwise.
+
+    Raises
+    ------
+    ValueError
+        Shapes differ or are not ``(R, n)`` (a bug of the caller).
+    NumericalError
+        The LAPACK kernel met an exactly zero pivot; the numba kernel returns inf/nan there
+        instead, which the model checks catch.
+    """
+    lower, diag, upper, rhs = _validate(lower, diag, upper, rhs, out)
+    R, n = rhs.shape
+    if out is None:
+        out = np.empty((R, n))
+    if R == 0:
+        return out
+    return _SOLVERS[kernel()](lower, diag, upper, rhs, out)
+
+
+def _solve_numba(lower, diag, upper, rhs, out):
+    n = rhs.shape[1]
+    work = np.empty((4 * n, min(rhs.shape[0], lanes_for(n, 4))))
+    return compiled(_thomas_rows)(lower, diag, upper, rhs, out, work)
+
+
+def _solve_lapack(lower, diag, upper, rhs, out):
+    R, n = rhs.shape
+    dl = lower.copy()
+    dl[:, 0] = 0.0  # no coupling between the blocks of different rows
+    du = upper.copy()
+    du[:, -1] = 0.0
+    _, _, _, sol, info = lapack.dgtsv(dl.ravel()[1:], diag.ravel().copy(), du.ravel()[:-1], rhs.ravel().copy(),
+                                      overwrite_dl=1, overwrite_d=1, overwrite_du=1, overwrite_b=1)
+    if info != 0:
+        raise NumericalError(f"solve_rows: zero pivot in the tridiagonal solve (LAPACK dgtsv info {info})")
+    out[...] = sol.reshape(R, n)
+    return out
+
+
+_SOLVERS = {"numba": _solve_numba, "lapack": _solve_lapack}

@@ -1,0 +1,162 @@
+"""Feedback controllers of the Monte Carlo (paper Algorithm 3) and their registry.
+
+A controller acts on deviations from the nominal, for a batch of runs at once::
+
+    reset(runs)                  before the first step
+    control(k) -> du (R, n_u)    the feedback at step k (u_k = u_nominal_k + du)
+    update(k, du, dy_next)       told the applied deviation du_k and dy_{k+1} = y_{k+1} - y_nominal_{k+1}
+
+Every controller is one entry of :data:`CONTROLLERS`: a build function from
+:class:`ControllerInputs` (the nominal, the ROM and its gains, the task's weights and noise) and
+the facts the evaluate stage needs (its label, whether it forms full-order matrices). The
+config's ``evaluate.controllers``, the preflight and the evaluate stage all read that table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+
+from .linearize import jacobians
+from .lqg import kalman_gains, kalman_step, lqr_gains
+
+__all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS"]
+
+
+class Controller(Protocol):
+    def reset(self, runs: int) -> None: ...
+
+    def control(self, k: int) -> np.ndarray: ...
+
+    def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None: ...
+
+
+class OpenLoop:
+    """The nominal control alone: ``du = 0``."""
+
+    def __init__(self, n_u: int) -> None:
+        self.n_u = n_u
+        self.runs = 0
+
+    def reset(self, runs: int) -> None:
+        self.runs = runs
+
+    def control(self, k: int) -> np.ndarray:
+        return np.zeros((self.runs, self.n_u))
+
+    def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
+        pass
+
+
+class LQGController:
+    """``du_k = -L_k da_hat_k`` with the Kalman update of DESIGN.md (eq. (k_1)).
+
+    Parameters
+    ----------
+    A : (N, r, r); B : (N, r, n_u); C : (N+1, n_y, r); L : (N, n_u, r); K : (N+1, r, n_y)
+    """
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, L: np.ndarray, K: np.ndarray) -> None:
+        self.A, self.B, self.C, self.L, self.K = A, B, C, L, K
+        self.da_hat = np.zeros((0, A.shape[1]))
+
+    def reset(self, runs: int) -> None:
+        self.da_hat = np.zeros((runs, self.A.shape[1]))
+
+    def control(self, k: int) -> np.ndarray:
+        # einsum, not BLAS: batch-size-invariant bits (see lqg.kalman_step).
+        return -np.einsum("rj,ij->ri", self.da_hat, self.L[k])
+
+    def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
+        self.da_hat = kalman_step(self.da_hat, du, dy_next, self.A[k], self.B[k], self.C[k + 1], self.K[k + 1])
+
+
+@dataclass(frozen=True)
+class ControllerInputs:
+    """What a controller may be built from.
+
+    Attributes
+    ----------
+    model : the black box (``step``, ``observe``, ``n_x``, ``n_u``, ``n_y``)
+    x_nom : (N+1, n_x); u_nom : (N, n_u); y_nom : (N+1, n_y) the noise-free nominal
+    rom : ``A (N, r, r)``, ``B (N, r, n_u)``, ``C (N+1, n_y, r)`` of the identified ROM
+    gains : ``L (N, n_u, r)``, ``K (N+1, r, n_y)`` designed on it
+    state_weights : (N+1,) ``w_k`` of the task's state term ``w_k mean_i dx_i^2``
+    R : (n_u, n_u) control weight; W : (n_u, n_u), V : (n_y, n_y) noise covariances
+    initial_var : (n_x,) variances of the initial state
+    progress : ``(done, total)`` callback for a long build, or None
+    """
+
+    model: Any
+    x_nom: np.ndarray
+    u_nom: np.ndarray
+    y_nom: np.ndarray
+    rom: Mapping[str, np.ndarray]
+    gains: Mapping[str, np.ndarray]
+    state_weights: np.ndarray
+    R: np.ndarray
+    W: np.ndarray
+    V: np.ndarray
+    initial_var: np.ndarray
+    progress: Callable[[int, int], None] | None = None
+
+
+def _rom_lqg(inp: ControllerInputs) -> tuple[Controller, int]:
+    r = inp.rom
+    return LQGController(r["A"], r["B"], r["C"], inp.gains["L"], inp.gains["K"]), 0
+
+
+def _open_loop(inp: ControllerInputs) -> tuple[Controller, int]:
+    return OpenLoop(inp.u_nom.shape[1]), 0
+
+
+def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
+    """Full-order LQG on the central-difference linearization along the nominal.
+
+    Costs ``2 (n_x + n_u)`` rollout-steps per time step (O(n_x) rollouts per step) and
+    ``n_x x n_x`` matrices at every step: for small ``n_x`` only.
+    """
+    N = inp.u_nom.shape[0]
+    step = None if inp.progress is None else (lambda k: inp.progress(k, N + 1))
+    A, B, C, steps = jacobians(inp.model, inp.x_nom, inp.u_nom, progress=step)
+    n_x = inp.x_nom.shape[1]
+    eye = np.eye(n_x)
+    # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx.
+    Q = inp.state_weights[:-1, None, None] * eye / n_x
+    Q_N = inp.state_weights[-1] * eye / n_x
+    L, _ = lqr_gains(A, B, Q, inp.R, Q_N)
+    K, _ = kalman_gains(A, B, C, inp.W, inp.V, np.diag(inp.initial_var))
+    return LQGController(A, B, C, L, K), steps
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """One controller of the Monte Carlo.
+
+    Attributes
+    ----------
+    build : ``ControllerInputs -> (Controller, model_steps spent building it)``
+    label : how figures and the report name it
+    summary : one line for the docs
+    full_order : forms ``n_x x n_x`` matrices (the stage refuses it above a state limit)
+    build_task : name of its build phase in progress output and timings, when the build is
+        real work (the oracle's linearization); None when it is instant
+    """
+
+    build: Callable[[ControllerInputs], tuple[Controller, int]]
+    label: str
+    summary: str
+    full_order: bool = False
+    build_task: str | None = None
+
+
+CONTROLLERS: dict[str, ControllerSpec] = {
+    "closed_loop": ControllerSpec(_rom_lqg, "ROM-LQG (closed loop)",
+                                  "LQG on the identified ROM (the paper's Algorithm 3)"),
+    "open_loop": ControllerSpec(_open_loop, "open loop", "the nominal control alone"),
+    "oracle": ControllerSpec(_oracle, "full-order LQG (oracle)",
+                             "full-order LQG on the exact linearization along the nominal",
+                             full_order=True, build_task="oracle_linearization"),
+}

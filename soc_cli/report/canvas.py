@@ -1,0 +1,41 @@
+"""Matplotlib without pyplot: a new ``Figure`` on an Agg canvas, saved through an atomic write.
+
+No global state: every figure owns its canvas, so rendering is safe to repeat and to run beside
+other code that uses matplotlib.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from ..artifacts import write_bytes_atomic
+
+__all__ = ["DPI", "new_figure", "save_png", "stride"]
+
+DPI = 110
+
+
+def new_figure(width: float, height: float, ncols: int = 1, **kw: Any) -> tuple[Figure, Any]:
+    """A constrained-layout figure of ``width`` x ``height`` inches with one row of ``ncols`` axes."""
+    fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(1, ncols, **kw)
+
+
+def save_png(fig: Figure, path: Path) -> Path:
+    """Write ``fig`` as a PNG at ``path`` atomically."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
+    return write_bytes_atomic(path, buffer.getvalue())
+
+
+def stride(n: int, limit: int) -> int:
+    """The step that keeps at most ``limit`` of ``n`` samples: a figure has a few hundred pixels
+    per axis, so drawing more points (10^6 states) costs memory and time and shows nothing more."""
+    return max(1, math.ceil(n / limit))

@@ -1,0 +1,288 @@
+"""What a report shows, read back from a run directory: :class:`Run` and :func:`load_run`.
+
+Labels and units come from the model through evaluation.h5's root attributes; each is optional,
+so an evaluation.h5 written before an attribute existed still renders:
+
+=====================  ==========================================  =====================================
+attribute              meaning                                     when missing (or unreadable)
+=====================  ==========================================  =====================================
+``state_name``         what the state is ("temperature")           ``"state"``
+``state_unit``         its unit ("°F")                             no unit
+``input_name``         what the inputs are ("heater input")        ``"input"``
+``coords_unit``        unit of ``coords`` ("m")                    ``"index"``: positions are indices
+``model_label``        the model's name                            ``"model"``
+``input_names``        JSON list, one name per input               ``u0, u1, ...``
+``output_names``       JSON list, one name per output              ``y0, y1, ...``
+``controllers``        JSON list, the order controllers are shown  the groups in file order
+``controller_labels``  JSON dict name -> human label               the name itself
+``grid_shape``         JSON list of ints, how a state reshapes     none (``[]``)
+=====================  ==========================================  =====================================
+
+``coords`` is ``(n_x,)`` for a 1-D model or ``(n_x, d)``; with ``d = 2`` and a two-entry
+``grid_shape`` ``(rows, cols)`` a state vector reshapes in C order (``i = row * cols + col``,
+rows along y, columns along x) and the report draws field maps. A gridded model without
+positions (``coords_unit`` "index", ``coords`` the state indices) is placed at its grid indices.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import yaml
+
+from ..artifacts import Artifact, read_artifact
+from ..errors import ArtifactError
+from ..facts import BY_KIND, STAGES
+
+__all__ = ["Run", "load_run", "build_run", "finite_or_none", "CLOSED_LOOP", "OPEN_LOOP", "ORACLE"]
+
+# Controllers the report's prose discusses by role (the paper's method, its baseline and its
+# reference). Every other name is tabulated, coloured and drawn like these, just not discussed.
+# OPEN_LOOP is the one controller without feedback: the figures that follow "the" feedback
+# controller take the first listed controller that is not it.
+CLOSED_LOOP, OPEN_LOOP, ORACLE = "closed_loop", "open_loop", "oracle"
+
+
+def finite_or_none(value: Any) -> float | None:
+    """``value`` as a finite float, or None (missing, NaN, not a number)."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
+
+
+def _json(value: Any) -> Any:
+    try:
+        return json.loads(value) if isinstance(value, str) else value
+    except ValueError:
+        return None
+
+
+def _json_list(value: Any) -> list[str] | None:
+    out = _json(value)
+    return [str(v) for v in out] if isinstance(out, list) else None
+
+
+def _names(value: Any, n: int, stem: str) -> list[str]:
+    names = _json_list(value)
+    return names if names is not None and len(names) == n else [f"{stem}{i}" for i in range(n)]
+
+
+def _grid_shape(value: Any) -> tuple[int, ...]:
+    out = _json(value)
+    try:
+        return tuple(int(v) for v in out) if isinstance(out, list) else ()
+    except (TypeError, ValueError):
+        return ()
+
+
+def _text(value: Any, default: str) -> str:
+    return value if isinstance(value, str) and value else default
+
+
+@dataclass
+class Run:
+    """Everything a figure or the report needs, read from the run directory."""
+
+    run_dir: Path
+    artifacts: Mapping[str, Artifact]   # kind (nominal, rom, gains, evaluation) -> artifact
+    summary: dict[str, Any]
+    config: dict[str, Any]
+    controllers: list[str]         # shown: groups of evaluation.h5 that summary.json has metrics for
+    listed: list[str]              # the ``controllers`` attribute (fixes each one's colour)
+    labels: dict[str, str]         # controller name -> human label
+    time: np.ndarray               # (N+1,) [s]
+    coords: np.ndarray             # (n_x,) or (n_x, d)
+    coords_unit: str | None        # None: coords are state indices
+    grid_shape: tuple[int, ...]    # () or one entry per grid axis: (rows, cols) on a plate
+    target: np.ndarray             # (n_x,)
+    band: float | None
+    hold_start: float | None
+    dt: float
+    input_names: list[str]
+    output_names: list[str]
+    model_label: str
+    runs: int
+    state_name: str
+    state_unit: str                # "" = no unit
+    input_name: str
+    n_x: int = field(init=False)
+    n_u: int = field(init=False)
+    n_y: int = field(init=False)
+    N: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        u = np.asarray(self.nominal["u"])
+        self.N, self.n_u = u.shape
+        self.n_x = np.asarray(self.nominal["x"]).shape[1]
+        self.n_y = np.asarray(self.nominal["y"]).shape[1]
+
+    @property
+    def nominal(self) -> Artifact:
+        return self.artifacts["nominal"]
+
+    @property
+    def rom(self) -> Artifact:
+        return self.artifacts["rom"]
+
+    @property
+    def gains(self) -> Artifact:
+        return self.artifacts["gains"]
+
+    @property
+    def evaluation(self) -> Artifact:
+        return self.artifacts["evaluation"]
+
+    # -- controllers ----------------------------------------------------------------------------
+
+    def group(self, name: str) -> dict[str, np.ndarray] | None:
+        g = self.evaluation.data.get(name)
+        return g if isinstance(g, dict) else None
+
+    def label(self, name: str) -> str:
+        return self.labels.get(name, name)
+
+    def color(self, name: str) -> str:
+        """Matplotlib's cycle by the order of the ``controllers`` attribute (stable across figures)."""
+        return f"C{self.listed.index(name) % 10}"
+
+    @property
+    def feedback(self) -> str | None:
+        """The first listed feedback controller, else the first controller, else None."""
+        return next((c for c in self.controllers if c != OPEN_LOOP), self.controllers[0] if self.controllers else None)
+
+    def snapshots(self, start: bool = False) -> list[int]:
+        """Time steps to show a state at: the hold start (else mid-horizon) and the end, after
+        ``k = 0`` when ``start``."""
+        end = len(self.time) - 1
+        mid = self.hold_start if self.hold_start is not None else float(self.time[end // 2])
+        steps = ([0] if start else []) + [int(np.argmin(np.abs(self.time - mid))), end]
+        return sorted(set(steps))
+
+    # -- space ----------------------------------------------------------------------------------
+
+    @property
+    def dims(self) -> int:
+        return 1 if self.coords.ndim == 1 else self.coords.shape[1]
+
+    @property
+    def is_field(self) -> bool:
+        """A 2-D model on a grid: the report draws maps instead of profiles along a line."""
+        return self.dims == 2 and len(self.grid_shape) == 2
+
+    def axis_label(self, axis: str) -> str:
+        """``axis`` is "x" or "y" (2-D) or "position" (1-D)."""
+        if self.coords_unit is None:
+            return {"x": "column index", "y": "row index"}.get(axis, "state index")
+        return f"{axis} [{self.coords_unit}]"
+
+    def position(self, i: int) -> str:
+        """Where state ``i`` is, for titles and captions."""
+        if self.coords_unit is None:
+            return f"state {i}"
+        c = self.coords[i]
+        if self.dims == 1:
+            return f"x = {float(c):.3g} {self.coords_unit}"
+        names = ("x", "y", "z")[: self.dims] if self.dims <= 3 else [f"x{j}" for j in range(self.dims)]
+        return f"({', '.join(names)}) = ({', '.join(f'{v:.3g}' for v in c)}) {self.coords_unit}"
+
+    # -- the state's quantity ---------------------------------------------------------------------
+
+    def value_label(self, prefix: str = "") -> str:
+        text = f"{prefix}{self.state_name}"
+        return f"{text} [{self.state_unit}]" if self.state_unit else text
+
+    @property
+    def error_label(self) -> str:
+        if self.state_unit:
+            return f"{self.state_name} error [{self.state_unit}]"
+        return f"{self.state_name} error x - x_nominal"
+
+
+def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any]) -> Run:
+    """A :class:`Run` from artifacts already read (``arts`` has nominal, rom, gains, evaluation).
+
+    Raises
+    ------
+    ArtifactError
+        evaluation.h5 lacks ``time``, ``coords`` or ``target``, or they or ``grid_shape`` disagree
+        with nominal.h5.
+    """
+    ev = arts["evaluation"]
+    a = ev.attrs
+    rerun = f"rerun `{BY_KIND['evaluation'].command}`"
+    if not isinstance(summary.get("controllers"), dict):
+        raise ArtifactError(f"{run_dir / 'summary.json'}: has no 'controllers' mapping; {rerun}")
+    try:
+        config = yaml.safe_load(a.get("config_yaml", "")) or {}
+    except yaml.YAMLError:
+        config = {}
+    groups = [name for name, value in ev.data.items() if isinstance(value, dict)]
+    listed = _json_list(a.get("controllers")) or groups
+    controllers = [c for c in listed if c in groups and c in summary["controllers"]]
+    for name in ("time", "coords", "target"):
+        if name not in ev.data:
+            raise ArtifactError(f"{ev.path}: dataset {name!r} is missing; {rerun}")
+    n_x = np.shape(arts["nominal"]["x"])[1]
+    n_u = np.shape(arts["nominal"]["u"])[1]
+    n_y = np.shape(arts["nominal"]["y"])[1]
+    coords = np.asarray(ev["coords"], float)
+    if coords.ndim == 2 and coords.shape[1] == 1:
+        coords = coords[:, 0]
+    if coords.ndim not in (1, 2) or coords.shape[0] != n_x:
+        raise ArtifactError(f"{ev.path}: dataset 'coords' has shape {coords.shape}, expected ({n_x},) or "
+                            f"({n_x}, d); {rerun}")
+    time = np.asarray(ev["time"], float)
+    if time.shape != (np.shape(arts["nominal"]["x"])[0],):
+        raise ArtifactError(f"{ev.path}: dataset 'time' has shape {time.shape}, expected "
+                            f"({np.shape(arts['nominal']['x'])[0]},) as nominal.h5's x; {rerun}")
+    grid = _grid_shape(a.get("grid_shape"))
+    if grid and math.prod(grid) != n_x:
+        raise ArtifactError(f"{ev.path}: attribute grid_shape {list(grid)} does not hold n_x = {n_x} states; {rerun}")
+    unit = _text(a.get("coords_unit"), "index")
+    if len(grid) > 1 and coords.ndim == 1 and unit == "index":
+        # A gridded model without positions: its grid indices (x = column, ...), so it gets maps.
+        coords = np.stack(np.unravel_index(np.arange(n_x), grid)[::-1], axis=1).astype(float)
+    labels = _json(a.get("controller_labels"))
+    labels = {str(k): str(v) for k, v in labels.items()} if isinstance(labels, dict) else {}
+    band = finite_or_none(a.get("band"))
+    return Run(
+        run_dir=run_dir, artifacts=dict(arts), summary=summary, config=config if isinstance(config, dict) else {},
+        controllers=controllers, listed=listed, labels=labels, time=time, coords=coords,
+        coords_unit=None if unit == "index" else unit, grid_shape=grid, target=np.asarray(ev["target"], float),
+        band=band if band is not None and band > 0 else None, hold_start=finite_or_none(a.get("hold_start")),
+        dt=float(a.get("dt", arts["nominal"].attrs.get("dt", 1.0))),
+        input_names=_names(a.get("input_names"), n_u, "u"), output_names=_names(a.get("output_names"), n_y, "y"),
+        model_label=_text(a.get("model_label"), "model"), runs=int(a.get("runs", summary.get("runs", 0))),
+        state_name=_text(a.get("state_name"), "state"), state_unit=_text(a.get("state_unit"), ""),
+        input_name=_text(a.get("input_name"), "input"),
+    )
+
+
+def load_run(run_dir: Path) -> Run:
+    """Read the four artifacts and summary.json of ``run_dir`` (summary.json falls back to the
+    copy evaluation.h5 carries).
+
+    Raises
+    ------
+    ArtifactError
+        A file is missing, corrupt or of the wrong kind.
+    """
+    arts = {s.kind: read_artifact(run_dir / s.filename, s.kind) for s in STAGES}
+    path = run_dir / "summary.json"
+    if path.is_file():
+        try:
+            summary = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ArtifactError(f"{path}: not valid JSON ({err}); rerun `{BY_KIND['evaluation'].command}`") from None
+    elif isinstance(arts["evaluation"].attrs.get("summary_json"), str):
+        summary = json.loads(arts["evaluation"].attrs["summary_json"])
+    else:
+        raise ArtifactError(f"{path}: not found; run `{BY_KIND['evaluation'].command}` first")
+    return build_run(run_dir, arts, summary if isinstance(summary, dict) else {})

@@ -1,0 +1,154 @@
+"""The problem a config poses on a model, resolved once: cost, bounds, noise, design weights.
+
+:func:`build_problem` turns the config's ``cost``, ``noise`` and ``design`` sections and the
+model's sizes, bounds and default cost into one frozen :class:`Problem`. Every stage and the
+preflight build it the same way, before any artifact is opened, so a bad value is reported as
+itself (naming its key), never as a symptom downstream.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..config import Config, resolve_diagonal, resolve_matrix
+from ..errors import ConfigError, ModelError
+from ..models import CheckedModel
+from ..numerics.cost import TaskCost
+
+__all__ = ["Problem", "build_problem", "cost_settings", "GENERIC_COST", "COST_KEYS"]
+
+# A plugin model without a cost of its own (DESIGN.md "Cost defaults"): hold the initial state.
+GENERIC_COST: dict[str, Any] = {
+    "target": "initial",
+    "hold_start": 0.0,
+    "transient_weight": 1.0,
+    "hold_weight": 1.0,
+    "control_weight": 1.0e-3,
+    "covariance_weight": 0.0,
+    "u_lower": None,
+    "u_upper": None,
+    "band": None,
+}
+COST_KEYS = tuple(GENERIC_COST)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Everything derived from the config and the model that more than one stage needs.
+
+    Attributes
+    ----------
+    model : CheckedModel
+    N : int, the horizon
+    cost : TaskCost (target, weights, band, bounds)
+    cost_settings : dict, the cost keys in force (JSON-able; stored as ``cost_resolved``)
+    W, W_sqrt : (n_u, n_u) process noise covariance (on the inputs) and a square root
+    V, V_sqrt : (n_y, n_y) measurement noise covariance and a square root
+    initial_var, initial_std : (n_x,) variances and standard deviations of the initial state
+    Q_y, R, Q_f : design weights (n_y x n_y, n_u x n_u, n_y x n_y)
+    design_initial_cov : float, P_0 = design_initial_cov * I_r of the ROM filter
+    """
+
+    model: CheckedModel
+    N: int
+    cost: TaskCost
+    cost_settings: dict[str, Any]
+    W: np.ndarray
+    W_sqrt: np.ndarray
+    V: np.ndarray
+    V_sqrt: np.ndarray
+    initial_var: np.ndarray
+    initial_std: np.ndarray
+    Q_y: np.ndarray
+    R: np.ndarray
+    Q_f: np.ndarray
+    design_initial_cov: float
+
+
+def _plain(value: Any) -> Any:
+    return value.tolist() if isinstance(value, np.ndarray) else value
+
+
+def cost_settings(cfg: Config, model: CheckedModel) -> dict[str, Any]:
+    """The cost keys in force, each layer over the one before:
+
+    the generic default, the model's own bounds (``u_lower``/``u_upper`` attributes), the
+    model's ``default_cost()``, then the keys the config's cost section sets.
+    """
+    base = model.default_cost()
+    if base is not None:
+        unknown = set(base) - set(COST_KEYS)
+        if unknown:
+            raise ModelError(f"model {model.label}: default_cost() has unknown keys {sorted(unknown)}; "
+                              f"expected some of: {', '.join(COST_KEYS)}")
+    bounds = {k: _plain(getattr(model, k)) for k in ("u_lower", "u_upper") if getattr(model, k) is not None}
+    merged = {**GENERIC_COST, **bounds, **{k: _plain(v) for k, v in (base or {}).items()}}
+    merged.update({k: getattr(cfg.cost, k) for k in cfg.cost.model_fields_set})
+    return merged
+
+
+def _vector(value: Any, n: int, key: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: expected a scalar or a list of {n} numbers, got {value!r}") from None
+    if arr.ndim == 0:
+        return np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ConfigError(f"{key}: expected a scalar or a list of {n}, got a list of {arr.size}")
+    if not np.isfinite(arr).all():
+        raise ConfigError(f"{key}: must be finite, got {value!r}")
+    return arr
+
+
+def _task_cost(cfg: Config, model: CheckedModel, merged: dict[str, Any]) -> TaskCost:
+    for key in ("target", "hold_start", "transient_weight", "hold_weight", "control_weight", "covariance_weight"):
+        if merged[key] is None:
+            raise ConfigError(f"cost.{key}: must be given (null is only for u_lower, u_upper and band)")
+    target = merged["target"]
+    target_vec = model.initial_state() if isinstance(target, str) else _vector(target, model.n_x, "cost.target")
+    lower = _vector(merged["u_lower"], model.n_u, "cost.u_lower")
+    upper = _vector(merged["u_upper"], model.n_u, "cost.u_upper")
+    if lower is not None and upper is not None and np.any(lower > upper):
+        raise ConfigError("cost.u_lower: must not exceed cost.u_upper")
+    N = cfg.horizon.steps
+    hold_start = merged["hold_start"]
+    if hold_start > N * model.dt:
+        raise ConfigError(f"cost.hold_start: must be within the horizon [0, {N * model.dt:g}] s, got {hold_start!r}")
+    return TaskCost.build(
+        target=target_vec, N=N, dt=model.dt, hold_start=float(hold_start),
+        transient_weight=merged["transient_weight"], hold_weight=merged["hold_weight"],
+        control_weight=merged["control_weight"], covariance_weight=merged["covariance_weight"],
+        band=merged["band"], u_lower=lower, u_upper=upper,
+    )
+
+
+def _sqrt(M: np.ndarray) -> np.ndarray:
+    """A square root ``S`` with ``S S' = M`` of a PSD matrix (eigen-decomposition)."""
+    vals, vecs = np.linalg.eigh(M)
+    return vecs * np.sqrt(np.clip(vals, 0.0, None))
+
+
+def build_problem(cfg: Config, model: CheckedModel) -> Problem:
+    """Resolve the config against the model (ConfigError naming the key on any bad value)."""
+    if cfg.horizon.steps < 2:
+        raise ConfigError("horizon.steps: must be at least 2")
+    merged = cost_settings(cfg, model)
+    cost = _task_cost(cfg, model, merged)
+    W = resolve_matrix(cfg.noise.process_cov, model.n_u, "noise.process_cov", definite="psd")
+    V = resolve_matrix(cfg.noise.measurement_cov, model.n_y, "noise.measurement_cov", definite="pd")
+    initial_var = resolve_diagonal(cfg.noise.initial_cov, model.n_x, "noise.initial_cov")
+    return Problem(
+        model=model, N=cfg.horizon.steps, cost=cost, cost_settings=merged,
+        W=W, W_sqrt=_sqrt(W), V=V, V_sqrt=_sqrt(V),
+        initial_var=initial_var, initial_std=np.sqrt(initial_var),
+        Q_y=resolve_matrix(cfg.design.output_weight, model.n_y, "design.output_weight", definite="psd"),
+        R=resolve_matrix(cfg.design.control_weight, model.n_u, "design.control_weight", definite="pd"),
+        Q_f=resolve_matrix(cfg.design.terminal_weight, model.n_y, "design.terminal_weight", definite="psd"),
+        design_initial_cov=float(cfg.design.initial_cov),
+    )
