@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "after"]
+__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors"]
 
 SCHEMA_VERSION = 1
 
@@ -108,7 +108,3 @@ def ancestors(stage: str) -> list[StageFacts]:
             todo.extend(BY_KIND[kind].upstream)
     return [s for s in STAGES if s.kind in needed]
 
-
-def after(stage: str) -> list[StageFacts]:
-    """The stages downstream of ``stage`` (that depend on it), in pipeline order."""
-    return [s for s in STAGES if STAGE[stage] in ancestors(s.name)]

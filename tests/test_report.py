@@ -251,6 +251,16 @@ def test_missing_artifact_is_reported(full_run, tmp_path):
         render_report(run_dir)
 
 
+def test_markov_comparison_leaves_out_unmeasured_lags(full_run):
+    """With identify.max_lag = 2 the experiments of h[N, j] cover lags N - j - 1 <= 2 only."""
+    run = load_run(full_run[0])
+    fig, _ = BUILDERS["markov_comparison"](run)
+    assert len(fig.axes[0].get_lines()[0].get_xdata()) == N
+    run.rom.attrs["max_lag"] = 2
+    fig, _ = BUILDERS["markov_comparison"](run)
+    assert list(fig.axes[0].get_lines()[0].get_xdata()) == [N - 3, N - 2, N - 1]
+
+
 # --- labels, units and controllers from the model ---------------------------------------------
 
 NEW_ATTRS = ("state_name", "state_unit", "input_name", "controller_labels", "grid_shape")
@@ -330,13 +340,14 @@ def test_an_old_evaluation_falls_back_to_generic_labels(full_run):
     run = load_run(run_dir)
     fig, _ = BUILDERS["mean_vs_nominal"](run)
     assert fig.axes[0].get_ylabel() == "state"
-    assert "closed_loop, mean of 20" in _legend(fig.axes[0])
+    # no controller_labels attribute: the registry's label for the controllers it knows
+    assert "ROM-LQG (closed loop), mean of 20" in _legend(fig.axes[0])
     fig, _ = BUILDERS["error_at_0.9L"](run)
     assert fig.axes[0].get_ylabel() == "state error x - x_nominal"
-    assert "closed_loop: one run" in _legend(fig.axes[0])
+    assert "ROM-LQG (closed loop): one run" in _legend(fig.axes[0])
     assert BUILDERS["nominal_control"](run)[0].axes[0].get_ylabel() == "input u"
     text = _report(run_dir)
-    assert "| `closed_loop` |" in text and "of state over position and time" in text
+    assert "| ROM-LQG (closed loop) (`closed_loop`) |" in text and "of state over position and time" in text
     assert not list((run_dir / "figures").glob("field_*"))
 
 

@@ -3,9 +3,12 @@
 ``dT/dt = K(x, T) d2T/dx2 - eta T + sum_i b_i(x) u_i`` on ``[0, L]``; ``dT/dx = 0`` at ``x = 0``
 (ghost node), ``T(L) = T_right`` (Dirichlet node, not a state). Unknowns at ``x_i = i L / n``,
 ``i = 0..n-1``. Backward Euler in time with ``K`` lagged at the old temperature: every rollout
-has its own tridiagonal matrix, and all of them are solved by one LAPACK ``gtsv`` call on the
-block-diagonal stack (blocks are uncoupled, so each rollout's bits do not depend on the batch).
-Unconditionally stable for any ``K >= 0`` and ``dt``.
+has its own tridiagonal matrix. Two kernels solve them (:mod:`.tridiag` says which is in force):
+a compiled sweep that builds and eliminates each rollout's system in one pass (numba), and the
+numpy reference, one LAPACK ``gtsv`` call on the block-diagonal stack. The compiled sweep is
+``gtsv``'s elimination without its pivoting, so the two agree bitwise where ``gtsv`` does not
+swap rows and to rounding (~1e-14 relative) where it does; in both, each rollout's bits do not
+depend on the batch. Unconditionally stable for any ``K >= 0`` and ``dt``.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from ..errors import ModelError
+from . import tridiag
 
 __all__ = ["Heat1D"]
 
@@ -153,7 +157,27 @@ class Heat1D:
         return self._K_space * factor
 
     def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """One backward-Euler step: ``(B, n_x), (B, n_u) -> (B, n_x)``.
+        """One backward-Euler step: ``(B, n_x), (B, n_u) -> (B, n_x)``, by the kernel in force."""
+        if np.ndim(x) != 2 or np.shape(x)[1] != self.n_x or np.shape(u) != (np.shape(x)[0], self.n_u):
+            # the compiled kernel does not check bounds: a wrong shape must not reach it
+            raise ModelError(f"heat1d: step expects x (B, {self.n_x}) and u (B, {self.n_u}), "
+                             f"got {np.shape(x)} and {np.shape(u)}")
+        return self._STEPS[tridiag.kernel()](self, x, u, k)
+
+    def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        """The compiled step: one call of :func:`_sweep_rows` over all rollouts."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        B, n = x.shape
+        # Workspace of a block of rollouts swept together (see _sweep_rows), never state-sized.
+        work = np.empty((3 * n + self.n_u, max(1, min(B, tridiag.lanes_for(n, 3)))))
+        return tridiag.compiled(_sweep_rows)(
+            x, u, self._K_space, self.heater_profile, self.dt / self.dx**2, 1.0 + self.eta * self.dt,
+            self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, np.empty((B, n)), work,
+        )
+
+    def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        """The numpy/LAPACK reference step.
 
         Large batches are cut into blocks of rollouts that fit in cache (the solve streams
         through ~10 state-sized temporaries; ~2.5x faster than one sweep over 10^6 unknowns).
@@ -169,8 +193,9 @@ class Heat1D:
 
     _BLOCK_UNKNOWNS = 1 << 16
 
-    def _step_block(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        B, n = x.shape
+    def _system(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The rows of the backward-Euler systems, ``lower, diag, upper, rhs``, each ``(B, n)``
+        (:func:`.tridiag.solve_rows`'s convention; ``lower[:, 0] = upper[:, -1] = 0`` for the stack)."""
         r = (self.dt / self.dx**2) * self.diffusivity(x)
         diag = (1.0 + self.eta * self.dt) + 2.0 * r
         lower = -r                   # coefficient of T_{i-1} in row i
@@ -184,6 +209,11 @@ class Heat1D:
         for i in range(self.n_u):
             rhs += (self.dt * u[:, i : i + 1]) * self.heater_profile[:, i]
         rhs[:, -1] += r[:, -1] * self.T_right
+        return lower, diag, upper, rhs
+
+    def _step_block(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        B, n = x.shape
+        lower, diag, upper, rhs = self._system(x, u)
         _, _, _, sol, info = lapack.dgtsv(
             lower.ravel()[1:], diag.ravel(), upper.ravel()[:-1], rhs.ravel(),
             overwrite_dl=1, overwrite_d=1, overwrite_du=1, overwrite_b=1,
@@ -191,6 +221,8 @@ class Heat1D:
         if info != 0:  # cannot happen for K >= 0 (the matrix is diagonally dominant)
             raise ModelError(f"heat1d: tridiagonal solve failed at k={k} (LAPACK info {info})")
         return sol.reshape(B, n)
+
+    _STEPS = {"numba": _step_numba, "lapack": _step_lapack}  # keyed by tridiag.KERNELS
 
     def observe(self, x: np.ndarray) -> np.ndarray:
         """Sensor temperatures, ``(B, n_x) -> (B, n_y)``."""
@@ -209,3 +241,59 @@ class Heat1D:
             "u_upper": 20.0,
             "band": 3.0,
         }
+
+
+def _sweep_rows(x, u, K_space, heater, c_r, c_diag, K_floor, K_T, T_ref, T_scale, dt, T_right, out, work):  # pragma: no cover - compiled by numba
+    """The numba kernel of :meth:`Heat1D.step`: ``x (B, n), u (B, n_u) -> out (B, n)``.
+
+    For a block of rollouts, one lane each, a forward pass builds node ``i``'s row of the system
+    (``r = dt/dx^2 K(x, T_old)``, the heater sum, the Dirichlet term) and eliminates it at once,
+    then a back-substitution. The operations and their order are those of
+    ``Heat1D._step_block`` followed by ``dgtsv`` where it does not pivot (``tridiag`` has the
+    formulas); every lane runs the same scalar IEEE sequence, so a rollout's bits do not depend
+    on the batch.
+    ``work`` is ``(3 n + n_u, lanes)``; its rows: ``[0, n)`` ``T_old``, then the right-hand side,
+    then ``b'``, then ``T_new``; ``[n, 2n)`` ``d'``; ``[2n, 3n)`` ``r``; ``[3n, 3n + n_u)`` ``dt u``.
+    """
+    B, n = x.shape
+    n_u = u.shape[1]
+    lanes = work.shape[1]
+    for b0 in range(0, B, lanes):
+        m = min(lanes, B - b0)
+        for g in range(m):
+            for i in range(n):
+                work[i, g] = x[b0 + g, i]
+            for j in range(n_u):
+                work[3 * n + j, g] = dt * u[b0 + g, j]
+        for i in range(n):
+            K_i = K_space[i]
+            for g in range(m):
+                factor = 1.0 + K_T * (work[i, g] - T_ref) / T_scale
+                work[2 * n + i, g] = c_r * (K_i * (K_floor if factor < K_floor else factor))  # nan stays nan
+            for j in range(n_u):
+                h = heater[i, j]
+                for g in range(m):
+                    work[i, g] += work[3 * n + j, g] * h
+            if i == n - 1:
+                for g in range(m):
+                    work[i, g] += work[2 * n + i, g] * T_right
+            if i == 0:
+                for g in range(m):
+                    work[n, g] = c_diag + 2.0 * work[2 * n, g]
+            else:
+                ghost = 2.0 if i == 1 else 1.0  # upper_0 = -2 r_0 (ghost node T_{-1} = T_1)
+                for g in range(m):
+                    r = work[2 * n + i, g]
+                    fact = -r / work[n + i - 1, g]
+                    work[n + i, g] = (c_diag + 2.0 * r) - fact * -(ghost * work[2 * n + i - 1, g])
+                    work[i, g] = work[i, g] - fact * work[i - 1, g]
+        for g in range(m):
+            work[n - 1, g] = work[n - 1, g] / work[2 * n - 1, g]
+        for i in range(n - 2, -1, -1):
+            ghost = 2.0 if i == 0 else 1.0
+            for g in range(m):
+                work[i, g] = (work[i, g] - -(ghost * work[2 * n + i, g]) * work[i + 1, g]) / work[n + i, g]
+        for g in range(m):
+            for i in range(n):
+                out[b0 + g, i] = work[i, g]
+    return out

@@ -18,13 +18,16 @@ Two kernels compute the same thing; ``KERNELS`` is the table, :func:`kernel` the
     couplings between blocks make every block's elimination exact and separate, so here too a
     row's bits do not depend on the batch.
 
-No pivoting: the numba kernel requires the matrices to be diagonally dominant,
-``|diag_i| >= |lower_i| + |upper_i|``, which the implicit heat schemes guarantee
-(``diag = 1 + eta dt + 2 r`` against off-diagonals ``-r``, ``-2 r`` at a mirrored ghost node,
-``r >= 0``); it does not detect a zero pivot (the result is then inf/nan, which callers check).
-Under dominance ``dgtsv`` never interchanges rows either, so the two kernels run the same
-operations in the same order: they agree bitwise where LAPACK is built without FMA contraction
-(as scipy's OpenBLAS is on x86-64), and to rounding otherwise (the tests allow 1e-12 relative).
+No pivoting: the numba kernel requires each matrix to be diagonally dominant by rows,
+``|diag_i| >= |lower_i| + |upper_i|`` (strictly somewhere), under which elimination without
+pivoting is stable; the implicit heat schemes guarantee it (``diag = 1 + eta dt + 2 r`` against
+off-diagonals ``-r``, ``-2 r`` at a mirrored ghost node, ``r >= 0``). It does not detect a zero
+pivot (the result is then inf/nan, which the model checks catch). ``dgtsv`` pivots by columns:
+it swaps rows ``i`` and ``i+1`` when ``|d'_i| < |lower_{i+1}|``, which row dominance does not
+exclude (in heat1d: a cold node under the ``K`` floor next to a hot one). Where it does not swap,
+the two kernels run the same operations in the same order and agree bitwise (scipy's OpenBLAS
+``dgtsv`` has no FMA contraction); where it swaps they differ by rounding, ~1e-14 relative on
+the heat systems (the tests allow 1e-12).
 
 Which kernel: the environment variable ``SOC_KERNEL`` = ``auto`` (default: numba when it can be
 imported, else lapack, silently), ``numba`` or ``lapack``, read at the first solve; it is not a
@@ -121,12 +124,13 @@ def compiled(py_func: Callable) -> Callable:
 
 
 def lanes_for(n: int, rows_per_node: int) -> int:
-    """Rows swept together: a workspace of ``rows_per_node * n`` rows of lanes stays ~256 KiB.
+    """How many rows to sweep together, for a workspace of ``(rows_per_node * n, lanes)``.
 
-    Any value gives the same bits; 32 lanes fill the vector units at ``n = 100`` (a row per lane
-    is latency-bound: each node waits for the previous one's division).
+    At most 32 lanes and a workspace of at most 512 KiB (a quarter of a core's L2 here). Any
+    value gives the same bits. One row at a time is latency-bound (each node waits for the
+    division of the previous one); 16-32 lanes fill the vector units (measured at ``n = 100``).
     """
-    return int(min(32, max(1, (1 << 15) // (rows_per_node * max(n, 1)))))
+    return int(min(32, max(1, (1 << 16) // (rows_per_node * max(n, 1)))))
 
 
 def _thomas_rows(lower, diag, upper, rhs, out, work):  # pragma: no cover - compiled by numba

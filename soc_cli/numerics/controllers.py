@@ -141,6 +141,8 @@ class ControllerSpec:
     label : how figures and the report name it
     summary : one line for the docs
     full_order : forms ``n_x x n_x`` matrices (the stage refuses it above a state limit)
+    feedback : acts on the measurements (False for the open loop; the report's figures of
+        "the" closed loop follow the first listed controller with feedback)
     build_task : name of its build phase in progress output and timings, when the build is
         real work (the oracle's linearization); None when it is instant
     """
@@ -150,12 +152,13 @@ class ControllerSpec:
     summary: str
     full_order: bool = False
     build_task: str | None = None
+    feedback: bool = True
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {
     "closed_loop": ControllerSpec(_rom_lqg, "ROM-LQG (closed loop)",
                                   "LQG on the identified ROM (the paper's Algorithm 3)"),
-    "open_loop": ControllerSpec(_open_loop, "open loop", "the nominal control alone"),
+    "open_loop": ControllerSpec(_open_loop, "open loop", "the nominal control alone", feedback=False),
     "oracle": ControllerSpec(_oracle, "full-order LQG (oracle)",
                              "full-order LQG on the exact linearization along the nominal",
                              full_order=True, build_task="oracle_linearization"),

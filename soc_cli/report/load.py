@@ -38,14 +38,20 @@ import yaml
 from ..artifacts import Artifact, read_artifact
 from ..errors import ArtifactError
 from ..facts import BY_KIND, STAGES
+from ..numerics.controllers import CONTROLLERS
 
 __all__ = ["Run", "load_run", "build_run", "finite_or_none", "CLOSED_LOOP", "OPEN_LOOP", "ORACLE"]
 
 # Controllers the report's prose discusses by role (the paper's method, its baseline and its
 # reference). Every other name is tabulated, coloured and drawn like these, just not discussed.
-# OPEN_LOOP is the one controller without feedback: the figures that follow "the" feedback
-# controller take the first listed controller that is not it.
+# The figures that follow "the" feedback controller take the first listed one whose registry
+# entry has feedback (a name the registry does not know counts as feedback).
 CLOSED_LOOP, OPEN_LOOP, ORACLE = "closed_loop", "open_loop", "oracle"
+
+
+def _has_feedback(name: str) -> bool:
+    spec = CONTROLLERS.get(name)
+    return spec is None or spec.feedback
 
 
 def finite_or_none(value: Any) -> float | None:
@@ -155,7 +161,7 @@ class Run:
     @property
     def feedback(self) -> str | None:
         """The first listed feedback controller, else the first controller, else None."""
-        return next((c for c in self.controllers if c != OPEN_LOOP), self.controllers[0] if self.controllers else None)
+        return next((c for c in self.controllers if _has_feedback(c)), self.controllers[0] if self.controllers else None)
 
     def snapshots(self, start: bool = False) -> list[int]:
         """Time steps to show a state at: the hold start (else mid-horizon) and the end, after
@@ -251,6 +257,8 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
         coords = np.stack(np.unravel_index(np.arange(n_x), grid)[::-1], axis=1).astype(float)
     labels = _json(a.get("controller_labels"))
     labels = {str(k): str(v) for k, v in labels.items()} if isinstance(labels, dict) else {}
+    # an older evaluation.h5 without labels: the registry's, for the controllers it knows
+    labels = {**{c: CONTROLLERS[c].label for c in listed if c in CONTROLLERS}, **labels}
     band = finite_or_none(a.get("band"))
     return Run(
         run_dir=run_dir, artifacts=dict(arts), summary=summary, config=config if isinstance(config, dict) else {},
