@@ -223,6 +223,9 @@ def _solve_numba(lower, diag, upper, rhs, out):
 
 def _solve_lapack(lower, diag, upper, rhs, out):
     R, n = rhs.shape
+    if R * n == 1:  # dgtsv's wrapper wants a sub-diagonal of length >= 1
+        np.divide(rhs, diag, out=out)
+        return out
     dl = lower.copy()
     dl[:, 0] = 0.0  # no coupling between the blocks of different rows
     du = upper.copy()

@@ -92,9 +92,15 @@ def _evaluation(art) -> list[str]:
 _DETAIL = {"nominal": _nominal, "rom": _rom, "gains": _gains, "evaluation": _evaluation}
 
 
-def _seed(value: Any) -> str:
-    # Artifacts of a stage without randomness carry no seed (older ones: -1).
+# Stages that draw no random numbers: their artifact carries the seed of the nominal it was
+# made from (older ones: -1 or none).
+_INHERITED = {"rom", "gains"}
+
+
+def _seed(value: Any, kind: str) -> str:
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0:
+        if kind in _INHERITED:
+            return f"seed {int(value)} (the optimize seed of its nominal; this stage draws no random numbers)"
         return f"seed {int(value)}"
     return "seed: none (this stage draws no random numbers)"
 
@@ -127,7 +133,7 @@ def describe(path: str | Path, show_config: bool = True) -> str:
     a = art.attrs
     lines = [
         f"{path}: {a.get('schema')}",
-        f"created {a.get('created')} by soc {a.get('soc_version')}; {_seed(a.get('seed'))}",
+        f"created {a.get('created')} by soc {a.get('soc_version')}; {_seed(a.get('seed'), art.kind)}",
         f"config_sha256 {a.get('config_sha256')}",
     ]
     overrides = _overrides(a.get("overrides"))

@@ -1,14 +1,26 @@
-"""Heat1D against analytic steady states, the exact semi-discrete solution and discrete invariants."""
+"""Heat1D against analytic steady states, the exact semi-discrete solution and discrete invariants.
+
+Every test runs on both step kernels (tridiag.KERNELS): the compiled sweep and the LAPACK reference.
+"""
 
 import numpy as np
 import pytest
 from scipy.linalg import expm
 
 from soc_cli.errors import ModelError
+from soc_cli.models import tridiag
 from soc_cli.models.heat1d import Heat1D
 
 # Constant diffusivity: K(x, T) = K0.
 CONST_K = dict(K_x=0.0, K_T=0.0)
+
+
+@pytest.fixture(scope="module", autouse=True, params=tridiag.KERNELS)
+def kernel(request):
+    if request.param == "numba" and tridiag._numba()[0] is None:
+        pytest.skip("numba is not importable here")
+    with tridiag.use_kernel(request.param):
+        yield request.param
 
 
 def _run(model, x, u, steps):
@@ -70,7 +82,7 @@ def test_steady_state_with_loss_matches_cosh_profile_to_second_order():
 
 
 @pytest.fixture(scope="module")
-def dt_study():
+def dt_study(kernel):
     """Backward Euler on a fixed grid against the exact solution of the semi-discrete linear ODE."""
     n, length, K0, eta, t_final = 16, 0.6, 1.0e-3, 0.02, 4.0
     u = np.array([[1.0, -0.5, 0.3, 2.0, 0.7]])

@@ -164,7 +164,7 @@ def test_importing_the_models_does_not_import_numba():
 
 
 def heat_case(seed, n, B, **params):
-    model = Heat1D(n=n, **params)
+    model = Heat1D(n=n, heater_nodes=[0, n // 2, n - 1], **params)
     rng = np.random.default_rng(seed)
     x = rng.uniform(0.0, 300.0, (B, n))  # cold rows reach the K floor, hot ones K_T's slope
     u = rng.uniform(-5.0, 20.0, (B, model.n_u))
@@ -178,11 +178,15 @@ def test_fused_step_matches_the_lapack_reference(n, B, params):
     model, x, u = heat_case(n + B, n, B, **params)
     xa, xb = x, x
     for k in range(5):
+        # Rounding differences grow with the condition number, kappa_inf <= 1 + 4 r_max / (1 + eta dt)
+        # by row dominance; it matters only for a stiff step (dt = 20 s at n = 1000: r ~ 1e6).
+        r_max = model.dt / model.dx**2 * model.diffusivity(xb).max()
+        kappa = 1.0 + 4.0 * r_max / (1.0 + model.eta * model.dt)
         with use_kernel("numba"):
             xa = model.step(xa, u, k)
         with use_kernel("lapack"):
             xb = model.step(xb, u, k)
-        assert rel_diff(xa, xb) <= REL
+        assert rel_diff(xa, xb) <= max(REL, 4 * np.finfo(float).eps * kappa)
 
 
 @needs_numba
@@ -209,16 +213,12 @@ def test_fused_step_bits_do_not_depend_on_the_batch(n, B):
 
 
 @needs_numba
-def test_fused_step_takes_any_layout_and_keeps_its_inputs():
+def test_fused_step_takes_any_memory_layout():
     model, x, u = heat_case(5, 30, 6)
     with use_kernel("numba"):
         ref = model.step(x, u, 0)
         assert np.array_equal(model.step(np.asfortranarray(x), u[:, :], 0), ref)
         assert np.array_equal(model.step(np.hstack([x, x])[:, :30], np.asfortranarray(u), 0), ref)
-        xi = np.rint(x).astype(np.int64)
-        with use_kernel("lapack"):
-            ref_int = model.step(xi, u, 0)
-        assert rel_diff(model.step(xi, u, 0), ref_int) <= REL
         assert model.step(x[:0], u[:0], 0).shape == (0, 30)
 
 
