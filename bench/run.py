@@ -5,6 +5,11 @@ Speed and memory are measured here, never asserted in unit tests. Each case repo
 numpy's traced allocations (tracemalloc sees numpy's buffers) — the number that shows memory
 grows like ``m * n_x`` and never like ``n_x**2``.
 
+heat1d.step runs once per step kernel (``kernel``: numba, lapack; see soc_cli/models/tridiag.py) and
+reports ``state_updates_per_s`` (rollouts x grid points per second). numba's scratch is allocated
+by numpy, so tracemalloc sees it too. heat1d.first_step is numba's first-call cost in a fresh
+process, with an empty and with a warm cache.
+
 Usage: python bench/run.py [--out runs/bench.json] [--quick]
 """
 
@@ -12,7 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
@@ -20,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from soc_cli import __version__, build_model, load_config
+from soc_cli.models import tridiag
 from soc_cli.numerics import enkf
 from soc_cli.numerics.markov import impulse_experiments
 from soc_cli.numerics.optimize import KnotBasis, Objective
@@ -42,15 +52,48 @@ def measure(fn, repeats: int = 3) -> tuple[float, int]:
     return best, peak
 
 
-def bench_heat1d_step(n: int, batch: int) -> dict:
+def bench_heat1d_step(n: int, batch: int, kernel: str) -> dict:
+    """Step throughput of one kernel; each timing covers >= 10^6 state updates (several calls at small B)."""
     model = build_model({"name": "heat1d", "params": {"n": n}})
     rng = np.random.default_rng(0)
     x = rng.uniform(100.0, 150.0, (batch, n))
     u = rng.uniform(0.0, 5.0, (batch, model.n_u))
-    seconds, peak = measure(lambda: model.step(x, u, 0))
-    return {"case": "heat1d.step", "n_x": n, "batch": batch, "seconds": seconds,
-            "ns_per_state_step": seconds / (batch * n) * 1e9, "peak_bytes": peak,
-            "peak_bytes_per_rollout_state": peak / (batch * n)}
+    calls = max(1, 10**6 // (batch * n))
+
+    def run():
+        for _ in range(calls):
+            model.step(x, u, 0)
+
+    with tridiag.use_kernel(kernel):
+        seconds, peak = measure(run, repeats=5)
+    seconds /= calls
+    return {"case": "heat1d.step", "kernel": kernel, "n_x": n, "batch": batch, "seconds": seconds,
+            "state_updates_per_s": batch * n / seconds, "ns_per_state_step": seconds / (batch * n) * 1e9,
+            "peak_bytes": peak, "peak_bytes_per_rollout_state": peak / (batch * n)}
+
+
+_FIRST_STEP = """
+import time, numpy as np
+t0 = time.perf_counter()
+from soc_cli.models.heat1d import Heat1D
+model = Heat1D(n=100)
+t1 = time.perf_counter()
+model.step(np.full((4, 100), 120.0), np.ones((4, model.n_u)), 0)
+print(time.perf_counter() - t1)
+"""
+
+
+def bench_numba_first_step() -> dict:
+    """Seconds of the first heat1d step in a fresh process: numba's import + compile (empty
+    cache), then import + cache load (the cache the first process wrote)."""
+    times = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache, SOC_KERNEL="numba")
+        for label in ("compile_seconds", "cached_seconds"):
+            done = subprocess.run([sys.executable, "-c", _FIRST_STEP], env=env, check=True,
+                                  capture_output=True, text=True)
+            times[label] = float(done.stdout.split()[-1])
+    return {"case": "heat1d.first_step", "kernel": "numba", "n_x": 100, **times}
 
 
 def bench_enkf(n: int, m: int, N: int) -> dict:
@@ -109,10 +152,10 @@ def main() -> None:
     parser.add_argument("--out", default="runs/bench.json")
     parser.add_argument("--quick", action="store_true", help="smaller cases only")
     args = parser.parse_args()
+    steps = [(100, 1), (100, 100), (100, 1000), (100, 10_000), (1000, 1000), (10_000, 51)]
     cases = [
-        lambda: bench_heat1d_step(100, 1000),
-        lambda: bench_heat1d_step(100, 10000),
-        lambda: bench_heat1d_step(10_000, 51),
+        *(lambda n=n, b=b, k=k: bench_heat1d_step(n, b, k) for n, b in steps for k in tridiag.available()),
+        *([bench_numba_first_step] if "numba" in tridiag.available() else []),
         lambda: bench_enkf(1_000, 50, 20),
         lambda: bench_enkf(10_000, 50, 10),
         lambda: bench_identify(),
@@ -120,7 +163,7 @@ def main() -> None:
     ]
     if not args.quick:
         cases += [
-            lambda: bench_heat1d_step(1_000_000, 8),
+            *(lambda k=k: bench_heat1d_step(1_000_000, 8, k) for k in tridiag.available()),
             lambda: bench_enkf(100_000, 20, 5),
             lambda: bench_gradient(25),
         ]

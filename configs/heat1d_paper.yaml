@@ -12,7 +12,7 @@ noise:
   initial_cov: 1.0      # Sigma_0 = 1 F^2 I
 cost: {}                # heat1d's own: 150 F, hold window from 37.5 s, heaters in [0, 20]
 optimize:
-  method: gauss_newton  # bounded Gauss-Newton on knots every 10 steps; gd = the paper's Algorithm 1
+  method: auto          # gauss_newton_nominal; gauss_newton (exact EnKF Jacobian) and gd (the paper's Algorithm 1) are references
   max_iter: 50
   ensemble_size: 50
   seed: 0

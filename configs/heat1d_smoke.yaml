@@ -13,7 +13,7 @@ noise:
 cost:
   hold_start: 6.0
 optimize:
-  method: gauss_newton
+  method: auto
   max_iter: 30
   ensemble_size: 16
   seed: 0

@@ -41,9 +41,9 @@ the process on concurrent calls from two Python threads, and parallelism belongs
 executors, which run one model per process. Nothing here starts a thread.
 
 Compilation: numba is imported at the first numba solve, not at import (a process that never
-steps a model does not pay ~0.25 s for it); each kernel compiles at its first call (~1-2 s) and
-is cached next to this file (``__pycache__``, or ``NUMBA_CACHE_DIR``), so later processes load it
-in a few tens of ms.
+steps a model does not pay its ~0.25 s). Each kernel compiles at its first call (heat1d's sweep
+~0.8 s, :func:`solve_rows` ~0.5 s) and is cached next to its source (``__pycache__``, or
+``NUMBA_CACHE_DIR``): a later process's first step costs ~0.25 s, nearly all numba's import.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ from scipy.linalg import lapack
 
 from ..errors import ModelError, NumericalError
 
-__all__ = ["KERNELS", "kernel", "use_kernel", "solve_rows", "compiled", "lanes_for"]
+__all__ = ["KERNELS", "available", "kernel", "use_kernel", "solve_rows", "compiled", "lanes_for"]
 
 KERNELS = ("numba", "lapack")
 _ENV = "SOC_KERNEL"
@@ -85,6 +85,11 @@ def _resolve(value: str | None) -> str:
     if name == "numba" and _numba()[0] is None:
         raise ModelError(f"{_ENV}=numba, but numba cannot be imported ({_numba()[1]})")
     return name
+
+
+def available() -> tuple[str, ...]:
+    """The kernels this process can run (numba only where it imports)."""
+    return tuple(k for k in KERNELS if k != "numba" or _numba()[0] is not None)
 
 
 def kernel() -> str:
@@ -126,11 +131,13 @@ def compiled(py_func: Callable) -> Callable:
 def lanes_for(n: int, rows_per_node: int) -> int:
     """How many rows to sweep together, for a workspace of ``(rows_per_node * n, lanes)``.
 
-    At most 32 lanes and a workspace of at most 512 KiB (a quarter of a core's L2 here). Any
-    value gives the same bits. One row at a time is latency-bound (each node waits for the
-    division of the previous one); 16-32 lanes fill the vector units (measured at ``n = 100``).
+    Any value gives the same bits; this one is for speed. A row at a time is latency-bound (each
+    node waits for the previous node's division); 16-32 lanes fill the vector units. At most 32
+    lanes and 2 MiB of workspace (a core's L2 here), but at least 4 lanes: at ``n = 10^4 .. 10^6``
+    4-8 lanes run 2-4x faster than one, though the workspace (``4 rows_per_node`` rows of ``n``)
+    then outgrows the cache. It is ``O(n)``, never ``O(B n)``; the caller caps lanes at ``B``.
     """
-    return int(min(32, max(1, (1 << 16) // (rows_per_node * max(n, 1)))))
+    return int(min(32, max(4, (1 << 18) // (rows_per_node * max(n, 1)))))
 
 
 def _thomas_rows(lower, diag, upper, rhs, out, work):  # pragma: no cover - compiled by numba

@@ -7,14 +7,15 @@ norm is the cost) of many candidate control sequences at once, chunked to a batc
 
 from __future__ import annotations
 
-from typing import Callable
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 
 from . import enkf
 from .cost import TaskCost
 
-__all__ = ["make_evaluator", "cost_residuals", "belief_state_cost"]
+__all__ = ["make_evaluator", "cost_residuals", "belief_state_cost", "BeliefProblem", "step_rows"]
 
 Evaluator = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
 
@@ -72,3 +73,87 @@ def belief_state_cost(cost: TaskCost, n_x: int) -> enkf.StageCost:
         return cost.state_term(k, mu) + cost.covariance_weight * trace / n_x
 
     return state_cost
+
+
+@dataclass(frozen=True)
+class BeliefProblem:
+    """An EnKF belief-space problem: the black box, the cost, the ensemble's noise, the initial
+    mean and the largest batch of one ``model.step`` call.
+
+    The optimizers' objectives are built from it (:meth:`soc_cli.numerics.optimize.Objective.from_belief`
+    and its siblings).
+    """
+
+    model: Any
+    cost: TaskCost
+    noise: enkf.EnsembleNoise
+    x0: np.ndarray
+    max_rollouts: int
+
+    def evaluator(self, residuals: bool = False) -> Evaluator:
+        """The batched cost (or residual) function of candidate controls (:func:`make_evaluator`)."""
+        return make_evaluator(self.model, self.cost, self.noise, self.x0, self.max_rollouts, residuals)
+
+    def residual(self, U: np.ndarray) -> tuple[np.ndarray, int]:
+        """Residuals ``r (N n_x + N + N n_u,)`` of one control sequence ``U (N, n_u)`` by the
+        exact EnKF, and the model steps it took."""
+        r, steps = self.evaluator(residuals=True)(U[None], np.zeros(1, dtype=int))
+        return r[0], steps
+
+    def nominal_normal_equations(self, U: np.ndarray, start: np.ndarray, step: np.ndarray,
+                                 r_state: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """``J'J`` and ``J'r`` of the state residuals, the Jacobian taken on the noise-free rollout.
+
+        The belief mean follows the noise-free rollout closely (the planning EnKF updates with
+        the noise-free nominal observations), so ``d mu_k / dz_p`` is approximated by
+        ``(x_k(U_p) - x_k(U_0)) / step_p`` on noise-free rollouts: one rollout per parameter
+        instead of ``m + 1``. The products are accumulated one time step at a time, so the memory
+        is ``P n_x + P^2``, never the ``P x N n_x`` Jacobian; each perturbed rollout joins at its
+        start time from a copy of the reference's state.
+
+        Parameters
+        ----------
+        U : (P+1, N, n_u) candidate controls, candidate 0 the current point, candidate ``p``
+            perturbing parameter ``p - 1`` (as :func:`soc_cli.numerics.optimize.perturbations`)
+        start : (P+1,) non-decreasing first step each candidate differs from candidate 0
+        step : (P,) signed perturbation sizes
+        r_state : (N, n_x) state residuals ``sqrt(w_k / n_x) (mu_k - target)``, k = 1..N
+
+        Returns
+        -------
+        JtJ (P, P), Jtr (P,), model_steps
+        """
+        C, N, n_u = U.shape
+        P = C - 1
+        n_x = self.x0.shape[0]
+        root_w = np.sqrt(self.cost.weights[1:] / n_x)
+        X = np.empty((C, n_x))
+        X[0] = self.x0
+        JtJ = np.zeros((P, P))
+        Jtr = np.zeros(P)
+        steps = 0
+        active = 1
+        for k in range(N):
+            joining = int(np.searchsorted(start, k, side="right"))
+            if joining > active:
+                X[active:joining] = X[0]
+                active = joining
+            X[:active] = step_rows(self.model, X[:active], U[:active, k], k, self.max_rollouts)
+            steps += active
+            a = active - 1                   # perturbed rows that differ from the reference
+            if a:
+                D = (X[1:active] - X[0]) * (root_w[k] / step[:a, None])
+                JtJ[:a, :a] += D @ D.T
+                Jtr[:a] += D @ r_state[k]
+        return JtJ, Jtr, steps
+
+
+def step_rows(model, X: np.ndarray, U: np.ndarray, k: int, max_rows: int) -> np.ndarray:
+    """``model.step`` on ``X (B, n_x)``, ``U (B, n_u)`` in calls of at most ``max_rows`` rows."""
+    B = X.shape[0]
+    if B <= max_rows:
+        return model.step(X, U, k)
+    out = np.empty_like(X)
+    for lo in range(0, B, max_rows):
+        out[lo:lo + max_rows] = model.step(X[lo:lo + max_rows], U[lo:lo + max_rows], k)
+    return out

@@ -32,7 +32,7 @@ from scipy.optimize import minimize
 
 __all__ = ["KnotBasis", "Objective", "ResidualObjective", "OptimizeResult", "gradient_descent", "lbfgsb",
            "gauss_newton", "Settings", "OptimizerSpec", "OPTIMIZERS", "OBJECTIVES", "MEMORY_BUDGET",
-           "select_method", "n_parameters"]
+           "select_method", "n_parameters", "NominalObjective", "nominal_gauss_newton"]
 
 
 @dataclass(frozen=True)
@@ -114,6 +114,14 @@ class _Perturbed:
     def controls(self, z: np.ndarray) -> np.ndarray:
         """``(n_knots, n_u) -> (N, n_u)``."""
         return self._Phi @ z
+
+    @classmethod
+    def from_belief(cls, belief, basis: KnotBasis, h: float):
+        """The objective of an EnKF belief problem (:class:`soc_cli.numerics.belief.BeliefProblem`)."""
+        cost = belief.cost
+        return cls(belief.evaluator(residuals=cls._residuals), basis, belief.model.n_u, h, cost.u_lower, cost.u_upper)
+
+    _residuals = False
 
 
 @dataclass
@@ -262,6 +270,7 @@ class ResidualObjective(_Perturbed):
     """
 
     jacobians: int = 0
+    _residuals = True
 
     def residual(self, z: np.ndarray) -> np.ndarray:
         r, steps = self.evaluate(self.controls(z)[None], np.zeros(1, dtype=int))
@@ -342,6 +351,160 @@ def gauss_newton(obj: ResidualObjective, z0: np.ndarray, tol: float, max_iter: i
                           np.array(costs), np.array(steps, dtype=np.int64))
 
 
+class NominalObjective:
+    """``J(z) = ||r(z)||^2`` scored by the exact EnKF, with a Gauss-Newton model whose Jacobian
+    comes from noise-free perturbed rollouts (one per parameter, not ``m + 1``).
+
+    The state residuals' Jacobian is approximated on the noise-free rollout
+    (:meth:`~soc_cli.numerics.belief.BeliefProblem.nominal_normal_equations`), the covariance
+    residuals get zero rows (the belief's spread hardly depends on the controls), the control
+    residuals' rows are exact. Only ``J'J`` (P x P) and ``J'r`` are ever held.
+
+    Parameters
+    ----------
+    belief : BeliefProblem
+    basis : KnotBasis
+    h : float, finite-difference step
+    """
+
+    def __init__(self, belief, basis: KnotBasis, h: float) -> None:
+        self.belief, self.basis, self.h = belief, basis, h
+        self.n_u = belief.model.n_u
+        self.lower, self.upper = belief.cost.u_lower, belief.cost.u_upper
+        self.model_steps = 0
+        self.jacobians = 0
+        self._Phi = basis.matrix
+        N, n_x = basis.N, belief.x0.shape[0]
+        self._n_state = N * n_x
+        self._shape = (N, n_x)
+        cw = belief.cost.control_weight
+        # the control residuals sqrt(cw) U = sqrt(cw) Phi z: their part of J'J is exact
+        self._JtJ_control = cw * np.kron(self._Phi.T @ self._Phi, np.eye(self.n_u))
+
+    @classmethod
+    def from_belief(cls, belief, basis: KnotBasis, h: float) -> "NominalObjective":
+        return cls(belief, basis, h)
+
+    def controls(self, z: np.ndarray) -> np.ndarray:
+        return self._Phi @ z
+
+    def residual(self, z: np.ndarray) -> np.ndarray:
+        """The exact EnKF residuals at ``z`` (their squared norm is the cost)."""
+        r, steps = self.belief.residual(self.controls(z))
+        self.model_steps += steps
+        return r
+
+    def normal_equations(self, z: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``J'J (P, P)`` and ``J'r (P,)`` of the Gauss-Newton model at ``z`` with residuals ``r``."""
+        U, start, step = perturbations(z, self.h, self.upper, self.basis, self._Phi)
+        JtJ, Jtr, steps = self.belief.nominal_normal_equations(U, start, step,
+                                                               r[: self._n_state].reshape(self._shape))
+        self.model_steps += steps
+        self.jacobians += 1
+        cw = self.belief.cost.control_weight
+        return JtJ + self._JtJ_control, Jtr + cw * (self._Phi.T @ U[0]).ravel()
+
+    def exact_gradient(self, z: np.ndarray) -> np.ndarray:
+        """The forward-difference gradient of the exact EnKF cost (``(P + 1)(m + 1)`` rollouts)."""
+        obj = Objective(self.belief.evaluator(), self.basis, self.n_u, self.h, self.lower, self.upper)
+        _, g = obj.value_and_grad(z)
+        self.model_steps += obj.model_steps
+        return g.ravel()
+
+
+def nominal_gauss_newton(obj: NominalObjective, z0: np.ndarray, tol: float, max_iter: int,
+                         progress: Progress | None = None, ftol: float = 1e-5,
+                         poor_after: int = 4) -> OptimizeResult:
+    """Bounded Levenberg-Marquardt on the EnKF cost with the noise-free Gauss-Newton model.
+
+    Each iteration takes one set of noise-free perturbed rollouts (``J'J``, ``J'r``), then
+    solves the damped, bounded step ``min ||J dz + r||^2 + mu ||D dz||^2`` on the ``P x P``
+    normal equations (``D^2 = diag(J'J)``, scipy ``lsq_linear`` on its Cholesky factor) and
+    scores the trial point by the exact EnKF cost: a trial that does not lower it is refused
+    and the damping raised (Nielsen's update).
+
+    When the model is poor — strong noise or nonlinearity, so that ``poor_after`` trials in a row
+    fail to lower the exact cost — the gradient of the model is replaced by the exact EnKF
+    gradient (forward differences, ``(P + 1)(m + 1)`` rollouts per iteration) for the rest of
+    the run, with ``J'J`` kept as the metric: slower, but every accepted step is a descent step
+    of the true cost. The result's message says when that happened.
+
+    Stops when an accepted step lowers the cost by less than ``ftol`` (relative), when the
+    projected gradient is below ``tol``, or after ``max_iter`` iterations (Jacobians).
+    """
+    from scipy.linalg import solve_triangular
+    from scipy.optimize import lsq_linear
+
+    shape = z0.shape
+    P = z0.size
+    lo = np.full(P, -np.inf) if obj.lower is None else np.broadcast_to(obj.lower, shape).ravel()
+    hi = np.full(P, np.inf) if obj.upper is None else np.broadcast_to(obj.upper, shape).ravel()
+    z = np.clip(z0.ravel(), lo, hi)
+    r = obj.residual(z.reshape(shape))
+    J = float(r @ r)
+    costs, steps = [J], [obj.model_steps]
+    mu, nu = 1e-3, 2.0
+    exact = False
+    converged, message = False, f"stopped at max_iter = {max_iter}"
+    it = 0
+    while True:
+        JtJ, g = obj.normal_equations(z.reshape(shape), r)
+        if exact:
+            g = 0.5 * obj.exact_gradient(z.reshape(shape))
+        free = ~(((z <= lo) & (g > 0)) | ((z >= hi) & (g < 0)))
+        gnorm = float(np.linalg.norm(2 * g[free]))
+        if progress is not None:
+            progress(it, J, gnorm)
+        if gnorm <= tol:
+            converged, message = True, "projected gradient below tol"
+            break
+        if it >= max_iter:
+            break
+        scale = np.maximum(np.diag(JtJ), 1e-12 * max(1.0, float(np.max(np.diag(JtJ)))))
+        failures = 0
+        while True:
+            # min 0.5 dz'M dz + g'dz = 0.5 ||L'dz + L^-1 g||^2 + const, M = L L'
+            L = np.linalg.cholesky(JtJ + mu * np.diag(scale))
+            b = -solve_triangular(L, g, lower=True)
+            dz = lsq_linear(L.T, b, bounds=(lo - z, hi - z), method="bvls").x
+            pred = -(2 * g @ dz + dz @ JtJ @ dz)
+            z_trial = np.clip(z + dz, lo, hi)
+            r_trial = obj.residual(z_trial.reshape(shape))
+            J_trial = float(r_trial @ r_trial)
+            rho = (J - J_trial) / pred if pred > 0 else -1.0
+            if np.isfinite(J_trial) and J_trial < J and rho > 1e-4:
+                mu *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
+                nu = 2.0
+                break
+            mu *= nu
+            nu *= 2.0
+            failures += 1
+            if failures >= poor_after and not exact:
+                exact = True
+                message = (f"the noise-free Jacobian was poor at iteration {it + 1} ({failures} trials in a row "
+                           "did not lower the EnKF cost): continued with the exact EnKF gradient")
+                g = 0.5 * obj.exact_gradient(z.reshape(shape))
+                mu, nu, failures = 1e-3, 2.0, 0
+            elif failures >= 2 * poor_after + 10:
+                message = "no step lowers the EnKF cost (stalled)"
+                break
+        if not (np.isfinite(J_trial) and J_trial < J and rho > 1e-4):
+            break
+        decrease = (J - J_trial) / max(J, 1e-300)
+        z, r, J = z_trial, r_trial, J_trial
+        it += 1
+        costs.append(J)
+        steps.append(obj.model_steps)
+        if decrease < ftol:
+            converged = True
+            message = (message + "; " if exact else "") + f"relative decrease below {ftol:g}"
+            break
+    if exact and not converged and "exact EnKF gradient" not in message:
+        message += " (with the exact EnKF gradient)"
+    return OptimizeResult(z.reshape(shape), J, it, converged, message, np.array(costs),
+                          np.array(steps, dtype=np.int64))
+
+
 # -- the registry ---------------------------------------------------------------------------
 
 
@@ -361,8 +524,10 @@ class OptimizerSpec:
     Attributes
     ----------
     run : ``(objective, z0 (n_knots, n_u), Settings, progress) -> OptimizeResult``
-    objective : ``"scalar"`` (:class:`Objective`: cost and gradient) or ``"residual"``
-        (:class:`ResidualObjective`: residuals and their Jacobian); see :data:`OBJECTIVES`.
+    objective : ``"scalar"`` (:class:`Objective`: cost and gradient), ``"residual"``
+        (:class:`ResidualObjective`: residuals and their Jacobian) or ``"nominal"``
+        (:class:`NominalObjective`: exact residuals, noise-free normal equations); see
+        :data:`OBJECTIVES`.
     knot_spacing : its default control parameterization (``optimize.knot_spacing: null``)
     memory_bytes : ``(P, N, n_x, n_u) -> bytes`` the method holds beyond the rollouts, for
         ``P`` parameters; the preflight refuses a method above :data:`MEMORY_BUDGET`
@@ -371,7 +536,7 @@ class OptimizerSpec:
     """
 
     run: Callable[..., OptimizeResult]
-    objective: Literal["scalar", "residual"]
+    objective: Literal["scalar", "residual", "nominal"]
     knot_spacing: int
     memory_bytes: Callable[[int, int, int, int], int]
     auto_rank: int | None
@@ -384,9 +549,15 @@ def _jacobian_bytes(P: int, N: int, n_x: int, n_u: int) -> int:
 
 
 OPTIMIZERS: dict[str, OptimizerSpec] = {
+    "gauss_newton_nominal": OptimizerSpec(
+        run=lambda obj, z0, s, progress: nominal_gauss_newton(obj, z0, s.tol, s.max_iter, progress),
+        objective="nominal", knot_spacing=10, memory_bytes=lambda P, N, n_x, n_u: 4 * P * P * 8 + P * n_x * 8,
+        auto_rank=0,
+        summary="bounded Levenberg-Marquardt on the EnKF cost, Jacobian from noise-free rollouts (the default)",
+    ),
     "gauss_newton": OptimizerSpec(
         run=lambda obj, z0, s, progress: gauss_newton(obj, z0, s.tol, s.max_iter, progress),
-        objective="residual", knot_spacing=10, memory_bytes=_jacobian_bytes, auto_rank=0,
+        objective="residual", knot_spacing=10, memory_bytes=_jacobian_bytes, auto_rank=None,
         summary="bounded Gauss-Newton (scipy least_squares, dogbox) on the EnKF cost's residuals",
     ),
     "lbfgsb": OptimizerSpec(
@@ -401,8 +572,8 @@ OPTIMIZERS: dict[str, OptimizerSpec] = {
     ),
 }
 
-# The objective each kind of method optimizes.
-OBJECTIVES: dict[str, type[_Perturbed]] = {"scalar": Objective, "residual": ResidualObjective}
+# The objective each kind of method optimizes (each has ``from_belief(belief, basis, h)``).
+OBJECTIVES: dict[str, type] = {"scalar": Objective, "residual": ResidualObjective, "nominal": NominalObjective}
 
 MEMORY_BUDGET = 4 * 2**30
 

@@ -12,7 +12,7 @@ from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..numerics import enkf
-from ..numerics.belief import belief_state_cost, make_evaluator
+from ..numerics.belief import BeliefProblem, belief_state_cost
 from ..numerics.optimize import (MEMORY_BUDGET, OBJECTIVES, OPTIMIZERS, KnotBasis, Settings, n_parameters,
                                  select_method)
 from ..progress import QUIET, Progress
@@ -41,7 +41,11 @@ def plan(cfg: Config, problem: Problem) -> Plan:
     N = cfg.horizon.steps
     method = opt.method
     if method == "auto":
-        method = select_method(N, model.n_x, model.n_u, opt.knot_spacing, budget=MEMORY_BUDGET)
+        try:
+            method = select_method(N, model.n_x, model.n_u, opt.knot_spacing, budget=MEMORY_BUDGET)
+        except ValueError:
+            raise ConfigError(f"optimize.method: auto: no registered method fits {MEMORY_BUDGET / 2**30:.0f} GiB "
+                              f"for n_x = {model.n_x}, N = {N}; raise optimize.knot_spacing") from None
     spec = OPTIMIZERS[method]
     spacing = opt.knot_spacing or spec.knot_spacing
     if spacing >= N:
@@ -79,8 +83,8 @@ def _compute(ctx: StageContext) -> StageResult:
     noise = ensemble_noise(cfg, problem)
     x0 = model.initial_state()
     limit = batch_limit(opt.batch_size, model.n_x, "optimize.batch_size")
-    evaluator = make_evaluator(model, cost, noise, x0, limit, residuals=spec.objective == "residual")
-    obj = OBJECTIVES[spec.objective](evaluator, p.basis, model.n_u, opt.fd_step, cost.u_lower, cost.u_upper)
+    belief = BeliefProblem(model, cost, noise, x0, limit)
+    obj = OBJECTIVES[spec.objective].from_belief(belief, p.basis, opt.fd_step)
     z0 = cost.clip(np.broadcast_to(p.u_init, (p.basis.knots.size, model.n_u)).copy())
 
     task = ctx.progress.task("optimize", opt.max_iter)

@@ -93,16 +93,20 @@ def test_squared_residuals_are_the_belief_cost():
     np.testing.assert_allclose(np.sum(R * R, axis=1), J, rtol=1e-12)
 
 
-def test_auto_falls_back_to_lbfgsb_when_the_jacobian_does_not_fit(monkeypatch):
+def test_auto_takes_the_nominal_method_and_an_explicit_gauss_newton_is_refused_when_too_big(monkeypatch):
     import soc_cli.stages.optimize as stage
     from soc_cli.errors import ConfigError
 
     cfg = load_config("configs/heat1d_smoke.yaml")
     problem = build_problem(cfg, build_model(cfg.model))
     auto = cfg.with_overrides({"optimize.method": "auto"})
-    assert stage.plan(auto, problem).method == "gauss_newton"
-    # a budget where the Jacobian does not fit and L-BFGS-B's few vectors do
+    assert stage.plan(auto, problem).method == "gauss_newton_nominal"
+    explicit = cfg.with_overrides({"optimize.method": "gauss_newton"})
+    assert stage.plan(explicit, problem).method == "gauss_newton"
+    # a budget where the residual Jacobian does not fit; the nominal method's P^2 does
     monkeypatch.setattr(stage, "MEMORY_BUDGET", 1000 * 43 * 8)
-    assert stage.plan(auto, problem).method == "lbfgsb"
+    assert stage.plan(auto, problem).method == "gauss_newton_nominal"
     with pytest.raises(ConfigError, match="optimize.method"):
-        stage.plan(cfg, problem)   # gauss_newton asked for explicitly
+        stage.plan(explicit, problem)   # gauss_newton asked for explicitly
+    monkeypatch.setattr(stage, "MEMORY_BUDGET", 10_000)   # only L-BFGS-B's few vectors fit
+    assert stage.plan(auto, problem).method == "lbfgsb"

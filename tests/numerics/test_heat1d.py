@@ -17,7 +17,7 @@ CONST_K = dict(K_x=0.0, K_T=0.0)
 
 @pytest.fixture(scope="module", autouse=True, params=tridiag.KERNELS)
 def kernel(request):
-    if request.param == "numba" and tridiag._numba()[0] is None:
+    if request.param not in tridiag.available():
         pytest.skip("numba is not importable here")
     with tridiag.use_kernel(request.param):
         yield request.param

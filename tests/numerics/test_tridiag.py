@@ -18,7 +18,7 @@ from soc_cli.models import tridiag
 from soc_cli.models.heat1d import Heat1D
 from soc_cli.models.tridiag import solve_rows, use_kernel
 
-HAVE_NUMBA = tridiag._numba()[0] is not None
+HAVE_NUMBA = "numba" in tridiag.available()
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not importable here")
 REL = 1e-12  # numba (no pivoting) against LAPACK (partial pivoting): rounding only
 
