@@ -153,6 +153,17 @@ class IdentifySection(_Section):
     # Frobenius over all k, j); null accepts any.
     max_markov_error: PosFloat | None = 0.1
     batch_size: PosInt | None = None
+    # Lags measured by the impulse experiments: null = every lag; an integer L = each experiment
+    # runs L + 1 steps past its impulse (at least p + q - 1, the lags TV-ERA uses); auto = every
+    # lag when horizon.steps <= 4 (p + q), else 2 (p + q) (see stages.identify.resolve_max_lag).
+    max_lag: NonNegInt | Literal["auto"] | None = "auto"
+
+    @field_validator("max_lag", mode="before")
+    @classmethod
+    def _max_lag(cls, v: Any) -> Any:
+        if isinstance(v, bool) or not (v is None or v == "auto" or isinstance(v, int)):
+            raise ValueError("must be a non-negative integer, 'auto' or null")
+        return v
 
 
 class DesignSection(_Section):

@@ -314,6 +314,8 @@ CASES: list[Case] = [
       config=setkey("design.terminal_weight", [[1.0, 0.0], [0.0]])),
     C("measurement-cov-0-design", "design", ("noise.measurement_cov", "positive definite"),
       config=setkey("noise.measurement_cov", 0.0)),
+    C("max-lag-below-window", "identify", ("identify.max_lag", "p + q - 1"), config=setkey("identify.max_lag", 2)),
+    C("max-lag-not-int", "identify", ("identify.max_lag", "auto"), config=setkey("identify.max_lag", "long")),
     C("control-weight-0-evaluate", "evaluate", ("design.control_weight", "positive definite"),
       # gains.h5 is stale too, but the bad value is named first (it needs no artifact)
       config=setkey("design.control_weight", 0.0)),

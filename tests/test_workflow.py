@@ -431,3 +431,19 @@ def test_progress_reaches_a_callback_from_the_api(tmp_path):
     assert result.path.is_file() and result.seconds > 0 and "optimize:" in result.summary
     assert seen and all(task == "optimize" for task, *_ in seen)
     assert seen[-1][1] == cfg.optimize.max_iter == seen[-1][2]
+
+
+def test_rom_records_the_lags_it_measured(tmp_path):
+    """tiny: p = q = 3, N = 16 <= 4 (p + q): auto measures every lag; an integer limits them."""
+    cfg = write(tmp_path / "tiny.yaml", tiny_config())
+    run_dir = tmp_path / "run"
+    assert invoke("run", "--config", cfg, "--run-dir", run_dir, "--quiet").exit_code == 0
+    rom = load_artifact(run_dir / "rom.h5")
+    K = 16 + 3 - 1
+    assert rom["max_lag"] == K - 1 and rom["max_lag_setting"] == "auto"
+    edit(cfg, "identify", "max_lag", 5)
+    result = invoke("run", "--config", cfg, "--run-dir", run_dir, "--quiet")
+    assert result.exit_code == 0 and "lags <= 5" in result.output
+    rom = load_artifact(run_dir / "rom.h5")
+    lag = np.arange(17)[:, None] - np.arange(16)[None, :] - 1
+    assert rom["max_lag"] == 5 and not np.any(rom["markov"][lag > 5]) and np.all(np.any(rom["markov"][(lag >= 0) & (lag <= 5)] != 0, axis=(1, 2)))

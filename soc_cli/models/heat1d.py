@@ -169,7 +169,7 @@ class Heat1D:
         x = np.ascontiguousarray(x, dtype=np.float64)
         u = np.ascontiguousarray(u, dtype=np.float64)
         B, n = x.shape
-        # Workspace of a block of rollouts swept together (see _sweep_rows), never state-sized.
+        # Workspace of the block of rollouts swept together (see _sweep_rows): O(n), not O(B n).
         work = np.empty((3 * n + self.n_u, max(1, min(B, tridiag.lanes_for(n, 3)))))
         return tridiag.compiled(_sweep_rows)(
             x, u, self._K_space, self.heater_profile, self.dt / self.dx**2, 1.0 + self.eta * self.dt,

@@ -26,19 +26,24 @@ pivot (the result is then inf/nan, which the model checks catch). ``dgtsv`` pivo
 it swaps rows ``i`` and ``i+1`` when ``|d'_i| < |lower_{i+1}|``, which row dominance does not
 exclude (in heat1d: a cold node under the ``K`` floor next to a hot one). Where it does not swap,
 the two kernels run the same operations in the same order and agree bitwise (scipy's OpenBLAS
-``dgtsv`` has no FMA contraction); where it swaps they differ by rounding, ~1e-14 relative on
-the heat systems (the tests allow 1e-12).
+``dgtsv`` has no FMA contraction): heat1d's paper trajectories, and any constant ``K``. Where it
+swaps they differ by rounding: <= 5e-14 relative at heat1d's default step from arbitrary 0-300 F
+states, up to ~eps * cond for stiff steps (5e-11 at dt = 20 s, n = 1000, where cond ~ 1e6).
+The tests allow ``max(1e-12, 4 eps cond)``.
 
 Which kernel: the environment variable ``SOC_KERNEL`` = ``auto`` (default: numba when it can be
 imported, else lapack, silently), ``numba`` or ``lapack``, read at the first solve; it is not a
 model parameter, so it changes no config hash. :func:`use_kernel` switches for a block of code
 (tests, benchmarks).
 
-Threads: the compiled kernels are serial on purpose. ``prange`` over blocks of rows gains ~2x
-on two idle cores, but on shared cores numba's workqueue threads collapse (measured 13-130 M
-state updates/s against ~150-250 serial while other processes ran), the workqueue layer aborts
-the process on concurrent calls from two Python threads, and parallelism belongs to the
-executors, which run one model per process. Nothing here starts a thread.
+Threads: the compiled kernels are serial on purpose (no ``prange``), so there is no thread
+switch to set. On this 2-core machine ``prange`` over blocks of rows reached 2x the serial
+sweep when the other core was idle (heat1d n = 100, B = 1000: 400 against 190 M state updates/s)
+and half of it when another process held that core (B = 10^4: 93 against 186). Besides,
+numba's default (workqueue) threading layer aborts the process when two Python threads call
+parallel code at once, even with ``set_num_threads(1)`` (numba issues 8563, 9288), and
+parallelism belongs to the executors, one model per process. The kernels release the GIL
+(``nogil``), so a thread-pool executor could still step models concurrently.
 
 Compilation: numba is imported at the first numba solve, not at import (a process that never
 steps a model does not pay its ~0.25 s). Each kernel compiles at its first call (heat1d's sweep
@@ -123,53 +128,54 @@ def compiled(py_func: Callable) -> Callable:
     """
     fn = _compiled.get(py_func)
     if fn is None:
-        numba = _numba()[0]
-        fn = _compiled[py_func] = numba.njit(cache=True, error_model="numpy", nogil=True)(py_func)
+        jit = functools.partial(_numba()[0].njit, error_model="numpy", nogil=True)
+        try:
+            fn = jit(cache=True)(py_func)
+        except RuntimeError:  # no writable cache directory anywhere: compile in every process
+            fn = jit(cache=False)(py_func)
+        _compiled[py_func] = fn
     return fn
 
 
 def lanes_for(n: int, rows_per_node: int) -> int:
     """How many rows to sweep together, for a workspace of ``(rows_per_node * n, lanes)``.
 
-    Any value gives the same bits; this one is for speed. A row at a time is latency-bound (each
-    node waits for the previous node's division); 16-32 lanes fill the vector units. At most 32
-    lanes and 2 MiB of workspace (a core's L2 here), but at least 4 lanes: at ``n = 10^4 .. 10^6``
-    4-8 lanes run 2-4x faster than one, though the workspace (``4 rows_per_node`` rows of ``n``)
-    then outgrows the cache. It is ``O(n)``, never ``O(B n)``; the caller caps lanes at ``B``.
+    Any value gives the same bits; this one is for speed within a memory bound (measured on
+    heat1d's sweep). A row at a time is latency-bound: each node waits for the previous node's
+    division. 16-24 lanes fill the vector units (n = 100: 4 lanes 120, 24 lanes 200 M updates/s;
+    32 lanes fall back at n = 1000 as the workspace leaves L2). So: at most 24 lanes and at most
+    2 MiB of workspace, or a single lane (``rows_per_node`` rows of ``n``) beyond that. Four lanes
+    would still run ~2x faster at n = 10^5 .. 10^6, but their workspace would outgrow a small
+    batch's state. Callers cap lanes at ``B``.
     """
-    return int(min(32, max(4, (1 << 18) // (rows_per_node * max(n, 1)))))
+    return int(min(24, max(1, (1 << 18) // (rows_per_node * max(n, 1)))))
 
 
 def _thomas_rows(lower, diag, upper, rhs, out, work):  # pragma: no cover - compiled by numba
-    """The numba kernel of :func:`solve_rows`; ``work`` is ``(4 n, lanes)``.
+    """The numba kernel of :func:`solve_rows`; ``work`` is ``(n, lanes)`` and holds ``d'``.
 
-    ``work`` rows: ``[0, n)`` rhs, then ``b'``, then the solution; ``[n, 2n)`` ``d'``;
-    ``[2n, 3n)`` upper; ``[3n, 4n)`` lower. Lane ``g`` holds row ``r0 + g``. The inner loops run
-    over lanes (independent rows) and are the ones LLVM vectorizes.
+    Lane ``g`` is row ``r0 + g``; ``out`` holds ``b'``, then the solution (``out`` may be ``rhs``:
+    each entry is read before it is written). The inner loops run over lanes (independent rows)
+    and are the ones LLVM vectorizes; reading the rows in place beats copying them lane-major
+    here (~190 against ~75 M unknowns/s at n = 100), unlike in heat1d's heavier fused sweep.
     """
     R, n = rhs.shape
     lanes = work.shape[1]
     for r0 in range(0, R, lanes):
         m = min(lanes, R - r0)
         for g in range(m):
-            for i in range(n):
-                work[i, g] = rhs[r0 + g, i]
-                work[n + i, g] = diag[r0 + g, i]
-                work[2 * n + i, g] = upper[r0 + g, i]
-                work[3 * n + i, g] = lower[r0 + g, i]
+            work[0, g] = diag[r0 + g, 0]
+            out[r0 + g, 0] = rhs[r0 + g, 0]
         for i in range(1, n):
             for g in range(m):
-                fact = work[3 * n + i, g] / work[n + i - 1, g]
-                work[n + i, g] = work[n + i, g] - fact * work[2 * n + i - 1, g]
-                work[i, g] = work[i, g] - fact * work[i - 1, g]
+                fact = lower[r0 + g, i] / work[i - 1, g]
+                work[i, g] = diag[r0 + g, i] - fact * upper[r0 + g, i - 1]
+                out[r0 + g, i] = rhs[r0 + g, i] - fact * out[r0 + g, i - 1]
         for g in range(m):
-            work[n - 1, g] = work[n - 1, g] / work[2 * n - 1, g]
+            out[r0 + g, n - 1] = out[r0 + g, n - 1] / work[n - 1, g]
         for i in range(n - 2, -1, -1):
             for g in range(m):
-                work[i, g] = (work[i, g] - work[2 * n + i, g] * work[i + 1, g]) / work[n + i, g]
-        for g in range(m):
-            for i in range(n):
-                out[r0 + g, i] = work[i, g]
+                out[r0 + g, i] = (out[r0 + g, i] - upper[r0 + g, i] * out[r0 + g, i + 1]) / work[i, g]
     return out
 
 
@@ -198,7 +204,8 @@ def solve_rows(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.n
         + upper[k, i] s[k, i+1] = rhs[k, i]``; ``lower[:, 0]`` and ``upper[:, -1]`` are ignored.
         Each row's matrix must be diagonally dominant (no pivoting). Not modified.
     out : (R, n) array, optional
-        Writable C-contiguous float64 array for the result; may be ``rhs`` itself.
+        Writable C-contiguous float64 array for the result; may be ``rhs`` itself (not one of
+        the coefficient arrays).
 
     Returns
     -------
@@ -224,7 +231,7 @@ def solve_rows(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.n
 
 def _solve_numba(lower, diag, upper, rhs, out):
     n = rhs.shape[1]
-    work = np.empty((4 * n, min(rhs.shape[0], lanes_for(n, 4))))
+    work = np.empty((n, min(rhs.shape[0], lanes_for(n, 1))))
     return compiled(_thomas_rows)(lower, diag, upper, rhs, out, work)
 
 

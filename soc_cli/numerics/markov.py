@@ -40,7 +40,7 @@ class MarkovExperiments:
 
 
 def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, central: bool = False,
-                        max_rollouts: int = 100_000) -> MarkovExperiments:
+                        max_rollouts: int = 100_000, max_lag: int | None = None) -> MarkovExperiments:
     """Run the impulse experiments around a nominal control.
 
     Parameters
@@ -58,11 +58,17 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         Central differences (twice the experiments, second-order accurate).
     max_rollouts : int
         Largest batch of one ``step`` call; the experiments are run in chunks of this size
-        (each chunk carries the nominal along, so results do not depend on the chunking).
+        (each chunk carries the nominal along from the chunk's first impulse time, restarted
+        from the nominal's own state there, so results do not depend on the chunking).
+    max_lag : int or None
+        Measure lags ``k - j - 1 <= max_lag`` only: each experiment runs ``max_lag + 1``
+        steps past its impulse (``markov[k, j]`` stays zero beyond). None: every lag up to K.
     """
     N, n_u = u.shape
     if K < N:
         raise ValueError(f"impulse_experiments: K = {K} must be >= N = {N}")
+    if max_lag is not None and max_lag < 0:
+        raise ValueError(f"impulse_experiments: max_lag must be >= 0, found {max_lag}")
     u_ext = np.concatenate([u, np.repeat(u[-1:], K - N, axis=0)])
     signs = (1.0, -1.0) if central else (1.0,)
     # Experiments ordered by impulse time: (j, i, sign).
@@ -70,42 +76,56 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     sign = np.asarray(signs)[ss]
     E = jj.size
     n_y = model.n_y
-    markov = np.zeros((K + 1, N, n_y, n_u))
-    y_nom = None
-    steps = 0
+    last = np.minimum(jj + 1 + (K if max_lag is None else max_lag), K)   # last output time of each
     chunk = max(1, max_rollouts - 1)
-    for lo in range(0, E, chunk):
-        sel = np.arange(lo, min(E, lo + chunk))
-        start = jj[sel]
+    chunks = [np.arange(lo, min(E, lo + chunk)) for lo in range(0, E, chunk)]
+
+    # The nominal alone, once: its outputs, and its state where each chunk starts.
+    starts = {int(jj[sel[0]]) for sel in chunks}
+    x_at: dict[int, np.ndarray] = {}
+    y_nom = np.empty((K + 1, n_y))
+    x = x0[None].copy()
+    y_nom[0] = model.observe(x)[0]
+    steps = 0
+    for k in range(K):
+        if k in starts:
+            x_at[k] = x[0].copy()
+        x = model.step(x, u_ext[k][None], k)
+        steps += 1
+        y_nom[k + 1] = model.observe(x)[0]
+
+    markov = np.zeros((K + 1, N, n_y, n_u))
+    for sel in chunks:
+        start, stop = jj[sel], last[sel]
+        k0, k1 = int(start[0]), int(stop.max())
         X = np.empty((1 + sel.size, x0.shape[0]))
-        X[0] = x0
-        Y0 = np.empty((K + 1, n_y))
-        Y0[0] = model.observe(X[:1])[0]
-        resp = np.zeros((K + 1, sel.size, n_y))   # y_k of each experiment (valid for k > j)
-        active = 1
-        for k in range(K):
-            joining = 1 + int(np.searchsorted(start, k, side="right"))
-            if joining > active:
-                X[active:joining] = X[0]
-                active = joining
-            U = np.repeat(u_ext[k][None], active, axis=0)
-            kicked = np.flatnonzero(start[: active - 1] == k)
-            U[1 + kicked, ii[sel[kicked]]] += sign[sel[kicked]] * eps
-            X[:active] = model.step(X[:active], U, k)
-            steps += active
-            Y = model.observe(X[:active])
+        X[0] = x_at[k0]
+        Y0 = np.zeros((K + 1, n_y))
+        resp = np.zeros((K + 1, sel.size, n_y))   # y_k of each experiment (valid for j < k <= last)
+        first, active = 0, 0                      # experiments first..active-1 are running
+        for k in range(k0, k1):
+            active = int(np.searchsorted(start, k, side="right"))
+            X[1 + first:1 + active][start[first:active] == k] = X[0]
+            while first < active and stop[first] <= k:   # done: its last output was at stop <= k
+                first += 1
+            rows = np.concatenate([[0], np.arange(1 + first, 1 + active)])
+            U = np.repeat(u_ext[k][None], rows.size, axis=0)
+            kicked = first + np.flatnonzero(start[first:active] == k)
+            U[1 + kicked - first, ii[sel[kicked]]] += sign[sel[kicked]] * eps
+            Xk = model.step(X[rows], U, k)
+            steps += rows.size
+            X[rows] = Xk
+            Y = model.observe(Xk)
             Y0[k + 1] = Y[0]
-            resp[k + 1, : active - 1] = Y[1:]
-        if y_nom is None:
-            y_nom = Y0
-        # h_{k,j}[:, i] for k > j: difference against the nominal (or the mirror experiment).
+            resp[k + 1, first:active] = Y[1:]
+        # h_{k,j}[:, i] for j < k <= last: difference against this chunk's own nominal (or the
+        # mirror experiment).
+        ks = np.arange(K + 1)[:, None]
+        measured = (ks > start[None, :]) & (ks <= stop[None, :]) & (ks <= k1)   # (K+1, e)
         for s_idx, s in enumerate(signs):
-            mine = ss[sel] == s_idx
-            if not mine.any():
+            cols = np.flatnonzero(ss[sel] == s_idx)
+            if not cols.size:
                 continue
-            cols = np.flatnonzero(mine)
-            ks = np.arange(K + 1)[:, None]
-            later = ks > start[cols][None, :]                  # (K+1, e)
-            d = (resp[:, cols] - Y0[:, None, :]) * later[..., None]
+            d = (resp[:, cols] - Y0[:, None, :]) * measured[:, cols, None]
             markov[:, start[cols], :, ii[sel[cols]]] += np.moveaxis(d, 1, 0) * (s / (eps * len(signs)))
     return MarkovExperiments(markov, y_nom, steps)

@@ -420,10 +420,11 @@ def rom_markov(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
     return out
 
 
-def markov_rel_error(markov_rom: np.ndarray, markov_exp: np.ndarray, N: int) -> float:
+def markov_rel_error(markov_rom: np.ndarray, markov_exp: np.ndarray, N: int, max_lag: int | None = None) -> float:
     """Relative Frobenius error of ROM Markov parameters against the experiments.
 
-    ``||ROM - exp||_F / ||exp||_F`` over ``k = 0 .. N`` and ``j < min(k, N)``.
+    ``||ROM - exp||_F / ||exp||_F`` over ``k = 0 .. N`` and ``j < min(k, N)`` (the measured
+    entries: only lags ``k - j - 1 <= max_lag`` when given).
 
     Parameters
     ----------
@@ -433,6 +434,8 @@ def markov_rel_error(markov_rom: np.ndarray, markov_exp: np.ndarray, N: int) -> 
         Experiments, ``K >= N``, ``N' >= N``; only ``[:N+1, :N]`` is used.
     N : int
         Control horizon.
+    max_lag : int or None
+        The largest lag the experiments measured (None: every lag).
 
     Returns
     -------
@@ -454,6 +457,8 @@ def markov_rel_error(markov_rom: np.ndarray, markov_exp: np.ndarray, N: int) -> 
         )
     exp = exp[: N + 1, :N]
     below = np.tril(np.ones((N + 1, N), dtype=bool), k=-1)
+    if max_lag is not None:
+        below &= np.triu(np.ones((N + 1, N), dtype=bool), k=-1 - int(max_lag))
     num = np.linalg.norm((rom - exp)[below])
     den = np.linalg.norm(exp[below])
     if num == 0:

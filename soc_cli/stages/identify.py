@@ -15,9 +15,24 @@ from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
 from .problem import Problem
 
-__all__ = ["run_identify", "run", "check"]
+__all__ = ["run_identify", "run", "check", "resolve_max_lag"]
 
 _KEYS = {"rank_tol": "identify.rank_tol", "impulse": "identify.impulse"}
+
+
+def resolve_max_lag(cfg: Config) -> int | None:
+    """The lags the experiments measure: None (every lag) or an integer L (lags 0..L).
+
+    ``auto``: every lag on short horizons (N <= 4 (p + q)), where all of them cost little and
+    the ROM is checked against everything; else 2 (p + q): the p + q - 1 lags TV-ERA uses and as
+    many again, so ``markov_rel_error`` still checks the ROM past the lags that built it, at a
+    cost of n_u N 2 (p + q) experiment steps instead of about n_u N^2 / 2.
+    """
+    ident = cfg.identify
+    window = ident.p + ident.q
+    if ident.max_lag == "auto":
+        return None if cfg.horizon.steps <= 4 * window else 2 * window
+    return ident.max_lag
 
 
 def check(cfg: Config, problem: Problem) -> None:
@@ -33,6 +48,11 @@ def check(cfg: Config, problem: Problem) -> None:
         )
     if ident.q > N:
         raise ConfigError(f"identify.q: must not exceed horizon.steps = {N}, got {ident.q}")
+    if isinstance(ident.max_lag, int) and ident.max_lag < ident.p + ident.q - 1:
+        raise ConfigError(
+            f"identify.max_lag: {ident.max_lag} is below p + q - 1 = {ident.p + ident.q - 1}, the lags the "
+            "Hankel matrices of TV-ERA need; raise it, or use auto or null (every lag)"
+        )
     batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
 
 
@@ -47,9 +67,11 @@ def _compute(ctx: StageContext) -> StageResult:
     note = ctx.progress.task("identify", 2)
     n_experiments = model.n_u * N * (2 if ident.difference == "central" else 1)
     note.update(0, f"{n_experiments} impulse experiments")
+    max_lag = resolve_max_lag(cfg)
     exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K,
                               central=ident.difference == "central",
-                              max_rollouts=batch_limit(ident.batch_size, model.n_x, "identify.batch_size"))
+                              max_rollouts=batch_limit(ident.batch_size, model.n_x, "identify.batch_size"),
+                              max_lag=max_lag)
     y_scale = float(np.abs(exp.y_nominal).max())
     floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u)
     note.update(1, "time-varying ERA")
@@ -57,7 +79,7 @@ def _compute(ctx: StageContext) -> StageResult:
         rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor,
                    order=None if ident.order == "auto" else ident.order)
     markov = exp.markov[: N + 1]
-    err = markov_rel_error(rom_markov(rz.A, rz.B, rz.C), markov, N)
+    err = markov_rel_error(rom_markov(rz.A, rz.B, rz.C), markov, N, max_lag)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
     note.close()
     if ident.max_markov_error is not None and not err <= ident.max_markov_error:
@@ -82,11 +104,14 @@ def _compute(ctx: StageContext) -> StageResult:
         "order_setting": str(ident.order), "rank_tol": ident.rank_tol, "roundoff_floor": floor,
         "markov_rel_error": err, "model_steps": int(exp.model_steps), "wall_time_s": float(seconds),
         "experiment_horizon": K,
+        # the largest lag measured (every lag: K - 1); markov[k, j] is zero beyond it
+        "max_lag": int(K - 1 if max_lag is None else max_lag), "max_lag_setting": str(ident.max_lag),
     }
     path = write_artifact(ctx.path, "rom", datasets, attrs, ctx.provenance(None))
     how = f"auto, rank_tol {ident.rank_tol:g}" if ident.order == "auto" else f"cap {ident.order}"
+    lags = "every lag" if max_lag is None else f"lags <= {max_lag}"
     summary = (
-        f"identify: {n_experiments} impulse experiments ({exp.model_steps:,} model steps), "
+        f"identify: {n_experiments} impulse experiments ({lags}, {exp.model_steps:,} model steps), "
         f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
     )
     return StageResult(path, summary, seconds)
