@@ -34,7 +34,9 @@ from soc_cli.numerics import enkf
 from soc_cli.numerics.markov import impulse_experiments
 from soc_cli.numerics.optimize import KnotBasis, Objective
 from soc_cli.numerics.tvera import roundoff_floor, tvera
-from soc_cli.stages.optimize import belief_setup, make_evaluator
+from soc_cli.numerics.belief import make_evaluator
+from soc_cli.stages.optimize import ensemble_noise
+from soc_cli.stages.problem import build_problem
 
 
 def measure(fn, repeats: int = 3) -> tuple[float, int]:
@@ -96,13 +98,18 @@ def bench_numba_first_step() -> dict:
     return {"case": "heat1d.first_step", "kernel": "numba", "n_x": 100, **times}
 
 
+def belief(cfg, model):
+    """The cost, the ensemble's noise and the initial mean of a config, as the optimize stage has them."""
+    problem = build_problem(cfg, model)
+    return problem.cost, ensemble_noise(cfg, problem), model.initial_state()
+
+
 def bench_enkf(n: int, m: int, N: int) -> dict:
     """One belief rollout (m members + the nominal) at state size n."""
     cfg = load_config("configs/heat1d_paper.yaml").with_overrides(
-        **{"horizon.steps": N, "optimize.ensemble_size": m, "cost.hold_start": 0.0})
-    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"params": {"n": n}})})
+        {"horizon.steps": N, "optimize.ensemble_size": m, "cost.hold_start": 0.0, "model.params": {"n": n}})
     model = build_model(cfg.model)
-    cost, noise, x0 = belief_setup(cfg, model)
+    cost, noise, x0 = belief(cfg, model)
     U = np.full((1, N, model.n_u), 1.0)
     state_cost = lambda k, mu, tr: cost.state_term(k, mu)  # noqa: E731
     seconds, peak = measure(lambda: enkf.propagate(model, U, x0, noise, state_cost, cost.control_term), repeats=1)
@@ -116,7 +123,7 @@ def bench_gradient(spacing: int) -> dict:
     """One finite-difference gradient of the paper's optimize problem (all rollouts batched)."""
     cfg = load_config("configs/heat1d_paper.yaml")
     model = build_model(cfg.model)
-    cost, noise, x0 = belief_setup(cfg, model)
+    cost, noise, x0 = belief(cfg, model)
     evaluate = make_evaluator(model, cost, noise, x0, 10**6)
     basis = KnotBasis(cfg.horizon.steps, spacing)
     obj = Objective(evaluate, basis, model.n_u, cfg.optimize.fd_step, cost.u_lower, cost.u_upper)

@@ -25,6 +25,7 @@ import operator
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from soc_cli.errors import NumericalError
 
@@ -368,9 +369,14 @@ def tvera(
 
 
 def _svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Batched thin SVD; on failure, locate the offending ``k`` for the message."""
+    """Batched thin SVD; on failure, locate the offending ``k`` for the message.
+
+    One BLAS thread: the matrices are small, and a threaded BLAS on a busy machine spins
+    (measured 8.5 s against 0.33 s for 251 SVDs of 75 x 75 with the other core taken).
+    """
     try:
-        return np.linalg.svd(H, full_matrices=False)
+        with threadpool_limits(1, user_api="blas"):
+            return np.linalg.svd(H, full_matrices=False)
     except np.linalg.LinAlgError:
         for k, H_k in enumerate(H):
             try:

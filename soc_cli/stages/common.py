@@ -25,6 +25,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 import yaml
+from threadpoolctl import threadpool_limits
 
 from ..artifacts import Artifact, Header, Provenance, clean_temporaries, file_sha256, read_artifact, read_header
 from ..config import Config, section_hash
@@ -262,6 +263,26 @@ class StageContext:
         return time.perf_counter() - self.t0
 
 
+@contextlib.contextmanager
+def blas_threads() -> Iterator[None]:
+    """BLAS single-threaded while a stage runs, unless ``SOC_BLAS_THREADS`` says otherwise.
+
+    The stages' linear algebra is many small matrices (Hankel SVDs, Riccati steps, EnKF updates)
+    and memory-bound products; a threaded BLAS gains little there and spins when the other cores
+    are busy (measured: TV-ERA's 251 SVDs of 75 x 75 took 8.5 s instead of 0.33 s with the second
+    core taken). Parallel work comes from batching and executors instead.
+    """
+    value = os.environ.get("SOC_BLAS_THREADS", "1")
+    try:
+        threads = int(value)
+    except ValueError:
+        raise ConfigError(f"SOC_BLAS_THREADS: expected a positive integer, got {value!r}") from None
+    if threads < 1:
+        raise ConfigError(f"SOC_BLAS_THREADS: expected a positive integer, got {value!r}")
+    with threadpool_limits(threads, user_api="blas"):
+        yield
+
+
 Check = Callable[[Config, Problem], None]
 Compute = Callable[[StageContext], StageResult]
 
@@ -284,6 +305,6 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
     t0 = time.perf_counter()
     if problem is None:
         problem = prepare(cfg, [check])
-    with run_directory(run_dir, create=not STAGE[stage].upstream) as run_dir:
+    with run_directory(run_dir, create=not STAGE[stage].upstream) as run_dir, blas_threads():
         headers, forced = check_chain(cfg, run_dir, stage, force, progress)
         return compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced, t0))
