@@ -29,7 +29,7 @@ from .errors import ArtifactError
 from .facts import BY_KIND
 
 __all__ = [
-    "Provenance", "Artifact", "Header", "write_artifact", "read_artifact", "read_header", "load_artifact",
+    "Provenance", "Artifact", "Header", "LazyArray", "write_artifact", "read_artifact", "read_header", "load_artifact",
     "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries", "schema_of", "kind_of_schema",
 ]
 
@@ -228,10 +228,66 @@ def _decode(value: Any) -> Any:
     return value
 
 
-def _read_group(group: h5py.Group) -> dict[str, Any]:
+class LazyArray:
+    """A dataset left on disk: ``shape``, ``dtype``, ``ndim``, and reads on indexing.
+
+    ``lazy[k]`` or ``lazy[:, i]`` reads just that part; ``np.asarray(lazy)`` reads it all. For
+    readers of large artifacts (the report at 10^6 states) that need a few rows of a dataset.
+    """
+
+    def __init__(self, path: Path, name: str, shape: tuple[int, ...], dtype: np.dtype) -> None:
+        self.path, self.name, self.shape, self.dtype = path, name, tuple(shape), np.dtype(dtype)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape))
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        try:
+            with h5py.File(self.path, "r") as fh:
+                ds = fh[self.name]
+                if isinstance(index, tuple) and len(index) == 2 and isinstance(index[0], slice) \
+                        and index[0] == slice(None) and isinstance(index[1], (int, np.integer)):
+                    return ds[:, int(index[1])]
+                return np.asarray(ds[()])[index] if _fancy(index) else ds[index]
+        except OSError as err:
+            raise ArtifactError(f"{self.path}: dataset {self.name!r} cannot be read ({err})") from None
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        out = self[()]
+        return out if dtype is None else out.astype(dtype)
+
+    def __repr__(self) -> str:
+        return f"LazyArray({self.path.name}:{self.name}, shape={self.shape}, dtype={self.dtype})"
+
+
+def _fancy(index: Any) -> bool:
+    """Whether h5py cannot read ``index`` itself (steps, arrays, negative indices)."""
+    parts = index if isinstance(index, tuple) else (index,)
+    for part in parts:
+        if isinstance(part, slice) and part.step not in (None, 1):
+            return True
+        if isinstance(part, (list, np.ndarray)) or (isinstance(part, (int, np.integer)) and part < 0):
+            return True
+    return False
+
+
+def _read_group(group: h5py.Group, path: Path | None = None, lazy_bytes: int | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name, item in group.items():
-        out[name] = _read_group(item) if isinstance(item, h5py.Group) else item[()]
+        if isinstance(item, h5py.Group):
+            out[name] = _read_group(item, path, lazy_bytes)
+        elif lazy_bytes is not None and item.size * item.dtype.itemsize > lazy_bytes:
+            out[name] = LazyArray(path, item.name, item.shape, item.dtype)
+        else:
+            out[name] = item[()]
     return out
 
 
@@ -242,9 +298,9 @@ def _check_contents(path: Path, kind: str, data: dict[str, Any]) -> None:
     facts = BY_KIND[kind]
     for name, spec in facts.datasets.items():
         arr = data[name]
-        if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiub":
+        if not isinstance(arr, (np.ndarray, LazyArray)) or arr.dtype.kind not in "fiub":
             raise ArtifactError(f"{path}: dataset {name!r} is not numeric; rerun `{facts.command}`")
-        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        if isinstance(arr, np.ndarray) and arr.dtype.kind == "f" and not np.isfinite(arr).all():
             raise ArtifactError(f"{path}: dataset {name!r} has non-finite values; rerun `{facts.command}`")
         if arr.ndim != len(spec.shape):
             raise ArtifactError(f"{path}: dataset {name!r} has {arr.ndim} dimensions, expected {len(spec.shape)}")
@@ -345,8 +401,11 @@ def read_header(path: str | Path, kind: str) -> Header:
                   attrs["forced"])
 
 
-def read_artifact(path: str | Path, kind: str) -> Artifact:
+def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None) -> Artifact:
     """Read and validate an artifact of ``kind``.
+
+    ``lazy_bytes``: datasets larger than this stay on disk as :class:`LazyArray` (their
+    contents are then not checked for finiteness). None reads everything.
 
     Raises
     ------
@@ -360,7 +419,7 @@ def read_artifact(path: str | Path, kind: str) -> Artifact:
         with fh:
             attrs = _attrs(path, kind, fh)
             _check_datasets(path, kind, fh)
-            data = _read_group(fh)
+            data = _read_group(fh, path, lazy_bytes)
         _check_contents(path, kind, data)
     except ArtifactError:
         raise

@@ -289,3 +289,21 @@ def test_read_missing_provenance(tmp_path):
         del fh.attrs["config_sha256"]
     with pytest.raises(ArtifactError, match="config_sha256"):
         read_artifact(path, "gains")
+
+
+def test_lazy_datasets_read_the_same_values_as_a_full_read(tmp_path):
+    from soc_cli.artifacts import LazyArray
+
+    path = tmp_path / "gains.h5"
+    _write_gains(path, seed=3)
+    full = read_artifact(path, "gains")
+    lazy = read_artifact(path, "gains", lazy_bytes=0)
+    for name in ("L", "K", "S", "P"):
+        a, b = full[name], lazy[name]
+        assert isinstance(b, LazyArray) and b.shape == a.shape and b.dtype == a.dtype and len(b) == len(a)
+        for index in [(), 0, -1, slice(1, 3), (slice(None), 1), (slice(None, None, 2),), (0, slice(None), 1),
+                      np.array([0, 2])]:
+            np.testing.assert_array_equal(b[index], a[index])
+        np.testing.assert_array_equal(np.asarray(b), a)
+    small = read_artifact(path, "gains", lazy_bytes=10**9)   # below the threshold: arrays
+    assert all(isinstance(small[n], np.ndarray) for n in ("L", "K", "S", "P"))

@@ -500,3 +500,21 @@ def test_inspect_seed_and_overrides(full_run, tmp_path):
     line = next(line for line in lines if line.startswith("overrides"))
     assert line.startswith("overrides (command line): ")
     assert "optimize.seed = 5" in line and 'evaluate.controllers = ["mpc"]' in line
+
+
+@pytest.mark.parametrize("fixture", ["full_run", "field_run"])
+def test_a_report_from_datasets_left_on_disk_is_the_same(fixture, request, tmp_path, monkeypatch):
+    """At 10^6 states the report reads a few rows of each state-sized dataset, not the files:
+    with every dataset lazy, the same report and the same figures come out."""
+    import shutil
+
+    import soc_cli.report.load as load
+
+    run_dir = request.getfixturevalue(fixture)
+    run_dir = run_dir[0] if isinstance(run_dir, tuple) else run_dir
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    monkeypatch.setattr(load, "LAZY_BYTES", 0)
+    render_report(copy)
+    assert _report(copy) == _report(run_dir)
+    assert sorted(p.name for p in (copy / "figures").iterdir()) == sorted(p.name for p in (run_dir / "figures").iterdir())

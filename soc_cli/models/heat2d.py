@@ -102,9 +102,12 @@ class Heat2D:
     heater_nodes : sequence of (ix, iy) pairs, optional
         Grid nodes of the heater centres, instead of ``heaters_per_side``.
     heater_sigma : float
-        Width of each Gaussian heater [m].
+        Width of each Gaussian heater [m]. The default 0.07 m (the 3 x 3 heaters are 0.2 m
+        apart) lets them make a field flat to ~1 F at 150 F, and spreads each input's noise.
     heater_peak : float
-        Peak heating rate per unit input [F/s].
+        Peak heating rate per unit input [F/s]. The default 2 F/s gives the default heaters
+        ~1.5 F/s of plate-mean heating per unit input (heat1d's slab: ~1.7 F/s): about 0.5 holds
+        the plate at 150 F, and a few units heat it from 100 F in well under a minute.
     sensor_nodes : sequence of (ix, iy) pairs, optional
         Grid nodes read by the sensors; default the heater nodes.
 
@@ -132,7 +135,7 @@ class Heat2D:
         eta: float = 0.005,
         heaters_per_side: int | None = None,
         heater_nodes: Sequence[Sequence[int]] | None = None,
-        heater_sigma: float = 0.05,
+        heater_sigma: float = 0.07,
         heater_peak: float = 2.0,
         sensor_nodes: Sequence[Sequence[int]] | None = None,
     ) -> None:

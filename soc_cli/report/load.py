@@ -47,6 +47,7 @@ __all__ = ["Run", "load_run", "build_run", "finite_or_none", "CLOSED_LOOP", "OPE
 # The figures that follow "the" feedback controller take the first listed one whose registry
 # entry has feedback (a name the registry does not know counts as feedback).
 CLOSED_LOOP, OPEN_LOOP, ORACLE = "closed_loop", "open_loop", "oracle"
+LAZY_BYTES = 64 * 2**20
 
 
 def _has_feedback(name: str) -> bool:
@@ -126,8 +127,8 @@ class Run:
     def __post_init__(self) -> None:
         u = np.asarray(self.nominal["u"])
         self.N, self.n_u = u.shape
-        self.n_x = np.asarray(self.nominal["x"]).shape[1]
-        self.n_y = np.asarray(self.nominal["y"]).shape[1]
+        self.n_x = np.shape(self.nominal["x"])[1]
+        self.n_y = np.shape(self.nominal["y"])[1]
 
     @property
     def nominal(self) -> Artifact:
@@ -282,7 +283,8 @@ def load_run(run_dir: Path) -> Run:
     ArtifactError
         A file is missing, corrupt or of the wrong kind.
     """
-    arts = {s.kind: read_artifact(run_dir / s.filename, s.kind) for s in STAGES}
+    # State-sized datasets stay on disk (the figures read a few rows or columns of them).
+    arts = {s.kind: read_artifact(run_dir / s.filename, s.kind, lazy_bytes=LAZY_BYTES) for s in STAGES}
     path = run_dir / "summary.json"
     if path.is_file():
         try:
