@@ -27,12 +27,21 @@ commute, but both are self-adjoint and negative semi-definite in the inner produ
 ``1/K`` (and the half weights of the mirrored edges); then both schemes are unconditionally
 stable for frozen ``K`` (Douglas' step is similar to ``(I + R_x R_y)/2``, Peaceman-Rachford's
 to ``R_x R_y``, with ``R`` the Cayley transforms, contractions in that norm). Peaceman-Rachford
-is second order only for coefficients frozen at the half step, which the lagged ``K`` is not,
-and it damps modes that are stiff in one direction by a factor near -1 per step: at the
-default grid ``dt K / dx^2 ~ 10`` (~1000 at n = 1000), so it rings and breaks the maximum
-principle. Douglas' Fourier factor ``(1 + a_x a_y) / ((1 + a_x)(1 + a_y))`` lies in (0, 1]:
-no ringing, and any mode stiff in one direction is damped as by backward Euler. Its weak spot:
-modes stiff in both directions (checkerboards) decay by only ``~1 - 2/a`` per step.
+is second order only with ``K`` at the half step; with the lagged ``K`` both are first order.
+Peaceman-Rachford damps the modes that are stiff in one direction by a factor near -1 per step,
+and the steps are stiff here (``dt K / dx^2 ~ 10..25`` on the default 100 x 100 grid, ~10^3 at
+n = 1000): it rings. Douglas' Fourier factor ``(1 + a_x a_y) / ((1 + a_x)(1 + a_y))`` lies in
+(0, 1]: no ringing, and a mode stiff in one direction is damped as by backward Euler. Its weak
+spot: modes stiff in both directions (checkerboards) decay by only ``~1 - 2/a`` per step
+(``a = 4 dt K / dx^2``), where the PDE removes them at once.
+
+Neither scheme is monotone: the ``dt^2 A_x A_y T^n`` term has negative stencil weights, so data
+rough in both directions at ``dt K / dx^2 >> 1`` can overshoot (white noise in [0, 300] F on a
+60 x 60 grid, nonlinear ``K``: [-206, 450] F after one step, where backward Euler stays within
+[31, 134] F). Fields made by the heaters and the edge keep the maximum principle (tested), and
+so did ~1 F white noise on the 100 F plate at n = 100 (a small contrast in ``K``). The monotone
+alternative, locally one-dimensional backward Euler (the two sweeps without the ``A_y T^n``
+terms), would trade this for an ``O(dt)`` error in the steady states.
 
 Each half step is ``B * n`` independent tridiagonal systems of size ``n``, stacked as one
 block-diagonal system and solved by one LAPACK ``gtsv`` call (the y sweep on the transposed

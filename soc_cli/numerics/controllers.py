@@ -20,7 +20,7 @@ from typing import Any, Callable, Mapping, Protocol
 import numpy as np
 
 from .linearize import jacobians
-from .lqg import kalman_gains, kalman_step, lqr_gains
+from .lqg import kalman_gains, kalman_step, lqr_gains, rows_times
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS"]
 
@@ -66,8 +66,7 @@ class LQGController:
         self.da_hat = np.zeros((runs, self.A.shape[1]))
 
     def control(self, k: int) -> np.ndarray:
-        # einsum, not BLAS: batch-size-invariant bits (see lqg.kalman_step).
-        return -np.einsum("rj,ij->ri", self.da_hat, self.L[k])
+        return -rows_times(self.da_hat, self.L[k])   # batch-size-invariant bits (lqg.rows_times)
 
     def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
         self.da_hat = kalman_step(self.da_hat, du, dy_next, self.A[k], self.B[k], self.C[k + 1], self.K[k + 1])

@@ -17,9 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .lqg import TILE
+
 __all__ = ["RunNoise", "MonteCarloStats", "simulate", "BLOCK"]
 
 BLOCK = 50  # runs per statistics block (batch sizes are rounded to a multiple of it)
+assert BLOCK % TILE == 0, "batches must keep every run's position within the LQG's BLAS tiles"
 
 
 @dataclass(frozen=True)

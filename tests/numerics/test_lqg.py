@@ -284,3 +284,16 @@ def test_bad_shapes_are_value_errors_naming_the_array(routine, name, bad):
         args.update(bad(sys))
         with pytest.raises(ValueError, match=rf"kalman_gains: {name} must have shape"):
             kalman_gains(**args)
+
+
+def test_rows_times_is_the_product_and_keeps_each_rows_bits_across_batch_sizes():
+    from soc_cli.numerics.lqg import TILE, rows_times
+
+    rng = np.random.default_rng(5)
+    X = rng.standard_normal((7 * TILE + 13, 37))
+    M = rng.standard_normal((29, 37))
+    full = rows_times(X, M)
+    np.testing.assert_allclose(full, X @ M.T, rtol=1e-13, atol=1e-12)
+    for R in (TILE, 3 * TILE, 7 * TILE + 13):       # batches that start at multiples of TILE
+        for lo in range(0, X.shape[0], R):
+            np.testing.assert_array_equal(rows_times(X[lo:lo + R], M), full[lo:lo + R])
