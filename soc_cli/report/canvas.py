@@ -23,7 +23,7 @@ DPI = 110
 
 def new_figure(width: float, height: float, ncols: int = 1, **kw: Any) -> tuple[Figure, Any]:
     """A constrained-layout figure of ``width`` x ``height`` inches with one row of ``ncols`` axes."""
-    fig = Figure(figsize=(width, height), dpi=DPI, layout="tight")
+    fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     return fig, fig.subplots(1, ncols, **kw)
 
