@@ -3,7 +3,7 @@
 # at 150 F, the other edges insulated, dt = 0.25 s, 250 steps (62.5 s), W = V = I, 1000 Monte
 # Carlo runs. Task (heat2d's default cost): the whole plate at 150 +/- 3 F from 37.5 s to 62.5 s.
 model:
-  factory: "soc_cli.models.heat2d:Heat2D"
+  name: heat2d
   params:
     n: 20               # points per side; every other parameter is heat2d's default
 horizon:
@@ -14,7 +14,7 @@ noise:
   initial_cov: 1.0      # Sigma_0 = 1 F^2 I
 cost: {}                # heat2d's own: 150 F, hold window from 37.5 s, heaters in [0, 20], band 3 F
 optimize:
-  method: gauss_newton
+  method: auto          # gauss_newton_nominal
   max_iter: 30          # converges in ~10 iterations
   ensemble_size: 30
   knot_spacing: 20      # 13 knots x 9 heaters = 117 parameters

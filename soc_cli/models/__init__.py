@@ -60,6 +60,7 @@ import numpy as np
 from ..errors import ModelError
 from .checked import CheckedModel
 from .heat1d import Heat1D
+from .heat2d import Heat2D
 from .loading import load_factory
 
 __all__ = ["Model", "CheckedModel", "build_model", "BUILTIN_MODELS"]
@@ -79,7 +80,7 @@ class Model(Protocol):
     def observe(self, x: np.ndarray) -> np.ndarray: ...
 
 
-BUILTIN_MODELS: Mapping[str, Callable[..., Any]] = {"heat1d": Heat1D}
+BUILTIN_MODELS: Mapping[str, Callable[..., Any]] = {"heat1d": Heat1D, "heat2d": Heat2D}
 
 
 def _construct(factory: Callable[..., Any], params: Mapping[str, Any], label: str) -> Any:

@@ -53,39 +53,19 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-from scipy.linalg import lapack
 
 from ..errors import ModelError
+from . import tridiag
 
 __all__ = ["Heat2D"]
 
 
 def _solve_rows(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve ``R`` independent tridiagonal systems of size ``n`` in one call.
-
-    Parameters
-    ----------
-    lower, diag, upper, rhs : (R, n) arrays, C-contiguous float64
-        Row ``r``, equation ``i``: ``lower[r, i] s[r, i-1] + diag[r, i] s[r, i]
-        + upper[r, i] s[r, i+1] = rhs[r, i]``. ``lower[:, 0]`` and ``upper[:, -1]`` are ignored
-        (set to zero here). All four arrays may be overwritten.
-
-    Returns
-    -------
-    (R, n) array
-        The solutions. Row ``r`` depends on row ``r`` of the inputs only (bitwise: the blocks
-        of the stacked system are uncoupled, and partial pivoting never crosses a zero).
-    """
-    R, n = diag.shape
-    lower[:, 0] = 0.0
-    upper[:, -1] = 0.0
-    _, _, _, sol, info = lapack.dgtsv(
-        lower.ravel()[1:], diag.ravel(), upper.ravel()[:-1], rhs.ravel(),
-        overwrite_dl=1, overwrite_d=1, overwrite_du=1, overwrite_b=1,
-    )
-    if info != 0:  # cannot happen for K >= 0 (the matrices are diagonally dominant)
-        raise ModelError(f"heat2d: tridiagonal solve failed (LAPACK info {info})")
-    return sol.reshape(R, n)
+    """Solve ``R`` independent tridiagonal systems of size ``n`` (rows of ``(R, n)`` arrays) by
+    the kernel in force (:func:`.tridiag.solve_rows`: compiled Thomas, or one LAPACK ``gtsv``
+    call on the block-diagonal stack); each row's bits depend on that row only. ``rhs`` is
+    overwritten with the solution."""
+    return tridiag.solve_rows(lower, diag, upper, rhs, out=rhs)
 
 
 class Heat2D:
@@ -212,6 +192,11 @@ class Heat2D:
         self._gx = np.exp(-0.5 * ((self.x_grid[None, :] - cx[:, None]) / self.heater_sigma) ** 2)
         self._gy = self.heater_peak * np.exp(-0.5 * ((self.y_grid[None, :] - cy[:, None]) / self.heater_sigma) ** 2)
         self._columns = [np.flatnonzero(self.heater_nodes[:, 0] == ix) for ix in np.unique(self.heater_nodes[:, 0])]
+        # The same columns flattened for the compiled step: heaters _column_order[s[c]:s[c + 1]]
+        # share the profile along x _column_gx[c], (n_columns, n).
+        self._column_order = np.concatenate(self._columns)
+        self._column_starts = np.cumsum([0] + [len(col) for col in self._columns])
+        self._column_gx = np.ascontiguousarray(self._gx[[col[0] for col in self._columns]])
         self._K_space = self.K0 * (1.0 + self.K_x * self.x_grid / self.length)  # (n,) along x
         self.input_names = [f"heater@({a:.3f},{b:.3f})m" for a, b in zip(cx, cy)]
         self.output_names = [f"T@({self.coords[i, 0]:.3f},{self.coords[i, 1]:.3f})m" for i in self._sensor_index]
@@ -220,7 +205,8 @@ class Heat2D:
 
     def _default_nodes(self, m: int) -> list[tuple[int, int]]:
         """Nodes nearest ``(2a+1)/(2m) L`` (ties up; integer arithmetic, no float rounding), the
-        ``y`` indices mirrored (``iy[m-1-a] = n-1 - iy[a]``) so that the layout is symmetric."""
+        ``y`` indices mirrored (``iy[m-1-a] = n-1 - iy[a]``) so that the layout is symmetric in
+        ``y``; only a middle row (odd ``m``) with even ``n`` cannot be: it takes row ``n/2``."""
         n, a = self.n, np.arange(m)
         ix = np.minimum(((2 * a + 1) * n + m) // (2 * m), n - 1)
         iy = ((2 * a + 1) * (n - 1) + m) // (2 * m)
@@ -258,7 +244,42 @@ class Heat2D:
         return (self._gy[a][:, None] * self._gx[a][None, :]).ravel()
 
     def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """One Douglas ADI step: ``(B, n_x), (B, n_u) -> (B, n_x)``.
+        """One Douglas ADI step: ``(B, n_x), (B, n_u) -> (B, n_x)``, by the kernel in force."""
+        if np.ndim(x) != 2 or np.shape(x)[1] != self.n_x or np.shape(u) != (np.shape(x)[0], self.n_u):
+            # the compiled kernel does not check bounds: a wrong shape must not reach it
+            raise ModelError(f"heat2d: step expects x (B, {self.n_x}) and u (B, {self.n_u}), "
+                             f"got {np.shape(x)} and {np.shape(u)}")
+        return self._STEPS[tridiag.kernel()](self, x, u, k)
+
+    def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        """The compiled step: one call of :func:`_douglas_rollouts` over all rollouts."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        B, n = x.shape[0], self.n
+        lanes, width = self._numba_blocks()
+        out = np.empty((B, n, n))
+        tridiag.compiled(_douglas_rollouts)(
+            x.reshape(B, n, n), u, self._K_space, self._column_gx, self._gy, self._column_order,
+            self._column_starts, self.dt / self.dx**2, self.dx**2 / self.dy**2, 1.0 + self.eta * self.dt,
+            self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, out,
+            np.empty((len(self._columns), n)), np.empty((n, lanes + 2)), np.empty((3, n, lanes)),
+            np.empty((2, n, width)),
+        )
+        return out.reshape(B, self.n_x)
+
+    def _numba_blocks(self) -> tuple[int, int]:
+        """Rows per x-sweep block (lanes) and columns per y-sweep strip: speed only, not bits."""
+        n = self.n
+        blocks = -(-n // self._LANES)
+        lanes = -(-n // blocks)  # blocks of nearly equal size: no short last block
+        width = n if n <= self._STRIP else self._STRIP
+        return lanes, width
+
+    _LANES = 24
+    _STRIP = 128
+
+    def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+        """The numpy reference step (its tridiagonal solves by :func:`_solve_rows`).
 
         Large batches are cut into blocks of rollouts of about ``2^16`` unknowns (heat1d's
         cache blocking); a rollout larger than that is one block.
@@ -318,6 +339,8 @@ class Heat2D:
                           rhs.reshape(B * n, n))
         return np.ascontiguousarray(sol.reshape(B, n, n).transpose(0, 2, 1)).reshape(B, self.n_x)
 
+    _STEPS = {"numba": _step_numba, "lapack": _step_lapack}  # keyed by tridiag.KERNELS
+
     def observe(self, x: np.ndarray) -> np.ndarray:
         """Sensor temperatures, ``(B, n_x) -> (B, n_y)``."""
         return x[:, self._sensor_index]
@@ -335,3 +358,116 @@ class Heat2D:
             "u_upper": 20.0,
             "band": 3.0,
         }
+
+
+def _douglas_rollouts(x, u, K_space, gx, gy, order, starts, c_r, c_y, c_diag, K_floor, K_T, T_ref, T_scale,
+                      dt, T_right, out, P, Tb, xw, yw):  # pragma: no cover - compiled by numba
+    """The numba kernel of :meth:`Heat2D.step`: ``x (B, n, n), u (B, n_u) -> out (B, n, n)``.
+
+    One rollout at a time, the two sweeps of :meth:`Heat2D._step_block` with their operations in
+    the same order, each tridiagonal system built as it is eliminated (Thomas: ``dgtsv`` without
+    pivoting, :mod:`.tridiag`). The x sweep takes a block of rows ``j`` at a time, one row per
+    lane of a lane-major workspace: the rows are independent, so the eliminations of the lanes
+    overlap instead of waiting for each other's divisions. It writes ``T* - dt A_y T^n`` to
+    ``out``. The y sweep then runs down strips of columns ``i`` in place in ``out``, the ``i``
+    index innermost (contiguous, no transpose). Every node's arithmetic is the same scalar IEEE
+    sequence whatever its lane, block or strip, so a rollout's bits depend on it alone.
+
+    Workspace: ``P (n_columns, n)`` the heater sums along ``y``; ``Tb (n, lanes + 2)`` the block's
+    rows of ``T^n`` with a neighbour row on each side (mirrored at the insulated edges);
+    ``xw (3, n, lanes)``: ``r = dt/dx^2 K``, the right-hand side (then ``b'``, then ``T*``), and
+    ``d'`` (then ``T* - dt A_y T^n``); ``yw (2, n, width)``: ``r_y = r dx^2/dy^2`` and ``d'``.
+    """
+    B, n = x.shape[0], x.shape[1]
+    n_columns = starts.shape[0] - 1
+    lanes = xw.shape[2]
+    width = yw.shape[2]
+    r, w, d = xw[0], xw[1], xw[2]
+    ry, dy = yw[0], yw[1]
+    for b in range(B):
+        # Heater sums along y per column of heaters, in the reference's order.
+        for c in range(n_columns):
+            a = order[starts[c]]
+            s = dt * u[b, a]
+            for j in range(n):
+                P[c, j] = s * gy[a, j]
+            for q in range(starts[c] + 1, starts[c + 1]):
+                a = order[q]
+                s = dt * u[b, a]
+                for j in range(n):
+                    P[c, j] += s * gy[a, j]
+        # x sweep: (I - dt A_x) T* = T^n + dt (A_y T^n + g), rows j0 .. j0 + m - 1 in the lanes.
+        for j0 in range(0, n, lanes):
+            m = min(lanes, n - j0)
+            for g in range(m + 2):
+                jj = j0 - 1 + g
+                if jj < 0:
+                    jj = 1                  # ghost row T[-1] = T[1] (y = 0)
+                elif jj > n - 1:
+                    jj = n - 2              # ghost row T[n] = T[n-2] (y = L)
+                for i in range(n):
+                    Tb[i, g] = x[b, jj, i]
+            # (T[j-1] + T[j+1]) - 2 T[j] with mirrored ghost rows is 2 (T[1] - T[0]) bitwise at
+            # the edges (scaling by 2 is exact), the reference's edge formula.
+            for i in range(n):
+                K_i = K_space[i]
+                for g in range(m):
+                    T = Tb[i, g + 1]
+                    factor = 1.0 + K_T * (T - T_ref) / T_scale
+                    rr = c_r * (K_i * (K_floor if factor < K_floor else factor))  # nan stays nan
+                    r[i, g] = rr
+                    w[i, g] = T + ((Tb[i, g] + Tb[i, g + 2]) - 2.0 * T) * (rr * c_y)
+                for c in range(n_columns):
+                    h = gx[c, i]
+                    for g in range(m):
+                        w[i, g] += P[c, j0 + g] * h
+                if i == n - 1:
+                    for g in range(m):
+                        w[i, g] += r[i, g] * T_right
+                if i == 0:
+                    for g in range(m):
+                        d[0, g] = c_diag + 2.0 * r[0, g]
+                else:
+                    ghost = 2.0 if i == 1 else 1.0  # upper_0 = -2 r_0 (ghost column T[:, -1] = T[:, 1])
+                    for g in range(m):
+                        rr = r[i, g]
+                        fact = -rr / d[i - 1, g]
+                        d[i, g] = (c_diag + 2.0 * rr) - fact * -(ghost * r[i - 1, g])
+                        w[i, g] = w[i, g] - fact * w[i - 1, g]
+            # Back substitution; d' is spent as it goes and takes T* - dt A_y T^n.
+            for i in range(n - 1, -1, -1):
+                ghost = 2.0 if i == 0 else 1.0
+                for g in range(m):
+                    if i == n - 1:
+                        s = w[i, g] / d[i, g]
+                    else:
+                        s = (w[i, g] - -(ghost * r[i, g]) * w[i + 1, g]) / d[i, g]
+                    w[i, g] = s
+                    T = Tb[i, g + 1]
+                    d[i, g] = s - ((Tb[i, g] + Tb[i, g + 2]) - 2.0 * T) * (r[i, g] * c_y)
+            for g in range(m):
+                for i in range(n):
+                    out[b, j0 + g, i] = d[i, g]
+        # y sweep: (I - dt A_y) T^{n+1} = T* - dt A_y T^n, columns i0 .. i0 + q - 1, in place.
+        for i0 in range(0, n, width):
+            q = min(width, n - i0)
+            for j in range(n):
+                lo = 2.0 if j == n - 1 else 1.0   # lower_{n-1} = -2 r_y (ghost row at y = L)
+                up = 2.0 if j == 1 else 1.0       # upper_0 = -2 r_y (ghost row at y = 0)
+                for t in range(q):
+                    factor = 1.0 + K_T * (x[b, j, i0 + t] - T_ref) / T_scale
+                    rr = (c_r * (K_space[i0 + t] * (K_floor if factor < K_floor else factor))) * c_y
+                    ry[j, t] = rr
+                    if j == 0:
+                        dy[0, t] = 2.0 * rr + 1.0
+                    else:
+                        fact = -(lo * rr) / dy[j - 1, t]
+                        dy[j, t] = (2.0 * rr + 1.0) - fact * -(up * ry[j - 1, t])
+                        out[b, j, i0 + t] = out[b, j, i0 + t] - fact * out[b, j - 1, i0 + t]
+            for t in range(q):
+                out[b, n - 1, i0 + t] = out[b, n - 1, i0 + t] / dy[n - 1, t]
+            for j in range(n - 2, -1, -1):
+                up = 2.0 if j == 0 else 1.0
+                for t in range(q):
+                    out[b, j, i0 + t] = (out[b, j, i0 + t] - -(up * ry[j, t]) * out[b, j + 1, i0 + t]) / dy[j, t]
+    return out

@@ -544,8 +544,10 @@ class OptimizerSpec:
 
 
 def _jacobian_bytes(P: int, N: int, n_x: int, n_u: int) -> int:
-    """The residual Jacobian, (P + 1) x N (n_x + 1 + n_u) floats, held twice while assembled."""
-    return 2 * (P + 1) * N * (n_x + 1 + n_u) * 8
+    """The residual Jacobian, (P + 1) x N (n_x + 1 + n_u) floats, about four times over while it
+    is assembled (the candidates' belief means, their residuals, the differences, the Jacobian):
+    measured 15.7 GB at P = 100, N = 250, n_x = 10^4, where this gives 16 GB."""
+    return 4 * (P + 1) * N * (n_x + 1 + n_u) * 8
 
 
 OPTIMIZERS: dict[str, OptimizerSpec] = {

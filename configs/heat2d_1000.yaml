@@ -1,0 +1,38 @@
+# heat2d at 10^6 states (make bench's --huge case): the 0.6 m plate on a 1000 x 1000 grid,
+# 2 x 2 Gaussian heaters and 4 sensors at their centres, the edge x = L held at 150 F, the other
+# edges insulated; dt = 1 s, 60 steps (60 s), W = V = I, 100 Monte Carlo runs. Task (heat2d's
+# default cost): the whole plate at 150 +/- 3 F from 37.5 s to the end.
+model:
+  name: heat2d
+  params:
+    n: 1000             # points per side: n_x = 1,000,000
+    dt: 1.0             # s (Douglas ADI is unconditionally stable)
+    heaters_per_side: 2
+    heater_sigma: 0.1   # m: four heaters 0.3 m apart flatten the plate
+horizon:
+  steps: 60
+noise:
+  process_cov: 0.25     # per 1 s step: the noise intensity of heat1d's W = I per 0.25 s step
+  measurement_cov: 1.0
+  initial_cov: 1.0
+cost: {}
+optimize:
+  method: auto          # gauss_newton_nominal
+  max_iter: 20
+  ensemble_size: 10
+  knot_spacing: 10      # 7 knots x 4 heaters = 28 parameters
+  seed: 0
+identify:
+  impulse: 0.01
+  p: 6
+  q: 6
+  order: auto
+  rank_tol: 1.0e-8
+design:
+  output_weight: 0.25   # 1/n_y
+  control_weight: 0.01
+  terminal_weight: 0.25
+evaluate:
+  runs: 100
+  seed: 1
+  controllers: [closed_loop, open_loop]
