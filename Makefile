@@ -8,7 +8,7 @@ RUN    := runs/$(basename $(notdir $(CONFIG)))
 SMOKE  := configs/heat1d_smoke.yaml
 SMOKE_RUN := runs/heat1d_smoke
 
-.PHONY: run smoke test test-paper bench install dev clean
+.PHONY: run smoke test test-paper bench bench-huge install dev clean
 
 # --- environments -------------------------------------------------------------------------
 $(BIN)/python:
@@ -54,6 +54,9 @@ test-paper: $(VENV)/.installed-dev
 
 bench: $(VENV)/.installed-dev
 	$(BIN)/python bench/run.py --out runs/bench.json
+
+bench-huge: $(VENV)/.installed-dev
+	$(BIN)/python bench/run.py --huge --out runs/bench_huge.json
 
 clean:
 	rm -rf $(VENV) runs/*/ .pytest_cache

@@ -10,7 +10,12 @@ reports ``state_updates_per_s`` (rollouts x grid points per second). numba's scr
 by numpy, so tracemalloc sees it too. heat1d.first_step is numba's first-call cost in a fresh
 process, with an empty and with a warm cache.
 
-Usage: python bench/run.py [--out runs/bench.json] [--quick]
+The pipeline cases (bench/pipeline.py) run ``soc run``'s stages in a fresh process each: the paper
+config (target <= 10 s), heat1d with n = 1000 (<= 30 s), heat2d_100 (<= 3 min) and, with
+``--huge``, heat2d_1000 (<= 60 min, peak RSS <= 8 GB); and the optimizers side by side on the
+paper's problem (model steps to reach the same costs).
+
+Usage: python bench/run.py [--out runs/bench.json] [--quick] [--huge]
 """
 
 from __future__ import annotations
@@ -27,6 +32,9 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import pipeline  # noqa: E402  (bench/pipeline.py)
 
 from soc_cli import __version__, build_model, load_config
 from soc_cli.models import tridiag
@@ -157,7 +165,9 @@ def bench_identify() -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/bench.json")
-    parser.add_argument("--quick", action="store_true", help="smaller cases only")
+    parser.add_argument("--quick", action="store_true", help="small micro cases only (no pipelines)")
+    parser.add_argument("--huge", action="store_true",
+                        help="also the 10^6-state cases (heat2d_1000 pipeline: tens of minutes, ~8 GB)")
     args = parser.parse_args()
     steps = [(100, 1), (100, 100), (100, 1000), (100, 10_000), (1000, 1000), (10_000, 51)]
     cases = [
@@ -172,21 +182,42 @@ def main() -> None:
         cases += [
             *(lambda k=k: bench_heat1d_step(1_000_000, 8, k) for k in tridiag.available()),
             lambda: bench_enkf(100_000, 20, 5),
-            lambda: bench_gradient(25),
+            lambda: pipeline.bench_optimizers(),
+            lambda: pipeline.bench_pipeline("paper"),
+            lambda: pipeline.bench_pipeline("heat1d_1000"),
+            lambda: pipeline.bench_pipeline("heat2d_100"),
         ]
+    if args.huge:
+        cases.append(lambda: pipeline.bench_pipeline("heat2d_1000"))
     results = []
     for case in cases:
         res = case()
-        print(json.dumps(res))
+        print(json.dumps(res)[:400])
         results.append(res)
     report = {
         "soc_version": __version__, "python": platform.python_version(), "numpy": np.__version__,
-        "machine": platform.machine(), "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "results": results,
+        "machine": platform.machine(), "cores": os.cpu_count(), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "results": results,
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
+    print(step_table(results))
+    print(pipeline.table(results))
     print(f"wrote {out}")
+
+
+def step_table(results: list[dict]) -> str:
+    """heat1d step throughput, M state-updates/s, by kernel and batch."""
+    rows = [r for r in results if r["case"] == "heat1d.step"]
+    kernels = sorted({r["kernel"] for r in rows})
+    lines = ["| n_x | B | " + " | ".join(f"{k} [M/s]" for k in kernels) + " |",
+             "|---:|---:|" + "---:|" * len(kernels)]
+    for n, b in dict.fromkeys((r["n_x"], r["batch"]) for r in rows):
+        cells = [next((f"{r['state_updates_per_s'] / 1e6:.0f}" for r in rows
+                       if (r["n_x"], r["batch"], r["kernel"]) == (n, b, k)), "-") for k in kernels]
+        lines.append(f"| {n:,} | {b:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
