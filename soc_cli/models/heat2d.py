@@ -43,9 +43,18 @@ so did ~1 F white noise on the 100 F plate at n = 100 (a small contrast in ``K``
 alternative, locally one-dimensional backward Euler (the two sweeps without the ``A_y T^n``
 terms), would trade this for an ``O(dt)`` error in the steady states.
 
-Each half step is ``B * n`` independent tridiagonal systems of size ``n``, stacked as one
-block-diagonal system and solved by one LAPACK ``gtsv`` call (the y sweep on the transposed
-layout); blocks are uncoupled, so each rollout's bits do not depend on the batch.
+Each half step is ``B * n`` independent tridiagonal systems of size ``n``. Two kernels step them
+(:mod:`.tridiag` says which is in force, ``SOC_KERNEL``). The numpy reference builds the
+coefficients as state-sized arrays and solves each half step's systems by
+:func:`.tridiag.solve_rows` (the y sweep on the transposed layout): under ``lapack`` one ``gtsv``
+call on the block-diagonal stack. The compiled step (numba, :func:`_douglas_rollouts`) builds and
+eliminates every row's and column's system in one pass per rollout, with ``O(n)`` workspace per
+block of rows and strip of columns instead of ~10 state-sized temporaries (~5x faster at n = 100
+and 1000). It runs the reference's operations in the same order, with Thomas elimination (``gtsv``
+without its pivoting): bitwise the reference solved by ``tridiag``'s compiled Thomas, and to
+rounding the LAPACK reference where ``gtsv`` swaps rows (<= 0.4 eps times the sweeps' condition
+numbers per step, measured on 0-300 F white noise: 1e-12 relative at n = 1000). In both, each
+rollout's bits do not depend on the batch.
 """
 
 from __future__ import annotations
@@ -257,26 +266,30 @@ class Heat2D:
         u = np.ascontiguousarray(u, dtype=np.float64)
         B, n = x.shape[0], self.n
         lanes, width = self._numba_blocks()
+        n_columns = len(self._columns)
         out = np.empty((B, n, n))
         tridiag.compiled(_douglas_rollouts)(
             x.reshape(B, n, n), u, self._K_space, self._column_gx, self._gy, self._column_order,
             self._column_starts, self.dt / self.dx**2, self.dx**2 / self.dy**2, 1.0 + self.eta * self.dt,
             self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, out,
-            np.empty((len(self._columns), n)), np.empty((n, lanes + 2)), np.empty((3, n, lanes)),
-            np.empty((2, n, width)),
+            np.empty((n_columns, n)), np.empty((n_columns, lanes)), np.empty((n, lanes + 2)),
+            np.empty((4, n, lanes)), np.empty((2, n, width)),
         )
         return out.reshape(B, self.n_x)
 
     def _numba_blocks(self) -> tuple[int, int]:
-        """Rows per x-sweep block (lanes) and columns per y-sweep strip: speed only, not bits."""
-        n = self.n
-        blocks = -(-n // self._LANES)
-        lanes = -(-n // blocks)  # blocks of nearly equal size: no short last block
-        width = n if n <= self._STRIP else self._STRIP
-        return lanes, width
+        """Rows per block of the compiled x sweep (lanes) and columns per strip of its y sweep.
 
-    _LANES = 24
-    _STRIP = 128
+        Any values give the same bits; these are for speed. Lanes: :func:`.tridiag.lanes_for`'s
+        bound for a workspace of 5 lane-major rows per node (20 lanes at n = 100, 24 at 1000),
+        spread evenly over the blocks and rounded up to whole vectors (the padding rows are
+        wasted work). Strips: 256 columns bound the y workspace at ``2 * 256 n`` numbers; the
+        width hardly matters (n = 1000: 32 .. 1000 columns within 10 %).
+        """
+        n = self.n
+        blocks = -(-n // tridiag.lanes_for(n, 5))
+        lanes = -(-n // blocks)
+        return lanes + (-lanes % 4), min(n, 256)
 
     def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """The numpy reference step (its tridiagonal solves by :func:`_solve_rows`).
@@ -284,6 +297,9 @@ class Heat2D:
         Large batches are cut into blocks of rollouts of about ``2^16`` unknowns (heat1d's
         cache blocking); a rollout larger than that is one block.
         """
+        # float64 as the compiled step (solve_rows writes its solutions into float64 arrays)
+        x = np.asarray(x, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
         B = x.shape[0]
         rows = max(1, self._BLOCK_UNKNOWNS // self.n_x)
         if B <= rows:
@@ -361,28 +377,32 @@ class Heat2D:
 
 
 def _douglas_rollouts(x, u, K_space, gx, gy, order, starts, c_r, c_y, c_diag, K_floor, K_T, T_ref, T_scale,
-                      dt, T_right, out, P, Tb, xw, yw):  # pragma: no cover - compiled by numba
+                      dt, T_right, out, P, Pb, Tb, xw, yw):  # pragma: no cover - compiled by numba
     """The numba kernel of :meth:`Heat2D.step`: ``x (B, n, n), u (B, n_u) -> out (B, n, n)``.
 
     One rollout at a time, the two sweeps of :meth:`Heat2D._step_block` with their operations in
     the same order, each tridiagonal system built as it is eliminated (Thomas: ``dgtsv`` without
-    pivoting, :mod:`.tridiag`). The x sweep takes a block of rows ``j`` at a time, one row per
-    lane of a lane-major workspace: the rows are independent, so the eliminations of the lanes
-    overlap instead of waiting for each other's divisions. It writes ``T* - dt A_y T^n`` to
-    ``out``. The y sweep then runs down strips of columns ``i`` in place in ``out``, the ``i``
-    index innermost (contiguous, no transpose). Every node's arithmetic is the same scalar IEEE
-    sequence whatever its lane, block or strip, so a rollout's bits depend on it alone.
+    pivoting, :mod:`.tridiag`). The x sweep takes a block of ``lanes`` rows at a time, one row
+    per lane of a lane-major workspace (``[i, g]``: row ``j0 + g``, column ``i``), so that the
+    eliminations of independent rows overlap instead of each waiting for its own divisions; the
+    last block is padded with copies of valid rows, whose results are dropped. It writes
+    ``T* - dt A_y T^n`` to ``out``. The y sweep then runs down strips of ``width`` columns, in
+    place in ``out``, with the column index innermost (contiguous: no transpose). A node's
+    arithmetic is the same scalar IEEE sequence whatever its lane, block or strip, so a
+    rollout's bits depend on it alone.
 
-    Workspace: ``P (n_columns, n)`` the heater sums along ``y``; ``Tb (n, lanes + 2)`` the block's
-    rows of ``T^n`` with a neighbour row on each side (mirrored at the insulated edges);
-    ``xw (3, n, lanes)``: ``r = dt/dx^2 K``, the right-hand side (then ``b'``, then ``T*``), and
-    ``d'`` (then ``T* - dt A_y T^n``); ``yw (2, n, width)``: ``r_y = r dx^2/dy^2`` and ``d'``.
+    Workspace: ``P (n_columns, n)`` the heater sums along ``y`` of each column of heaters, and
+    ``Pb (n_columns, lanes)`` their values on the block's rows; ``Tb (n, lanes + 2)`` the block's
+    rows of ``T^n`` with a neighbour row on either side (mirrored at the insulated edges);
+    ``xw (4, n, lanes)``: ``r = dt/dx^2 K``, the right-hand side (then ``b'``, then ``T*``),
+    ``d'`` (then ``T* - dt A_y T^n``) and ``dt A_y T^n``; ``yw (2, n, width)``: ``r dx^2/dy^2``
+    and ``d'`` of the y sweep.
     """
     B, n = x.shape[0], x.shape[1]
     n_columns = starts.shape[0] - 1
-    lanes = xw.shape[2]
+    lanes = Tb.shape[1] - 2
     width = yw.shape[2]
-    r, w, d = xw[0], xw[1], xw[2]
+    r, w, d, A = xw[0], xw[1], xw[2], xw[3]
     ry, dy = yw[0], yw[1]
     for b in range(B):
         # Heater sums along y per column of heaters, in the reference's order.
@@ -396,78 +416,90 @@ def _douglas_rollouts(x, u, K_space, gx, gy, order, starts, c_r, c_y, c_diag, K_
                 s = dt * u[b, a]
                 for j in range(n):
                     P[c, j] += s * gy[a, j]
-        # x sweep: (I - dt A_x) T* = T^n + dt (A_y T^n + g), rows j0 .. j0 + m - 1 in the lanes.
+        # x sweep: (I - dt A_x) T* = T^n + dt (A_y T^n + g), rows j0 .. j0 + lanes - 1.
         for j0 in range(0, n, lanes):
-            m = min(lanes, n - j0)
-            for g in range(m + 2):
+            for g in range(lanes + 2):
                 jj = j0 - 1 + g
                 if jj < 0:
                     jj = 1                  # ghost row T[-1] = T[1] (y = 0)
-                elif jj > n - 1:
+                elif jj == n:
                     jj = n - 2              # ghost row T[n] = T[n-2] (y = L)
+                elif jj > n:
+                    jj = n - 1              # padding
+                row = x[b, jj]
                 for i in range(n):
-                    Tb[i, g] = x[b, jj, i]
-            # (T[j-1] + T[j+1]) - 2 T[j] with mirrored ghost rows is 2 (T[1] - T[0]) bitwise at
-            # the edges (scaling by 2 is exact), the reference's edge formula.
+                    Tb[i, g] = row[i]
+            for c in range(n_columns):
+                for g in range(lanes):
+                    Pb[c, g] = P[c, min(j0 + g, n - 1)]
+            # With the mirrored ghost rows, (T[j-1] + T[j+1]) - 2 T[j] is the reference's edge
+            # formula 2 (T[1] - T[0]) bitwise (doubling is exact).
             for i in range(n):
                 K_i = K_space[i]
-                for g in range(m):
+                for g in range(lanes):
                     T = Tb[i, g + 1]
                     factor = 1.0 + K_T * (T - T_ref) / T_scale
                     rr = c_r * (K_i * (K_floor if factor < K_floor else factor))  # nan stays nan
+                    Ay = ((Tb[i, g] + Tb[i, g + 2]) - 2.0 * T) * (rr * c_y)
                     r[i, g] = rr
-                    w[i, g] = T + ((Tb[i, g] + Tb[i, g + 2]) - 2.0 * T) * (rr * c_y)
+                    A[i, g] = Ay
+                    w[i, g] = T + Ay
                 for c in range(n_columns):
                     h = gx[c, i]
-                    for g in range(m):
-                        w[i, g] += P[c, j0 + g] * h
-                if i == n - 1:
-                    for g in range(m):
-                        w[i, g] += r[i, g] * T_right
-                if i == 0:
-                    for g in range(m):
-                        d[0, g] = c_diag + 2.0 * r[0, g]
-                else:
-                    ghost = 2.0 if i == 1 else 1.0  # upper_0 = -2 r_0 (ghost column T[:, -1] = T[:, 1])
-                    for g in range(m):
-                        rr = r[i, g]
-                        fact = -rr / d[i - 1, g]
-                        d[i, g] = (c_diag + 2.0 * rr) - fact * -(ghost * r[i - 1, g])
-                        w[i, g] = w[i, g] - fact * w[i - 1, g]
+                    for g in range(lanes):
+                        w[i, g] += Pb[c, g] * h
+            for g in range(lanes):
+                w[n - 1, g] += r[n - 1, g] * T_right
+                d[0, g] = c_diag + 2.0 * r[0, g]
+            for i in range(1, n):
+                ghost = 2.0 if i == 1 else 1.0  # upper_0 = -2 r_0 (ghost column T[:, -1] = T[:, 1])
+                for g in range(lanes):
+                    rr = r[i, g]
+                    fact = -rr / d[i - 1, g]
+                    d[i, g] = (c_diag + 2.0 * rr) - fact * -(ghost * r[i - 1, g])
+                    w[i, g] = w[i, g] - fact * w[i - 1, g]
             # Back substitution; d' is spent as it goes and takes T* - dt A_y T^n.
-            for i in range(n - 1, -1, -1):
+            for g in range(lanes):
+                s = w[n - 1, g] / d[n - 1, g]
+                w[n - 1, g] = s
+                d[n - 1, g] = s - A[n - 1, g]
+            for i in range(n - 2, -1, -1):
                 ghost = 2.0 if i == 0 else 1.0
-                for g in range(m):
-                    if i == n - 1:
-                        s = w[i, g] / d[i, g]
-                    else:
-                        s = (w[i, g] - -(ghost * r[i, g]) * w[i + 1, g]) / d[i, g]
+                for g in range(lanes):
+                    s = (w[i, g] - -(ghost * r[i, g]) * w[i + 1, g]) / d[i, g]
                     w[i, g] = s
-                    T = Tb[i, g + 1]
-                    d[i, g] = s - ((Tb[i, g] + Tb[i, g + 2]) - 2.0 * T) * (r[i, g] * c_y)
-            for g in range(m):
+                    d[i, g] = s - A[i, g]
+            for g in range(min(lanes, n - j0)):
+                row = out[b, j0 + g]
                 for i in range(n):
-                    out[b, j0 + g, i] = d[i, g]
+                    row[i] = d[i, g]
         # y sweep: (I - dt A_y) T^{n+1} = T* - dt A_y T^n, columns i0 .. i0 + q - 1, in place.
+        # Row slices as views: indices from 0 let LLVM drop numba's negative-index wraparound.
         for i0 in range(0, n, width):
             q = min(width, n - i0)
+            K = K_space[i0:i0 + q]
             for j in range(n):
+                row = x[b, j, i0:i0 + q]
+                for t in range(q):
+                    factor = 1.0 + K_T * (row[t] - T_ref) / T_scale
+                    ry[j, t] = (c_r * (K[t] * (K_floor if factor < K_floor else factor))) * c_y
+            for t in range(q):
+                dy[0, t] = 2.0 * ry[0, t] + 1.0
+            for j in range(1, n):
                 lo = 2.0 if j == n - 1 else 1.0   # lower_{n-1} = -2 r_y (ghost row at y = L)
                 up = 2.0 if j == 1 else 1.0       # upper_0 = -2 r_y (ghost row at y = 0)
+                row, prev = out[b, j, i0:i0 + q], out[b, j - 1, i0:i0 + q]
                 for t in range(q):
-                    factor = 1.0 + K_T * (x[b, j, i0 + t] - T_ref) / T_scale
-                    rr = (c_r * (K_space[i0 + t] * (K_floor if factor < K_floor else factor))) * c_y
-                    ry[j, t] = rr
-                    if j == 0:
-                        dy[0, t] = 2.0 * rr + 1.0
-                    else:
-                        fact = -(lo * rr) / dy[j - 1, t]
-                        dy[j, t] = (2.0 * rr + 1.0) - fact * -(up * ry[j - 1, t])
-                        out[b, j, i0 + t] = out[b, j, i0 + t] - fact * out[b, j - 1, i0 + t]
+                    rr = ry[j, t]
+                    fact = -(lo * rr) / dy[j - 1, t]
+                    dy[j, t] = (2.0 * rr + 1.0) - fact * -(up * ry[j - 1, t])
+                    row[t] = row[t] - fact * prev[t]
+            row = out[b, n - 1, i0:i0 + q]
             for t in range(q):
-                out[b, n - 1, i0 + t] = out[b, n - 1, i0 + t] / dy[n - 1, t]
+                row[t] = row[t] / dy[n - 1, t]
             for j in range(n - 2, -1, -1):
                 up = 2.0 if j == 0 else 1.0
+                row, below = out[b, j, i0:i0 + q], out[b, j + 1, i0:i0 + q]
                 for t in range(q):
-                    out[b, j, i0 + t] = (out[b, j, i0 + t] - -(up * ry[j, t]) * out[b, j + 1, i0 + t]) / dy[j, t]
+                    row[t] = (row[t] - -(up * ry[j, t]) * below[t]) / dy[j, t]
     return out

@@ -1,15 +1,30 @@
-"""Heat2D against exact discrete eigenmodes, an assembled sparse backward-Euler step, and invariants."""
+"""Heat2D against exact discrete eigenmodes, an assembled sparse backward-Euler step, and invariants.
+
+Every test runs on both step kernels (tridiag.KERNELS): the fused compiled step and the numpy/LAPACK
+reference. The compiled step is also checked against the reference directly, at the end.
+"""
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from soc_cli.errors import ModelError
+from soc_cli.models import tridiag
 from soc_cli.models.heat2d import Heat2D
 
 # Constant diffusivity: K(x, y, T) = K0.
 CONST_K = dict(K_x=0.0, K_T=0.0)
+
+
+@pytest.fixture(scope="module", autouse=True, params=tridiag.KERNELS)
+def kernel(request):
+    if request.param not in tridiag.available():
+        pytest.skip("numba is not importable here")
+    with tridiag.use_kernel(request.param):
+        yield request.param
 
 
 def _run(model, x, u, steps):
@@ -132,7 +147,7 @@ def _smooth_field(model):
 
 
 @pytest.fixture(scope="module")
-def be_study():
+def be_study(kernel):
     """One step of the code against BE and factored Douglas: nonlinear K, heaters on, dt halved."""
     n = 10
     u = np.random.default_rng(7).uniform(0.0, 10.0, 9)
@@ -288,6 +303,120 @@ def test_default_geometry():
     np.testing.assert_array_equal(model.u_upper, 20.0)
     assert set(model.default_cost()) == {"target", "hold_start", "transient_weight", "hold_weight",
                                          "control_weight", "covariance_weight", "u_lower", "u_upper", "band"}
+
+
+# --- the fused compiled step against the numpy/LAPACK reference ------------------------------
+
+REL = 1e-12  # compiled (Thomas, no pivoting) against LAPACK (dgtsv, partial pivoting): rounding only
+EPS = np.finfo(float).eps
+
+
+@pytest.fixture(scope="module")
+def compiled_only(kernel):
+    """For the tests that compare the compiled step with the reference themselves: run them once."""
+    if kernel != "numba":
+        pytest.skip("compares the numba step with the reference itself: runs under the numba param only")
+
+
+def _rough_case(seed, n, B, **params):
+    model = Heat2D(n=n, **params)
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0.0, 300.0, (B, model.n_x))  # cold nodes under the K floor, hot ones on K_T's slope
+    u = rng.uniform(-5.0, 20.0, (B, model.n_u))
+    return model, x, u
+
+
+def _kappa(model, x):
+    """The sum of bounds on the two sweeps' condition numbers (inf norm, by row dominance):
+    ``1 + 4 r_x / (1 + eta dt)`` and ``1 + 4 r_y``, ``r = dt K / dx^2`` at the largest ``K``."""
+    r_x = model.dt / model.dx**2 * model.diffusivity(x).max()
+    r_y = r_x * model.dx**2 / model.dy**2
+    return (1.0 + 4.0 * r_x / (1.0 + model.eta * model.dt)) + (1.0 + 4.0 * r_y)
+
+
+def _rel_diff(a, b):
+    return np.abs(a - b).max() / np.abs(b).max()
+
+
+@pytest.mark.parametrize("n, B", [(3, 1), (9, 7), (37, 5), (100, 12), (1000, 2)])
+@pytest.mark.parametrize("params", [{}, dict(dt=20.0, K_T=2.0), dict(eta=0.0, K_x=0.0, K_T=0.0), dict(dt=1e-3)])
+def test_compiled_step_matches_the_lapack_reference(compiled_only, n, B, params):
+    # Each step from the same state: over a trajectory of such rough data at stiff steps the
+    # scheme itself amplifies rounding (Douglas is not monotone), whichever kernel made it.
+    # Measured: <= 0.4 eps kappa (5e-11 at n = 1000 and dt = 20 s, kappa ~ 2e9; 1e-12 at the
+    # default dt, kappa ~ 1e6; 0 where dgtsv does not pivot).
+    model, x, u = _rough_case(n + B, n, B, **params)
+    for k in range(3):
+        with tridiag.use_kernel("numba"):
+            compiled = model.step(x, u, k)
+        with tridiag.use_kernel("lapack"):
+            reference = model.step(x, u, k)
+        assert _rel_diff(compiled, reference) <= max(REL, 4 * EPS * _kappa(model, x))
+        x = reference
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(3, 40), B=st.integers(1, 6), seed=st.integers(0, 2**32 - 1),
+       dt=st.sampled_from([0.25, 5.0]), rough=st.booleans())
+def test_compiled_step_agrees_with_the_reference_on_random_states_and_controls(compiled_only, n, B, seed, dt, rough):
+    model = Heat2D(n=n, dt=dt)
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0.0, 300.0, (B, model.n_x)) if rough else rng.uniform(100.0, 150.0, (B, 1)) + rng.normal(
+        0.0, 1.0, (B, model.n_x))
+    u = rng.uniform(-5.0, 20.0, (B, model.n_u))
+    compiled = model.step(x, u, 0)
+    # The reference's arrays solved by tridiag's compiled Thomas: the same operations, the same bits.
+    assert np.array_equal(compiled, model._step_block(x, u, 0))
+    with tridiag.use_kernel("lapack"):
+        assert _rel_diff(compiled, model.step(x, u, 0)) <= max(REL, 4 * EPS * _kappa(model, x))
+
+
+@pytest.mark.parametrize("n, B, params", [
+    (3, 2, {}),
+    (9, 7, dict(heater_nodes=[[2, 5], [7, 1], [2, 1], [7, 7], [0, 0]])),  # several heaters per column
+    (40, 3, dict(dt=20.0, K_T=2.0)),
+    (100, 5, {}),
+    (1000, 1, {}),
+])
+def test_compiled_step_is_the_reference_system_solved_without_pivoting_bitwise(compiled_only, n, B, params):
+    # The fused step builds the reference's coefficients itself (K, A_y T^n with the mirrored
+    # rows, the heater sums column by column, the Dirichlet term): the numpy reference with its
+    # solves by tridiag's compiled Thomas gives the same bits. This also pins the order of the sums.
+    model, x, u = _rough_case(n, n, B, **params)
+    for k in range(2):
+        compiled = model.step(x, u, k)
+        assert np.array_equal(compiled, model._step_block(x, u, k))
+        x = compiled
+
+
+@pytest.mark.parametrize("n, B", [(9, 13), (37, 6), (100, 5)])  # padded blocks of rows: 9 in 12 lanes, 37 in 2 x 20
+def test_compiled_step_bits_do_not_depend_on_the_batch(compiled_only, n, B):
+    model, x, u = _rough_case(3, n, B)
+    perm = np.random.default_rng(0).permutation(B)
+    whole = model.step(x, u, 0)
+    assert np.array_equal(model.step(x[perm], u[perm], 0), whole[perm])
+    for b in (0, B // 2, B - 1):
+        assert np.array_equal(model.step(x[b:b + 1], u[b:b + 1], 0)[0], whole[b])
+    doubled = model.step(np.vstack([x[::-1], x]), np.vstack([u[::-1], u]), 0)
+    assert np.array_equal(doubled[B:], whole) and np.array_equal(doubled[:B], whole[::-1])
+
+
+def test_step_takes_any_memory_layout_and_an_empty_batch():
+    model, x, u = _rough_case(5, 8, 4)
+    ref = model.step(x, u, 0)
+    assert np.array_equal(model.step(np.asfortranarray(x), np.asfortranarray(u), 0), ref)
+    assert np.array_equal(model.step(np.hstack([x, x])[:, :model.n_x], np.hstack([u, u])[:, :model.n_u], 0), ref)
+    assert np.array_equal(model.step(x.astype(np.float32), u, 0), model.step(x.astype(np.float32).astype(float), u, 0))
+    assert model.step(x[:0], u[:0], 0).shape == (0, model.n_x)
+
+
+def test_step_rejects_wrong_shapes_before_the_kernel():
+    model = Heat2D(n=5)
+    with pytest.raises(ModelError, match=r"x \(B, 25\) and u \(B, 9\), got \(2, 25\) and \(2, 8\)"):
+        model.step(np.zeros((2, 25)), np.zeros((2, 8)), 0)
+    for x, u in (((3, 25), (2, 9)), ((2, 24), (2, 9)), ((25,), (1, 9)), ((1, 5, 5), (1, 9))):
+        with pytest.raises(ModelError, match="heat2d: step expects"):
+            model.step(np.zeros(x), np.zeros(u), 0)
 
 
 # --- bad parameters -----------------------------------------------------------------------
