@@ -14,7 +14,9 @@ horizon:
 noise:
   process_cov: 0.25     # per 1 s step: the noise intensity of heat1d's W = I per 0.25 s step
   measurement_cov: 1.0
-  initial_cov: 1.0
+  initial_cov: 0.0      # known initial state: at n = 1000 (dt K/dx^2 ~ 4000) Douglas ADI keeps per-node
+                        # white noise alive (checkerboards decay by ~1 - 2/a per step), so Sigma_0 = I would
+                        # leave ~1 F of unphysical roughness whose maximum over 10^6 nodes exceeds any band
 cost: {}
 optimize:
   method: auto          # gauss_newton_nominal
