@@ -19,6 +19,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from ..errors import ModelError
+from ._physics import set_heat_physics
 from . import tridiag
 
 __all__ = ["Heat1D"]
@@ -81,38 +82,9 @@ class Heat1D:
         heater_peak: float = 4.0,
         sensor_nodes: Sequence[int] | None = None,
     ) -> None:
-        def number(name: str, value) -> float:
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-                raise ModelError(f"model.params.{name}: expected a number, got {value!r}")
-            if not np.isfinite(value):
-                raise ModelError(f"model.params.{name}: must be finite, got {value!r}")
-            return float(value)
-
-        def positive(name: str, value: float, allow_zero: bool = False) -> float:
-            value = number(name, value)
-            if value < 0 or (value == 0 and not allow_zero):
-                bound = ">= 0" if allow_zero else "> 0"
-                raise ModelError(f"model.params.{name}: must be a finite number {bound}, got {value!r}")
-            return value
-
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 3:
-            raise ModelError(f"model.params.n: must be an integer >= 3, got {n!r}")
-        self.n = int(n)
-        self.length = positive("length", length)
-        self.dt = positive("dt", dt)
-        self.T_initial = number("T_initial", T_initial)
-        self.T_right = number("T_right", T_right)
-        self.K0 = positive("K0", K0, allow_zero=True)
-        self.K_x = number("K_x", K_x)
-        self.K_T = number("K_T", K_T)
-        self.T_ref = number("T_ref", T_ref)
-        self.T_scale = positive("T_scale", T_scale)
-        self.K_floor = positive("K_floor", K_floor, allow_zero=True)
-        self.eta = positive("eta", eta, allow_zero=True)
-        self.heater_sigma = positive("heater_sigma", heater_sigma)
-        self.heater_peak = number("heater_peak", heater_peak)
-        if 1 + self.K_x < 0:
-            raise ModelError(f"model.params.K_x: diffusivity would be negative at x = L (K_x = {self.K_x})")
+        set_heat_physics(self, n=n, length=length, dt=dt, T_initial=T_initial, T_right=T_right, K0=K0, K_x=K_x,
+                         K_T=K_T, T_ref=T_ref, T_scale=T_scale, K_floor=K_floor, eta=eta,
+                         heater_sigma=heater_sigma, heater_peak=heater_peak)
 
         self.dx = self.length / self.n
         self.coords = np.arange(self.n) * self.dx
