@@ -3,8 +3,9 @@
 Every default of the tool lives here (model-specific cost defaults live with the model and are
 merged by :func:`soc_cli.stages.problem.cost_settings`). Choices that name an extension
 (``optimize.method``, ``evaluate.controllers``) are checked against its registry
-(:data:`soc_cli.numerics.optimize.OPTIMIZERS`, :data:`soc_cli.numerics.controllers.CONTROLLERS`). Unknown keys, wrong types and impossible values are
-:class:`~soc_cli.errors.ConfigError` naming the dotted key path and what was expected.
+(:data:`soc_cli.numerics.optimize.OPTIMIZERS`, :data:`soc_cli.numerics.controllers.CONTROLLERS`).
+Unknown keys, wrong types and impossible values are :class:`~soc_cli.errors.ConfigError`
+naming the dotted key path and what was expected.
 """
 
 from __future__ import annotations

@@ -467,6 +467,8 @@ def nominal_gauss_newton(obj: NominalObjective, z0: np.ndarray, tol: float, max_
             L = np.linalg.cholesky(JtJ + mu * np.diag(scale))
             b = -solve_triangular(L, g, lower=True)
             dz = lsq_linear(L.T, b, bounds=(lo - z, hi - z), method="bvls").x
+            if np.linalg.norm(dz) <= 1e-12 * (1.0 + np.linalg.norm(z)):
+                break                       # no room to move: a (bound-constrained) stationary point
             pred = -(2 * g @ dz + dz @ JtJ @ dz)
             z_trial = np.clip(z + dz, lo, hi)
             r_trial = obj.residual(z_trial.reshape(shape))
@@ -488,6 +490,10 @@ def nominal_gauss_newton(obj: NominalObjective, z0: np.ndarray, tol: float, max_
             elif failures >= 2 * poor_after + 10:
                 message = "no step lowers the EnKF cost (stalled)"
                 break
+        if np.linalg.norm(dz) <= 1e-12 * (1.0 + np.linalg.norm(z)):
+            converged = True
+            message = (message + "; " if exact else "") + "the step vanished (stationary within the bounds)"
+            break
         if not (np.isfinite(J_trial) and J_trial < J and rho > 1e-4):
             break
         decrease = (J - J_trial) / max(J, 1e-300)

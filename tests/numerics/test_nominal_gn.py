@@ -132,3 +132,17 @@ def test_a_poor_model_switches_to_the_exact_gradient_and_says_so():
     good = _Quadratic(wrong=False)
     out = nominal_gauss_newton(good, np.zeros((4, 1)), tol=1e-9, max_iter=30, ftol=1e-14)
     assert good.exact_calls == 0 and "exact" not in out.message
+
+
+def test_a_stationary_point_on_the_bounds_stops_without_the_exact_gradient():
+    """Started where the bounded optimum is (every parameter at a bound it pushes against), the
+    step is zero: it stops at once instead of refusing trials until the fallback."""
+    obj = _Quadratic(wrong=False)
+    obj.A, obj.b = np.diag([1.0, 2.0, 3.0, 4.0]), np.array([5.0, -5.0, 5.0, -5.0])   # optimum far outside
+    obj.lower, obj.upper = np.full((4, 1), -1.0), np.full((4, 1), 1.0)
+    z0 = np.array([[1.0], [-1.0], [1.0], [-1.0]])       # the bounded optimum, a corner of the box
+    out = nominal_gauss_newton(obj, z0, tol=0.0, max_iter=10, ftol=1e-14)
+    assert out.converged and obj.exact_calls == 0
+    assert "projected gradient" in out.message or "vanished" in out.message
+    np.testing.assert_array_equal(out.z, z0)
+    assert out.iterations == 0
