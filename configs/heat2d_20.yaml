@@ -15,7 +15,7 @@ noise:
 cost: {}                # heat2d's own: 150 F, hold window from 37.5 s, heaters in [0, 20], band 3 F
 optimize:
   method: auto          # gauss_newton_nominal
-  max_iter: 30          # converges in ~10 iterations
+  max_iter: 30          # gauss_newton_nominal converges in 4
   ensemble_size: 30
   knot_spacing: 20      # 13 knots x 9 heaters = 117 parameters
   seed: 0
