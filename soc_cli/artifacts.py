@@ -46,6 +46,7 @@ class Provenance:
     upstream_sha256: Mapping[str, str]
     overrides: Mapping[str, Any] = field(default_factory=dict)
     forced: tuple[str, ...] = ()
+    environment: Mapping[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -181,6 +182,8 @@ def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], att
                 fh.attrs["overrides"] = json.dumps(dict(provenance.overrides), sort_keys=True)
             if provenance.forced:
                 fh.attrs["forced"] = json.dumps(list(provenance.forced))
+            if provenance.environment:
+                fh.attrs["environment"] = json.dumps(dict(provenance.environment), sort_keys=True)
             for key, value in attrs.items():
                 fh.attrs[key] = value
             _write_group(fh, datasets)
@@ -357,7 +360,7 @@ def _attrs(path: Path, kind: str, fh) -> dict[str, Any]:
         if isinstance(schema, str) and schema.rsplit("/", 1)[0] == f"soc/{kind}":
             raise ArtifactError(f"{path}: schema {schema!r} is not supported (expected {facts.schema!r}); rerun `{facts.command}`")
         raise ArtifactError(f"{path}: expected a {kind} artifact (schema {facts.schema!r}), found schema {schema!r}")
-    for key, default in (("upstream_sha256", "{}"), ("overrides", "{}"), ("forced", "[]")):
+    for key, default in (("upstream_sha256", "{}"), ("overrides", "{}"), ("forced", "[]"), ("environment", "{}")):
         try:
             attrs[key] = json.loads(attrs.get(key, default))
         except (TypeError, json.JSONDecodeError):

@@ -447,3 +447,15 @@ def test_rom_records_the_lags_it_measured(tmp_path):
     rom = load_artifact(run_dir / "rom.h5")
     lag = np.arange(17)[:, None] - np.arange(16)[None, :] - 1
     assert rom["max_lag"] == 5 and not np.any(rom["markov"][lag > 5]) and np.all(np.any(rom["markov"][(lag >= 0) & (lag <= 5)] != 0, axis=(1, 2)))
+
+
+def test_artifacts_record_the_environment_that_made_them(tiny_run):
+    import numpy
+    from soc_cli.models import tridiag
+
+    cfg, run_dir = tiny_run
+    for name in ("nominal.h5", "rom.h5", "gains.h5", "evaluation.h5"):
+        env = load_artifact(run_dir / name).attrs["environment"]
+        assert env["numpy"] == numpy.__version__ and env["soc_kernel"] == tridiag.kernel()
+    shown = invoke("inspect", run_dir / "rom.h5", "--no-config-yaml").output
+    assert "environment:" in shown and "soc_kernel" in shown

@@ -139,6 +139,12 @@ def describe(path: str | Path, show_config: bool = True) -> str:
     overrides = _overrides(a.get("overrides"))
     if overrides:
         lines.append(overrides)
+    env = a.get("environment")
+    if isinstance(env, dict) and env:
+        lines.append("environment: " + ", ".join(f"{k} {v}" for k, v in sorted(env.items())))
+    forced = a.get("forced")
+    if isinstance(forced, list) and forced:
+        lines += [f"made with --force past: {text}" for text in forced]
     for name, sha in art.upstream.items():
         lines.append(f"upstream {name} sha256 {sha}")
     lines += _DETAIL[art.kind](art)

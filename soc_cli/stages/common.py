@@ -31,7 +31,7 @@ from ..artifacts import Artifact, Header, Provenance, clean_temporaries, file_sh
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..facts import BY_KIND, STAGE, STAGES, StageFacts, ancestors
-from ..models import CheckedModel, build_model
+from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
 from .problem import Problem, build_problem
 
@@ -257,6 +257,7 @@ class StageContext:
             upstream_sha256={BY_KIND[k].filename: file_sha256(self.run_dir / BY_KIND[k].filename) for k in direct},
             overrides=self.cfg.overrides,
             forced=tuple(self.forced),
+            environment=environment(),
         )
 
     def seconds(self) -> float:
@@ -281,6 +282,24 @@ def blas_threads() -> Iterator[None]:
         raise ConfigError(f"SOC_BLAS_THREADS: expected a positive integer, got {value!r}")
     with threadpool_limits(threads, user_api="blas"):
         yield
+
+
+def environment() -> dict[str, str]:
+    """What produced the numbers, beyond the config: library versions and the built-in models'
+    step kernel (numba and LAPACK agree only to rounding)."""
+    import platform
+
+    import scipy
+
+    out = {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+           "soc_kernel": tridiag.kernel()}
+    try:
+        from importlib.metadata import version
+
+        out["numba"] = version("numba")
+    except Exception:  # not installed: the LAPACK kernel is in force anyway
+        pass
+    return out
 
 
 Check = Callable[[Config, Problem], None]
