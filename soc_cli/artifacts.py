@@ -436,11 +436,13 @@ def kind_of_schema(schema: Any) -> str | None:
     return next((k for k, f in BY_KIND.items() if f.schema == schema), None)
 
 
-def load_artifact(path: str | Path) -> Artifact:
+def load_artifact(path: str | Path, lazy_bytes: int | None = None) -> Artifact:
     """Read any soc artifact, its kind taken from its schema (the Python API's reader).
 
     ``art["u"]`` is a dataset (an array; a group is a dict of arrays), ``art["cost"]`` an
     attribute when no dataset has that name; ``art.arrays`` and ``art.attrs`` hold them apart.
+    ``lazy_bytes``: datasets larger than this stay on disk as :class:`LazyArray` (read a slice
+    with ``art["x"][k]``); None reads everything.
 
     Raises
     ------
@@ -453,7 +455,7 @@ def load_artifact(path: str | Path) -> Artifact:
     if kind is None:
         known = ", ".join(f.schema for f in BY_KIND.values())
         raise ArtifactError(f"{path}: schema {schema!r} is not a soc artifact schema (known: {known})")
-    return read_artifact(path, kind)
+    return read_artifact(path, kind, lazy_bytes)
 
 
 def schema_of(path: str | Path) -> str | None:

@@ -518,3 +518,12 @@ def test_a_report_from_datasets_left_on_disk_is_the_same(fixture, request, tmp_p
     render_report(copy)
     assert _report(copy) == _report(run_dir)
     assert sorted(p.name for p in (copy / "figures").iterdir()) == sorted(p.name for p in (run_dir / "figures").iterdir())
+
+
+def test_inspect_leaves_large_datasets_on_disk(full_run, monkeypatch):
+    import soc_cli.report.inspect as inspect
+
+    run_dir, _ = full_run
+    monkeypatch.setattr(inspect, "LAZY_BYTES", 0)
+    text = inspect.describe(run_dir / "nominal.h5", show_config=False)
+    assert "not read" in text and "cost history" in text

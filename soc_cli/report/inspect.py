@@ -8,7 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from ..artifacts import load_artifact
+from ..artifacts import LazyArray, load_artifact
+
+# Datasets above this stay on disk (a 10^6-state run: state-sized datasets of ~0.5 GB each).
+LAZY_BYTES = 256 * 2**20
 
 __all__ = ["describe"]
 
@@ -16,6 +19,8 @@ __all__ = ["describe"]
 def _fmt_array(name: str, value) -> str:
     if isinstance(value, dict):
         return f"  {name}/ (group: {', '.join(value)})"
+    if isinstance(value, LazyArray):   # a state-sized dataset of a large run: not read
+        return f"  {name:<16} {str(value.shape):<22} {value.dtype} (not read: {value.size * value.dtype.itemsize / 2**20:,.0f} MiB)"
     arr = np.asarray(value)
     if arr.ndim == 0:
         return f"  {name} = {arr.item()!r}"
@@ -129,7 +134,7 @@ def describe(path: str | Path, show_config: bool = True) -> str:
         Not found, not HDF5, not a soc artifact, or damaged.
     """
     path = Path(path)
-    art = load_artifact(path)
+    art = load_artifact(path, lazy_bytes=LAZY_BYTES)
     a = art.attrs
     lines = [
         f"{path}: {a.get('schema')}",
