@@ -256,9 +256,6 @@ class LazyArray:
         try:
             with h5py.File(self.path, "r") as fh:
                 ds = fh[self.name]
-                if isinstance(index, tuple) and len(index) == 2 and isinstance(index[0], slice) \
-                        and index[0] == slice(None) and isinstance(index[1], (int, np.integer)):
-                    return ds[:, int(index[1])]
                 return np.asarray(ds[()])[index] if _fancy(index) else ds[index]
         except OSError as err:
             raise ArtifactError(f"{self.path}: dataset {self.name!r} cannot be read ({err})") from None
@@ -327,11 +324,23 @@ class Header:
 
     path: Path
     kind: str
-    attrs: dict[str, Any]
-    config_sha256: str
-    upstream: dict[str, str]
-    overrides: dict[str, Any]
-    forced: list[str]
+    attrs: dict[str, Any]         # root attributes, provenance decoded
+
+    @property
+    def config_sha256(self) -> str:
+        return self.attrs["config_sha256"]
+
+    @property
+    def upstream(self) -> dict[str, str]:
+        return self.attrs["upstream_sha256"]
+
+    @property
+    def overrides(self) -> dict[str, Any]:
+        return self.attrs["overrides"]
+
+    @property
+    def forced(self) -> list[str]:
+        return self.attrs["forced"]
 
     @property
     def seed(self) -> int | None:
@@ -381,6 +390,24 @@ def _check_datasets(path: Path, kind: str, fh) -> None:
             raise ArtifactError(f"{path}: dataset {name!r} has dims {found!r}, expected {spec.dims!r}")
 
 
+def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Root attributes (schema checked, provenance decoded) and, with ``data``, the datasets
+    (contents checked); the required datasets' presence and dims are checked either way."""
+    fh = _open(path, kind)
+    try:
+        with fh:
+            attrs = _attrs(path, kind, fh)
+            _check_datasets(path, kind, fh)
+            datasets = _read_group(fh, path, lazy_bytes) if data else {}
+        if data:
+            _check_contents(path, kind, datasets)
+    except ArtifactError:
+        raise
+    except (OSError, KeyError, ValueError) as err:
+        raise ArtifactError(f"{path}: cannot be read ({err}); rerun `{BY_KIND[kind].command}`") from None
+    return attrs, datasets
+
+
 def read_header(path: str | Path, kind: str) -> Header:
     """An artifact's schema-checked provenance, without reading its datasets' values (their
     presence and dims are checked).
@@ -391,17 +418,8 @@ def read_header(path: str | Path, kind: str) -> Header:
         Missing, not HDF5, of another kind or schema version, or without provenance.
     """
     path = Path(path)
-    fh = _open(path, kind)
-    try:
-        with fh:
-            attrs = _attrs(path, kind, fh)
-            _check_datasets(path, kind, fh)
-    except ArtifactError:
-        raise
-    except (OSError, KeyError, ValueError) as err:
-        raise ArtifactError(f"{path}: cannot be read ({err}); rerun `{BY_KIND[kind].command}`") from None
-    return Header(path, kind, attrs, attrs["config_sha256"], attrs["upstream_sha256"], attrs["overrides"],
-                  attrs["forced"])
+    attrs, _ = _read(path, kind, data=False, lazy_bytes=None)
+    return Header(path, kind, attrs)
 
 
 def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None) -> Artifact:
@@ -416,18 +434,7 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None) ->
         Missing, not HDF5, truncated, of another kind or schema version, or missing datasets.
     """
     path = Path(path)
-    facts = BY_KIND[kind]
-    fh = _open(path, kind)
-    try:
-        with fh:
-            attrs = _attrs(path, kind, fh)
-            _check_datasets(path, kind, fh)
-            data = _read_group(fh, path, lazy_bytes)
-        _check_contents(path, kind, data)
-    except ArtifactError:
-        raise
-    except (OSError, KeyError, ValueError) as err:
-        raise ArtifactError(f"{path}: cannot be read ({err}); rerun `{facts.command}`") from None
+    attrs, data = _read(path, kind, data=True, lazy_bytes=lazy_bytes)
     return Artifact(path, kind, data, attrs)
 
 

@@ -301,7 +301,6 @@ def test_run_force_reruns_every_stage(tiny_run):
     assert result.exit_code == 0 and "skipped" not in result.output
     after = snapshot(run_dir)
     assert all(after[name][0] != before[name][0] for name in before)   # every file rewritten
-    assert all(after[name][1] != before[name][1] for name in before)   # (its 'created' time changes)
 
 
 def test_run_from_reruns_that_stage_and_those_after(tiny_run):

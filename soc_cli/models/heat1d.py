@@ -19,7 +19,8 @@ import numpy as np
 from scipy.linalg import lapack
 
 from ..errors import ModelError
-from ._physics import set_heat_physics
+from ..numerics.batching import in_row_blocks
+from ._physics import check_step_args, set_heat_physics
 from . import tridiag
 
 __all__ = ["Heat1D"]
@@ -130,10 +131,7 @@ class Heat1D:
 
     def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """One backward-Euler step: ``(B, n_x), (B, n_u) -> (B, n_x)``, by the kernel in force."""
-        if np.ndim(x) != 2 or np.shape(x)[1] != self.n_x or np.shape(u) != (np.shape(x)[0], self.n_u):
-            # the compiled kernel does not check bounds: a wrong shape must not reach it
-            raise ModelError(f"heat1d: step expects x (B, {self.n_x}) and u (B, {self.n_u}), "
-                             f"got {np.shape(x)} and {np.shape(u)}")
+        check_step_args("heat1d", x, u, self.n_x, self.n_u)
         return self._STEPS[tridiag.kernel()](self, x, u, k)
 
     def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
@@ -154,14 +152,7 @@ class Heat1D:
         Large batches are cut into blocks of rollouts that fit in cache (the solve streams
         through ~10 state-sized temporaries; ~2.5x faster than one sweep over 10^6 unknowns).
         """
-        B, n = x.shape
-        rows = max(1, self._BLOCK_UNKNOWNS // n)
-        if B <= rows:
-            return self._step_block(x, u, k)
-        out = np.empty_like(x)
-        for lo in range(0, B, rows):
-            out[lo:lo + rows] = self._step_block(x[lo:lo + rows], u[lo:lo + rows], k)
-        return out
+        return in_row_blocks(self._step_block, x, u, k, max(1, self._BLOCK_UNKNOWNS // self.n_x))
 
     _BLOCK_UNKNOWNS = 1 << 16
 

@@ -64,7 +64,8 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import ModelError
-from ._physics import set_heat_physics
+from ..numerics.batching import in_row_blocks
+from ._physics import check_step_args, set_heat_physics
 from . import tridiag
 
 __all__ = ["Heat2D"]
@@ -226,10 +227,7 @@ class Heat2D:
 
     def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """One Douglas ADI step: ``(B, n_x), (B, n_u) -> (B, n_x)``, by the kernel in force."""
-        if np.ndim(x) != 2 or np.shape(x)[1] != self.n_x or np.shape(u) != (np.shape(x)[0], self.n_u):
-            # the compiled kernel does not check bounds: a wrong shape must not reach it
-            raise ModelError(f"heat2d: step expects x (B, {self.n_x}) and u (B, {self.n_u}), "
-                             f"got {np.shape(x)} and {np.shape(u)}")
+        check_step_args("heat2d", x, u, self.n_x, self.n_u)
         return self._STEPS[tridiag.kernel()](self, x, u, k)
 
     def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
@@ -272,14 +270,7 @@ class Heat2D:
         # float64 as the compiled step (solve_rows writes its solutions into float64 arrays)
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
-        B = x.shape[0]
-        rows = max(1, self._BLOCK_UNKNOWNS // self.n_x)
-        if B <= rows:
-            return self._step_block(x, u, k)
-        out = np.empty_like(x)
-        for lo in range(0, B, rows):
-            out[lo:lo + rows] = self._step_block(x[lo:lo + rows], u[lo:lo + rows], k)
-        return out
+        return in_row_blocks(self._step_block, x, u, k, max(1, self._BLOCK_UNKNOWNS // self.n_x))
 
     _BLOCK_UNKNOWNS = 1 << 16
 

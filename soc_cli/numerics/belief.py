@@ -13,9 +13,10 @@ from typing import Any, Callable
 import numpy as np
 
 from . import enkf
+from .batching import in_row_blocks
 from .cost import TaskCost
 
-__all__ = ["make_evaluator", "cost_residuals", "belief_state_cost", "BeliefProblem", "step_rows"]
+__all__ = ["make_evaluator", "cost_residuals", "belief_state_cost", "BeliefProblem"]
 
 Evaluator = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
 
@@ -138,7 +139,7 @@ class BeliefProblem:
             if joining > active:
                 X[active:joining] = X[0]
                 active = joining
-            X[:active] = step_rows(self.model, X[:active], U[:active, k], k, self.max_rollouts)
+            X[:active] = in_row_blocks(self.model.step, X[:active], U[:active, k], k, self.max_rollouts)
             steps += active
             a = active - 1                   # perturbed rows that differ from the reference
             if a:
@@ -147,13 +148,3 @@ class BeliefProblem:
                 Jtr[:a] += D @ r_state[k]
         return JtJ, Jtr, steps
 
-
-def step_rows(model, X: np.ndarray, U: np.ndarray, k: int, max_rows: int) -> np.ndarray:
-    """``model.step`` on ``X (B, n_x)``, ``U (B, n_u)`` in calls of at most ``max_rows`` rows."""
-    B = X.shape[0]
-    if B <= max_rows:
-        return model.step(X, U, k)
-    out = np.empty_like(X)
-    for lo in range(0, B, max_rows):
-        out[lo:lo + max_rows] = model.step(X[lo:lo + max_rows], U[lo:lo + max_rows], k)
-    return out

@@ -35,7 +35,7 @@ from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
 from .problem import Problem, build_problem
 
-__all__ = ["StageResult", "StageContext", "run_stage", "check_chain", "staleness", "expect_shapes",
+__all__ = ["StageResult", "StageContext", "run_stage", "check_chain", "staleness", "overrides_text", "expect_shapes",
            "batch_limit", "naming", "run_directory"]
 
 # Memory budget of one batched model call when a stage's batch_size is not set.
@@ -158,7 +158,7 @@ def staleness(cfg: Config, run_dir: Path, header: Header, hashes: dict[Path, str
         try:
             made_from = cfg.with_overrides(header.overrides)
         except ConfigError:
-            return f"its command-line overrides {_overrides_text(header.overrides)} no longer apply to this config"
+            return f"its command-line overrides {overrides_text(header.overrides)} no longer apply to this config"
     if header.config_sha256 != section_hash(made_from, stage):
         changed = _changed_sections(header, made_from, stage)
         return f"config section{'s' if len(changed) > 1 else ''} {', '.join(changed)} changed since it was made"
@@ -171,7 +171,8 @@ def staleness(cfg: Config, run_dir: Path, header: Header, hashes: dict[Path, str
     return None
 
 
-def _overrides_text(overrides: dict[str, Any]) -> str:
+def overrides_text(overrides: dict[str, Any]) -> str:
+    """``optimize.seed = 5, evaluate.runs = 100``."""
     return ", ".join(f"{k} = {v!r}" for k, v in overrides.items())
 
 

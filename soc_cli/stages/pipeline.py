@@ -17,7 +17,7 @@ from ..config import Config
 from ..errors import ArtifactError, ConfigError
 from ..facts import STAGE, STAGES
 from ..progress import QUIET, Progress
-from .common import StageResult, check_chain, prepare, run_directory, staleness
+from .common import StageResult, check_chain, overrides_text, prepare, run_directory, staleness
 from .problem import Problem
 
 __all__ = ["run_pipeline", "preflight", "stage_module", "freshness", "PipelineStep"]
@@ -50,8 +50,8 @@ def freshness(cfg: Config, run_dir: Path, name: str) -> tuple[bool, str]:
     if why is not None:
         return False, why
     if header.overrides:
-        made = ", ".join(f"{k} = {v!r}" for k, v in header.overrides.items())
-        return True, f"made with the command-line override {made}; `soc run --from {name}` remakes it from the config"
+        return True, (f"made with the command-line override {overrides_text(header.overrides)}; "
+                      f"`soc run --from {name}` remakes it from the config")
     return True, ""
 
 

@@ -8,26 +8,13 @@ import pytest
 from scipy.linalg import expm
 
 from soc_cli.errors import ModelError
-from soc_cli.models import tridiag
 from soc_cli.models.heat1d import Heat1D
 
 # Constant diffusivity: K(x, T) = K0.
 CONST_K = dict(K_x=0.0, K_T=0.0)
 
 
-@pytest.fixture(scope="module", autouse=True, params=tridiag.KERNELS)
-def kernel(request):
-    if request.param not in tridiag.available():
-        pytest.skip("numba is not importable here")
-    with tridiag.use_kernel(request.param):
-        yield request.param
-
-
-def _run(model, x, u, steps):
-    """``steps`` steps of ``model`` from a batch ``x (B, n)`` under the constant input ``u (B, n_u)``."""
-    for k in range(steps):
-        x = model.step(x, u, k)
-    return x
+from tests.numerics.kernels import kernel, run as _run  # noqa: F401  (kernel: autouse, every test on both kernels)
 
 
 def _semi_discrete(n, length, K0, eta, T_right, heater_profile):
