@@ -163,12 +163,16 @@ def staleness(cfg: Config, run_dir: Path, header: Header, hashes: dict[Path, str
         changed = _changed_sections(header, made_from, stage)
         return f"config section{'s' if len(changed) > 1 else ''} {', '.join(changed)} changed since it was made"
     for name, sha in header.upstream.items():
-        up = run_dir / name
-        if up not in hashes:
-            hashes[up] = file_sha256(up) if up.is_file() else ""
-        if hashes[up] != sha:
+        if _sha(run_dir / name, hashes) != sha:
             return f"it was made from another {name} than the one in {run_dir}"
     return None
+
+
+def _sha(path: Path, hashes: dict[Path, str]) -> str:
+    """The file's sha256 ("" if it is missing), hashed once per stage run (files can be GBs)."""
+    if path not in hashes:
+        hashes[path] = file_sha256(path) if path.is_file() else ""
+    return hashes[path]
 
 
 def overrides_text(overrides: dict[str, Any]) -> str:
@@ -185,8 +189,8 @@ def _refresh_hint(stale: StageFacts, stage: str) -> str:
     return hint + " (or `soc run`)"
 
 
-def check_chain(cfg: Config, run_dir: Path, stage: str, force: bool = False,
-                progress: Progress = QUIET) -> tuple[dict[str, Header], list[str]]:
+def check_chain(cfg: Config, run_dir: Path, stage: str, force: bool = False, progress: Progress = QUIET,
+                hashes: dict[Path, str] | None = None) -> tuple[dict[str, Header], list[str]]:
     """Check every artifact ``stage`` depends on, transitively, furthest upstream first.
 
     Returns the headers by kind and the staleness messages that ``force`` accepted. Without
@@ -195,7 +199,7 @@ def check_chain(cfg: Config, run_dir: Path, stage: str, force: bool = False,
     """
     headers: dict[str, Header] = {}
     forced: list[str] = []
-    hashes: dict[Path, str] = {}
+    hashes = {} if hashes is None else hashes   # the files' hashes, for the caller to reuse
     for facts in ancestors(stage):
         header = read_header(run_dir / facts.filename, facts.kind)
         why = staleness(cfg, run_dir, header, hashes)
@@ -233,6 +237,7 @@ class StageContext:
     headers: dict[str, Header]
     forced: list[str]
     t0: float
+    hashes: dict[Path, str] = field(default_factory=dict)   # upstream files hashed by check_chain
     _read: dict[str, Artifact] = field(default_factory=dict)
 
     @property
@@ -255,7 +260,8 @@ class StageContext:
             config_yaml=self.cfg.to_yaml(),
             config_sha256=section_hash(self.cfg, self.stage),
             seed=seed,
-            upstream_sha256={BY_KIND[k].filename: file_sha256(self.run_dir / BY_KIND[k].filename) for k in direct},
+            upstream_sha256={BY_KIND[k].filename: _sha(self.run_dir / BY_KIND[k].filename, self.hashes)
+                             for k in direct},
             overrides=self.cfg.overrides,
             forced=tuple(self.forced),
             environment=environment(),
@@ -326,5 +332,7 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
     if problem is None:
         problem = prepare(cfg, [check])
     with run_directory(run_dir, create=not STAGE[stage].upstream) as run_dir, blas_threads():
-        headers, forced = check_chain(cfg, run_dir, stage, force, progress)
-        return compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced, t0))
+        hashes: dict[Path, str] = {}
+        headers, forced = check_chain(cfg, run_dir, stage, force, progress, hashes)
+        return compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced, t0,
+                                    hashes))

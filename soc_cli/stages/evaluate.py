@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -80,17 +81,17 @@ def _compute(ctx: StageContext) -> StageResult:
     stats: dict[str, MonteCarloStats] = {}
     seconds: dict[str, float] = {}
     timing: dict[str, float] = {}
+    shared = ControllerInputs(
+        model=model, x_nom=x_nom, u_nom=u_nom, y_nom=y_nom,
+        rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C")},
+        gains={k: np.asarray(gains[k], float) for k in ("L", "K")},
+        state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
+    )
     for name in ev.controllers:
         spec = CONTROLLERS[name]
         t_build = time.perf_counter()
         build_task = ctx.progress.task(spec.build_task, N + 1) if spec.build_task else None
-        inputs = ControllerInputs(
-            model=model, x_nom=x_nom, u_nom=u_nom, y_nom=y_nom,
-            rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C")},
-            gains={k: np.asarray(gains[k], float) for k in ("L", "K")},
-            state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
-            progress=None if build_task is None else (lambda done, total: build_task.update(done)),
-        )
+        inputs = shared if build_task is None else replace(shared, progress=lambda done, total: build_task.update(done))
         with naming(_KEYS, what=name):
             controller, build_steps = spec.build(inputs)
         if build_task is not None:
