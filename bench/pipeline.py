@@ -59,7 +59,6 @@ def _merge(base: dict, changes: dict) -> dict:
 
 def _config(path: str, changes: dict, directory: Path, name: str) -> Path:
     data = _merge(yaml.safe_load((ROOT / path).read_text()), changes)
-    data.setdefault("evaluate", {})["figures"] = data.get("evaluate", {}).get("figures", True)
     out = directory / f"{name}.yaml"
     out.write_text(yaml.safe_dump(data, sort_keys=False))
     return out

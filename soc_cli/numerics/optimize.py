@@ -462,13 +462,15 @@ def nominal_gauss_newton(obj: NominalObjective, z0: np.ndarray, tol: float, max_
             break
         scale = np.maximum(np.diag(JtJ), 1e-12 * max(1.0, float(np.max(np.diag(JtJ)))))
         failures = 0
-        while True:
+        outcome = None          # "accepted", "vanished" (no room to move) or "stalled"
+        while outcome is None:
             # min 0.5 dz'M dz + g'dz = 0.5 ||L'dz + L^-1 g||^2 + const, M = L L'
             L = np.linalg.cholesky(JtJ + mu * np.diag(scale))
             b = -solve_triangular(L, g, lower=True)
             dz = lsq_linear(L.T, b, bounds=(lo - z, hi - z), method="bvls").x
             if np.linalg.norm(dz) <= 1e-12 * (1.0 + np.linalg.norm(z)):
-                break                       # no room to move: a (bound-constrained) stationary point
+                outcome = "vanished"        # a (bound-constrained) stationary point
+                break
             pred = -(2 * g @ dz + dz @ JtJ @ dz)
             z_trial = np.clip(z + dz, lo, hi)
             r_trial = obj.residual(z_trial.reshape(shape))
@@ -477,6 +479,7 @@ def nominal_gauss_newton(obj: NominalObjective, z0: np.ndarray, tol: float, max_
             if np.isfinite(J_trial) and J_trial < J and rho > 1e-4:
                 mu *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
                 nu = 2.0
+                outcome = "accepted"
                 break
             mu *= nu
             nu *= 2.0
@@ -489,12 +492,12 @@ def nominal_gauss_newton(obj: NominalObjective, z0: np.ndarray, tol: float, max_
                 mu, nu, failures = 1e-3, 2.0, 0
             elif failures >= 2 * poor_after + 10:
                 message = "no step lowers the EnKF cost (stalled)"
-                break
-        if np.linalg.norm(dz) <= 1e-12 * (1.0 + np.linalg.norm(z)):
+                outcome = "stalled"
+        if outcome == "vanished":
             converged = True
             message = (message + "; " if exact else "") + "the step vanished (stationary within the bounds)"
             break
-        if not (np.isfinite(J_trial) and J_trial < J and rho > 1e-4):
+        if outcome == "stalled":
             break
         decrease = (J - J_trial) / max(J, 1e-300)
         z, r, J = z_trial, r_trial, J_trial
