@@ -32,6 +32,7 @@ class Plan:
     method: str
     basis: KnotBasis
     u_init: np.ndarray
+    max_rollouts: int       # rollouts per model.step call
 
 
 def plan(cfg: Config, problem: Problem) -> Plan:
@@ -59,8 +60,7 @@ def plan(cfg: Config, problem: Problem) -> Plan:
     u_init = np.asarray(opt.initial_control, float)
     if u_init.ndim == 1 and u_init.shape != (model.n_u,):
         raise ConfigError(f"optimize.initial_control: expected a scalar or a list of {model.n_u}, got {u_init.size}")
-    batch_limit(opt.batch_size, model.n_x, "optimize.batch_size")
-    return Plan(method, KnotBasis(N, spacing), u_init)
+    return Plan(method, KnotBasis(N, spacing), u_init, batch_limit(opt.batch_size, model.n_x, "optimize.batch_size"))
 
 
 def check(cfg: Config, problem: Problem) -> None:
@@ -82,8 +82,7 @@ def _compute(ctx: StageContext) -> StageResult:
     spec = OPTIMIZERS[p.method]
     noise = ensemble_noise(cfg, problem)
     x0 = model.initial_state()
-    limit = batch_limit(opt.batch_size, model.n_x, "optimize.batch_size")
-    belief = BeliefProblem(model, cost, noise, x0, limit)
+    belief = BeliefProblem(model, cost, noise, x0, p.max_rollouts)
     obj = OBJECTIVES[spec.objective].from_belief(belief, p.basis, opt.fd_step)
     z0 = cost.clip(np.broadcast_to(p.u_init, (p.basis.knots.size, model.n_u)).copy())
 
