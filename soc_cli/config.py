@@ -136,6 +136,11 @@ class OptimizeSection(_Section):
         return _choice(v, ["auto", *OPTIMIZERS], "method")
 
 
+class PerformanceOutputs(_Section):
+    kind: Literal["pod"] = "pod"
+    modes: PosInt = 10
+
+
 class IdentifySection(_Section):
     impulse: PosFloat = 0.01
     p: PosInt = 15
@@ -158,6 +163,10 @@ class IdentifySection(_Section):
     # runs L + 1 steps past its impulse (at least p + q - 1, the lags TV-ERA uses); auto = every
     # lag when horizon.steps <= 4 (p + q), else 2 (p + q) (see stages.identify.resolve_max_lag).
     max_lag: NonNegInt | Literal["auto"] | None = "auto"
+    # Outputs the sensors do not see, identified with them: null = the sensors only; {kind: pod,
+    # modes: r} adds z = the first r POD coefficients of the field's deviation (from the impulse
+    # experiments' snapshots), weighed in the LQR by the task's state weight, never filtered on.
+    performance_outputs: PerformanceOutputs | None = None
 
     @field_validator("max_lag", mode="before")
     @classmethod
@@ -172,6 +181,23 @@ class DesignSection(_Section):
     control_weight: MatrixSpec = 1.0
     terminal_weight: MatrixSpec = 1.0
     initial_cov: NonNegFloat = 0.0
+    # How the output weight varies in time: constant = Q_y at every step (the paper); task = Q_y
+    # times the task's state weight w_k / max_k w_k (light before the hold window, full in it).
+    weight_schedule: Literal["constant", "task"] = "constant"
+
+
+class MPCSection(_Section):
+    horizon: PosInt = 10           # steps of the receding-horizon QP (shorter near the end)
+    max_iter: PosInt = 200         # iterations of the batched box-QP solver per step
+    tol: PosFloat = 1.0e-8         # its stopping tolerance (relative KKT residual)
+
+
+class ReplanSection(_Section):
+    trigger: Literal["cost", "innovation"] = "cost"
+    threshold: PosFloat = 0.02     # cost: relative deviation of the realized cost; innovation: chi^2 tail probability
+    max_replans: NonNegInt = 3     # per run
+    min_gap: PosInt = 10           # steps between two replans of a run
+    reuse_rom: StrictBool = True   # keep the ROM and gains (re-linearize only the nominal) or re-identify
 
 
 class EvaluateSection(_Section):
@@ -181,6 +207,10 @@ class EvaluateSection(_Section):
     batch_size: PosInt | None = None
     oracle_max_states: PosInt = 500
     figures: StrictBool = True
+    # Clip the applied command to the task's control bounds: auto = true where the task has them.
+    saturate: StrictBool | Literal["auto"] = "auto"
+    mpc: MPCSection = Field(default_factory=MPCSection)
+    replan: ReplanSection = Field(default_factory=ReplanSection)
 
     @field_validator("controllers")
     @classmethod

@@ -85,6 +85,10 @@ class ControllerInputs:
     state_weights : (N+1,) ``w_k`` of the task's state term ``w_k mean_i dx_i^2``
     R : (n_u, n_u) control weight; W : (n_u, n_u), V : (n_y, n_y) noise covariances
     initial_var : (n_x,) variances of the initial state
+    bounds : ``(lower, upper)`` of the applied command, each (n_u,) or None, when the actuators
+        saturate (``evaluate.saturate``); None when every command is applied as it is
+    cost : the task cost (``TaskCost``), for controllers that re-plan against it
+    settings : the controllers' options (the config's ``evaluate`` section: ``mpc``, ``replan``)
     progress : ``(done, total)`` callback for a long build, or None
     """
 
@@ -99,7 +103,24 @@ class ControllerInputs:
     W: np.ndarray
     V: np.ndarray
     initial_var: np.ndarray
+    bounds: tuple[np.ndarray | None, np.ndarray | None] | None = None
+    cost: Any = None
+    settings: Any = None
     progress: Callable[[int, int], None] | None = None
+
+    def deviation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds on ``du_k``: the actuator bounds minus the nominal, ``(N, n_u)`` each (+-inf where
+        there is none, or when the actuators do not saturate)."""
+        N, n_u = self.u_nom.shape
+        lower = np.full((N, n_u), -np.inf)
+        upper = np.full((N, n_u), np.inf)
+        if self.bounds is not None:
+            lo, hi = self.bounds
+            if lo is not None:
+                lower = np.asarray(lo, float) - self.u_nom
+            if hi is not None:
+                upper = np.asarray(hi, float) - self.u_nom
+        return lower, upper
 
 
 def _rom_lqg(inp: ControllerInputs) -> tuple[Controller, int]:

@@ -9,11 +9,15 @@ batch size (a multiple of the block).
 Controllers act on deviations from the nominal: ``u_k = u_nominal_k + du_k``,
 ``dy_k = y_k - observe(x_nominal_k)``; process noise ``w ~ N(0, W)`` is added to the control
 before ``step``, measurement noise ``v ~ N(0, V)`` to the output of ``observe``.
+
+With actuator bounds (saturation), the applied command is ``clip(u_nominal_k + du_k)``; the
+process noise still enters after it (a disturbance, not a command), the cost is charged on the
+applied command, and the controller is told the applied deviation ``clip(...) - u_nominal_k``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -64,7 +68,9 @@ class MonteCarloStats:
     sq_error_sum : float, sum over runs, time and states of ``(x - x_nominal)^2``
     first_run_error : (N+1, n_x) ``x - x_nominal`` of run 0
     control_mean, control_std : (N, n_u) of the applied control ``u_nominal + du``
+    saturated : (N, n_u) int, the runs whose command was clipped, per step and input
     model_steps : int
+    extras : dict, what the controller reports about itself (``Controller.report()``, if any)
     """
 
     cost: np.ndarray
@@ -75,16 +81,23 @@ class MonteCarloStats:
     first_run_error: np.ndarray
     control_mean: np.ndarray
     control_std: np.ndarray
+    saturated: np.ndarray
     model_steps: int = 0
+    extras: dict = field(default_factory=dict)
 
     @property
     def rms_error(self) -> float:
         return float(np.sqrt(self.sq_error_sum / (self.cost.size * self.error_mean.size)))
 
+    @property
+    def saturated_fraction(self) -> float:
+        """Share of run x step x input commands clipped to the bounds."""
+        return float(self.saturated.sum() / (self.cost.size * self.saturated.size))
+
 
 def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.ndarray, cost, runs: int,
              seed: int, initial_std: np.ndarray, W_sqrt: np.ndarray, V_sqrt: np.ndarray, batch: int,
-             progress=None) -> MonteCarloStats:
+             progress=None, bounds: tuple[np.ndarray | None, np.ndarray | None] | None = None) -> MonteCarloStats:
     """Monte Carlo runs of one controller on the black box.
 
     Parameters
@@ -99,6 +112,8 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
     batch : int
         Runs per batch (rounded down to a multiple of :data:`BLOCK`, at least one block).
     progress : callable ``(runs_done)`` or None
+    bounds : ``(lower, upper)``, each (n_u,) or None, to clip the applied command to (saturation);
+        None applies every command as it is
     """
     N, n_u = u_nom.shape
     n_x = x_nom.shape[1]
@@ -110,6 +125,11 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
     u_sum = np.zeros((N, n_u))
     u_sq = np.zeros((N, n_u))
     first = np.empty((N + 1, n_x))
+    saturated = np.zeros((N, n_u), dtype=np.int64)
+    lower, upper = bounds if bounds is not None else (None, None)
+    clip = lower is not None or upper is not None
+    lower = np.full(n_u, -np.inf) if lower is None else np.asarray(lower, float)
+    upper = np.full(n_u, np.inf) if upper is None else np.asarray(upper, float)
     steps = 0
 
     def accumulate(k: int, e: np.ndarray, total: np.ndarray, squares: np.ndarray) -> None:
@@ -134,6 +154,13 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
         for k in range(N):
             du = controller.control(k)
             u = u_nom[k] + du
+            if clip:
+                applied = np.clip(u, lower, upper)
+                hit = applied != u
+                if hit.any():
+                    saturated[k] += hit.sum(axis=0)
+                    u = applied
+                    du = u - u_nom[k]
             x = model.step(x, u + noise.w[k], k)
             steps += R
             y = model.observe(x) + noise.v[k + 1]
@@ -153,7 +180,9 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
             progress(hi)
     mean, std = _mean_std(err_sum, err_sq, runs)
     u_mean, u_std = _mean_std(u_sum, u_sq, runs)
-    return MonteCarloStats(cost_all, band_all, mean, std, float(err_sq.sum()), first, u_mean, u_std, steps)
+    report = getattr(controller, "report", None)
+    return MonteCarloStats(cost_all, band_all, mean, std, float(err_sq.sum()), first, u_mean, u_std, saturated,
+                           steps, dict(report()) if report is not None else {})
 
 
 def _mean_std(total: np.ndarray, squares: np.ndarray, runs: int) -> tuple[np.ndarray, np.ndarray]:

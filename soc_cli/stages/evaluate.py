@@ -30,7 +30,7 @@ _KEYS = {
 
 
 def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: dict[str, float],
-                 seconds: dict[str, float]) -> dict:
+                 seconds: dict[str, float], saturate: bool) -> dict:
     """The machine-readable headline metrics (DESIGN.md "summary.json")."""
     controllers = {}
     for name, st in stats.items():
@@ -39,21 +39,39 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
             "cost_std": float(st.cost.std(ddof=1)) if st.cost.size > 1 else 0.0,
             "in_band_fraction": None if st.in_band is None else float(st.in_band.mean()),
             "rms_error": st.rms_error,
+            "saturated_fraction": st.saturated_fraction,
             "seconds": float(seconds[name]),
+            **st.extras,
         }
     return {
         "controllers": controllers,
         "rom": {"order": int(np.max(rom["order"])), "markov_rel_error": float(rom.attrs["markov_rel_error"])},
         "runs": cfg.evaluate.runs,
         "seed": cfg.evaluate.seed,
+        "saturate": saturate,
         "timing_s": timing,
     }
 
 
+def saturation_bounds(cfg: Config, problem: Problem) -> tuple[np.ndarray | None, np.ndarray | None] | None:
+    """The bounds the applied commands are clipped to, or None (``evaluate.saturate``)."""
+    cost = problem.cost
+    has_bounds = cost.u_lower is not None or cost.u_upper is not None
+    saturate = cfg.evaluate.saturate
+    if saturate == "auto":
+        saturate = has_bounds
+    if saturate and not has_bounds:
+        raise ConfigError("evaluate.saturate: true, but the task has no control bounds to clip to "
+                          "(set cost.u_lower / cost.u_upper, or saturate: false)")
+    return (cost.u_lower, cost.u_upper) if saturate else None
+
+
 def check(cfg: Config, problem: Problem) -> None:
-    """Refuse a full-order controller too large to form, and batches that cannot fit."""
+    """Refuse a full-order controller too large to form, batches that cannot fit, and saturation
+    without bounds."""
     ev = cfg.evaluate
     n_x = problem.model.n_x
+    saturation_bounds(cfg, problem)
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     for name in ev.controllers:
         if CONTROLLERS[name].full_order and n_x > ev.oracle_max_states:
@@ -77,6 +95,7 @@ def _compute(ctx: StageContext) -> StageResult:
     x_nom, u_nom, y_nom = (np.asarray(nominal[k], float) for k in ("x", "u", "y"))
     # Per run the batch holds a few state-sized arrays; the budget bounds their total.
     batch = batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
+    bounds = saturation_bounds(cfg, problem)
 
     stats: dict[str, MonteCarloStats] = {}
     seconds: dict[str, float] = {}
@@ -84,8 +103,9 @@ def _compute(ctx: StageContext) -> StageResult:
     shared = ControllerInputs(
         model=model, x_nom=x_nom, u_nom=u_nom, y_nom=y_nom,
         rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C")},
-        gains={k: np.asarray(gains[k], float) for k in ("L", "K")},
+        gains={k: np.asarray(gains[k], float) for k in ("L", "K", "S", "Q") if k in gains.arrays},
         state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
+        bounds=bounds, cost=cost, settings=ev,
     )
     for name in ev.controllers:
         spec = CONTROLLERS[name]
@@ -100,7 +120,7 @@ def _compute(ctx: StageContext) -> StageResult:
         t_run = time.perf_counter()
         task = ctx.progress.task(name, ev.runs)
         st = simulate(model, controller, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, problem.initial_std,
-                      problem.W_sqrt, problem.V_sqrt, batch, progress=task.update)
+                      problem.W_sqrt, problem.V_sqrt, batch, progress=task.update, bounds=bounds)
         task.close()
         st.model_steps += build_steps
         stats[name] = st
@@ -118,6 +138,7 @@ def _compute(ctx: StageContext) -> StageResult:
             "control_mean": (st.control_mean, "time,input"),
             "control_std": (st.control_std, "time,input"),
             "cost": (st.cost, "run"),
+            "saturated": (st.saturated / ev.runs, "time,input"),
         }
         if st.in_band is not None:
             group["in_band"] = (st.in_band, "run")
@@ -134,9 +155,9 @@ def _compute(ctx: StageContext) -> StageResult:
         "evaluate": float(wall),
         **timing,
     }
-    summary = summary_dict(cfg, stats, rom, timing, seconds)
+    summary = summary_dict(cfg, stats, rom, timing, seconds, bounds is not None)
     attrs = {
-        "runs": ev.runs, "controllers": json.dumps(list(ev.controllers)),
+        "runs": ev.runs, "controllers": json.dumps(list(ev.controllers)), "saturate": bounds is not None,
         "controller_labels": json.dumps({name: CONTROLLERS[name].label for name in ev.controllers}),
         "model_steps": int(sum(st.model_steps for st in stats.values())), "wall_time_s": float(wall),
         "summary_json": json.dumps(summary),
@@ -164,7 +185,8 @@ def _compute(ctx: StageContext) -> StageResult:
     for name, m in summary["controllers"].items():
         band = "n/a" if m["in_band_fraction"] is None else f"{m['in_band_fraction']:.1%}"
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
-                     f"in band {band}, rms error {m['rms_error']:.3g}")
+                     f"in band {band}, rms error {m['rms_error']:.3g}"
+                     + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else ""))
     return StageResult(path, "\n".join(lines), wall)
 
 

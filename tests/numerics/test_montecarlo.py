@@ -132,3 +132,74 @@ def test_jacobians_of_heat1d_match_a_directional_derivative():
     t = 1e-4
     fd = (m.step(x[:1] + t * v, u[:1], 0) - m.step(x[:1] - t * v, u[:1], 0))[0] / (2 * t)
     np.testing.assert_allclose(A[0] @ v, fd, rtol=1e-6, atol=1e-8)
+
+
+class _Recorder:
+    """A model wrapper that keeps every input it is stepped with."""
+
+    def __init__(self, model):
+        self.model, self.inputs = model, []
+
+    def step(self, x, u, k):
+        self.inputs.append(u.copy())
+        return self.model.step(x, u, k)
+
+    def observe(self, x):
+        return self.model.observe(x)
+
+
+class _Scripted:
+    """Commands ``du[k]`` (the same for every run), recording what it is told was applied."""
+
+    def __init__(self, du):
+        self.du, self.told = du, []
+
+    def reset(self, runs):
+        self.runs = runs
+
+    def control(self, k):
+        return np.repeat(self.du[k][None], self.runs, axis=0)
+
+    def update(self, k, du, dy_next):
+        self.told.append(du.copy())
+
+
+def test_saturation_clips_the_command_before_the_noise_and_tells_the_controller(chain):
+    m, x, u, y = chain
+    rng = np.random.default_rng(0)
+    du = rng.normal(scale=1.0, size=(N, m.n_u))          # u = 0.5 + du: about a third below 0
+    lower, upper = np.zeros(m.n_u), np.array([1.0, np.inf])
+    W_sqrt = 0.3 * np.eye(m.n_u)
+    runs = BLOCK
+    rec, ctl = _Recorder(m), _Scripted(du)
+    st = simulate(rec, ctl, x, u, y, task_cost(m, x), runs, 7, np.zeros(m.n_x), W_sqrt, 0.1 * np.eye(m.n_y),
+                  batch=runs, bounds=(lower, upper))
+    applied = np.clip(u + du, lower, upper)                # independent of the code under test
+    from soc_cli.numerics.montecarlo import RunNoise
+    noise = RunNoise.draw(7, 0, runs, runs, N, np.zeros(m.n_x), W_sqrt, 0.1 * np.eye(m.n_y))
+    for k in range(N):
+        np.testing.assert_allclose(ctl.told[k], np.repeat((applied[k] - u[k])[None], runs, axis=0), atol=1e-15)
+        np.testing.assert_allclose(rec.inputs[k], applied[k] + noise.w[k], atol=1e-14)   # noise after the clip
+    clipped = (u + du != applied)
+    np.testing.assert_array_equal(st.saturated, clipped * runs)
+    assert st.saturated_fraction == pytest.approx(clipped.mean())
+    assert 0.1 < st.saturated_fraction < 0.6
+    np.testing.assert_allclose(st.control_mean, applied, atol=1e-12)   # the applied command is what counts
+    # The cost charges the applied command: its control part is the same for every run.
+    cost0 = simulate(m, _Scripted(du), x, u, y, task_cost(m, x), runs, 7, np.zeros(m.n_x), W_sqrt,
+                     0.1 * np.eye(m.n_y), batch=runs)
+    assert not np.allclose(st.cost, cost0.cost)
+
+
+def test_bounds_that_never_bind_change_no_bit(chain):
+    m, x, u, y = chain
+    A, B, C, _ = jacobians(m, x, u)
+    L, _ = lqr_gains(A, B, np.eye(m.n_x), 0.1 * np.eye(m.n_u), np.eye(m.n_x))
+    K, _ = kalman_gains(A, B, C, 0.04 * np.eye(m.n_u), 0.01 * np.eye(m.n_y), np.zeros((m.n_x, m.n_x)))
+    args = (x, u, y, task_cost(m, x), 100, 3, np.zeros(m.n_x), 0.2 * np.eye(m.n_u), 0.1 * np.eye(m.n_y))
+    free = simulate(m, LQGController(A, B, C, L, K), *args, batch=100)
+    wide = simulate(m, LQGController(A, B, C, L, K), *args, batch=100,
+                    bounds=(np.full(m.n_u, -1e6), np.full(m.n_u, 1e6)))
+    np.testing.assert_array_equal(free.cost, wide.cost)
+    np.testing.assert_array_equal(free.error_std, wide.error_std)
+    assert wide.saturated_fraction == 0.0 and free.saturated_fraction == 0.0

@@ -17,8 +17,9 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def paper_run(tmp_path_factory):
+    """The paper's setting: heaters that may cool (no saturation), as in its Sec. IV."""
     run_dir = tmp_path_factory.mktemp("paper")
-    cfg = load_config("configs/heat1d_paper.yaml")
+    cfg = load_config("configs/heat1d_paper.yaml").with_overrides({"evaluate.saturate": False})
     run_pipeline(cfg, run_dir)
     return cfg, run_dir, json.loads((run_dir / "summary.json").read_text())
 
@@ -40,6 +41,8 @@ def test_closed_loop_meets_the_task(paper_run):
     assert c["open_loop"]["expected_cost"] > 1.5 * c["closed_loop"]["expected_cost"]
     # ROM-LQG within 10 % of the full-order LQG on the exact linearization.
     assert c["closed_loop"]["expected_cost"] <= 1.10 * c["oracle"]["expected_cost"]
+    assert summary["saturate"] is False
+    assert all(m["saturated_fraction"] == 0.0 for m in c.values())
 
 
 def test_rom_order_and_error(paper_run):
