@@ -196,8 +196,9 @@ class ReplanSection(_Section):
     trigger: Literal["cost", "innovation"] = "cost"
     threshold: PosFloat = 0.02     # cost: relative deviation of the realized cost; innovation: chi^2 tail probability
     max_replans: NonNegInt = 3     # per run
-    min_gap: PosInt = 10           # steps between two replans of a run
-    reuse_rom: StrictBool = True   # keep the ROM and gains (re-linearize only the nominal) or re-identify
+    min_gap: PosInt = 10           # steps between two replans of a run (and none in the last min_gap)
+    block: PosInt = 5              # steps per piecewise-constant control block of a replan
+    iterations: PosInt = 3         # Gauss-Newton steps per replan
 
 
 class EvaluateSection(_Section):

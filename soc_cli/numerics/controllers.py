@@ -151,6 +151,20 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     return LQGController(A, B, C, L, K), steps
 
 
+def _replan(inp: ControllerInputs) -> tuple[Controller, int]:
+    """ROM-LQG that re-solves a run's open-loop problem when its trigger fires (replan.py)."""
+    from .replan import ReplanController
+
+    opts = inp.settings.replan
+    r, g = inp.rom, inp.gains
+    return ReplanController(
+        inp.model, inp.x_nom, inp.u_nom, inp.y_nom, r["A"], r["B"], r["C"], r["C_z"], r["pod_basis"],
+        g["L"], g["K"], g["S"], g["P"], inp.W, inp.V, inp.cost, inp.bounds, trigger=opts.trigger,
+        threshold=opts.threshold, max_replans=opts.max_replans, min_gap=opts.min_gap, block=opts.block,
+        iterations=opts.iterations,
+    ), 0
+
+
 @dataclass(frozen=True)
 class ControllerSpec:
     """One controller of the Monte Carlo.
@@ -182,4 +196,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "oracle": ControllerSpec(_oracle, "full-order LQG (oracle)",
                              "full-order LQG on the exact linearization along the nominal",
                              full_order=True, build_task="oracle_linearization"),
+    "replan": ControllerSpec(_replan, "ROM-LQG with replanning",
+                             "ROM-LQG that re-solves a run's open-loop problem from its field estimate when "
+                             "its trigger fires (needs identify.performance_outputs)"),
 }

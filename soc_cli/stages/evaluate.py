@@ -72,6 +72,9 @@ def check(cfg: Config, problem: Problem) -> None:
     ev = cfg.evaluate
     n_x = problem.model.n_x
     saturation_bounds(cfg, problem)
+    if "replan" in ev.controllers and cfg.identify.performance_outputs is None:
+        raise ConfigError("evaluate.controllers: replan replans from an estimate of the whole field, which "
+                          "needs identify.performance_outputs (e.g. {kind: pod, modes: 10}); set it or drop replan")
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     for name in ev.controllers:
         if CONTROLLERS[name].full_order and n_x > ev.oracle_max_states:
@@ -102,7 +105,7 @@ def _compute(ctx: StageContext) -> StageResult:
     timing: dict[str, float] = {}
     shared = ControllerInputs(
         model=model, x_nom=x_nom, u_nom=u_nom, y_nom=y_nom,
-        rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C")},
+        rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C", "C_z", "pod_basis") if k in rom.arrays},
         gains={k: np.asarray(gains[k], float) for k in ("L", "K", "S", "Q") if k in gains.arrays},
         state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
         bounds=bounds, cost=cost, settings=ev,

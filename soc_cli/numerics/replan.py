@@ -1,0 +1,255 @@
+"""Event-triggered replanning around the ROM-LQG (the method paper's Discussion; T-LQR).
+
+Each run carries its own nominal. It starts as the shared one; when the run's trigger fires at
+step ``t`` the open-loop problem is solved again from the run's current estimate of the field
+over the rest of the horizon, and the run's LQG then tracks the new plan:
+
+* **estimate of the field**: ``x_hat_t = x_plan_t + U (C_z,t da_hat_t)``, with ``U`` the POD
+  basis and ``C_z`` the ROM's performance outputs (``identify.performance_outputs``): the ROM
+  alone has no coordinates on the field. The run's own plan is kept as its POD coefficients
+  ``z_plan_t = U' (x_plan_t - x_nominal_t)``, so no run stores an ``n_x``-sized trajectory.
+* **trigger** (``evaluate.replan.trigger``): ``cost``, the expected extra cost of the estimated
+  deviation ``da_hat' S_t da_hat`` (the LQR's cost-to-go) relative to the plan's remaining cost,
+  above ``threshold``; or ``innovation``, the normalized innovations ``nu' S_y^{-1} nu`` of the
+  last ``min_gap`` steps, a chi-square variable of ``n_y min_gap`` degrees of freedom on the
+  model the filter assumes, with a tail probability below ``threshold``. At most
+  ``max_replans`` per run, ``min_gap`` steps apart, and none in the last ``min_gap`` steps.
+* **re-solve**: Gauss-Newton on the task cost of the remaining horizon, the plan's controls
+  piecewise constant over blocks of ``block`` steps, warm-started from the run's current plan.
+  The residuals are exact (rollouts of the black box from ``x_hat_t``); their Jacobian is the
+  ROM's (``C_z Phi B``, shared by every run replanning at ``t``, so one Cholesky factor serves
+  all of them); a step is kept only where it lowers the run's true cost (halved up to twice
+  otherwise), and the plan stays within the actuator bounds (projected).
+* **afterwards** the run's filter restarts at ``da_hat = 0`` about its new plan and the ROM's
+  gains are reused (the ROM is not identified again around the new plan).
+
+All runs that fire at the same step are replanned in one batch of rollouts; every per-run
+product goes through :func:`~soc_cli.numerics.lqg.rows_times`, so a run's bits do not depend on
+the batch it is simulated in.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+from scipy.stats import chi2
+
+from .lqg import kalman_step, rows_times
+
+__all__ = ["ReplanController"]
+
+
+class ReplanController:
+    """ROM-LQG whose nominal is re-solved per run when a trigger fires.
+
+    Parameters
+    ----------
+    model : the black box (``step``, ``observe``)
+    x_nom : (N+1, n_x); u_nom : (N, n_u); y_nom : (N+1, n_y) the shared nominal
+    A : (N, r, r); B : (N, r, n_u); C : (N+1, n_y, r) the ROM; C_z : (N+1, r_z, r) its
+        performance outputs; U : (n_x, r_z) the orthonormal POD basis behind them
+    L : (N, n_u, r); K : (N+1, r, n_y); S : (N+1, r, r) LQR cost-to-go; P : (N+1, r, r) the
+        filter's covariances
+    W : (n_u, n_u); V : (n_y, n_y) noise covariances (for the innovation test)
+    cost : TaskCost (target, weights, control_weight)
+    bounds : ``(lower, upper)`` of the command, each (n_u,) or None
+    trigger : ``"cost"`` or ``"innovation"``; threshold : float; max_replans, min_gap : int
+    block : int, steps per control block of a replan; iterations : int, Gauss-Newton steps
+    """
+
+    def __init__(self, model, x_nom, u_nom, y_nom, A, B, C, C_z, U, L, K, S, P, W, V, cost, bounds,
+                 trigger: str = "cost", threshold: float = 0.02, max_replans: int = 3, min_gap: int = 10,
+                 block: int = 5, iterations: int = 3) -> None:
+        self.model = model
+        self.x_nom, self.u_nom, self.y_nom = x_nom, u_nom, y_nom
+        self.A, self.B, self.C, self.C_z, self.U = A, B, C, C_z, U
+        self.L, self.K, self.S = L, K, S
+        self.cost = cost
+        lo, hi = bounds if bounds is not None else (None, None)
+        n_u = u_nom.shape[1]
+        self.lower = np.full(n_u, -np.inf) if lo is None else np.asarray(lo, float)
+        self.upper = np.full(n_u, np.inf) if hi is None else np.asarray(hi, float)
+        self.trigger, self.threshold = trigger, float(threshold)
+        self.max_replans, self.min_gap = int(max_replans), int(min_gap)
+        self.block, self.iterations = int(block), int(iterations)
+        N = u_nom.shape[0]
+        self.N = N
+        # The innovation covariance the filter assumes at each step: C P_minus C' + V.
+        S_y = np.zeros((N + 1, C.shape[1], C.shape[1]))
+        for k in range(N):
+            P_minus = A[k] @ P[k] @ A[k].T + B[k] @ W @ B[k].T
+            S_y[k + 1] = C[k + 1] @ P_minus @ C[k + 1].T + V
+        self.S_y_inv = np.linalg.inv(S_y[1:])
+        # Remaining task cost of the shared nominal from step t on (the cost trigger's scale).
+        state = cost.weights * np.mean((x_nom - cost.target) ** 2, axis=1)
+        control = cost.control_weight * np.sum(u_nom ** 2, axis=1)
+        rest = np.zeros(N + 1)
+        for t in range(N - 1, -1, -1):
+            rest[t] = rest[t + 1] + state[t + 1] + control[t]
+        self.rest_nominal = rest
+        self._hessians: dict[int, tuple] = {}
+        self.replans_total = 0
+        self.runs_total = 0
+        self.seconds = 0.0
+        self.model_steps = 0
+
+    # -- the Controller protocol ----------------------------------------------------------------
+
+    def reset(self, runs: int) -> None:
+        N, n_u = self.u_nom.shape
+        r, n_y, r_z = self.A.shape[1], self.C.shape[1], self.U.shape[1]
+        self.da_hat = np.zeros((runs, r))
+        self.u_off = np.zeros((runs, N, n_u))       # run's plan minus the shared nominal
+        self.y_off = np.zeros((runs, N + 1, n_y))
+        self.z_off = np.zeros((runs, N + 1, r_z))   # POD coefficients of the run's plan minus the nominal
+        self.rest = np.repeat(self.rest_nominal[None], runs, axis=0)
+        self.count = np.zeros(runs, dtype=np.int64)
+        self.last = np.full(runs, -self.min_gap, dtype=np.int64)
+        self.nis = np.zeros((runs, self.min_gap))
+        self.runs_total += runs
+
+    def control(self, k: int) -> np.ndarray:
+        return self.u_off[:, k] - rows_times(self.da_hat, self.L[k])
+
+    def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
+        t = k + 1
+        du_own = du - self.u_off[:, k]
+        dy_own = dy_next - self.y_off[:, t]
+        da_minus = rows_times(self.da_hat, self.A[k]) + rows_times(du_own, self.B[k])
+        innov = dy_own - rows_times(da_minus, self.C[t])
+        self.da_hat = kalman_step(self.da_hat, du_own, dy_own, self.A[k], self.B[k], self.C[t], self.K[t])
+        self.nis[:, t % self.min_gap] = np.sum(rows_times(innov, self.S_y_inv[k]) * innov, axis=1)
+        if t > self.N - self.min_gap:
+            return
+        eligible = (self.count < self.max_replans) & (t - self.last >= self.min_gap)
+        if not eligible.any():
+            return
+        if self.trigger == "cost":
+            extra = np.sum(rows_times(self.da_hat, self.S[t]) * self.da_hat, axis=1)
+            fire = extra > self.threshold * self.rest[:, t]
+        else:
+            window = min(t, self.min_gap)
+            stat = self.nis.sum(axis=1)
+            fire = (t >= self.min_gap) & (chi2.sf(stat, self.C.shape[1] * window) < self.threshold)
+        rows = np.flatnonzero(eligible & fire)
+        if rows.size:
+            t0 = time.perf_counter()
+            self._replan(t, rows)
+            self.seconds += time.perf_counter() - t0
+
+    def report(self) -> dict:
+        """``replans_mean`` and the compute spent replanning (for summary.json)."""
+        runs = max(self.runs_total, 1)
+        return {"replans_mean": self.replans_total / runs, "replan_seconds": self.seconds,
+                "replan_model_steps": int(self.model_steps)}
+
+    # -- replanning -----------------------------------------------------------------------------
+
+    def _basis(self, t: int):
+        """The ROM sensitivities ``G (N-t, r_z, P)`` of ``z_{t+1..N}`` to the block parameters and
+        the inverse of the shared Gauss-Newton matrix ``(P, P)``."""
+        if t in self._hessians:
+            return self._hessians[t]
+        N, n_u = self.u_nom.shape
+        steps = N - t
+        nb = -(-steps // self.block)
+        P = nb * n_u
+        r = self.A.shape[1]
+        G = np.zeros((steps, self.U.shape[1], P))
+        M = np.zeros((r, P))
+        w = self.cost.weights / self.x_nom.shape[1]
+        H = np.zeros((P, P))
+        for i in range(steps):
+            k = t + i
+            cols = slice((i // self.block) * n_u, (i // self.block + 1) * n_u)   # du_k's parameters
+            M = self.A[k] @ M
+            M[:, cols] += self.B[k]
+            G[i] = self.C_z[k + 1] @ M
+            H += w[k + 1] * G[i].T @ G[i]
+            H[cols, cols] += self.cost.control_weight * np.eye(n_u)
+        H += 1e-9 * np.trace(H) / P * np.eye(P)
+        factor = cho_factor(H, lower=True)
+        out = (G, cho_solve(factor, np.eye(P)))
+        self._hessians[t] = out
+        return out
+
+    def _rollout(self, x0: np.ndarray, u: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """States ``(R, N-t+1, n_x)`` from ``x0`` under ``u (R, N-t, n_u)`` and their true cost."""
+        cost = self.cost
+        R, steps = u.shape[:2]
+        X = np.empty((R, steps + 1, x0.shape[1]))
+        X[:, 0] = x0
+        J = np.zeros(R)
+        x = x0
+        for i in range(steps):
+            x = self.model.step(x, u[:, i], t + i)
+            X[:, i + 1] = x
+            J += cost.control_term(u[:, i]) + cost.state_term(t + i + 1, x)
+        self.model_steps += R * steps
+        return X, J
+
+    def _replan(self, t: int, fired: np.ndarray) -> None:
+        # z_hat for the whole batch (rows_times' tiles keep each run's bits), then the fired runs.
+        z_hat = (self.z_off[:, t] + rows_times(self.da_hat, self.C_z[t]))[fired]
+        steps, n_x = self.N - t, self.x_nom.shape[1]
+        chunk = max(1, int(2e7 // ((steps + 1) * n_x)))          # bound the stored trajectories
+        for lo in range(0, fired.size, chunk):
+            rows = fired[lo:lo + chunk]
+            self._replan_rows(t, rows, self.x_nom[t] + _rows(z_hat[lo:lo + chunk], self.U))
+        self.da_hat[fired] = 0.0
+        self.nis[fired] = 0.0
+        self.count[fired] += 1
+        self.last[fired] = t
+        self.replans_total += int(fired.size)
+
+    def _replan_rows(self, t: int, rows: np.ndarray, x_hat: np.ndarray) -> None:
+        """Gauss-Newton from ``x_hat (R_T, n_x)`` for the runs ``rows``; every product row by row."""
+        N, n_u = self.u_nom.shape
+        steps = N - t
+        U, target, c = self.U, self.cost.target, self.cost.control_weight
+        G, H_inv = self._basis(t)
+        w = self.cost.weights / self.x_nom.shape[1]
+        blocks = np.arange(steps) // self.block
+        plan = np.clip(self.u_nom[t:] + self.u_off[rows, t:], self.lower, self.upper)
+        X, J = self._rollout(x_hat, plan, t)
+        for _ in range(self.iterations):
+            # The true cost's gradient through the ROM's Jacobian: sum_i w_i G_i' U'(x_i - target) + c E' u.
+            grad = np.zeros((rows.size, H_inv.shape[0]))
+            for i in range(steps):
+                grad += w[t + i + 1] * _rows(_rows(X[:, i + 1] - target, U.T), G[i].T)
+                b = blocks[i]
+                grad[:, b * n_u:(b + 1) * n_u] += c * plan[:, i]
+            delta = -_rows(grad, H_inv)                                   # one inverse for all runs
+            step = delta.reshape(rows.size, -1, n_u)[:, blocks]            # (R_T, steps, n_u)
+            improved = np.zeros(rows.size, dtype=bool)
+            for alpha in (1.0, 0.5, 0.25):
+                todo = np.flatnonzero(~improved)
+                if not todo.size:
+                    break
+                trial = np.clip(plan[todo] + alpha * step[todo], self.lower, self.upper)
+                X_t, J_t = self._rollout(x_hat[todo], trial, t)
+                better = J_t < J[todo]
+                keep = todo[better]
+                plan[keep], X[keep], J[keep] = trial[better], X_t[better], J_t[better]
+                improved[keep] = True
+            if not improved.any():
+                break
+        # The run's new plan, relative to the shared nominal: controls, outputs, POD coefficients.
+        Y = self.model.observe(X.reshape(-1, X.shape[2])).reshape(rows.size, steps + 1, -1)
+        self.u_off[rows, t:] = plan - self.u_nom[t:]
+        self.y_off[rows, t:] = Y - self.y_nom[t:]
+        for i in range(steps + 1):
+            self.z_off[rows, t + i] = _rows(X[:, i] - self.x_nom[t + i], U.T)
+        # The cost trigger's scale follows the new plan: its remaining cost from each step on.
+        state = self.cost.weights[t + 1:][None] * np.mean((X[:, 1:] - target) ** 2, axis=2)
+        control = c * np.sum(plan ** 2, axis=2)
+        self.rest[rows, t:N] = np.cumsum((state + control)[:, ::-1], axis=1)[:, ::-1]
+        self.rest[rows, N] = 0.0
+
+
+def _rows(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``X M'`` row by row (one small product per row): a row's bits never depend on the others,
+    whichever subset of runs is being replanned."""
+    return np.matmul(X[:, None, :], M.T)[:, 0, :]

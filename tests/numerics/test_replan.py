@@ -1,0 +1,115 @@
+"""Replanning against exact linear-quadratic truth and the plain ROM-LQG."""
+
+import numpy as np
+import pytest
+
+from soc_cli.numerics.controllers import LQGController
+from soc_cli.numerics.cost import TaskCost
+from soc_cli.numerics.lqg import kalman_gains, lqr_gains
+from soc_cli.numerics.montecarlo import simulate
+from soc_cli.numerics.replan import ReplanController
+from tests.plugins.linear import LinearChain
+
+N = 30
+
+
+class RowChain(LinearChain):
+    """The chain stepped one row at a time (as the heat models are): a run's bits never depend on
+    which other runs share the call, which a replan of a subset of the runs relies on."""
+
+    def step(self, x, u, k):
+        return np.matmul(x[:, None, :], self.A.T)[:, 0] + np.matmul(u[:, None, :], self.B.T)[:, 0]
+
+    def observe(self, x):
+        return np.matmul(x[:, None, :], self.C.T)[:, 0]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """A linear chain whose 'ROM' is the chain itself, with a complete orthonormal POD basis."""
+    m = RowChain(n=6, n_u=2, n_y=2, decay=0.9, seed=4)
+    u = np.full((N, m.n_u), 0.3)
+    x = np.empty((N + 1, m.n_x))
+    x[0] = m.x0
+    for k in range(N):
+        x[k + 1] = m.step(x[k:k + 1], u[k:k + 1], k)[0]
+    y = m.observe(x)
+    cost = TaskCost.build(target=np.full(m.n_x, 2.0), N=N, dt=m.dt, hold_start=0.0, transient_weight=1.0,
+                          hold_weight=1.0, control_weight=0.05, covariance_weight=0.0, band=None,
+                          u_lower=None, u_upper=None)
+    A = np.repeat(m.A[None], N, axis=0)
+    B = np.repeat(m.B[None], N, axis=0)
+    C = np.repeat(m.C[None], N + 1, axis=0)
+    U = np.linalg.qr(np.random.default_rng(0).standard_normal((m.n_x, m.n_x)))[0]   # orthonormal, complete
+    C_z = np.repeat(U.T[None], N + 1, axis=0)                                        # z = U' dx exactly
+    Q = np.repeat((cost.weights[:-1, None, None] / m.n_x) * np.eye(m.n_x), 1, axis=0)
+    L, S = lqr_gains(A, B, Q, cost.control_weight * np.eye(m.n_u), cost.weights[-1] / m.n_x * np.eye(m.n_x))
+    W, V = 0.5 * np.eye(m.n_u), 1e-4 * np.eye(m.n_y)
+    K, P = kalman_gains(A, B, C, W, V, np.zeros((m.n_x, m.n_x)))
+    return dict(m=m, x=x, u=u, y=y, cost=cost, A=A, B=B, C=C, U=U, C_z=C_z, L=L, K=K, S=S, P=P, W=W, V=V)
+
+
+def controller(s, **kw):
+    return ReplanController(s["m"], s["x"], s["u"], s["y"], s["A"], s["B"], s["C"], s["C_z"], s["U"], s["L"],
+                            s["K"], s["S"], s["P"], s["W"], s["V"], s["cost"], None, **kw)
+
+
+def run(s, ctl, runs=100, batch=100):
+    m = s["m"]
+    return simulate(m, ctl, s["x"], s["u"], s["y"], s["cost"], runs, 3, np.zeros(m.n_x), np.sqrt(s["W"]),
+                    np.sqrt(s["V"]), batch)
+
+
+def test_a_trigger_that_never_fires_is_the_rom_lqg(setup):
+    s = setup
+    plain = run(s, LQGController(s["A"], s["B"], s["C"], s["L"], s["K"]))
+    never = run(s, controller(s, threshold=1e300))
+    np.testing.assert_allclose(never.cost, plain.cost, rtol=1e-12)
+    assert never.extras["replans_mean"] == 0.0
+
+
+def test_a_replan_solves_the_linear_quadratic_problem_from_the_estimate(setup):
+    """On a linear model with an exact ROM, Gauss-Newton with block = 1 reaches the exact
+    open-loop optimum from the estimated state: a least-squares problem solved here directly."""
+    s = setup
+    m, cost = s["m"], s["cost"]
+    ctl = controller(s, block=1, iterations=1)
+    ctl.reset(1)
+    t = 12
+    ctl.da_hat[0] = np.linspace(-0.5, 0.4, m.n_x)          # the estimate: x_hat = x_nom_t + da_hat
+    ctl._replan(t, np.array([0]))
+    x_hat = s["x"][t] + np.linspace(-0.5, 0.4, m.n_x)
+    # Stacked prediction x_{t+i} = A^i x_hat + sum_j A^{i-1-j} B u_{t+j}, cost as least squares.
+    steps = N - t
+    rows, rhs = [], []
+    for i in range(1, steps + 1):
+        Gi = np.zeros((m.n_x, steps * m.n_u))
+        for j in range(i):
+            Gi[:, j * m.n_u:(j + 1) * m.n_u] = np.linalg.matrix_power(m.A, i - 1 - j) @ m.B
+        wi = np.sqrt(cost.weights[t + i] / m.n_x)
+        rows.append(wi * Gi)
+        rhs.append(wi * (cost.target - np.linalg.matrix_power(m.A, i) @ x_hat))
+    rows.append(np.sqrt(cost.control_weight) * np.eye(steps * m.n_u))
+    rhs.append(np.zeros(steps * m.n_u))
+    best = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0].reshape(steps, m.n_u)
+    planned = s["u"][t:] + ctl.u_off[0, t:]
+    np.testing.assert_allclose(planned, best, rtol=1e-7, atol=1e-9)
+    assert ctl.count[0] == 1 and np.all(ctl.da_hat[0] == 0.0)
+
+
+def test_replanning_lowers_the_cost_when_the_plan_misses_the_target(setup):
+    """The shared nominal aims elsewhere (u = 0.3 does not reach 2.0); replans retarget it."""
+    s = setup
+    plain = run(s, LQGController(s["A"], s["B"], s["C"], s["L"], s["K"]))
+    replan = run(s, controller(s, threshold=1e-3, max_replans=2, min_gap=5))
+    assert 0 < replan.extras["replans_mean"] <= 2
+    assert replan.cost.mean() < 0.9 * plain.cost.mean()
+
+
+def test_replans_do_not_depend_on_the_batch(setup):
+    s = setup
+    a = run(s, controller(s, trigger="innovation", threshold=0.3, min_gap=4), runs=100, batch=100)
+    b = run(s, controller(s, trigger="innovation", threshold=0.3, min_gap=4), runs=100, batch=50)
+    assert a.extras["replans_mean"] > 0
+    np.testing.assert_array_equal(a.cost, b.cost)
+    assert a.extras["replans_mean"] == b.extras["replans_mean"]
