@@ -141,7 +141,7 @@ def test_unknown_method():
 
 
 def test_unknown_controller_and_duplicates():
-    assert "evaluate.controllers" in _error({"evaluate": {"controllers": ["closed_loop", "mpc"]}})
+    assert "evaluate.controllers" in _error({"evaluate": {"controllers": ["closed_loop", "lqr_magic"]}})
     assert "evaluate.controllers" in _error({"evaluate": {"controllers": ["oracle", "oracle"]}})
     assert "evaluate.controllers" in _error({"evaluate": {"controllers": []}})
 

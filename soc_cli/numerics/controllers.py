@@ -151,6 +151,30 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     return LQGController(A, B, C, L, K), steps
 
 
+def _rom_state_weights(inp: ControllerInputs) -> np.ndarray:
+    """The design's ROM state weights ``Q (N+1, r, r)``: gains.h5's ``Q``, or, for a gains.h5
+    without it, recovered from the Riccati recursion ``Q_k = S_k - A_k' S_{k+1} (A_k - B_k L_k)``."""
+    g, r = inp.gains, inp.rom
+    if "Q" in g:
+        return g["Q"]
+    A, B, S, L = r["A"], r["B"], g["S"], g["L"]
+    Q = np.empty_like(S)
+    Q[-1] = S[-1]
+    Q[:-1] = S[:-1] - np.swapaxes(A, 1, 2) @ S[1:] @ (A - B @ L)
+    return 0.5 * (Q + np.swapaxes(Q, 1, 2))
+
+
+def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
+    """Receding-horizon constrained LQ on the ROM, batched over runs (mpc.py)."""
+    from .mpc import MPCController
+
+    opts = inp.settings.mpc
+    r, g = inp.rom, inp.gains
+    lower, upper = inp.deviation_bounds()
+    return MPCController(r["A"], r["B"], r["C"], g["K"], _rom_state_weights(inp), inp.R, g["S"], lower, upper,
+                         horizon=opts.horizon, max_iter=opts.max_iter, tol=opts.tol), 0
+
+
 def _replan(inp: ControllerInputs) -> tuple[Controller, int]:
     """ROM-LQG that re-solves a run's open-loop problem when its trigger fires (replan.py)."""
     from .replan import ReplanController
@@ -196,6 +220,9 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "oracle": ControllerSpec(_oracle, "full-order LQG (oracle)",
                              "full-order LQG on the exact linearization along the nominal",
                              full_order=True, build_task="oracle_linearization"),
+    "mpc": ControllerSpec(_mpc, "MPC on the ROM",
+                          "receding-horizon constrained LQ on the ROM from its Kalman estimate (the actuator "
+                          "bounds on nominal + du), batched over runs"),
     "replan": ControllerSpec(_replan, "ROM-LQG with replanning",
                              "ROM-LQG that re-solves a run's open-loop problem from its field estimate when "
                              "its trigger fires (needs identify.performance_outputs)"),

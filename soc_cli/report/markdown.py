@@ -100,6 +100,10 @@ OPTIONAL_METRICS: dict[str, tuple[str, Callable[[Any], str], str]] = {
     "saturated_fraction": ("saturated", _pct, "*saturated*: the share of applied control values clipped to the "
                                               "input bounds."),
     "replans_mean": ("replans", lambda v: _g(v, 3), "*replans*: replans per run, averaged over the runs."),
+    "replan_seconds": ("replanning [s]", lambda v: _g(v, 3), "*replanning*: wall time spent re-solving plans "
+                                                             "(part of *time*)."),
+    "qp_iterations_mean": ("QP iterations", lambda v: _g(v, 3), "*QP iterations*: box-QP solver iterations per "
+                                                                "run and step (0 where no bound binds)."),
 }
 
 
@@ -241,6 +245,12 @@ def _reading(run: Run) -> list[str]:
                          f"({_relative(m[c]['expected_cost'], m[CLOSED_LOOP]['expected_cost'])}{zt})")
         out.append(f"Against the ROM-LQG closed loop ({_g(m[CLOSED_LOOP]['expected_cost'])}), the expected cost "
                    f"{'; '.join(parts)}.")
+    if run.summary.get("saturate"):
+        shares = ", ".join(f"{run.label(c)} {_pct(m[c].get('saturated_fraction'))}" for c in run.controllers
+                           if m[c].get("saturated_fraction"))
+        out.append("The actuators saturate: every applied command was clipped to the task's control bounds "
+                   "before the process noise entered, and the filters were told the clipped command"
+                   + (f" (commands clipped: {shares})." if shares else "; no command reached a bound."))
     order = int(np.max(run.rom["order"]))
     out.append(f"The ROM has order {order} for {run.n_x} states and reproduces the experimental Markov "
                f"parameters to a relative error of {_g(run.rom.attrs.get('markov_rel_error'), 2)}.")
