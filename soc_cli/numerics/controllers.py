@@ -175,6 +175,18 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
                          horizon=opts.horizon, max_iter=opts.max_iter, tol=opts.tol), 0
 
 
+def _summarize_mpc(totals: dict, runs: int) -> dict:
+    from .mpc import summarize
+
+    return summarize(totals, runs)
+
+
+def _summarize_replan(totals: dict, runs: int) -> dict:
+    from .replan import summarize
+
+    return summarize(totals, runs)
+
+
 def _replan(inp: ControllerInputs) -> tuple[Controller, int]:
     """ROM-LQG that re-solves a run's open-loop problem when its trigger fires (replan.py)."""
     from .replan import ReplanController
@@ -203,6 +215,9 @@ class ControllerSpec:
         "the" closed loop follow the first listed controller with feedback)
     build_task : name of its build phase in progress output and timings, when the build is
         real work (the oracle's linearization); None when it is instant
+    summarize : ``(totals, runs) -> fields`` for summary.json, from the totals its controller's
+        optional ``report()`` gives (additive over runs; ``*_max`` keys by maximum); None: the
+        totals as they are
     """
 
     build: Callable[[ControllerInputs], tuple[Controller, int]]
@@ -211,6 +226,7 @@ class ControllerSpec:
     full_order: bool = False
     build_task: str | None = None
     feedback: bool = True
+    summarize: Callable[[dict, int], dict] | None = None
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {
@@ -222,8 +238,9 @@ CONTROLLERS: dict[str, ControllerSpec] = {
                              full_order=True, build_task="oracle_linearization"),
     "mpc": ControllerSpec(_mpc, "MPC on the ROM",
                           "receding-horizon constrained LQ on the ROM from its Kalman estimate (the actuator "
-                          "bounds on nominal + du), batched over runs"),
+                          "bounds on nominal + du), batched over runs", summarize=_summarize_mpc),
     "replan": ControllerSpec(_replan, "ROM-LQG with replanning",
                              "ROM-LQG that re-solves a run's open-loop problem from its field estimate when "
-                             "its trigger fires (needs identify.performance_outputs)"),
+                             "its trigger fires (needs identify.performance_outputs)",
+                             summarize=_summarize_replan),
 }

@@ -666,16 +666,25 @@ class MPCController:
         self.da_hat = kalman_step(self.da_hat, du, dy_next, self.A[k], self.B[k], self.C[k + 1], self.K[k + 1])
 
     def report(self) -> dict:
-        """The QPs' work and saturation over all runs and steps (for summary.json)."""
+        """The QPs' work and saturation, as totals over every run and step simulated (additive
+        over chunks of runs, ``*_max`` by maximum); :func:`summarize` turns them into rates."""
         c = self.counters
-        per = max(c.solves, 1)
         return {
-            "qp_iterations_mean": c.iterations / per,
-            "qp_iterations_max": c.max_iterations,
-            "qp_constrained_fraction": c.constrained / per,
-            "qp_unconverged": c.unconverged,
-            "first_move_on_bound_fraction": c.saturated / per,
+            "qp_solves": c.solves, "qp_iterations": c.iterations, "qp_iterations_max": c.max_iterations,
+            "qp_constrained": c.constrained, "qp_first_move_on_bound": c.saturated, "qp_unconverged": c.unconverged,
         }
+
+
+def summarize(totals: dict, runs: int) -> dict:
+    """summary.json's fields of the mpc controller from :meth:`MPCController.report`'s totals."""
+    per = max(int(totals.get("qp_solves", 0)), 1)
+    return {
+        "qp_iterations_mean": totals.get("qp_iterations", 0) / per,
+        "qp_iterations_max": int(totals.get("qp_iterations_max", 0)),
+        "qp_constrained_fraction": totals.get("qp_constrained", 0) / per,
+        "first_move_on_bound_fraction": totals.get("qp_first_move_on_bound", 0) / per,
+        "qp_unconverged": int(totals.get("qp_unconverged", 0)),
+    }
 
 
 def _per_step_vector(routine: str, name: str, x: object, N: int, n: int) -> np.ndarray:

@@ -38,7 +38,14 @@ from scipy.stats import chi2
 
 from .lqg import kalman_step, rows_times
 
-__all__ = ["ReplanController"]
+__all__ = ["ReplanController", "summarize"]
+
+
+def summarize(totals: dict, runs: int) -> dict:
+    """summary.json's fields of the replan controller from :meth:`ReplanController.report`'s totals."""
+    return {"replans_mean": totals.get("replans", 0) / max(runs, 1),
+            "replan_seconds": float(totals.get("replan_seconds", 0.0)),
+            "replan_model_steps": int(totals.get("replan_model_steps", 0))}
 
 
 class ReplanController:
@@ -91,7 +98,6 @@ class ReplanController:
         self.rest_nominal = rest
         self._hessians: dict[int, tuple] = {}
         self.replans_total = 0
-        self.runs_total = 0
         self.seconds = 0.0
         self.model_steps = 0
 
@@ -108,7 +114,6 @@ class ReplanController:
         self.count = np.zeros(runs, dtype=np.int64)
         self.last = np.full(runs, -self.min_gap, dtype=np.int64)
         self.nis = np.zeros((runs, self.min_gap))
-        self.runs_total += runs
 
     def control(self, k: int) -> np.ndarray:
         return self.u_off[:, k] - rows_times(self.da_hat, self.L[k])
@@ -140,9 +145,8 @@ class ReplanController:
             self.seconds += time.perf_counter() - t0
 
     def report(self) -> dict:
-        """``replans_mean`` and the compute spent replanning (for summary.json)."""
-        runs = max(self.runs_total, 1)
-        return {"replans_mean": self.replans_total / runs, "replan_seconds": self.seconds,
+        """Totals over every run simulated (additive over chunks of runs): replans, their compute."""
+        return {"replans": int(self.replans_total), "replan_seconds": float(self.seconds),
                 "replan_model_steps": int(self.model_steps)}
 
     # -- replanning -----------------------------------------------------------------------------

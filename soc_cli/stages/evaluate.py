@@ -41,8 +41,9 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
             "rms_error": st.rms_error,
             "saturated_fraction": st.saturated_fraction,
             "seconds": float(seconds[name]),
-            **st.extras,
         }
+        summarize = CONTROLLERS[name].summarize
+        controllers[name].update(summarize(st.extras, st.cost.size) if summarize is not None else st.extras)
     return {
         "controllers": controllers,
         "rom": {"order": int(np.max(rom["order"])), "markov_rel_error": float(rom.attrs["markov_rel_error"])},

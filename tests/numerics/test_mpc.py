@@ -9,7 +9,7 @@ import soc_cli.numerics.mpc as mpc
 from soc_cli.errors import NumericalError
 from soc_cli.numerics.controllers import LQGController
 from soc_cli.numerics.lqg import kalman_gains, lqr_gains, rows_times
-from soc_cli.numerics.mpc import BoxQP, MPCController, condense, solve_box_qp
+from soc_cli.numerics.mpc import BoxQP, MPCController, condense, solve_box_qp, summarize
 
 
 def _spd(rng, n, cond):
@@ -317,8 +317,8 @@ def test_mpc_runs_are_batch_invariant_and_inside_the_bounds(tv, warm_start):
     np.testing.assert_array_equal(whole, halves)
     np.testing.assert_array_equal(cost, cost2)
     assert np.all(whole >= lower[:, None]) and np.all(whole <= upper[:, None])
-    report = one.report()
-    assert report == two.report()                        # summed over the batches
+    assert one.report() == two.report()                  # summed over the batches
+    report = summarize(one.report(), 100)
     assert report["qp_constrained_fraction"] > 0.3 and report["qp_unconverged"] == 0
     assert report["qp_iterations_max"] >= 2
 

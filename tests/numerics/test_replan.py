@@ -65,7 +65,7 @@ def test_a_trigger_that_never_fires_is_the_rom_lqg(setup):
     plain = run(s, LQGController(s["A"], s["B"], s["C"], s["L"], s["K"]))
     never = run(s, controller(s, threshold=1e300))
     np.testing.assert_allclose(never.cost, plain.cost, rtol=1e-12)
-    assert never.extras["replans_mean"] == 0.0
+    assert never.extras["replans"] == 0
 
 
 def test_a_replan_solves_the_linear_quadratic_problem_from_the_estimate(setup):
@@ -102,7 +102,7 @@ def test_replanning_lowers_the_cost_when_the_plan_misses_the_target(setup):
     s = setup
     plain = run(s, LQGController(s["A"], s["B"], s["C"], s["L"], s["K"]))
     replan = run(s, controller(s, threshold=1e-3, max_replans=2, min_gap=5))
-    assert 0 < replan.extras["replans_mean"] <= 2
+    assert 0 < replan.extras["replans"] <= 2 * 100
     assert replan.cost.mean() < 0.9 * plain.cost.mean()
 
 
@@ -110,6 +110,6 @@ def test_replans_do_not_depend_on_the_batch(setup):
     s = setup
     a = run(s, controller(s, trigger="innovation", threshold=0.3, min_gap=4), runs=100, batch=100)
     b = run(s, controller(s, trigger="innovation", threshold=0.3, min_gap=4), runs=100, batch=50)
-    assert a.extras["replans_mean"] > 0
+    assert a.extras["replans"] > 0
     np.testing.assert_array_equal(a.cost, b.cost)
-    assert a.extras["replans_mean"] == b.extras["replans_mean"]
+    assert a.extras["replans"] == b.extras["replans"]
