@@ -22,14 +22,20 @@ identify:
   q: 15
   order: auto
   rank_tol: 1.0e-8
+  # Identify the field too: z = 10 POD coefficients of the experiments' snapshots, weighed in
+  # the LQR by the task's own state weight (the filter still reads the 5 sensors only). null =
+  # the paper's sensors-only ROM.
+  performance_outputs: {kind: pod, modes: 10}
 design:
-  # The task weighs the mean square of all n_x states (weight 1 over the hold window) and
-  # 0.01 ||u||^2; the ROM sees n_y sensors, so Q_y = 1/n_y per sensor and R = 0.01 carry the
-  # task's own weights to the outputs (the oracle uses the same R).
-  output_weight: 0.2
+  # The task weighs the mean square of all n_x states (0.01 before the hold window, 1 in it) and
+  # 0.01 ||u||^2. The performance outputs carry that weight to the ROM exactly, so the sensors
+  # get none (output_weight 0). Without performance outputs (the paper's ROM), use
+  # output_weight = terminal_weight = 1/n_y = 0.2 and weight_schedule: task.
+  output_weight: 0.0
   control_weight: 0.01
-  terminal_weight: 0.2
+  terminal_weight: 0.0
 evaluate:
   runs: 1000
   seed: 1
-  controllers: [closed_loop, open_loop, oracle]
+  controllers: [closed_loop, mpc, open_loop, oracle]
+  # saturate: auto (the default) clips the heaters to [0, 20]; false = the paper's heaters that can cool

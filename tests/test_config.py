@@ -56,7 +56,7 @@ def test_shipped_configs_load():
     paper = load_config(CONFIGS / "heat1d_paper.yaml")
     assert paper.model.name == "heat1d" and paper.horizon.steps == 250
     assert paper.noise.initial_cov == 1.0 and paper.evaluate.runs == 1000
-    assert paper.evaluate.controllers == ["closed_loop", "open_loop", "oracle"]
+    assert paper.evaluate.controllers == ["closed_loop", "mpc", "open_loop", "oracle"]
     smoke = load_config(CONFIGS / "heat1d_smoke.yaml")
     assert smoke.model.params == {"n": 20} and smoke.horizon.steps == 40
     assert (smoke.identify.p, smoke.identify.q) == (6, 6) and smoke.cost.hold_start == 6.0

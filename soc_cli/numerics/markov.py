@@ -10,15 +10,28 @@ An experiment with its impulse at ``j`` equals the nominal before ``j``: it join
 ``j`` with a copy of the nominal state, so the experiments cost ``n_u sum_j (K - j)`` state-steps
 instead of ``n_u N K``. The rollouts run ``K = N + p - 1`` steps, past the horizon with the
 last control held, so that the Hankel matrices near ``k = N`` are complete.
+
+The experiments can also report their state deviations (``on_states``): the POD snapshots of
+the performance outputs, and, with :class:`StateProjection`, the generalized Markov parameters
+of ``z_k = U' (x_k - xbar_k)`` for a basis ``U`` (DESIGN.md, ``identify.performance_outputs``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
-__all__ = ["MarkovExperiments", "impulse_experiments"]
+from .pod import OVERSAMPLE, SKETCH_KEY, PODBasis, RangeSketch, ritz_pod
+
+__all__ = ["MarkovExperiments", "PerformanceExperiments", "StateProjection", "impulse_experiments",
+           "performance_experiments"]
+
+# on_states(k, j, i, D): at output time k, the experiments with impulses at times j (b,) on
+# channels i (b,) report D (b, n_x) = sign (x_k - xbar_k) / eps, their one-sided estimates of
+# dx_k / du_j[:, i] (xbar: the nominal of their chunk, as for the outputs).
+StateSink = Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]
 
 
 @dataclass
@@ -40,7 +53,8 @@ class MarkovExperiments:
 
 
 def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, central: bool = False,
-                        max_rollouts: int = 100_000, max_lag: int | None = None) -> MarkovExperiments:
+                        max_rollouts: int = 100_000, max_lag: int | None = None,
+                        on_states: StateSink | None = None) -> MarkovExperiments:
     """Run the impulse experiments around a nominal control.
 
     Parameters
@@ -63,6 +77,11 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     max_lag : int or None
         Measure lags ``k - j - 1 <= max_lag`` only: each experiment runs ``max_lag + 1``
         steps past its impulse (``markov[k, j]`` stays zero beyond). None: every lag up to K.
+    on_states : callable or None
+        ``on_states(k, j, i, D)`` after every step, for the experiments measured at output
+        time ``k``: impulse times ``j`` (b,), channels ``i`` (b,) and their state deviations
+        ``D = sign (x_k - xbar_k) / eps`` (b, n_x) (central: each sign reports its own; their
+        mean is the central estimate). None (default): states are not reported.
     """
     N, n_u = u.shape
     if K < N:
@@ -118,6 +137,9 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
             Y = model.observe(Xk)
             Y0[k + 1] = Y[0]
             resp[k + 1, first:active] = Y[1:]
+            if on_states is not None:
+                e = sel[first:active]
+                on_states(k + 1, jj[e], ii[e], (Xk[1:] - Xk[0]) * (sign[e] / eps)[:, None])
         # h_{k,j}[:, i] for j < k <= last: difference against this chunk's own nominal (or the
         # mirror experiment).
         ks = np.arange(K + 1)[:, None]
@@ -129,3 +151,103 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
             d = (resp[:, cols] - Y0[:, None, :]) * measured[:, cols, None]
             markov[:, start[cols], :, ii[sel[cols]]] += np.moveaxis(d, 1, 0) * (s / (eps * len(signs)))
     return MarkovExperiments(markov, y_nom, steps)
+
+
+class StateProjection:
+    """Generalized Markov parameters of ``z_k = U' (x_k - xbar_k)``, as an ``on_states`` sink.
+
+    ``markov[k, j] = U' dx_k / du_j`` (K+1, N, r_z, n_u), measured on the same entries as the
+    outputs' (zero for ``j >= k`` and beyond ``max_lag``); with ``central`` the two signs'
+    reports are averaged. ``energy`` is ``sum ||dx_k / du_j[:, i]||^2`` over the snapshots
+    (central: the mean of the two signs' energies, an upper bound on the central estimates').
+
+    Parameters
+    ----------
+    U : (n_x, r_z) array
+        The basis (orthonormal for POD coefficients; any matrix works).
+    K, N, n_u : int
+        Last output time, horizon and inputs of the experiments.
+    central : bool
+        Whether the experiments use central differences.
+    """
+
+    def __init__(self, U: np.ndarray, K: int, N: int, n_u: int, central: bool = False) -> None:
+        self.U = np.asarray(U, dtype=float)
+        if self.U.ndim != 2:
+            raise ValueError(f"StateProjection: U must have shape (n_x, r_z), found {self.U.shape}")
+        # Stored (K+1, N, n_u, r_z): one snapshot's coordinates are contiguous.
+        self._z = np.zeros((K + 1, N, n_u, self.U.shape[1]))
+        self._central = central
+        self.energy = 0.0
+
+    @property
+    def markov(self) -> np.ndarray:
+        """(K+1, N, r_z, n_u) view."""
+        return np.moveaxis(self._z, 3, 2)
+
+    def snapshots(self) -> np.ndarray:
+        """The measured snapshots' coordinates ``U' dx_k / du_j[:, i]``, ``(M, r_z)`` (zero rows,
+        the unmeasured entries, left out)."""
+        P = self._z.reshape(-1, self._z.shape[-1])
+        return P[np.any(P != 0, axis=1)]
+
+    def rotated(self, V: np.ndarray) -> np.ndarray:
+        """The Markov parameters of ``V' z``, ``(K+1, N, V.shape[1], n_u)`` (contiguous)."""
+        return np.ascontiguousarray(np.moveaxis(np.tensordot(self._z, V, axes=([3], [0])), 3, 2))
+
+    def __call__(self, k: int, j: np.ndarray, i: np.ndarray, D: np.ndarray) -> None:
+        share = 0.5 if self._central else 1.0
+        Z = (D @ self.U) * share
+        self.energy += share * float(np.einsum("ij,ij->", D, D))
+        if self._central:   # both signs of one (j, i) arrive in the same call
+            np.add.at(self._z, (k, j, i), Z)
+        else:
+            self._z[k, j, i] += Z
+
+
+@dataclass
+class PerformanceExperiments:
+    """Result of :func:`performance_experiments`: the outputs' experiments and the POD outputs'.
+
+    Attributes
+    ----------
+    outputs : MarkovExperiments
+        As from :func:`impulse_experiments` (``model_steps`` counts both passes).
+    markov_z : (K+1, N, r_z, n_u) array
+        Generalized Markov parameters of ``z_k = U' (x_k - xbar_k)``.
+    pod : PODBasis
+        ``U = pod.U`` (n_x, r_z), its singular values and energy shares.
+    """
+
+    outputs: MarkovExperiments
+    markov_z: np.ndarray
+    pod: PODBasis
+
+
+def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, modes: int,
+                            oversample: int = OVERSAMPLE, key: int = SKETCH_KEY, central: bool = False,
+                            max_rollouts: int = 100_000, max_lag: int | None = None) -> PerformanceExperiments:
+    """The impulse experiments twice: the POD of their state deviations, then its coefficients.
+
+    Pass 1 is :func:`impulse_experiments` with a :class:`~.pod.RangeSketch` of the snapshots
+    ``(x_k^{(j,i)} - xbar_k) / eps`` (every measured ``k, j, i``); pass 2 replays the same
+    experiments and projects each snapshot on the sketch's basis ``Q`` (:class:`StateProjection`);
+    the Rayleigh-Ritz step (:func:`~.pod.ritz_pod`) turns those coordinates into the POD modes
+    ``U = Q V`` and the generalized Markov parameters of ``z = U' dx``, ``V' Q' dx / eps``: exact
+    projections, so ``markov_z`` carries only the experiments' own round-off. Costs twice the
+    experiments' model steps. Parameters as :func:`impulse_experiments`, plus ``modes`` (r_z),
+    the sketch's ``oversample`` columns and its ``key``.
+    """
+    N, n_u = u.shape
+    sketch = RangeSketch(model.n_x, modes + oversample, key)
+    first = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
+                                max_lag=max_lag, on_states=sketch)
+    Q = sketch.basis()
+    del sketch   # its n_x x l sketch: Q alone is kept through pass 2
+    proj = StateProjection(Q, K, N, n_u, central)
+    second = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
+                                 max_lag=max_lag, on_states=proj)
+    pod = ritz_pod(Q, proj.snapshots(), modes, proj.energy)
+    markov_z = proj.rotated(pod.V)
+    outputs = MarkovExperiments(first.markov, first.y_nominal, first.model_steps + second.model_steps)
+    return PerformanceExperiments(outputs, markov_z, pod)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import operator
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -37,6 +38,7 @@ __all__ = [
     "roundoff_floor",
     "select_order",
     "tvera",
+    "tvera_stacked",
 ]
 
 
@@ -366,6 +368,67 @@ def tvera(
             "kept (raise rank_tol or use the round-off floor)"
         )
     return Realization(A=A, B=B, C=C, order=n, singular_values=s)
+
+
+def tvera_stacked(
+    blocks: Sequence[np.ndarray],
+    N: int,
+    p: int,
+    q: int,
+    rank_tol: float = 1e-8,
+    floors: Sequence[float] | None = None,
+    order: int | None = None,
+) -> tuple[Realization, np.ndarray]:
+    """TV-ERA on several output blocks at once, ``[h_1; h_2; ...]``, each of equal weight.
+
+    One ROM ``(A, B)`` serves all blocks, with one ``C`` row block per output block (the
+    identify stage's sensors ``y`` and performance outputs ``z``). Each block is divided by its
+    Frobenius norm over the entries TV-ERA reads (``k <= N + p - 1``, ``j < min(k, N)``), so that
+    every block carries the same total energy in the Hankel matrices and neither the sensors
+    nor the field dominates their SVD whatever the units or the number of rows; :func:`tvera`
+    runs on the scaled stack and the rows of ``C`` are scaled back. Since the realization of
+    ``D h`` is ``(A, B, D C)``, the unscaled ``C`` reproduces each block's own Markov parameters.
+
+    Parameters
+    ----------
+    blocks : sequence of ndarray, shapes (K+1, N', n_b, n_u)
+        Markov parameters of each output block (same ``K``, ``N'``, ``n_u``).
+    N, p, q, rank_tol, order
+        As :func:`tvera`.
+    floors : sequence of float, optional
+        Each block's own round-off floor (:func:`roundoff_floor` with its ``n_b``); the scaled
+        stack's floor is ``sqrt(sum_b (floor_b / scale_b)^2)``, the Frobenius bound of the
+        scaled entries' round-off. None: no floor.
+
+    Returns
+    -------
+    realization : Realization
+        ``C`` (N+1, sum_b n_b, r) of the unscaled stacked outputs (block ``b`` is rows
+        ``sum_{c<b} n_c`` onward); ``singular_values`` are the scaled stack's.
+    scales : ndarray, shape (n_blocks,)
+        The Frobenius norms the blocks were divided by (1 for an all-zero block).
+    """
+    N = _positive_int("tvera_stacked", "N", N)
+    p = _positive_int("tvera_stacked", "p", p)
+    if not blocks:
+        raise ValueError("tvera_stacked: blocks must hold at least one block")
+    hs = [_check_markov("tvera_stacked", b, N, p, rows_needed=N + p) for b in blocks]
+    if len({h.shape[:2] + h.shape[3:] for h in hs}) != 1:
+        raise ValueError(
+            "tvera_stacked: blocks must agree on K+1, N' and n_u (axes 0, 1, 3), found shapes "
+            + ", ".join(str(h.shape) for h in hs)
+        )
+    if floors is not None and len(floors) != len(hs):
+        raise ValueError(f"tvera_stacked: floors must have one entry per block ({len(hs)}), found {len(floors)}")
+    below = np.tril(np.ones((N + p, N), dtype=bool), k=-1)
+    scales = np.array([np.linalg.norm(h[: N + p, :N][below]) for h in hs])
+    scales = np.where(np.isfinite(scales) & (scales > 0), scales, 1.0)
+    floor = 0.0 if floors is None else float(np.sqrt(sum((f / s) ** 2 for f, s in zip(floors, scales))))
+    stacked = np.concatenate([h[: N + p, :N] / s for h, s in zip(hs, scales)], axis=2)
+    rz = tvera(stacked, N, p, q, rank_tol=rank_tol, floor=floor, order=order)
+    row_scale = np.concatenate([np.full(h.shape[2], s) for h, s in zip(hs, scales)])
+    C = rz.C * row_scale[None, :, None]
+    return Realization(A=rz.A, B=rz.B, C=C, order=rz.order, singular_values=rz.singular_values), scales
 
 
 def _svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -90,6 +90,10 @@ def _what_was_done(run: Run) -> list[str]:
         "4. **Evaluate**: the resulting LQG feedback around the nominal is run with noise on the true simulator"
         + (f" and compared with {', '.join(others)}." if others else "."),
         "",
+        "The controllers:",
+        "",
+        *[f"- {run.label(c)} (`{c}`): {CONTROLLERS[c].summary}." for c in run.controllers if c in CONTROLLERS],
+        "",
     ]
 
 

@@ -107,7 +107,7 @@ def _compute(ctx: StageContext) -> StageResult:
     shared = ControllerInputs(
         model=model, x_nom=x_nom, u_nom=u_nom, y_nom=y_nom,
         rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C", "C_z", "pod_basis") if k in rom.arrays},
-        gains={k: np.asarray(gains[k], float) for k in ("L", "K", "S", "Q") if k in gains.arrays},
+        gains={k: np.asarray(gains[k], float) for k in ("L", "K", "S", "P", "Q") if k in gains.arrays},
         state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
         bounds=bounds, cost=cost, settings=ev,
     )

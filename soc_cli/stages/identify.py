@@ -9,8 +9,9 @@ import numpy as np
 from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
-from ..numerics.markov import impulse_experiments
-from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera
+from ..numerics.markov import impulse_experiments, performance_experiments
+from ..numerics.pod import SKETCH_KEY
+from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera, tvera_stacked
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
 from .problem import Problem
@@ -40,11 +41,18 @@ def check(cfg: Config, problem: Problem) -> None:
     ident = cfg.identify
     model = problem.model
     N = cfg.horizon.steps
-    limit = min(ident.p * model.n_y, ident.q * model.n_u)
+    perf = ident.performance_outputs
+    if perf is not None and perf.modes > model.n_x:
+        raise ConfigError(
+            f"identify.performance_outputs.modes: {perf.modes} POD modes of a field of n_x = {model.n_x} states; "
+            f"at most {model.n_x}"
+        )
+    n_out, rows = (model.n_y, "n_y") if perf is None else (model.n_y + perf.modes, "(n_y + modes)")
+    limit = min(ident.p * n_out, ident.q * model.n_u)
     if ident.order != "auto" and ident.order > limit:
         raise ConfigError(
             f"identify.order: {ident.order} is above what the Hankel blocks allow, "
-            f"min(p n_y, q n_u) = min({ident.p}*{model.n_y}, {ident.q}*{model.n_u}) = {limit}; lower it or raise p, q"
+            f"min(p {rows}, q n_u) = min({ident.p}*{n_out}, {ident.q}*{model.n_u}) = {limit}; lower it or raise p, q"
         )
     if ident.q > N:
         raise ConfigError(f"identify.q: must not exceed horizon.steps = {N}, got {ident.q}")
@@ -68,18 +76,32 @@ def _compute(ctx: StageContext) -> StageResult:
     n_experiments = model.n_u * N * (2 if ident.difference == "central" else 1)
     note.update(0, f"{n_experiments} impulse experiments")
     max_lag = resolve_max_lag(cfg)
-    exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K,
-                              central=ident.difference == "central",
-                              max_rollouts=batch_limit(ident.batch_size, model.n_x, "identify.batch_size"),
-                              max_lag=max_lag)
+    central = ident.difference == "central"
+    rollouts = batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
+    perf = ident.performance_outputs
+    if perf is None:
+        exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K, central=central,
+                                  max_rollouts=rollouts, max_lag=max_lag)
+    else:
+        note.update(0, f"{n_experiments} impulse experiments, twice (POD of the field, then its {perf.modes} modes)")
+        pe = performance_experiments(model, model.initial_state(), u, ident.impulse, K, perf.modes,
+                                     central=central, max_rollouts=rollouts, max_lag=max_lag)
+        exp = pe.outputs
     y_scale = float(np.abs(exp.y_nominal).max())
     floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u)
     note.update(1, "time-varying ERA")
+    cap = None if ident.order == "auto" else ident.order
+    extra_data: dict = {}
+    extra_attrs: dict = {}
     with naming(_KEYS):
-        rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor,
-                   order=None if ident.order == "auto" else ident.order)
+        if perf is None:
+            rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor, order=cap)
+            C = rz.C
+        else:
+            x_scale = float(np.abs(np.asarray(nominal["x"])).max())
+            rz, C, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag)
     markov = exp.markov[: N + 1]
-    err = markov_rel_error(rom_markov(rz.A, rz.B, rz.C), markov, N, max_lag)
+    err = markov_rel_error(rom_markov(rz.A, rz.B, C), markov, N, max_lag)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
     note.close()
     if ident.max_markov_error is not None and not err <= ident.max_markov_error:
@@ -94,10 +116,11 @@ def _compute(ctx: StageContext) -> StageResult:
         "markov": (markov, "time,time,output,input"),
         "A": (rz.A, "time,rom,rom"),
         "B": (rz.B, "time,rom,input"),
-        "C": (rz.C, "time,output,rom"),
+        "C": (C, "time,output,rom"),
         "order": (rz.order.astype(np.int64), "time"),
         "singular_values": (rz.singular_values, "time,index"),
         "y_nominal": (exp.y_nominal, "time,output"),
+        **extra_data,
     }
     attrs = {
         "p": ident.p, "q": ident.q, "impulse": ident.impulse, "difference": ident.difference,
@@ -106,15 +129,58 @@ def _compute(ctx: StageContext) -> StageResult:
         "experiment_horizon": K,
         # the largest lag measured (every lag: K - 1); markov[k, j] is zero beyond it
         "max_lag": int(K - 1 if max_lag is None else max_lag), "max_lag_setting": str(ident.max_lag),
+        **extra_attrs,
     }
     path = write_artifact(ctx.path, "rom", datasets, attrs, ctx.provenance(None))
     how = f"auto, rank_tol {ident.rank_tol:g}" if ident.order == "auto" else f"cap {ident.order}"
     lags = "every lag" if max_lag is None else f"lags <= {max_lag}"
+    if perf is not None:
+        how += (f"; outputs [y; z], z = {extra_attrs['pod_modes']} POD modes, "
+                f"z Markov error {extra_attrs['markov_z_rel_error']:.2e}")
     summary = (
         f"identify: {n_experiments} impulse experiments ({lags}, {exp.model_steps:,} model steps), "
         f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
     )
     return StageResult(path, summary, seconds)
+
+
+def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None):
+    """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM, its sensor
+    rows ``C``, the stacked floor, and rom.h5's extra datasets and attributes.
+
+    Each block is scaled by its Frobenius norm (:func:`~..numerics.tvera.tvera_stacked`), so
+    the n_y sensors and the r_z field modes weigh alike in the Hankel SVD. The z block's round-off
+    floor is :func:`roundoff_floor` with ``max |x_nominal|`` for ``max |y|``: a coefficient
+    ``u' dx`` of a unit vector ``u`` carries about the round-off of one state's difference.
+    """
+    ident = cfg.identify
+    N, n_y = cfg.horizon.steps, exp.y_nominal.shape[1]
+    pod = pe.pod
+    r_z = pod.U.shape[1]
+    if r_z == 0:
+        raise NumericalError("identify: the impulse experiments move no state (POD of an all-zero field); "
+                             "check the impulse size, or drop identify.performance_outputs")
+    floor_z = roundoff_floor(x_scale, ident.impulse, ident.p, ident.q, r_z, exp.markov.shape[3])
+    rz, scales = tvera_stacked([exp.markov, pe.markov_z], N, ident.p, ident.q, rank_tol=ident.rank_tol,
+                               floors=[floor_y, floor_z], order=cap)
+    C, C_z = rz.C[:, :n_y], rz.C[:, n_y:]
+    err_z = markov_rel_error(rom_markov(rz.A, rz.B, C_z), pe.markov_z[: N + 1], N, max_lag)
+    floor = float(np.sqrt((floor_y / scales[0]) ** 2 + (floor_z / scales[1]) ** 2))
+    data = {
+        "C_z": (np.ascontiguousarray(C_z), "time,performance,rom"),
+        "pod_basis": (pod.U, "state,performance"),
+        "pod_singular_values": (pod.s, "performance"),
+    }
+    attrs = {
+        "performance_outputs": ident.performance_outputs.kind, "pod_modes": int(r_z),
+        "pod_modes_setting": int(ident.performance_outputs.modes),
+        "pod_energy_captured": pod.captured, "pod_energy_outside_sketch": pod.outside,
+        "pod_sketch_columns": int(pod.V.shape[0]), "pod_sketch_key": SKETCH_KEY,
+        "output_scale_y": float(scales[0]), "output_scale_z": float(scales[1]),
+        "roundoff_floor_y": floor_y, "roundoff_floor_z": floor_z,
+        "markov_z_rel_error": err_z,
+    }
+    return rz, C, floor, data, attrs
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,

@@ -13,6 +13,7 @@ from soc_cli.numerics.tvera import (
     roundoff_floor,
     select_order,
     tvera,
+    tvera_stacked,
 )
 
 N, P, Q = 60, 6, 6
@@ -185,6 +186,74 @@ def test_order_cap_truncation_reduces_error_monotonically(hidden):
         np.testing.assert_array_equal(rom.order, np.minimum([0, 2, 4] + [6] * (N - 2), cap))
         errors[cap] = markov_rel_error(rom_markov(rom.A, rom.B, rom.C), hidden["markov"], N)
     assert errors[6] < 1e-8 < errors[4] < errors[2]
+
+
+# --- stacked output blocks (performance outputs) ----------------------------------------
+
+
+@pytest.fixture(scope="session")
+def with_z(hidden):
+    """The hidden system with 3 more outputs z_k = G_k x6_k on its minimal part (x6 = (T' x)[:6]):
+    the stacked [y; z] has the same minimal order 6."""
+    rng = np.random.default_rng(9)
+    A6, B6, C6 = hidden["minimal"]
+    G0, G1 = rng.standard_normal((3, N_MIN)), rng.standard_normal((3, N_MIN))
+    G = np.stack([G0 + 0.3 * np.sin(0.05 * k) * G1 for k in range(C6.shape[0])])
+    return _markov_truth(A6, B6, G)[:, :N], _markov_truth(A6, B6, C6)[:, :N]
+
+
+@pytest.mark.parametrize("z_scale", [1.0, 1e-6, 1e6])
+def test_stacked_blocks_share_one_rom_whatever_their_units(with_z, z_scale):
+    h_z, h_y = with_z
+    rz, scales = tvera_stacked([h_y, z_scale * h_z], N, P, Q)
+    assert rz.C.shape == (N + 1, N_Y + 3, N_MIN)
+    expected = np.full(N + 1, N_MIN)
+    expected[:3] = [0, N_U, 2 * N_U]
+    np.testing.assert_array_equal(rz.order, expected)
+    h = rom_markov(rz.A, rz.B, rz.C)
+    below = _below_diagonal(N + 1, N)
+    for rows, truth in ((slice(0, N_Y), h_y), (slice(N_Y, None), z_scale * h_z)):
+        truth = truth[: N + 1]
+        np.testing.assert_allclose(h[:, :, rows][below], truth[below], rtol=0, atol=1e-8 * np.abs(truth).max())
+    # the Frobenius norms of the blocks over what TV-ERA reads
+    read = _below_diagonal(N + P, N)
+    np.testing.assert_allclose(scales, [np.linalg.norm(h_y[: N + P][read]),
+                                        z_scale * np.linalg.norm(h_z[: N + P][read])], rtol=1e-12)
+    # the scaled Hankel matrices, hence A and B and the singular values, do not see z's units
+    ref, _ = tvera_stacked([h_y, h_z], N, P, Q)
+    np.testing.assert_allclose(rz.singular_values, ref.singular_values, rtol=1e-10, atol=1e-14)
+
+
+def test_a_weak_block_is_not_drowned_by_a_strong_one(hidden):
+    """z sees 2 states that y does not, at 1e-9 of y's size. Stacked unscaled, their Hankel
+    directions fall below rank_tol and z is lost; scaled, both blocks keep their states."""
+    A6, B6, C6 = hidden["minimal"]
+    rng = np.random.default_rng(4)
+    K = A6.shape[0]
+    A = np.zeros((K, 8, 8))
+    A[:, :6, :6] = A6
+    A[:, 6:, 6:] = 0.7 * _rot(0.5)
+    B = np.concatenate([B6, np.broadcast_to(rng.standard_normal((2, N_U)), (K, 2, N_U))], axis=1)
+    C_y = np.concatenate([C6, np.zeros((K + 1, N_Y, 2))], axis=2)
+    C_z = np.concatenate([np.zeros((K + 1, 3, 6)), np.broadcast_to(rng.standard_normal((3, 2)), (K + 1, 3, 2))], axis=2)
+    h_y = _markov_truth(A, B, C_y)[:, :N]
+    h_z = 1e-9 * _markov_truth(A, B, C_z)[:, :N]
+    plain = tvera(np.concatenate([h_y, h_z], axis=2), N, P, Q)
+    assert plain.order.max() == 6
+    assert markov_rel_error(rom_markov(plain.A, plain.B, plain.C[:, N_Y:]), h_z, N) > 0.5
+    rz, _ = tvera_stacked([h_y, h_z], N, P, Q)
+    assert rz.order.max() == 8
+    h = rom_markov(rz.A, rz.B, rz.C)
+    assert markov_rel_error(h[:, :, :N_Y], h_y, N) < 1e-8
+    assert markov_rel_error(h[:, :, N_Y:], h_z, N) < 1e-8
+
+
+def test_stacked_blocks_must_agree_on_time_and_inputs(with_z):
+    h_z, h_y = with_z
+    with pytest.raises(ValueError, match="blocks must agree"):
+        tvera_stacked([h_y, h_z[..., :1]], N, P, Q)
+    with pytest.raises(ValueError, match="floors"):
+        tvera_stacked([h_y, h_z], N, P, Q, floors=[0.0])
 
 
 # --- round-off floor -----------------------------------------------------------------------
