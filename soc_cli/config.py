@@ -328,8 +328,18 @@ def _key_path(loc: tuple) -> tuple[list[str], type[BaseModel] | None]:
         path.append(str(part))
         field = current.model_fields.get(str(part))
         annotation = field.annotation if field is not None else None
-        current = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+        current = _section_type(annotation)
     return path, holder
+
+
+def _section_type(annotation: Any) -> type[BaseModel] | None:
+    """The config section class behind a field's annotation (also inside ``Section | None``)."""
+    import typing
+
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    members = [a for a in typing.get_args(annotation) if isinstance(a, type) and issubclass(a, BaseModel)]
+    return members[0] if len(members) == 1 else None
 
 
 def _most_specific(errors: list[dict]) -> dict:
