@@ -41,7 +41,13 @@ STAGES = ("optimize", "identify", "design", "evaluate")
 
 # (name, base config, changes, target wall seconds of the whole pipeline, target peak RSS bytes)
 CASES = {
-    "paper": ("configs/heat1d_paper.yaml", {}, 10.0, None),
+    # The default config: performance outputs (identify runs its experiments twice) and mpc.
+    "paper": ("configs/heat1d_paper.yaml", {}, 20.0, None),
+    # The paper's own method (sensor-weighted ROM, no mpc): issue 9's 10 s target.
+    "paper_sensors": ("configs/heat1d_paper.yaml",
+                      {"identify": {"performance_outputs": None},
+                       "design": {"output_weight": 0.2, "terminal_weight": 0.2},
+                       "evaluate": {"controllers": ["closed_loop", "open_loop", "oracle"]}}, 10.0, None),
     "heat1d_1000": ("configs/heat1d_paper.yaml",
                     {"model": {"params": {"n": 1000}}, "evaluate": {"runs": 200, "controllers": ["closed_loop", "open_loop"]}},
                     30.0, None),
@@ -89,7 +95,8 @@ def bench_pipeline(name: str) -> dict:
         "target_seconds": target_s, "met_time": wall <= target_s, "peak_rss_bytes": peak,
         "target_rss_bytes": target_rss, "met_rss": None if target_rss is None else peak <= target_rss,
         "stages": stages,
-        "controllers": {k: {m: v.get(m) for m in ("expected_cost", "in_band_fraction", "rms_error")}
+        "controllers": {k: {m: v.get(m) for m in ("expected_cost", "in_band_fraction", "rms_error",
+                                                  "saturated_fraction", "seconds")}
                         for k, v in summary["controllers"].items()},
         "rom_order": summary["rom"]["order"],
     }

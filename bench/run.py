@@ -184,6 +184,7 @@ def main() -> None:
             lambda: bench_enkf(100_000, 20, 5),
             lambda: pipeline.bench_optimizers(),
             lambda: pipeline.bench_pipeline("paper"),
+            lambda: pipeline.bench_pipeline("paper_sensors"),
             lambda: pipeline.bench_pipeline("heat1d_1000"),
             lambda: pipeline.bench_pipeline("heat2d_100"),
         ]
