@@ -8,7 +8,7 @@ RUN    := runs/$(basename $(notdir $(CONFIG)))
 SMOKE  := configs/heat1d_smoke.yaml
 SMOKE_RUN := runs/heat1d_smoke
 
-.PHONY: run smoke test test-paper bench bench-huge install dev clean
+.PHONY: run smoke test test-paper bench bench-huge install dev clean examples
 
 # --- environments -------------------------------------------------------------------------
 $(BIN)/python:
@@ -44,6 +44,11 @@ run: $(RUN)/evaluation.h5
 
 smoke: $(VENV)/.installed
 	$(MAKE) run CONFIG=$(SMOKE)
+
+# --- example simulators in other languages (README "Bring your own simulator") -----------------
+examples:
+	@command -v $(CC) >/dev/null || { echo "make examples: no C compiler ($(CC)) found"; exit 1; }
+	$(MAKE) -C examples/heat1d_c
 
 # --- checks ----------------------------------------------------------------------------------
 test: $(VENV)/.installed-dev

@@ -26,6 +26,7 @@ from pydantic import (
     StrictBool,
     ValidationError,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
@@ -56,15 +57,27 @@ class _Section(BaseModel):
 
 
 class ModelSection(_Section):
+    """Where the model comes from: exactly one of ``name``, ``factory`` or ``command``.
+
+    ``command`` runs a simulator as a child process over the stdin/stdout protocol of
+    :mod:`soc_cli.models.subprocess`; ``timeout_s`` (command only; null = 60 s) bounds the wait
+    for each of its replies. None of the three given: the built-in heat1d.
+    """
+
     name: str | None = None
     factory: str | None = None
+    command: list[str] | None = None
     params: dict[str, Any] = Field(default_factory=dict)
+    timeout_s: PosFloat | None = None
 
     @model_validator(mode="after")
     def _one_source(self) -> "ModelSection":
-        if self.name is not None and self.factory is not None:
-            raise ValueError("give either 'name' or 'factory', not both")
-        if self.name is None and self.factory is None:
+        given = [key for key in ("name", "factory", "command") if getattr(self, key) is not None]
+        if len(given) > 1:
+            raise ValueError(f"give one of 'name', 'factory' or 'command', not {' and '.join(given)}")
+        if self.timeout_s is not None and self.command is None:
+            raise ValueError("'timeout_s' applies to a simulator run by 'command' only")
+        if not given:
             object.__setattr__(self, "name", "heat1d")
         return self
 
@@ -74,6 +87,23 @@ class ModelSection(_Section):
         if v is not None and (":" not in v or not all(v.rpartition(":")[::2])):
             raise ValueError("must look like 'package.module:callable' or 'path/to/file.py:callable'")
         return v
+
+    @field_validator("command")
+    @classmethod
+    def _command_form(cls, v: list[str] | None) -> list[str] | None:
+        if v is not None and (not v or not all(arg.strip() for arg in v)):
+            raise ValueError("must be a non-empty list of non-empty strings: the program, then its arguments")
+        return v
+
+    @model_serializer(mode="wrap")
+    def _drop_unset_command(self, handler: Any) -> dict[str, Any]:
+        # A section without a command dumps (and hashes) as it did before command existed, so
+        # artifacts made before it stay fresh.
+        data = handler(self)
+        for key in ("command", "timeout_s"):
+            if data.get(key) is None:
+                data.pop(key, None)
+        return data
 
 
 class HorizonSection(_Section):

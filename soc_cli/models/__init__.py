@@ -29,7 +29,15 @@ Model sources
     directory is first on ``sys.path`` while it is imported and the factory called, so it can
     import its sibling modules.
 
-Either way ``callable(**params)`` must return a model. Without ``base_dir`` (a spec that comes
+``{"command": ["program", "arg", ...], "params": {...}, "timeout_s": 60}``
+    A simulator in any language, run as a child process that speaks the stdin/stdout protocol
+    of :mod:`soc_cli.models.subprocess` (``params`` go to it as JSON in the handshake). A
+    program named with a path is resolved against the config's directory, a bare name on
+    ``PATH``; the child runs in the config's directory.
+``{"name": "controlgym", "params": {"env": ID, ...}}``
+    A controlgym environment as a black box (:mod:`soc_cli.models.controlgym`; optional extra).
+
+A factory's ``callable(**params)`` must return a model. Without ``base_dir`` (a spec that comes
 from no config file) the search is the installed packages, then the working directory.
 
 Errors
@@ -59,11 +67,13 @@ import numpy as np
 
 from ..errors import ModelError
 from .checked import CheckedModel
+from .controlgym import make_controlgym
 from .heat1d import Heat1D
 from .heat2d import Heat2D
 from .loading import load_factory
+from .subprocess import SubprocessModel
 
-__all__ = ["Model", "CheckedModel", "build_model", "BUILTIN_MODELS"]
+__all__ = ["Model", "CheckedModel", "build_model", "BUILTIN_MODELS", "MODEL_SOURCES", "SubprocessModel"]
 
 
 @runtime_checkable
@@ -80,7 +90,11 @@ class Model(Protocol):
     def observe(self, x: np.ndarray) -> np.ndarray: ...
 
 
-BUILTIN_MODELS: Mapping[str, Callable[..., Any]] = {"heat1d": Heat1D, "heat2d": Heat2D}
+BUILTIN_MODELS: Mapping[str, Callable[..., Any]] = {"heat1d": Heat1D, "heat2d": Heat2D, "controlgym": make_controlgym}
+
+# The keys of a model section that name where the model comes from; exactly one may be given
+# (a section with none of them is the built-in heat1d).
+MODEL_SOURCES = ("name", "factory", "command")
 
 
 def _construct(factory: Callable[..., Any], params: Mapping[str, Any], label: str) -> Any:
@@ -104,11 +118,13 @@ def build_model(spec: Any, base_dir: str | os.PathLike[str] | None = None) -> Ch
     Parameters
     ----------
     spec : ModelSection or mapping
-        ``{"name": "heat1d", "params": {...}}`` for a built-in, or ``{"factory": "pkg.mod:fn"
-        | "path/to/file.py:fn", "params": {...}}`` for a plugin (module docstring).
+        ``{"name": "heat1d", "params": {...}}`` for a built-in, ``{"factory": "pkg.mod:fn"
+        | "path/to/file.py:fn", "params": {...}}`` for a plugin, or ``{"command": [...],
+        "params": {...}, "timeout_s": ...}`` for a simulator in a child process (module docstring).
     base_dir : str or path-like, optional
         The directory of the config file: a factory is looked up there before the working
-        directory. None: the installed packages, then the working directory.
+        directory, and a command's relative program path is resolved (and the child run) there.
+        None: the installed packages, then the working directory.
 
     Returns
     -------
@@ -129,6 +145,15 @@ def build_model(spec: Any, base_dir: str | os.PathLike[str] | None = None) -> Ch
     base = None if base_dir is None else os.path.abspath(os.fspath(base_dir))
     if base is not None and os.path.isfile(base):
         raise ValueError(f"build_model: base_dir must be the config file's directory, got the file {base}")
+    given = [key for key in MODEL_SOURCES if spec.get(key) is not None]
+    if len(given) > 1:
+        raise ModelError(f"model: give one of 'name', 'factory' or 'command', not {' and '.join(given)}")
+    if spec.get("timeout_s") is not None and given != ["command"]:
+        raise ModelError("model.timeout_s: applies to a simulator run by model.command only")
+    if given == ["command"]:
+        command = spec["command"]
+        inner = SubprocessModel(command, params, spec.get("timeout_s"), base)
+        return CheckedModel(inner, " ".join(command), spec=spec, base_dir=base)
     with ExitStack() as stack:  # a plugin's directory stays on sys.path until it is built
         factory_text = spec.get("factory")
         if factory_text:
@@ -137,7 +162,7 @@ def build_model(spec: Any, base_dir: str | os.PathLike[str] | None = None) -> Ch
             name = spec.get("name") or "heat1d"
             if name not in BUILTIN_MODELS:
                 raise ModelError(f"model.name: unknown model {name!r}; built-ins are "
-                                 f"{', '.join(sorted(BUILTIN_MODELS))} (or use model.factory)")
+                                 f"{', '.join(sorted(BUILTIN_MODELS))} (or use model.factory or model.command)")
             factory, label = BUILTIN_MODELS[name], name
         inner = _construct(factory, params, label)
         return CheckedModel(inner, label, spec=spec, base_dir=base)
