@@ -25,6 +25,7 @@ from pydantic import (
     PrivateAttr,
     StrictBool,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_serializer,
     model_validator,
@@ -258,8 +259,43 @@ class EvaluateSection(_Section):
 
 
 class ExecutorSection(_Section):
-    kind: Literal["local"] = "local"
-    address: str | None = None
+    """Where the independent rollouts run (:data:`soc_cli.executors.EXECUTORS`); no stage's
+    freshness hash covers it: where the work ran never changes a result."""
+
+    kind: str = "local"
+    address: str | None = None          # dask: a running scheduler; null = a LocalCluster on 127.0.0.1
+    workers: PosInt | None = None       # processes/dask: worker count; null = this machine's cores
+    chunk: PosInt | Literal["auto"] = "auto"   # rollouts per task; auto = from a quick timing of the model
+
+    @field_validator("kind")
+    @classmethod
+    def _kind(cls, v: str) -> str:
+        from .executors import EXECUTORS
+
+        return _choice(v, list(EXECUTORS), "executor")
+
+    @field_validator("chunk", mode="before")
+    @classmethod
+    def _chunk(cls, v: Any) -> Any:
+        if isinstance(v, bool) or not (v == "auto" or isinstance(v, int)):
+            raise ValueError("must be a positive integer or 'auto'")
+        return v
+
+    @field_validator("address", "workers", "chunk")
+    @classmethod
+    def _fits_kind(cls, v: Any, info: ValidationInfo) -> Any:
+        from .executors import EXECUTORS
+
+        kind = info.data.get("kind")
+        if kind is None or v is None or v == "auto":    # a bad kind is reported as itself; defaults fit any
+            return v
+        if not EXECUTORS[kind].remote:
+            raise ValueError(f"only for kind processes or dask (kind {kind} runs everything in this process)")
+        if info.field_name == "address" and kind != "dask":
+            raise ValueError(f"only for kind dask (the scheduler to connect to), not {kind}")
+        if info.field_name == "workers" and info.data.get("address") is not None:
+            raise ValueError("the cluster behind executor.address has the workers it has; drop workers")
+        return v
 
 
 class Config(_Section):

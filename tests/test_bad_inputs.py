@@ -355,7 +355,11 @@ CASES: list[Case] = [
     C("evaluate-controllers-duplicated", "evaluate", ("evaluate.controllers", "twice"),
       config=setkey("evaluate.controllers", ["closed_loop", "open_loop", "closed_loop"])),
     C("evaluate-controllers-empty", "evaluate", ("evaluate.controllers",), config=setkey("evaluate.controllers", [])),
-    C("executor-kind-dask", "run", ("executor.kind", "dask"), config=setkey("executor.kind", "dask")),
+    C("executor-kind-unknown", "run", ("executor.kind", "did you mean 'dask'"), config=setkey("executor.kind", "dsk")),
+    C("executor-workers-local", "run", ("executor.workers", "only for kind processes or dask"),
+      config=setkey("executor.workers", 2)),
+    C("executor-address-processes", "run", ("executor.address", "only for kind dask"),
+      config=edits(setkey("executor.kind", "processes"), setkey("executor.address", "tcp://127.0.0.1:8786"))),
     C("identify-order-word", "identify", ("identify.order", "max"), config=setkey("identify.order", "max")),
     # --- settings that cannot work together ---------------------------------------------------------
     C("cost-u-lower-above-upper", "optimize", ("cost.u_lower", "cost.u_upper"),

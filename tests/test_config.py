@@ -239,7 +239,7 @@ CHANGES = {
     "identify": {"p": 5},
     "design": {"control_weight": [1.0, 2.0]},
     "evaluate": {"runs": 10},
-    "executor": {"address": "tcp://127.0.0.1:8786"},
+    "executor": {"kind": "dask", "address": "tcp://127.0.0.1:8786", "chunk": 100},
 }
 
 

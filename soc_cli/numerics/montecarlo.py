@@ -6,6 +6,12 @@ same noise realizations (a paired comparison). Runs are batched; statistics over
 accumulated in fixed blocks of runs in run order, so every array is bit-identical whatever the
 batch size (a multiple of the block).
 
+With an executor the runs are cut into chunks of whole blocks (so every run keeps its position
+within the LQG's BLAS tiles, :data:`~.lqg.TILE`), each chunk simulated by a worker with its own
+copy of the controller; a chunk returns its block sums one by one, and this process adds them
+in block order — the very additions of an in-process run, so the statistics are the same bits.
+The controllers' ``report()`` totals of the chunks are merged by :func:`merge_reports`.
+
 Controllers act on deviations from the nominal: ``u_k = u_nominal_k + du_k``,
 ``dy_k = y_k - observe(x_nominal_k)``; process noise ``w ~ N(0, W)`` is added to the control
 before ``step``, measurement noise ``v ~ N(0, V)`` to the output of ``observe``.
@@ -17,13 +23,14 @@ applied command, and the controller is told the applied deviation ``clip(...) - 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import copy
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .lqg import TILE
 
-__all__ = ["RunNoise", "MonteCarloStats", "simulate", "BLOCK"]
+__all__ = ["RunNoise", "MonteCarloStats", "MonteCarloCase", "simulate", "merge_reports", "BLOCK"]
 
 BLOCK = 50  # runs per statistics block (batch sizes are rounded to a multiple of it)
 assert BLOCK % TILE == 0, "batches must keep every run's position within the LQG's BLAS tiles"
@@ -95,15 +102,89 @@ class MonteCarloStats:
         return float(self.saturated.sum() / (self.cost.size * self.saturated.size))
 
 
+@dataclass(frozen=True)
+class MonteCarloCase:
+    """What every run of one controller shares (sent once to each worker): the controller (not
+    yet reset), the nominal, the cost, the noise and the batch size; see :func:`simulate`."""
+
+    controller: object
+    x_nom: np.ndarray
+    u_nom: np.ndarray
+    y_nom: np.ndarray
+    cost: object
+    runs: int
+    seed: int
+    initial_std: np.ndarray
+    W_sqrt: np.ndarray
+    V_sqrt: np.ndarray
+    batch: int
+    bounds: tuple[np.ndarray | None, np.ndarray | None] | None
+
+
+class _Sums:
+    """Sums over runs of a per-run array and of its square at each time ``(T, d)``, block after
+    block of :data:`BLOCK` runs in run order (in place, as the runs are simulated)."""
+
+    def __init__(self, T: int, d: int) -> None:
+        self.total = np.zeros((T, d))
+        self.squares = np.zeros((T, d))
+
+    def add(self, k: int, e: np.ndarray, block: int) -> None:
+        for b in range(0, e.shape[0], BLOCK):
+            blk = e[b:b + BLOCK]
+            self.total[k] += blk.sum(axis=0)
+            self.squares[k] += (blk * blk).sum(axis=0)
+
+    def merge(self, blocks: "_BlockSums") -> None:
+        """Add a chunk's block sums in block order: the same additions as :meth:`add` makes."""
+        for j in range(blocks.total.shape[0]):
+            self.total += blocks.total[j]
+            self.squares += blocks.squares[j]
+
+
+class _BlockSums:
+    """The block sums of a chunk of runs, each block kept apart ``(blocks, T, d)``, for the main
+    process to add into its :class:`_Sums` in block order (the additions of one in-process run)."""
+
+    def __init__(self, blocks: int, T: int, d: int, first_block: int) -> None:
+        self.total = np.zeros((blocks, T, d))
+        self.squares = np.zeros((blocks, T, d))
+        self.first = first_block
+
+    def add(self, k: int, e: np.ndarray, block: int) -> None:
+        for j, b in enumerate(range(0, e.shape[0], BLOCK)):
+            blk = e[b:b + BLOCK]
+            self.total[block - self.first + j, k] = blk.sum(axis=0)
+            self.squares[block - self.first + j, k] = (blk * blk).sum(axis=0)
+
+
+@dataclass
+class _Chunk:
+    """What the runs ``[lo, hi)`` give: per-run results, counts, and (from a worker) their sums."""
+
+    lo: int
+    cost: np.ndarray
+    in_band: np.ndarray | None
+    first: np.ndarray | None
+    saturated: np.ndarray
+    steps: int
+    report: dict
+    errors: _BlockSums | None = None
+    controls: _BlockSums | None = None
+
+
 def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.ndarray, cost, runs: int,
              seed: int, initial_std: np.ndarray, W_sqrt: np.ndarray, V_sqrt: np.ndarray, batch: int,
-             progress=None, bounds: tuple[np.ndarray | None, np.ndarray | None] | None = None) -> MonteCarloStats:
+             progress=None, bounds: tuple[np.ndarray | None, np.ndarray | None] | None = None,
+             executor=None) -> MonteCarloStats:
     """Monte Carlo runs of one controller on the black box.
 
     Parameters
     ----------
     model : black box (``step``, ``observe``)
-    controller : a :class:`soc_cli.numerics.controllers.Controller` (``reset``, ``control``, ``update``)
+    controller : a :class:`soc_cli.numerics.controllers.Controller` (``reset``, ``control``, ``update``);
+        one that steps the black box itself gives ``with_model(model)``, a copy stepping another
+        model (``None``: none, to be sent to a worker, which attaches its own)
     x_nom : (N+1, n_x) noise-free nominal state; ``u_nom (N, n_u)``; ``y_nom (N+1, n_y)``
     cost : TaskCost (``state_term``, ``control_term``, ``band``, ``hold``, ``target``)
     runs, seed : int
@@ -114,42 +195,103 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
     progress : callable ``(runs_done)`` or None
     bounds : ``(lower, upper)``, each (n_u,) or None, to clip the applied command to (saturation);
         None applies every command as it is
+    executor : an executor (``soc_cli.executors``: ``split``, ``map``) or None (this process)
+        The runs are cut into chunks of whole blocks, simulated where the executor puts them,
+        each with its own copy of the controller; their block sums are added here in block
+        order, so every array is the one this process alone gives.
     """
     N, n_u = u_nom.shape
     n_x = x_nom.shape[1]
-    batch = max(BLOCK, (batch // BLOCK) * BLOCK)
-    cost_all = np.empty(runs)
-    band_all = np.ones(runs, dtype=bool) if cost.band is not None else None
-    err_sum = np.zeros((N + 1, n_x))
-    err_sq = np.zeros((N + 1, n_x))
-    u_sum = np.zeros((N, n_u))
-    u_sq = np.zeros((N, n_u))
-    first = np.empty((N + 1, n_x))
+    case = MonteCarloCase(controller, x_nom, u_nom, y_nom, cost, runs, seed, initial_std, W_sqrt, V_sqrt,
+                          max(BLOCK, (batch // BLOCK) * BLOCK), bounds)
+    errors, controls = _Sums(N + 1, n_x), _Sums(N, n_u)
+    spans = [(0, runs)] if executor is None else executor.split(
+        runs, steps=N, multiple=BLOCK, item_bytes=16 * (N + 1) * n_x // BLOCK)
+    if len(spans) == 1:
+        chunks = [_simulate_runs(model, case, controller, 0, runs, errors, controls, progress)]
+        report = getattr(controller, "report", None)
+        extras = dict(report()) if report is not None else {}
+    else:
+        shipped = controller.with_model(None) if hasattr(controller, "with_model") else controller
+        finished = [0]
+
+        def done(i: int) -> None:
+            finished[0] += spans[i][1] - spans[i][0]
+            if progress is not None:
+                progress(finished[0])
+
+        chunks = []
+        for chunk in executor.map(_simulate_chunk, spans, shared=replace(case, controller=shipped), done=done):
+            errors.merge(chunk.errors)
+            controls.merge(chunk.controls)
+            chunk.errors = chunk.controls = None
+            chunks.append(chunk)
+        extras = merge_reports([c.report for c in chunks])
+    cost_all = np.concatenate([c.cost for c in chunks])
+    band_all = None if cost.band is None else np.concatenate([c.in_band for c in chunks])
+    mean, std = _mean_std(errors.total, errors.squares, runs)
+    u_mean, u_std = _mean_std(controls.total, controls.squares, runs)
+    return MonteCarloStats(cost_all, band_all, mean, std, float(errors.squares.sum()), chunks[0].first, u_mean,
+                           u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras)
+
+
+def merge_reports(reports: list[dict]) -> dict:
+    """Controllers' ``report()`` totals of chunks of runs: summed, keys ending ``_max`` by maximum."""
+    out: dict = {}
+    for rep in reports:
+        for key, value in rep.items():
+            if key not in out:
+                out[key] = value
+            else:
+                out[key] = max(out[key], value) if key.endswith("_max") else out[key] + value
+    return out
+
+
+def _simulate_chunk(model, case: MonteCarloCase, span: tuple[int, int]) -> _Chunk:
+    """A worker's task: the runs ``span = (lo, hi)`` with its own copy of the controller."""
+    lo, hi = span
+    controller = copy.deepcopy(case.controller)
+    if hasattr(controller, "with_model"):
+        controller = controller.with_model(model)
+    N, n_u = case.u_nom.shape
+    blocks = -(-(hi - lo) // BLOCK)
+    errors = _BlockSums(blocks, N + 1, case.x_nom.shape[1], lo // BLOCK)
+    controls = _BlockSums(blocks, N, n_u, lo // BLOCK)
+    chunk = _simulate_runs(model, case, controller, lo, hi, errors, controls, None)
+    report = getattr(controller, "report", None)
+    chunk.report = dict(report()) if report is not None else {}
+    chunk.errors, chunk.controls = errors, controls
+    return chunk
+
+
+def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, errors, controls,
+                   progress) -> _Chunk:
+    """The runs ``[lo, hi)`` (``lo`` a multiple of :data:`BLOCK`) in batches of ``case.batch``; their
+    errors and applied controls summed into ``errors`` and ``controls`` block by block."""
+    x_nom, u_nom, y_nom, cost = case.x_nom, case.u_nom, case.y_nom, case.cost
+    N, n_u = u_nom.shape
+    n_x = x_nom.shape[1]
+    cost_all = np.empty(hi - lo)
+    band_all = np.ones(hi - lo, dtype=bool) if cost.band is not None else None
+    first = np.empty((N + 1, n_x)) if lo == 0 else None
     saturated = np.zeros((N, n_u), dtype=np.int64)
-    lower, upper = bounds if bounds is not None else (None, None)
+    lower, upper = case.bounds if case.bounds is not None else (None, None)
     clip = lower is not None or upper is not None
     lower = np.full(n_u, -np.inf) if lower is None else np.asarray(lower, float)
     upper = np.full(n_u, np.inf) if upper is None else np.asarray(upper, float)
     steps = 0
-
-    def accumulate(k: int, e: np.ndarray, total: np.ndarray, squares: np.ndarray) -> None:
-        # Fixed blocks in run order: the sums do not depend on the batch size.
-        for b in range(0, e.shape[0], BLOCK):
-            blk = e[b:b + BLOCK]
-            total[k] += blk.sum(axis=0)
-            squares[k] += (blk * blk).sum(axis=0)
-
-    for lo in range(0, runs, batch):
-        hi = min(runs, lo + batch)
-        R = hi - lo
-        noise = RunNoise.draw(seed, lo, hi, runs, N, initial_std, W_sqrt, V_sqrt)
+    for start in range(lo, hi, case.batch):
+        stop = min(hi, start + case.batch)
+        R = stop - start
+        block = start // BLOCK
+        noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt)
         x = x_nom[0] + noise.x0
         controller.reset(R)
         J = np.zeros(R)
         inside = np.ones(R, dtype=bool)
         e = x - x_nom[0]
-        accumulate(0, e, err_sum, err_sq)
-        if lo == 0:
+        errors.add(0, e, block)
+        if start == 0:
             first[0] = e[0]
         for k in range(N):
             du = controller.control(k)
@@ -159,8 +301,10 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
                 hit = applied != u
                 if hit.any():
                     saturated[k] += hit.sum(axis=0)
+                    # only the clipped commands' deviations change: a run's bits must not depend
+                    # on whether another run of its batch hit a bound
+                    du = np.where(hit, applied - u_nom[k], du)
                     u = applied
-                    du = u - u_nom[k]
             x = model.step(x, u + noise.w[k], k)
             steps += R
             y = model.observe(x) + noise.v[k + 1]
@@ -169,20 +313,16 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
             if band_all is not None and cost.hold[k + 1]:
                 inside &= np.all(np.abs(x - cost.target) <= cost.band, axis=1)
             e = x - x_nom[k + 1]
-            accumulate(k + 1, e, err_sum, err_sq)
-            accumulate(k, u, u_sum, u_sq)
-            if lo == 0:
+            errors.add(k + 1, e, block)
+            controls.add(k, u, block)
+            if start == 0:
                 first[k + 1] = e[0]
-        cost_all[lo:hi] = J
+        cost_all[start - lo:stop - lo] = J
         if band_all is not None:
-            band_all[lo:hi] = inside
+            band_all[start - lo:stop - lo] = inside
         if progress is not None:
-            progress(hi)
-    mean, std = _mean_std(err_sum, err_sq, runs)
-    u_mean, u_std = _mean_std(u_sum, u_sq, runs)
-    report = getattr(controller, "report", None)
-    return MonteCarloStats(cost_all, band_all, mean, std, float(err_sq.sum()), first, u_mean, u_std, saturated,
-                           steps, dict(report()) if report is not None else {})
+            progress(stop)
+    return _Chunk(lo, cost_all, band_all, first, saturated, steps, {})
 
 
 def _mean_std(total: np.ndarray, squares: np.ndarray, runs: int) -> tuple[np.ndarray, np.ndarray]:

@@ -30,6 +30,7 @@ the batch it is simulated in.
 
 from __future__ import annotations
 
+import copy
 import time
 
 import numpy as np
@@ -143,6 +144,13 @@ class ReplanController:
             t0 = time.perf_counter()
             self._replan(t, rows)
             self.seconds += time.perf_counter() - t0
+
+    def with_model(self, model) -> "ReplanController":
+        """A copy that steps ``model`` (None: no model, to send the controller to a worker, which
+        attaches the one it rebuilt; a live model is never shipped)."""
+        out = copy.copy(self)
+        out.model = model
+        return out
 
     def report(self) -> dict:
         """Totals over every run simulated (additive over chunks of runs): replans, their compute."""

@@ -10,7 +10,9 @@ A stage runs in this order (:func:`run_stage`), so that each mistake is reported
 3. every artifact upstream of the stage, transitively, is checked against the config and
    against the files it was made from (:func:`check_chain`); the first stale one is named with
    the command that refreshes it (``--force`` goes on with a warning instead);
-4. the stage computes and writes its artifact atomically.
+4. the stage computes — its independent rollouts on the config's executor
+   (:mod:`soc_cli.executors`), opened here and closed when the stage ends — and writes its
+   artifact atomically.
 """
 
 from __future__ import annotations
@@ -30,13 +32,14 @@ from threadpoolctl import threadpool_limits
 from ..artifacts import Artifact, Header, Provenance, clean_temporaries, file_sha256, read_artifact, read_header
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
+from ..executors import Executor, blas_thread_count, check_executor, open_executor
 from ..facts import BY_KIND, STAGE, STAGES, StageFacts, ancestors
 from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
 from .problem import Problem, build_problem
 
 __all__ = ["StageResult", "StageContext", "run_stage", "check_chain", "staleness", "overrides_text", "expect_shapes",
-           "batch_limit", "naming", "run_directory"]
+           "batch_limit", "naming", "run_directory", "stage_executor"]
 
 # Memory budget of one batched model call when a stage's batch_size is not set.
 _BATCH_BYTES = 512 * 2**20
@@ -238,6 +241,7 @@ class StageContext:
     forced: list[str]
     t0: float
     hashes: dict[Path, str] = field(default_factory=dict)   # upstream files hashed by check_chain
+    executor: Executor | None = None   # where the stage's independent rollouts run
     _read: dict[str, Artifact] = field(default_factory=dict)
 
     @property
@@ -278,16 +282,10 @@ def blas_threads() -> Iterator[None]:
     The stages' linear algebra is many small matrices (Hankel SVDs, Riccati steps, EnKF updates)
     and memory-bound products; a threaded BLAS gains little there and spins when the other cores
     are busy (measured: TV-ERA's 251 SVDs of 75 x 75 took 8.5 s instead of 0.33 s with the second
-    core taken). Parallel work comes from batching and executors instead.
+    core taken). Parallel work comes from batching and executors instead (their workers keep the
+    same limit, :func:`soc_cli.executors.blas_thread_count`).
     """
-    value = os.environ.get("SOC_BLAS_THREADS", "1")
-    try:
-        threads = int(value)
-    except ValueError:
-        raise ConfigError(f"SOC_BLAS_THREADS: expected a positive integer, got {value!r}") from None
-    if threads < 1:
-        raise ConfigError(f"SOC_BLAS_THREADS: expected a positive integer, got {value!r}")
-    with threadpool_limits(threads, user_api="blas"):
+    with threadpool_limits(blas_thread_count(), user_api="blas"):
         yield
 
 
@@ -315,6 +313,7 @@ Compute = Callable[[StageContext], StageResult]
 
 def prepare(cfg: Config, checks: list[Check]) -> Problem:
     """Build the model and the problem and run ``checks`` (no artifact is opened)."""
+    check_executor(cfg.executor)
     model = build_model(cfg.model, base_dir=cfg.base_dir)
     problem = build_problem(cfg, model)
     for check in checks:
@@ -322,11 +321,40 @@ def prepare(cfg: Config, checks: list[Check]) -> Problem:
     return problem
 
 
+def stage_executor(cfg: Config, problem: Problem) -> Executor:
+    """The executor of ``cfg.executor`` for the problem's model (its workers start on first need).
+
+    Its automatic chunk is timed on the initial state and the control nearest zero within the
+    task's bounds.
+    """
+    cost = problem.cost
+    u0 = np.zeros(problem.model.n_u)
+    if cost.u_lower is not None:
+        u0 = np.maximum(u0, cost.u_lower)
+    if cost.u_upper is not None:
+        u0 = np.minimum(u0, cost.u_upper)
+    return open_executor(cfg.executor, problem.model, probe=(problem.model.initial_state(), u0))
+
+
+@contextlib.contextmanager
+def _executor_for(cfg: Config, problem: Problem, given: Executor | None) -> Iterator[Executor]:
+    """``given``, or the stage's own executor, closed when the stage ends (its workers stopped at
+    once when it fails or is interrupted: the artifact is written atomically, so nothing is left
+    half-written)."""
+    if given is not None:
+        yield given
+        return
+    with stage_executor(cfg, problem) as executor:
+        yield executor
+
+
 def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, force: bool,
-              check: Check, compute: Compute, problem: Problem | None = None) -> StageResult:
+              check: Check, compute: Compute, problem: Problem | None = None,
+              executor: Executor | None = None) -> StageResult:
     """Run one stage in the order of this module's docstring.
 
-    ``problem``: an already prepared problem (``soc run`` prepares it once for every stage).
+    ``problem``: an already prepared problem (``soc run`` prepares it once for every stage);
+    ``executor``: one shared by several stages (else the stage opens and closes its own).
     """
     t0 = time.perf_counter()
     if problem is None:
@@ -334,5 +362,6 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
     with run_directory(run_dir, create=not STAGE[stage].upstream) as run_dir, blas_threads():
         hashes: dict[Path, str] = {}
         headers, forced = check_chain(cfg, run_dir, stage, force, progress, hashes)
-        return compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced, t0,
-                                    hashes))
+        with _executor_for(cfg, problem, executor) as ex:
+            return compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced,
+                                        t0, hashes, ex))

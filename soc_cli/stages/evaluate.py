@@ -13,6 +13,7 @@ import numpy as np
 from ..artifacts import write_artifact, write_text_atomic
 from ..config import Config
 from ..errors import ConfigError
+from ..executors import Executor
 from ..numerics.controllers import CONTROLLERS, ControllerInputs
 from ..numerics.montecarlo import MonteCarloStats, simulate
 from ..progress import QUIET, Progress
@@ -124,7 +125,8 @@ def _compute(ctx: StageContext) -> StageResult:
         t_run = time.perf_counter()
         task = ctx.progress.task(name, ev.runs)
         st = simulate(model, controller, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, problem.initial_std,
-                      problem.W_sqrt, problem.V_sqrt, batch, progress=task.update, bounds=bounds)
+                      problem.W_sqrt, problem.V_sqrt, batch, progress=task.update, bounds=bounds,
+                      executor=ctx.executor)
         task.close()
         st.model_steps += build_steps
         stats[name] = st
@@ -195,10 +197,10 @@ def _compute(ctx: StageContext) -> StageResult:
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
-        problem: Problem | None = None) -> StageResult:
+        problem: Problem | None = None, executor: Executor | None = None) -> StageResult:
     """Run the evaluate stage: reads nominal.h5, rom.h5, gains.h5; writes evaluation.h5,
     summary.json, report.md and figures/."""
-    return run_stage("evaluate", cfg, run_dir, progress, force, check, _compute, problem)
+    return run_stage("evaluate", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
 
 run_evaluate = run

@@ -11,6 +11,7 @@ import numpy as np
 from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
+from ..executors import Executor
 from ..numerics import enkf
 from ..numerics.belief import BeliefProblem, belief_state_cost
 from ..numerics.optimize import (MEMORY_BUDGET, OBJECTIVES, OPTIMIZERS, KnotBasis, Settings, n_parameters,
@@ -82,7 +83,10 @@ def _compute(ctx: StageContext) -> StageResult:
     spec = OPTIMIZERS[p.method]
     noise = ensemble_noise(cfg, problem)
     x0 = model.initial_state()
-    belief = BeliefProblem(model, cost, noise, x0, p.max_rollouts)
+    # every rollout of the black box goes through the executor: step calls big enough to pay for
+    # it are split by rows over its workers (the rows are independent: the same bits)
+    black_box = ctx.executor.spread()
+    belief = BeliefProblem(black_box, cost, noise, x0, p.max_rollouts)
     obj = OBJECTIVES[spec.objective].from_belief(belief, p.basis, opt.fd_step)
     z0 = cost.clip(np.broadcast_to(p.u_init, (p.basis.knots.size, model.n_u)).copy())
 
@@ -102,7 +106,7 @@ def _compute(ctx: StageContext) -> StageResult:
 
     U = obj.controls(result.z)
     with naming(_KEYS):
-        final = enkf.propagate(model, U[None], x0, noise, belief_state_cost(cost, model.n_x),
+        final = enkf.propagate(black_box, U[None], x0, noise, belief_state_cost(cost, model.n_x),
                                cost.control_term, keep_first=True)
     model_steps = obj.model_steps + final.model_steps
     y = model.observe(final.x)
@@ -140,9 +144,9 @@ def _compute(ctx: StageContext) -> StageResult:
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
-        problem: Problem | None = None) -> StageResult:
+        problem: Problem | None = None, executor: Executor | None = None) -> StageResult:
     """Run the optimize stage and write ``nominal.h5`` into ``run_dir`` (created if needed)."""
-    return run_stage("optimize", cfg, run_dir, progress, force, check, _compute, problem)
+    return run_stage("optimize", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
 
 run_optimize = run
