@@ -54,7 +54,7 @@ class MarkovExperiments:
 
 def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, central: bool = False,
                         max_rollouts: int = 100_000, max_lag: int | None = None,
-                        on_states: StateSink | None = None) -> MarkovExperiments:
+                        on_states: StateSink | None = None, executor=None) -> MarkovExperiments:
     """Run the impulse experiments around a nominal control.
 
     Parameters
@@ -97,10 +97,15 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     n_y = model.n_y
     last = np.minimum(jj + 1 + (K if max_lag is None else max_lag), K)   # last output time of each
     chunk = max(1, max_rollouts - 1)
-    chunks = [np.arange(lo, min(E, lo + chunk)) for lo in range(0, E, chunk)]
+    # Tasks of experiments (one in-process, or as the executor cuts them; with a stateful sink
+    # on_states, one), each run in chunks of at most max_rollouts - 1 (the bits do not depend on
+    # the cut: every experiment has its own columns of markov)
+    tasks = [(0, E)] if executor is None or on_states is not None else executor.split(
+        E, steps=max(1, int(np.mean(last - jj))), multiple=1)
+    chunks = [[np.arange(c, min(hi, c + chunk)) for c in range(lo, hi, chunk)] for lo, hi in tasks]
 
     # The nominal alone, once: its outputs, and its state where each chunk starts.
-    starts = {int(jj[sel[0]]) for sel in chunks}
+    starts = {int(jj[sel[0]]) for task in chunks for sel in task}
     x_at: dict[int, np.ndarray] = {}
     y_nom = np.empty((K + 1, n_y))
     x = x0[None].copy()
@@ -113,22 +118,64 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         steps += 1
         y_nom[k + 1] = model.observe(x)[0]
 
+    plan = _Plan(u_ext, jj, ii, ss, sign, last, len(signs), eps, K, n_y, x_at)
     markov = np.zeros((K + 1, N, n_y, n_u))
+    if len(chunks) == 1:
+        parts = [_run_chunks(model, plan, chunks[0], on_states)]
+    else:
+        parts = executor.map(_experiment_task, chunks, shared=plan)
+    for part in parts:                      # in task order: the additions of one process
+        for sel, contributions, s_steps in part:
+            steps += s_steps
+            start = jj[sel]
+            for cols, d, s in contributions:
+                markov[:, start[cols], :, ii[sel[cols]]] += np.moveaxis(d, 1, 0) * (s / (eps * len(signs)))
+    return MarkovExperiments(markov, y_nom, steps)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What every chunk of experiments shares (sent once to each worker)."""
+
+    u_ext: np.ndarray
+    jj: np.ndarray
+    ii: np.ndarray
+    ss: np.ndarray
+    sign: np.ndarray
+    last: np.ndarray
+    n_signs: int
+    eps: float
+    K: int
+    n_y: int
+    x_at: dict
+
+
+def _experiment_task(model, plan: _Plan, chunks: list) -> list:
+    """A worker's task: its chunks of experiments (no state sink)."""
+    return _run_chunks(model, plan, chunks, None)
+
+
+def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
+    """Each chunk ``sel`` (experiment indices, by impulse time): ``(sel, [(cols, d, sign)], steps)``
+    with ``d (K+1, len(cols), n_y)`` the measured output differences of its experiments."""
+    jj, ii, ss, sign, last, K, eps = plan.jj, plan.ii, plan.ss, plan.sign, plan.last, plan.K, plan.eps
+    out = []
     for sel in chunks:
         start, stop = jj[sel], last[sel]
         k0, k1 = int(start[0]), int(stop.max())
-        X = np.empty((1 + sel.size, x0.shape[0]))
-        X[0] = x_at[k0]
-        Y0 = np.zeros((K + 1, n_y))
-        resp = np.zeros((K + 1, sel.size, n_y))   # y_k of each experiment (valid for j < k <= last)
+        X = np.empty((1 + sel.size, plan.x_at[k0].shape[0]))
+        X[0] = plan.x_at[k0]
+        Y0 = np.zeros((K + 1, plan.n_y))
+        resp = np.zeros((K + 1, sel.size, plan.n_y))   # y_k of each experiment (valid for j < k <= last)
         first, active = 0, 0                      # experiments first..active-1 are running
+        steps = 0
         for k in range(k0, k1):
             active = int(np.searchsorted(start, k, side="right"))
             X[1 + first:1 + active][start[first:active] == k] = X[0]
             while first < active and stop[first] <= k:   # done: its last output was at stop <= k
                 first += 1
             rows = np.concatenate([[0], np.arange(1 + first, 1 + active)])
-            U = np.repeat(u_ext[k][None], rows.size, axis=0)
+            U = np.repeat(plan.u_ext[k][None], rows.size, axis=0)
             kicked = first + np.flatnonzero(start[first:active] == k)
             U[1 + kicked - first, ii[sel[kicked]]] += sign[sel[kicked]] * eps
             Xk = model.step(X[rows], U, k)
@@ -144,13 +191,14 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         # mirror experiment).
         ks = np.arange(K + 1)[:, None]
         measured = (ks > start[None, :]) & (ks <= stop[None, :]) & (ks <= k1)   # (K+1, e)
-        for s_idx, s in enumerate(signs):
+        contributions = []
+        for s_idx in range(plan.n_signs):
             cols = np.flatnonzero(ss[sel] == s_idx)
-            if not cols.size:
-                continue
-            d = (resp[:, cols] - Y0[:, None, :]) * measured[:, cols, None]
-            markov[:, start[cols], :, ii[sel[cols]]] += np.moveaxis(d, 1, 0) * (s / (eps * len(signs)))
-    return MarkovExperiments(markov, y_nom, steps)
+            if cols.size:
+                d = (resp[:, cols] - Y0[:, None, :]) * measured[:, cols, None]
+                contributions.append((cols, d, (1.0, -1.0)[s_idx]))
+        out.append((sel, contributions, steps))
+    return out
 
 
 class StateProjection:

@@ -81,7 +81,7 @@ def _compute(ctx: StageContext) -> StageResult:
     perf = ident.performance_outputs
     if perf is None:
         exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K, central=central,
-                                  max_rollouts=rollouts, max_lag=max_lag)
+                                  max_rollouts=rollouts, max_lag=max_lag, executor=ctx.executor)
     else:
         note.update(0, f"{n_experiments} impulse experiments, twice (POD of the field, then its {perf.modes} modes)")
         pe = performance_experiments(model, model.initial_state(), u, ident.impulse, K, perf.modes,
