@@ -37,7 +37,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 from scipy.stats import chi2
 
-from .lqg import kalman_step, rows_times
+from .lqg import rows_times
 
 __all__ = ["ReplanController", "summarize"]
 
@@ -91,11 +91,10 @@ class ReplanController:
             S_y[k + 1] = C[k + 1] @ P_minus @ C[k + 1].T + V
         self.S_y_inv = np.linalg.inv(S_y[1:])
         # Remaining task cost of the shared nominal from step t on (the cost trigger's scale).
-        state = cost.weights * np.mean((x_nom - cost.target) ** 2, axis=1)
+        state = cost.weights[1:] * np.mean((x_nom[1:] - cost.target) ** 2, axis=1)
         control = cost.control_weight * np.sum(u_nom ** 2, axis=1)
         rest = np.zeros(N + 1)
-        for t in range(N - 1, -1, -1):
-            rest[t] = rest[t + 1] + state[t + 1] + control[t]
+        rest[:N] = _remaining(state + control)
         self.rest_nominal = rest
         self._hessians: dict[int, tuple] = {}
         self.replans_total = 0
@@ -125,7 +124,7 @@ class ReplanController:
         dy_own = dy_next - self.y_off[:, t]
         da_minus = rows_times(self.da_hat, self.A[k]) + rows_times(du_own, self.B[k])
         innov = dy_own - rows_times(da_minus, self.C[t])
-        self.da_hat = kalman_step(self.da_hat, du_own, dy_own, self.A[k], self.B[k], self.C[t], self.K[t])
+        self.da_hat = da_minus + rows_times(innov, self.K[t])   # kalman_step, its innovation kept for the test
         self.nis[:, t % self.min_gap] = np.sum(rows_times(innov, self.S_y_inv[k]) * innov, axis=1)
         if t > self.N - self.min_gap:
             return
@@ -257,8 +256,13 @@ class ReplanController:
         # The cost trigger's scale follows the new plan: its remaining cost from each step on.
         state = self.cost.weights[t + 1:][None] * np.mean((X[:, 1:] - target) ** 2, axis=2)
         control = c * np.sum(plan ** 2, axis=2)
-        self.rest[rows, t:N] = np.cumsum((state + control)[:, ::-1], axis=1)[:, ::-1]
+        self.rest[rows, t:N] = _remaining(state + control)
         self.rest[rows, N] = 0.0
+
+
+def _remaining(per_step: np.ndarray) -> np.ndarray:
+    """Cost from each step to the end: reversed cumulative sums along the last axis."""
+    return np.cumsum(per_step[..., ::-1], axis=-1)[..., ::-1]
 
 
 def _rows(X: np.ndarray, M: np.ndarray) -> np.ndarray:
