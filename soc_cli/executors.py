@@ -636,7 +636,9 @@ class SpreadModel:
         parts = self._executor.map(step_rows, [(x[lo:hi], u[lo:hi], k) for lo, hi in ranges])
         out = np.concatenate(list(parts))
         # observe() names the time of the state it is given (CheckedModel keeps it from step)
-        self._model._last_k = k + 1
+        stepped_to = getattr(self._model, "stepped_to", None)
+        if stepped_to is not None:
+            stepped_to(k + 1)
         return out
 
     def observe(self, x: np.ndarray) -> np.ndarray:

@@ -208,6 +208,12 @@ class CheckedModel:
         self._last_k = k + 1  # observe() has no k; name the time of the state it is given
         return self._check(out, x.shape, f"step(x, u, k={k})", k)
 
+    def stepped_to(self, k: int) -> None:
+        """Record that the states ``observe()`` is given next are at time ``k``: what its error
+        messages name. ``step`` records it itself; a wrapper that steps the rollouts elsewhere
+        (:class:`~soc_cli.executors.SpreadModel`, on the executor's workers) calls this."""
+        self._last_k = int(k)
+
     def observe(self, x: np.ndarray) -> np.ndarray:
         """``(B, n_x) -> (B, n_y)``; checked."""
         out = self._call("observe(x)", self.inner.observe, x)

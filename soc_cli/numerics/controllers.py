@@ -90,6 +90,10 @@ class ControllerInputs:
     cost : the task cost (``TaskCost``), for controllers that re-plan against it
     settings : the controllers' options (the config's ``evaluate`` section: ``mpc``, ``replan``)
     progress : ``(done, total)`` callback for a long build, or None
+    spread : the model for a build's own lockstep rollouts (the oracle's linearization), its
+        ``step`` calls split by rows over the stage's executor (``Executor.spread()``); None:
+        ``model``. Only a build uses it: a controller that steps the black box during the runs
+        keeps ``model`` (it is shipped to the workers by ``with_model``)
     """
 
     model: Any
@@ -107,6 +111,7 @@ class ControllerInputs:
     cost: Any = None
     settings: Any = None
     progress: Callable[[int, int], None] | None = None
+    spread: Any = None
 
     def deviation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds on ``du_k``: the actuator bounds minus the nominal, ``(N, n_u)`` each (+-inf where
@@ -140,7 +145,8 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     """
     N = inp.u_nom.shape[0]
     step = None if inp.progress is None else (lambda k: inp.progress(k, N + 1))
-    A, B, C, steps = jacobians(inp.model, inp.x_nom, inp.u_nom, progress=step)
+    model = inp.model if inp.spread is None else inp.spread
+    A, B, C, steps = jacobians(model, inp.x_nom, inp.u_nom, progress=step)
     n_x = inp.x_nom.shape[1]
     eye = np.eye(n_x)
     # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx.

@@ -9,6 +9,7 @@ import numpy as np
 from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError
+from ..executors import Executor
 from ..numerics.lqg import kalman_gains, lqr_gains
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, expect_shapes, naming, run_stage
@@ -94,9 +95,9 @@ def _compute(ctx: StageContext) -> StageResult:
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
-        problem: Problem | None = None) -> StageResult:
+        problem: Problem | None = None, executor: Executor | None = None) -> StageResult:
     """Run the design stage: reads ``rom.h5``, writes ``gains.h5``."""
-    return run_stage("design", cfg, run_dir, progress, force, check, _compute, problem)
+    return run_stage("design", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
 
 run_design = run

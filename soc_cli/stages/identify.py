@@ -9,6 +9,7 @@ import numpy as np
 from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
+from ..executors import Executor
 from ..numerics.markov import impulse_experiments, performance_experiments
 from ..numerics.pod import SKETCH_KEY
 from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera, tvera_stacked
@@ -184,9 +185,9 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
-        problem: Problem | None = None) -> StageResult:
+        problem: Problem | None = None, executor: Executor | None = None) -> StageResult:
     """Run the identify stage: reads ``nominal.h5``, writes ``rom.h5``."""
-    return run_stage("identify", cfg, run_dir, progress, force, check, _compute, problem)
+    return run_stage("identify", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
 
 run_identify = run

@@ -2,7 +2,9 @@
 
 Each stage module (named after its entry in :data:`soc_cli.facts.STAGES`) offers
 ``check(cfg, problem)`` — its settings checks that need no artifact — and
-``run(cfg, run_dir, progress, force, problem)``.
+``run(cfg, run_dir, progress, force, problem, executor)``. ``soc run`` opens one executor for all
+the stages it runs (:func:`~.common.stage_executor`), so a pool or a LocalCluster starts once,
+when the first stage needs it, and its workers keep their rebuilt models between stages.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from ..config import Config
 from ..errors import ArtifactError, ConfigError
 from ..facts import STAGE, STAGES
 from ..progress import QUIET, Progress
-from .common import StageResult, check_chain, overrides_text, prepare, run_directory, staleness
+from .common import StageResult, check_chain, overrides_text, prepare, run_directory, stage_executor, staleness
 from .problem import Problem
 
 __all__ = ["run_pipeline", "preflight", "stage_module", "freshness", "PipelineStep"]
@@ -86,7 +88,7 @@ def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, f
     problem = preflight(cfg)
     first = [s.name for s in STAGES].index(start) if start is not None else 0
     steps: list[PipelineStep] = []
-    with run_directory(run_dir, create=True) as run_dir:
+    with run_directory(run_dir, create=True) as run_dir, stage_executor(cfg, problem) as executor:
         if first:
             # The stages before --from are kept as they are: the first one run checks them.
             check_chain(cfg, run_dir, start, force, progress)
@@ -99,6 +101,7 @@ def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, f
                     steps.append(PipelineStep(facts.name, None, note))
                     continue
                 rerun = True
-            result = stage_module(facts.name).run(cfg, run_dir, progress=progress, force=force, problem=problem)
+            result = stage_module(facts.name).run(cfg, run_dir, progress=progress, force=force, problem=problem,
+                                                  executor=executor)
             steps.append(PipelineStep(facts.name, result))
     return steps

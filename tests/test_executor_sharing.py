@@ -1,0 +1,90 @@
+"""One executor per ``soc run``: the workers start once for all the stages; the oracle's
+linearization is spread over them; a simulator run as a child process gets a child per worker.
+Loopback only.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from soc_cli import executors, load_config
+from soc_cli.stages import run_pipeline
+
+from .test_executors import SMOKE, assert_same_bits, plugin_config, write_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SERVER = ROOT / "tests" / "plugins" / "proto_server.py"
+
+
+class _CountingPool(executors.ProcessPoolExecutor):
+    started: list[int] = []
+
+    def __init__(self, *args, **kwargs):
+        type(self).started.append(1)
+        super().__init__(*args, **kwargs)
+
+
+def test_soc_run_starts_the_pool_once_and_spreads_the_oracle(monkeypatch, tmp_path):
+    """optimize, identify and evaluate each split their work (chunk 13) on one pool; the oracle's
+    linearization steps 2 (n_x + n_u) = 50 rows per call through the spread model."""
+    _CountingPool.started = []
+    monkeypatch.setattr(executors, "ProcessPoolExecutor", _CountingPool)
+    calls: list[tuple[int, int]] = []
+    original = executors.SpreadModel.step
+
+    def recording(self, x, u, k):
+        calls.append((x.shape[0], k))
+        return original(self, x, u, k)
+
+    monkeypatch.setattr(executors.SpreadModel, "step", recording)
+    config = write_config(tmp_path / "smoke.yaml", SMOKE)
+    cfg = load_config(config).with_overrides({"executor.kind": "processes", "executor.chunk": 13,
+                                              "evaluate.runs": 100})
+    steps = run_pipeline(cfg, tmp_path / "procs")
+    assert [s.result is not None for s in steps] == [True] * 4
+    assert len(_CountingPool.started) == 1
+    n_x, n_u = SMOKE["model"]["params"]["n"], 5
+    linearization = [k for rows, k in calls if rows == 2 * (n_x + n_u)]
+    assert linearization == list(range(SMOKE["horizon"]["steps"]))
+
+
+def _children() -> list[int]:
+    """Process ids of the Python protocol server's running copies."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if str(SERVER).encode() in cmdline:
+            found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the children through /proc")
+def test_a_subprocess_model_on_processes_gives_the_in_process_bits_and_leaves_no_child(tmp_path):
+    """A simulator behind ``model.command`` (the Python protocol client serving the linear chain):
+    each worker starts its own child; the artifacts equal the in-process run's, and when the run
+    ends no child is left."""
+    data = plugin_config("slow_chain")
+    data["model"] = {"command": [sys.executable, str(SERVER)], "params": {"model": "linear", "n": 6}}
+    data["evaluate"]["controllers"] = ["closed_loop", "open_loop", "oracle"]
+    before = set(_children())
+    local = write_config(tmp_path / "local.yaml", data)
+    run_pipeline(load_config(local), tmp_path / "local")
+    remote = copy.deepcopy(data)
+    remote["executor"] = {"kind": "processes", "workers": 2, "chunk": 50}
+    run_pipeline(load_config(write_config(tmp_path / "procs.yaml", remote)), tmp_path / "procs")
+    assert_same_bits(tmp_path / "local", tmp_path / "procs")
+    deadline = time.monotonic() + 10
+    while set(_children()) - before and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not set(_children()) - before, "children of the workers are still running"
