@@ -59,7 +59,7 @@ from .errors import ConfigError, ModelError
 
 __all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "DaskExecutor", "ExecutorSpec", "EXECUTORS",
            "open_executor", "check_executor", "StepTiming", "time_step", "auto_chunk", "ModelRef", "SpreadModel",
-           "blas_thread_count", "cores", "TASK_SECONDS", "MAX_RESTARTS"]
+           "blas_thread_count", "cores", "version_mismatch", "SAME_VERSIONS", "TASK_SECONDS", "MAX_RESTARTS"]
 
 # A task's own work, at least (auto chunks). Measured on this 2-core machine: Dask schedules
 # ~4 ms per task in bulk and a round trip of two tasks takes ~15 ms; a process pool ~1 ms.
@@ -500,6 +500,24 @@ def _distributed():
     return distributed
 
 
+# What a running cluster's workers must share with this process for a local run's bits (checked
+# when soc connects; a LocalCluster's workers run this environment).
+SAME_VERSIONS = ("python", "numpy", "scipy", "numba", "soc_cli", "cloudpickle")
+
+
+def version_mismatch(versions: dict) -> str | None:
+    """The first worker package of :data:`SAME_VERSIONS` whose version differs from this
+    process's, as a phrase, or None; ``versions`` as from ``Client.get_versions``."""
+    mine = versions.get("client", {}).get("packages", {})
+    for address, info in sorted(versions.get("workers", {}).items()):
+        theirs = (info or {}).get("packages", {})
+        for name in SAME_VERSIONS:
+            if theirs.get(name) != mine.get(name):
+                return (f"worker {address} runs {name} {theirs.get(name) or '(not installed)'}, "
+                        f"this process {mine.get(name) or '(not installed)'}")
+    return None
+
+
 class DaskExecutor(_Remote):
     """Tasks on a Dask cluster: the scheduler at ``address``, or a LocalCluster of ``workers``
     single-threaded worker processes bound to 127.0.0.1 (started on first need)."""
@@ -537,10 +555,17 @@ class DaskExecutor(_Remote):
         distributed = _distributed()
         if self.address is not None:
             try:
-                self._client = distributed.Client(self.address, timeout="10s")
+                client = distributed.Client(self.address, timeout="10s")
             except (OSError, TimeoutError, ValueError) as err:
                 raise ConfigError(f"executor.address: cannot reach a Dask scheduler at {self.address!r} "
                                   f"({type(err).__name__}: {err})") from None
+            mismatch = version_mismatch(client.get_versions(packages=list(SAME_VERSIONS)))
+            if mismatch is not None:
+                client.close()
+                raise ConfigError(f"executor.address: {mismatch}; the workers must run this process's versions "
+                                  "(their results would not be a local run's bits): install the same environment "
+                                  "on them")
+            self._client = client
         else:
             # Ctrl-C is the main process's to handle (it shuts the cluster down): the workers are
             # started ignoring SIGINT, which they inherit (a Ctrl-C while they start is dropped)

@@ -16,7 +16,8 @@ import pytest
 from soc_cli import executors, load_config
 from soc_cli.stages import run_pipeline
 
-from .test_executors import SMOKE, assert_same_bits, plugin_config, write_config
+from .test_executors import (SMOKE, assert_same_bits, invoke, needs_dask, plugin_config, scheduler,  # noqa: F401
+                             stderr_of, write_config)
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVER = ROOT / "tests" / "plugins" / "proto_server.py"
@@ -88,3 +89,41 @@ def test_a_subprocess_model_on_processes_gives_the_in_process_bits_and_leaves_no
     while set(_children()) - before and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not set(_children()) - before, "children of the workers are still running"
+
+
+# -- a running cluster must run this process's versions ----------------------------------------
+
+
+def _versions(**worker_packages) -> dict:
+    mine = {"python": "3.11.7.final.0", "numpy": "2.4.6", "scipy": "1.17.1", "numba": "0.68.1",
+            "soc_cli": "0.1.0", "cloudpickle": "3.1.3", "pandas": None}
+    return {"client": {"packages": dict(mine)},
+            "workers": {"tcp://10.0.0.2:4000": {"packages": dict(mine)},
+                        "tcp://10.0.0.3:4000": {"packages": {**mine, **worker_packages}}}}
+
+
+def test_version_mismatch_names_the_worker_and_the_package():
+    assert executors.version_mismatch(_versions()) is None
+    assert executors.version_mismatch(_versions(pandas="2.0")) is None     # not one that sets the bits
+    assert executors.version_mismatch(_versions(numpy="1.26.4")) == (
+        "worker tcp://10.0.0.3:4000 runs numpy 1.26.4, this process 2.4.6")
+    assert executors.version_mismatch(_versions(soc_cli=None)) == (
+        "worker tcp://10.0.0.3:4000 runs soc_cli (not installed), this process 0.1.0")
+
+
+@needs_dask
+def test_a_cluster_with_other_versions_is_refused_in_one_line(scheduler, monkeypatch, tmp_path):
+    import distributed
+
+    monkeypatch.setattr(distributed.Client, "get_versions",
+                        lambda self, check=False, packages=None: _versions(scipy="1.10.0"))
+    data = copy.deepcopy(SMOKE)
+    data["executor"] = {"kind": "dask", "address": scheduler, "chunk": 13}
+    config = write_config(tmp_path / "smoke.yaml", data)
+    result = invoke("run", "--config", config, "--run-dir", tmp_path / "run", "--quiet")
+    assert result.exit_code == 2, result.output
+    assert stderr_of(result).strip().splitlines() == [
+        "soc run: error: executor.address: worker tcp://10.0.0.3:4000 runs scipy 1.10.0, this process 1.17.1; "
+        "the workers must run this process's versions (their results would not be a local run's bits): "
+        "install the same environment on them"]
+    assert not (tmp_path / "run").exists()         # made by this run, nothing in it: removed again
