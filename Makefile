@@ -8,7 +8,7 @@ RUN    := runs/$(basename $(notdir $(CONFIG)))
 SMOKE  := configs/heat1d_smoke.yaml
 SMOKE_RUN := runs/heat1d_smoke
 
-.PHONY: run smoke test test-paper bench bench-huge install dev clean examples
+.PHONY: run smoke test test-paper bench bench-huge bench-executors install dev clean examples
 
 # --- environments -------------------------------------------------------------------------
 $(BIN)/python:
@@ -62,6 +62,10 @@ bench: $(VENV)/.installed-dev
 
 bench-huge: $(VENV)/.installed-dev
 	$(BIN)/python bench/run.py --huge --out runs/bench_huge.json
+
+# local vs processes vs dask, 2 workers: a slow plugin's stages, and heat1d's overhead (README "Executors")
+bench-executors: $(VENV)/.installed-dev
+	$(BIN)/python bench/executors.py --pod --out runs/bench_executors.json
 
 clean:
 	rm -rf $(VENV) runs/*/ .pytest_cache
