@@ -401,3 +401,16 @@ def test_executors_import_no_stage_config_or_file_layer():
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 names = [node.module or ""] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]
                 assert not any("executors" in name for name in names), path.name
+
+
+def test_performance_outputs_on_processes_give_the_in_process_bits(tmp_path):
+    """identify.performance_outputs (POD, 4 modes): both passes of the impulse experiments on a
+    process pool (chunk 13: tasks of 3 whole impulse times), each task's part of the sketch and
+    of the projections merged in task order: every dataset and summary field identical."""
+    data = copy.deepcopy(SMOKE)
+    data["identify"]["performance_outputs"] = {"kind": "pod", "modes": 4}
+    config = write_config(tmp_path / "pod.yaml", data)
+    run_pipeline(load_config(config), tmp_path / "local")
+    cfg = load_config(config).with_overrides({"executor.kind": "processes", "executor.chunk": 13})
+    run_pipeline(cfg, tmp_path / "procs")
+    assert_same_bits(tmp_path / "local", tmp_path / "procs")

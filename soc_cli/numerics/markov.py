@@ -14,24 +14,45 @@ last control held, so that the Hankel matrices near ``k = N`` are complete.
 The experiments can also report their state deviations (``on_states``): the POD snapshots of
 the performance outputs, and, with :class:`StateProjection`, the generalized Markov parameters
 of ``z_k = U' (x_k - xbar_k)`` for a basis ``U`` (DESIGN.md, ``identify.performance_outputs``).
+
+A *j-block* is the ``n_u n_signs`` experiments of one impulse time ``j`` (consecutive in the
+order ``(j, i, sign)``): they start together and stop together. With a state sink, tasks and
+chunks are cut on j-blocks, so every call of the sink holds whole j-blocks, and each block's
+deviations at output time ``k`` are the same ``(n_u n_signs, n_x)`` matrix whatever the split
+(the model's rows are independent). A *distributable* sink (:class:`StateProjection`,
+:class:`~.pod.RangeSketch`) also runs on an executor's workers::
+
+    parts = sink.parts()              # picklable, sent once with the tasks' shared plan
+    part = parts(j_lo, j_hi)          # a task's empty accumulator (impulse times j_lo <= j < j_hi)
+    part(k, j, i, D); part.retire(j)  # its blocks' deviations; the blocks up to j are complete
+    sink.merge(part)                  # in the main process, in task order
+
+(one task locally: the same calls), and it does its arithmetic per j-block, so its bits do not
+depend on the split either.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
 from .pod import OVERSAMPLE, SKETCH_KEY, PODBasis, RangeSketch, ritz_pod
 
-__all__ = ["MarkovExperiments", "PerformanceExperiments", "StateProjection", "impulse_experiments",
-           "performance_experiments"]
+__all__ = ["MarkovExperiments", "PerformanceExperiments", "ProjectionPart", "ProjectionParts", "StateProjection",
+           "impulse_experiments", "performance_experiments"]
 
 # on_states(k, j, i, D): at output time k, the experiments with impulses at times j (b,) on
 # channels i (b,) report D (b, n_x) = sign (x_k - xbar_k) / eps, their one-sided estimates of
-# dx_k / du_j[:, i] (xbar: the nominal of their chunk, as for the outputs).
+# dx_k / du_j[:, i] (xbar: the nominal of their chunk, as for the outputs); whole j-blocks.
 StateSink = Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]
+
+
+def _distributable(sink) -> bool:
+    """Whether a state sink offers ``parts()`` and ``merge(part)`` (else: one local task)."""
+    return callable(getattr(sink, "parts", None)) and callable(getattr(sink, "merge", None))
 
 
 @dataclass
@@ -73,7 +94,10 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     max_rollouts : int
         Largest batch of one ``step`` call; the experiments are run in chunks of this size
         (each chunk carries the nominal along from the chunk's first impulse time, restarted
-        from the nominal's own state there, so results do not depend on the chunking).
+        from the nominal's own state there, so results do not depend on the chunking). With
+        ``on_states``, chunks of whole j-blocks: ``max_rollouts - 1`` state-sized vectors per
+        chunk, its experiments' plus the sink's per open block (``parts().block_states``),
+        rounded down to whole blocks; at least one block, which may then exceed ``max_rollouts``.
     max_lag : int or None
         Measure lags ``k - j - 1 <= max_lag`` only: each experiment runs ``max_lag + 1``
         steps past its impulse (``markov[k, j]`` stays zero beyond). None: every lag up to K.
@@ -81,7 +105,12 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         ``on_states(k, j, i, D)`` after every step, for the experiments measured at output
         time ``k``: impulse times ``j`` (b,), channels ``i`` (b,) and their state deviations
         ``D = sign (x_k - xbar_k) / eps`` (b, n_x) (central: each sign reports its own; their
-        mean is the central estimate). None (default): states are not reported.
+        mean is the central estimate), whole j-blocks by increasing ``j``. A distributable sink
+        (module docstring) runs on the executor, in tasks of its own parts; any other callable
+        in this process, as one task. None (default): states are not reported.
+    executor : Executor or None
+        Where the experiments run (:mod:`soc_cli.executors`): tasks of whole chunks, their
+        results added here in task order. None: here, one task.
     """
     N, n_u = u.shape
     if K < N:
@@ -96,12 +125,21 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     E = jj.size
     n_y = model.n_y
     last = np.minimum(jj + 1 + (K if max_lag is None else max_lag), K)   # last output time of each
-    chunk = max(1, max_rollouts - 1)
-    # Tasks of experiments (one in-process, or as the executor cuts them; with a stateful sink
-    # on_states, one), each run in chunks of at most max_rollouts - 1 (the bits do not depend on
-    # the cut: every experiment has its own columns of markov)
-    tasks = [(0, E)] if executor is None or on_states is not None else executor.split(
-        E, steps=max(1, int(np.mean(last - jj))), multiple=1)
+    steps_each = max(1, int(np.mean(last - jj)))
+    # Tasks of experiments (one in-process, or as the executor cuts them), each run in chunks of
+    # at most max_rollouts - 1 (the bits do not depend on the cut: every experiment has its own
+    # columns of markov). With a state sink, tasks and chunks of whole j-blocks, and one local
+    # task unless the sink is distributable.
+    parts = on_states.parts() if _distributable(on_states) else None
+    if on_states is None:
+        chunk = max(1, max_rollouts - 1)
+        tasks = [(0, E)] if executor is None else executor.split(E, steps=steps_each, multiple=1)
+    else:
+        block = n_u * len(signs)
+        per_block = block + int(getattr(parts, "block_states", 0))
+        chunk = block * max(1, (max_rollouts - 1) // per_block)
+        tasks = [(0, E)] if executor is None or parts is None else executor.split(
+            E, steps=steps_each, multiple=block)
     chunks = [[np.arange(c, min(hi, c + chunk)) for c in range(lo, hi, chunk)] for lo, hi in tasks]
 
     # The nominal alone, once: its outputs, and its state where each chunk starts.
@@ -118,18 +156,24 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         steps += 1
         y_nom[k + 1] = model.observe(x)[0]
 
-    plan = _Plan(u_ext, jj, ii, ss, sign, last, len(signs), eps, K, n_y, x_at)
+    plan = _Plan(u_ext, jj, ii, ss, sign, last, len(signs), eps, K, n_y, x_at, parts)
+    # a task: its chunks and its impulse times [j_lo, j_hi)
+    work = [(task, int(jj[task[0][0]]), int(jj[task[-1][-1]]) + 1) for task in chunks if task]
     markov = np.zeros((K + 1, N, n_y, n_u))
-    if len(chunks) == 1:
-        parts = [_run_chunks(model, plan, chunks[0], on_states)]
+    if on_states is not None and parts is None:
+        results = [(_run_chunks(model, plan, chunks[0], on_states), None)]
+    elif len(work) == 1:
+        results = [_experiment_task(model, plan, work[0])]     # the workers' path, here
     else:
-        parts = executor.map(_experiment_task, chunks, shared=plan)
-    for part in parts:                      # in task order: the additions of one process
-        for sel, contributions, s_steps in part:
+        results = executor.map(_experiment_task, work, shared=plan)
+    for out, part in results:               # in task order: the additions of one process
+        for sel, contributions, s_steps in out:
             steps += s_steps
             start = jj[sel]
             for cols, d, s in contributions:
                 markov[:, start[cols], :, ii[sel[cols]]] += np.moveaxis(d, 1, 0) * (s / (eps * len(signs)))
+        if part is not None:
+            on_states.merge(part)
     return MarkovExperiments(markov, y_nom, steps)
 
 
@@ -148,17 +192,24 @@ class _Plan:
     K: int
     n_y: int
     x_at: dict
+    parts: Any = None      # a distributable sink's factory of parts, or None
 
 
-def _experiment_task(model, plan: _Plan, chunks: list) -> list:
-    """A worker's task: its chunks of experiments (no state sink)."""
-    return _run_chunks(model, plan, chunks, None)
+def _experiment_task(model, plan: _Plan, task: tuple) -> tuple[list, Any]:
+    """A task (on a worker, or the one task here): its chunks of experiments, and the part of
+    the distributable state sink for its impulse times (None without one)."""
+    chunks, j_lo, j_hi = task
+    part = None if plan.parts is None else plan.parts(j_lo, j_hi)
+    return _run_chunks(model, plan, chunks, part), part
 
 
 def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
     """Each chunk ``sel`` (experiment indices, by impulse time): ``(sel, [(cols, d, sign)], steps)``
-    with ``d (K+1, len(cols), n_y)`` the measured output differences of its experiments."""
+    with ``d (K+1, len(cols), n_y)`` the measured output differences of its experiments. A sink
+    with ``retire`` is told when the blocks of an impulse time are done (their last output, or
+    the chunk's end)."""
     jj, ii, ss, sign, last, K, eps = plan.jj, plan.ii, plan.ss, plan.sign, plan.last, plan.K, plan.eps
+    retire = getattr(on_states, "retire", None)
     out = []
     for sel in chunks:
         start, stop = jj[sel], last[sel]
@@ -172,8 +223,11 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
         for k in range(k0, k1):
             active = int(np.searchsorted(start, k, side="right"))
             X[1 + first:1 + active][start[first:active] == k] = X[0]
+            done = first
             while first < active and stop[first] <= k:   # done: its last output was at stop <= k
                 first += 1
+            if retire is not None and first > done:
+                retire(int(start[first - 1]))
             rows = np.concatenate([[0], np.arange(1 + first, 1 + active)])
             U = np.repeat(plan.u_ext[k][None], rows.size, axis=0)
             kicked = first + np.flatnonzero(start[first:active] == k)
@@ -187,6 +241,8 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
             if on_states is not None:
                 e = sel[first:active]
                 on_states(k + 1, jj[e], ii[e], (Xk[1:] - Xk[0]) * (sign[e] / eps)[:, None])
+        if retire is not None:
+            retire(int(start[-1]))
         # h_{k,j}[:, i] for j < k <= last: difference against this chunk's own nominal (or the
         # mirror experiment).
         ks = np.arange(K + 1)[:, None]
@@ -201,13 +257,74 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
     return out
 
 
-class StateProjection:
+class _Coordinates:
+    """The projections of the impulse times ``j_lo <= j < j_hi``: what :class:`StateProjection`
+    and its parts share. Coordinates ``(K+1, j_hi - j_lo, n_u, r_z)`` (made on first use; one
+    snapshot's contiguous) and energies per impulse time ``(j_hi - j_lo,)``."""
+
+    def __init__(self, U: np.ndarray, K: int, n_u: int, central: bool, j_lo: int, j_hi: int) -> None:
+        self.U = U
+        self.K, self.n_u, self.central = int(K), int(n_u), bool(central)
+        self.j_lo, self.j_hi = int(j_lo), int(j_hi)
+        self._z: np.ndarray | None = None
+        self._energy = np.zeros(self.j_hi - self.j_lo)
+        # the channels of a j-block's rows, (i, sign) with the sign fastest
+        self._channels = np.repeat(np.arange(self.n_u), 2 if self.central else 1)
+
+    def _coords(self) -> np.ndarray:
+        if self._z is None:
+            self._z = np.zeros((self.K + 1, self.j_hi - self.j_lo, self.n_u, self.U.shape[1]))
+        return self._z
+
+    def __call__(self, k: int, j: np.ndarray, i: np.ndarray, D: np.ndarray) -> None:
+        """Project snapshots ``D (b, n_x)`` of whole j-blocks (``j = j0 .. j0+n-1``, each on its
+        ``n_u n_signs`` rows ``(i, sign)``), one BLAS product per block."""
+        D = np.asarray(D, dtype=float)
+        if D.shape[0] == 0:
+            return
+        block = self._channels.size
+        n = D.shape[0] // block
+        j0 = int(j[0])
+        if (D.ndim != 2 or D.shape[1] != self.U.shape[0] or n * block != D.shape[0]
+                or not np.array_equal(j, np.repeat(np.arange(j0, j0 + n), block))
+                or not np.array_equal(i, np.tile(self._channels, n))):
+            raise ValueError(f"StateProjection: the snapshots of a call must be whole j-blocks, ({block}, "
+                             f"{self.U.shape[0]}) each by channel and sign, impulse times j0, j0+1, ...")
+        a = j0 - self.j_lo
+        if a < 0 or a + n > self.j_hi - self.j_lo:
+            raise ValueError(f"StateProjection: impulse times {j0}..{j0 + n - 1} outside [{self.j_lo}, {self.j_hi})")
+        share = 0.5 if self.central else 1.0
+        Z = np.matmul(D.reshape(n, block, D.shape[1]), self.U)       # (n, block, r_z): per block
+        squares = np.einsum("ij,ij->i", D, D).reshape(n, block)     # per row
+        energy = squares[:, 0].copy()
+        for c in range(1, block):                                  # a block's rows in order
+            energy += squares[:, c]
+        self._energy[a:a + n] += share * energy
+        z = self._coords()[k, a:a + n]
+        if self.central:   # the mean of the two signs: (0 + Z+ / 2) + Z- / 2
+            Z = Z.reshape(n, self.n_u, 2, -1) * share
+            z += Z[:, :, 0]
+            z += Z[:, :, 1]
+        else:
+            z += Z
+
+    def retire(self, j: int | None = None) -> None:
+        """Nothing to do: every coordinate is final as it is added."""
+
+
+class StateProjection(_Coordinates):
     """Generalized Markov parameters of ``z_k = U' (x_k - xbar_k)``, as an ``on_states`` sink.
 
     ``markov[k, j] = U' dx_k / du_j`` (K+1, N, r_z, n_u), measured on the same entries as the
     outputs' (zero for ``j >= k`` and beyond ``max_lag``); with ``central`` the two signs'
     reports are averaged. ``energy`` is ``sum ||dx_k / du_j[:, i]||^2`` over the snapshots
     (central: the mean of the two signs' energies, an upper bound on the central estimates').
+
+    Distributable (module docstring): a part (:class:`ProjectionPart`) holds its impulse times'
+    slice of the coordinates, each j-block's ``D_j U`` its own BLAS product, and energies per
+    impulse time (each summed over ``k`` in order); :meth:`merge` copies the slices in, and
+    ``energy`` sums the impulse times' energies (exactly rounded). The bits do not depend on the
+    split.
 
     Parameters
     ----------
@@ -220,37 +337,67 @@ class StateProjection:
     """
 
     def __init__(self, U: np.ndarray, K: int, N: int, n_u: int, central: bool = False) -> None:
-        self.U = np.asarray(U, dtype=float)
-        if self.U.ndim != 2:
-            raise ValueError(f"StateProjection: U must have shape (n_x, r_z), found {self.U.shape}")
-        # Stored (K+1, N, n_u, r_z): one snapshot's coordinates are contiguous.
-        self._z = np.zeros((K + 1, N, n_u, self.U.shape[1]))
-        self._central = central
-        self.energy = 0.0
+        U = np.asarray(U, dtype=float)
+        if U.ndim != 2:
+            raise ValueError(f"StateProjection: U must have shape (n_x, r_z), found {U.shape}")
+        super().__init__(U, K, n_u, central, 0, N)
+
+    @property
+    def energy(self) -> float:
+        return math.fsum(self._energy)
 
     @property
     def markov(self) -> np.ndarray:
         """(K+1, N, r_z, n_u) view."""
-        return np.moveaxis(self._z, 3, 2)
+        return np.moveaxis(self._coords(), 3, 2)
 
     def snapshots(self) -> np.ndarray:
         """The measured snapshots' coordinates ``U' dx_k / du_j[:, i]``, ``(M, r_z)`` (zero rows,
         the unmeasured entries, left out)."""
-        P = self._z.reshape(-1, self._z.shape[-1])
+        P = self._coords().reshape(-1, self.U.shape[1])
         return P[np.any(P != 0, axis=1)]
 
     def rotated(self, V: np.ndarray) -> np.ndarray:
         """The Markov parameters of ``V' z``, ``(K+1, N, V.shape[1], n_u)`` (contiguous)."""
-        return np.ascontiguousarray(np.moveaxis(np.tensordot(self._z, V, axes=([3], [0])), 3, 2))
+        return np.ascontiguousarray(np.moveaxis(np.tensordot(self._coords(), V, axes=([3], [0])), 3, 2))
 
-    def __call__(self, k: int, j: np.ndarray, i: np.ndarray, D: np.ndarray) -> None:
-        share = 0.5 if self._central else 1.0
-        Z = (D @ self.U) * share
-        self.energy += share * float(np.einsum("ij,ij->", D, D))
-        if self._central:   # both signs of one (j, i) arrive in the same call
-            np.add.at(self._z, (k, j, i), Z)
-        else:
-            self._z[k, j, i] += Z
+    def parts(self) -> "ProjectionParts":
+        """A picklable factory of empty parts, one per task: ``parts(j_lo, j_hi)``."""
+        return ProjectionParts(self.U, self.K, self.n_u, self.central)
+
+    def merge(self, part: "ProjectionPart") -> None:
+        """Add a part's coordinates and energies (a task's impulse times) to this projection's."""
+        a, b = part.j_lo, part.j_hi
+        if part._z is not None:
+            if self._z is None and (a, b) == (self.j_lo, self.j_hi):
+                self._z = part._z            # the one task: its array, not a copy
+            else:
+                self._coords()[:, a:b] += part._z
+        self._energy[a:b] += part._energy
+
+
+class ProjectionPart(_Coordinates):
+    """A task's share of a :class:`StateProjection`: the impulse times ``j_lo <= j < j_hi``. It
+    travels back without its basis (the main process has it): an unpickled part only merges."""
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["U"] = None
+        return state
+
+
+@dataclass(frozen=True, eq=False)
+class ProjectionParts:
+    """Makes a task's empty :class:`ProjectionPart` (its basis sent once, in the tasks' shared plan)."""
+
+    U: np.ndarray
+    K: int
+    n_u: int
+    central: bool
+    block_states: int = 0        # a part holds no state-sized array per open block
+
+    def __call__(self, j_lo: int, j_hi: int) -> ProjectionPart:
+        return ProjectionPart(self.U, self.K, self.n_u, self.central, j_lo, j_hi)
 
 
 @dataclass
@@ -274,7 +421,8 @@ class PerformanceExperiments:
 
 def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, modes: int,
                             oversample: int = OVERSAMPLE, key: int = SKETCH_KEY, central: bool = False,
-                            max_rollouts: int = 100_000, max_lag: int | None = None) -> PerformanceExperiments:
+                            max_rollouts: int = 100_000, max_lag: int | None = None,
+                            executor=None) -> PerformanceExperiments:
     """The impulse experiments twice: the POD of their state deviations, then its coefficients.
 
     Pass 1 is :func:`impulse_experiments` with a :class:`~.pod.RangeSketch` of the snapshots
@@ -285,16 +433,25 @@ def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K:
     projections, so ``markov_z`` carries only the experiments' own round-off. Costs twice the
     experiments' model steps. Parameters as :func:`impulse_experiments`, plus ``modes`` (r_z),
     the sketch's ``oversample`` columns and its ``key``.
+
+    Both passes run on ``executor`` in tasks of whole j-blocks (each task's part of the sketch
+    and of the projections merged here in task order), and every result is bit-identical
+    whatever the executor, its tasks and ``max_rollouts``: each j-block's deviations are the same
+    matrices whatever the split, each sink's products are per j-block, the sketch is summed over
+    a fixed binary tree of the impulse times (:class:`~.pod.RangeSketch`), the projections are
+    per entry and their energies per impulse time. Pass 1's chunks are smaller (each open j-block
+    holds a partial sketch of ``modes + oversample`` state-sized columns, out of the same
+    ``max_rollouts``), so ``model_steps`` counts each chunk's own nominal.
     """
     N, n_u = u.shape
     sketch = RangeSketch(model.n_x, modes + oversample, key)
     first = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
-                                max_lag=max_lag, on_states=sketch)
+                                max_lag=max_lag, on_states=sketch, executor=executor)
     Q = sketch.basis()
     del sketch   # its n_x x l sketch: Q alone is kept through pass 2
     proj = StateProjection(Q, K, N, n_u, central)
     second = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
-                                 max_lag=max_lag, on_states=proj)
+                                 max_lag=max_lag, on_states=proj, executor=executor)
     pod = ritz_pod(Q, proj.snapshots(), modes, proj.energy)
     markov_z = proj.rotated(pod.V)
     outputs = MarkovExperiments(first.markov, first.y_nominal, first.model_steps + second.model_steps)

@@ -17,14 +17,17 @@ snapshots each:
    the SVD of the small ``P (M, l)``, ``P = W S V'``, and returns ``U = Q V[:, :r]``. Within the
    range of ``Q`` this is the exact POD, and ``U' d_s = V[:, :r]' p_s`` exactly.
 
-Memory is ``n_x l`` floats for ``Y`` (then ``Q``) and work ``2 l n_x`` flops per snapshot per
-pass (BLAS-3 products, no factorization per block); no ``n_x x n_x`` or ``M x M`` matrix is
-formed. The test matrix's entry for snapshot ``(k, j, i)`` and column ``c`` is a hash
-(splitmix64) of ``(key, k, j, i, c)``: deterministic, random-access, and the same whatever
-order or blocks the snapshots arrive in, so the basis does not depend on how the experiments
-are chunked (beyond round-off). The range found captures everything but a few multiples of
-the energy beyond the ``l``-th singular value (Halko et al., Thm. 10.7); :attr:`PODBasis.outside`
-reports the share of the energy that ``Q`` missed, measured exactly in the second pass.
+Work is ``2 l n_x`` flops per snapshot per pass (BLAS-3 products, no factorization per block);
+no ``n_x x n_x`` or ``M x M`` matrix is formed. The test matrix's entry for snapshot
+``(k, j, i)`` and column ``c`` is a hash (splitmix64) of ``(key, k, j, i, c)``: deterministic,
+random-access, and the same whatever order or blocks the snapshots arrive in. The sketch is
+summed in a fixed order, per impulse time ``j`` over ``k`` and then over a binary tree of the
+impulse times (:class:`RangeSketch`), so the basis is bit-identical however the experiments are
+chunked and spread over an executor's tasks; memory is ``O(log N)`` sketches of ``n_x l``
+floats plus a partial one per impulse time whose experiments are running. The range found
+captures everything but a few multiples of the energy beyond the ``l``-th singular value (Halko
+et al., Thm. 10.7); :attr:`PODBasis.outside` reports the share of the energy that ``Q`` missed,
+measured exactly in the second pass.
 """
 
 from __future__ import annotations
@@ -34,7 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["OVERSAMPLE", "SKETCH_KEY", "PODBasis", "RangeSketch", "pod_basis", "rademacher", "ritz_pod"]
+__all__ = ["OVERSAMPLE", "SKETCH_KEY", "PODBasis", "RangeSketch", "SketchParts", "pod_basis", "rademacher",
+           "ritz_pod"]
 
 _U64 = np.uint64
 
@@ -70,7 +74,24 @@ def rademacher(key: int, k: int, j: np.ndarray, i: np.ndarray, width: int) -> np
 
 
 class RangeSketch:
-    """Pass 1: ``Y = sum_s d_s omega_s'`` over the snapshots, an ``on_states`` sink.
+    """Pass 1: ``Y = sum_s d_s omega_s'`` over the snapshots, summed in a fixed order; a
+    distributable ``on_states`` sink of :func:`~.markov.impulse_experiments`.
+
+    The snapshots come in *j-blocks*: those of one impulse time ``j`` at one output time ``k``,
+    the rows of one call that share ``j`` (the experiments' ``n_u n_signs`` rows). Each block's
+    term ``D_j' Omega_j`` is its own BLAS product of a fixed shape, added to the block's partial
+    sketch ``Y_j`` in the order of the calls (increasing ``k``). A block is *retired* when its
+    snapshots are complete (:meth:`retire`): ``Y_j`` becomes leaf ``j`` of the perfect binary
+    tree over the impulse times, pushed on a binary-counter stack whose top two nodes are merged
+    while they are siblings, ``(l+1, m) = (l, 2m) + (l, 2m+1)``. A sketch of part of the
+    impulse times (:meth:`parts`, a task's share) keeps the maximal aligned dyadic intervals of
+    its range, and :meth:`merge` pushes them with the same rule. Every node is therefore the same
+    expression of its leaves however the impulse times were split into calls, chunks and tasks,
+    and :attr:`Y` (the remaining nodes added left to right) is bit-identical whatever the split,
+    provided the blocks' snapshots are.
+
+    Memory: ``O(log N)`` nodes of ``n_x x width``, plus one partial per open block (an impulse
+    time with snapshots still to come: :attr:`block_states` state-sized columns each).
 
     Parameters
     ----------
@@ -87,24 +108,157 @@ class RangeSketch:
         if n_x < 1 or width < 1 or key < 0:
             raise ValueError(f"RangeSketch: need n_x >= 1, width >= 1, key >= 0; found {n_x}, {width}, {key}")
         self.n_x, self.width, self.key = n_x, width, key
-        self.Y = np.zeros((n_x, width))
         self.snapshots = 0
+        self._stack: list[tuple[int, int, np.ndarray]] = []   # (level l, index m, sum of leaves m 2^l ..)
+        # open blocks: impulse times lo <= j < hi, partial Y_j in slot j % len(ring) (made on first use)
+        self._ring: np.ndarray | None = None
+        self._lo = self._hi = 0
+
+    @property
+    def block_states(self) -> int:
+        """State-sized columns an open block's partial holds (``width``)."""
+        return self.width
+
+    def parts(self) -> "SketchParts":
+        """A picklable factory of empty sketches, one per task: ``parts(j_lo, j_hi)``."""
+        return SketchParts(self.n_x, self.width, self.key)
 
     def __call__(self, k: int, j: np.ndarray, i: np.ndarray, D: np.ndarray) -> None:
-        """Add snapshots ``D (b, n_x)`` with labels ``(k, j[b], i[b])`` (equal labels share a row
-        of the test matrix: the two signs of a central difference sketch their sum)."""
+        """Add snapshots ``D (b, n_x)`` labelled ``(k, j[b], i[b])``: whole j-blocks, by increasing
+        ``j`` without gaps (``j = j0 .. j0+n-1``, each on the same number of consecutive rows).
+        Equal labels share a row of the test matrix (the two signs of a central difference sketch
+        their sum). A block below the open ones was retired: adding to it is an error; one above
+        them closes (retires) the open ones first."""
         D = np.asarray(D, dtype=float)
+        j = np.asarray(j)
         if D.ndim != 2 or D.shape[1] != self.n_x or D.shape[0] != len(j):
             raise ValueError(f"RangeSketch: D must have shape ({len(j)}, {self.n_x}), found {D.shape}")
-        self.Y += D.T @ rademacher(self.key, k, j, i, self.width)
+        if D.shape[0] == 0:
+            return
+        j0 = int(j[0])
+        n = int(j[-1]) - j0 + 1
+        b = D.shape[0] // n if n > 0 else 0
+        if n < 1 or b * n != D.shape[0] or not np.array_equal(j, np.repeat(np.arange(j0, j0 + n), b)):
+            raise ValueError("RangeSketch: the snapshots of a call must be whole j-blocks, consecutive rows per "
+                             "impulse time, impulse times j0, j0+1, ... (each with the same number of rows)")
+        if j0 < self._lo:
+            raise ValueError(f"RangeSketch: impulse time {j0} was retired (its partial sketch is final)")
+        if j0 > self._hi:
+            self.retire()
+            self._lo = self._hi = j0
+        self._open_to(j0 + n)
+        Om = rademacher(self.key, k, j, i, self.width).reshape(n, b, self.width)
+        # one product per block, (n_x, b) @ (b, width): the bits of a block do not depend on the others
+        terms = np.matmul(D.reshape(n, b, self.n_x).transpose(0, 2, 1), Om)
+        for ring, part in self._slots(j0, n):
+            self._ring[ring] += terms[part]
         self.snapshots += D.shape[0]
+
+    def retire(self, j: int | None = None) -> None:
+        """The blocks of impulse times up to ``j`` (None: every open one) are complete: their
+        partials become leaves of the tree, in increasing ``j``."""
+        top = self._hi if j is None else min(self._hi, int(j) + 1)
+        if top <= self._lo:
+            return
+        for jj in range(self._lo, top):
+            _push(self._stack, (0, jj, self._ring[jj % len(self._ring)].copy()))
+        self._lo = top
+        if self._lo == self._hi:
+            self._ring = None          # nothing open: a finished part pickles small
+
+    def merge(self, part: "RangeSketch") -> None:
+        """Add a sketch of later impulse times (a task's, in task order): its nodes are pushed
+        with the same rule, after this sketch's own open blocks are retired."""
+        part.retire()
+        self.retire()
+        floor = max(self._hi, _end(self._stack[-1]) if self._stack else 0)
+        for node in part._stack:
+            if node[1] << node[0] < floor:
+                raise ValueError("RangeSketch.merge: the parts must come by increasing impulse times")
+            _push(self._stack, node)
+            floor = _end(node)
+        self._lo = self._hi = floor       # impulse times below are final
+        self.snapshots += part.snapshots
+
+    @property
+    def Y(self) -> np.ndarray:
+        """The sketch ``(n_x, width)``: the nodes (and the open partials, as if retired now) added
+        left to right."""
+        stack = list(self._stack)
+        for jj in range(self._lo, self._hi):
+            _push(stack, (0, jj, self._ring[jj % len(self._ring)]))
+        if not stack:
+            return np.zeros((self.n_x, self.width))
+        Y = stack[0][2].copy()
+        for _, _, node in stack[1:]:
+            Y += node
+        return Y
 
     def basis(self) -> np.ndarray:
         """``Q (n_x, min(width, n_x))`` with orthonormal columns spanning the sketch's range."""
-        Y = self.Y[:, : min(self.width, self.n_x)]
-        if not np.all(np.isfinite(Y)):
-            raise ValueError("RangeSketch.basis: the sketch is not finite (non-finite snapshots)")
-        return np.linalg.qr(Y)[0]
+        return _orth(self.Y[:, : min(self.width, self.n_x)], "RangeSketch.basis")
+
+    def _open_to(self, hi: int) -> None:
+        """Open the blocks up to ``hi`` (zero partials), growing the ring when they do not fit."""
+        if hi <= self._hi:
+            return
+        need = hi - self._lo
+        if self._ring is None or len(self._ring) < need:
+            ring = np.zeros((max(need, 2 * len(self._ring) if self._ring is not None else 8), self.n_x, self.width))
+            for jj in range(self._lo, self._hi):
+                ring[jj % len(ring)] = self._ring[jj % len(self._ring)]
+            self._ring = ring
+        for ring_slice, _ in self._slots(self._hi, hi - self._hi):
+            self._ring[ring_slice] = 0.0
+        self._hi = hi
+
+    def _slots(self, j0: int, n: int) -> list[tuple[slice, slice]]:
+        """The ring's slots of impulse times ``j0 .. j0+n-1``: (ring slice, slice of the n)."""
+        size = len(self._ring)
+        a = j0 % size
+        if a + n <= size:
+            return [(slice(a, a + n), slice(0, n))]
+        return [(slice(a, size), slice(0, size - a)), (slice(0, n - (size - a)), slice(size - a, n))]
+
+
+def _end(node: tuple[int, int, np.ndarray]) -> int:
+    """The first leaf after a node's interval."""
+    level, index, _ = node
+    return (index + 1) << level
+
+
+def _push(stack: list, node: tuple[int, int, np.ndarray]) -> None:
+    """Push a node; merge the top two while they are siblings ``(l, 2m), (l, 2m+1) -> (l+1, m)``."""
+    stack.append(node)
+    while len(stack) >= 2:
+        (l1, m1, left), (l2, m2, right) = stack[-2], stack[-1]
+        if not (l1 == l2 and m1 % 2 == 0 and m2 == m1 + 1):
+            break
+        stack[-2:] = [(l1 + 1, m1 // 2, left + right)]
+
+
+@dataclass(frozen=True)
+class SketchParts:
+    """Makes a task's empty :class:`RangeSketch` (small to pickle: the shared plan of the tasks)."""
+
+    n_x: int
+    width: int
+    key: int
+
+    @property
+    def block_states(self) -> int:
+        return self.width
+
+    def __call__(self, j_lo: int, j_hi: int) -> RangeSketch:
+        """An empty sketch for the impulse times ``j_lo <= j < j_hi`` (the range is not needed:
+        the blocks say their impulse times)."""
+        return RangeSketch(self.n_x, self.width, self.key)
+
+
+def _orth(Y: np.ndarray, who: str) -> np.ndarray:
+    if not np.all(np.isfinite(Y)):
+        raise ValueError(f"{who}: the sketch is not finite (non-finite snapshots)")
+    return np.linalg.qr(Y)[0]
 
 
 @dataclass(frozen=True)
@@ -174,12 +328,12 @@ def ritz_pod(Q: np.ndarray, P: np.ndarray, modes: int, total: float) -> PODBasis
 
 def pod_basis(snapshots: np.ndarray, modes: int, oversample: int = OVERSAMPLE, key: int = SKETCH_KEY) -> PODBasis:
     """Both passes over a stored snapshot matrix ``(M, n_x)`` (small problems and tests): row
-    ``s`` is labelled ``(k, j, i) = (0, s, 0)`` in the test matrix."""
+    ``s`` is labelled ``(k, j, i) = (0, s, 0)`` in the test matrix; the sketch is one product."""
     D = np.asarray(snapshots, dtype=float)
     if D.ndim != 2:
         raise ValueError(f"pod_basis: snapshots must have shape (M, n_x), found {D.shape}")
-    sketch = RangeSketch(D.shape[1], modes + oversample, key)
+    width = modes + oversample
     rows = np.arange(D.shape[0])
-    sketch(0, rows, np.zeros_like(rows), D)
-    Q = sketch.basis()
+    Y = D.T @ rademacher(key, 0, rows, np.zeros_like(rows), width)
+    Q = _orth(Y[:, : min(width, D.shape[1])], "pod_basis")
     return ritz_pod(Q, D @ Q, modes, float(np.einsum("ij,ij->", D, D)))

@@ -86,7 +86,8 @@ def _compute(ctx: StageContext) -> StageResult:
     else:
         note.update(0, f"{n_experiments} impulse experiments, twice (POD of the field, then its {perf.modes} modes)")
         pe = performance_experiments(model, model.initial_state(), u, ident.impulse, K, perf.modes,
-                                     central=central, max_rollouts=rollouts, max_lag=max_lag)
+                                     central=central, max_rollouts=rollouts, max_lag=max_lag,
+                                     executor=ctx.executor)
         exp = pe.outputs
     y_scale = float(np.abs(exp.y_nominal).max())
     floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u)

@@ -1,10 +1,13 @@
 """Impulse experiments: exact Markov parameters of a known linear system, lag-limited runs
 (identify.max_lag) against the every-lag reference, chunking invariance, the state deviations
-they report (performance outputs)."""
+they report (performance outputs), on an executor's tasks."""
+
+import pickle
 
 import numpy as np
 import pytest
 
+from soc_cli.executors import Executor
 from soc_cli.models import CheckedModel
 from soc_cli.models.heat1d import Heat1D
 from soc_cli.numerics.markov import StateProjection, impulse_experiments
@@ -12,6 +15,26 @@ from soc_cli.numerics.tvera import markov_rel_error, rom_markov, tvera, tvera_st
 from tests.plugins.linear import LinearChain
 
 N, P, Q = 30, 4, 4
+
+
+class ReversedTasks(Executor):
+    """A test double of a remote executor, in this process: tasks of ``size`` rollouts, their
+    shared input, tasks and results pickled as on a worker, run and finished in reverse task
+    order (``map`` still yields them in task order): an order-dependent sum would show."""
+
+    def __init__(self, model, size: int) -> None:
+        super().__init__(model)
+        self.size, self.tasks = size, []
+
+    def _chunk_size(self, total: int, steps: int, item_bytes: int) -> int:
+        return self.size
+
+    def _completions(self, fn, tasks, shared):
+        self.tasks.append(len(tasks))
+        shared = pickle.loads(pickle.dumps(shared))
+        for i in reversed(range(len(tasks))):
+            result = fn(self.model, shared, pickle.loads(pickle.dumps(tasks[i])))
+            yield i, True, pickle.loads(pickle.dumps(result))
 
 
 def exact_markov(chain, K):
@@ -140,3 +163,70 @@ def test_tvera_on_outputs_and_projected_states_reproduces_both():
     below = np.tril(np.ones((N + P, N), dtype=bool), k=-1)
     np.testing.assert_allclose(scales, [np.linalg.norm(exp.markov[: N + P][below]),
                                         np.linalg.norm(sink.markov[: N + P][below])], rtol=1e-12)
+
+
+def sensitive_chain(n_u: int, steps: int = N):
+    """A linear chain whose rows are computed on their own (batch-invariant bits), run from
+    x0 = 0 under a zero nominal: its state deviations x_k / eps have full mantissas, so a sum
+    taken in another order shows in the last bits (heat1d's, differences of nearby states of
+    ~100 F, have ~40 significant bits and their short sums are exact in any order). With
+    n_u = 1 one-sided a j-block is one row: a product over several blocks' rows is a gemm where
+    the block's own is a gemv, with other bits."""
+    from tests.plugins.executor_models import RowwiseChain
+
+    model = CheckedModel(RowwiseChain(n=40, n_u=n_u, n_y=2, decay=0.95), "chain")
+    return model, np.zeros(40), np.zeros((steps, n_u))
+
+
+@pytest.mark.parametrize("n_u, central", [(1, False), (2, True)])
+def test_projected_states_are_the_same_bits_on_any_split(n_u, central):
+    """StateProjection on an executor: each task projects its impulse times' j-blocks (one BLAS
+    product per block) into its slice, merged in task order; coordinates and energy identical to
+    one local task whatever the tasks and chunks."""
+    model, x0, u = sensitive_chain(n_u)
+    U = np.linalg.qr(np.random.default_rng(5).standard_normal((40, 6)))[0]
+    runs = {}
+    for name, kw in {"here": {}, "one task": {"executor": Executor(model)}, "chunks": {"max_rollouts": 7},
+                     "tasks": {"executor": ReversedTasks(model, 5)},
+                     "tasks, chunks": {"executor": ReversedTasks(model, 11), "max_rollouts": 5}}.items():
+        sink = StateProjection(U, N + 2, N, n_u, central=central)
+        exp = impulse_experiments(model, x0, u, 0.01, N + 2, central=central, max_lag=9, on_states=sink, **kw)
+        runs[name] = (sink, exp)
+        if isinstance(kw.get("executor"), ReversedTasks):
+            assert kw["executor"].tasks[0] > 2                          # several tasks did run
+    ref, ref_exp = runs["here"]
+    assert np.abs(ref.markov).max() > 0
+    for name, (sink, exp) in runs.items():
+        assert np.array_equal(sink.markov, ref.markov), name
+        assert sink.energy == ref.energy, name
+        assert np.array_equal(exp.markov, ref_exp.markov), name
+
+
+def test_a_plain_callable_sink_gets_whole_j_blocks_in_one_local_task():
+    """A lambda is no distributable sink: it runs here even with an executor, and every call
+    holds whole j-blocks (both signs of a central pair), also in small chunks."""
+    model = CheckedModel(Heat1D(n=20), "heat1d")
+    u = np.random.default_rng(3).uniform(0, 5, (N, model.n_u))
+    block = 2 * model.n_u
+    seen = []
+    ex = ReversedTasks(model, 7)
+    exp = impulse_experiments(model, model.initial_state(), u, 0.01, N + 2, central=True, max_lag=9,
+                              max_rollouts=3 * block + 5, executor=ex,
+                              on_states=lambda k, j, i, D: seen.append((j.copy(), i.copy())))
+    assert ex.tasks == []                                                  # no task left this process
+    for j, i in seen:
+        assert j.size % block == 0
+        assert np.array_equal(j, np.repeat(np.arange(j[0], j[0] + j.size // block), block))
+        assert np.array_equal(i, np.tile(np.repeat(np.arange(model.n_u), 2), j.size // block))
+    plain = impulse_experiments(model, model.initial_state(), u, 0.01, N + 2, central=True, max_lag=9)
+    np.testing.assert_array_equal(exp.markov, plain.markov)
+
+
+def test_a_state_projection_refuses_calls_that_split_a_j_block():
+    sink = StateProjection(np.eye(6)[:, :2], 10, 8, 2, central=True)
+    D = np.ones((4, 6))
+    sink(3, np.array([1, 1, 1, 1]), np.array([0, 0, 1, 1]), D)               # one whole block
+    with pytest.raises(ValueError, match="whole j-blocks"):
+        sink(3, np.array([1, 1, 2, 2]), np.array([0, 0, 1, 1]), D)           # halves of two
+    with pytest.raises(ValueError, match="whole j-blocks"):
+        sink(3, np.array([1, 1, 1, 1]), np.array([0, 1, 0, 1]), D)           # rows not (i, sign)

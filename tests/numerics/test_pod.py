@@ -1,13 +1,17 @@
 """The streaming POD (randomized range finder + Rayleigh-Ritz) against numpy's SVD of the
 stacked snapshots, and the performance experiments against a linear system's exact U' A^m B."""
 
+import pickle
+
 import numpy as np
 import pytest
 
+from soc_cli.executors import Executor
 from soc_cli.models import CheckedModel
 from soc_cli.models.heat1d import Heat1D
 from soc_cli.numerics.markov import impulse_experiments, performance_experiments
 from soc_cli.numerics.pod import RangeSketch, pod_basis, rademacher, ritz_pod
+from tests.numerics.test_markov import ReversedTasks, sensitive_chain
 from tests.plugins.linear import LinearChain
 
 N = 24
@@ -85,15 +89,60 @@ def test_the_test_matrix_is_random_access_and_balanced():
     assert np.abs(gram - np.eye(40)).max() < 0.3
 
 
-def test_the_sketch_does_not_depend_on_how_the_snapshots_are_split():
-    D = np.random.default_rng(1).standard_normal((90, 12))
-    j, i = np.arange(90) // 3, np.arange(90) % 3
-    whole, parts = RangeSketch(12, 5, key=3), RangeSketch(12, 5, key=3)
-    whole(4, j, i, D)
-    for lo in range(0, 90, 7):
-        parts(4, j[lo:lo + 7], i[lo:lo + 7], D[lo:lo + 7])
-    np.testing.assert_allclose(parts.Y, whole.Y, rtol=0, atol=1e-12)
-    assert parts.snapshots == whole.snapshots == 90
+def _blocks(rng, impulses=30, rows=3, n_x=12, times=(4, 5, 6)):
+    """Snapshots of ``impulses`` j-blocks of ``rows`` each at a few output times: [(k, j, i, D)]."""
+    j, i = np.repeat(np.arange(impulses), rows), np.tile(np.arange(rows), impulses)
+    return [(k, j, i, rng.standard_normal((j.size, n_x))) for k in times]
+
+
+def _sketch(calls, cuts, rows=3, parts=False):
+    """The sketch of ``calls`` fed in calls of whole j-blocks cut at the impulse times ``cuts``
+    (every output time of a cut before the next cut, as in a chunk), into one sketch or, with
+    ``parts``, into one part per cut merged in order after a round trip through pickle."""
+    sketch = RangeSketch(12, 5, key=3)
+    bounds = [0, *cuts, calls[0][1][-1] + 1]
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        target = sketch.parts()(lo, hi) if parts else sketch
+        for k, j, i, D in calls:
+            target(k, j[lo * rows:hi * rows], i[lo * rows:hi * rows], D[lo * rows:hi * rows])
+        target.retire(hi - 1)
+        if parts:
+            sketch.merge(pickle.loads(pickle.dumps(target)))
+    return sketch
+
+
+def test_the_sketch_is_the_same_bits_however_the_j_blocks_are_split():
+    """Each j-block's product on its own, its partial summed over k in order, the partials
+    added over a fixed binary tree of the impulse times: the same bits for every block-aligned
+    split, in one sketch or merged from parts (a task's); D' Omega to round-off."""
+    calls = _blocks(np.random.default_rng(1))
+    whole = _sketch(calls, [])
+    for cuts, parts in (([1], False), ([5, 13], False), (list(range(1, 30)), False), ([5, 13], True),
+                        ([7, 8, 16, 29], True), (list(range(1, 30)), True)):
+        other = _sketch(calls, cuts, parts=parts)
+        np.testing.assert_array_equal(other.Y, whole.Y, err_msg=f"{cuts} {parts}")
+        assert other.snapshots == whole.snapshots == 270
+    D = np.concatenate([D for _, _, _, D in calls])
+    Om = np.concatenate([rademacher(3, k, j, i, 5) for k, j, i, _ in calls])
+    np.testing.assert_allclose(whole.Y, D.T @ Om, rtol=0, atol=1e-12)
+    # O(log N) memory: the nodes left are the binary digits of 30 = 16 + 8 + 4 + 2
+    assert [(level, index) for level, index, _ in _sketch(calls, [5, 13], parts=True)._stack] == \
+        [(4, 0), (3, 2), (2, 6), (1, 14)]
+
+
+def test_the_sketch_refuses_split_or_retired_blocks():
+    (k, j, i, D), *_ = _blocks(np.random.default_rng(1))
+    sketch = RangeSketch(12, 5)
+    with pytest.raises(ValueError, match="whole j-blocks"):
+        sketch(k, j[:7], i[:7], D[:7])                   # two blocks and a third of one
+    sketch(k, j[:9], i[:9], D[:9])
+    sketch.retire(1)
+    with pytest.raises(ValueError, match="impulse time 1 was retired"):
+        sketch(k + 1, j[3:9], i[3:9], D[3:9])
+    early = sketch.parts()(0, 2)
+    early(k, j[:6], i[:6], D[:6])
+    with pytest.raises(ValueError, match="increasing impulse times"):
+        sketch.merge(early)
 
 
 def test_ritz_pod_rejects_mismatched_shapes():
@@ -129,10 +178,27 @@ def test_performance_outputs_of_a_linear_system_are_its_exact_pod_and_markov(cen
     assert pe.outputs.model_steps == 2 * plain.model_steps
 
 
-def test_performance_experiments_do_not_depend_on_the_chunking(heat_snapshots):
-    model, u, _ = heat_snapshots
-    runs = [performance_experiments(model, model.initial_state(), u, 0.01, N + 3, modes=4, max_lag=12,
-                                    max_rollouts=b) for b in (10**6, 7)]
-    np.testing.assert_allclose(runs[1].pod.U, runs[0].pod.U, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(runs[1].markov_z, runs[0].markov_z, rtol=0, atol=1e-9 * np.abs(runs[0].markov_z).max())
-    np.testing.assert_array_equal(runs[1].outputs.markov, runs[0].outputs.markov)
+@pytest.mark.parametrize("n_u, central", [(1, False), (3, False), (2, True)])
+def test_performance_experiments_are_the_same_bits_on_any_executor_and_chunking(n_u, central):
+    """Both passes in one local task, in small chunks, on one task of an executor, and on an
+    executor's tasks finished in reverse order (with chunks inside them): every result identical
+    (on a model whose deviations have full mantissas: tests/numerics/test_markov.sensitive_chain)."""
+    model, x0, u = sensitive_chain(n_u, N)
+    block = n_u * (2 if central else 1)
+    settings = {"here": {}, "chunks": {"max_rollouts": 7}, "more chunks": {"max_rollouts": 12 * block},
+                "one task": {"executor": Executor(model)}, "tasks": {"executor": ReversedTasks(model, 2 * block + 1)},
+                "tasks, chunks": {"executor": ReversedTasks(model, 7 * block), "max_rollouts": 30 * block}}
+    runs = {name: performance_experiments(model, x0, u, 0.01, N + 3, modes=4, max_lag=12, central=central, **kw)
+            for name, kw in settings.items()}
+    for name in ("tasks", "tasks, chunks"):
+        assert min(settings[name]["executor"].tasks) > 2             # both passes ran several tasks
+    ref = runs["here"]
+    assert ref.pod.U.shape == (40, 4)
+    for name, pe in runs.items():
+        for field in ("U", "s", "V", "total", "outside"):
+            assert np.array_equal(getattr(pe.pod, field), getattr(ref.pod, field)), (name, field)
+        assert pe.pod.captured == ref.pod.captured, name
+        assert np.array_equal(pe.markov_z, ref.markov_z), name
+        assert np.array_equal(pe.outputs.markov, ref.outputs.markov), name
+        assert np.array_equal(pe.outputs.y_nominal, ref.outputs.y_nominal), name
+    assert runs["one task"].outputs.model_steps == ref.outputs.model_steps
