@@ -299,9 +299,9 @@ def test_labels_and_units_come_from_the_evaluation(labelled_run):
     assert "of concentration [mol/L] over position and time" in text
     rows = {r[0]: r[1:] for r in _rows(text, "Results")}
     assert rows["controller"] == ["expected cost ± std", "in band", "rms error", "time [s]", "saturated"]
-    assert rows["MPC (receding horizon) (`mpc`)"] == ["110 ± 2", "95.0%", "0.09", "2.5", "12.5%"]
-    assert rows["ROM feedback (`closed_loop`)"] == ["123.5 ± 4.57", "87.5%", "0.123", "0.0123", "n/a"]
-    assert rows["nominal only (`open_loop`)"][-2:] == ["n/a", "n/a"]
+    assert rows["MPC (receding horizon), `mpc`"] == ["110 ± 2", "95.0%", "0.09", "2.5", "12.5%"]
+    assert rows["ROM feedback, `closed_loop`"] == ["123.5 ± 4.57", "87.5%", "0.123", "0.0123", "n/a"]
+    assert rows["nominal only, `open_loop`"][-2:] == ["n/a", "n/a"]
     reading = text.split("## Reading the results", 1)[1]
     assert "the expected cost of MPC (receding horizon) is 110 (-10.9%" in reading   # 110 / 123.456789 - 1
 
@@ -347,7 +347,7 @@ def test_an_old_evaluation_falls_back_to_generic_labels(full_run):
     assert "ROM-LQG (closed loop): one run" in _legend(fig.axes[0])
     assert BUILDERS["nominal_control"](run)[0].axes[0].get_ylabel() == "input u"
     text = _report(run_dir)
-    assert "| ROM-LQG (closed loop) (`closed_loop`) |" in text and "of state over position and time" in text
+    assert "| ROM-LQG (closed loop), `closed_loop` |" in text and "of state over position and time" in text
     assert not list((run_dir / "figures").glob("field_*"))
 
 

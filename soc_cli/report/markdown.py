@@ -92,7 +92,7 @@ def _what_was_done(run: Run) -> list[str]:
         "",
         "The controllers:",
         "",
-        *[f"- {run.label(c)} (`{c}`): {CONTROLLERS[c].summary}." for c in run.controllers if c in CONTROLLERS],
+        *[f"- {run.label(c)}, `{c}`: {CONTROLLERS[c].summary}." for c in run.controllers if c in CONTROLLERS],
         "",
     ]
 
@@ -118,7 +118,7 @@ def _metrics(run: Run) -> list[str]:
     lines = ["## Results", "", "| " + " | ".join(head) + " |", "|---" + "|---:" * (len(head) - 1) + "|"]
     for c in run.controllers:
         mc = m[c]
-        name = f"`{c}`" if run.label(c) == c else f"{run.label(c)} (`{c}`)"
+        name = f"`{c}`" if run.label(c) == c else f"{run.label(c)}, `{c}`"   # labels may end in parentheses
         cells = [name, f"{_g(mc.get('expected_cost'))} ± {_g(mc.get('cost_std'), 3)}",
                  _pct(mc.get("in_band_fraction")), _g(mc.get("rms_error"), 3)]
         cells += [OPTIONAL_METRICS[k][1](mc.get(k)) for k in extra]
