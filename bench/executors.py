@@ -13,7 +13,7 @@ Two kinds of case, each run in a fresh ``soc run --force`` process per executor:
 
 The artifacts of every executor are compared with local's, dataset by dataset (``same_bits``).
 
-Usage: python bench/executors.py [--row-ms 10] [--runs 200] [--pod] [--out runs/bench_executors.json]
+Usage: python bench/executors.py [--row-ms 10] [--runs 100] [--pod] [--out runs/bench_executors.json]
 """
 
 from __future__ import annotations
@@ -41,10 +41,11 @@ def slow_config(row_ms: float, runs: int, pod: bool) -> dict:
     data = {
         "model": {"factory": "tests.plugins.executor_models:slow",
                   "params": {"n": 6, "row_seconds": row_ms / 1000.0}},
-        "horizon": {"steps": 12},
+        "horizon": {"steps": 20},
         "noise": {"process_cov": 0.01, "measurement_cov": 0.01, "initial_cov": 0.0},
-        "optimize": {"max_iter": 2, "ensemble_size": 8},
-        "identify": {"p": 3, "q": 3},
+        # enough rows per lockstep step call (ensemble members, perturbed rollouts) to repay a task
+        "optimize": {"max_iter": 2, "ensemble_size": 24},
+        "identify": {"p": 4, "q": 4},
         "evaluate": {"runs": runs, "figures": False},
     }
     if pod:
@@ -117,7 +118,7 @@ def bench_overhead(config: str, directory: Path, repeats: int = 2) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--row-ms", type=float, default=10.0)
-    parser.add_argument("--runs", type=int, default=200)
+    parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--pod", action="store_true", help="also the slow case with POD performance outputs")
     parser.add_argument("--skip-overhead", action="store_true")
     parser.add_argument("--out", type=Path, default=None)

@@ -140,8 +140,8 @@ def auto_chunk(timing: StepTiming, total: int, steps: int, workers: int, item_by
     workers, less than :data:`TASK_SECONDS` of model work in all, or rollouts that cost more to
     ship (``item_bytes`` each, at :data:`BANDWIDTH`) than a tenth of their work. Otherwise tasks
     of at least :data:`TASK_SECONDS` of work whose fixed cost (the model's per-call time, paid by
-    every task) stays below a tenth of it, about :data:`TASKS_PER_WORKER` per worker, and never
-    fewer tasks than workers.
+    every task) stays below a tenth of it, about :data:`TASKS_PER_WORKER` per worker, never
+    fewer tasks than workers, and as many tasks as fill whole waves of the workers.
     """
     per_item = steps * timing.row_s        # the work the tasks divide among themselves
     fixed = steps * timing.call_s          # what every task pays, whatever its size
@@ -149,7 +149,11 @@ def auto_chunk(timing: StepTiming, total: int, steps: int, workers: int, item_by
         return total
     smallest = math.ceil(max(TASK_SECONDS, 10 * fixed) / per_item)
     balanced = math.ceil(total / (TASKS_PER_WORKER * workers))
-    return max(1, min(math.ceil(total / workers), max(smallest, balanced)))
+    size = max(1, min(math.ceil(total / workers), max(smallest, balanced)))
+    # full waves: a whole multiple of the workers of equal tasks (25 rows on 2 workers: 13 + 12,
+    # not 10 + 10 + 5, which takes a second wave for the last 5; a lockstep step call waits for all)
+    tasks = max(workers, math.ceil(total / size) // workers * workers)
+    return max(1, math.ceil(total / tasks))
 
 
 # -- the worker's side ---------------------------------------------------------------------------

@@ -312,6 +312,9 @@ def test_auto_chunk_rules():
     assert auto_chunk(fast, 200, 40, workers=2) == 200
     slow = StepTiming(call_s=0.0, row_s=0.01)           # 10 ms per row-step
     assert auto_chunk(slow, 17, 1, workers=2) == 9      # a step call of 17 rows: two tasks
+    assert auto_chunk(slow, 25, 1, workers=2) == 13     # 13 + 12 rows (one wave), not 10 + 10 + 5
+    assert auto_chunk(slow, 35, 1, workers=3) == 12     # 12 + 12 + 11, not 10 + 10 + 10 + 5
+    assert auto_chunk(slow, 45, 1, workers=2) == 12     # 4 tasks, two full waves, not 10 x 4 + 5
     assert auto_chunk(slow, 5, 1, workers=2) == 5       # 50 ms in all: not worth a round trip
     assert auto_chunk(slow, 1000, 40, workers=2) == 125  # ~4 tasks per worker
     assert auto_chunk(slow, 1000, 40, workers=1) == 1000
