@@ -6,18 +6,19 @@ Loopback only.
 from __future__ import annotations
 
 import copy
-import os
+import json
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from soc_cli import executors, load_config
 from soc_cli.stages import run_pipeline
 
-from .test_executors import (SMOKE, assert_same_bits, invoke, needs_dask, plugin_config, scheduler,  # noqa: F401
-                             stderr_of, write_config)
+from .test_executors import (SMOKE, assert_same_bits, datasets, invoke, needs_dask, plugin_config,  # noqa: F401
+                             scheduler, stderr_of, write_config)
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVER = ROOT / "tests" / "plugins" / "proto_server.py"
@@ -127,3 +128,30 @@ def test_a_cluster_with_other_versions_is_refused_in_one_line(scheduler, monkeyp
         "the workers must run this process's versions (their results would not be a local run's bits): "
         "install the same environment on them"]
     assert not (tmp_path / "run").exists()         # made by this run, nothing in it: removed again
+
+
+def test_mpc_and_replan_on_processes_give_the_in_process_bits(tmp_path):
+    """The saturated smoke task with POD outputs, mpc and replan (innovation trigger): the Monte
+    Carlo in chunks of 50 runs on a pool, each chunk's controller a copy (replan's with the
+    worker's model). Every dataset and summary field identical, but the replans' model steps, a
+    work counter (each chunk's replans run their own nominal)."""
+    data = copy.deepcopy(SMOKE)
+    data["identify"]["performance_outputs"] = {"kind": "pod", "modes": 6}
+    data["evaluate"].update({"runs": 100, "controllers": ["closed_loop", "mpc", "replan"],
+                             "replan": {"trigger": "innovation", "threshold": 0.05, "min_gap": 5}})
+    config = write_config(tmp_path / "actuated.yaml", data)
+    run_pipeline(load_config(config), tmp_path / "local")
+    cfg = load_config(config).with_overrides({"executor.kind": "processes", "executor.chunk": 50})
+    run_pipeline(cfg, tmp_path / "procs")
+    local, procs = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("local", "procs"))
+    assert local["saturate"] is True and local["controllers"]["replan"]["replans_mean"] > 0
+    for summary in (local, procs):
+        summary["controllers"]["replan"].pop("replan_model_steps")
+        for metrics in summary["controllers"].values():
+            for key in [k for k in metrics if "seconds" in k]:     # wall times
+                metrics.pop(key)
+    a, b = datasets(tmp_path / "local"), datasets(tmp_path / "procs")
+    assert set(a) == set(b)
+    for name in a:
+        assert np.array_equal(a[name], b[name]), f"{name} differs from the in-process run"
+    assert {k: v for k, v in local.items() if k != "timing_s"} == {k: v for k, v in procs.items() if k != "timing_s"}
