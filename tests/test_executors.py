@@ -274,7 +274,9 @@ def _group_processes(pgid: int) -> list[int]:
 def test_ctrl_c_stops_the_workers_and_writes_nothing(kind, tmp_path):
     """SIGINT to the whole process group (a terminal's Ctrl-C) mid-Monte Carlo, on a pool or a
     LocalCluster: exit 130 with one line (the workers print nothing), no evaluation.h5 (nor a
-    temporary), and no process of the group left behind."""
+    temporary), and no process of the group left behind. The pool through ``soc run`` (its one
+    executor for every stage; the first three are fresh), the LocalCluster through ``soc evaluate``
+    (the stage's own)."""
     data = plugin_config("slow", row_seconds=0.0005)
     data["evaluate"]["runs"] = 2000
     config = write_config(tmp_path / "slow.yaml", data)
@@ -283,7 +285,8 @@ def test_ctrl_c_stops_the_workers_and_writes_nothing(kind, tmp_path):
         assert invoke(stage, "--config", config, "--run-dir", run, "--quiet").exit_code == 0
     data["executor"] = {"kind": kind, "chunk": 50}            # 0.3 s per task
     write_config(config, data)   # not hashed: the artifacts stay fresh
-    proc = subprocess.Popen([sys.executable, "-m", "soc_cli", "evaluate", "--config", str(config), "--run-dir",
+    command = "run" if kind == "processes" else "evaluate"
+    proc = subprocess.Popen([sys.executable, "-m", "soc_cli", command, "--config", str(config), "--run-dir",
                              str(run)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
