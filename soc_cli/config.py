@@ -20,6 +20,7 @@ import numpy as np
 import yaml
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     PrivateAttr,
@@ -48,6 +49,23 @@ NonNegInt = Annotated[int, Field(ge=0, strict=True)]
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+def _int_or(words: tuple[Any, ...], message: str) -> BeforeValidator:
+    """Accept an integer (its range checked by the type) or one of ``words``, else ``message``
+    (a bool is no integer here, nor is a float or a numeric string)."""
+
+    def check(v: Any) -> Any:
+        if isinstance(v, bool) or not (isinstance(v, int) or any(v is w or v == w for w in words)):
+            raise ValueError(message)
+        return v
+
+    return BeforeValidator(check)
+
+
+PosIntOrAuto = Annotated[Union[PosInt, Literal["auto"]], _int_or(("auto",), "must be a positive integer or 'auto'")]
+NonNegIntAutoOrNull = Annotated[Union[NonNegInt, Literal["auto"], None],
+                                _int_or(("auto", None), "must be a non-negative integer, 'auto' or null")]
 # A covariance or weight: scalar (times I), list (diagonal) or full matrix; shape checked later,
 # when the model's dimensions are known (resolve_matrix).
 MatrixSpec = Union[Finite, list[Finite], list[list[Finite]]]
@@ -176,14 +194,7 @@ class IdentifySection(_Section):
     impulse: PosFloat = 0.01
     p: PosInt = 15
     q: PosInt = 15
-    order: PosInt | Literal["auto"] = "auto"
-
-    @field_validator("order", mode="before")
-    @classmethod
-    def _order(cls, v: Any) -> Any:
-        if isinstance(v, bool) or not (v == "auto" or isinstance(v, int)):
-            raise ValueError("must be a positive integer or 'auto'")
-        return v
+    order: PosIntOrAuto = "auto"
     rank_tol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1.0e-8
     difference: Literal["forward", "central"] = "forward"
     # Refuse a ROM whose Markov parameters miss the experiments by more than this (relative,
@@ -193,18 +204,11 @@ class IdentifySection(_Section):
     # Lags measured by the impulse experiments: null = every lag; an integer L = each experiment
     # runs L + 1 steps past its impulse (at least p + q - 1, the lags TV-ERA uses); auto = every
     # lag when horizon.steps <= 4 (p + q), else 2 (p + q) (see stages.identify.resolve_max_lag).
-    max_lag: NonNegInt | Literal["auto"] | None = "auto"
+    max_lag: NonNegIntAutoOrNull = "auto"
     # Outputs the sensors do not see, identified with them: null = the sensors only; {kind: pod,
     # modes: r} adds z = the first r POD coefficients of the field's deviation (from the impulse
     # experiments' snapshots), weighed in the LQR by the task's state weight, never filtered on.
     performance_outputs: PerformanceOutputs | None = None
-
-    @field_validator("max_lag", mode="before")
-    @classmethod
-    def _max_lag(cls, v: Any) -> Any:
-        if isinstance(v, bool) or not (v is None or v == "auto" or isinstance(v, int)):
-            raise ValueError("must be a non-negative integer, 'auto' or null")
-        return v
 
 
 class DesignSection(_Section):
@@ -265,7 +269,7 @@ class ExecutorSection(_Section):
     kind: str = "local"
     address: str | None = None          # dask: a running scheduler; null = a LocalCluster on 127.0.0.1
     workers: PosInt | None = None       # processes/dask: worker count; null = this machine's cores
-    chunk: PosInt | Literal["auto"] = "auto"   # rollouts per task; auto = from a quick timing of the model
+    chunk: PosIntOrAuto = "auto"   # rollouts per task; auto = from a quick timing of the model
 
     @field_validator("kind")
     @classmethod
@@ -273,13 +277,6 @@ class ExecutorSection(_Section):
         from .executors import EXECUTORS
 
         return _choice(v, list(EXECUTORS), "executor")
-
-    @field_validator("chunk", mode="before")
-    @classmethod
-    def _chunk(cls, v: Any) -> Any:
-        if isinstance(v, bool) or not (v == "auto" or isinstance(v, int)):
-            raise ValueError("must be a positive integer or 'auto'")
-        return v
 
     @field_validator("address", "workers", "chunk")
     @classmethod
