@@ -275,6 +275,7 @@ class Executor:
         self.chunk = chunk
         self._probe = probe
         self._timing: StepTiming | None = None
+        self._planned = [0, 0, 0]     # what split() planned: batches, those cut into tasks, tasks (counts())
 
     @property
     def workers(self) -> int:
@@ -296,7 +297,34 @@ class Executor:
             return []
         size = self._chunk_size(total, steps, item_bytes)
         size = max(multiple, -(-size // multiple) * multiple)
-        return [(lo, min(total, lo + size)) for lo in range(0, total, size)]
+        ranges = [(lo, min(total, lo + size)) for lo in range(0, total, size)]
+        self._planned[0] += 1
+        if len(ranges) > 1:
+            self._planned[1] += 1
+            self._planned[2] += len(ranges)
+        return ranges
+
+    def counts(self) -> tuple[int, int, int]:
+        """``(batches, spread_batches, tasks)`` so far: the batches of rollouts planned, those cut
+        into tasks for the workers (the others ran here), and their tasks."""
+        batches, spread, tasks = self._planned
+        return batches, spread, tasks
+
+    def describe(self, since: tuple[int, int, int] = (0, 0, 0)) -> str | None:
+        """One line on where the batches planned since ``since`` (a :meth:`counts`) ran, or None
+        in-process or when none was planned."""
+        if self.kind == "local":
+            return None
+        batches, spread, tasks = (now - then for now, then in zip(self.counts(), since))
+        if batches == 0:
+            return None
+        if spread == 0:
+            what = "its batch of rollouts" if batches == 1 else f"all {batches} batches of rollouts"
+            return (f"executor {self.kind}: {what} ran in this process (too little model work to repay the "
+                    "workers' start or the shipping; executor.chunk: N forces tasks)")
+        rest = "" if spread == batches else f"; the other {batches - spread} ran in this process"
+        return (f"executor {self.kind}: {spread} of {batches} batches of rollouts went to "
+                f"{self.workers} workers as {tasks} tasks{rest}")
 
     def _chunk_size(self, total: int, steps: int, item_bytes: int) -> int:
         return total

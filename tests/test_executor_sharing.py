@@ -6,6 +6,7 @@ Loopback only.
 from __future__ import annotations
 
 import copy
+import io
 import json
 import sys
 import time
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from soc_cli import executors, load_config
+from soc_cli.progress import Progress
 from soc_cli.stages import run_pipeline
 
 from .test_executors import (SMOKE, assert_same_bits, datasets, invoke, needs_dask, plugin_config,  # noqa: F401
@@ -48,9 +50,14 @@ def test_soc_run_starts_the_pool_once_and_spreads_the_oracle(monkeypatch, tmp_pa
     config = write_config(tmp_path / "smoke.yaml", SMOKE)
     cfg = load_config(config).with_overrides({"executor.kind": "processes", "executor.chunk": 13,
                                               "evaluate.runs": 100})
-    steps = run_pipeline(cfg, tmp_path / "procs")
+    notes = io.StringIO()
+    steps = run_pipeline(cfg, tmp_path / "procs", progress=Progress(stream=notes))
     assert [s.result is not None for s in steps] == [True] * 4
     assert len(_CountingPool.started) == 1
+    # each stage says where its rollouts ran; design has none
+    where = {line.split(":")[0]: line for line in notes.getvalue().splitlines() if ": executor processes: " in line}
+    assert set(where) == {"optimize", "identify", "evaluate"}
+    assert all(" went to 2 workers as " in line for line in where.values()), where
     n_x, n_u = SMOKE["model"]["params"]["n"], 5
     linearization = [k for rows, k in calls if rows == 2 * (n_x + n_u)]
     assert linearization == list(range(SMOKE["horizon"]["steps"]))
@@ -155,3 +162,24 @@ def test_mpc_and_replan_on_processes_give_the_in_process_bits(tmp_path):
     for name in a:
         assert np.array_equal(a[name], b[name]), f"{name} differs from the in-process run"
     assert {k: v for k, v in local.items() if k != "timing_s"} == {k: v for k, v in procs.items() if k != "timing_s"}
+
+
+def test_a_stage_says_when_its_rollouts_stayed_here():
+    from soc_cli.models import build_model
+
+    model = build_model({"name": "heat1d", "params": {"n": 10}})
+    ex = executors.ProcessExecutor(model, workers=2)
+    ex._timing = executors.StepTiming(call_s=0.0, row_s=1e-7)     # heat1d-fast: nothing repays a task
+    assert ex.split(100, steps=10) == [(0, 100)]
+    assert ex.describe() == ("executor processes: its batch of rollouts ran in this process (too little model "
+                             "work to repay the workers' start or the shipping; executor.chunk: N forces tasks)")
+    before = ex.counts()
+    assert ex.describe(since=before) is None                     # nothing planned since
+    forced = executors.ProcessExecutor(model, workers=2, chunk=30)
+    assert len(forced.split(100, steps=10)) == 4 and forced.split(20) == [(0, 20)]
+    assert forced.describe() == ("executor processes: 1 of 2 batches of rollouts went to 2 workers as 4 tasks; "
+                                 "the other 1 ran in this process")
+    local = executors.Executor(model)
+    local.split(100)
+    assert local.describe() is None
+    ex.close(), forced.close()

@@ -363,5 +363,10 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
         hashes: dict[Path, str] = {}
         headers, forced = check_chain(cfg, run_dir, stage, force, progress, hashes)
         with _executor_for(cfg, problem, executor) as ex:
-            return compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced,
-                                        t0, hashes, ex))
+            before = ex.counts()
+            result = compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced,
+                                          t0, hashes, ex))
+            where = ex.describe(since=before)
+            if where is not None:
+                progress.note(f"{stage}: {where}")
+            return result
