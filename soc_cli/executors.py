@@ -320,8 +320,10 @@ class Executor:
             return None
         if spread == 0:
             what = "its batch of rollouts" if batches == 1 else f"all {batches} batches of rollouts"
-            return (f"executor {self.kind}: {what} ran in this process (too little model work to repay the "
-                    "workers' start or the shipping; executor.chunk: N forces tasks)")
+            why = ("too little model work to repay the workers' start or the shipping; executor.chunk: N "
+                   "forces tasks" if self.chunk == "auto" else
+                   f"none is larger than one task, executor.chunk = {self.chunk} rollouts")
+            return f"executor {self.kind}: {what} ran in this process ({why})"
         rest = "" if spread == batches else f"; the other {batches - spread} ran in this process"
         return (f"executor {self.kind}: {spread} of {batches} batches of rollouts went to "
                 f"{self.workers} workers as {tasks} tasks{rest}")

@@ -179,6 +179,10 @@ def test_a_stage_says_when_its_rollouts_stayed_here():
     assert len(forced.split(100, steps=10)) == 4 and forced.split(20) == [(0, 20)]
     assert forced.describe() == ("executor processes: 1 of 2 batches of rollouts went to 2 workers as 4 tasks; "
                                  "the other 1 ran in this process")
+    before = forced.counts()
+    forced.split(30)
+    assert forced.describe(since=before) == ("executor processes: its batch of rollouts ran in this process "
+                                             "(none is larger than one task, executor.chunk = 30 rollouts)")
     local = executors.Executor(model)
     local.split(100)
     assert local.describe() is None
