@@ -27,9 +27,9 @@ import h5py
 import numpy as np
 import pytest
 import yaml
-from click.testing import CliRunner
 
-from soc_cli.cli import cli
+from tests import clirun
+from tests.clirun import stderr_of, write_yaml
 from tests.tiny import tiny_config
 from soc_cli.models.heat1d import Heat1D
 
@@ -43,19 +43,7 @@ ARTIFACTS = ("nominal.h5", "rom.h5", "gains.h5", "evaluation.h5", "summary.json"
 
 
 def invoke(args: list[Any]):
-    return CliRunner().invoke(cli, [str(a) for a in args])
-
-
-def stderr_of(result) -> str:
-    try:
-        return result.stderr
-    except (ValueError, AttributeError):  # click < 8.2 without a separate stderr
-        return result.output
-
-
-def write_yaml(path: Path, data: Any) -> Path:
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
+    return clirun.invoke(*args)
 
 
 @pytest.fixture(scope="module")

@@ -4,16 +4,13 @@ import h5py
 import numpy as np
 import pytest
 import yaml
-from click.testing import CliRunner
 
 from soc_cli.artifacts import read_artifact
-from soc_cli.cli import cli
+from tests.clirun import invoke
 
 SMOKE = "configs/heat1d_smoke.yaml"
 
 
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 def write_config(path, data):

@@ -19,10 +19,9 @@ from pathlib import Path
 
 import pytest
 import yaml
-from click.testing import CliRunner
 
 from soc_cli.artifacts import clean_temporaries, read_artifact
-from soc_cli.cli import cli
+from tests.clirun import invoke
 from tests.tiny import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,8 +69,6 @@ WRAPPER = textwrap.dedent(
 )
 
 
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 @pytest.mark.parametrize("point", ["flush", "replace"])

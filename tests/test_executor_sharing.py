@@ -19,8 +19,8 @@ from soc_cli import executors, load_config
 from soc_cli.progress import Progress
 from soc_cli.stages import run_pipeline
 
-from .test_executors import (SMOKE, assert_same_bits, datasets, invoke, needs_dask, plugin_config,  # noqa: F401
-                             scheduler, stderr_of, write_config)
+from .clirun import invoke, stderr_of, write_yaml
+from .test_executors import SMOKE, assert_same_bits, datasets, needs_dask, plugin_config, scheduler  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVER = ROOT / "tests" / "plugins" / "proto_server.py"
@@ -47,7 +47,7 @@ def test_soc_run_starts_the_pool_once_and_spreads_the_oracle(monkeypatch, tmp_pa
         return original(self, x, u, k)
 
     monkeypatch.setattr(executors.SpreadModel, "step", recording)
-    config = write_config(tmp_path / "smoke.yaml", SMOKE)
+    config = write_yaml(tmp_path / "smoke.yaml", SMOKE)
     cfg = load_config(config).with_overrides({"executor.kind": "processes", "executor.chunk": 13,
                                               "evaluate.runs": 100})
     notes = io.StringIO()
@@ -87,11 +87,11 @@ def test_a_subprocess_model_on_processes_gives_the_in_process_bits_and_leaves_no
     data["model"] = {"command": [sys.executable, str(SERVER)], "params": {"model": "linear", "n": 6}}
     data["evaluate"]["controllers"] = ["closed_loop", "open_loop", "oracle"]
     before = set(_children())
-    local = write_config(tmp_path / "local.yaml", data)
+    local = write_yaml(tmp_path / "local.yaml", data)
     run_pipeline(load_config(local), tmp_path / "local")
     remote = copy.deepcopy(data)
     remote["executor"] = {"kind": "processes", "workers": 2, "chunk": 50}
-    run_pipeline(load_config(write_config(tmp_path / "procs.yaml", remote)), tmp_path / "procs")
+    run_pipeline(load_config(write_yaml(tmp_path / "procs.yaml", remote)), tmp_path / "procs")
     assert_same_bits(tmp_path / "local", tmp_path / "procs")
     deadline = time.monotonic() + 10
     while set(_children()) - before and time.monotonic() < deadline:
@@ -127,7 +127,7 @@ def test_a_cluster_with_other_versions_is_refused_in_one_line(scheduler, monkeyp
                         lambda self, check=False, packages=None: _versions(scipy="1.10.0"))
     data = copy.deepcopy(SMOKE)
     data["executor"] = {"kind": "dask", "address": scheduler, "chunk": 13}
-    config = write_config(tmp_path / "smoke.yaml", data)
+    config = write_yaml(tmp_path / "smoke.yaml", data)
     result = invoke("run", "--config", config, "--run-dir", tmp_path / "run", "--quiet")
     assert result.exit_code == 2, result.output
     assert stderr_of(result).strip().splitlines() == [
@@ -146,7 +146,7 @@ def test_mpc_and_replan_on_processes_give_the_in_process_bits(tmp_path):
     data["identify"]["performance_outputs"] = {"kind": "pod", "modes": 6}
     data["evaluate"].update({"runs": 100, "controllers": ["closed_loop", "mpc", "replan"],
                              "replan": {"trigger": "innovation", "threshold": 0.05, "min_gap": 5}})
-    config = write_config(tmp_path / "actuated.yaml", data)
+    config = write_yaml(tmp_path / "actuated.yaml", data)
     run_pipeline(load_config(config), tmp_path / "local")
     cfg = load_config(config).with_overrides({"executor.kind": "processes", "executor.chunk": 50})
     run_pipeline(cfg, tmp_path / "procs")

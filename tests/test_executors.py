@@ -21,10 +21,8 @@ import h5py
 import numpy as np
 import pytest
 import yaml
-from click.testing import CliRunner
 
 from soc_cli import load_config
-from soc_cli.cli import cli
 from soc_cli.config import config_from_dict, section_hash
 from soc_cli import executors
 from soc_cli.errors import ConfigError, ModelError
@@ -35,6 +33,7 @@ from soc_cli.models import build_model
 from soc_cli.numerics.montecarlo import merge_reports
 from soc_cli.stages import run_pipeline
 from soc_cli.stages.pipeline import freshness
+from tests.clirun import invoke, stderr_of, write_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = yaml.safe_load((ROOT / "configs" / "heat1d_smoke.yaml").read_text())
@@ -46,22 +45,6 @@ try:
 except ImportError:     # the optional extra: the dask cases skip, the others run
     distributed = None
 needs_dask = pytest.mark.skipif(distributed is None, reason="needs the optional extra soc_cli[dask]")
-
-
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args], prog_name="soc")
-
-
-def stderr_of(result) -> str:
-    try:
-        return result.stderr
-    except (ValueError, AttributeError):  # click < 8.2 without a separate stderr
-        return result.output
-
-
-def write_config(path: Path, data: dict) -> Path:
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
 
 
 def plugin_config(factory: str, **params) -> dict:
@@ -121,7 +104,7 @@ def scheduler():
 def smoke(tmp_path_factory) -> tuple[Path, Path]:
     """configs/heat1d_smoke.yaml (no figures) and its pipeline run in this process."""
     root = tmp_path_factory.mktemp("smoke")
-    config = write_config(root / "smoke.yaml", SMOKE)
+    config = write_yaml(root / "smoke.yaml", SMOKE)
     run_pipeline(load_config(config), root / "local")
     return config, root / "local"
 
@@ -153,7 +136,7 @@ def test_spelled_out_defaults_are_accepted():
 
 def test_dask_without_the_extra_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "distributed", None)     # `import distributed` fails
-    config = write_config(tmp_path / "c.yaml", {**SMOKE, "executor": {"kind": "dask"}})
+    config = write_yaml(tmp_path / "c.yaml", {**SMOKE, "executor": {"kind": "dask"}})
     result = invoke("optimize", "--config", config, "--run-dir", tmp_path / "run")
     assert result.exit_code == 2
     assert stderr_of(result).strip().splitlines() == [
@@ -174,7 +157,7 @@ def test_changing_the_executor_leaves_every_artifact_fresh(smoke, tmp_path):
     config, local = smoke
     run = tmp_path / "run"
     shutil.copytree(local, run)
-    other = write_config(tmp_path / "procs.yaml", {**SMOKE, "executor": {"kind": "processes", "chunk": 50}})
+    other = write_yaml(tmp_path / "procs.yaml", {**SMOKE, "executor": {"kind": "processes", "chunk": 50}})
     cfg = load_config(other)
     assert all(freshness(cfg, run, s.name) == (True, "") for s in STAGES)
     result = invoke("run", "--config", other, "--run-dir", run, "--quiet")
@@ -216,7 +199,7 @@ def test_a_model_error_in_a_worker_reads_as_in_process(tmp_path):
         data = plugin_config("raises_in_monte_carlo")
         if kind != "local":
             data["executor"] = {"kind": kind, "chunk": 50}
-        config = write_config(tmp_path / f"{kind}.yaml", data)
+        config = write_yaml(tmp_path / f"{kind}.yaml", data)
         result = invoke("run", "--config", config, "--run-dir", tmp_path / kind, "--quiet")
         assert result.exit_code == 2, result.output
         lines[kind] = stderr_of(result).strip().splitlines()
@@ -234,13 +217,13 @@ def test_a_killed_worker_mid_stage_still_completes(kind, request, tmp_path):
     Dask reschedules the task, and the artifacts are those of the in-process run."""
     marker = tmp_path / "killed"
     data = plugin_config("kills_worker_once", marker=str(marker))
-    local = write_config(tmp_path / "local.yaml", data)
+    local = write_yaml(tmp_path / "local.yaml", data)
     assert invoke("run", "--config", local, "--run-dir", tmp_path / "local", "--quiet").exit_code == 0
     assert not marker.exists()                                # the main process never dies
     data["executor"] = {"kind": kind, "chunk": 50}
     if kind == "dask":
         data["executor"]["address"] = request.getfixturevalue("scheduler")
-    remote = write_config(tmp_path / f"{kind}.yaml", data)
+    remote = write_yaml(tmp_path / f"{kind}.yaml", data)
     result = invoke("run", "--config", remote, "--run-dir", tmp_path / kind, "--quiet")
     assert result.exit_code == 0, result.output
     assert marker.exists()                                    # a worker did die
@@ -279,12 +262,12 @@ def test_ctrl_c_stops_the_workers_and_writes_nothing(kind, tmp_path):
     (the stage's own)."""
     data = plugin_config("slow", row_seconds=0.0005)
     data["evaluate"]["runs"] = 2000
-    config = write_config(tmp_path / "slow.yaml", data)
+    config = write_yaml(tmp_path / "slow.yaml", data)
     run = tmp_path / "run"
     for stage in ("optimize", "identify", "design"):
         assert invoke(stage, "--config", config, "--run-dir", run, "--quiet").exit_code == 0
     data["executor"] = {"kind": kind, "chunk": 50}            # 0.3 s per task
-    write_config(config, data)   # not hashed: the artifacts stay fresh
+    write_yaml(config, data)   # not hashed: the artifacts stay fresh
     command = "run" if kind == "processes" else "evaluate"
     proc = subprocess.Popen([sys.executable, "-m", "soc_cli", command, "--config", str(config), "--run-dir",
                              str(run)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -415,7 +398,7 @@ def test_performance_outputs_on_processes_give_the_in_process_bits(tmp_path):
     of the projections merged in task order: every dataset and summary field identical."""
     data = copy.deepcopy(SMOKE)
     data["identify"]["performance_outputs"] = {"kind": "pod", "modes": 4}
-    config = write_config(tmp_path / "pod.yaml", data)
+    config = write_yaml(tmp_path / "pod.yaml", data)
     run_pipeline(load_config(config), tmp_path / "local")
     cfg = load_config(config).with_overrides({"executor.kind": "processes", "executor.chunk": 13})
     run_pipeline(cfg, tmp_path / "procs")

@@ -17,9 +17,8 @@ import h5py
 import numpy as np
 import pytest
 import yaml
-from click.testing import CliRunner
 
-from soc_cli.cli import cli
+from tests.clirun import invoke
 from tests.tiny import tiny_config
 from soc_cli.config import load_config
 from soc_cli.stages import run_optimize, run_pipeline
@@ -36,8 +35,6 @@ BATCHES = {
 }
 
 
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 @pytest.fixture(scope="module")

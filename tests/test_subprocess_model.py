@@ -25,14 +25,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from click.testing import CliRunner
 
 from soc_cli import build_model, load_artifact, load_config, run_pipeline
-from soc_cli.cli import cli
 from soc_cli.config import config_from_dict
 from soc_cli.errors import ConfigError, ModelError
 from soc_cli.models import tridiag
 from soc_cli.models.subprocess import SubprocessModel
+from tests import clirun
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVER = ROOT / "tests" / "plugins" / "proto_server.py"
@@ -315,7 +314,7 @@ BASE = {
 
 
 def invoke(args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
+    return clirun.invoke(*args)
 
 
 def snapshot(directory: Path) -> dict:

@@ -2,8 +2,6 @@
 config, run directories, --force and --from, model bounds, the artifact reader, registries."""
 
 import json
-import os
-import textwrap
 import uuid
 
 import numpy as np
@@ -15,11 +13,10 @@ from soc_cli import load_artifact, load_config
 from soc_cli.cli import cli
 from soc_cli.errors import ArtifactError, ConfigError
 from soc_cli.facts import STAGES
+from tests.clirun import invoke
 from tests.tiny import tiny_config
 
 
-def invoke(*args):
-    return CliRunner().invoke(cli, [str(a) for a in args])
 
 
 def write(path, data):

@@ -11,7 +11,6 @@ import hashlib
 import importlib
 import importlib.machinery
 import importlib.util
-import os
 import re
 import sys
 from contextlib import ExitStack, contextmanager

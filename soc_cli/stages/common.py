@@ -241,7 +241,7 @@ class StageContext:
     forced: list[str]
     t0: float
     hashes: dict[Path, str] = field(default_factory=dict)   # upstream files hashed by check_chain
-    executor: Executor | None = None   # where the stage's independent rollouts run
+    executor: Executor | None = None   # where the stage's independent rollouts run (run_stage: always one)
     _read: dict[str, Artifact] = field(default_factory=dict)
 
     @property
@@ -327,12 +327,7 @@ def stage_executor(cfg: Config, problem: Problem) -> Executor:
     Its automatic chunk is timed on the initial state and the control nearest zero within the
     task's bounds.
     """
-    cost = problem.cost
-    u0 = np.zeros(problem.model.n_u)
-    if cost.u_lower is not None:
-        u0 = np.maximum(u0, cost.u_lower)
-    if cost.u_upper is not None:
-        u0 = np.minimum(u0, cost.u_upper)
+    u0 = problem.cost.clip(np.zeros(problem.model.n_u))
     return open_executor(cfg.executor, problem.model, probe=(problem.model.initial_state(), u0))
 
 

@@ -110,7 +110,7 @@ def _compute(ctx: StageContext) -> StageResult:
         rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C", "C_z", "pod_basis") if k in rom.arrays},
         gains={k: np.asarray(gains[k], float) for k in ("L", "K", "S", "P", "Q") if k in gains.arrays},
         state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
-        bounds=bounds, cost=cost, settings=ev, spread=None if ctx.executor is None else ctx.executor.spread(),
+        bounds=bounds, cost=cost, settings=ev, spread=ctx.executor.spread(),
     )
     for name in ev.controllers:
         spec = CONTROLLERS[name]

@@ -249,7 +249,7 @@ def test_mpc_without_active_bounds_is_the_lqr(tv, bound):
 def test_mpc_over_the_whole_horizon_is_the_constrained_lq_optimum(tv):
     """horizon >= N at k = 0: the plan is the constrained finite-horizon optimum, here as a
     bounded least-squares problem on prediction matrices built by simulation."""
-    A, B, Q, R, S = tv["A"], tv["B"], tv["Q"], tv["R"], tv["S"]
+    A, B, Q, R = tv["A"], tv["B"], tv["Q"], tv["R"]
     N, r, n_u = B.shape
     rng = np.random.default_rng(13)
     lower = -rng.uniform(0.1, 0.6, (N, n_u))
