@@ -158,11 +158,15 @@ class _BlockSums:
             self.squares[block - self.first + j, k] = (blk * blk).sum(axis=0)
 
 
+# Relative distance to a bound within which a clipped command counts as on it, not beyond it
+# (u_nom + (b - u_nom) lands up to an ulp or so past b).
+_ON_BOUND = 8 * np.finfo(float).eps
+
+
 @dataclass
 class _Chunk:
-    """What the runs ``[lo, hi)`` give: per-run results, counts, and (from a worker) their sums."""
+    """What a span of runs gives: per-run results, counts, and (from a worker) their sums."""
 
-    lo: int
     cost: np.ndarray
     in_band: np.ndarray | None
     first: np.ndarray | None
@@ -300,7 +304,9 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                 applied = np.clip(u, lower, upper)
                 hit = applied != u
                 if hit.any():
-                    saturated[k] += hit.sum(axis=0)
+                    # a command on its bound up to rounding (an MPC's move b - u_nom, added back
+                    # to u_nom) is clipped, but it is no saturation
+                    saturated[k] += (np.abs(u - applied) > _ON_BOUND * np.maximum(1.0, np.abs(applied))).sum(axis=0)
                     # only the clipped commands' deviations change: a run's bits must not depend
                     # on whether another run of its batch hit a bound
                     du = np.where(hit, applied - u_nom[k], du)
@@ -322,7 +328,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             band_all[start - lo:stop - lo] = inside
         if progress is not None:
             progress(stop)
-    return _Chunk(lo, cost_all, band_all, first, saturated, steps, {})
+    return _Chunk(cost_all, band_all, first, saturated, steps, {})
 
 
 def _mean_std(total: np.ndarray, squares: np.ndarray, runs: int) -> tuple[np.ndarray, np.ndarray]:

@@ -185,10 +185,34 @@ def test_saturation_clips_the_command_before_the_noise_and_tells_the_controller(
     assert st.saturated_fraction == pytest.approx(clipped.mean())
     assert 0.1 < st.saturated_fraction < 0.6
     np.testing.assert_allclose(st.control_mean, applied, atol=1e-12)   # the applied command is what counts
-    # The cost charges the applied command: its control part is the same for every run.
-    cost0 = simulate(m, _Scripted(du), x, u, y, task_cost(m, x), runs, 7, np.zeros(m.n_x), W_sqrt,
-                     0.1 * np.eye(m.n_y), batch=runs)
-    assert not np.allclose(st.cost, cost0.cost)
+    # The cost charges the applied command (not the commanded one): with no state weight, every
+    # run's cost is control_weight sum_k ||applied_k||^2.
+    controls_only = TaskCost.build(target=x[-1], N=N, dt=m.dt, hold_start=0.0, transient_weight=0.0,
+                                   hold_weight=0.0, control_weight=0.1, covariance_weight=0.0, band=None,
+                                   u_lower=None, u_upper=None)
+    st = simulate(m, _Scripted(du), x, u, y, controls_only, runs, 7, np.zeros(m.n_x), W_sqrt,
+                  0.1 * np.eye(m.n_y), batch=runs, bounds=(lower, upper))
+    np.testing.assert_allclose(st.cost, 0.1 * np.sum(applied**2), rtol=1e-13)
+    assert not np.isclose(0.1 * np.sum(applied**2), 0.1 * np.sum((u + du) ** 2))
+
+
+def test_a_command_on_its_bound_up_to_rounding_is_no_saturation(chain):
+    """An MPC's move is ``b - u_nom``, and ``u_nom + (b - u_nom)`` lands an ulp past ``b`` for
+    some ``b``: clipped, but not counted; a command past the bound by more is counted."""
+    m, x, _, y = chain
+    rng = np.random.default_rng(4)
+    u = rng.uniform(-9.0, 9.0, (N, m.n_u))
+    lower, upper = np.array([-7.3, -15.5]), np.array([7.3, 20.0])
+    on = np.where(rng.random((N, m.n_u)) < 0.5, lower, upper)            # each command on one of its bounds
+    overshoot = (u + (on - u)) != on
+    assert overshoot.any()                                              # rounding does land past b here
+    st = simulate(m, _Scripted(on - u), x, u, y, task_cost(m, x), BLOCK, 7, np.zeros(m.n_x),
+                  0.1 * np.eye(m.n_u), 0.1 * np.eye(m.n_y), batch=BLOCK, bounds=(lower, upper))
+    assert st.saturated_fraction == 0.0
+    beyond = on + np.where(on == lower, -1e-9, 1e-9) * np.abs(on)
+    st = simulate(m, _Scripted(beyond - u), x, u, y, task_cost(m, x), BLOCK, 7, np.zeros(m.n_x),
+                  0.1 * np.eye(m.n_u), 0.1 * np.eye(m.n_y), batch=BLOCK, bounds=(lower, upper))
+    assert st.saturated_fraction == 1.0
 
 
 def test_bounds_that_never_bind_change_no_bit(chain):

@@ -352,3 +352,16 @@ def test_mpc_rejects_bad_input(tv):
         MPCController(tv["A"], tv["B"], tv["C"], tv["K"], tv["Q"], tv["R"], tv["S"][:-1], lo, up, 3, 10, 1e-8)
     with pytest.raises(NumericalError, match="breakdown at k="):
         MPCController(tv["A"], tv["B"], tv["C"], tv["K"], tv["Q"], -tv["R"], tv["S"], lo, up, 3, 10, 1e-8)
+
+
+def test_a_gains_file_without_q_gets_the_weights_it_was_designed_with(tv):
+    """gains.h5 written before it stored ``Q``: the MPC's stage weights come back from the
+    Riccati recursion, equal to the Q the gains were designed with."""
+    from types import SimpleNamespace
+
+    from soc_cli.numerics.controllers import _rom_state_weights
+
+    old = SimpleNamespace(rom={"A": tv["A"], "B": tv["B"]}, gains={"S": tv["S"], "L": tv["L"]})
+    np.testing.assert_allclose(_rom_state_weights(old), tv["Q"], rtol=1e-10, atol=1e-12 * np.abs(tv["Q"]).max())
+    new = SimpleNamespace(rom=old.rom, gains={**old.gains, "Q": tv["Q"]})
+    assert _rom_state_weights(new) is tv["Q"]

@@ -132,23 +132,28 @@ def test_c_z_reproduces_the_pod_coefficients_of_the_experiments(runs):
     cfg, run_dir = runs["pod"]
     rom, nominal = _read(runs, "pod", "rom"), load_artifact(run_dir / "nominal.h5")
     U = np.asarray(rom["pod_basis"])
-    model = Heat1D(n=N_X)
-    u = np.asarray(nominal["u"])
     h_rom = rom_markov(rom["A"], rom["B"], rom["C_z"])
+    for j in (2, 9):
+        truth = _field_response(np.asarray(nominal["u"]), j, 1) @ U      # U' dx_k / du_j[1], k = j+1 .. N
+        np.testing.assert_allclose(h_rom[j + 1:, j, :, 1], truth, rtol=0, atol=1e-3 * np.abs(truth).max())
+
+
+def _field_response(u: np.ndarray, j: int, channel: int, eps: float = 0.01) -> np.ndarray:
+    """The black box's own ``dx_k / du_j[channel]``, k = j+1 .. N, by a one-sided difference of
+    two rollouts of the built-in heat1d: (N - j, n_x)."""
+    model = Heat1D(n=N_X)
     xs = [model.initial_state()[None]]
     for k in range(N):
         xs.append(model.step(xs[-1], u[k][None], k))
-    for j in (2, 9):
-        kick = u[j].copy()
-        kick[1] += 0.01
-        xk = model.step(xs[j], kick[None], j)
-        truth = []                                               # U' dx_k / du_j[1], k = j+1 .. N
-        for k in range(j + 1, N + 1):
-            truth.append(((xk - xs[k])[0] / 0.01) @ U)
-            if k < N:
-                xk = model.step(xk, u[k][None], k)
-        truth = np.array(truth)
-        np.testing.assert_allclose(h_rom[j + 1:, j, :, 1], truth, rtol=0, atol=1e-3 * np.abs(truth).max())
+    kick = u[j].copy()
+    kick[channel] += eps
+    xk = model.step(xs[j], kick[None], j)
+    out = []
+    for k in range(j + 1, N + 1):
+        out.append((xk - xs[k])[0] / eps)
+        if k < N:
+            xk = model.step(xk, u[k][None], k)
+    return np.array(out)
 
 
 def test_design_with_c_z_weighs_the_field_by_the_task(runs):
@@ -168,13 +173,19 @@ def test_design_with_c_z_weighs_the_field_by_the_task(runs):
 
 
 def test_the_field_weight_approximates_the_task_state_term(runs):
-    """(w_k / n_x) ||C_z da||^2 against w_k mean_i dx_i^2 for responses the ROM reproduces: with
-    U orthonormal and the modes capturing the energy, the two agree."""
-    rom = _read(runs, "pod", "rom")
-    U = np.asarray(rom["pod_basis"])
-    z = rom_markov(rom["A"], rom["B"], rom["C_z"])[N, :, :, 0]          # (N, r_z): U' dx_N / du_j
-    dx = z @ U.T                                                       # its field, in the modes
-    np.testing.assert_allclose(np.sum(z**2, axis=1) / N_X, np.mean(dx**2, axis=1), rtol=1e-10)
+    """(1 / n_x) ||C_z A .. B||^2, the design's weight on the ROM's response, against the task's
+    mean_i dx_i^2 on the black box's own response dx_k / du_j (finite differences): never above
+    it, and close to it where the modes capture the field's energy."""
+    rom, nominal = _read(runs, "pod", "rom"), load_artifact(runs["pod"][1] / "nominal.h5")
+    z = rom_markov(rom["A"], rom["B"], rom["C_z"])                      # (N+1, N, r_z, n_u)
+    for j in (2, 9):
+        dx = _field_response(np.asarray(nominal["u"]), j, 0)            # (N - j, n_x)
+        weight = np.sum(z[j + 1:, j, :, 0] ** 2, axis=1) / N_X
+        true = np.mean(dx**2, axis=1)
+        # orthonormal modes never add energy (the ROM's error is below 1 %), and 4 modes of the
+        # 10-point field keep over 90 % of this response's
+        assert np.all(weight <= 1.01 * true)
+        assert weight.sum() >= 0.9 * true.sum()
 
 
 # --- the task weight schedule --------------------------------------------------------------
