@@ -19,6 +19,7 @@ from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
+from .cost import bound_arrays
 from .linearize import jacobians
 from .lqg import kalman_gains, kalman_step, lqr_gains, rows_times
 
@@ -116,16 +117,8 @@ class ControllerInputs:
     def deviation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds on ``du_k``: the actuator bounds minus the nominal, ``(N, n_u)`` each (+-inf where
         there is none, or when the actuators do not saturate)."""
-        N, n_u = self.u_nom.shape
-        lower = np.full((N, n_u), -np.inf)
-        upper = np.full((N, n_u), np.inf)
-        if self.bounds is not None:
-            lo, hi = self.bounds
-            if lo is not None:
-                lower = np.asarray(lo, float) - self.u_nom
-            if hi is not None:
-                upper = np.asarray(hi, float) - self.u_nom
-        return lower, upper
+        lower, upper = bound_arrays(self.bounds, self.u_nom.shape[1])
+        return lower - self.u_nom, upper - self.u_nom
 
 
 def _rom_lqg(inp: ControllerInputs) -> tuple[Controller, int]:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TaskCost"]
+__all__ = ["TaskCost", "bound_arrays"]
 
 
 @dataclass(frozen=True)
@@ -77,3 +77,12 @@ class TaskCost:
         lo = -np.inf if self.u_lower is None else self.u_lower
         hi = np.inf if self.u_upper is None else self.u_upper
         return np.clip(u, lo, hi)
+
+
+def bound_arrays(bounds: tuple[np.ndarray | None, np.ndarray | None] | None,
+                 n_u: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)``, each ``(n_u,)``, of a pair of optional control bounds (or None: no
+    bounds), with ``-inf`` / ``+inf`` where a side has none."""
+    lo, hi = bounds if bounds is not None else (None, None)
+    return (np.full(n_u, -np.inf) if lo is None else np.asarray(lo, float),
+            np.full(n_u, np.inf) if hi is None else np.asarray(hi, float))

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .cost import bound_arrays
 from .lqg import TILE
 
 __all__ = ["RunNoise", "MonteCarloStats", "MonteCarloCase", "simulate", "merge_reports", "BLOCK"]
@@ -279,10 +280,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
     band_all = np.ones(hi - lo, dtype=bool) if cost.band is not None else None
     first = np.empty((N + 1, n_x)) if lo == 0 else None
     saturated = np.zeros((N, n_u), dtype=np.int64)
-    lower, upper = case.bounds if case.bounds is not None else (None, None)
-    clip = lower is not None or upper is not None
-    lower = np.full(n_u, -np.inf) if lower is None else np.asarray(lower, float)
-    upper = np.full(n_u, np.inf) if upper is None else np.asarray(upper, float)
+    clip = case.bounds is not None and any(b is not None for b in case.bounds)
+    lower, upper = bound_arrays(case.bounds, n_u)
     steps = 0
     for start in range(lo, hi, case.batch):
         stop = min(hi, start + case.batch)
