@@ -23,7 +23,7 @@ from scipy.linalg import cho_factor, cho_solve
 
 from soc_cli.errors import NumericalError
 
-__all__ = ["kalman_gains", "kalman_step", "lqr_gains", "rows_times", "TILE"]
+__all__ = ["kalman_gains", "kalman_step", "lqr_gains", "rows_times", "rows_times_at", "TILE"]
 
 # Relative tolerance on the most negative eigenvalue of a covariance or cost-to-go matrix.
 # The Riccati updates subtract two PSD terms of size ~scale; round-off leaves negative
@@ -337,3 +337,18 @@ def rows_times(X: np.ndarray, M: np.ndarray) -> np.ndarray:
     if pad:
         X = np.concatenate([X, np.zeros((pad, c))])
     return (X.reshape(-1, TILE, c) @ M.T).reshape(-1, M.shape[0])[:R]
+
+
+def rows_times_at(X: np.ndarray, idx: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``rows_times`` of rows ``X (m, c)`` that sit at rows ``idx (m,)`` (ascending) of a batch.
+
+    The rows go through BLAS at their positions within their :data:`TILE`-row tiles of the
+    batch (the other rows of a tile zero), so each gets the bits it gets in the whole batch.
+    """
+    tile = idx // TILE
+    first = np.ones(idx.size, dtype=bool)
+    first[1:] = tile[1:] != tile[:-1]
+    pos = (np.cumsum(first) - 1) * TILE + idx % TILE
+    buf = np.zeros((pos[-1] // TILE + 1) * TILE * X.shape[1]).reshape(-1, X.shape[1])
+    buf[pos] = X
+    return rows_times(buf, M)[pos]

@@ -31,7 +31,7 @@ from scipy.linalg import solve_triangular
 
 from soc_cli.errors import NumericalError
 
-from .lqg import TILE, _finite, _per_step, _system, kalman_step, rows_times
+from .lqg import _finite, _per_step, _system, kalman_step, rows_times, rows_times_at
 
 __all__ = ["BoxQP", "BoxQPResult", "solve_box_qp", "condense", "MPCController", "MPCCounters"]
 
@@ -246,7 +246,7 @@ class BoxQP:
             nu_a[ent] = np.linalg.solve(T, rhs.reshape(sel.size, k, 1)).ravel()
         nu = np.zeros((m, n))
         nu[rows, cols] = nu_a
-        x = x_u - _rows_times_at(nu, idx, self.Hinv)
+        x = x_u - rows_times_at(nu, idx, self.Hinv)
         x[rows, cols] = bound
         return x, _Active(rows, cols, bound, nu_a, starts, counts)
 
@@ -272,7 +272,7 @@ class BoxQP:
             st = _side(x_u, lo, up)
         else:
             xk = np.clip(x0, lo, up)
-            st = _side(xk - (_rows_times_at(xk, idx, self.H) + g) / d, lo, up)
+            st = _side(xk - (rows_times_at(xk, idx, self.H) + g) / d, lo, up)
         its = np.zeros(idx.size, dtype=int)
         out = np.empty_like(x_u)
 
@@ -367,21 +367,6 @@ def _rows(b: np.ndarray, rows: np.ndarray) -> np.ndarray:
 def _at(b: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Entries ``(rows, cols)`` of a bound ``(R, n)`` or ``(n,)``."""
     return b[cols] if b.ndim == 1 else b[rows, cols]
-
-
-def _rows_times_at(X: np.ndarray, idx: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """``rows_times`` of rows ``X (m, c)`` that sit at rows ``idx (m,)`` (ascending) of a batch.
-
-    The rows go through BLAS at their positions within their :data:`TILE`-row tiles of the
-    batch (the other rows of a tile zero), so each gets the bits it gets in the whole batch.
-    """
-    tile = idx // TILE
-    first = np.ones(idx.size, dtype=bool)
-    first[1:] = tile[1:] != tile[:-1]
-    pos = (np.cumsum(first) - 1) * TILE + idx % TILE
-    buf = np.zeros((pos[-1] // TILE + 1) * TILE * X.shape[1]).reshape(-1, X.shape[1])
-    buf[pos] = X
-    return rows_times(buf, M)[pos]
 
 
 def solve_box_qp(

@@ -19,7 +19,8 @@ over the rest of the horizon, and the run's LQG then tracks the new plan:
   The residuals are exact (rollouts of the black box from ``x_hat_t``); their Jacobian is the
   ROM's (``C_z Phi B``, shared by every run replanning at ``t``, so one Cholesky factor serves
   all of them); a step is kept only where it lowers the run's true cost (halved up to twice
-  otherwise), and the plan stays within the actuator bounds (projected).
+  otherwise), and the plan stays within the actuator bounds (projected). A run none of whose
+  steps lowered its cost stops iterating: its next step would be the same one, failing again.
 * **afterwards** the run's filter restarts at ``da_hat = 0`` about its new plan and the ROM's
   gains are reused (the ROM is not identified again around the new plan).
 
@@ -35,9 +36,9 @@ import time
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
-from scipy.stats import chi2
 
-from .lqg import rows_times
+from .cost import bound_arrays
+from .lqg import rows_times, rows_times_at
 
 __all__ = ["ReplanController", "summarize"]
 
@@ -75,10 +76,7 @@ class ReplanController:
         self.A, self.B, self.C, self.C_z, self.U = A, B, C, C_z, U
         self.L, self.K, self.S = L, K, S
         self.cost = cost
-        lo, hi = bounds if bounds is not None else (None, None)
-        n_u = u_nom.shape[1]
-        self.lower = np.full(n_u, -np.inf) if lo is None else np.asarray(lo, float)
-        self.upper = np.full(n_u, np.inf) if hi is None else np.asarray(hi, float)
+        self.lower, self.upper = bound_arrays(bounds, u_nom.shape[1])
         self.trigger, self.threshold = trigger, float(threshold)
         self.max_replans, self.min_gap = int(max_replans), int(min_gap)
         self.block, self.iterations = int(block), int(iterations)
@@ -96,7 +94,9 @@ class ReplanController:
         rest = np.zeros(N + 1)
         rest[:N] = _remaining(state + control)
         self.rest_nominal = rest
-        self._hessians: dict[int, tuple] = {}
+        # t -> the inverse Gauss-Newton matrix (P, P) of a replan at t (the sensitivities G, ten
+        # times its size, are rebuilt per replan instead: see _sensitivities)
+        self._hessians: dict[int, np.ndarray] = {}
         self.replans_total = 0
         self.seconds = 0.0
         self.model_steps = 0
@@ -125,7 +125,8 @@ class ReplanController:
         da_minus = rows_times(self.da_hat, self.A[k]) + rows_times(du_own, self.B[k])
         innov = dy_own - rows_times(da_minus, self.C[t])
         self.da_hat = da_minus + rows_times(innov, self.K[t])   # kalman_step, its innovation kept for the test
-        self.nis[:, t % self.min_gap] = np.sum(rows_times(innov, self.S_y_inv[k]) * innov, axis=1)
+        if self.trigger == "innovation":
+            self.nis[:, t % self.min_gap] = np.sum(rows_times(innov, self.S_y_inv[k]) * innov, axis=1)
         if t > self.N - self.min_gap:
             return
         eligible = (self.count < self.max_replans) & (t - self.last >= self.min_gap)
@@ -135,9 +136,12 @@ class ReplanController:
             extra = np.sum(rows_times(self.da_hat, self.S[t]) * self.da_hat, axis=1)
             fire = extra > self.threshold * self.rest[:, t]
         else:
-            window = min(t, self.min_gap)
+            if t < self.min_gap:   # the window of min_gap innovations is not full yet
+                return
+            from scipy.stats import chi2   # imported here: ~0.5 s, which the cost trigger does without
+
             stat = self.nis.sum(axis=1)
-            fire = (t >= self.min_gap) & (chi2.sf(stat, self.C.shape[1] * window) < self.threshold)
+            fire = chi2.sf(stat, self.C.shape[1] * self.min_gap) < self.threshold
         rows = np.flatnonzero(eligible & fire)
         if rows.size:
             t0 = time.perf_counter()
@@ -158,33 +162,49 @@ class ReplanController:
 
     # -- replanning -----------------------------------------------------------------------------
 
-    def _basis(self, t: int):
-        """The ROM sensitivities ``G (N-t, r_z, P)`` of ``z_{t+1..N}`` to the block parameters and
-        the inverse of the shared Gauss-Newton matrix ``(P, P)``."""
-        if t in self._hessians:
-            return self._hessians[t]
+    def _sensitivities(self, t: int) -> np.ndarray:
+        """The ROM sensitivities ``G (N-t, r_z, P)`` of ``z_{t+1..N}`` to the block parameters.
+
+        Not cached: ``N-t`` small products, cheap next to the rollouts of a replan, where a
+        cache over every ``t`` that fires would hold ``~N^3 r_z / (3 block^2)`` numbers per copy
+        of the controller (~370 MB on the paper's heat slab). Rebuilt, they have the same bits.
+        """
         N, n_u = self.u_nom.shape
         steps = N - t
-        nb = -(-steps // self.block)
-        P = nb * n_u
-        r = self.A.shape[1]
+        P = -(-steps // self.block) * n_u
         G = np.zeros((steps, self.U.shape[1], P))
-        M = np.zeros((r, P))
+        M = np.zeros((self.A.shape[1], P))
+        for i in range(steps):
+            k = t + i
+            M = self.A[k] @ M
+            M[:, self._block_columns(i)] += self.B[k]
+            G[i] = self.C_z[k + 1] @ M
+        return G
+
+    def _block_columns(self, i: int) -> slice:
+        """The parameters of the control ``du_{t+i}`` (its block's) in a replan at ``t``."""
+        n_u = self.u_nom.shape[1]
+        return slice((i // self.block) * n_u, (i // self.block + 1) * n_u)
+
+    def _gauss_newton_inverse(self, t: int, G: np.ndarray) -> np.ndarray:
+        """The inverse ``(P, P)`` of the Gauss-Newton matrix shared by the runs replanning at
+        ``t``, from ``G = _sensitivities(t)``; cached per ``t`` (``P^2`` numbers, a tenth of G's)."""
+        H_inv = self._hessians.get(t)
+        if H_inv is not None:
+            return H_inv
+        n_u = self.u_nom.shape[1]
+        steps, _, P = G.shape
         w = self.cost.weights / self.x_nom.shape[1]
         H = np.zeros((P, P))
         for i in range(steps):
-            k = t + i
-            cols = slice((i // self.block) * n_u, (i // self.block + 1) * n_u)   # du_k's parameters
-            M = self.A[k] @ M
-            M[:, cols] += self.B[k]
-            G[i] = self.C_z[k + 1] @ M
-            H += w[k + 1] * G[i].T @ G[i]
+            cols = self._block_columns(i)
+            H += w[t + i + 1] * G[i].T @ G[i]
             H[cols, cols] += self.cost.control_weight * np.eye(n_u)
         H += 1e-9 * np.trace(H) / P * np.eye(P)
         factor = cho_factor(H, lower=True)
-        out = (G, cho_solve(factor, np.eye(P)))
-        self._hessians[t] = out
-        return out
+        H_inv = cho_solve(factor, np.eye(P))
+        self._hessians[t] = H_inv
+        return H_inv
 
     def _rollout(self, x0: np.ndarray, u: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
         """States ``(R, N-t+1, n_x)`` from ``x0`` under ``u (R, N-t, n_u)`` and their true cost."""
@@ -202,62 +222,74 @@ class ReplanController:
         return X, J
 
     def _replan(self, t: int, fired: np.ndarray) -> None:
-        # z_hat for the whole batch (rows_times' tiles keep each run's bits), then the fired runs.
-        z_hat = (self.z_off[:, t] + rows_times(self.da_hat, self.C_z[t]))[fired]
+        # z_hat of the fired runs (ascending), each with the bits rows_times gives it in the batch.
+        z_hat = self.z_off[fired, t] + rows_times_at(self.da_hat[fired], fired, self.C_z[t])
         steps, n_x = self.N - t, self.x_nom.shape[1]
+        G = self._sensitivities(t)
+        H_inv = self._gauss_newton_inverse(t, G)
         chunk = max(1, int(2e7 // ((steps + 1) * n_x)))          # bound the stored trajectories
         for lo in range(0, fired.size, chunk):
             rows = fired[lo:lo + chunk]
-            self._replan_rows(t, rows, self.x_nom[t] + _rows(z_hat[lo:lo + chunk], self.U))
+            x_hat = self.x_nom[t] + _row_by_row_times(z_hat[lo:lo + chunk], self.U)
+            self._replan_rows(t, rows, x_hat, G, H_inv)
         self.da_hat[fired] = 0.0
         self.nis[fired] = 0.0
         self.count[fired] += 1
         self.last[fired] = t
         self.replans_total += int(fired.size)
 
-    def _replan_rows(self, t: int, rows: np.ndarray, x_hat: np.ndarray) -> None:
-        """Gauss-Newton from ``x_hat (R_T, n_x)`` for the runs ``rows``; every product row by row."""
+    def _replan_rows(self, t: int, rows: np.ndarray, x_hat: np.ndarray, G: np.ndarray,
+                     H_inv: np.ndarray) -> None:
+        """Gauss-Newton from ``x_hat (R_T, n_x)`` for the runs ``rows``; every product row by row.
+
+        Only the runs whose last step lowered their cost iterate again: a run whose line search
+        failed keeps its plan and trajectory, so its next gradient, step and trial rollouts would
+        be the same ones, failing again (every product here is row by row, so a run's bits do not
+        depend on which other runs are still iterating).
+        """
         N, n_u = self.u_nom.shape
         steps = N - t
         U, target, c = self.U, self.cost.target, self.cost.control_weight
-        G, H_inv = self._basis(t)
         w = self.cost.weights / self.x_nom.shape[1]
         blocks = np.arange(steps) // self.block
         plan = np.clip(self.u_nom[t:] + self.u_off[rows, t:], self.lower, self.upper)
         X, J = self._rollout(x_hat, plan, t)
+        going = np.arange(rows.size)                # positions (in rows) of the runs still iterating
         for _ in range(self.iterations):
             # The true cost's gradient through the ROM's Jacobian: sum_i w_i G_i' U'(x_i - target) + c E' u.
-            grad = np.zeros((rows.size, H_inv.shape[0]))
+            grad = np.zeros((going.size, H_inv.shape[0]))
             for i in range(steps):
-                grad += w[t + i + 1] * _rows(_rows(X[:, i + 1] - target, U.T), G[i].T)
+                e = _row_by_row_times(X[going, i + 1] - target, U.T)     # U'(x_i - target)
+                grad += w[t + i + 1] * _row_by_row_times(e, G[i].T)
                 b = blocks[i]
-                grad[:, b * n_u:(b + 1) * n_u] += c * plan[:, i]
-            delta = -_rows(grad, H_inv)                                   # one inverse for all runs
-            step = delta.reshape(rows.size, -1, n_u)[:, blocks]            # (R_T, steps, n_u)
-            improved = np.zeros(rows.size, dtype=bool)
+                grad[:, b * n_u:(b + 1) * n_u] += c * plan[going, i]
+            delta = -_row_by_row_times(grad, H_inv)                       # one inverse for all runs
+            step = delta.reshape(going.size, -1, n_u)[:, blocks]           # (runs going, steps, n_u)
+            improved = np.zeros(going.size, dtype=bool)
             for alpha in (1.0, 0.5, 0.25):
-                todo = np.flatnonzero(~improved)
+                todo = np.flatnonzero(~improved)                          # positions in going
                 if not todo.size:
                     break
-                trial = np.clip(plan[todo] + alpha * step[todo], self.lower, self.upper)
-                X_t, J_t = self._rollout(x_hat[todo], trial, t)
-                better = J_t < J[todo]
-                keep = todo[better]
+                runs = going[todo]
+                trial = np.clip(plan[runs] + alpha * step[todo], self.lower, self.upper)
+                X_t, J_t = self._rollout(x_hat[runs], trial, t)
+                better = J_t < J[runs]
+                keep = runs[better]
                 plan[keep], X[keep], J[keep] = trial[better], X_t[better], J_t[better]
-                improved[keep] = True
-            if not improved.any():
+                improved[todo[better]] = True
+            going = going[improved]
+            if not going.size:
                 break
         # The run's new plan, relative to the shared nominal: controls, outputs, POD coefficients.
         Y = self.model.observe(X.reshape(-1, X.shape[2])).reshape(rows.size, steps + 1, -1)
         self.u_off[rows, t:] = plan - self.u_nom[t:]
         self.y_off[rows, t:] = Y - self.y_nom[t:]
         for i in range(steps + 1):
-            self.z_off[rows, t + i] = _rows(X[:, i] - self.x_nom[t + i], U.T)
+            self.z_off[rows, t + i] = _row_by_row_times(X[:, i] - self.x_nom[t + i], U.T)
         # The cost trigger's scale follows the new plan: its remaining cost from each step on.
         state = self.cost.weights[t + 1:][None] * np.mean((X[:, 1:] - target) ** 2, axis=2)
         control = c * np.sum(plan ** 2, axis=2)
-        self.rest[rows, t:N] = _remaining(state + control)
-        self.rest[rows, N] = 0.0
+        self.rest[rows, t:N] = _remaining(state + control)   # rest[:, N] stays 0 (no cost after the end)
 
 
 def _remaining(per_step: np.ndarray) -> np.ndarray:
@@ -265,7 +297,7 @@ def _remaining(per_step: np.ndarray) -> np.ndarray:
     return np.cumsum(per_step[..., ::-1], axis=-1)[..., ::-1]
 
 
-def _rows(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+def _row_by_row_times(X: np.ndarray, M: np.ndarray) -> np.ndarray:
     """``X M'`` row by row (one small product per row): a row's bits never depend on the others,
     whichever subset of runs is being replanned."""
     return np.matmul(X[:, None, :], M.T)[:, 0, :]

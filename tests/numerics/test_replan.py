@@ -113,3 +113,67 @@ def test_replans_do_not_depend_on_the_batch(setup):
     assert a.extras["replans"] > 0
     np.testing.assert_array_equal(a.cost, b.cost)
     assert a.extras["replans"] == b.extras["replans"]
+
+
+def test_a_replan_costs_the_same_alone_or_in_a_batch(setup):
+    """Runs replanned together get the plans and spend the model steps they do one at a time: a
+    run whose line search failed stops iterating (its next step would be the same one, failing
+    again), however long the others go on."""
+    s = setup
+    m, R, t = s["m"], 12, 1
+    da = np.random.default_rng(3).standard_normal((R, m.n_x))
+    together = controller(s, iterations=5)
+    together.reset(R)
+    together.da_hat[:] = da
+    together._replan(t, np.arange(R))
+    steps = 0
+    for i in range(R):
+        alone = controller(s, iterations=5)
+        alone.reset(R)
+        alone.da_hat[:] = da
+        alone._replan(t, np.array([i]))
+        for name in ("u_off", "y_off", "z_off", "rest"):
+            np.testing.assert_array_equal(getattr(alone, name)[i], getattr(together, name)[i])
+        steps += alone.model_steps
+    assert together.model_steps == steps
+
+
+def test_replan_model_steps_do_not_depend_on_the_batch(setup):
+    s = setup
+    kw = dict(threshold=1e-3, max_replans=2, min_gap=5)
+    a = run(s, controller(s, **kw), runs=100, batch=100)
+    b = run(s, controller(s, **kw), runs=100, batch=50)
+    np.testing.assert_array_equal(a.cost, b.cost)
+    assert a.extras["replan_model_steps"] == b.extras["replan_model_steps"] > 0
+
+
+class _Forgetful(dict):
+    """A cache that never keeps anything."""
+
+    def __setitem__(self, key, value):
+        pass
+
+
+def test_the_cache_holds_only_the_inverses_and_rebuilding_them_changes_no_bit(setup):
+    s = setup
+    kw = dict(threshold=1e-3, max_replans=2, min_gap=5)
+    cached = controller(s, **kw)
+    a = run(s, cached, runs=100, batch=50)
+    assert cached._hessians
+    for t, H_inv in cached._hessians.items():
+        P = -(-(N - t) // cached.block) * s["m"].n_u
+        assert isinstance(H_inv, np.ndarray) and H_inv.shape == (P, P)
+    rebuilt = controller(s, **kw)
+    rebuilt._hessians = _Forgetful()
+    b = run(s, rebuilt, runs=100, batch=50)
+    np.testing.assert_array_equal(a.cost, b.cost)
+    np.testing.assert_array_equal(a.error_mean, b.error_mean)
+
+
+def test_the_innovation_trigger_waits_for_a_full_window(setup):
+    """With threshold 1 the test fires whenever it may: first at t = min_gap, its window full."""
+    s = setup
+    ctl = controller(s, trigger="innovation", threshold=1.0, max_replans=1, min_gap=4)
+    run(s, ctl, runs=50, batch=50)
+    np.testing.assert_array_equal(ctl.last, 4)
+    assert np.all(ctl.count == 1)
