@@ -33,7 +33,7 @@ from pydantic import (
 )
 
 from .errors import ConfigError
-from .facts import STAGE
+from .facts import MODEL_SOURCES, STAGE
 
 __all__ = [
     "Config",
@@ -91,7 +91,7 @@ class ModelSection(_Section):
 
     @model_validator(mode="after")
     def _one_source(self) -> "ModelSection":
-        given = [key for key in ("name", "factory", "command") if getattr(self, key) is not None]
+        given = [key for key in MODEL_SOURCES if getattr(self, key) is not None]
         if len(given) > 1:
             raise ValueError(f"give one of 'name', 'factory' or 'command', not {' and '.join(given)}")
         if self.timeout_s is not None and self.command is None:

@@ -11,9 +11,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors"]
+__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "MODEL_SOURCES"]
 
 SCHEMA_VERSION = 1
+
+# The keys of a model section that name where the model comes from; exactly one may be given
+# (a section with none of them is the built-in heat1d). The config's model section and
+# build_model (for a plain dict) both ask this.
+MODEL_SOURCES = ("name", "factory", "command")
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,11 @@ from soc_cli.models import tridiag
 from soc_cli.models.subprocess import SubprocessModel
 from tests import clirun
 
+try:
+    import fcntl  # POSIX: the child's pipe sizes
+except ImportError:  # pragma: no cover - Windows, where model.command does not run
+    fcntl = None
+
 ROOT = Path(__file__).resolve().parents[1]
 SERVER = ROOT / "tests" / "plugins" / "proto_server.py"
 PY = [sys.executable, str(SERVER)]
@@ -56,6 +61,22 @@ def gone(pid: int) -> bool:
 def clean_env(monkeypatch):
     for name in ("SOC_TEST_MISBEHAVE", "SOC_TEST_STREAM", "SOC_TEST_PID_DIR"):
         monkeypatch.delenv(name, raising=False)
+
+
+def pipe_bytes(model: SubprocessModel) -> int:
+    """The larger buffer of the running child's stdin and stdout pipes, asked of the pipes
+    (F_GETPIPE_SZ, Linux); without that, the larger of 1 MiB (what soc asks for) and
+    /proc/sys/fs/pipe-max-size (too much only makes a test's batch larger)."""
+    child = model._child
+    if hasattr(fcntl, "F_GETPIPE_SZ"):
+        try:
+            return max(fcntl.fcntl(s.fileno(), fcntl.F_GETPIPE_SZ) for s in (child.proc.stdin, child.proc.stdout))
+        except OSError:
+            pass
+    try:
+        return max(1 << 20, int(Path("/proc/sys/fs/pipe-max-size").read_text()))
+    except (OSError, ValueError):
+        return 1 << 20
 
 
 # --- the Python client against the built-in -------------------------------------------------
@@ -88,17 +109,34 @@ def test_python_client_serves_the_builtin_bit_for_bit(monkeypatch):
                                  {"SOC_TEST_MISBEHAVE": json.dumps({"at": "step", "how": "stderr_flood"})}],
                          ids=["child-answers-row-by-row", "child-floods-stderr"])
 def test_large_batches_cannot_deadlock(env, monkeypatch):
-    """1.6 MB each way, more than a pipe holds: soc reads the reply while it writes the
-    request, and drains the child's stderr meanwhile."""
+    """A request of three times the child's pipe buffer each way: soc reads the reply while it
+    writes the request, and drains the child's stderr meanwhile.
+
+    A client that wrote all of the request before reading would hang on the child that answers
+    row by row once the request exceeds what both pipes hold (the child blocks writing its full
+    stdout, then soc writing its full stdin): about twice the pipe size, which soc raises to
+    1 MiB where it can, so the batch is sized from the pipes themselves (:func:`pipe_bytes`)."""
     for name, value in env.items():
         monkeypatch.setenv(name, value)
     child = build_model(served({"model": "linear", "n": 100}, timeout_s=20.0))
     builtin = build_model({"factory": "tests.plugins.linear:make_model", "params": {"n": 100}})
-    x = np.random.default_rng(0).random((2000, 100))
-    u = np.ones((2000, 2))
+    B = -(-3 * pipe_bytes(child.inner) // (8 * (100 + 2)))  # a STEP request: 8 (n_x + n_u) bytes a row
+    x = np.random.default_rng(0).random((B, 100))
+    u = np.ones((B, 2))
     reference = builtin.step(x, u, 0)  # to rounding: the child's BLAS steps it row by row
     assert np.abs(child.step(x, u, 0) - reference).max() <= 1e-13 * np.abs(reference).max()
     child.inner.close()
+
+
+def test_observe_errors_name_the_time_the_framework_was_told(monkeypatch):
+    """The child is not told k: CheckedModel names the time of the state observe() is given,
+    the one stepped_to() set when the steps ran elsewhere (SpreadModel, on an executor's workers)."""
+    monkeypatch.setenv("SOC_TEST_MISBEHAVE", json.dumps(misbehave("observe", "exit3")))
+    model = build_model(served({"model": "linear", "n": 3}))
+    model.step(np.ones((2, 3)), np.zeros((2, 2)), 0)
+    model.stepped_to(7)
+    with pytest.raises(ModelError, match=r"exited with code 3 during observe\(x\): .*\(at k=7\)$"):
+        model.observe(np.ones((2, 3)))
 
 
 # --- the child's lifetime ----------------------------------------------------------------------
@@ -349,12 +387,22 @@ CHILD_CASES = [
     ("error-frame", "optimize", misbehave("step", "error", k=1), ("reported an error during step(k=1)", "negative density"),
      None),
     ("nan-at-k", "optimize", misbehave("step", "nan", k=6), ("non-finite", "k=6"), None),
-    ("observe-crash", "identify", misbehave("observe", "exit3", after=2), ("exited with code 3 during observe(x)",), None),
+    # identify observes the nominal's x0, then each state after a step: the third observe is at k=2
+    ("observe-crash", "identify", misbehave("observe", "exit3", after=2),
+     ("exited with code 3 during observe(x)", "(at k=2)"), None),
+    ("observe-nan", "identify", misbehave("observe", "nan", after=2), ("observe(x) returned non-finite values at k=2",),
+     None),
     ("closes-stdout", "optimize", misbehave("step", "close_stdout", k=0), ("closed its stdout during step(k=0)",), None),
     ("handshake-crash", "design", misbehave("hello", "exit3"), ("exited with code 3 during the handshake",), None),
     ("handshake-hangs", "evaluate", misbehave("hello", "hang"), ("did not answer the handshake",),  # before freshness
      lambda d: d["model"].update(timeout_s=0.5)),
     ("handshake-lacks-n-y", "optimize", misbehave("hello", "missing_key"), ("handshake (READY) lacks n_y",), None),
+    ("handshake-unknown-key", "optimize", misbehave("hello", "unknown_key"),
+     ("handshake (READY) has unknown keys colour", "known: n_x, n_u, n_y, dt, coords_dim"), None),
+    ("handshake-bad-count", "optimize", misbehave("hello", "bad_count"),  # linear n=6, no coords: 6 float64, sent 7
+     ("handshake (READY) is followed by 7 float64, expected n_x (1 + coords_dim) = 6",), None),
+    ("handshake-zero-n-y", "optimize", misbehave("hello", "zero_n_y"),
+     ("proto_server.py: attribute n_y must be a positive integer, got 0",), None),
     ("handshake-error", "run", misbehave("hello", "error"), ("reported an error during the handshake",
                                                              "licence server unreachable"), None),
     ("program-not-found", "optimize", None, ("model.command", "not found", "nope_sim"),

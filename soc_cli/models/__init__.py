@@ -66,6 +66,7 @@ from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import ModelError
+from ..facts import MODEL_SOURCES
 from .checked import CheckedModel
 from .controlgym import make_controlgym
 from .heat1d import Heat1D
@@ -91,10 +92,6 @@ class Model(Protocol):
 
 
 BUILTIN_MODELS: Mapping[str, Callable[..., Any]] = {"heat1d": Heat1D, "heat2d": Heat2D, "controlgym": make_controlgym}
-
-# The keys of a model section that name where the model comes from; exactly one may be given
-# (a section with none of them is the built-in heat1d).
-MODEL_SOURCES = ("name", "factory", "command")
 
 
 def _construct(factory: Callable[..., Any], params: Mapping[str, Any], label: str) -> Any:
@@ -153,7 +150,11 @@ def build_model(spec: Any, base_dir: str | os.PathLike[str] | None = None) -> Ch
     if given == ["command"]:
         command = spec["command"]
         inner = SubprocessModel(command, params, spec.get("timeout_s"), base)
-        return CheckedModel(inner, " ".join(command), spec=spec, base_dir=base)
+        try:
+            return CheckedModel(inner, " ".join(command), spec=spec, base_dir=base)
+        except BaseException:  # metadata CheckedModel refuses (n_u, dt, ...): stop the child now
+            inner.close()
+            raise
     with ExitStack() as stack:  # a plugin's directory stays on sys.path until it is built
         factory_text = spec.get("factory")
         if factory_text:

@@ -169,13 +169,19 @@ class CheckedModel:
 
     # -- the checked black box ----------------------------------------------------------------
 
-    def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
+    def _call(self, what: str, fn: Callable[..., Any], *args: Any, k: int | None = None) -> Any:
+        """``fn(*args)``; a model's own exception becomes a ModelError that names the call ``what``.
+        ``k`` (observe, whose call has none): the time of the state, named also in a ModelError
+        the model raises itself (a command model's)."""
         try:
             return fn(*args)
-        except ModelError:
-            raise
+        except ModelError as err:
+            if k is None:
+                raise
+            raise ModelError(f"{err} (at k={k})") from err
         except Exception as err:  # a plugin's own failure is bad input, not our bug
-            raise ModelError(f"model {self.label}: {what} raised {type(err).__name__}: {err}") from err
+            at = "" if k is None else f" at k={k}"
+            raise ModelError(f"model {self.label}: {what}{at} raised {type(err).__name__}: {err}") from err
 
     def _check(self, out: Any, shape: tuple[int, ...], what: str, k: int | None) -> np.ndarray:
         if not isinstance(out, np.ndarray):
@@ -215,9 +221,11 @@ class CheckedModel:
         self._last_k = int(k)
 
     def observe(self, x: np.ndarray) -> np.ndarray:
-        """``(B, n_x) -> (B, n_y)``; checked."""
-        out = self._call("observe(x)", self.inner.observe, x)
-        return self._check(out, (x.shape[0], self.n_y), "observe(x)", self._last_k)
+        """``(B, n_x) -> (B, n_y)``; checked. Its errors name the time of the state it is given
+        (from the last step or :meth:`stepped_to`), the model's own errors too."""
+        k = self._last_k
+        out = self._call("observe(x)", self.inner.observe, x, k=k)
+        return self._check(out, (x.shape[0], self.n_y), "observe(x)", k)
 
     def default_cost(self) -> dict | None:
         fn = getattr(self.inner, "default_cost", None)

@@ -43,7 +43,8 @@ rather than both at once. Every exchange polls the child's stdout and stderr whi
 the request (a child may answer row by row), so neither side can block the other; a reply that
 does not arrive within ``timeout_s`` seconds, a child that exits or writes something that is
 not a frame, or an ERROR reply, is a :class:`~soc_cli.errors.ModelError` of one line that names
-the call, ``k``, the exit status and the last line the child wrote on stderr, and the child is
+the call (step's ``k``; observe's is added by :class:`~soc_cli.models.CheckedModel`, which knows
+it), the exit status and the last line the child wrote on stderr, and the child is
 killed (its whole process group) and reaped before the error is raised. On an interrupt in the
 middle of an exchange the child is killed too (the stream is in an unknown state). Otherwise
 it is stopped by BYE (then killed if it has not exited within a second) when the model is
@@ -59,7 +60,6 @@ call.
 from __future__ import annotations
 
 import enum
-import functools
 import json
 import math
 import os
@@ -441,7 +441,6 @@ class SubprocessModel:
         self._cwd = base_dir or os.getcwd()
         self._lock = threading.Lock()
         self._child: _Child | None = None
-        self._k_next: int | None = None  # the time of the state observe() is given, for messages
         self._dims: tuple | None = None
         self._start()
 
@@ -486,15 +485,13 @@ class SubprocessModel:
         if unknown:
             raise ModelError(f"{bad} has unknown keys {', '.join(unknown)} "
                              f"(known: {', '.join(REQUIRED_KEYS + OPTIONAL_KEYS)})")
-        for key in ("n_x", "n_u", "n_y"):
-            value = meta[key]
-            if isinstance(value, bool) or not isinstance(value, int) or not 0 < value < _U32:
-                raise ModelError(f"{bad}: {key} must be a positive integer, got {value!r}")
-        dims = (meta["n_x"], meta["n_u"], meta["n_y"], meta["dt"])
+        n_x = meta["n_x"]  # what the float64 count is checked against; CheckedModel checks the rest
+        if isinstance(n_x, bool) or not isinstance(n_x, int) or not 0 < n_x < _U32:
+            raise ModelError(f"{bad}: n_x must be a positive integer, got {n_x!r}")
+        dims = (n_x, meta["n_u"], meta["n_y"], meta["dt"])
         if self._dims is not None and dims != self._dims:
             raise ModelError(f"{bad}: a restarted simulator gives n_x, n_u, n_y, dt = {dims}, "
                              f"the first gave {self._dims}")
-        n_x = meta["n_x"]
         coords_dim = meta.get("coords_dim", 0)
         if isinstance(coords_dim, bool) or not isinstance(coords_dim, int) or coords_dim < 0:
             raise ModelError(f"{bad}: coords_dim must be an integer >= 0, got {coords_dim!r}")
@@ -502,27 +499,21 @@ class SubprocessModel:
             raise ModelError(f"{bad} is followed by {b} float64, expected n_x (1 + coords_dim) = "
                              f"{n_x * (1 + coords_dim)} (the initial state, then the coords)")
         values = np.frombuffer(payload, dtype="<f8", count=b, offset=a).astype(np.float64)
-        self.n_x, self.n_u, self.n_y = n_x, meta["n_u"], meta["n_y"]
-        self.dt = meta["dt"]  # CheckedModel checks it is a positive finite number
+        self.n_x, self.n_u, self.n_y, self.dt = dims  # CheckedModel checks n_u, n_y and dt
         self._x0 = values[:n_x]
         if coords_dim:
             self.coords = values[n_x:] if coords_dim == 1 else values[n_x:].reshape(n_x, coords_dim)
-        for key in ("grid_shape", "coords_unit", "state_name", "state_unit", "input_name",
-                    "input_names", "output_names"):
-            if meta.get(key) is not None:
-                setattr(self, key, tuple(meta[key]) if key == "grid_shape" and isinstance(meta[key], list) else meta[key])
-        for key in ("u_lower", "u_upper"):
-            if meta.get(key) is not None:  # JSON has no infinity: null entries are unbounded
-                sign = -1.0 if key == "u_lower" else 1.0
-                value = meta[key]
-                if isinstance(value, list):
-                    value = [sign * math.inf if v is None else v for v in value]
-                setattr(self, key, value)
-        if meta.get("default_cost") is not None:
-            cost = meta["default_cost"]
-            if not isinstance(cost, dict):
-                raise ModelError(f"{bad}: default_cost must be a JSON object of cost keys, got {cost!r}")
-            self.default_cost = functools.partial(dict, cost)  # only when the child gives one
+        for key in OPTIONAL_KEYS:  # as given (CheckedModel validates them), but for what JSON cannot say
+            value = meta.get(key)
+            if value is None or key == "coords_dim":
+                continue
+            if key in ("u_lower", "u_upper") and isinstance(value, list):  # JSON has no infinity: null is unbounded
+                value = [(-math.inf if key == "u_lower" else math.inf) if v is None else v for v in value]
+            elif key == "default_cost":  # a method in the plugin interface (CheckedModel copies what it returns)
+                if not isinstance(value, dict):
+                    raise ModelError(f"{bad}: default_cost must be a JSON object of cost keys, got {value!r}")
+                value = lambda cost=value: cost
+            setattr(self, key, value)
         self._dims = dims
 
     def _live_child(self) -> _Child:
@@ -562,7 +553,6 @@ class SubprocessModel:
         B = x.shape[0]
         if not 0 <= k < _U32 or B >= _U32:
             raise ModelError(f"{_KEY}: step(k={k}) with B = {B} does not fit the protocol's uint32 fields")
-        self._k_next = k + 1
         if B == 0:
             return np.empty((0, self.n_x))
         x = np.ascontiguousarray(x, dtype="<f8")
@@ -580,8 +570,7 @@ class SubprocessModel:
         if B == 0:
             return np.empty((0, self.n_y))
         x = np.ascontiguousarray(x, dtype="<f8")
-        what = "observe(x)" if self._k_next is None else f"observe(x) at k={self._k_next}"
         out = np.empty((B, self.n_y), dtype="<f8")
-        with self._lock:
-            self._live_child().exchange([HEADER.pack(MAGIC, Msg.OBSERVE, B, 0), x], Msg.OUTPUT, B, out, what)
+        with self._lock:  # the time of the state is named by CheckedModel, which knows it
+            self._live_child().exchange([HEADER.pack(MAGIC, Msg.OBSERVE, B, 0), x], Msg.OUTPUT, B, out, "observe(x)")
         return out

@@ -13,9 +13,10 @@ its artifacts) stays the same: ``SOC_TEST_MISBEHAVE`` is JSON ``{"at": "hello" |
 "observe", "k": K (step only; default any), "after": N (that many such calls answered first),
 "how": ...}`` with ``how`` one of exit3, exit0, segv, hang, garbage, error, rows, nan,
 close_stdout, stderr_flood (answers correctly after 1 MiB on stderr), and for the handshake
-also missing_key, unknown_key, bad_count. ``SOC_TEST_PID_DIR``: write a file named by the
-process id there. ``SOC_TEST_STREAM=1``: answer STEP row by row while still reading it (a
-simulator that never holds the whole batch).
+also missing_key (n_y), unknown_key (colour), bad_count (one float64 too many after READY's
+JSON), zero_n_y. ``SOC_TEST_PID_DIR``: write a file named by the process id there.
+``SOC_TEST_STREAM=1``: answer STEP row by row while still reading it (a simulator that never
+holds the whole batch).
 """
 
 from __future__ import annotations
@@ -162,6 +163,8 @@ def main() -> None:
         del head["n_y"]
     if how == "unknown_key":
         head["colour"] = "red"
+    if how == "zero_n_y":
+        head["n_y"] = 0
     values = np.concatenate([model.initial_state(), [] if coords is None else coords]).astype("<f8")
     text = json.dumps(head).encode()
     send(READY, len(text), values.size + (1 if how == "bad_count" else 0), text, values.tobytes(),
