@@ -273,7 +273,8 @@ def kalman_step(
     B_k: np.ndarray,
     C_next: np.ndarray,
     K_next: np.ndarray,
-) -> np.ndarray:
+    return_innovation: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """One filter update for a batch of runs (paper eq. (k_1))::
 
         da_minus     = A_k da_hat_k + B_k du_k
@@ -293,11 +294,13 @@ def kalman_step(
         ``C[k+1]``.
     K_next : ndarray, shape (r, n_y)
         ``K[k+1]`` from :func:`kalman_gains`.
+    return_innovation : bool
+        Also return the innovations ``dy_{k+1} - C_{k+1} da_minus`` (R, n_y) (a consistency test).
 
     Returns
     -------
     ndarray, shape (R, r)
-        Estimates at time ``k+1``.
+        Estimates at time ``k+1`` (and the innovations, with ``return_innovation``).
     """
     da_hat = np.asarray(da_hat, dtype=float)
     if da_hat.ndim != 2:
@@ -317,7 +320,8 @@ def kalman_step(
     dy_next = _matrix("kalman_step", "dy_next", dy_next, (runs, n_y))
     da_minus = rows_times(da_hat, A_k) + rows_times(du, B_k)
     innov = dy_next - rows_times(da_minus, C_next)
-    return da_minus + rows_times(innov, K_next)
+    da_next = da_minus + rows_times(innov, K_next)
+    return (da_next, innov) if return_innovation else da_next
 
 
 TILE = 50  # rows per BLAS call in rows_times (the Monte Carlo's batches are multiples of it)

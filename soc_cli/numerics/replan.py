@@ -38,7 +38,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from .cost import bound_arrays
-from .lqg import rows_times, rows_times_at
+from .lqg import kalman_step, rows_times, rows_times_at
 
 __all__ = ["ReplanController", "summarize"]
 
@@ -122,9 +122,8 @@ class ReplanController:
         t = k + 1
         du_own = du - self.u_off[:, k]
         dy_own = dy_next - self.y_off[:, t]
-        da_minus = rows_times(self.da_hat, self.A[k]) + rows_times(du_own, self.B[k])
-        innov = dy_own - rows_times(da_minus, self.C[t])
-        self.da_hat = da_minus + rows_times(innov, self.K[t])   # kalman_step, its innovation kept for the test
+        self.da_hat, innov = kalman_step(self.da_hat, du_own, dy_own, self.A[k], self.B[k], self.C[t], self.K[t],
+                                         return_innovation=True)
         if self.trigger == "innovation":
             self.nis[:, t % self.min_gap] = np.sum(rows_times(innov, self.S_y_inv[k]) * innov, axis=1)
         if t > self.N - self.min_gap:
