@@ -352,10 +352,7 @@ def test_saturation_keeps_every_run_independent_of_its_batch():
 
     m, N = RowwiseChain(n=4, n_u=2, n_y=2, decay=0.8, seed=3), 20
     u = np.full((N, m.n_u), 0.5)
-    x = np.empty((N + 1, m.n_x))
-    x[0] = m.x0
-    for k in range(N):
-        x[k + 1] = m.step(x[k:k + 1], u[k:k + 1], k)[0]
+    x = m.nominal(u)
     A, B, C = (np.repeat(M[None], n, 0) for M, n in ((m.A, N), (m.B, N), (m.C, N + 1)))
     L, _ = lqr_gains(A, B, np.repeat(np.eye(4)[None], N, 0), 0.01 * np.eye(2), np.eye(4))
     K, _ = kalman_gains(A, B, C, 0.05 * np.eye(2), 0.02 * np.eye(2), np.zeros((4, 4)))

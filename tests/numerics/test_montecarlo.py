@@ -17,10 +17,7 @@ N = 20
 def chain():
     m = LinearChain(n=4, n_u=2, n_y=2, decay=0.8, seed=3)
     u = np.full((N, m.n_u), 0.5)
-    x = np.empty((N + 1, m.n_x))
-    x[0] = m.x0
-    for k in range(N):
-        x[k + 1] = m.step(x[k:k + 1], u[k:k + 1], k)[0]
+    x = m.nominal(u)
     return m, x, u, m.observe(x)
 
 

@@ -8,31 +8,17 @@ from soc_cli.numerics.cost import TaskCost
 from soc_cli.numerics.lqg import kalman_gains, lqr_gains
 from soc_cli.numerics.montecarlo import simulate
 from soc_cli.numerics.replan import ReplanController
-from tests.plugins.linear import LinearChain
+from tests.plugins.executor_models import RowwiseChain
 
 N = 30
-
-
-class RowChain(LinearChain):
-    """The chain stepped one row at a time (as the heat models are): a run's bits never depend on
-    which other runs share the call, which a replan of a subset of the runs relies on."""
-
-    def step(self, x, u, k):
-        return np.matmul(x[:, None, :], self.A.T)[:, 0] + np.matmul(u[:, None, :], self.B.T)[:, 0]
-
-    def observe(self, x):
-        return np.matmul(x[:, None, :], self.C.T)[:, 0]
 
 
 @pytest.fixture(scope="module")
 def setup():
     """A linear chain whose 'ROM' is the chain itself, with a complete orthonormal POD basis."""
-    m = RowChain(n=6, n_u=2, n_y=2, decay=0.9, seed=4)
+    m = RowwiseChain(n=6, n_u=2, n_y=2, decay=0.9, seed=4)
     u = np.full((N, m.n_u), 0.3)
-    x = np.empty((N + 1, m.n_x))
-    x[0] = m.x0
-    for k in range(N):
-        x[k + 1] = m.step(x[k:k + 1], u[k:k + 1], k)[0]
+    x = m.nominal(u)
     y = m.observe(x)
     cost = TaskCost.build(target=np.full(m.n_x, 2.0), N=N, dt=m.dt, hold_start=0.0, transient_weight=1.0,
                           hold_weight=1.0, control_weight=0.05, covariance_weight=0.0, band=None,

@@ -27,6 +27,14 @@ class LinearChain:
     def observe(self, x):
         return x @ self.C.T
 
+    def nominal(self, u):
+        """The noise-free states ``(N+1, n_x)`` from ``x0`` under ``u (N, n_u)``, one step call each."""
+        x = np.empty((u.shape[0] + 1, self.n_x))
+        x[0] = self.x0
+        for k in range(u.shape[0]):
+            x[k + 1] = self.step(x[k:k + 1], u[k:k + 1], k)[0]
+        return x
+
 
 def make_model(**params):
     return LinearChain(**params)
