@@ -38,11 +38,11 @@ import pipeline  # noqa: E402  (bench/pipeline.py)
 
 from soc_cli import __version__, build_model, load_config
 from soc_cli.models import tridiag
-from soc_cli.numerics import enkf
-from soc_cli.numerics.markov import impulse_experiments
-from soc_cli.numerics.optimize import KnotBasis, Objective
-from soc_cli.numerics.tvera import roundoff_floor, tvera
-from soc_cli.numerics.belief import make_evaluator
+from soc_cli.numerics.planning import enkf
+from soc_cli.numerics.identification.markov import impulse_experiments
+from soc_cli.numerics.planning.optimize import KnotBasis, Objective
+from soc_cli.numerics.identification.tvera import roundoff_floor, tvera
+from soc_cli.numerics.planning.belief import make_evaluator
 from soc_cli.stages.optimize import ensemble_noise
 from soc_cli.stages.problem import build_problem
 

@@ -3,7 +3,7 @@
 Every default of the tool lives here (model-specific cost defaults live with the model and are
 merged by :func:`soc_cli.stages.problem.cost_settings`). Choices that name an extension
 (``optimize.method``, ``evaluate.controllers``) are checked against its registry
-(:data:`soc_cli.numerics.optimize.OPTIMIZERS`, :data:`soc_cli.numerics.controllers.CONTROLLERS`).
+(:data:`soc_cli.numerics.planning.optimize.OPTIMIZERS`, :data:`soc_cli.numerics.control.controllers.CONTROLLERS`).
 Unknown keys, wrong types and impossible values are :class:`~soc_cli.errors.ConfigError`
 naming the dotted key path and what was expected.
 """
@@ -163,7 +163,7 @@ def _choice(value: str, names, what: str) -> str:
 
 
 class OptimizeSection(_Section):
-    # auto = the registered method ranked first whose memory fits (numerics.optimize.select_method).
+    # auto = the registered method ranked first whose memory fits (numerics.planning.optimize.select_method).
     method: str = "auto"
     max_iter: NonNegInt = 100
     ensemble_size: Annotated[int, Field(ge=2, strict=True)] = 50
@@ -180,7 +180,7 @@ class OptimizeSection(_Section):
     @field_validator("method")
     @classmethod
     def _method(cls, v: str) -> str:
-        from .numerics.optimize import OPTIMIZERS
+        from .numerics.planning.optimize import OPTIMIZERS
 
         return _choice(v, ["auto", *OPTIMIZERS], "method")
 
@@ -251,7 +251,7 @@ class EvaluateSection(_Section):
     @field_validator("controllers")
     @classmethod
     def _unique(cls, v: list[str]) -> list[str]:
-        from .numerics.controllers import CONTROLLERS
+        from .numerics.control.controllers import CONTROLLERS
 
         if not v:
             raise ValueError("list at least one controller")

@@ -30,7 +30,7 @@ from soc_cli.executors import (BANDWIDTH, TASK_SECONDS, Executor, ProcessExecuto
                                open_executor, time_step)
 from soc_cli.facts import STAGES
 from soc_cli.models import build_model
-from soc_cli.numerics.montecarlo import merge_reports
+from soc_cli.numerics.simulation.montecarlo import merge_reports
 from soc_cli.stages import run_pipeline
 from soc_cli.stages.pipeline import freshness
 from tests.clirun import invoke, stderr_of, write_yaml
@@ -344,10 +344,10 @@ def test_time_step_sees_the_cost_per_row():
 def test_saturation_keeps_every_run_independent_of_its_batch():
     """A run's applied deviation must not depend on whether another run of its batch hit a bound
     (the chunks of an executor are batches of another size); guards the Monte Carlo's clip."""
-    from soc_cli.numerics.controllers import LQGController
+    from soc_cli.numerics.control.controllers import LQGController
     from soc_cli.numerics.cost import TaskCost
-    from soc_cli.numerics.lqg import kalman_gains, lqr_gains
-    from soc_cli.numerics.montecarlo import simulate
+    from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
+    from soc_cli.numerics.simulation.montecarlo import simulate
     from tests.plugins.executor_models import RowwiseChain
 
     m, N = RowwiseChain(n=4, n_u=2, n_y=2, decay=0.8, seed=3), 20
@@ -382,7 +382,7 @@ def test_executors_import_no_stage_config_or_file_layer():
     tree = ast.parse((ROOT / "soc_cli" / "executors.py").read_text())
     imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level}
     assert imported <= {"errors", "models"}, imported
-    for path in (ROOT / "soc_cli" / "numerics").glob("*.py"):   # they take an executor, never import one
+    for path in (ROOT / "soc_cli" / "numerics").rglob("*.py"):   # they take an executor, never import one
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 names = [node.module or ""] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]

@@ -352,7 +352,7 @@ def test_load_artifact_gives_arrays_and_attributes_by_name(tiny_run):
 # --- registries: a new optimizer or controller is its code plus one entry -------------------------
 
 def test_a_toy_optimizer_is_one_registry_entry(tmp_path, monkeypatch):
-    from soc_cli.numerics import optimize as opt
+    from soc_cli.numerics.planning import optimize as opt
     from soc_cli.stages import run_optimize
 
     def constant(obj, z0, settings, progress):
@@ -378,7 +378,7 @@ def test_a_toy_optimizer_is_one_registry_entry(tmp_path, monkeypatch):
 
 
 def test_a_toy_controller_is_one_registry_entry(tiny_run, monkeypatch):
-    from soc_cli.numerics import controllers as ctl
+    from soc_cli.numerics.control import controllers as ctl
     from soc_cli.stages import run_evaluate
 
     class Proportional:

@@ -38,7 +38,7 @@ import yaml
 from ..artifacts import Artifact, read_artifact
 from ..errors import ArtifactError
 from ..facts import BY_KIND, STAGES
-from ..numerics.controllers import CONTROLLERS
+from ..numerics.control.controllers import CONTROLLERS
 
 __all__ = ["Run", "load_run", "build_run", "finite_or_none", "CLOSED_LOOP", "OPEN_LOOP", "ORACLE"]
 

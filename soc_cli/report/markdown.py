@@ -14,7 +14,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..facts import STAGES as STAGE_FACTS
-from ..numerics.controllers import CONTROLLERS
+from ..numerics.control.controllers import CONTROLLERS
 from .load import CLOSED_LOOP, OPEN_LOOP, ORACLE, Run, finite_or_none
 
 __all__ = ["markdown"]

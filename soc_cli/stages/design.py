@@ -10,7 +10,7 @@ from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
-from ..numerics.lqg import kalman_gains, lqr_gains
+from ..numerics.control.lqg import kalman_gains, lqr_gains
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, expect_shapes, naming, run_stage
 from .problem import Problem

@@ -14,8 +14,8 @@ from ..artifacts import write_artifact, write_text_atomic
 from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
-from ..numerics.controllers import CONTROLLERS, ControllerInputs
-from ..numerics.montecarlo import MonteCarloStats, simulate
+from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
+from ..numerics.simulation.montecarlo import MonteCarloStats, simulate
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
 from .problem import Problem

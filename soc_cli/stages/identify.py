@@ -10,9 +10,9 @@ from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
-from ..numerics.markov import impulse_experiments, performance_experiments
-from ..numerics.pod import SKETCH_KEY
-from ..numerics.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera, tvera_stacked
+from ..numerics.identification.markov import impulse_experiments, performance_experiments
+from ..numerics.identification.pod import SKETCH_KEY
+from ..numerics.identification.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera, tvera_stacked
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
 from .problem import Problem
@@ -150,7 +150,7 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
     """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM, its sensor
     rows ``C``, the stacked floor, and rom.h5's extra datasets and attributes.
 
-    Each block is scaled by its Frobenius norm (:func:`~..numerics.tvera.tvera_stacked`), so
+    Each block is scaled by its Frobenius norm (:func:`~..numerics.identification.tvera.tvera_stacked`), so
     the n_y sensors and the r_z field modes weigh alike in the Hankel SVD. The z block's round-off
     floor is :func:`roundoff_floor` with ``max |x_nominal|`` for ``max |y|``: a coefficient
     ``u' dx`` of a unit vector ``u`` carries about the round-off of one state's difference.

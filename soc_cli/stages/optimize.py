@@ -12,9 +12,9 @@ from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
-from ..numerics import enkf
-from ..numerics.belief import BeliefProblem, belief_state_cost
-from ..numerics.optimize import (MEMORY_BUDGET, OBJECTIVES, OPTIMIZERS, KnotBasis, Settings, n_parameters,
+from ..numerics.planning import enkf
+from ..numerics.planning.belief import BeliefProblem, belief_state_cost
+from ..numerics.planning.optimize import (MEMORY_BUDGET, OBJECTIVES, OPTIMIZERS, KnotBasis, Settings, n_parameters,
                                  select_method)
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, naming, run_stage

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from soc_cli.numerics.enkf import draw_noise, propagate
+from soc_cli.numerics.planning.enkf import draw_noise, propagate
 
 N = 15
 A = np.array([[0.9, 0.2, 0.0], [-0.1, 0.8, 0.3], [0.05, 0.0, 0.95]])
@@ -229,7 +229,7 @@ def test_draw_noise_same_seed_same_bits():
 
 def test_member_update_orders_agree_with_the_explicit_gain():
     """Both evaluation orders equal P^xy (P^y)^{-1} innov with the gain formed explicitly."""
-    from soc_cli.numerics.enkf import member_update
+    from soc_cli.numerics.planning.enkf import member_update
 
     rng = np.random.default_rng(3)
     a, m, n_x, n_y = 2, 7, 11, 3

@@ -5,8 +5,8 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from soc_cli import build_model, load_config
-from soc_cli.numerics.optimize import KnotBasis, ResidualObjective, gauss_newton
-from soc_cli.numerics.belief import make_evaluator
+from soc_cli.numerics.planning.optimize import KnotBasis, ResidualObjective, gauss_newton
+from soc_cli.numerics.planning.belief import make_evaluator
 from soc_cli.stages.optimize import ensemble_noise
 from soc_cli.stages.problem import build_problem
 

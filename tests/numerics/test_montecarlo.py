@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from soc_cli.numerics.cost import TaskCost
-from soc_cli.numerics.linearize import jacobians
-from soc_cli.numerics.lqg import kalman_gains, lqr_gains
-from soc_cli.numerics.controllers import LQGController, OpenLoop
-from soc_cli.numerics.montecarlo import BLOCK, simulate
+from soc_cli.numerics.simulation.linearize import jacobians
+from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
+from soc_cli.numerics.control.controllers import LQGController, OpenLoop
+from soc_cli.numerics.simulation.montecarlo import BLOCK, simulate
 from tests.plugins.linear import LinearChain
 
 N = 20
@@ -172,7 +172,7 @@ def test_saturation_clips_the_command_before_the_noise_and_tells_the_controller(
     st = simulate(rec, ctl, x, u, y, task_cost(m, x), runs, 7, np.zeros(m.n_x), W_sqrt, 0.1 * np.eye(m.n_y),
                   batch=runs, bounds=(lower, upper))
     applied = np.clip(u + du, lower, upper)                # independent of the code under test
-    from soc_cli.numerics.montecarlo import RunNoise
+    from soc_cli.numerics.simulation.montecarlo import RunNoise
     noise = RunNoise.draw(7, 0, runs, runs, N, np.zeros(m.n_x), W_sqrt, 0.1 * np.eye(m.n_y))
     for k in range(N):
         np.testing.assert_allclose(ctl.told[k], np.repeat((applied[k] - u[k])[None], runs, axis=0), atol=1e-15)

@@ -5,11 +5,11 @@ import pytest
 from scipy.linalg import block_diag, cholesky, solve_triangular
 from scipy.optimize import lsq_linear
 
-import soc_cli.numerics.mpc as mpc
+import soc_cli.numerics.control.mpc as mpc
 from soc_cli.errors import NumericalError
-from soc_cli.numerics.controllers import LQGController
-from soc_cli.numerics.lqg import kalman_gains, lqr_gains, rows_times
-from soc_cli.numerics.mpc import BoxQP, MPCController, condense, solve_box_qp, summarize
+from soc_cli.numerics.control.controllers import LQGController
+from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains, rows_times
+from soc_cli.numerics.control.mpc import BoxQP, MPCController, condense, solve_box_qp, summarize
 
 
 def _spd(rng, n, cond):
@@ -359,7 +359,7 @@ def test_a_gains_file_without_q_gets_the_weights_it_was_designed_with(tv):
     Riccati recursion, equal to the Q the gains were designed with."""
     from types import SimpleNamespace
 
-    from soc_cli.numerics.controllers import _rom_state_weights
+    from soc_cli.numerics.control.controllers import _rom_state_weights
 
     old = SimpleNamespace(rom={"A": tv["A"], "B": tv["B"]}, gains={"S": tv["S"], "L": tv["L"]})
     np.testing.assert_allclose(_rom_state_weights(old), tv["Q"], rtol=1e-10, atol=1e-12 * np.abs(tv["Q"]).max())

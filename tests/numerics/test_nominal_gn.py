@@ -11,10 +11,10 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from soc_cli.models import CheckedModel
-from soc_cli.numerics import enkf
-from soc_cli.numerics.belief import BeliefProblem
+from soc_cli.numerics.planning import enkf
+from soc_cli.numerics.planning.belief import BeliefProblem
 from soc_cli.numerics.cost import TaskCost
-from soc_cli.numerics.optimize import (KnotBasis, NominalObjective, OptimizeResult, ResidualObjective,
+from soc_cli.numerics.planning.optimize import (KnotBasis, NominalObjective, OptimizeResult, ResidualObjective,
                                        nominal_gauss_newton)
 from tests.plugins.linear import LinearChain
 

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import lsq_linear
 
-from soc_cli.numerics.optimize import KnotBasis, Objective, gradient_descent, lbfgsb
+from soc_cli.numerics.planning.optimize import KnotBasis, Objective, gradient_descent, lbfgsb
 
 N, N_U = 12, 2
 

@@ -9,8 +9,8 @@ import pytest
 from soc_cli.executors import Executor
 from soc_cli.models import CheckedModel
 from soc_cli.models.heat1d import Heat1D
-from soc_cli.numerics.markov import impulse_experiments, performance_experiments
-from soc_cli.numerics.pod import RangeSketch, pod_basis, rademacher, ritz_pod
+from soc_cli.numerics.identification.markov import impulse_experiments, performance_experiments
+from soc_cli.numerics.identification.pod import RangeSketch, pod_basis, rademacher, ritz_pod
 from tests.numerics.test_markov import ReversedTasks, sensitive_chain
 from tests.plugins.linear import LinearChain
 

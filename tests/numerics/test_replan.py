@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from soc_cli.numerics.controllers import LQGController
+from soc_cli.numerics.control.controllers import LQGController
 from soc_cli.numerics.cost import TaskCost
-from soc_cli.numerics.lqg import kalman_gains, lqr_gains
-from soc_cli.numerics.montecarlo import simulate
-from soc_cli.numerics.replan import ReplanController
+from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
+from soc_cli.numerics.simulation.montecarlo import simulate
+from soc_cli.numerics.control.replan import ReplanController
 from tests.plugins.executor_models import RowwiseChain
 
 N = 30

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from soc_cli.errors import NumericalError
-from soc_cli.numerics.tvera import (
+from soc_cli.numerics.identification.tvera import (
     hankel,
     markov_rel_error,
     rom_markov,

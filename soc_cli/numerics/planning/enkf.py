@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import NumericalError
+from ...errors import NumericalError
 
 __all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "member_update"]
 

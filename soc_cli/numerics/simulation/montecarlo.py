@@ -28,8 +28,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .cost import bound_arrays
-from .lqg import TILE
+from ..cost import bound_arrays
+from ..control.lqg import TILE
 
 __all__ = ["RunNoise", "MonteCarloStats", "MonteCarloCase", "simulate", "merge_reports", "BLOCK"]
 
@@ -187,7 +187,7 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
     Parameters
     ----------
     model : black box (``step``, ``observe``)
-    controller : a :class:`soc_cli.numerics.controllers.Controller` (``reset``, ``control``, ``update``);
+    controller : a :class:`soc_cli.numerics.control.controllers.Controller` (``reset``, ``control``, ``update``);
         one that steps the black box itself gives ``with_model(model)``, a copy stepping another
         model (``None``: none, to be sent to a worker, which attaches its own)
     x_nom : (N+1, n_x) noise-free nominal state; ``u_nom (N, n_u)``; ``y_nom (N+1, n_y)``

@@ -6,7 +6,7 @@ At step ``k`` every run solves, from its Kalman estimate ``da_hat_k`` (DESIGN.md
     s.t. da_{i+1} = A_i da_i + B_i du_i,  da_k = da_hat_k,  lower_i <= du_i <= upper_i,
 
 with ``H = min(horizon, N - k)``, and applies the first move. The terminal weight is the LQR
-cost-to-go ``S`` of :func:`~soc_cli.numerics.lqg.lqr_gains`, so with no bound active the move
+cost-to-go ``S`` of :func:`~soc_cli.numerics.control.lqg.lqr_gains`, so with no bound active the move
 is the LQR move ``-L_k da_hat_k`` exactly (dynamic programming). Condensed in the moves
 ``U = (du_k, ..., du_{k+H-1})`` the problem is a box-constrained QP
 
@@ -17,8 +17,8 @@ whose Hessian ``H_k`` and linear map ``F_k`` depend on ``k`` only; they are form
 The box QPs of all runs share ``H_k`` and are solved together by :class:`BoxQP`: the
 unconstrained minimizer, then a primal-dual active-set (semismooth Newton) iteration with a
 primal active-set fallback. Every row-wise product goes through
-:func:`~soc_cli.numerics.lqg.rows_times` and every row stops on its own test, so a run's moves
-are bit-identical whatever batch (of a multiple of :data:`~soc_cli.numerics.lqg.TILE` runs)
+:func:`~soc_cli.numerics.control.lqg.rows_times` and every row stops on its own test, so a run's moves
+are bit-identical whatever batch (of a multiple of :data:`~soc_cli.numerics.control.lqg.TILE` runs)
 it is simulated in.
 """
 
@@ -498,10 +498,10 @@ class MPCCounters:
 class MPCController:
     """Receding-horizon constrained LQ control on the ROM with the Kalman filter of LQG.
 
-    Implements the controller protocol of :mod:`soc_cli.numerics.controllers`: ``control(k)``
+    Implements the controller protocol of :mod:`soc_cli.numerics.control.controllers`: ``control(k)``
     solves every run's QP from its estimate ``da_hat_k`` and returns the first moves;
-    ``update`` runs :func:`~soc_cli.numerics.lqg.kalman_step` with the applied deviation, as
-    :class:`~soc_cli.numerics.controllers.LQGController` does. Every step's condensed QP
+    ``update`` runs :func:`~soc_cli.numerics.control.lqg.kalman_step` with the applied deviation, as
+    :class:`~soc_cli.numerics.control.controllers.LQGController` does. Every step's condensed QP
     (:func:`condense`) and solver (:class:`BoxQP`) are formed in the constructor: per step a
     Hessian and its inverse ``(H n_u, H n_u)`` and a map ``(H n_u, r)``, 14 MB at
     ``N = 250, r = 40, n_u = 5, H = 10``.
@@ -512,14 +512,14 @@ class MPCController:
     B : ndarray, shape (N, r, n_u)
     C : ndarray, shape (N+1, n_y, r)
     K : ndarray, shape (N+1, r, n_y)
-        Kalman gains (:func:`~soc_cli.numerics.lqg.kalman_gains`).
+        Kalman gains (:func:`~soc_cli.numerics.control.lqg.kalman_gains`).
     Q : ndarray, shape (N+1, r, r), (N, r, r) or (r, r)
         The LQR design's state weights; ``Q[i]``, ``k < i < k + H``, enter step ``k``'s problem
         (``Q[N]``, the terminal weight, is ``S[N]``).
     R : ndarray, shape (N, n_u, n_u) or (n_u, n_u)
         The LQR design's control weights, positive definite.
     S : ndarray, shape (N+1, r, r)
-        LQR cost-to-go (:func:`~soc_cli.numerics.lqg.lqr_gains`), the terminal weights: with no
+        LQR cost-to-go (:func:`~soc_cli.numerics.control.lqg.lqr_gains`), the terminal weights: with no
         bound active the move is the LQR move ``-L_k da_hat_k``.
     lower, upper : ndarray, shape (N, n_u) or (n_u,)
         Bounds on the deviation ``du_k`` (the task's bounds minus the nominal control);

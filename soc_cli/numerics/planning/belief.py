@@ -1,6 +1,6 @@
 """The belief-space objective of the optimize stage, batched over candidate controls.
 
-:func:`make_evaluator` turns an EnKF (:func:`soc_cli.numerics.enkf.propagate`) and a task cost
+:func:`make_evaluator` turns an EnKF (:func:`soc_cli.numerics.planning.enkf.propagate`) and a task cost
 into the batched function the optimizers call: costs (or the residual vectors whose squared
 norm is the cost) of many candidate control sequences at once, chunked to a batch budget.
 """
@@ -13,8 +13,8 @@ from typing import Any, Callable
 import numpy as np
 
 from . import enkf
-from .batching import in_row_blocks
-from .cost import TaskCost
+from ..batching import in_row_blocks
+from ..cost import TaskCost
 
 __all__ = ["make_evaluator", "cost_residuals", "belief_state_cost", "BeliefProblem"]
 
@@ -81,7 +81,7 @@ class BeliefProblem:
     """An EnKF belief-space problem: the black box, the cost, the ensemble's noise, the initial
     mean and the largest batch of one ``model.step`` call.
 
-    The optimizers' objectives are built from it (:meth:`soc_cli.numerics.optimize.Objective.from_belief`
+    The optimizers' objectives are built from it (:meth:`soc_cli.numerics.planning.optimize.Objective.from_belief`
     and its siblings).
     """
 
@@ -115,7 +115,7 @@ class BeliefProblem:
         Parameters
         ----------
         U : (P+1, N, n_u) candidate controls, candidate 0 the current point, candidate ``p``
-            perturbing parameter ``p - 1`` (as :func:`soc_cli.numerics.optimize.perturbations`)
+            perturbing parameter ``p - 1`` (as :func:`soc_cli.numerics.planning.optimize.perturbations`)
         start : (P+1,) non-decreasing first step each candidate differs from candidate 0
         step : (P,) signed perturbation sizes
         r_state : (N, n_x) state residuals ``sqrt(w_k / n_x) (mu_k - target)``, k = 1..N

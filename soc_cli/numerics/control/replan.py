@@ -25,7 +25,7 @@ over the rest of the horizon, and the run's LQG then tracks the new plan:
   gains are reused (the ROM is not identified again around the new plan).
 
 All runs that fire at the same step are replanned in one batch of rollouts; every per-run
-product goes through :func:`~soc_cli.numerics.lqg.rows_times`, so a run's bits do not depend on
+product goes through :func:`~soc_cli.numerics.control.lqg.rows_times`, so a run's bits do not depend on
 the batch it is simulated in.
 """
 
@@ -37,7 +37,7 @@ import time
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from .cost import bound_arrays
+from ..cost import bound_arrays
 from .lqg import kalman_step, rows_times, rows_times_at
 
 __all__ = ["ReplanController", "summarize"]

@@ -3,7 +3,7 @@
 The controls are ``U = Phi z``: ``z`` holds the values at knots every ``s`` steps, linear in
 between (``s = 1``: every control variable is free, as in the paper). Gradients are forward
 differences, every parameter perturbed by ``h``, all perturbed rollouts in one batched call
-(:func:`soc_cli.numerics.enkf.propagate`), each joining the batch at the first time its
+(:func:`soc_cli.numerics.planning.enkf.propagate`), each joining the batch at the first time its
 perturbation touches, so the unperturbed prefix is not recomputed.
 
 Methods
@@ -117,7 +117,7 @@ class _Perturbed:
 
     @classmethod
     def from_belief(cls, belief, basis: KnotBasis, h: float):
-        """The objective of an EnKF belief problem (:class:`soc_cli.numerics.belief.BeliefProblem`)."""
+        """The objective of an EnKF belief problem (:class:`soc_cli.numerics.planning.belief.BeliefProblem`)."""
         cost = belief.cost
         return cls(belief.evaluator(residuals=cls._residuals), basis, belief.model.n_u, h, cost.u_lower, cost.u_upper)
 
@@ -356,7 +356,7 @@ class NominalObjective:
     comes from noise-free perturbed rollouts (one per parameter, not ``m + 1``).
 
     The state residuals' Jacobian is approximated on the noise-free rollout
-    (:meth:`~soc_cli.numerics.belief.BeliefProblem.nominal_normal_equations`), the covariance
+    (:meth:`~soc_cli.numerics.planning.belief.BeliefProblem.nominal_normal_equations`), the covariance
     residuals get zero rows (the belief's spread hardly depends on the controls), the control
     residuals' rows are exact. Only ``J'J`` (P x P) and ``J'r`` are ever held.
 

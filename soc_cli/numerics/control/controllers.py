@@ -19,8 +19,8 @@ from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
-from .cost import bound_arrays
-from .linearize import jacobians
+from ..cost import bound_arrays
+from ..simulation.linearize import jacobians
 from .lqg import kalman_gains, kalman_step, lqr_gains, rows_times
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS"]
