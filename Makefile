@@ -45,7 +45,7 @@ run: $(RUN)/evaluation.h5
 smoke: $(VENV)/.installed
 	$(MAKE) run CONFIG=$(SMOKE)
 
-# --- example simulators in other languages (README "Bring your own simulator") -----------------
+# --- example simulators in other languages (docs/models.md "A simulator as a child process") -----------------
 examples:
 	@command -v $(CC) >/dev/null || { echo "make examples: no C compiler ($(CC)) found"; exit 1; }
 	$(MAKE) -C examples/heat1d_c
@@ -63,7 +63,7 @@ bench: $(VENV)/.installed-dev
 bench-huge: $(VENV)/.installed-dev
 	$(BIN)/python bench/run.py --huge --out runs/bench_huge.json
 
-# local vs processes vs dask, 2 workers: a slow plugin's stages, and heat1d's overhead (README "Executors")
+# local vs processes vs dask, 2 workers: a slow plugin's stages, and heat1d's overhead (docs/executors.md)
 bench-executors: $(VENV)/.installed-dev
 	$(BIN)/python bench/executors.py --pod --out runs/bench_executors.json
 

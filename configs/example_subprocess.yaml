@@ -1,6 +1,6 @@
 # The smoke pipeline (configs/heat1d_smoke.yaml's settings) on a simulator in another language:
 # examples/heat1d_c, the built-in heat1d's scheme in C, run as a child process that speaks soc's
-# stdin/stdout protocol (README "Bring your own simulator"). Build it first: `make examples`.
+# stdin/stdout protocol (docs/models.md "The protocol (version 1)"). Build it first: `make examples`.
 # Its nominal cost, Markov parameters and gains equal the built-in's (tests/test_subprocess_model.py).
 # Run from anywhere: soc run --config configs/example_subprocess.yaml
 model:

@@ -3,7 +3,7 @@
 # W = V = I, 1000 Monte Carlo runs. Task: the whole field at 150 +/- 3 F from 37.5 s to 62.5 s.
 model:
   name: heat1d
-  params: {}            # the paper's slab: see README "heat1d" for every parameter
+  params: {}            # the paper's slab: see docs/models.md "heat1d" for every parameter
 horizon:
   steps: 250
 noise:

@@ -1,4 +1,4 @@
-# The heat1d physics on a 0.6 m square plate (model heat2d, README "heat2d"): 20 x 20 grid
+# The heat1d physics on a 0.6 m square plate (model heat2d, docs/models.md "heat2d"): 20 x 20 grid
 # (400 states), 3 x 3 Gaussian heaters and 9 sensors at the heater centres, the edge x = L held
 # at 150 F, the other edges insulated, dt = 0.25 s, 250 steps (62.5 s), W = V = I, 1000 Monte
 # Carlo runs. Task (heat2d's default cost): the whole plate at 150 +/- 3 F from 37.5 s to 62.5 s.

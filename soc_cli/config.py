@@ -136,7 +136,7 @@ class NoiseSection(_Section):
 
 
 class CostSection(_Section):
-    """The belief-space cost (see README "Cost").
+    """The belief-space cost (docs/config.md "cost").
 
     Keys left out take the model's default (heat1d has its own, other models the generic one);
     ``null`` for ``u_lower``, ``u_upper`` or ``band`` means "none".

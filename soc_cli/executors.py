@@ -16,7 +16,7 @@ config's model spec (:class:`ModelRef`) and cached per process; a live model is 
 broadcast), ``task`` with each task. A plan of one task runs here, with the stage's model: a
 remote executor only starts its workers when a plan has two tasks or more.
 
-Same bits whatever the executor (README "Executors"): the tasks of a plan are cut on the
+Same bits whatever the executor (docs/executors.md): the tasks of a plan are cut on the
 granularity the caller gives (50 runs for the Monte Carlo: its statistics blocks and the LQG's
 BLAS tiles), every rollout's arithmetic is independent of the rollouts beside it, its random
 numbers come from its own child seed, and every sum over rollouts is done by the caller in a
@@ -163,7 +163,7 @@ def auto_chunk(timing: StepTiming, total: int, steps: int, workers: int, item_by
 class ModelRef:
     """How a worker rebuilds the stage's model: the config's model spec, the directory its
     factory is resolved against, and the built-in models' step kernel of the main process (so
-    that a worker computes with the same arithmetic, README "heat1d")."""
+    that a worker computes with the same arithmetic, docs/models.md "heat1d")."""
 
     spec: dict
     base_dir: str | None

@@ -2,7 +2,7 @@
 
 A table of cases. Each case copies a complete, fresh run directory of a tiny config, damages
 the config, the command line or an artifact, runs one ``soc`` command through click's
-CliRunner and checks the contract of README "Errors and exit codes":
+CliRunner and checks the contract of docs/cli.md "Errors and exit codes":
 
 - exit code 2;
 - one or two non-empty lines on stderr, naming the file / key / dataset / time step;

@@ -1,5 +1,5 @@
 """Plugin loading (model.factory: module or file, looked up beside the config) and the optional
-metadata that CheckedModel validates (README "Models")."""
+metadata that CheckedModel validates (docs/models.md "Optional attributes")."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 /* heat1d.c: soc's built-in heat1d slab as an external simulator speaking soc's stdin/stdout
- * protocol (README "Bring your own simulator"). C99, libc and libm only.
+ * protocol (docs/models.md "The protocol (version 1)"). C99, libc and libm only.
  *
  *   dT/dt = K(x, T) d2T/dx2 - eta T + sum_i b_i(x) u_i     on [0, L]
  *   dT/dx = 0 at x = 0 (ghost node), T(L) = T_right (not a state), unknowns at x_i = i L / n.

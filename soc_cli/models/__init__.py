@@ -1,6 +1,6 @@
 """Black-box models: the interface, the registry of built-ins, plugin loading and checking.
 
-A model is a noise-free simulator, batch-first (DESIGN.md "Model plugin interface")::
+A model is a noise-free simulator, batch-first (docs/design.md "Model plugin interface")::
 
     n_x, n_u, n_y: int; dt: float
     initial_state() -> (n_x,)

@@ -16,7 +16,7 @@ class CheckedModel:
     """A model wrapped with the framework's checks (shapes, dtype, finiteness, exceptions).
 
     The optional metadata of the model plugin interface is read and validated here, once, and
-    exposed with its default when the model does not give it (README "Models").
+    exposed with its default when the model does not give it (docs/models.md).
 
     Parameters
     ----------

@@ -1,7 +1,7 @@
 """Simulators in any language: a child process that speaks the soc protocol on stdin/stdout.
 
 ``model: {command: [program, arg, ...], params: {...}, timeout_s: 60}`` starts ``program`` as a
-child process and talks to it in binary frames (README "Bring your own simulator" is the spec a
+child process and talks to it in binary frames (docs/models.md "The protocol (version 1)" is the spec a
 simulator's author reads; this docstring is the implementer's summary).
 
 Frames
@@ -112,7 +112,7 @@ class Msg(enum.IntEnum):
 
 
 REQUIRED_KEYS = ("n_x", "n_u", "n_y", "dt")
-# The optional metadata of the plugin interface (README "Models"), checked by CheckedModel, and
+# The optional metadata of the plugin interface (docs/models.md "Optional attributes"), checked by CheckedModel, and
 # coords_dim: how many float64 per state follow the initial state (0: no coords; 1: (n_x,)).
 OPTIONAL_KEYS = ("coords_dim", "grid_shape", "coords_unit", "state_name", "state_unit", "input_name",
                  "u_lower", "u_upper", "input_names", "output_names", "default_cost")
@@ -418,7 +418,7 @@ class SubprocessModel:
     n_x, n_u, n_y : int
     dt : float
         From the handshake, as are the optional metadata the child gives (``coords``,
-        ``u_lower``, ``input_names``, ...; README "Models").
+        ``u_lower``, ``input_names``, ...; docs/models.md "Optional attributes").
     pid : int or None
         The running child's process id.
     """

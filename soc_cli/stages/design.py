@@ -39,7 +39,7 @@ def state_weights(C: np.ndarray, Q_y: np.ndarray, Q_f: np.ndarray, w: np.ndarray
     """The ROM's LQR state weights ``Q[k]`` (k < N) and ``Q[N] = Q_N``, shape (N+1, r, r).
 
     Sensors: ``Q_k = s_k C_k' Q_y C_k``, ``Q_N = s_N C_N' Q_f C_N`` with ``s_k = 1``
-    (``schedule = "constant"``, DESIGN.md "Conventions of the linear stages") or
+    (``schedule = "constant"``, docs/design.md "Conventions of the linear stages") or
     ``s_k = w_k / max w`` (``"task"``), ``w`` (N+1,) the task's state weight. Performance outputs
     ``z = U' dx`` (``C_z`` (N+1, r_z, r), U orthonormal) add the task's own weight on the field,
     ``w_k mean_i dx_i^2 ~ (w_k / n_x) ||z_k||^2``: ``+ (w_k / n_x) C_z,k' C_z,k`` at every k.

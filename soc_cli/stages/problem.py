@@ -20,7 +20,7 @@ from ..numerics.cost import TaskCost
 
 __all__ = ["Problem", "build_problem", "cost_settings", "GENERIC_COST", "COST_KEYS"]
 
-# A plugin model without a cost of its own (DESIGN.md "Cost defaults"): hold the initial state.
+# A plugin model without a cost of its own (docs/design.md "Cost defaults"): hold the initial state.
 GENERIC_COST: dict[str, Any] = {
     "target": "initial",
     "hold_start": 0.0,

@@ -1,4 +1,4 @@
-"""A simulator in Python that speaks soc's stdin/stdout protocol, written from the README's spec.
+"""A simulator in Python that speaks soc's stdin/stdout protocol, written from the spec in docs/models.md.
 
 Run as ``[sys.executable, path/to/proto_server.py]`` (a ``model.command``). It frames its own
 messages with ``struct`` and does not use soc_cli's protocol code, so the tests check the

@@ -52,7 +52,7 @@ class OpenLoop:
 
 
 class LQGController:
-    """``du_k = -L_k da_hat_k`` with the Kalman update of DESIGN.md (eq. (k_1)).
+    """``du_k = -L_k da_hat_k`` with the Kalman update of docs/design.md (eq. (k_1)).
 
     Parameters
     ----------

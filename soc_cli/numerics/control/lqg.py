@@ -1,6 +1,6 @@
 """Time-varying LQR and Kalman filter on a (reduced-order) linear model.
 
-Implements the recursions of DESIGN.md, "Conventions of the linear stages" (the standard,
+Implements the recursions of docs/design.md, "Conventions of the linear stages" (the standard,
 correct forms of the method paper's Appendix B, eqs. (r_1)-(k_3); the paper's text drops a
 transpose in (r_2) and mixes filtered and predicted covariances in (k_2)). The model is
 

@@ -1,6 +1,6 @@
 """Receding-horizon constrained LQ control (MPC) on the ROM, batched over Monte Carlo runs.
 
-At step ``k`` every run solves, from its Kalman estimate ``da_hat_k`` (DESIGN.md eq. (k_1)),
+At step ``k`` every run solves, from its Kalman estimate ``da_hat_k`` (docs/design.md eq. (k_1)),
 
     min  sum_{i=k}^{k+H-1} (da_i' Q_i da_i + du_i' R_i du_i) + da_{k+H}' S_{k+H} da_{k+H}
     s.t. da_{i+1} = A_i da_i + B_i du_i,  da_k = da_hat_k,  lower_i <= du_i <= upper_i,
