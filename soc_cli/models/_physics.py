@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import ModelError
 
-__all__ = ["number", "positive", "set_heat_physics", "check_step_args"]
+__all__ = ["number", "positive", "set_heat_physics"]
 
 
 def number(name: str, value: Any) -> float:
@@ -54,10 +54,3 @@ def set_heat_physics(model: Any, *, n: Any, length: Any, dt: Any, T_initial: Any
     model.heater_peak = number("heater_peak", heater_peak)
     if 1 + model.K_x < 0:
         raise ModelError(f"model.params.K_x: diffusivity would be negative at x = L (K_x = {model.K_x})")
-
-
-def check_step_args(label: str, x: Any, u: Any, n_x: int, n_u: int) -> None:
-    """Refuse ``x``, ``u`` that are not ``(B, n_x)``, ``(B, n_u)``: the compiled kernels do not
-    check bounds, so a wrong shape must not reach them."""
-    if np.ndim(x) != 2 or np.shape(x)[1] != n_x or np.shape(u) != (np.shape(x)[0], n_u):
-        raise ModelError(f"{label}: step expects x (B, {n_x}) and u (B, {n_u}), got {np.shape(x)} and {np.shape(u)}")

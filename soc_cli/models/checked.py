@@ -3,13 +3,32 @@
 from __future__ import annotations
 
 import copy
+import time
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..errors import ModelError, NumericalError
+from ..errors import ModelError, NumericalError, elide
 
-__all__ = ["CheckedModel"]
+__all__ = ["CheckedModel", "check_step_args", "EXPECTED_DTYPE"]
+
+# What a model's arrays may be: float64, or float32 (converted, and recorded as the model's precision).
+EXPECTED_DTYPE = "float64 (or float32, converted and recorded as the model's precision)"
+
+
+def check_step_args(label: str, x: Any, u: Any, n_x: int, n_u: int) -> None:
+    """Refuse ``x``, ``u`` that are not ``(B, n_x)``, ``(B, n_u)``: the generic step-shape check
+    (:class:`CheckedModel` applies it to every call; a built-in whose compiled kernel does not
+    check bounds applies it too, for a direct call)."""
+    if np.ndim(x) != 2 or np.shape(x)[1] != n_x or np.shape(u) != (np.shape(x)[0], n_u):
+        raise ModelError(f"{label}: step expects x (B, {n_x}) and u (B, {n_u}), got {np.shape(x)} and {np.shape(u)}")
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only view of ``a`` (no copy): what the model is given."""
+    view = np.asarray(a).view()
+    view.flags.writeable = False
+    return view
 
 
 class CheckedModel:
@@ -17,6 +36,14 @@ class CheckedModel:
 
     The optional metadata of the model plugin interface is read and validated here, once, and
     exposed with its default when the model does not give it (README "Models").
+
+    Every call is checked: the model is given read-only views of soc's arrays (a write into one
+    is reported as the model's bug); what it returns must have the shape expected and dtype
+    float64 or float32 (converted; :attr:`precision` records it), is made C-contiguous (results
+    never depend on the layout a model returns) and must be finite. The first ``step`` call is
+    repeated once: a model whose two identical calls differ is refused unless it declares
+    ``stochastic = True``. The seconds inside ``step`` and ``observe`` are counted
+    (:attr:`model_seconds`).
 
     Parameters
     ----------
@@ -45,6 +72,9 @@ class CheckedModel:
         ``(n_u,)`` input bounds (may be infinite); read-only.
     input_names, output_names : list of str
         ``n_u`` and ``n_y`` names; defaults ``u0, u1, ...`` and ``y0, y1, ...``.
+    stochastic : bool
+        The model's optional attribute ``stochastic`` (default False): its ``step`` draws noise
+        of its own, so two identical calls may differ (not checked for determinism).
     spec : dict or None
         The plain ``model`` section, so that ``build_model(m.spec, base_dir=m.base_dir)``
         rebuilds the same model (in a worker process, say).
@@ -69,8 +99,12 @@ class CheckedModel:
                 raise ModelError(f"model {label}: has no method {name}() (see the model plugin interface in README)")
         self.n_x, self.n_u, self.n_y, self.dt = int(inner.n_x), int(inner.n_u), int(inner.n_y), float(dt)
         self._last_k: int | None = None  # time of the state observe() is given, for messages
+        self._precision: dict[str, np.dtype] = {}   # per call: the coarsest float type it returned
+        self._seconds = 0.0                          # inside step and observe (model_seconds)
+        self.stochastic = self._flag("stochastic")
+        self._deterministic_checked = False          # the first step is repeated once to check
         x0 = self._call("initial_state()", inner.initial_state)
-        self._x0 = self._check(x0, (self.n_x,), "initial_state()", None)
+        self._x0 = np.array(self._check(x0, (self.n_x,), "initial_state()", None, "initial_state"))  # soc's own copy
         self._x0.setflags(write=False)
 
         self.coords = self._coords()
@@ -86,7 +120,7 @@ class CheckedModel:
         self.u_upper = self._bounds("u_upper")
         if self.u_lower is not None and self.u_upper is not None and (self.u_lower > self.u_upper).any():
             raise ModelError(f"model {label}: optional attributes u_lower and u_upper: u_lower must not "
-                             f"exceed u_upper, got {self.u_lower.tolist()} and {self.u_upper.tolist()}")
+                             f"exceed u_upper, got {elide(self.u_lower)} and {elide(self.u_upper)}")
         self.input_names = self._names("input_names", self.n_u, "input", "u")
         self.output_names = self._names("output_names", self.n_y, "output", "y")
 
@@ -102,7 +136,7 @@ class CheckedModel:
         try:
             arr = np.array(value, dtype=float)  # a copy: frozen below without freezing the model's own
         except (TypeError, ValueError):
-            raise self._bad(name, expected, f"{type(value).__name__} {value!r:.60}") from None
+            raise self._bad(name, expected, f"{type(value).__name__} {elide(value)}") from None
         arr.setflags(write=False)
         return arr
 
@@ -125,7 +159,7 @@ class CheckedModel:
         if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)) or not value or not all(
             isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n > 0 for n in value
         ):
-            raise self._bad("grid_shape", expected, repr(value))
+            raise self._bad("grid_shape", expected, elide(value))
         shape = tuple(int(n) for n in value)
         if int(np.prod(shape)) != self.n_x:
             raise self._bad("grid_shape", expected, f"{shape} (product {int(np.prod(shape))})")
@@ -135,6 +169,13 @@ class CheckedModel:
                 f"to match grid_shape {shape}, got {self.coords.shape}"
             )
         return shape
+
+    def _flag(self, name: str) -> bool:
+        value = getattr(self.inner, name, False)
+        if not isinstance(value, (bool, np.bool_)):
+            raise self._bad(name, "True or False (True: step() draws noise of its own)",
+                            f"{elide(value)} ({type(value).__name__})")
+        return bool(value)
 
     def _text(self, name: str, default: str) -> str:
         value = getattr(self.inner, name, None)
@@ -161,18 +202,20 @@ class CheckedModel:
             return [f"{prefix}{i}" for i in range(n)]
         expected = f"a list of {n} strings (one per {what})"
         if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple, np.ndarray)):
-            raise self._bad(name, expected, f"{value!r:.60} ({type(value).__name__})")
+            raise self._bad(name, expected, f"{elide(value)} ({type(value).__name__})")
         names = list(value)
         if len(names) != n or not all(isinstance(s, str) for s in names):
-            raise self._bad(name, expected, f"{names!r:.80}")
+            raise self._bad(name, expected, f"{elide(names)}")
         return [str(s) for s in names]
 
     # -- the checked black box ----------------------------------------------------------------
 
-    def _call(self, what: str, fn: Callable[..., Any], *args: Any, k: int | None = None) -> Any:
+    def _call(self, what: str, fn: Callable[..., Any], *args: Any, k: int | None = None,
+              inputs: tuple[tuple[str, np.ndarray], ...] = ()) -> Any:
         """``fn(*args)``; a model's own exception becomes a ModelError that names the call ``what``.
         ``k`` (observe, whose call has none): the time of the state, named also in a ModelError
-        the model raises itself (a command model's)."""
+        the model raises itself (a command model's). ``inputs``: the arrays ``(name, array)`` given
+        to the model as read-only views, so that a write into one is named as the model's bug."""
         try:
             return fn(*args)
         except ModelError as err:
@@ -181,38 +224,143 @@ class CheckedModel:
             raise ModelError(f"{err} (at k={k})") from err
         except Exception as err:  # a plugin's own failure is bad input, not our bug
             at = "" if k is None else f" at k={k}"
+            if inputs and isinstance(err, ValueError) and "read-only" in str(err):
+                written = self._written(fn, args, inputs)
+                call = what.split("(", 1)[0]
+                if written:
+                    raise ModelError(f"model {self.label}: {call}() wrote into its input {' and '.join(written)}{at}; "
+                                     "it must return a new array") from err
+                raise ModelError(f"model {self.label}: {what}{at} raised {type(err).__name__}: {err} (its inputs "
+                                 f"{' and '.join(n for n, _ in inputs)} are read-only: it must return a new array)"
+                                 ) from err
             raise ModelError(f"model {self.label}: {what}{at} raised {type(err).__name__}: {err}") from err
 
-    def _check(self, out: Any, shape: tuple[int, ...], what: str, k: int | None) -> np.ndarray:
+    @staticmethod
+    def _written(fn: Callable[..., Any], args: tuple, inputs: tuple[tuple[str, np.ndarray], ...]) -> list[str]:
+        """Which of ``inputs`` the model writes into: the call repeated on writable copies (only
+        after it failed on a read-only input), the copies compared with the originals."""
+        if len(inputs) == 1:
+            return [inputs[0][0]]
+        copies = [np.array(a) for _, a in inputs]
+        try:
+            fn(*copies, *args[len(copies):])
+        except Exception:
+            pass
+        return [name for (name, a), c in zip(inputs, copies) if not np.array_equal(a, c, equal_nan=True)]
+
+    def _timed(self, what: str, fn: Callable[..., Any], *args: Any, k: int | None = None,
+               inputs: tuple[tuple[str, np.ndarray], ...] = ()) -> Any:
+        """:meth:`_call`, its wall seconds added to :attr:`model_seconds`."""
+        t0 = time.perf_counter()
+        try:
+            return self._call(what, fn, *args, k=k, inputs=inputs)
+        finally:
+            self._seconds += time.perf_counter() - t0
+
+    def _check(self, out: Any, shape: tuple[int, ...], what: str, k: int | None, call: str,
+               inputs: tuple[np.ndarray, ...] = ()) -> np.ndarray:
+        """The model's result as soc uses it: a C-contiguous, writable float64 array of its own.
+
+        float32 is accepted and converted; the coarsest float type each call returned is kept
+        (:attr:`precision`). Any other dtype is refused. The layout is normalized (a Fortran-
+        ordered ``x[:, idx]`` is copied to C order), so results never depend on it; a result
+        that is read-only or shares memory with the model's inputs is copied.
+        """
         if not isinstance(out, np.ndarray):
             raise ModelError(f"model {self.label}: {what} must return a numpy array of shape {shape}, got {type(out).__name__}")
         if out.shape != shape:
             raise ModelError(f"model {self.label}: {what} returned shape {out.shape}, expected {shape}")
-        if out.dtype != np.float64:
-            if not np.issubdtype(out.dtype, np.number) or np.iscomplexobj(out):
-                raise ModelError(f"model {self.label}: {what} returned dtype {out.dtype}, expected float64")
-            out = out.astype(np.float64)
-        if not np.isfinite(out).all():
+        dtype = out.dtype
+        if dtype != np.float64:
+            if dtype.kind != "f" or dtype.itemsize < 4:
+                raise ModelError(f"model {self.label}: {what} returned dtype {dtype}, expected {EXPECTED_DTYPE}")
+            if dtype.itemsize == 4:
+                self._precision[call] = np.dtype(np.float32)
+        self._precision.setdefault(call, np.dtype(np.float64))
+        arr = np.ascontiguousarray(out, dtype=np.float64)     # no copy for a C-ordered float64 result
+        if arr is out and (not arr.flags.writeable or any(np.may_share_memory(arr, a) for a in inputs)):
+            arr = arr.copy()
+        if not np.isfinite(arr).all():
             where = f" at k={k}" if k is not None else ""
             raise NumericalError(
                 f"model {self.label}: {what} returned non-finite values{where} "
                 "(the simulation diverged; try smaller controls, bounds or noise)"
             )
-        return out
+        return arr
+
+    # -- what the model is: its precision, its determinism, its time ----------------------------
+
+    @property
+    def precision(self) -> float:
+        """The model's machine epsilon: that of the coarsest float type its ``initial_state``,
+        ``step`` and ``observe`` returned (float64: 2.2e-16; float32: 1.2e-7).
+
+        What soc computes with is float64 either way; the round-off floor of the order selection
+        and the impulse advice scale with this. When ``step`` or ``observe`` has not been called
+        in this process yet (its rollouts ran on an executor's workers), one probe call of each
+        on the initial state and the control nearest zero within the bounds finds it out.
+        """
+        return float(np.finfo(self.precision_dtype).eps)
+
+    @property
+    def precision_dtype(self) -> np.dtype:
+        """The coarsest float type the model returned (float64 or float32); see :attr:`precision`."""
+        if "step" not in self._precision or "observe" not in self._precision:
+            u0 = np.zeros(self.n_u)
+            if self.u_lower is not None:
+                u0 = np.maximum(u0, self.u_lower)
+            if self.u_upper is not None:
+                u0 = np.minimum(u0, self.u_upper)
+            self.observe(self.step(self._x0[None], u0[None], 0))
+        return max(self._precision.values(), key=lambda d: np.finfo(d).eps)
+
+    @property
+    def model_seconds(self) -> float:
+        """Wall seconds spent inside the model's ``step`` and ``observe`` in this process so far
+        (its rollouts on an executor's workers: :meth:`~soc_cli.executors.Executor.model_seconds`)."""
+        return self._seconds
+
+    def seconds_since(self, mark: float) -> float:
+        """Seconds inside the model since ``mark``, an earlier :attr:`model_seconds`."""
+        return self._seconds - mark
+
+    def _check_deterministic(self, out: np.ndarray, x: np.ndarray, u: np.ndarray, k: int, what: str) -> None:
+        """The first ``step`` call repeated once: a model that is not a function of ``(x, u, k)``
+        (it draws noise of its own, or keeps a state between calls) is refused unless it
+        declares ``stochastic = True``."""
+        self._deterministic_checked = True
+        first = out.copy()    # a model that returns one buffer of its own would overwrite it
+        again = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)))
+        again = self._check(again, x.shape, what, k, "step", (x, u))
+        if not np.array_equal(first.view(np.uint64), again.view(np.uint64)):
+            diff = float(np.max(np.abs(first - again)))
+            scale = float(np.max(np.abs(first)))
+            rel = f" (relative {diff / scale:.2g})" if scale > 0 else ""
+            raise ModelError(
+                f"model {self.label} is not deterministic: two identical step() calls at k={k} differ by "
+                f"up to {diff:.3g}{rel}; soc needs step(x, u, k) to be a function of its arguments; "
+                "declare stochastic = True if it draws its own noise"
+            )
 
     def initial_state(self) -> np.ndarray:
         return self._x0.copy()
 
     def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """``(B, n_x), (B, n_u) -> (B, n_x)``; checked."""
+        """``(B, n_x), (B, n_u) -> (B, n_x)``; checked. The model is given read-only views of
+        ``x`` and ``u``."""
+        check_step_args(f"model {self.label}", x, u, self.n_x, self.n_u)
         if not np.isfinite(u).all():
             raise NumericalError(
                 f"the controls given to model {self.label} at k={k} are not finite "
                 "(a corrupt upstream artifact, or gains that blew up; rerun the stage that made them)"
             )
-        out = self._call(f"step(x, u, k={k})", self.inner.step, x, u, k)
+        what = f"step(x, u, k={k})"
+        out = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)))
         self._last_k = k + 1  # observe() has no k; name the time of the state it is given
-        return self._check(out, x.shape, f"step(x, u, k={k})", k)
+        out = self._check(out, x.shape, what, k, "step", (x, u))
+        if not self._deterministic_checked and not self.stochastic:
+            self._check_deterministic(out, x, u, k, what)
+        return out
 
     def stepped_to(self, k: int) -> None:
         """Record that the states ``observe()`` is given next are at time ``k``: what its error
@@ -222,10 +370,13 @@ class CheckedModel:
 
     def observe(self, x: np.ndarray) -> np.ndarray:
         """``(B, n_x) -> (B, n_y)``; checked. Its errors name the time of the state it is given
-        (from the last step or :meth:`stepped_to`), the model's own errors too."""
+        (from the last step or :meth:`stepped_to`), the model's own errors too. The model is
+        given a read-only view of ``x``."""
+        if np.ndim(x) != 2 or np.shape(x)[1] != self.n_x:
+            raise ModelError(f"model {self.label}: observe expects x (B, {self.n_x}), got {np.shape(x)}")
         k = self._last_k
-        out = self._call("observe(x)", self.inner.observe, x, k=k)
-        return self._check(out, (x.shape[0], self.n_y), "observe(x)", k)
+        out = self._timed("observe(x)", self.inner.observe, _frozen(x), k=k, inputs=(("x", x),))
+        return self._check(out, (x.shape[0], self.n_y), "observe(x)", k, "observe", (x,))
 
     def default_cost(self) -> dict | None:
         fn = getattr(self.inner, "default_cost", None)

@@ -20,7 +20,8 @@ from scipy.linalg import lapack
 
 from ..errors import ModelError
 from ..numerics.batching import in_row_blocks
-from ._physics import check_step_args, set_heat_physics
+from ._physics import set_heat_physics
+from .checked import check_step_args
 from . import tridiag
 
 __all__ = ["Heat1D"]

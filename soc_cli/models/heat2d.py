@@ -65,7 +65,8 @@ import numpy as np
 
 from ..errors import ModelError
 from ..numerics.batching import in_row_blocks
-from ._physics import check_step_args, set_heat_physics
+from ._physics import set_heat_physics
+from .checked import check_step_args
 from . import tridiag
 
 __all__ = ["Heat2D"]

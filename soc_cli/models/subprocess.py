@@ -82,7 +82,7 @@ except ImportError:  # pragma: no cover - Windows, where this model does not run
     fcntl = None
 
 from ..errors import ModelError
-from ._physics import check_step_args
+from .checked import check_step_args
 
 __all__ = ["SubprocessModel", "Msg", "MAGIC", "PROTOCOL_VERSION", "HEADER", "DEFAULT_TIMEOUT_S",
            "REQUIRED_KEYS", "OPTIONAL_KEYS", "resolve_command"]
