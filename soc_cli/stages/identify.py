@@ -90,7 +90,8 @@ def _compute(ctx: StageContext) -> StageResult:
                                      executor=ctx.executor)
         exp = pe.outputs
     y_scale = float(np.abs(exp.y_nominal).max())
-    floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u)
+    eps, precision = model.precision, model.precision_dtype.name   # the model's, float32 or float64
+    floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u, eps=eps)
     note.update(1, "time-varying ERA")
     cap = None if ident.order == "auto" else ident.order
     extra_data: dict = {}
@@ -101,17 +102,30 @@ def _compute(ctx: StageContext) -> StageResult:
             C = rz.C
         else:
             x_scale = float(np.abs(np.asarray(nominal["x"])).max())
-            rz, C, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag)
+            rz, C, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps)
     markov = exp.markov[: N + 1]
     err = markov_rel_error(rom_markov(rz.A, rz.B, C), markov, N, max_lag)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
     note.close()
+    # a model coarser than float64: its Markov parameters carry round-off of about eps max|y| / impulse
+    roundoff = None if precision == "float64" else eps * y_scale / ident.impulse / max(float(np.abs(markov).max()), 1e-300)
+    advice = "" if roundoff is None else (
+        f"; the model returns {precision} (eps {eps:.2g}): its Markov parameters carry round-off of about "
+        f"{roundoff:.2g} of their largest (eps max|y| / identify.impulse), a larger identify.impulse lowers it")
     if ident.max_markov_error is not None and not err <= ident.max_markov_error:
+        order = int(rz.order.max())
+        if cap is None:
+            hint = "raise identify.p and identify.q (or the order)"
+        elif order >= cap:
+            hint = (f"the order is capped at identify.order = {cap}: raise the cap (or set auto), "
+                    "or identify.p and identify.q")
+        else:
+            hint = f"raise identify.p and identify.q (the order cap identify.order = {cap} is not reached)"
         raise NumericalError(
-            f"identify: the order-{int(rz.order.max())} ROM misses the experiments' Markov parameters by "
+            f"identify: the order-{order} ROM misses the experiments' Markov parameters by "
             f"{err:.3g} (relative; identify.max_markov_error = {ident.max_markov_error:g}); the Hankel "
             f"window p = {ident.p}, q = {ident.q} steps is likely shorter than the system's memory: "
-            "raise identify.p and identify.q (or the order)"
+            f"{hint}{advice}"
         )
     seconds = ctx.seconds()
     datasets = {
@@ -128,7 +142,7 @@ def _compute(ctx: StageContext) -> StageResult:
         "p": ident.p, "q": ident.q, "impulse": ident.impulse, "difference": ident.difference,
         "order_setting": str(ident.order), "rank_tol": ident.rank_tol, "roundoff_floor": floor,
         "markov_rel_error": err, "model_steps": int(exp.model_steps), "wall_time_s": float(seconds),
-        "experiment_horizon": K,
+        "experiment_horizon": K, "model_precision": precision, "model_eps": eps,
         # the largest lag measured (every lag: K - 1); markov[k, j] is zero beyond it
         "max_lag": int(K - 1 if max_lag is None else max_lag), "max_lag_setting": str(ident.max_lag),
         **extra_attrs,
@@ -143,10 +157,13 @@ def _compute(ctx: StageContext) -> StageResult:
         f"identify: {n_experiments} impulse experiments ({lags}, {exp.model_steps:,} model steps), "
         f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
     )
+    if roundoff is not None:
+        summary += f"\n  round-off floor scaled to the model's precision{advice}"
     return StageResult(path, summary, seconds)
 
 
-def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None):
+def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None,
+                 eps: float):
     """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM, its sensor
     rows ``C``, the stacked floor, and rom.h5's extra datasets and attributes.
 
@@ -162,7 +179,7 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
     if r_z == 0:
         raise NumericalError("identify: the impulse experiments move no state (POD of an all-zero field); "
                              "check the impulse size, or drop identify.performance_outputs")
-    floor_z = roundoff_floor(x_scale, ident.impulse, ident.p, ident.q, r_z, exp.markov.shape[3])
+    floor_z = roundoff_floor(x_scale, ident.impulse, ident.p, ident.q, r_z, exp.markov.shape[3], eps=eps)
     rz, scales = tvera_stacked([exp.markov, pe.markov_z], N, ident.p, ident.q, rank_tol=ident.rank_tol,
                                floors=[floor_y, floor_z], order=cap)
     C, C_z = rz.C[:, :n_y], rz.C[:, n_y:]

@@ -163,7 +163,8 @@ def roundoff_floor(
     q: int,
     n_y: int,
     n_u: int,
-    safety: float = 100.0,
+    safety: float | None = None,
+    eps: float | None = None,
 ) -> float:
     """Singular-value floor below which a Hankel direction is round-off, not response.
 
@@ -178,6 +179,13 @@ def roundoff_floor(
     100 leaves about two decades of margin, while a genuine response direction of a
     well-scaled experiment lies many decades above it.
 
+    A model whose outputs are coarser than float64 (``eps``: float32's 1.2e-7) is dominated by
+    the rounding of what it returns, which the bound above already covers (for noise of random
+    signs the Frobenius bound lies about ``sqrt(min(p n_y, q n_u))`` above the spectral norm);
+    its default safety is 1. Measured on heat1d returning float32 (the paper's config): safety
+    100 puts the floor above every singular value (order 0), safety 1 gives order 9 and the
+    float64 ROM's closed-loop cost (158.19 against 158.21).
+
     Parameters
     ----------
     y_scale : float
@@ -189,7 +197,11 @@ def roundoff_floor(
     n_y, n_u : int
         Numbers of outputs and inputs.
     safety : float, optional
-        Multiplier for accumulated simulation round-off (default 100).
+        Multiplier for accumulated simulation round-off; default 100 for a float64 model, 1
+        for a coarser one.
+    eps : float, optional
+        The model's machine epsilon (the precision of the outputs it returns, e.g. 1.2e-7 for
+        a float32 model); default float64's.
 
     Returns
     -------
@@ -202,9 +214,14 @@ def roundoff_floor(
         raise ValueError(f"roundoff_floor: y_scale must be finite and >= 0, found {y_scale!r}")
     if not (np.isfinite(impulse) and impulse > 0):
         raise ValueError(f"roundoff_floor: impulse must be finite and > 0, found {impulse!r}")
+    if eps is None:
+        eps = np.finfo(float).eps
+    elif not (np.isfinite(eps) and 0 < eps < 1):
+        raise ValueError(f"roundoff_floor: eps must be in (0, 1), found {eps!r}")
+    if safety is None:
+        safety = 100.0 if eps <= np.finfo(float).eps else 1.0
     if not (np.isfinite(safety) and safety > 0):
         raise ValueError(f"roundoff_floor: safety must be finite and > 0, found {safety!r}")
-    eps = np.finfo(float).eps
     return float(safety * eps * y_scale / impulse * np.sqrt(p * n_y * q * n_u))
 
 
