@@ -32,7 +32,7 @@ from pydantic import (
     model_validator,
 )
 
-from .errors import ConfigError
+from .errors import ConfigError, elide
 from .facts import MODEL_SOURCES, STAGE
 
 __all__ = [
@@ -435,7 +435,7 @@ def _format_error(err: ValidationError, source: str) -> str:
             text = text[len("Value error, "):]
         text = text[0].lower() + text[1:]
         got = first.get("input")
-        msg = f"{path}: {text}, got {got!r}" if not isinstance(got, dict) else f"{path}: {text}"
+        msg = f"{path}: {text}, got {elide(got)}" if not isinstance(got, dict) else f"{path}: {text}"
     more = len({tuple(_key_path(e["loc"])[0]) for e in err.errors()}) - 1
     if more:
         msg += f" (and {more} more problem{'s' if more > 1 else ''})"

@@ -115,7 +115,7 @@ REQUIRED_KEYS = ("n_x", "n_u", "n_y", "dt")
 # The optional metadata of the plugin interface (README "Models"), checked by CheckedModel, and
 # coords_dim: how many float64 per state follow the initial state (0: no coords; 1: (n_x,)).
 OPTIONAL_KEYS = ("coords_dim", "grid_shape", "coords_unit", "state_name", "state_unit", "input_name",
-                 "u_lower", "u_upper", "input_names", "output_names", "default_cost")
+                 "u_lower", "u_upper", "input_names", "output_names", "default_cost", "stochastic")
 
 
 def resolve_command(command: Sequence[str], base_dir: str | None) -> list[str]:
@@ -191,9 +191,12 @@ def _close(stream: Any) -> None:
 class _Failure(Exception):
     """Raised inside an exchange; turned into a ModelError once the child is reaped."""
 
-    def __init__(self, message: str, stderr: str = "if_any") -> None:
+    def __init__(self, message: str, stderr: str = "call") -> None:
         super().__init__(message)
-        self.stderr = stderr  # quote its last line: "always" (a death: say when there is none), "if_any", "never"
+        # quote the child's last stderr line: "always" (a death: its last words, whenever written;
+        # say when there is none), "call" (only a line written during the failed exchange: a
+        # healthy child's progress line from an earlier call is not this failure's), "never"
+        self.stderr = stderr
 
 
 class _Child:
@@ -221,6 +224,8 @@ class _Child:
         self._poll.register(self._err, select.POLLIN)
         self._err_open = True
         self._tail = bytearray()
+        self._err_bytes = 0      # stderr bytes read so far, and at the start of the current exchange
+        self._err_mark = 0
         self._finalizer = weakref.finalize(self, _reap, self.proc, self.owner, True)
 
     # -- lifetime --------------------------------------------------------------------------
@@ -254,10 +259,12 @@ class _Child:
         ModelError (the child killed and reaped first); any other exception (an interrupt)
         kills the child too.
         """
+        self._drain_stderr()      # what the child wrote before this call is not this call's
+        self._err_mark = self._err_bytes
         try:
             return self._exchange(frames, expect, rows, body, what)
         except _Failure as failure:
-            words = "" if failure.stderr == "never" else self._last_words(failure.stderr == "always")  # before the pipes close
+            words = self._last_words(failure.stderr, str(failure))  # before the pipes close
             self.stop(graceful=False)
             raise ModelError(f"{_KEY}: {failure}{words}") from None
         except BaseException:
@@ -303,7 +310,7 @@ class _Child:
                 if kind == Msg.ERROR:
                     text = bytes(payload[:need_p]).decode("utf-8", "replace").strip().splitlines()
                     raise _Failure(f"the simulator reported an error during {what}: "
-                                   f"{' / '.join(t.strip() for t in text) or '(an empty message)'}", stderr="never")
+                                   f"{' / '.join(t.strip() for t in text) or '(an empty message)'}")
                 if pending:
                     raise _Failure(f"the simulator answered {what} before reading all of the request")
                 return (a, b), (body if body is not None else payload.obj)
@@ -374,6 +381,7 @@ class _Child:
                 self._err_open = False
                 return
             self._tail += chunk
+            self._err_bytes += len(chunk)
             del self._tail[:-_STDERR_TAIL]
 
     def _died(self, what: str, stopped_reading: bool = False) -> None:
@@ -385,16 +393,26 @@ class _Child:
             raise _Failure(f"the simulator {part} during {what} (it was killed)", stderr="always") from None
         raise _Failure(f"the simulator {_describe_exit(code)} during {what}", stderr="always")
 
-    def _last_words(self, say_none: bool) -> str:
-        """``: <the last line on stderr>``, or (``say_none``) a note that there was none; call
-        before stop() closes the pipe."""
+    def _last_words(self, scope: str, message: str) -> str:
+        """The child's last stderr line as the failure quotes it (``scope`` as
+        :class:`_Failure`'s ``stderr``): ``: <line>`` for a death (or a note that there was
+        none), `` (stderr: <line>)`` for a line written during the failed call that the message
+        does not already hold, else nothing. Call before stop() closes the pipe."""
+        if scope == "never":
+            return ""
         if self._finalizer.alive:
             self._drain_stderr()
-        lines = [s.strip() for s in bytes(self._tail).decode("utf-8", "replace").splitlines() if s.strip()]
+        tail = bytes(self._tail)
+        if scope == "call":
+            tail = tail[len(tail) - min(len(tail), self._err_bytes - self._err_mark):]
+        lines = [s.strip() for s in tail.decode("utf-8", "replace").splitlines() if s.strip()]
         if not lines:
-            return " (nothing on stderr)" if say_none else ""
+            return " (nothing on stderr)" if scope == "always" else ""
         last = lines[-1]
-        return f": {last[:300]}{'...' if len(last) > 300 else ''}"
+        shown = f"{last[:300]}{'...' if len(last) > 300 else ''}"
+        if scope == "always":
+            return f": {shown}"
+        return "" if last in message else f" (stderr: {shown})"
 
 
 class SubprocessModel:

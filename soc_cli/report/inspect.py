@@ -7,8 +7,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from ..artifacts import LazyArray, load_artifact
+from ..errors import elide, is_long
 
 # Datasets above this stay on disk (a 10^6-state run: state-sized datasets of ~0.5 GB each).
 LAZY_BYTES = 256 * 2**20
@@ -42,7 +44,7 @@ def _nominal(art) -> list[str]:
     picks = sorted(set(np.linspace(0, ch.size - 1, min(ch.size, 8)).astype(int)))
     lines += [f"  {i:4d}: {ch[i]:.6g}  {int(sh[i]):,}" for i in picks]
     if "cost_resolved" in a:
-        lines.append(f"cost in force (config over the model's default): {a['cost_resolved']}")
+        lines.append(f"cost in force (config over the model's default): {elide(a['cost_resolved'])}")
     return lines
 
 
@@ -63,7 +65,9 @@ def _rom(art) -> list[str]:
         if k == N + 1 or order[k] != order[start]:
             runs.append(f"{order[start]}@{start}" + (f"..{k - 1}" if k - 1 > start else ""))
             start = k
-    lines.append("order over time (order@steps): " + " ".join(runs))
+    shown = " ".join(runs) if len(runs) <= 20 else (
+        " ".join(runs[:12]) + " ... " + " ".join(runs[-4:]) + f" ({len(runs)} runs)")
+    lines.append("order over time (order@steps): " + shown)
     k = N // 2
     s = sv[k]
     if s.size and s[0] > 0:
@@ -121,8 +125,28 @@ def _overrides(value: Any) -> str | None:
         return None
     if not isinstance(value, dict):
         return f"overrides (command line): {value}"
-    shown = (f"{key} = {v if isinstance(v, str) else json.dumps(v)}" for key, v in value.items())
+    shown = (f"{key} = {v if isinstance(v, str) else elide(v) if is_long(v) else json.dumps(v)}"
+             for key, v in value.items())
     return "overrides (command line): " + ", ".join(shown)
+
+
+def _config_text(text: str) -> str:
+    """The resolved config as stored, its long lists (a plugin's 900 sensor nodes) elided."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+    if not is_long(data):
+        return text
+
+    def shorten(node):
+        if isinstance(node, dict):
+            return {k: shorten(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return elide(node) if is_long(node) else node
+        return node
+
+    return yaml.safe_dump(shorten(data), sort_keys=False, width=10**6)
 
 
 def describe(path: str | Path, show_config: bool = True) -> str:
@@ -157,5 +181,5 @@ def describe(path: str | Path, show_config: bool = True) -> str:
     lines += [_fmt_array(name, value) for name, value in art.data.items()]
     if show_config:
         lines.append("resolved config:")
-        lines += ["  " + line for line in a["config_yaml"].rstrip().splitlines()]
+        lines += ["  " + line for line in _config_text(a["config_yaml"]).rstrip().splitlines()]
     return "\n".join(lines)
