@@ -229,14 +229,26 @@ class _Worker:
 _WORKER = _Worker()  # per worker process; the main process never fills it
 
 
-def run_task(fn: TaskFn, ref: ModelRef, shared: Any, task: Any) -> Any:
+@dataclass(frozen=True)
+class _Timed:
+    """A worker's task result and the seconds its model spent in ``step`` and ``observe``."""
+
+    value: Any
+    model_seconds: float
+
+
+def run_task(fn: TaskFn, ref: ModelRef, shared: Any, task: Any) -> _Timed:
     """One task on a worker: the model rebuilt (once per process) with the main process's step
-    kernel, the shared input resolved, then ``fn(model, shared, task)``."""
+    kernel, the shared input resolved, then ``fn(model, shared, task)``; its result with the
+    seconds spent inside the model (:meth:`Executor.model_seconds`)."""
     from .models import tridiag
 
     _WORKER.prepare()
     with tridiag.use_kernel(ref.kernel):
-        return fn(_WORKER.model(ref), _WORKER.resolve(shared), task)
+        model = _WORKER.model(ref)
+        mark = model.model_seconds
+        value = fn(model, _WORKER.resolve(shared), task)
+        return _Timed(value, model.seconds_since(mark))
 
 
 def _init_process(cwd: str) -> None:
@@ -276,6 +288,7 @@ class Executor:
         self._probe = probe
         self._timing: StepTiming | None = None
         self._planned = [0, 0, 0]     # what split() planned: batches, those cut into tasks, tasks (counts())
+        self._worker_model_s = 0.0    # seconds the workers' models spent in step and observe
 
     @property
     def workers(self) -> int:
@@ -309,6 +322,12 @@ class Executor:
         into tasks for the workers (the others ran here), and their tasks."""
         batches, spread, tasks = self._planned
         return batches, spread, tasks
+
+    def model_seconds(self) -> float:
+        """Seconds spent inside the model's ``step`` and ``observe`` so far: the stage's model in
+        this process (:attr:`~soc_cli.models.CheckedModel.model_seconds`) and the workers' models
+        on the tasks that came back (summed over workers, so it may exceed the wall time)."""
+        return getattr(self.model, "model_seconds", 0.0) + self._worker_model_s
 
     def describe(self, since: tuple[int, int, int] = (0, 0, 0)) -> str | None:
         """One line on where the batches planned since ``since`` (a :meth:`counts`) ran, or None
@@ -346,6 +365,9 @@ class Executor:
         try:
             for i, ok, value in completions:
                 if ok:
+                    if isinstance(value, _Timed):   # a worker's result
+                        self._worker_model_s += value.model_seconds
+                        value = value.value
                     results[i] = value
                     if done is not None:
                         done(i)

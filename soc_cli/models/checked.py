@@ -211,11 +211,12 @@ class CheckedModel:
     # -- the checked black box ----------------------------------------------------------------
 
     def _call(self, what: str, fn: Callable[..., Any], *args: Any, k: int | None = None,
-              inputs: tuple[tuple[str, np.ndarray], ...] = ()) -> Any:
+              inputs: tuple[tuple[str, np.ndarray], ...] = (), step_k: int | None = None) -> Any:
         """``fn(*args)``; a model's own exception becomes a ModelError that names the call ``what``.
         ``k`` (observe, whose call has none): the time of the state, named also in a ModelError
         the model raises itself (a command model's). ``inputs``: the arrays ``(name, array)`` given
-        to the model as read-only views, so that a write into one is named as the model's bug."""
+        to the model as read-only views, so that a write into one is named as the model's bug
+        (at ``k``, or at step's ``step_k``, which ``what`` already names otherwise)."""
         try:
             return fn(*args)
         except ModelError as err:
@@ -227,8 +228,9 @@ class CheckedModel:
             if inputs and isinstance(err, ValueError) and "read-only" in str(err):
                 written = self._written(fn, args, inputs)
                 call = what.split("(", 1)[0]
+                when = at or ("" if step_k is None else f" at k={step_k}")
                 if written:
-                    raise ModelError(f"model {self.label}: {call}() wrote into its input {' and '.join(written)}{at}; "
+                    raise ModelError(f"model {self.label}: {call}() wrote into its input {' and '.join(written)}{when}; "
                                      "it must return a new array") from err
                 raise ModelError(f"model {self.label}: {what}{at} raised {type(err).__name__}: {err} (its inputs "
                                  f"{' and '.join(n for n, _ in inputs)} are read-only: it must return a new array)"
@@ -249,11 +251,11 @@ class CheckedModel:
         return [name for (name, a), c in zip(inputs, copies) if not np.array_equal(a, c, equal_nan=True)]
 
     def _timed(self, what: str, fn: Callable[..., Any], *args: Any, k: int | None = None,
-               inputs: tuple[tuple[str, np.ndarray], ...] = ()) -> Any:
+               inputs: tuple[tuple[str, np.ndarray], ...] = (), step_k: int | None = None) -> Any:
         """:meth:`_call`, its wall seconds added to :attr:`model_seconds`."""
         t0 = time.perf_counter()
         try:
-            return self._call(what, fn, *args, k=k, inputs=inputs)
+            return self._call(what, fn, *args, k=k, inputs=inputs, step_k=step_k)
         finally:
             self._seconds += time.perf_counter() - t0
 
@@ -330,7 +332,7 @@ class CheckedModel:
         declares ``stochastic = True``."""
         self._deterministic_checked = True
         first = out.copy()    # a model that returns one buffer of its own would overwrite it
-        again = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)))
+        again = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)), step_k=k)
         again = self._check(again, x.shape, what, k, "step", (x, u))
         if not np.array_equal(first.view(np.uint64), again.view(np.uint64)):
             diff = float(np.max(np.abs(first - again)))
@@ -355,7 +357,7 @@ class CheckedModel:
                 "(a corrupt upstream artifact, or gains that blew up; rerun the stage that made them)"
             )
         what = f"step(x, u, k={k})"
-        out = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)))
+        out = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)), step_k=k)
         self._last_k = k + 1  # observe() has no k; name the time of the state it is given
         out = self._check(out, x.shape, what, k, "step", (x, u))
         if not self._deterministic_checked and not self.stochastic:
