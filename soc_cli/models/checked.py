@@ -96,7 +96,7 @@ class CheckedModel:
             raise ModelError(f"model {label}: attribute dt must be a positive finite number, got {dt!r}")
         for name in ("initial_state", "step", "observe"):
             if not callable(getattr(inner, name, None)):
-                raise ModelError(f"model {label}: has no method {name}() (see the model plugin interface in README)")
+                raise ModelError(f"model {label}: has no method {name}() (see the model plugin interface in docs/models.md)")
         self.n_x, self.n_u, self.n_y, self.dt = int(inner.n_x), int(inner.n_u), int(inner.n_y), float(dt)
         self._last_k: int | None = None  # time of the state observe() is given, for messages
         self._precision: dict[str, np.dtype] = {}   # per call: the coarsest float type it returned
