@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-import yaml
 from pydantic import (
     BaseModel,
     BeforeValidator,
@@ -34,6 +33,7 @@ from pydantic import (
 
 from .errors import ConfigError
 from .facts import MODEL_SOURCES, STAGE
+from .yamlio import dump_yaml, load_yaml_text
 
 __all__ = [
     "Config",
@@ -339,8 +339,8 @@ class Config(_Section):
         return data
 
     def to_yaml(self) -> str:
-        """The resolved config (defaults filled in) as YAML."""
-        return yaml.safe_dump(self.resolved(), sort_keys=False)
+        """The resolved config (defaults filled in) as YAML (read back by :func:`~soc_cli.yamlio.load_yaml_text`)."""
+        return dump_yaml(self.resolved())
 
     def with_overrides(self, overrides: dict[str, Any] | None = None, /, **dotted: Any) -> "Config":
         """A validated copy with settings changed: ``cfg.with_overrides({"optimize.seed": 3})``.
@@ -454,19 +454,6 @@ def config_from_dict(data: Any, source: str = "config") -> Config:
         raise ConfigError(_format_error(err, source)) from None
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """yaml.safe_load that refuses a key given twice (YAML would keep the last silently)."""
-
-    def construct_mapping(self, node, deep=False):
-        seen = set()
-        for key_node, _ in node.value:
-            key = self.construct_object(key_node, deep=deep)
-            if key in seen:
-                raise ConfigError(f"line {key_node.start_mark.line + 1}: key {key!r} is given twice")
-            seen.add(key)
-        return super().construct_mapping(node, deep=deep)
-
-
 def load_config(path: str | Path) -> Config:
     """Read and validate a YAML config file.
 
@@ -482,14 +469,7 @@ def load_config(path: str | Path) -> Config:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path}: cannot read the config file ({err})") from None
-    try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 — a SafeLoader subclass
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}: not valid YAML{where}") from None
+    data = load_yaml_text(text, str(path))
     if data is None:
         raise ConfigError(f"{path}: the config file is empty; expected sections such as 'model' and 'horizon'")
     cfg = config_from_dict(data, source=str(path))

@@ -21,6 +21,8 @@ FORBIDDEN = {
     "config": {"cli", "stages", "models", "artifacts", "report"},
     "report": {"cli", "stages"},
     "stages": {"cli"},
+    # the one YAML parser (configs and the config_yaml of artifacts): below everything but errors
+    "yamlio": {"cli", "stages", "numerics", "models", "artifacts", "config", "report", "executors", "progress", "facts"},
 }
 
 

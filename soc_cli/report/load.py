@@ -33,12 +33,12 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-import yaml
 
 from ..artifacts import Artifact, read_artifact
 from ..errors import ArtifactError
 from ..facts import BY_KIND, STAGES
 from ..numerics.control.controllers import CONTROLLERS
+from ..yamlio import load_yaml_text
 
 __all__ = ["Run", "load_run", "build_run", "finite_or_none", "CLOSED_LOOP", "OPEN_LOOP", "ORACLE"]
 
@@ -227,8 +227,8 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
     if not isinstance(summary.get("controllers"), dict):
         raise ArtifactError(f"{run_dir / 'summary.json'}: has no 'controllers' mapping; {rerun}")
     try:
-        config = yaml.safe_load(a.get("config_yaml", "")) or {}
-    except yaml.YAMLError:
+        config = load_yaml_text(a.get("config_yaml", ""), f"{ev.path}: config_yaml", ArtifactError) or {}
+    except ArtifactError:
         config = {}
     groups = [name for name, value in ev.data.items() if isinstance(value, dict)]
     listed = _json_list(a.get("controllers")) or groups

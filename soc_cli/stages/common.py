@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
-import yaml
 from threadpoolctl import threadpool_limits
 
 from ..artifacts import Artifact, Header, Provenance, clean_temporaries, file_sha256, read_artifact, read_header
@@ -36,6 +35,7 @@ from ..executors import Executor, blas_thread_count, check_executor, open_execut
 from ..facts import BY_KIND, STAGE, STAGES, StageFacts, ancestors
 from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
+from ..yamlio import load_yaml_text
 from .problem import Problem, build_problem
 
 __all__ = ["StageResult", "StageContext", "run_stage", "check_chain", "staleness", "overrides_text", "expect_shapes",
@@ -141,8 +141,8 @@ def run_directory(run_dir: str | Path, create: bool) -> Iterator[Path]:
 def _changed_sections(header: Header, cfg: Config, stage: str) -> list[str]:
     sections = list(STAGE[stage].sections)
     try:
-        old = yaml.safe_load(header.attrs["config_yaml"]) or {}
-    except yaml.YAMLError:
+        old = load_yaml_text(header.attrs["config_yaml"], f"{header.path}: config_yaml", ArtifactError) or {}
+    except ArtifactError:
         return sections
     new = cfg.resolved()
     return [s for s in sections if old.get(s) != new.get(s)] or sections
