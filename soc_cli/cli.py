@@ -88,8 +88,9 @@ _force_option = click.option(
 
 def _load(config_path: Path, run_dir: Path | None, **overrides: Any) -> tuple[Config, Path]:
     cfg = load_config(config_path)
-    if any(v is not None for v in overrides.values()):
-        cfg = cfg.with_overrides(overrides)
+    given = {k: v for k, v in overrides.items() if v is not None}   # an option not given is None
+    if given:
+        cfg = cfg.with_overrides(given)
     return cfg, run_dir if run_dir is not None else Path("runs") / config_path.stem
 
 

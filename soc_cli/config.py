@@ -13,8 +13,10 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+import types
+import typing
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 import numpy as np
 from pydantic import (
@@ -42,6 +44,7 @@ __all__ = [
     "section_hash",
     "resolve_matrix",
     "resolve_diagonal",
+    "nullable",
 ]
 
 PosInt = Annotated[int, Field(gt=0, strict=True)]
@@ -151,6 +154,10 @@ class CostSection(_Section):
     u_lower: Finite | list[Finite] | None = None
     u_upper: Finite | list[Finite] | None = None
     band: PosFloat | None = None
+
+    # The keys whose null means "none" (no bound, no band); null for the others is refused when
+    # the cost is resolved (stages.problem), and by with_overrides.
+    NULL_MEANS_NONE: ClassVar[tuple[str, ...]] = ("u_lower", "u_upper", "band")
 
 
 def _choice(value: str, names, what: str) -> str:
@@ -346,23 +353,52 @@ class Config(_Section):
         """A validated copy with settings changed: ``cfg.with_overrides({"optimize.seed": 3})``.
 
         Keys are ``section.key`` (a dict, or keyword arguments with ``__`` for the dot:
-        ``with_overrides(optimize__seed=3)``); a value of None leaves the key as it is. The copy
-        is validated like a file (a bad value raises ConfigError naming the key) and remembers
-        the overrides, which every artifact made from it records.
+        ``with_overrides(optimize__seed=3)``). A value of None sets the key to null, as YAML
+        ``null`` does, for the keys that take null (``identify.max_markov_error``,
+        ``optimize.knot_spacing``, ``cost.band``, ...); for any other key it is a ConfigError.
+        The copy is validated like a file (a bad value raises ConfigError naming the key) and
+        remembers the overrides, which every artifact made from it records.
         """
         changes = dict(overrides or {})
         changes.update({k.replace("__", "."): v for k, v in dotted.items()})
-        changes = {k: v for k, v in changes.items() if v is not None}
         data = self.resolved()
         for key, value in changes.items():
             section, dot, name = key.partition(".")
             if not dot or section not in data or not isinstance(data[section], dict) or "." in name:
                 raise ConfigError(f"override {key!r}: expected 'section.key' with a section of: {', '.join(data)}")
+            known = name in _section_type(Config.model_fields[section].annotation).model_fields
+            if value is None and known and not nullable(section, name):   # unknown: validation names it
+                raise ConfigError(f"override {key!r}: None (null) is not a value this key takes; "
+                                  f"give a value, or leave {key!r} out to keep the config's")
             data[section][name] = value
         out = config_from_dict(data, source="override" if changes else "config")
         out._base_dir = self._base_dir
         out._overrides = {**self._overrides, **changes}
         return out
+
+
+def nullable(section: str, key: str) -> bool:
+    """Whether ``section.key`` takes null (an unknown key: False).
+
+    By the key's type; in the cost section, where a key left out takes the model's default,
+    only the keys whose null means "none" (:data:`CostSection.NULL_MEANS_NONE`).
+    """
+    holder = _section_type(Config.model_fields[section].annotation) if section in Config.model_fields else None
+    if holder is None or key not in holder.model_fields:
+        return False
+    if holder is CostSection:
+        return key in CostSection.NULL_MEANS_NONE
+    return _takes_none(holder.model_fields[key].annotation)
+
+
+def _takes_none(annotation: Any) -> bool:
+    """Whether a field's type admits None (through ``Annotated`` and unions)."""
+    if annotation is type(None):
+        return True
+    origin = typing.get_origin(annotation)
+    if origin is Annotated:
+        return _takes_none(typing.get_args(annotation)[0])
+    return origin in (Union, types.UnionType) and any(_takes_none(a) for a in typing.get_args(annotation))
 
 
 def section_hash(cfg: Config, stage: str) -> str:
@@ -397,8 +433,6 @@ def _key_path(loc: tuple) -> tuple[list[str], type[BaseModel] | None]:
 
 def _section_type(annotation: Any) -> type[BaseModel] | None:
     """The config section class behind a field's annotation (also inside ``Section | None``)."""
-    import typing
-
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return annotation
     members = [a for a in typing.get_args(annotation) if isinstance(a, type) and issubclass(a, BaseModel)]

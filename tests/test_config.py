@@ -306,3 +306,54 @@ def test_invalid_identify_values_always_raise_config_error(case):
     with pytest.raises(ConfigError) as info:
         config_from_dict({"identify": {key: value}})
     assert f"identify.{key}" in str(info.value)
+
+
+# --- with_overrides and None ---------------------------------------------------------------
+
+
+NULLABLE_SET = {  # a config that sets each nullable key to a value
+    "identify": {"max_markov_error": 0.2, "performance_outputs": {"kind": "pod", "modes": 3}, "max_lag": 7,
+                 "batch_size": 4},
+    "optimize": {"knot_spacing": 5, "batch_size": 8},
+    "cost": {"band": 2.0, "u_lower": -1.0},
+    "evaluate": {"batch_size": 16},
+}
+
+
+@pytest.mark.parametrize("key", [f"{s}.{k}" for s, keys in NULLABLE_SET.items() for k in keys])
+def test_an_override_of_none_sets_null_as_yaml_does(tmp_path, key):
+    cfg = config_from_dict(NULLABLE_SET)
+    section, name = key.split(".")
+    nulled = cfg.with_overrides({key: None})
+    assert getattr(getattr(nulled, section), name) is None
+    assert nulled.overrides == {key: None}
+    # the truth: the same config with `key: null` written in the file
+    data = {s: dict(keys) for s, keys in NULLABLE_SET.items()}
+    data[section][name] = None
+    assert f"{name}: null" in yaml.safe_dump(data)
+    assert load_config(_yaml(tmp_path, yaml.safe_dump(data))) == nulled
+    # keyword form alike; None was ignored before (the key kept its value)
+    assert cfg.with_overrides(**{key.replace(".", "__"): None}) == nulled != cfg
+
+
+def test_an_override_of_none_for_the_cost_keeps_band_none_not_the_models_default():
+    from soc_cli.models import build_model
+    from soc_cli.stages.problem import cost_settings
+
+    model = build_model({"name": "heat1d", "params": {"n": 10}})
+    assert cost_settings(Config(), model)["band"] == 3.0            # heat1d's own band
+    assert cost_settings(Config().with_overrides({"cost.band": None}), model)["band"] is None
+
+
+@pytest.mark.parametrize("key", ["evaluate.runs", "optimize.seed", "identify.order", "design.output_weight",
+                                 "cost.target", "cost.hold_weight", "horizon.steps", "evaluate.figures"])
+def test_an_override_of_none_is_refused_where_null_is_no_value(key):
+    with pytest.raises(ConfigError) as info:
+        Config().with_overrides({key: None})
+    assert str(info.value) == (f"override {key!r}: None (null) is not a value this key takes; "
+                               f"give a value, or leave {key!r} out to keep the config's")
+
+
+def test_an_override_of_none_for_an_unknown_key_names_the_key():
+    with pytest.raises(ConfigError, match=r"evaluate\.nope: unknown key"):
+        Config().with_overrides({"evaluate.nope": None})
