@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "MODEL_SOURCES"]
+__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "MODEL_SOURCES",
+           "SCORING_ONLY"]
 
 SCHEMA_VERSION = 1
 
@@ -19,6 +20,14 @@ SCHEMA_VERSION = 1
 # (a section with none of them is the built-in heat1d). The config's model section and
 # build_model (for a plain dict) both ask this.
 MODEL_SOURCES = ("name", "factory", "command")
+
+
+# Config keys that only score runs (evaluate's success test, every state within target +/- band
+# over the hold window): no stage but the scoring ones reads them (the planned nominal, the ROM
+# and the gains do not depend on them), so a change to one makes only those stale. The stages'
+# hashes still cover them (so that artifacts made before this table stay fresh); the freshness
+# check compares the settings an artifact recorded without them (stages.common.staleness).
+SCORING_ONLY: Mapping[str, tuple[str, ...]] = {"cost": ("band",)}
 
 
 @dataclass(frozen=True)
@@ -40,6 +49,7 @@ class StageFacts:
     sections : config sections whose hash makes its artifact fresh or stale
     upstream : artifact kinds it reads (their file hashes are recorded in its artifact)
     datasets : required datasets, validated on every read
+    scores : whether it reads the keys of :data:`SCORING_ONLY` (the others ignore a change to them)
     """
 
     name: str
@@ -47,6 +57,7 @@ class StageFacts:
     sections: tuple[str, ...]
     upstream: tuple[str, ...]
     datasets: Mapping[str, Dataset] = field(default_factory=dict)
+    scores: bool = False
 
     @property
     def filename(self) -> str:
@@ -95,7 +106,8 @@ STAGES: tuple[StageFacts, ...] = (
         },
     ),
     # Evaluation groups are named after the controllers: checked by the evaluate stage.
-    StageFacts("evaluate", "evaluation", ("noise", "cost", "design", "evaluate"), ("nominal", "rom", "gains")),
+    StageFacts("evaluate", "evaluation", ("noise", "cost", "design", "evaluate"), ("nominal", "rom", "gains"),
+               scores=True),
 )
 
 STAGE: Mapping[str, StageFacts] = {s.name: s for s in STAGES}

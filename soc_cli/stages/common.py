@@ -18,6 +18,7 @@ A stage runs in this order (:func:`run_stage`), so that each mistake is reported
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import time
@@ -32,7 +33,7 @@ from ..artifacts import Artifact, Header, Provenance, clean_temporaries, file_sh
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor, blas_thread_count, check_executor, open_executor
-from ..facts import BY_KIND, STAGE, STAGES, StageFacts, ancestors
+from ..facts import BY_KIND, SCORING_ONLY, STAGE, STAGES, StageFacts, ancestors
 from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
 from ..yamlio import load_yaml_text
@@ -139,13 +140,25 @@ def run_directory(run_dir: str | Path, create: bool) -> Iterator[Path]:
 
 
 def _changed_sections(header: Header, cfg: Config, stage: str) -> list[str]:
+    """The sections feeding ``stage`` whose settings differ from those recorded in its artifact,
+    the keys only scoring reads left out for a stage that does not score (facts.SCORING_ONLY);
+    [] when nothing but such keys changed."""
     sections = list(STAGE[stage].sections)
     try:
         old = load_yaml_text(header.attrs["config_yaml"], f"{header.path}: config_yaml", ArtifactError) or {}
     except ArtifactError:
         return sections
     new = cfg.resolved()
-    return [s for s in sections if old.get(s) != new.get(s)] or sections
+    if not isinstance(old, dict) or all(old.get(s) == new.get(s) for s in sections):
+        return sections   # the hash moved for a reason the recorded settings do not show
+    return [s for s in sections if _feeding(stage, s, old.get(s)) != _feeding(stage, s, new.get(s))]
+
+
+def _feeding(stage: str, section: str, values: Any) -> str:
+    """Canonical JSON of a section's settings as far as they feed ``stage`` (as section_hash does)."""
+    if isinstance(values, dict) and not STAGE[stage].scores:
+        values = {k: v for k, v in values.items() if k not in SCORING_ONLY.get(section, ())}
+    return json.dumps(values, sort_keys=True)
 
 
 def staleness(cfg: Config, run_dir: Path, header: Header, hashes: dict[Path, str] | None = None) -> str | None:
@@ -164,7 +177,8 @@ def staleness(cfg: Config, run_dir: Path, header: Header, hashes: dict[Path, str
             return f"its command-line overrides {overrides_text(header.overrides)} no longer apply to this config"
     if header.config_sha256 != section_hash(made_from, stage):
         changed = _changed_sections(header, made_from, stage)
-        return f"config section{'s' if len(changed) > 1 else ''} {', '.join(changed)} changed since it was made"
+        if changed:   # else only keys this stage does not read changed (facts.SCORING_ONLY)
+            return f"config section{'s' if len(changed) > 1 else ''} {', '.join(changed)} changed since it was made"
     for name, sha in header.upstream.items():
         if _sha(run_dir / name, hashes) != sha:
             return f"it was made from another {name} than the one in {run_dir}"
