@@ -34,7 +34,7 @@ from pydantic import (
 )
 
 from .errors import ConfigError
-from .facts import MODEL_SOURCES, STAGE
+from .facts import DEFAULT_MODEL, DEFAULT_MODEL_SOURCE, MODEL_KEYS, STAGE, model_source
 from .yamlio import dump_yaml, load_yaml_text
 
 __all__ = [
@@ -94,13 +94,9 @@ class ModelSection(_Section):
 
     @model_validator(mode="after")
     def _one_source(self) -> "ModelSection":
-        given = [key for key in MODEL_SOURCES if getattr(self, key) is not None]
-        if len(given) > 1:
-            raise ValueError(f"give one of 'name', 'factory' or 'command', not {' and '.join(given)}")
-        if self.timeout_s is not None and self.command is None:
-            raise ValueError("'timeout_s' applies to a simulator run by 'command' only")
-        if not given:
-            object.__setattr__(self, "name", "heat1d")
+        source = model_source({key: getattr(self, key) for key in MODEL_KEYS})  # the rule: facts.MODEL_SOURCES
+        if getattr(self, source) is None:
+            object.__setattr__(self, DEFAULT_MODEL_SOURCE, DEFAULT_MODEL)
         return self
 
     @field_validator("factory")

@@ -9,17 +9,62 @@ and the report. A new stage or dataset is one edit here.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Any, Mapping
 
 __all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "MODEL_SOURCES",
-           "SCORING_ONLY"]
+           "ModelSource", "model_source", "MODEL_KEYS", "DEFAULT_MODEL_SOURCE", "DEFAULT_MODEL", "SCORING_ONLY"]
 
 SCHEMA_VERSION = 1
 
-# The keys of a model section that name where the model comes from; exactly one may be given
-# (a section with none of them is the built-in heat1d). The config's model section and
-# build_model (for a plain dict) both ask this.
-MODEL_SOURCES = ("name", "factory", "command")
+@dataclass(frozen=True)
+class ModelSource:
+    """One place a model can come from, named by one key of the ``model`` section.
+
+    Attributes
+    ----------
+    key : the model section's key that names it (its value: a built-in's name, a factory
+        string, a command line)
+    means : what it is, for messages (``a simulator run by 'command'``)
+    options : keys of the model section that only this source takes
+    """
+
+    key: str
+    means: str
+    options: tuple[str, ...] = ()
+
+
+# Where a model comes from (models.build_model builds each; config.ModelSection validates the
+# section with model_source). The one-source rule: at most one of these keys is given; none
+# given is DEFAULT_MODEL_SOURCE with DEFAULT_MODEL.
+MODEL_SOURCES: Mapping[str, ModelSource] = {
+    "name": ModelSource("name", "a built-in model named by 'name'"),
+    "factory": ModelSource("factory", "a Python callable named by 'factory'"),
+    "command": ModelSource("command", "a simulator run by 'command'", options=("timeout_s",)),
+}
+DEFAULT_MODEL_SOURCE, DEFAULT_MODEL = "name", "heat1d"
+# Every key of a model section: the sources, their options and the model's parameters.
+MODEL_KEYS: tuple[str, ...] = (*MODEL_SOURCES, "params", *(o for s in MODEL_SOURCES.values() for o in s.options))
+
+
+def model_source(section: Mapping[str, Any]) -> str:
+    """The source a model section names, by the one-source rule (a key whose value is None
+    counts as not given).
+
+    Raises
+    ------
+    ValueError
+        Two sources given, or an option of another source (the message names them).
+    """
+    given = [key for key in MODEL_SOURCES if section.get(key) is not None]
+    if len(given) > 1:
+        names = ", ".join(f"'{k}'" for k in list(MODEL_SOURCES)[:-1]) + f" or '{list(MODEL_SOURCES)[-1]}'"
+        raise ValueError(f"give one of {names}, not {' and '.join(given)}")
+    source = given[0] if given else DEFAULT_MODEL_SOURCE
+    for other in MODEL_SOURCES.values():
+        for option in other.options:
+            if section.get(option) is not None and other.key != source:
+                raise ValueError(f"'{option}' applies to {other.means} only")
+    return source
 
 
 # Config keys that only score runs (evaluate's success test, every state within target +/- band

@@ -66,7 +66,7 @@ from typing import Any, Callable, Mapping, Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import ModelError
-from ..facts import MODEL_SOURCES
+from ..facts import DEFAULT_MODEL, MODEL_KEYS, MODEL_SOURCES, model_source
 from .checked import CheckedModel
 from .controlgym import make_controlgym
 from .heat1d import Heat1D
@@ -138,32 +138,48 @@ def build_model(spec: Any, base_dir: str | os.PathLike[str] | None = None) -> Ch
     if hasattr(spec, "model_dump"):
         spec = spec.model_dump()
     spec = dict(spec)
+    unknown = [key for key in spec if key not in MODEL_KEYS]
+    if unknown:
+        raise ModelError(f"model: unknown key {unknown[0]!r}; expected some of: {', '.join(MODEL_KEYS)}")
+    try:
+        source = model_source(spec)
+    except ValueError as err:
+        raise ModelError(f"model: {err}") from None
     params = dict(spec.get("params") or {})
     base = None if base_dir is None else os.path.abspath(os.fspath(base_dir))
     if base is not None and os.path.isfile(base):
         raise ValueError(f"build_model: base_dir must be the config file's directory, got the file {base}")
-    given = [key for key in MODEL_SOURCES if spec.get(key) is not None]
-    if len(given) > 1:
-        raise ModelError(f"model: give one of 'name', 'factory' or 'command', not {' and '.join(given)}")
-    if spec.get("timeout_s") is not None and given != ["command"]:
-        raise ModelError("model.timeout_s: applies to a simulator run by model.command only")
-    if given == ["command"]:
-        command = spec["command"]
-        inner = SubprocessModel(command, params, spec.get("timeout_s"), base)
-        try:
-            return CheckedModel(inner, " ".join(command), spec=spec, base_dir=base)
-        except BaseException:  # metadata CheckedModel refuses (n_u, dt, ...): stop the child now
-            inner.close()
-            raise
+    return _BUILDERS[source](spec, params, base)
+
+
+def _from_command(spec: dict[str, Any], params: dict[str, Any], base: str | None) -> CheckedModel:
+    command = spec["command"]
+    inner = SubprocessModel(command, params, spec.get("timeout_s"), base)
+    try:
+        return CheckedModel(inner, " ".join(command), spec=spec, base_dir=base)
+    except BaseException:  # metadata CheckedModel refuses (n_u, dt, ...): stop the child now
+        inner.close()
+        raise
+
+
+def _from_factory(spec: dict[str, Any], params: dict[str, Any], base: str | None) -> CheckedModel:
     with ExitStack() as stack:  # a plugin's directory stays on sys.path until it is built
-        factory_text = spec.get("factory")
-        if factory_text:
-            factory, label = load_factory(factory_text, base, stack), factory_text
-        else:
-            name = spec.get("name") or "heat1d"
-            if name not in BUILTIN_MODELS:
-                raise ModelError(f"model.name: unknown model {name!r}; built-ins are "
-                                 f"{', '.join(sorted(BUILTIN_MODELS))} (or use model.factory or model.command)")
-            factory, label = BUILTIN_MODELS[name], name
-        inner = _construct(factory, params, label)
-        return CheckedModel(inner, label, spec=spec, base_dir=base)
+        factory = load_factory(spec["factory"], base, stack)
+        return CheckedModel(_construct(factory, params, spec["factory"]), spec["factory"], spec=spec, base_dir=base)
+
+
+def _from_name(spec: dict[str, Any], params: dict[str, Any], base: str | None) -> CheckedModel:
+    name = spec.get("name") or DEFAULT_MODEL
+    if name not in BUILTIN_MODELS:
+        others = " or ".join(f"model.{key}" for key in MODEL_SOURCES if key != "name")
+        raise ModelError(f"model.name: unknown model {name!r}; built-ins are "
+                         f"{', '.join(sorted(BUILTIN_MODELS))} (or use {others})")
+    return CheckedModel(_construct(BUILTIN_MODELS[name], params, name), name, spec=spec, base_dir=base)
+
+
+# How each source of facts.MODEL_SOURCES is built.
+_BUILDERS: Mapping[str, Callable[[dict[str, Any], dict[str, Any], str | None], CheckedModel]] = {
+    "name": _from_name, "factory": _from_factory, "command": _from_command,
+}
+if set(_BUILDERS) != set(MODEL_SOURCES):  # pragma: no cover - a source added to the table, not here
+    raise ImportError(f"soc_cli.models: no builder for the model sources {sorted(set(MODEL_SOURCES) - set(_BUILDERS))}")
