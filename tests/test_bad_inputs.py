@@ -435,7 +435,8 @@ CASES: list[Case] = [
     C("evaluate-gains-no-K", "evaluate", ("gains.h5", "'K'"), damage=del_dataset("gains.h5", "K")),
     C("evaluate-nominal-missing", "evaluate", ("nominal.h5", "soc optimize"), damage=rm("nominal.h5")),
     C("evaluate-rom-no-C", "evaluate", ("rom.h5", "'C'"), damage=del_dataset("rom.h5", "C")),
-    C("evaluate-nominal-stale-config", "evaluate", ("nominal.h5", "soc optimize", "cost"), config=setkey("cost.band", 5.0)),
+    C("evaluate-nominal-stale-config", "evaluate", ("nominal.h5", "soc optimize", "cost"),
+      config=setkey("cost.hold_weight", 5.0)),   # not cost.band: only evaluate reads it (facts.SCORING_ONLY)
     C("evaluate-gains-stale-config", "evaluate", ("gains.h5", "soc design", "design"),
       config=setkey("design.output_weight", 2.0)),
     C("evaluate-gains-stale-upstream", "evaluate", ("gains.h5", "stale", "rom.h5", "soc design"),
