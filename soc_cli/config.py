@@ -13,11 +13,12 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+import types
+import typing
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 import numpy as np
-import yaml
 from pydantic import (
     BaseModel,
     BeforeValidator,
@@ -33,7 +34,8 @@ from pydantic import (
 )
 
 from .errors import ConfigError, elide
-from .facts import MODEL_SOURCES, STAGE
+from .facts import DEFAULT_MODEL, DEFAULT_MODEL_SOURCE, MODEL_KEYS, STAGE, model_source
+from .yamlio import dump_yaml, load_yaml_text
 
 __all__ = [
     "Config",
@@ -42,6 +44,7 @@ __all__ = [
     "section_hash",
     "resolve_matrix",
     "resolve_diagonal",
+    "nullable",
 ]
 
 PosInt = Annotated[int, Field(gt=0, strict=True)]
@@ -91,13 +94,9 @@ class ModelSection(_Section):
 
     @model_validator(mode="after")
     def _one_source(self) -> "ModelSection":
-        given = [key for key in MODEL_SOURCES if getattr(self, key) is not None]
-        if len(given) > 1:
-            raise ValueError(f"give one of 'name', 'factory' or 'command', not {' and '.join(given)}")
-        if self.timeout_s is not None and self.command is None:
-            raise ValueError("'timeout_s' applies to a simulator run by 'command' only")
-        if not given:
-            object.__setattr__(self, "name", "heat1d")
+        source = model_source({key: getattr(self, key) for key in MODEL_KEYS})  # the rule: facts.MODEL_SOURCES
+        if getattr(self, source) is None:
+            object.__setattr__(self, DEFAULT_MODEL_SOURCE, DEFAULT_MODEL)
         return self
 
     @field_validator("factory")
@@ -151,6 +150,10 @@ class CostSection(_Section):
     u_lower: Finite | list[Finite] | None = None
     u_upper: Finite | list[Finite] | None = None
     band: PosFloat | None = None
+
+    # The keys whose null means "none" (no bound, no band); null for the others is refused when
+    # the cost is resolved (stages.problem), and by with_overrides.
+    NULL_MEANS_NONE: ClassVar[tuple[str, ...]] = ("u_lower", "u_upper", "band")
 
 
 def _choice(value: str, names, what: str) -> str:
@@ -339,30 +342,59 @@ class Config(_Section):
         return data
 
     def to_yaml(self) -> str:
-        """The resolved config (defaults filled in) as YAML."""
-        return yaml.safe_dump(self.resolved(), sort_keys=False)
+        """The resolved config (defaults filled in) as YAML (read back by :func:`~soc_cli.yamlio.load_yaml_text`)."""
+        return dump_yaml(self.resolved())
 
     def with_overrides(self, overrides: dict[str, Any] | None = None, /, **dotted: Any) -> "Config":
         """A validated copy with settings changed: ``cfg.with_overrides({"optimize.seed": 3})``.
 
         Keys are ``section.key`` (a dict, or keyword arguments with ``__`` for the dot:
-        ``with_overrides(optimize__seed=3)``); a value of None leaves the key as it is. The copy
-        is validated like a file (a bad value raises ConfigError naming the key) and remembers
-        the overrides, which every artifact made from it records.
+        ``with_overrides(optimize__seed=3)``). A value of None sets the key to null, as YAML
+        ``null`` does, for the keys that take null (``identify.max_markov_error``,
+        ``optimize.knot_spacing``, ``cost.band``, ...); for any other key it is a ConfigError.
+        The copy is validated like a file (a bad value raises ConfigError naming the key) and
+        remembers the overrides, which every artifact made from it records.
         """
         changes = dict(overrides or {})
         changes.update({k.replace("__", "."): v for k, v in dotted.items()})
-        changes = {k: v for k, v in changes.items() if v is not None}
         data = self.resolved()
         for key, value in changes.items():
             section, dot, name = key.partition(".")
             if not dot or section not in data or not isinstance(data[section], dict) or "." in name:
                 raise ConfigError(f"override {key!r}: expected 'section.key' with a section of: {', '.join(data)}")
+            known = name in _section_type(Config.model_fields[section].annotation).model_fields
+            if value is None and known and not nullable(section, name):   # unknown: validation names it
+                raise ConfigError(f"override {key!r}: None (null) is not a value this key takes; "
+                                  f"give a value, or leave {key!r} out to keep the config's")
             data[section][name] = value
         out = config_from_dict(data, source="override" if changes else "config")
         out._base_dir = self._base_dir
         out._overrides = {**self._overrides, **changes}
         return out
+
+
+def nullable(section: str, key: str) -> bool:
+    """Whether ``section.key`` takes null (an unknown key: False).
+
+    By the key's type; in the cost section, where a key left out takes the model's default,
+    only the keys whose null means "none" (:data:`CostSection.NULL_MEANS_NONE`).
+    """
+    holder = _section_type(Config.model_fields[section].annotation) if section in Config.model_fields else None
+    if holder is None or key not in holder.model_fields:
+        return False
+    if holder is CostSection:
+        return key in CostSection.NULL_MEANS_NONE
+    return _takes_none(holder.model_fields[key].annotation)
+
+
+def _takes_none(annotation: Any) -> bool:
+    """Whether a field's type admits None (through ``Annotated`` and unions)."""
+    if annotation is type(None):
+        return True
+    origin = typing.get_origin(annotation)
+    if origin is Annotated:
+        return _takes_none(typing.get_args(annotation)[0])
+    return origin in (Union, types.UnionType) and any(_takes_none(a) for a in typing.get_args(annotation))
 
 
 def section_hash(cfg: Config, stage: str) -> str:
@@ -397,8 +429,6 @@ def _key_path(loc: tuple) -> tuple[list[str], type[BaseModel] | None]:
 
 def _section_type(annotation: Any) -> type[BaseModel] | None:
     """The config section class behind a field's annotation (also inside ``Section | None``)."""
-    import typing
-
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return annotation
     members = [a for a in typing.get_args(annotation) if isinstance(a, type) and issubclass(a, BaseModel)]
@@ -454,19 +484,6 @@ def config_from_dict(data: Any, source: str = "config") -> Config:
         raise ConfigError(_format_error(err, source)) from None
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """yaml.safe_load that refuses a key given twice (YAML would keep the last silently)."""
-
-    def construct_mapping(self, node, deep=False):
-        seen = set()
-        for key_node, _ in node.value:
-            key = self.construct_object(key_node, deep=deep)
-            if key in seen:
-                raise ConfigError(f"line {key_node.start_mark.line + 1}: key {key!r} is given twice")
-            seen.add(key)
-        return super().construct_mapping(node, deep=deep)
-
-
 def load_config(path: str | Path) -> Config:
     """Read and validate a YAML config file.
 
@@ -482,14 +499,7 @@ def load_config(path: str | Path) -> Config:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path}: cannot read the config file ({err})") from None
-    try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 — a SafeLoader subclass
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}: not valid YAML{where}") from None
+    data = load_yaml_text(text, str(path))
     if data is None:
         raise ConfigError(f"{path}: the config file is empty; expected sections such as 'model' and 'horizon'")
     cfg = config_from_dict(data, source=str(path))
