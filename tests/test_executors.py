@@ -347,7 +347,7 @@ def test_saturation_keeps_every_run_independent_of_its_batch():
     from soc_cli.numerics.control.controllers import LQGController
     from soc_cli.numerics.cost import TaskCost
     from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
-    from soc_cli.numerics.simulation.montecarlo import simulate
+    from tests.numerics.runs import simulate_arrays as simulate
     from tests.plugins.executor_models import RowwiseChain
 
     m, N = RowwiseChain(n=4, n_u=2, n_y=2, decay=0.8, seed=3), 20

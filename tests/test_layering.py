@@ -86,3 +86,66 @@ def test_the_checker_sees_absolute_imports(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "PACKAGE", tmp_path)
     imports = soc_imports(probe)
     assert {("soc_cli", "config"), ("soc_cli", "stages"), ("soc_cli", "errors")} <= imports
+
+
+# --- signatures: values travel as typed objects, not as loose arrays -----------------------------
+
+MAX_PARAMETERS = 10
+# The linear stages' entry points take the values of soc_cli.numerics.linear (docs/design.md):
+# their own, tighter limits.
+LIMITS = {("numerics/control/replan.py", "ReplanController.__init__"): 10,
+          ("numerics/simulation/montecarlo.py", "simulate"): 9,
+          ("numerics/control/mpc.py", "MPCController.__init__"): 8}
+
+
+def _is_dataclass(node: ast.ClassDef) -> bool:
+    return any((isinstance(d, ast.Name) and d.id == "dataclass")
+               or (isinstance(d, ast.Call) and isinstance(d.func, ast.Name) and d.func.id == "dataclass")
+               for d in node.decorator_list)
+
+
+def signatures(path: Path) -> list[tuple[str, int, bool]]:
+    """``(qualified name, parameters, exempt)`` of every function and method of one file; ``self`` and
+    ``cls`` do not count, ``*args`` and ``**kwargs`` do. A dataclass's alternate constructors (its
+    classmethods) are exempt, as its generated ``__init__`` is: their parameters are its fields."""
+    out = []
+
+    def visit(node, prefix: str, in_dataclass: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.ClassDef):
+                visit(child, f"{prefix}{child.name}.", _is_dataclass(child))
+            elif isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                a = child.args
+                names = [x.arg for x in a.posonlyargs + a.args + a.kwonlyargs]
+                if prefix and names and names[0] in ("self", "cls"):
+                    names = names[1:]
+                n = len(names) + (a.vararg is not None) + (a.kwarg is not None)
+                classmethod_ = any(isinstance(d, ast.Name) and d.id == "classmethod" for d in child.decorator_list)
+                out.append((prefix + child.name, n, in_dataclass and classmethod_))
+                visit(child, f"{prefix}{child.name}.", False)
+
+    visit(ast.parse(path.read_text()), "", False)
+    return out
+
+
+def _checked_files():
+    return [p for p in FILES if layer_of(p) not in ("cli", "models")]
+
+
+def test_no_function_takes_more_than_ten_parameters():
+    """The house rule (CONTRIBUTING.md): outside the CLI and the models, at most 10 parameters."""
+    wrong = [f"{p.relative_to(PACKAGE)}: {name} takes {n}"
+             for p in _checked_files() for name, n, exempt in signatures(p)
+             if not exempt and n > LIMITS.get((str(p.relative_to(PACKAGE)), name), MAX_PARAMETERS)]
+    assert not wrong, "too many parameters (pass a value of soc_cli.numerics.linear or an options dataclass):\n" \
+        + "\n".join(wrong)
+    for (file, name), limit in LIMITS.items():
+        assert name in {s[0] for s in signatures(PACKAGE / file)}, (file, name)   # the limit still has a subject
+
+
+def test_the_signature_counter_can_fail(tmp_path):
+    probe = tmp_path / "probe.py"
+    probe.write_text("class A:\n    def __init__(self, a, b, *c, d=1, **e):\n        pass\n\n"
+                     "@dataclass(frozen=True)\nclass D:\n    @classmethod\n    def build(cls, *, a, b, c):\n        pass\n"
+                     "    def f(self, a):\n        pass\n")
+    assert signatures(probe) == [("A.__init__", 5, False), ("D.build", 3, True), ("D.f", 1, False)]

@@ -13,7 +13,7 @@ from matplotlib.colors import to_hex
 
 from soc_cli.artifacts import Artifact, Provenance, read_artifact, write_artifact
 from soc_cli.errors import ArtifactError
-from soc_cli.numerics.identification.tvera import rom_markov
+from soc_cli.numerics.linear import rom_markov
 from soc_cli.report.fig_fields import MAX_PIXELS
 from soc_cli.report.inspect import describe
 from soc_cli.report.load import build_run, load_run

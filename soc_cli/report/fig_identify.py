@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.ticker import MaxNLocator
 
-from ..numerics.identification.tvera import rom_markov
+from ..numerics.linear import rom_markov
 from .canvas import new_figure
 from .load import Run, finite_or_none
 

@@ -12,7 +12,8 @@ from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
 from ..progress import QUIET, Progress
-from .common import StageContext, StageResult, expect_shapes, naming, run_stage
+from .common import StageContext, StageResult, naming, run_stage
+from .linear import rom_from
 from .problem import Problem
 
 __all__ = ["run_design", "run", "check", "state_weights"]
@@ -59,17 +60,9 @@ def state_weights(C: np.ndarray, Q_y: np.ndarray, Q_f: np.ndarray, w: np.ndarray
 
 def _compute(ctx: StageContext) -> StageResult:
     problem = ctx.problem
-    rom = ctx.read("rom")
-    A, B, C = (np.asarray(rom[k], float) for k in ("A", "B", "C"))
-    r = C.shape[2]
+    rom = rom_from(ctx.read("rom"), problem)
+    A, B, C, C_z, r = rom.A, rom.B, rom.C, rom.C_z, rom.r
     m = ctx.model
-    expect_shapes(rom, {"A": (ctx.cfg.horizon.steps, r, r), "B": (ctx.cfg.horizon.steps, r, m.n_u),
-                        "C": (ctx.cfg.horizon.steps + 1, m.n_y, r)}, "the config and the model")
-    C_z = None
-    if "C_z" in rom:
-        C_z = np.asarray(rom["C_z"], float)
-        n_z = C_z.shape[1] if C_z.ndim == 3 else -1
-        expect_shapes(rom, {"C_z": (ctx.cfg.horizon.steps + 1, n_z, r)}, "rom.h5's C")
     # The output weights pulled back to the ROM, and the field's (performance outputs) if any.
     Q = state_weights(C, problem.Q_y, problem.Q_f, problem.cost.weights, ctx.cfg.design.weight_schedule,
                       C_z, m.n_x)

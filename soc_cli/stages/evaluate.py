@@ -15,9 +15,10 @@ from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
-from ..numerics.simulation.montecarlo import MonteCarloStats, simulate
+from ..numerics.simulation.montecarlo import MonteCarloStats, RunPlan, simulate
 from ..progress import QUIET, Progress
-from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .linear import gains_from, noise_of, nominal_from, rom_from
 from .problem import Problem
 
 __all__ = ["run_evaluate", "run", "check", "summary_dict"]
@@ -91,13 +92,13 @@ def _compute(ctx: StageContext) -> StageResult:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
     ev, cost = cfg.evaluate, problem.cost
     N = cfg.horizon.steps
-    n_x, n_u, n_y = model.n_x, model.n_u, model.n_y
+    n_x = model.n_x
     nominal, rom, gains = ctx.read("nominal"), ctx.read("rom"), ctx.read("gains")
-    r = np.shape(rom["A"])[1]
-    expect_shapes(nominal, {"u": (N, n_u), "x": (N + 1, n_x), "y": (N + 1, n_y)}, "the config and the model")
-    expect_shapes(rom, {"A": (N, r, r), "B": (N, r, n_u), "C": (N + 1, n_y, r)}, "the config and the model")
-    expect_shapes(gains, {"L": (N, n_u, r), "K": (N + 1, r, n_y)}, "rom.h5 and the model")
-    x_nom, u_nom, y_nom = (np.asarray(nominal[k], float) for k in ("x", "u", "y"))
+    nom = nominal_from(nominal, problem, states=True)
+    linear = rom_from(rom, problem)
+    designed = gains_from(gains, linear)
+    noise = noise_of(problem)
+    x_nom = nom.x
     # Per run the batch holds a few state-sized arrays; the budget bounds their total.
     batch = batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     bounds = saturation_bounds(cfg, problem)
@@ -106,12 +107,10 @@ def _compute(ctx: StageContext) -> StageResult:
     seconds: dict[str, float] = {}
     timing: dict[str, float] = {}
     shared = ControllerInputs(
-        model=model, x_nom=x_nom, u_nom=u_nom, y_nom=y_nom,
-        rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C", "C_z", "pod_basis") if k in rom.arrays},
-        gains={k: np.asarray(gains[k], float) for k in ("L", "K", "S", "P", "Q") if k in gains.arrays},
-        state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
-        bounds=bounds, cost=cost, settings=ev, spread=ctx.executor.spread(),
+        model=model, nominal=nom, rom=linear, gains=designed, noise=noise, cost=cost, R=problem.R,
+        bounds=bounds, settings=ev, spread=ctx.executor.spread(),
     )
+    plan = RunPlan(ev.runs, ev.seed, batch, bounds)
     for name in ev.controllers:
         spec = CONTROLLERS[name]
         t_build = time.perf_counter()
@@ -124,9 +123,7 @@ def _compute(ctx: StageContext) -> StageResult:
             timing[spec.build_task] = time.perf_counter() - t_build
         t_run = time.perf_counter()
         task = ctx.progress.task(name, ev.runs)
-        st = simulate(model, controller, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, problem.initial_std,
-                      problem.W_sqrt, problem.V_sqrt, batch, progress=task.update, bounds=bounds,
-                      executor=ctx.executor)
+        st = simulate(model, controller, nom, cost, noise, plan, progress=task.update, executor=ctx.executor)
         task.close()
         st.model_steps += build_steps
         stats[name] = st

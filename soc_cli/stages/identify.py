@@ -12,9 +12,11 @@ from ..errors import ConfigError, NumericalError
 from ..executors import Executor
 from ..numerics.identification.markov import impulse_experiments, performance_experiments
 from ..numerics.identification.pod import SKETCH_KEY
-from ..numerics.identification.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera, tvera_stacked
+from ..numerics.identification.tvera import markov_rel_error, roundoff_floor, tvera, tvera_stacked
+from ..numerics.linear import ROM
 from ..progress import QUIET, Progress
-from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .linear import nominal_from
 from .problem import Problem
 
 __all__ = ["run_identify", "run", "check", "resolve_max_lag"]
@@ -69,9 +71,10 @@ def _compute(ctx: StageContext) -> StageResult:
     cfg, model = ctx.cfg, ctx.model
     ident = cfg.identify
     N = cfg.horizon.steps
-    nominal = ctx.read("nominal")
-    expect_shapes(nominal, {"u": (N, model.n_u), "x": (N + 1, model.n_x)}, "the config and the model")
-    u = np.asarray(nominal["u"], float)
+    perf = ident.performance_outputs
+    # the states only for the field's round-off scale (performance outputs)
+    nominal = nominal_from(ctx.read("nominal"), ctx.problem, states=perf is not None)
+    u = nominal.u
     K = N + ident.p - 1
     note = ctx.progress.task("identify", 2)
     n_experiments = model.n_u * N * (2 if ident.difference == "central" else 1)
@@ -79,7 +82,6 @@ def _compute(ctx: StageContext) -> StageResult:
     max_lag = resolve_max_lag(cfg)
     central = ident.difference == "central"
     rollouts = batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
-    perf = ident.performance_outputs
     if perf is None:
         exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K, central=central,
                                   max_rollouts=rollouts, max_lag=max_lag, executor=ctx.executor)
@@ -98,12 +100,11 @@ def _compute(ctx: StageContext) -> StageResult:
     with naming(_KEYS):
         if perf is None:
             rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor, order=cap)
-            C = rz.C
         else:
-            x_scale = float(np.abs(np.asarray(nominal["x"])).max())
-            rz, C, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag)
+            x_scale = float(np.abs(nominal.states).max())
+            rz, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag)
     markov = exp.markov[: N + 1]
-    err = markov_rel_error(rom_markov(rz.A, rz.B, C), markov, N, max_lag)
+    err = markov_rel_error(rz.markov(), markov, N, max_lag)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
     note.close()
     if ident.max_markov_error is not None and not err <= ident.max_markov_error:
@@ -118,7 +119,7 @@ def _compute(ctx: StageContext) -> StageResult:
         "markov": (markov, "time,time,output,input"),
         "A": (rz.A, "time,rom,rom"),
         "B": (rz.B, "time,rom,input"),
-        "C": (C, "time,output,rom"),
+        "C": (rz.C, "time,output,rom"),
         "order": (rz.order.astype(np.int64), "time"),
         "singular_values": (rz.singular_values, "time,index"),
         "y_nominal": (exp.y_nominal, "time,output"),
@@ -147,8 +148,9 @@ def _compute(ctx: StageContext) -> StageResult:
 
 
 def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None):
-    """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM, its sensor
-    rows ``C``, the stacked floor, and rom.h5's extra datasets and attributes.
+    """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM (its sensor rows
+    ``C``, its performance outputs ``C_z`` and their POD basis), the stacked floor, and rom.h5's
+    extra datasets and attributes.
 
     Each block is scaled by its Frobenius norm (:func:`~..numerics.identification.tvera.tvera_stacked`), so
     the n_y sensors and the r_z field modes weigh alike in the Hankel SVD. The z block's round-off
@@ -165,11 +167,12 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
     floor_z = roundoff_floor(x_scale, ident.impulse, ident.p, ident.q, r_z, exp.markov.shape[3])
     rz, scales = tvera_stacked([exp.markov, pe.markov_z], N, ident.p, ident.q, rank_tol=ident.rank_tol,
                                floors=[floor_y, floor_z], order=cap)
-    C, C_z = rz.C[:, :n_y], rz.C[:, n_y:]
-    err_z = markov_rel_error(rom_markov(rz.A, rz.B, C_z), pe.markov_z[: N + 1], N, max_lag)
+    rom = ROM(A=rz.A, B=rz.B, C=rz.C[:, :n_y], order=rz.order, singular_values=rz.singular_values,
+              C_z=rz.C[:, n_y:], pod_basis=pod.U)
+    err_z = markov_rel_error(rom.markov(performance=True), pe.markov_z[: N + 1], N, max_lag)
     floor = float(np.sqrt((floor_y / scales[0]) ** 2 + (floor_z / scales[1]) ** 2))
     data = {
-        "C_z": (np.ascontiguousarray(C_z), "time,performance,rom"),
+        "C_z": (np.ascontiguousarray(rom.C_z), "time,performance,rom"),
         "pod_basis": (pod.U, "state,performance"),
         "pod_singular_values": (pod.s, "performance"),
     }
@@ -182,7 +185,7 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
         "roundoff_floor_y": floor_y, "roundoff_floor_z": floor_z,
         "markov_z_rel_error": err_z,
     }
-    return rz, C, floor, data, attrs
+    return rom, floor, data, attrs
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,

@@ -11,7 +11,8 @@ from soc_cli.executors import Executor
 from soc_cli.models import CheckedModel
 from soc_cli.models.heat1d import Heat1D
 from soc_cli.numerics.identification.markov import StateProjection, impulse_experiments
-from soc_cli.numerics.identification.tvera import markov_rel_error, rom_markov, tvera, tvera_stacked
+from soc_cli.numerics.identification.tvera import markov_rel_error, tvera, tvera_stacked
+from soc_cli.numerics.linear import rom_markov
 from tests.plugins.linear import LinearChain
 
 N, P, Q = 30, 4, 4

@@ -7,7 +7,8 @@ from soc_cli.numerics.cost import TaskCost
 from soc_cli.numerics.simulation.linearize import jacobians
 from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
 from soc_cli.numerics.control.controllers import LQGController, OpenLoop
-from soc_cli.numerics.simulation.montecarlo import BLOCK, simulate
+from soc_cli.numerics.simulation.montecarlo import BLOCK
+from tests.numerics.runs import simulate_arrays as simulate
 from tests.plugins.linear import LinearChain
 
 N = 20

@@ -10,6 +10,7 @@ from soc_cli.errors import NumericalError
 from soc_cli.numerics.control.controllers import LQGController
 from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains, rows_times
 from soc_cli.numerics.control.mpc import BoxQP, MPCController, condense, solve_box_qp, summarize
+from soc_cli.numerics.linear import ROM, Gains
 
 
 def _spd(rng, n, cond):
@@ -202,9 +203,14 @@ def tv():
     return _tv_system(11)
 
 
+def _rom_gains(s, **change):
+    s = {**s, **change}
+    return ROM(A=s["A"], B=s["B"], C=s["C"]), Gains(L=s["L"], K=s["K"], S=s["S"], Q=s["Q"])
+
+
 def _mpc(s, lower, upper, horizon, **kw):
-    return MPCController(s["A"], s["B"], s["C"], s["K"], s["Q"], s["R"], s["S"], lower, upper, horizon,
-                         200, 1e-10, **kw)
+    rom, gains = _rom_gains(s)
+    return MPCController(rom, gains, s["R"], (lower, upper), horizon, 200, 1e-10, **kw)
 
 
 def _stacked(A, B, k, end):
@@ -348,10 +354,16 @@ def test_mpc_rejects_bad_input(tv):
         _mpc(tv, up, lo, 3)
     with pytest.raises(ValueError, match="horizon must be an integer"):
         _mpc(tv, lo, up, 0)
-    with pytest.raises(ValueError, match="S must have shape"):
-        MPCController(tv["A"], tv["B"], tv["C"], tv["K"], tv["Q"], tv["R"], tv["S"][:-1], lo, up, 3, 10, 1e-8)
+    with pytest.raises(ValueError, match=r"Gains: S must have shape \(13, 4, 4\), found \(12, 4, 4\)"):
+        _rom_gains(tv, S=tv["S"][:-1])
+    rom, gains = _rom_gains(tv)
+    with pytest.raises(ValueError, match=r"MPCController: the gains do not fit the ROM: r = 4 \(ROM: 3\)"):
+        MPCController(ROM(A=tv["A"][:, :3, :3], B=tv["B"][:, :3], C=tv["C"][:, :, :3]), gains, tv["R"], (lo, up),
+                      3, 10, 1e-8)
+    with pytest.raises(ValueError, match="MPCController: needs the gains' Q"):
+        MPCController(rom, Gains(L=tv["L"], K=tv["K"], S=tv["S"]), tv["R"], (lo, up), 3, 10, 1e-8)
     with pytest.raises(NumericalError, match="breakdown at k="):
-        MPCController(tv["A"], tv["B"], tv["C"], tv["K"], tv["Q"], -tv["R"], tv["S"], lo, up, 3, 10, 1e-8)
+        MPCController(rom, gains, -tv["R"], (lo, up), 3, 10, 1e-8)
 
 
 def test_a_gains_file_without_q_gets_the_weights_it_was_designed_with(tv):
@@ -361,7 +373,8 @@ def test_a_gains_file_without_q_gets_the_weights_it_was_designed_with(tv):
 
     from soc_cli.numerics.control.controllers import _rom_state_weights
 
-    old = SimpleNamespace(rom={"A": tv["A"], "B": tv["B"]}, gains={"S": tv["S"], "L": tv["L"]})
+    rom, new_gains = _rom_gains(tv)
+    old = SimpleNamespace(rom=rom, gains=Gains(L=tv["L"], K=tv["K"], S=tv["S"]))
     np.testing.assert_allclose(_rom_state_weights(old), tv["Q"], rtol=1e-10, atol=1e-12 * np.abs(tv["Q"]).max())
-    new = SimpleNamespace(rom=old.rom, gains={**old.gains, "Q": tv["Q"]})
+    new = SimpleNamespace(rom=rom, gains=new_gains)
     assert _rom_state_weights(new) is tv["Q"]

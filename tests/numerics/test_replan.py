@@ -6,8 +6,9 @@ import pytest
 from soc_cli.numerics.control.controllers import LQGController
 from soc_cli.numerics.cost import TaskCost
 from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
-from soc_cli.numerics.simulation.montecarlo import simulate
-from soc_cli.numerics.control.replan import ReplanController
+from soc_cli.numerics.control.replan import ReplanController, ReplanOptions
+from soc_cli.numerics.linear import ROM, Gains, Nominal, NoiseModel
+from tests.numerics.runs import simulate_arrays as simulate
 from tests.plugins.executor_models import RowwiseChain
 
 N = 30
@@ -36,8 +37,11 @@ def setup():
 
 
 def controller(s, **kw):
-    return ReplanController(s["m"], s["x"], s["u"], s["y"], s["A"], s["B"], s["C"], s["C_z"], s["U"], s["L"],
-                            s["K"], s["S"], s["P"], s["W"], s["V"], s["cost"], None, **kw)
+    rom = ROM(A=s["A"], B=s["B"], C=s["C"], C_z=s["C_z"], pod_basis=s["U"])
+    gains = Gains(L=s["L"], K=s["K"], S=s["S"], P=s["P"])
+    noise = NoiseModel(W=s["W"], V=s["V"], initial_var=np.zeros(s["m"].n_x))
+    return ReplanController(s["m"], Nominal(u=s["u"], y=s["y"], x=s["x"]), rom, gains, noise, s["cost"], None,
+                            ReplanOptions(**kw))
 
 
 def run(s, ctl, runs=100, batch=100):

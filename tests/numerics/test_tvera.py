@@ -9,12 +9,12 @@ from soc_cli.errors import NumericalError
 from soc_cli.numerics.identification.tvera import (
     hankel,
     markov_rel_error,
-    rom_markov,
     roundoff_floor,
     select_order,
     tvera,
     tvera_stacked,
 )
+from soc_cli.numerics.linear import rom_markov
 
 N, P, Q = 60, 6, 6
 N_Y, N_U, N_MIN, N_X = 3, 2, 6, 40

@@ -14,7 +14,8 @@ from soc_cli.models import CheckedModel
 from soc_cli.models.heat1d import Heat1D
 from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
 from soc_cli.numerics.identification.markov import impulse_experiments
-from soc_cli.numerics.identification.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera
+from soc_cli.numerics.identification.tvera import markov_rel_error, roundoff_floor, tvera
+from soc_cli.numerics.linear import rom_markov
 from soc_cli.stages import run_design, run_identify, run_optimize
 from tests.tiny import tiny_config
 

@@ -7,7 +7,7 @@ from click.testing import CliRunner
 from soc_cli.artifacts import read_artifact
 from soc_cli.cli import cli
 from soc_cli.config import load_config
-from soc_cli.numerics.identification.tvera import rom_markov
+from soc_cli.numerics.linear import rom_markov
 
 SMOKE = "configs/heat1d_smoke.yaml"
 

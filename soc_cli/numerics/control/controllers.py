@@ -14,12 +14,13 @@ config's ``evaluate.controllers``, the preflight and the evaluate stage all read
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Protocol
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from ..cost import bound_arrays
+from ..linear import ROM, Gains, Nominal, NoiseModel
 from ..simulation.linearize import jacobians
 from .lqg import kalman_gains, kalman_step, lqr_gains, rows_times
 
@@ -80,15 +81,14 @@ class ControllerInputs:
     Attributes
     ----------
     model : the black box (``step``, ``observe``, ``n_x``, ``n_u``, ``n_y``)
-    x_nom : (N+1, n_x); u_nom : (N, n_u); y_nom : (N+1, n_y) the noise-free nominal
-    rom : ``A (N, r, r)``, ``B (N, r, n_u)``, ``C (N+1, n_y, r)`` of the identified ROM
-    gains : ``L (N, n_u, r)``, ``K (N+1, r, n_y)`` designed on it
-    state_weights : (N+1,) ``w_k`` of the task's state term ``w_k mean_i dx_i^2``
-    R : (n_u, n_u) control weight; W : (n_u, n_u), V : (n_y, n_y) noise covariances
-    initial_var : (n_x,) variances of the initial state
+    nominal : Nominal, the noise-free nominal (with its states ``x``)
+    rom : ROM, the identified ROM (its performance outputs where identified)
+    gains : Gains, designed on it
+    noise : NoiseModel, ``W``, ``V`` and the initial spread ``initial_var``
+    cost : TaskCost, the task (its state weights ``w_k`` of ``w_k mean_i dx_i^2``, its target)
+    R : (n_u, n_u) the design's control weight (resolved: the task's unless the config sets it)
     bounds : ``(lower, upper)`` of the applied command, each (n_u,) or None, when the actuators
         saturate (``evaluate.saturate``); None when every command is applied as it is
-    cost : the task cost (``TaskCost``), for controllers that re-plan against it
     settings : the controllers' options (the config's ``evaluate`` section: ``mpc``, ``replan``)
     progress : ``(done, total)`` callback for a long build, or None
     spread : the model for a build's own lockstep rollouts (the oracle's linearization), its
@@ -98,18 +98,13 @@ class ControllerInputs:
     """
 
     model: Any
-    x_nom: np.ndarray
-    u_nom: np.ndarray
-    y_nom: np.ndarray
-    rom: Mapping[str, np.ndarray]
-    gains: Mapping[str, np.ndarray]
-    state_weights: np.ndarray
+    nominal: Nominal
+    rom: ROM
+    gains: Gains
+    noise: NoiseModel
+    cost: Any
     R: np.ndarray
-    W: np.ndarray
-    V: np.ndarray
-    initial_var: np.ndarray
     bounds: tuple[np.ndarray | None, np.ndarray | None] | None = None
-    cost: Any = None
     settings: Any = None
     progress: Callable[[int, int], None] | None = None
     spread: Any = None
@@ -117,17 +112,18 @@ class ControllerInputs:
     def deviation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds on ``du_k``: the actuator bounds minus the nominal, ``(N, n_u)`` each (+-inf where
         there is none, or when the actuators do not saturate)."""
-        lower, upper = bound_arrays(self.bounds, self.u_nom.shape[1])
-        return lower - self.u_nom, upper - self.u_nom
+        u_nom = self.nominal.u
+        lower, upper = bound_arrays(self.bounds, u_nom.shape[1])
+        return lower - u_nom, upper - u_nom
 
 
 def _rom_lqg(inp: ControllerInputs) -> tuple[Controller, int]:
     r = inp.rom
-    return LQGController(r["A"], r["B"], r["C"], inp.gains["L"], inp.gains["K"]), 0
+    return LQGController(r.A, r.B, r.C, inp.gains.L, inp.gains.K), 0
 
 
 def _open_loop(inp: ControllerInputs) -> tuple[Controller, int]:
-    return OpenLoop(inp.u_nom.shape[1]), 0
+    return OpenLoop(inp.nominal.n_u), 0
 
 
 def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
@@ -136,17 +132,18 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     Costs ``2 (n_x + n_u)`` rollout-steps per time step (O(n_x) rollouts per step) and
     ``n_x x n_x`` matrices at every step: for small ``n_x`` only.
     """
-    N = inp.u_nom.shape[0]
+    x_nom, u_nom = inp.nominal.states, inp.nominal.u
+    N = u_nom.shape[0]
     step = None if inp.progress is None else (lambda k: inp.progress(k, N + 1))
     model = inp.model if inp.spread is None else inp.spread
-    A, B, C, steps = jacobians(model, inp.x_nom, inp.u_nom, progress=step)
-    n_x = inp.x_nom.shape[1]
+    A, B, C, steps = jacobians(model, x_nom, u_nom, progress=step)
+    n_x = x_nom.shape[1]
     eye = np.eye(n_x)
     # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx.
-    Q = inp.state_weights[:-1, None, None] * eye / n_x
-    Q_N = inp.state_weights[-1] * eye / n_x
+    Q = inp.cost.weights[:-1, None, None] * eye / n_x
+    Q_N = inp.cost.weights[-1] * eye / n_x
     L, _ = lqr_gains(A, B, Q, inp.R, Q_N)
-    K, _ = kalman_gains(A, B, C, inp.W, inp.V, np.diag(inp.initial_var))
+    K, _ = kalman_gains(A, B, C, inp.noise.W, inp.noise.V, np.diag(inp.noise.initial_var))
     return LQGController(A, B, C, L, K), steps
 
 
@@ -154,9 +151,9 @@ def _rom_state_weights(inp: ControllerInputs) -> np.ndarray:
     """The design's ROM state weights ``Q (N+1, r, r)``: gains.h5's ``Q``, or, for a gains.h5
     without it, recovered from the Riccati recursion ``Q_k = S_k - A_k' S_{k+1} (A_k - B_k L_k)``."""
     g, r = inp.gains, inp.rom
-    if "Q" in g:
-        return g["Q"]
-    A, B, S, L = r["A"], r["B"], g["S"], g["L"]
+    if g.Q is not None:
+        return g.Q
+    A, B, S, L = r.A, r.B, g.S, g.L
     Q = np.empty_like(S)
     Q[-1] = S[-1]
     Q[:-1] = S[:-1] - np.swapaxes(A, 1, 2) @ S[1:] @ (A - B @ L)
@@ -168,10 +165,9 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
     from .mpc import MPCController
 
     opts = inp.settings.mpc
-    r, g = inp.rom, inp.gains
-    lower, upper = inp.deviation_bounds()
-    return MPCController(r["A"], r["B"], r["C"], g["K"], _rom_state_weights(inp), inp.R, g["S"], lower, upper,
-                         horizon=opts.horizon, max_iter=opts.max_iter, tol=opts.tol), 0
+    gains = replace(inp.gains, Q=_rom_state_weights(inp))
+    return MPCController(inp.rom, gains, inp.R, inp.deviation_bounds(), horizon=opts.horizon,
+                         max_iter=opts.max_iter, tol=opts.tol), 0
 
 
 def _summarize_mpc(totals: dict, runs: int) -> dict:
@@ -188,16 +184,13 @@ def _summarize_replan(totals: dict, runs: int) -> dict:
 
 def _replan(inp: ControllerInputs) -> tuple[Controller, int]:
     """ROM-LQG that re-solves a run's open-loop problem when its trigger fires (replan.py)."""
-    from .replan import ReplanController
+    from .replan import ReplanController, ReplanOptions
 
     opts = inp.settings.replan
-    r, g = inp.rom, inp.gains
-    return ReplanController(
-        inp.model, inp.x_nom, inp.u_nom, inp.y_nom, r["A"], r["B"], r["C"], r["C_z"], r["pod_basis"],
-        g["L"], g["K"], g["S"], g["P"], inp.W, inp.V, inp.cost, inp.bounds, trigger=opts.trigger,
-        threshold=opts.threshold, max_replans=opts.max_replans, min_gap=opts.min_gap, block=opts.block,
-        iterations=opts.iterations,
-    ), 0
+    options = ReplanOptions(trigger=opts.trigger, threshold=opts.threshold, max_replans=opts.max_replans,
+                            min_gap=opts.min_gap, block=opts.block, iterations=opts.iterations)
+    return ReplanController(inp.model, inp.nominal, inp.rom, inp.gains, inp.noise, inp.cost, inp.bounds,
+                            options), 0
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,9 @@ from scipy.linalg import solve_triangular
 
 from soc_cli.errors import NumericalError
 
-from .lqg import _finite, _per_step, _system, kalman_step, rows_times, rows_times_at
+from .. import validation as check
+from ..linear import ROM, Gains
+from .lqg import kalman_step, rows_times, rows_times_at
 
 __all__ = ["BoxQP", "BoxQPResult", "solve_box_qp", "condense", "MPCController", "MPCCounters"]
 
@@ -508,20 +510,17 @@ class MPCController:
 
     Parameters
     ----------
-    A : ndarray, shape (N, r, r)
-    B : ndarray, shape (N, r, n_u)
-    C : ndarray, shape (N+1, n_y, r)
-    K : ndarray, shape (N+1, r, n_y)
-        Kalman gains (:func:`~soc_cli.numerics.control.lqg.kalman_gains`).
-    Q : ndarray, shape (N+1, r, r), (N, r, r) or (r, r)
-        The LQR design's state weights; ``Q[i]``, ``k < i < k + H``, enter step ``k``'s problem
-        (``Q[N]``, the terminal weight, is ``S[N]``).
+    rom : ROM
+        ``A (N, r, r)``, ``B (N, r, n_u)``, ``C (N+1, n_y, r)``.
+    gains : Gains
+        ``K (N+1, r, n_y)`` the Kalman gains (:func:`~soc_cli.numerics.control.lqg.kalman_gains`);
+        ``S (N+1, r, r)`` the LQR cost-to-go (:func:`~soc_cli.numerics.control.lqg.lqr_gains`), the
+        terminal weights: with no bound active the move is the LQR move ``-L_k da_hat_k``;
+        ``Q (N+1, r, r)`` the LQR design's state weights, ``Q[i]``, ``k < i < k + H``, entering
+        step ``k``'s problem (``Q[N]``, the terminal weight, is ``S[N]``).
     R : ndarray, shape (N, n_u, n_u) or (n_u, n_u)
         The LQR design's control weights, positive definite.
-    S : ndarray, shape (N+1, r, r)
-        LQR cost-to-go (:func:`~soc_cli.numerics.control.lqg.lqr_gains`), the terminal weights: with no
-        bound active the move is the LQR move ``-L_k da_hat_k``.
-    lower, upper : ndarray, shape (N, n_u) or (n_u,)
+    bounds : (lower, upper), each ndarray of shape (N, n_u) or (n_u,)
         Bounds on the deviation ``du_k`` (the task's bounds minus the nominal control);
         ``-inf`` / ``+inf`` allowed.
     horizon : int
@@ -547,22 +546,18 @@ class MPCController:
     Raises
     ------
     ValueError
-        Wrong shapes, ``lower > upper``, a bad ``horizon``, ``max_iter`` or ``tol``.
+        Wrong shapes, gains that do not fit the ROM or lack ``S`` or ``Q``, ``lower > upper``,
+        a bad ``horizon``, ``max_iter`` or ``tol``.
     NumericalError
         Non-finite model or weights, or a condensed Hessian that is not positive definite.
     """
 
     def __init__(
         self,
-        A: np.ndarray,
-        B: np.ndarray,
-        C: np.ndarray,
-        K: np.ndarray,
-        Q: np.ndarray,
+        rom: ROM,
+        gains: Gains,
         R: np.ndarray,
-        S: np.ndarray,
-        lower: np.ndarray,
-        upper: np.ndarray,
+        bounds: tuple[np.ndarray, np.ndarray],
         horizon: int,
         max_iter: int,
         tol: float,
@@ -570,21 +565,15 @@ class MPCController:
         warm_start: bool = False,
     ) -> None:
         name = "MPCController"
-        A, B, N, r, n_u = _system(name, A, B)
-        C = np.asarray(C, dtype=float)
-        if C.ndim != 3 or C.shape[0] != N + 1 or C.shape[2] != r:
-            raise ValueError(f"{name}: C must have shape ({N + 1}, n_y, {r}), found {C.shape}")
-        K = np.asarray(K, dtype=float)
-        if K.shape != (N + 1, r, C.shape[1]):
-            raise ValueError(f"{name}: K must have shape {(N + 1, r, C.shape[1])}, found {K.shape}")
-        Q = np.asarray(Q, dtype=float)
-        Q = Q[:N] if Q.shape == (N + 1, r, r) else _per_step(name, "Q", Q, N, (r, r))
-        R = _per_step(name, "R", R, N, (n_u, n_u))
-        S = np.asarray(S, dtype=float)
-        if S.shape != (N + 1, r, r):
-            raise ValueError(f"{name}: S must have shape {(N + 1, r, r)}, found {S.shape}")
-        lower = _per_step_vector(name, "lower", lower, N, n_u)
-        upper = _per_step_vector(name, "upper", upper, N, n_u)
+        gains.check_fits(rom, name)
+        gains.require(name, "S", "Q")
+        A, B, C, K, S = rom.A, rom.B, rom.C, gains.K, gains.S
+        N, r, n_u = rom.N, rom.r, rom.n_u
+        Q = gains.Q[:N]
+        R = check.per_step(name, "R", R, N, (n_u, n_u))
+        lower, upper = bounds
+        lower = check.per_step(name, "lower", lower, N, (n_u,))
+        upper = check.per_step(name, "upper", upper, N, (n_u,))
         if np.any(np.isnan(lower)) or np.any(np.isnan(upper)) or np.any(lower > upper):
             raise ValueError(f"{name}: the bounds must satisfy lower <= upper (no NaN)")
         for label, v in (("horizon", horizon), ("max_iter", max_iter)):
@@ -593,7 +582,7 @@ class MPCController:
         if not tol > 0:
             raise ValueError(f"{name}: tol must be > 0, found {tol!r}")
         for label, v in (("A", A), ("B", B), ("C", C), ("K", K), ("Q", Q), ("R", R), ("S", S)):
-            _finite(name, label, v, per_step=True)
+            check.finite(name, label, v, per_step=True)
 
         self.A, self.B, self.C, self.K = A, B, C, K
         self.n_u = n_u
@@ -670,13 +659,3 @@ def summarize(totals: dict, runs: int) -> dict:
         "first_move_on_bound_fraction": totals.get("qp_first_move_on_bound", 0) / per,
         "qp_unconverged": int(totals.get("qp_unconverged", 0)),
     }
-
-
-def _per_step_vector(routine: str, name: str, x: object, N: int, n: int) -> np.ndarray:
-    """A bound given once ``(n,)`` or per step ``(N, n)``, as ``(N, n)``."""
-    a = np.asarray(x, dtype=float)
-    if a.shape == (n,):
-        return np.broadcast_to(a, (N, n))
-    if a.shape != (N, n):
-        raise ValueError(f"{routine}: {name} must have shape ({N}, {n}) or ({n},), found {a.shape}")
-    return a

@@ -33,14 +33,17 @@ from __future__ import annotations
 
 import copy
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
+from .. import validation as check
 from ..cost import bound_arrays
+from ..linear import ROM, Gains, Nominal, NoiseModel
 from .lqg import kalman_step, rows_times, rows_times_at
 
-__all__ = ["ReplanController", "summarize"]
+__all__ = ["ReplanController", "ReplanOptions", "summarize"]
 
 
 def summarize(totals: dict, runs: int) -> dict:
@@ -50,36 +53,72 @@ def summarize(totals: dict, runs: int) -> dict:
             "replan_model_steps": int(totals.get("replan_model_steps", 0))}
 
 
+@dataclass(frozen=True)
+class ReplanOptions:
+    """When and how a :class:`ReplanController` replans (the config's ``evaluate.replan``).
+
+    Attributes
+    ----------
+    trigger : ``"cost"`` or ``"innovation"``
+    threshold : float
+        ``cost``: the estimated extra cost relative to the plan's remaining cost; ``innovation``:
+        the chi-square tail probability.
+    max_replans, min_gap : int
+        Replans per run at most, and steps between two of a run's (none in the last ``min_gap``).
+    block : int
+        Steps per piecewise-constant control block of a replan.
+    iterations : int
+        Gauss-Newton steps per replan.
+    """
+
+    trigger: str = "cost"
+    threshold: float = 0.02
+    max_replans: int = 3
+    min_gap: int = 10
+    block: int = 5
+    iterations: int = 3
+
+    def __post_init__(self) -> None:
+        if self.trigger not in ("cost", "innovation"):
+            raise ValueError(f"ReplanOptions: trigger must be 'cost' or 'innovation', found {self.trigger!r}")
+        for name in ("min_gap", "block", "iterations"):
+            check.positive_int("ReplanOptions", name, getattr(self, name))
+
+
 class ReplanController:
     """ROM-LQG whose nominal is re-solved per run when a trigger fires.
 
     Parameters
     ----------
     model : the black box (``step``, ``observe``)
-    x_nom : (N+1, n_x); u_nom : (N, n_u); y_nom : (N+1, n_y) the shared nominal
-    A : (N, r, r); B : (N, r, n_u); C : (N+1, n_y, r) the ROM; C_z : (N+1, r_z, r) its
-        performance outputs; U : (n_x, r_z) the orthonormal POD basis behind them
-    L : (N, n_u, r); K : (N+1, r, n_y); S : (N+1, r, r) LQR cost-to-go; P : (N+1, r, r) the
-        filter's covariances
-    W : (n_u, n_u); V : (n_y, n_y) noise covariances (for the innovation test)
+    nominal : Nominal, the shared nominal (with its states ``x (N+1, n_x)``)
+    rom : ROM, with its performance outputs ``C_z (N+1, r_z, r)`` and the orthonormal POD basis
+        ``U (n_x, r_z)`` behind them
+    gains : Gains, with the LQR cost-to-go ``S`` and the filter's covariances ``P``
+    noise : NoiseModel, ``W (n_u, n_u)`` and ``V (n_y, n_y)`` (for the innovation test)
     cost : TaskCost (target, weights, control_weight)
     bounds : ``(lower, upper)`` of the command, each (n_u,) or None
-    trigger : ``"cost"`` or ``"innovation"``; threshold : float; max_replans, min_gap : int
-    block : int, steps per control block of a replan; iterations : int, Gauss-Newton steps
+    options : ReplanOptions
     """
 
-    def __init__(self, model, x_nom, u_nom, y_nom, A, B, C, C_z, U, L, K, S, P, W, V, cost, bounds,
-                 trigger: str = "cost", threshold: float = 0.02, max_replans: int = 3, min_gap: int = 10,
-                 block: int = 5, iterations: int = 3) -> None:
+    def __init__(self, model, nominal: Nominal, rom: ROM, gains: Gains, noise: NoiseModel, cost, bounds,
+                 options: ReplanOptions = ReplanOptions()) -> None:
+        name = "ReplanController"
+        if rom.C_z is None or rom.pod_basis is None:
+            raise ValueError(f"{name}: needs a ROM with performance outputs C_z and their POD basis")
+        gains.check_fits(rom, name)
+        gains.require(name, "S", "P")
+        x_nom, u_nom, y_nom = nominal.states, nominal.u, nominal.y
+        A, B, C, P, W, V = rom.A, rom.B, rom.C, gains.P, noise.W, noise.V
         self.model = model
         self.x_nom, self.u_nom, self.y_nom = x_nom, u_nom, y_nom
-        self.A, self.B, self.C, self.C_z, self.U = A, B, C, C_z, U
-        self.L, self.K, self.S = L, K, S
+        self.A, self.B, self.C, self.C_z, self.U = A, B, C, rom.C_z, rom.pod_basis
+        self.L, self.K, self.S = gains.L, gains.K, gains.S
         self.cost = cost
         self.lower, self.upper = bound_arrays(bounds, u_nom.shape[1])
-        self.trigger, self.threshold = trigger, float(threshold)
-        self.max_replans, self.min_gap = int(max_replans), int(min_gap)
-        self.block, self.iterations = int(block), int(iterations)
+        self.trigger, self.threshold = options.trigger, float(options.threshold)
+        self.max_replans, self.min_gap = int(options.max_replans), int(options.min_gap)
+        self.block, self.iterations = int(options.block), int(options.iterations)
         N = u_nom.shape[0]
         self.N = N
         # The innovation covariance the filter assumes at each step: C P_minus C' + V.

@@ -420,8 +420,7 @@ class PerformanceExperiments:
 
 
 def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, modes: int,
-                            oversample: int = OVERSAMPLE, key: int = SKETCH_KEY, central: bool = False,
-                            max_rollouts: int = 100_000, max_lag: int | None = None,
+                            central: bool = False, max_rollouts: int = 100_000, max_lag: int | None = None,
                             executor=None) -> PerformanceExperiments:
     """The impulse experiments twice: the POD of their state deviations, then its coefficients.
 
@@ -431,8 +430,9 @@ def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K:
     the Rayleigh-Ritz step (:func:`~.pod.ritz_pod`) turns those coordinates into the POD modes
     ``U = Q V`` and the generalized Markov parameters of ``z = U' dx``, ``V' Q' dx / eps``: exact
     projections, so ``markov_z`` carries only the experiments' own round-off. Costs twice the
-    experiments' model steps. Parameters as :func:`impulse_experiments`, plus ``modes`` (r_z),
-    the sketch's ``oversample`` columns and its ``key``.
+    experiments' model steps. Parameters as :func:`impulse_experiments`, plus ``modes`` (r_z); the
+    sketch has :data:`~.pod.OVERSAMPLE` columns more and the key :data:`~.pod.SKETCH_KEY` (rom.h5
+    records it).
 
     Both passes run on ``executor`` in tasks of whole j-blocks (each task's part of the sketch
     and of the projections merged here in task order), and every result is bit-identical
@@ -444,7 +444,7 @@ def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K:
     ``max_rollouts``), so ``model_steps`` counts each chunk's own nominal.
     """
     N, n_u = u.shape
-    sketch = RangeSketch(model.n_x, modes + oversample, key)
+    sketch = RangeSketch(model.n_x, modes + OVERSAMPLE, SKETCH_KEY)
     first = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
                                 max_lag=max_lag, on_states=sketch, executor=executor)
     Q = sketch.basis()

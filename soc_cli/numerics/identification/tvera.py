@@ -22,7 +22,6 @@ Conventions (DESIGN.md, "Conventions of the linear stages"):
 from __future__ import annotations
 
 import operator
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -30,52 +29,17 @@ from threadpoolctl import threadpool_limits
 
 from soc_cli.errors import NumericalError
 
+from .. import validation as check
+from ..linear import ROM
+
 __all__ = [
-    "Realization",
     "hankel",
     "markov_rel_error",
-    "rom_markov",
     "roundoff_floor",
     "select_order",
     "tvera",
     "tvera_stacked",
 ]
-
-
-@dataclass(frozen=True)
-class Realization:
-    """A time-varying reduced-order model identified by :func:`tvera`.
-
-    Attributes
-    ----------
-    A : ndarray, shape (N, r, r)
-        ``A[k]``, time ``k`` to ``k+1``; the block ``[:order[k+1], :order[k]]`` is used, the
-        rest is zero.
-    B : ndarray, shape (N, r, n_u)
-        ``B[k]``; rows beyond ``order[k+1]`` are zero.
-    C : ndarray, shape (N+1, n_y, r)
-        ``C[k]``; columns beyond ``order[k]`` are zero.
-    order : ndarray of int, shape (N+1,)
-        ``n_k``, the order kept at each time ``k`` (``order[0] == 0``).
-    singular_values : ndarray, shape (N+1, min(p n_y, q n_u))
-        Singular values of ``H_k^(p,q)`` at each ``k``, in decreasing order.
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    order: np.ndarray
-    singular_values: np.ndarray
-
-
-def _positive_int(routine: str, name: str, value: object) -> int:
-    try:
-        n = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{routine}: {name} must be an integer, found {value!r}") from None
-    if n < 1:
-        raise ValueError(f"{routine}: {name} must be >= 1, found {n}")
-    return n
 
 
 def _check_markov(routine: str, markov: object, N: int, p: int, rows_needed: int) -> np.ndarray:
@@ -139,8 +103,8 @@ def hankel(markov: np.ndarray, k: int, p: int, q: int, shift: int = 0) -> np.nda
     ndarray, shape (p n_y, q n_u)
         Block ``(r, c)`` is ``h[k + shift + r, k - 1 - c]`` (zero where ``k - 1 - c < 0``).
     """
-    p = _positive_int("hankel", "p", p)
-    q = _positive_int("hankel", "q", q)
+    p = check.positive_int("hankel", "p", p)
+    q = check.positive_int("hankel", "q", q)
     k = operator.index(k)
     shift = operator.index(shift)
     h = np.asarray(markov, dtype=float)
@@ -197,7 +161,7 @@ def roundoff_floor(
         ``safety * eps * y_scale / impulse * sqrt(p n_y q n_u)``.
     """
     for name, value in (("p", p), ("q", q), ("n_y", n_y), ("n_u", n_u)):
-        _positive_int("roundoff_floor", name, value)
+        check.positive_int("roundoff_floor", name, value)
     if not (np.isfinite(y_scale) and y_scale >= 0):
         raise ValueError(f"roundoff_floor: y_scale must be finite and >= 0, found {y_scale!r}")
     if not (np.isfinite(impulse) and impulse > 0):
@@ -258,7 +222,7 @@ def tvera(
     rank_tol: float = 1e-8,
     floor: float = 0.0,
     order: int | None = None,
-) -> Realization:
+) -> ROM:
     """Identify a time-varying ROM from generalized Markov parameters (TV-ERA).
 
     For ``k = 0 .. N`` the Hankel matrix ``H_k = U_k S_k V_k'`` (paper eqs. (hankel), (svd))
@@ -291,7 +255,7 @@ def tvera(
 
     Returns
     -------
-    Realization
+    ROM
         ``A`` (N, r, r), ``B`` (N, r, n_u), ``C`` (N+1, n_y, r), ``order`` (N+1,),
         ``singular_values`` (N+1, min(p n_y, q n_u)), with ``r = max_k n_k``.
 
@@ -303,9 +267,9 @@ def tvera(
         A non-finite Markov parameter, a failed SVD, or no response at all (order 0 at
         every ``k``).
     """
-    N = _positive_int("tvera", "N", N)
-    p = _positive_int("tvera", "p", p)
-    q = _positive_int("tvera", "q", q)
+    N = check.positive_int("tvera", "N", N)
+    p = check.positive_int("tvera", "p", p)
+    q = check.positive_int("tvera", "q", q)
     h = _check_markov("tvera", markov, N, p, rows_needed=N + p)
     n_y, n_u = h.shape[2:]
     m = min(p * n_y, q * n_u)
@@ -367,7 +331,7 @@ def tvera(
             "TV-ERA (tvera): non-finite ROM matrices; singular values too close to zero were "
             "kept (raise rank_tol or use the round-off floor)"
         )
-    return Realization(A=A, B=B, C=C, order=n, singular_values=s)
+    return ROM(A=A, B=B, C=C, order=n, singular_values=s)
 
 
 def tvera_stacked(
@@ -378,7 +342,7 @@ def tvera_stacked(
     rank_tol: float = 1e-8,
     floors: Sequence[float] | None = None,
     order: int | None = None,
-) -> tuple[Realization, np.ndarray]:
+) -> tuple[ROM, np.ndarray]:
     """TV-ERA on several output blocks at once, ``[h_1; h_2; ...]``, each of equal weight.
 
     One ROM ``(A, B)`` serves all blocks, with one ``C`` row block per output block (the
@@ -402,14 +366,14 @@ def tvera_stacked(
 
     Returns
     -------
-    realization : Realization
+    realization : ROM
         ``C`` (N+1, sum_b n_b, r) of the unscaled stacked outputs (block ``b`` is rows
         ``sum_{c<b} n_c`` onward); ``singular_values`` are the scaled stack's.
     scales : ndarray, shape (n_blocks,)
         The Frobenius norms the blocks were divided by (1 for an all-zero block).
     """
-    N = _positive_int("tvera_stacked", "N", N)
-    p = _positive_int("tvera_stacked", "p", p)
+    N = check.positive_int("tvera_stacked", "N", N)
+    p = check.positive_int("tvera_stacked", "p", p)
     if not blocks:
         raise ValueError("tvera_stacked: blocks must hold at least one block")
     hs = [_check_markov("tvera_stacked", b, N, p, rows_needed=N + p) for b in blocks]
@@ -428,7 +392,7 @@ def tvera_stacked(
     rz = tvera(stacked, N, p, q, rank_tol=rank_tol, floor=floor, order=order)
     row_scale = np.concatenate([np.full(h.shape[2], s) for h, s in zip(hs, scales)])
     C = rz.C * row_scale[None, :, None]
-    return Realization(A=rz.A, B=rz.B, C=C, order=rz.order, singular_values=rz.singular_values), scales
+    return ROM(A=rz.A, B=rz.B, C=C, order=rz.order, singular_values=rz.singular_values), scales
 
 
 def _svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -452,43 +416,6 @@ def _svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise
 
 
-def rom_markov(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """Markov parameters of a time-varying model, ``C_k A_{k-1} ... A_{j+1} B_j``.
-
-    Parameters
-    ----------
-    A : ndarray, shape (N, r, r)
-    B : ndarray, shape (N, r, n_u)
-    C : ndarray, shape (N+1, n_y, r)
-
-    Returns
-    -------
-    ndarray, shape (N+1, N, n_y, n_u)
-        Entry ``[k, j]`` is ``C_k A_{k-1} ... A_{j+1} B_j`` for ``j < k`` (``C_k B_{k-1}`` for
-        ``j = k-1``) and zero for ``j >= k``, as in paper eq. (input_output).
-    """
-    A = np.asarray(A, dtype=float)
-    B = np.asarray(B, dtype=float)
-    C = np.asarray(C, dtype=float)
-    if A.ndim != 3 or A.shape[1] != A.shape[2]:
-        raise ValueError(f"rom_markov: A must have shape (N, r, r), found {A.shape}")
-    N, r = A.shape[:2]
-    if B.ndim != 3 or B.shape[:2] != (N, r):
-        raise ValueError(f"rom_markov: B must have shape ({N}, {r}, n_u), found {B.shape}")
-    if C.ndim != 3 or C.shape[0] != N + 1 or C.shape[2] != r:
-        raise ValueError(f"rom_markov: C must have shape ({N + 1}, n_y, {r}), found {C.shape}")
-    n_u, n_y = B.shape[2], C.shape[1]
-    out = np.zeros((N + 1, N, n_y, n_u))
-    # Phi[j] = A_{k-1} ... A_{j+1} B_j for the current k: one batched product per step
-    # instead of re-multiplying every chain, O(N^2 r^2 n_u) in total.
-    Phi = np.zeros((N, r, n_u))
-    for k in range(N):
-        Phi[:k] = A[k] @ Phi[:k]
-        Phi[k] = B[k]
-        out[k + 1, : k + 1] = C[k + 1] @ Phi[: k + 1]
-    return out
-
-
 def markov_rel_error(markov_rom: np.ndarray, markov_exp: np.ndarray, N: int, max_lag: int | None = None) -> float:
     """Relative Frobenius error of ROM Markov parameters against the experiments.
 
@@ -498,7 +425,7 @@ def markov_rel_error(markov_rom: np.ndarray, markov_exp: np.ndarray, N: int, max
     Parameters
     ----------
     markov_rom : ndarray, shape (N+1, N, n_y, n_u)
-        From :func:`rom_markov`.
+        From :func:`~soc_cli.numerics.linear.rom_markov`.
     markov_exp : ndarray, shape (K+1, N', n_y, n_u)
         Experiments, ``K >= N``, ``N' >= N``; only ``[:N+1, :N]`` is used.
     N : int
@@ -511,7 +438,7 @@ def markov_rel_error(markov_rom: np.ndarray, markov_exp: np.ndarray, N: int, max
     float
         The relative error; 0 if both are zero, ``inf`` if only the experiments are zero.
     """
-    N = _positive_int("markov_rel_error", "N", N)
+    N = check.positive_int("markov_rel_error", "N", N)
     rom = np.asarray(markov_rom, dtype=float)
     if rom.ndim != 4 or rom.shape[:2] != (N + 1, N):
         raise ValueError(

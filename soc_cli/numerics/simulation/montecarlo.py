@@ -28,10 +28,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..cost import bound_arrays
 from ..control.lqg import TILE
+from ..cost import bound_arrays
+from ..linear import Nominal, NoiseModel
 
-__all__ = ["RunNoise", "MonteCarloStats", "MonteCarloCase", "simulate", "merge_reports", "BLOCK"]
+__all__ = ["RunNoise", "RunPlan", "MonteCarloStats", "MonteCarloCase", "simulate", "merge_reports", "BLOCK"]
 
 BLOCK = 50  # runs per statistics block (batch sizes are rounded to a multiple of it)
 assert BLOCK % TILE == 0, "batches must keep every run's position within the LQG's BLAS tiles"
@@ -62,6 +63,27 @@ class RunNoise:
             if draw_x0:
                 x0[r] = g.standard_normal(n_x) * initial_std
         return cls(x0, w, v)
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """Which runs :func:`simulate` makes.
+
+    Attributes
+    ----------
+    runs, seed : int
+        Run ``i`` draws its noise from child ``i`` of ``SeedSequence(seed)``.
+    batch : int
+        Runs per batch (rounded down to a multiple of :data:`BLOCK`, at least one block).
+    bounds : ``(lower, upper)``, each (n_u,) or None, or None
+        The bounds the applied command is clipped to (saturation); None applies every command
+        as it is.
+    """
+
+    runs: int
+    seed: int
+    batch: int
+    bounds: tuple[np.ndarray | None, np.ndarray | None] | None = None
 
 
 @dataclass
@@ -178,9 +200,7 @@ class _Chunk:
     controls: _BlockSums | None = None
 
 
-def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.ndarray, cost, runs: int,
-             seed: int, initial_std: np.ndarray, W_sqrt: np.ndarray, V_sqrt: np.ndarray, batch: int,
-             progress=None, bounds: tuple[np.ndarray | None, np.ndarray | None] | None = None,
+def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan: RunPlan, progress=None,
              executor=None) -> MonteCarloStats:
     """Monte Carlo runs of one controller on the black box.
 
@@ -190,25 +210,25 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
     controller : a :class:`soc_cli.numerics.control.controllers.Controller` (``reset``, ``control``, ``update``);
         one that steps the black box itself gives ``with_model(model)``, a copy stepping another
         model (``None``: none, to be sent to a worker, which attaches its own)
-    x_nom : (N+1, n_x) noise-free nominal state; ``u_nom (N, n_u)``; ``y_nom (N+1, n_y)``
+    nominal : Nominal
+        The noise-free nominal, with its states ``x (N+1, n_x)``.
     cost : TaskCost (``state_term``, ``control_term``, ``band``, ``hold``, ``target``)
-    runs, seed : int
-    initial_std : (n_x,) standard deviations of the initial state's deviation
-    W_sqrt, V_sqrt : square roots of ``W`` and ``V``
-    batch : int
-        Runs per batch (rounded down to a multiple of :data:`BLOCK`, at least one block).
+    noise : NoiseModel
+        The runs' initial spread (``initial_std``) and noise (``W_sqrt``, ``V_sqrt``).
+    plan : RunPlan
+        How many runs, their seed, their batch and the bounds the commands are clipped to.
     progress : callable ``(runs_done)`` or None
-    bounds : ``(lower, upper)``, each (n_u,) or None, to clip the applied command to (saturation);
-        None applies every command as it is
     executor : an executor (``soc_cli.executors``: ``split``, ``map``) or None (this process)
         The runs are cut into chunks of whole blocks, simulated where the executor puts them,
         each with its own copy of the controller; their block sums are added here in block
         order, so every array is the one this process alone gives.
     """
+    x_nom, u_nom, y_nom = nominal.states, nominal.u, nominal.y
+    runs, seed, batch, bounds = plan.runs, plan.seed, plan.batch, plan.bounds
     N, n_u = u_nom.shape
     n_x = x_nom.shape[1]
-    case = MonteCarloCase(controller, x_nom, u_nom, y_nom, cost, runs, seed, initial_std, W_sqrt, V_sqrt,
-                          max(BLOCK, (batch // BLOCK) * BLOCK), bounds)
+    case = MonteCarloCase(controller, x_nom, u_nom, y_nom, cost, runs, seed, noise.initial_std, noise.W_sqrt,
+                          noise.V_sqrt, max(BLOCK, (batch // BLOCK) * BLOCK), bounds)
     errors, controls = _Sums(N + 1, n_x), _Sums(N, n_u)
     spans = [(0, runs)] if executor is None else executor.split(
         runs, steps=N, multiple=BLOCK, item_bytes=16 * (N + 1) * n_x // BLOCK)

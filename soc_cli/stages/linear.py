@@ -1,0 +1,75 @@
+"""The linear stages' values (:mod:`soc_cli.numerics.linear`) built once from the artifacts.
+
+Each builder checks the artifact's datasets against the config and the model (an
+:class:`~soc_cli.errors.ArtifactError` naming the file, the dataset, the expected and found
+shapes, and the command that remakes it) and then against each other (the value's own checks,
+reported the same way), so the numerics receive values that fit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..artifacts import Artifact
+from ..errors import ArtifactError
+from ..facts import BY_KIND
+from ..numerics.linear import ROM, Gains, Nominal, NoiseModel
+from .common import expect_shapes
+from .problem import Problem
+
+__all__ = ["nominal_from", "rom_from", "gains_from", "noise_of"]
+
+
+def _built(artifact: Artifact, make, *args, **kwargs):
+    """``make(...)``, its ValueError turned into an ArtifactError naming the file."""
+    try:
+        return make(*args, **kwargs)
+    except ValueError as err:
+        raise ArtifactError(f"{artifact.path}: {err}; rerun `{BY_KIND[artifact.kind].command}`") from None
+
+
+def _array(artifact: Artifact, name: str) -> np.ndarray:
+    return np.asarray(artifact[name], float)
+
+
+def nominal_from(artifact: Artifact, problem: Problem, states: bool) -> Nominal:
+    """nominal.h5 as a :class:`Nominal`; its states ``x (N+1, n_x)`` only with ``states``."""
+    m, N = problem.model, problem.N
+    shapes = {"u": (N, m.n_u), "y": (N + 1, m.n_y)}
+    if states:
+        shapes["x"] = (N + 1, m.n_x)
+    expect_shapes(artifact, shapes, "the config and the model")
+    return _built(artifact, Nominal, u=_array(artifact, "u"), y=_array(artifact, "y"),
+                  x=_array(artifact, "x") if states else None)
+
+
+def rom_from(artifact: Artifact, problem: Problem) -> ROM:
+    """rom.h5 as a :class:`ROM`, with its performance outputs and POD basis where it has them."""
+    m, N = problem.model, problem.N
+    r = np.shape(artifact["A"])[1] if np.ndim(artifact["A"]) == 3 else -1
+    expect_shapes(artifact, {"A": (N, r, r), "B": (N, r, m.n_u), "C": (N + 1, m.n_y, r)}, "the config and the model")
+    optional = {k: _array(artifact, k) for k in ("C_z", "pod_basis") if k in artifact.arrays}
+    if "C_z" in optional:
+        n_z = optional["C_z"].shape[1] if optional["C_z"].ndim == 3 else -1
+        expect_shapes(artifact, {"C_z": (N + 1, n_z, r)}, "rom.h5's C")
+    if "pod_basis" in optional and "C_z" in optional:
+        expect_shapes(artifact, {"pod_basis": (m.n_x, optional["C_z"].shape[1])}, "the model and rom.h5's C_z")
+    return _built(artifact, ROM, A=_array(artifact, "A"), B=_array(artifact, "B"), C=_array(artifact, "C"),
+                  order=np.asarray(artifact["order"]), **optional)
+
+
+def gains_from(artifact: Artifact, rom: ROM) -> Gains:
+    """gains.h5 as :class:`Gains` designed on ``rom`` (``Q`` where the file has it)."""
+    N, r = rom.N, rom.r
+    expect_shapes(artifact, {"L": (N, rom.n_u, r), "K": (N + 1, r, rom.n_y), "S": (N + 1, r, r),
+                             "P": (N + 1, r, r)}, "rom.h5 and the model")
+    if "Q" in artifact.arrays:
+        expect_shapes(artifact, {"Q": (N + 1, r, r)}, "rom.h5")
+    return _built(artifact, Gains, **{k: _array(artifact, k) for k in ("L", "K", "S", "P", "Q")
+                                      if k in artifact.arrays})
+
+
+def noise_of(problem: Problem) -> NoiseModel:
+    """The problem's noise (its square roots as the problem resolved them)."""
+    return NoiseModel(W=problem.W, V=problem.V, initial_var=problem.initial_var,
+                      W_sqrt=problem.W_sqrt, V_sqrt=problem.V_sqrt)
