@@ -1,4 +1,4 @@
-"""Dependencies point one way (STYLE.md): cli -> stages -> (numerics | artifacts | config | models | report).
+"""Dependencies point one way (CONTRIBUTING.md): cli -> stages -> (numerics | artifacts | config | models | report).
 
 numerics never touches files, configs or click; only artifacts imports h5py. Checked on the
 source with ast, so a wrong-way import fails here before it spreads.

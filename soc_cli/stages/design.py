@@ -11,12 +11,13 @@ from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
+from ..numerics.control.weights import rom_state_weights
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, naming, run_stage
 from .linear import rom_from
 from .problem import Problem
 
-__all__ = ["run_design", "run", "check", "state_weights"]
+__all__ = ["run_design", "run", "check"]
 
 # The config keys behind the quantities of the Riccati recursions (their errors name these).
 _KEYS = {
@@ -35,37 +36,14 @@ def check(cfg: Config, problem: Problem) -> None:
         )
 
 
-def state_weights(C: np.ndarray, Q_y: np.ndarray, Q_f: np.ndarray, w: np.ndarray, schedule: str,
-                  C_z: np.ndarray | None = None, n_x: int | None = None) -> np.ndarray:
-    """The ROM's LQR state weights ``Q[k]`` (k < N) and ``Q[N] = Q_N``, shape (N+1, r, r).
-
-    Sensors: ``Q_k = s_k C_k' Q_y C_k``, ``Q_N = s_N C_N' Q_f C_N`` with ``s_k = 1``
-    (``schedule = "constant"``, DESIGN.md "Conventions of the linear stages") or
-    ``s_k = w_k / max w`` (``"task"``), ``w`` (N+1,) the task's state weight. Performance outputs
-    ``z = U' dx`` (``C_z`` (N+1, r_z, r), U orthonormal) add the task's own weight on the field,
-    ``w_k mean_i dx_i^2 ~ (w_k / n_x) ||z_k||^2``: ``+ (w_k / n_x) C_z,k' C_z,k`` at every k.
-    """
-    Ct = np.swapaxes(C, 1, 2)
-    Q = np.empty((C.shape[0], C.shape[2], C.shape[2]))
-    Q[:-1] = Ct[:-1] @ Q_y @ C[:-1]
-    Q[-1] = Ct[-1] @ Q_f @ C[-1]
-    if schedule == "task":
-        Q *= (w / np.max(w))[:, None, None]
-    elif schedule != "constant":
-        raise ValueError(f"state_weights: schedule must be 'constant' or 'task', found {schedule!r}")
-    if C_z is not None:
-        Q += (w / n_x)[:, None, None] * (np.swapaxes(C_z, 1, 2) @ C_z)
-    return Q
-
-
 def _compute(ctx: StageContext) -> StageResult:
     problem = ctx.problem
     rom = rom_from(ctx.read("rom"), problem)
     A, B, C, C_z, r = rom.A, rom.B, rom.C, rom.C_z, rom.r
     m = ctx.model
     # The output weights pulled back to the ROM, and the field's (performance outputs) if any.
-    Q = state_weights(C, problem.Q_y, problem.Q_f, problem.cost.weights, ctx.cfg.design.weight_schedule,
-                      C_z, m.n_x)
+    Q = rom_state_weights(C, problem.Q_y, problem.Q_f, problem.cost.weights, ctx.cfg.design.weight_schedule,
+                          C_z, m.n_x)
     with naming(_KEYS):
         L, S = lqr_gains(A, B, Q[:-1], problem.R, Q[-1])
         # The filter sees the sensors only: z is a weight, never a measurement.

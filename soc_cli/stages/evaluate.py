@@ -33,7 +33,7 @@ _KEYS = {
 
 def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: dict[str, float],
                  seconds: dict[str, float], saturate: bool) -> dict:
-    """The machine-readable headline metrics (DESIGN.md "summary.json")."""
+    """The machine-readable headline metrics (docs/design.md "summary.json")."""
     controllers = {}
     for name, st in stats.items():
         controllers[name] = {

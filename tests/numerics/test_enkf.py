@@ -240,3 +240,31 @@ def test_member_update_orders_agree_with_the_explicit_gain():
     explicit = np.einsum("axy,aym->amx", Pxy, gain_in)
     for via in ("outputs", "members", None):
         np.testing.assert_allclose(member_update(Ax, Ay, gain_in, via), explicit, rtol=1e-12, atol=1e-12)
+
+
+def test_the_analysis_step_is_the_kalman_update_on_the_sample_covariance():
+    """With linear observations ``Eo = E H'`` and centred perturbations, each member moves by the
+    Kalman gain of the ensemble's sample covariance, ``K = P H' (H P H' + V)^{-1}`` (scipy's
+    solve, formed explicitly here), and the analysis mean is the Kalman update of the mean."""
+    from scipy.linalg import solve
+
+    from soc_cli.errors import NumericalError
+    from soc_cli.numerics.planning.enkf import enkf_analysis
+
+    rng = np.random.default_rng(8)
+    a, m, n_x, n_y = 3, 40, 6, 2
+    H = rng.standard_normal((n_y, n_x))
+    R = np.array([[0.5, 0.1], [0.1, 0.3]])
+    E = rng.standard_normal((a, m, n_x)) + np.arange(n_x)
+    v = rng.standard_normal((m, n_y)) @ np.linalg.cholesky(R).T
+    v -= v.mean(axis=0)
+    y = rng.standard_normal((a, n_y))
+    Ea = enkf_analysis(E, E @ H.T, y, v, R)
+    for i in range(a):
+        P = np.cov(E[i], rowvar=False)
+        K = solve(H @ P @ H.T + R, H @ P, assume_a="pos").T
+        np.testing.assert_allclose(Ea[i], E[i] + (y[i] - (E[i] @ H.T + v)) @ K.T, rtol=1e-11, atol=1e-11)
+        mean = E[i].mean(axis=0)
+        np.testing.assert_allclose(Ea[i].mean(axis=0), mean + K @ (y[i] - H @ mean), rtol=1e-11, atol=1e-11)
+    with pytest.raises(NumericalError, match="singular at k=4"):
+        enkf_analysis(E, np.zeros((a, m, n_y)), y, np.zeros((m, n_y)), np.zeros((n_y, n_y)), k=4)

@@ -287,7 +287,7 @@ def test_bad_shapes_are_value_errors_naming_the_array(routine, name, bad):
 
 
 def test_rows_times_is_the_product_and_keeps_each_rows_bits_across_batch_sizes():
-    from soc_cli.numerics.control.lqg import TILE, rows_times
+    from soc_cli.numerics.batching import TILE, rows_times
 
     rng = np.random.default_rng(5)
     X = rng.standard_normal((7 * TILE + 13, 37))

@@ -5,11 +5,13 @@ import pytest
 from scipy.linalg import block_diag, cholesky, solve_triangular
 from scipy.optimize import lsq_linear
 
-import soc_cli.numerics.control.mpc as mpc
+import soc_cli.numerics.control.boxqp as boxqp
 from soc_cli.errors import NumericalError
 from soc_cli.numerics.control.controllers import LQGController
-from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains, rows_times
-from soc_cli.numerics.control.mpc import BoxQP, MPCController, condense, solve_box_qp, summarize
+from soc_cli.numerics.batching import rows_times
+from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
+from soc_cli.numerics.control.boxqp import BoxQP, solve_box_qp
+from soc_cli.numerics.control.mpc import MPCController, condense, summarize
 from soc_cli.numerics.linear import ROM, Gains
 
 
@@ -77,7 +79,7 @@ def test_box_qp_matches_bvls(cond, shared_bounds):
 
 def test_box_qp_primal_fallback_matches_bvls(monkeypatch):
     """One PDAS iteration, then the primal active-set method must finish the job alone."""
-    monkeypatch.setattr(mpc, "_PDAS_ITER", 1)
+    monkeypatch.setattr(boxqp, "_PDAS_ITER", 1)
     H, g, lower, upper = _problem(2, 24, 40, 1e4)
     res = solve_box_qp(H, g, lower, upper)
     assert res.iterations.max() > 3                              # the fallback did the work
@@ -131,11 +133,11 @@ def test_box_qp_warm_start_reaches_the_same_solution():
     assert solve_box_qp(H, g, lower, upper, cold.x).iterations.max() <= 1
 
 
-@pytest.mark.parametrize("pdas_iter", [mpc._PDAS_ITER, 1])
+@pytest.mark.parametrize("pdas_iter", [boxqp._PDAS_ITER, 1])
 @pytest.mark.parametrize("warm", [False, True])
 def test_box_qp_row_bits_do_not_depend_on_the_batch(monkeypatch, pdas_iter, warm):
     """Rows 0..99 at once, in two calls of 50, and rows 0..49 beside other rows: same bits."""
-    monkeypatch.setattr(mpc, "_PDAS_ITER", pdas_iter)
+    monkeypatch.setattr(boxqp, "_PDAS_ITER", pdas_iter)
     H, g, lower, upper = _problem(6, 30, 150, 1e3)
     rng = np.random.default_rng(7)
     x0 = rng.standard_normal(g.shape) if warm else None
@@ -369,12 +371,9 @@ def test_mpc_rejects_bad_input(tv):
 def test_a_gains_file_without_q_gets_the_weights_it_was_designed_with(tv):
     """gains.h5 written before it stored ``Q``: the MPC's stage weights come back from the
     Riccati recursion, equal to the Q the gains were designed with."""
-    from types import SimpleNamespace
-
-    from soc_cli.numerics.control.controllers import _rom_state_weights
+    from soc_cli.numerics.control.weights import design_state_weights
 
     rom, new_gains = _rom_gains(tv)
-    old = SimpleNamespace(rom=rom, gains=Gains(L=tv["L"], K=tv["K"], S=tv["S"]))
-    np.testing.assert_allclose(_rom_state_weights(old), tv["Q"], rtol=1e-10, atol=1e-12 * np.abs(tv["Q"]).max())
-    new = SimpleNamespace(rom=rom, gains=new_gains)
-    assert _rom_state_weights(new) is tv["Q"]
+    old = Gains(L=tv["L"], K=tv["K"], S=tv["S"])
+    np.testing.assert_allclose(design_state_weights(rom, old), tv["Q"], rtol=1e-10, atol=1e-12 * np.abs(tv["Q"]).max())
+    assert design_state_weights(rom, new_gains) is new_gains.Q

@@ -22,7 +22,9 @@ import numpy as np
 from ..cost import bound_arrays
 from ..linear import ROM, Gains, Nominal, NoiseModel
 from ..simulation.linearize import jacobians
-from .lqg import kalman_gains, kalman_step, lqr_gains, rows_times
+from ..batching import rows_times
+from .lqg import kalman_gains, kalman_step, lqr_gains
+from .weights import design_state_weights, task_state_weight
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS"]
 
@@ -53,7 +55,7 @@ class OpenLoop:
 
 
 class LQGController:
-    """``du_k = -L_k da_hat_k`` with the Kalman update of DESIGN.md (eq. (k_1)).
+    """``du_k = -L_k da_hat_k`` with the Kalman update of docs/design.md (eq. (k_1)).
 
     Parameters
     ----------
@@ -68,7 +70,7 @@ class LQGController:
         self.da_hat = np.zeros((runs, self.A.shape[1]))
 
     def control(self, k: int) -> np.ndarray:
-        return -rows_times(self.da_hat, self.L[k])   # batch-size-invariant bits (lqg.rows_times)
+        return -rows_times(self.da_hat, self.L[k])   # batch-size-invariant bits (batching.rows_times)
 
     def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
         self.da_hat = kalman_step(self.da_hat, du, dy_next, self.A[k], self.B[k], self.C[k + 1], self.K[k + 1])
@@ -140,24 +142,12 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     n_x = x_nom.shape[1]
     eye = np.eye(n_x)
     # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx.
-    Q = inp.cost.weights[:-1, None, None] * eye / n_x
-    Q_N = inp.cost.weights[-1] * eye / n_x
+    q = task_state_weight(inp.cost.weights, n_x)
+    Q = q[:-1, None, None] * eye
+    Q_N = q[-1] * eye
     L, _ = lqr_gains(A, B, Q, inp.R, Q_N)
     K, _ = kalman_gains(A, B, C, inp.noise.W, inp.noise.V, np.diag(inp.noise.initial_var))
     return LQGController(A, B, C, L, K), steps
-
-
-def _rom_state_weights(inp: ControllerInputs) -> np.ndarray:
-    """The design's ROM state weights ``Q (N+1, r, r)``: gains.h5's ``Q``, or, for a gains.h5
-    without it, recovered from the Riccati recursion ``Q_k = S_k - A_k' S_{k+1} (A_k - B_k L_k)``."""
-    g, r = inp.gains, inp.rom
-    if g.Q is not None:
-        return g.Q
-    A, B, S, L = r.A, r.B, g.S, g.L
-    Q = np.empty_like(S)
-    Q[-1] = S[-1]
-    Q[:-1] = S[:-1] - np.swapaxes(A, 1, 2) @ S[1:] @ (A - B @ L)
-    return 0.5 * (Q + np.swapaxes(Q, 1, 2))
 
 
 def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
@@ -165,7 +155,7 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
     from .mpc import MPCController
 
     opts = inp.settings.mpc
-    gains = replace(inp.gains, Q=_rom_state_weights(inp))
+    gains = replace(inp.gains, Q=design_state_weights(inp.rom, inp.gains))
     return MPCController(inp.rom, gains, inp.R, inp.deviation_bounds(), horizon=opts.horizon,
                          max_iter=opts.max_iter, tol=opts.tol), 0
 

@@ -1,6 +1,6 @@
 """Time-varying LQR and Kalman filter on a (reduced-order) linear model.
 
-Implements the recursions of DESIGN.md, "Conventions of the linear stages" (the standard,
+Implements the recursions of docs/design.md, "Conventions of the linear stages" (the standard,
 correct forms of the method paper's Appendix B, eqs. (r_1)-(k_3); the paper's text drops a
 transpose in (r_2) and mixes filtered and predicted covariances in (k_2)). The model is
 
@@ -23,7 +23,10 @@ from scipy.linalg import cho_factor, cho_solve
 
 from soc_cli.errors import NumericalError
 
-__all__ = ["kalman_gains", "kalman_step", "lqr_gains", "rows_times", "rows_times_at", "TILE"]
+from .. import validation as check
+from ..batching import rows_times
+
+__all__ = ["kalman_gains", "kalman_step", "lqr_gains"]
 
 # Relative tolerance on the most negative eigenvalue of a covariance or cost-to-go matrix.
 # The Riccati updates subtract two PSD terms of size ~scale; round-off leaves negative
@@ -32,52 +35,6 @@ _PSD_TOL = 1e-8
 
 _LQR = "LQR (lqr_gains)"
 _KF = "Kalman filter (kalman_gains)"
-
-
-def _matrix(routine: str, name: str, x: object, shape: tuple[int, ...]) -> np.ndarray:
-    """``x`` as a float array of exactly ``shape``, else ``ValueError`` naming ``name``."""
-    a = np.asarray(x, dtype=float)
-    if a.shape != shape:
-        raise ValueError(f"{routine}: {name} must have shape {shape}, found {a.shape}")
-    return a
-
-
-def _per_step(routine: str, name: str, x: object, N: int, shape: tuple[int, int]) -> np.ndarray:
-    """A weight given once ``shape`` or per step ``(N,) + shape``, as a ``(N,) + shape`` view."""
-    a = np.asarray(x, dtype=float)
-    if a.shape == shape:
-        return np.broadcast_to(a, (N,) + shape)
-    if a.shape == (N,) + shape:
-        return a
-    raise ValueError(
-        f"{routine}: {name} must have shape {shape} or {(N,) + shape}, found {a.shape}"
-    )
-
-
-def _system(routine: str, A: object, B: object) -> tuple[np.ndarray, np.ndarray, int, int, int]:
-    A = np.asarray(A, dtype=float)
-    if A.ndim != 3 or A.shape[1] != A.shape[2] or A.shape[0] < 1:
-        raise ValueError(f"{routine}: A must have shape (N, r, r) with N >= 1, found {A.shape}")
-    N, r = A.shape[:2]
-    B = np.asarray(B, dtype=float)
-    if B.ndim != 3 or B.shape[:2] != (N, r):
-        raise ValueError(f"{routine}: B must have shape ({N}, {r}, n_u), found {B.shape}")
-    return A, B, N, r, B.shape[2]
-
-
-def _finite(routine: str, name: str, x: np.ndarray, per_step: bool) -> None:
-    """Raise ``NumericalError`` naming the first time step where ``x`` is not finite."""
-    if np.all(np.isfinite(x)):
-        return
-    if per_step:
-        k = int(np.argmax(~np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)))
-        where = f"{name}[k={k}]"
-    else:
-        where = name
-    raise NumericalError(
-        f"{routine}: {where} is not finite; the model (ROM or linearization) is corrupt, "
-        "re-run the stage that produced it"
-    )
 
 
 def _check_psd(routine: str, k: int, name: str, X: np.ndarray, scale: float, hint: str) -> None:
@@ -144,13 +101,13 @@ def lqr_gains(
         Non-finite input, ``R_k + B_k' S_{k+1} B_k`` not positive definite, or ``S_k``
         non-finite or indefinite.
     """
-    A, B, N, r, n_u = _system("lqr_gains", A, B)
-    Q = _per_step("lqr_gains", "Q", Q, N, (r, r))
-    R = _per_step("lqr_gains", "R", R, N, (n_u, n_u))
-    Q_N = _matrix("lqr_gains", "Q_N", Q_N, (r, r))
+    A, B, N, r, n_u = check.system("lqr_gains", A, B)
+    Q = check.per_step("lqr_gains", "Q", Q, N, (r, r))
+    R = check.per_step("lqr_gains", "R", R, N, (n_u, n_u))
+    Q_N = check.array("lqr_gains", "Q_N", Q_N, (r, r))
     for name, x in (("A", A), ("B", B), ("Q", Q), ("R", R)):
-        _finite(_LQR, name, x, per_step=True)
-    _finite(_LQR, "Q_N", Q_N, per_step=False)
+        check.finite(_LQR, name, x, per_step=True)
+    check.finite(_LQR, "Q_N", Q_N, per_step=False)
 
     L = np.zeros((N, n_u, r))
     S = np.zeros((N + 1, r, r))
@@ -223,18 +180,16 @@ def kalman_gains(
         Non-finite input, a singular innovation covariance ``C P_minus C' + V``, or ``P``
         non-finite or indefinite.
     """
-    A, B, N, r, n_u = _system("kalman_gains", A, B)
-    C = np.asarray(C, dtype=float)
-    if C.ndim != 3 or C.shape[0] != N + 1 or C.shape[2] != r:
-        raise ValueError(f"kalman_gains: C must have shape ({N + 1}, n_y, {r}), found {C.shape}")
+    A, B, N, r, n_u = check.system("kalman_gains", A, B)
+    C = check.array("kalman_gains", "C", C, (N + 1, None, r), ("N+1", "n_y", "r"))
     n_y = C.shape[1]
-    W = _matrix("kalman_gains", "W", W, (n_u, n_u))
-    V = _matrix("kalman_gains", "V", V, (n_y, n_y))
-    P_0 = _matrix("kalman_gains", "P_0", P_0, (r, r))
+    W = check.array("kalman_gains", "W", W, (n_u, n_u))
+    V = check.array("kalman_gains", "V", V, (n_y, n_y))
+    P_0 = check.array("kalman_gains", "P_0", P_0, (r, r))
     for name, x in (("A", A), ("B", B), ("C", C)):
-        _finite(_KF, name, x, per_step=True)
+        check.finite(_KF, name, x, per_step=True)
     for name, x in (("W", W), ("V", V), ("P_0", P_0)):
-        _finite(_KF, name, x, per_step=False)
+        check.finite(_KF, name, x, per_step=False)
     W = 0.5 * (W + W.T)
     V = 0.5 * (V + V.T)
 
@@ -302,57 +257,16 @@ def kalman_step(
     ndarray, shape (R, r)
         Estimates at time ``k+1`` (and the innovations, with ``return_innovation``).
     """
-    da_hat = np.asarray(da_hat, dtype=float)
-    if da_hat.ndim != 2:
-        raise ValueError(f"kalman_step: da_hat must have shape (R, r), found {da_hat.shape}")
+    da_hat = check.array("kalman_step", "da_hat", da_hat, (None, None), ("R", "r"))
     runs, r = da_hat.shape
-    if np.ndim(B_k) != 2 or np.ndim(C_next) != 2:
-        raise ValueError(
-            f"kalman_step: B_k must have shape ({r}, n_u) and C_next shape (n_y, {r}), "
-            f"found {np.shape(B_k)} and {np.shape(C_next)}"
-        )
-    n_u, n_y = np.shape(B_k)[1], np.shape(C_next)[0]
-    A_k = _matrix("kalman_step", "A_k", A_k, (r, r))
-    B_k = _matrix("kalman_step", "B_k", B_k, (r, n_u))
-    C_next = _matrix("kalman_step", "C_next", C_next, (n_y, r))
-    K_next = _matrix("kalman_step", "K_next", K_next, (r, n_y))
-    du = _matrix("kalman_step", "du", du, (runs, n_u))
-    dy_next = _matrix("kalman_step", "dy_next", dy_next, (runs, n_y))
+    A_k = check.array("kalman_step", "A_k", A_k, (r, r))
+    B_k = check.array("kalman_step", "B_k", B_k, (r, None), ("r", "n_u"))
+    C_next = check.array("kalman_step", "C_next", C_next, (None, r), ("n_y", "r"))
+    n_u, n_y = B_k.shape[1], C_next.shape[0]
+    K_next = check.array("kalman_step", "K_next", K_next, (r, n_y))
+    du = check.array("kalman_step", "du", du, (runs, n_u))
+    dy_next = check.array("kalman_step", "dy_next", dy_next, (runs, n_y))
     da_minus = rows_times(da_hat, A_k) + rows_times(du, B_k)
     innov = dy_next - rows_times(da_minus, C_next)
     da_next = da_minus + rows_times(innov, K_next)
     return (da_next, innov) if return_innovation else da_next
-
-
-TILE = 50  # rows per BLAS call in rows_times (the Monte Carlo's batches are multiples of it)
-
-
-def rows_times(X: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """``X M'`` for a batch of rows ``X (R, c)`` and ``M (d, c)``: ``(R, d)``, batch-invariant.
-
-    BLAS picks its kernels by matrix size, so one product over all ``R`` rows could give a row
-    other bits in another batch. Here the rows go through BLAS in tiles of :data:`TILE` (the
-    last one zero-padded), every tile one product of the same shape, so a row's bits depend only
-    on its position within its tile; runs batched in multiples of ``TILE`` (the Monte Carlo's
-    blocks) keep their bits whatever the batch size. 5x faster than einsum's loops at c = 100.
-    """
-    R, c = X.shape
-    pad = (-R) % TILE
-    if pad:
-        X = np.concatenate([X, np.zeros((pad, c))])
-    return (X.reshape(-1, TILE, c) @ M.T).reshape(-1, M.shape[0])[:R]
-
-
-def rows_times_at(X: np.ndarray, idx: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """``rows_times`` of rows ``X (m, c)`` that sit at rows ``idx (m,)`` (ascending) of a batch.
-
-    The rows go through BLAS at their positions within their :data:`TILE`-row tiles of the
-    batch (the other rows of a tile zero), so each gets the bits it gets in the whole batch.
-    """
-    tile = idx // TILE
-    first = np.ones(idx.size, dtype=bool)
-    first[1:] = tile[1:] != tile[:-1]
-    pos = (np.cumsum(first) - 1) * TILE + idx % TILE
-    buf = np.zeros((pos[-1] // TILE + 1) * TILE * X.shape[1]).reshape(-1, X.shape[1])
-    buf[pos] = X
-    return rows_times(buf, M)[pos]

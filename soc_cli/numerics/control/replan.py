@@ -25,7 +25,7 @@ over the rest of the horizon, and the run's LQG then tracks the new plan:
   gains are reused (the ROM is not identified again around the new plan).
 
 All runs that fire at the same step are replanned in one batch of rollouts; every per-run
-product goes through :func:`~soc_cli.numerics.control.lqg.rows_times`, so a run's bits do not depend on
+product goes through :func:`~soc_cli.numerics.batching.rows_times`, so a run's bits do not depend on
 the batch it is simulated in.
 """
 
@@ -41,7 +41,9 @@ from scipy.linalg import cho_factor, cho_solve
 from .. import validation as check
 from ..cost import bound_arrays
 from ..linear import ROM, Gains, Nominal, NoiseModel
-from .lqg import kalman_step, rows_times, rows_times_at
+from ..batching import rows_times, rows_times_at
+from .lqg import kalman_step
+from .weights import task_state_weight
 
 __all__ = ["ReplanController", "ReplanOptions", "summarize"]
 
@@ -232,7 +234,7 @@ class ReplanController:
             return H_inv
         n_u = self.u_nom.shape[1]
         steps, _, P = G.shape
-        w = self.cost.weights / self.x_nom.shape[1]
+        w = task_state_weight(self.cost.weights, self.x_nom.shape[1])
         H = np.zeros((P, P))
         for i in range(steps):
             cols = self._block_columns(i)
@@ -288,7 +290,7 @@ class ReplanController:
         N, n_u = self.u_nom.shape
         steps = N - t
         U, target, c = self.U, self.cost.target, self.cost.control_weight
-        w = self.cost.weights / self.x_nom.shape[1]
+        w = task_state_weight(self.cost.weights, self.x_nom.shape[1])
         blocks = np.arange(steps) // self.block
         plan = np.clip(self.u_nom[t:] + self.u_off[rows, t:], self.lower, self.upper)
         X, J = self._rollout(x_hat, plan, t)

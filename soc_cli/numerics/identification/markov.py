@@ -13,7 +13,7 @@ last control held, so that the Hankel matrices near ``k = N`` are complete.
 
 The experiments can also report their state deviations (``on_states``): the POD snapshots of
 the performance outputs, and, with :class:`StateProjection`, the generalized Markov parameters
-of ``z_k = U' (x_k - xbar_k)`` for a basis ``U`` (DESIGN.md, ``identify.performance_outputs``).
+of ``z_k = U' (x_k - xbar_k)`` for a basis ``U`` (docs/design.md, ``identify.performance_outputs``).
 
 A *j-block* is the ``n_u n_signs`` experiments of one impulse time ``j`` (consecutive in the
 order ``(j, i, sign)``): they start together and stop together. With a state sink, tasks and

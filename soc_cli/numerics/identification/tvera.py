@@ -5,7 +5,7 @@ Markov parameters of impulse experiments, as in Sec. III.C of the method paper (
 (svd), (ltv_id)) and Majji, Juang & Junkins (2010), "Time-varying eigensystem realization
 algorithm", J. Guid. Control Dyn. 33(1).
 
-Conventions (DESIGN.md, "Conventions of the linear stages"):
+Conventions (docs/design.md, "Conventions of the linear stages"):
 
 - ``markov`` has shape ``(K+1, N, n_y, n_u)``; ``markov[k, j]`` is ``h[k, j] = dy_k / du_j``
   for ``j < k`` (entries with ``j >= k`` are never read). ``N`` is the control horizon
@@ -173,7 +173,7 @@ def roundoff_floor(
 
 
 def select_order(s: np.ndarray, rank_tol: float, floor: float, cap: int | None = None) -> int:
-    """Number of leading Hankel singular values to keep (DESIGN.md, "Order selection").
+    """Number of leading Hankel singular values to keep (docs/design.md, "Order selection").
 
     Keeps ``s_i > rank_tol * s_max`` and ``s_i > floor``, at most ``cap`` of them. The result
     never exceeds ``len(s) = min(p n_y, q n_u)``; an all-zero ``s`` gives 0.

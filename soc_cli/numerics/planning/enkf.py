@@ -28,7 +28,7 @@ import numpy as np
 
 from ...errors import NumericalError
 
-__all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "member_update"]
+__all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "enkf_analysis", "member_update"]
 
 
 @dataclass(frozen=True)
@@ -130,6 +130,60 @@ def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str 
     return np.swapaxes(weights, 1, 2) @ Ax
 
 
+def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V: np.ndarray,
+                  k: int | None = None) -> np.ndarray:
+    """The stochastic EnKF's analysis step (perturbed observations), for ``a`` ensembles at once.
+
+    With anomalies ``A = E - mean(E)``, ``A_o = Eo - mean(Eo)`` over the members::
+
+        P^y   = A_o' A_o / (m - 1) + V
+        E_a,j = E_j + P^xy (P^y)^{-1} (y - (Eo_j + v_j)),     P^xy = A' A_o / (m - 1)
+
+    (DAPPER's ``EnKF_analysis`` with ``upd_a="PertObs"``; Burgers, van Leeuwen & Evensen, Mon.
+    Wea. Rev. 126 (1998)). The innovation covariance
+    takes the exact ``V``, not the sampled one, and ``P^xy`` is never formed as an
+    ``n_x x n_y`` matrix (:func:`member_update`).
+
+    Parameters
+    ----------
+    E : ndarray, shape (a, m, n_x)
+        The forecast members of each ensemble.
+    Eo : ndarray, shape (a, m, n_y)
+        Their observations ``h(E_j)`` (noise-free).
+    y : ndarray, shape (a, n_y)
+        The observation each ensemble is updated with.
+    v : ndarray, shape (m, n_y)
+        The members' observation perturbations (``N(0, V)`` draws; shared by the ensembles).
+    V : ndarray, shape (n_y, n_y)
+        Observation noise covariance, positive definite.
+    k : int, optional
+        The time step, named in the error.
+
+    Returns
+    -------
+    ndarray, shape (a, m, n_x)
+        The analysis members.
+
+    Raises
+    ------
+    NumericalError
+        ``P^y`` is singular.
+    """
+    m = E.shape[1]
+    Ax = E - E.mean(axis=1, keepdims=True)                # (a, m, n_x) anomalies
+    Ay = Eo - Eo.mean(axis=1, keepdims=True)              # (a, m, n_y)
+    Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + V         # (a, n_y, n_y)
+    innov = y[:, None, :] - (Eo + v)                      # (a, m, n_y), perturbed observations
+    try:
+        gain_in = np.linalg.solve(Py, np.swapaxes(innov, 1, 2))  # (a, n_y, m)
+    except np.linalg.LinAlgError:
+        at = "" if k is None else f" at k={k}"
+        raise NumericalError(
+            f"EnKF: the innovation covariance cov(h(x)) + V is singular{at} (V must be positive definite)"
+        ) from None
+    return E + member_update(Ax, Ay, gain_in)
+
+
 StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -202,21 +256,8 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         steps += flat.shape[0]
         Xf = flat.reshape(active, m + 1, n_x)
         Y = model.observe(flat).reshape(active, m + 1, -1)
-        y_bar = Y[:, m]                                       # noise-free nominal observation
-        Yh = Y[:, :m]
-        Ex = Xf[:, :m]
-        Ax = Ex - Ex.mean(axis=1, keepdims=True)              # (a, m, n_x) anomalies
-        Ay = Yh - Yh.mean(axis=1, keepdims=True)              # (a, m, n_y)
-        Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + noise.V   # (a, n_y, n_y)
-        innov = y_bar[:, None, :] - (Yh + noise.v[k + 1])     # (a, m, n_y), perturbed observations
-        try:
-            gain_in = np.linalg.solve(Py, np.swapaxes(innov, 1, 2))  # (a, n_y, m)
-        except np.linalg.LinAlgError:
-            raise NumericalError(
-                f"EnKF: the innovation covariance cov(h(x)) + V is singular at k={k + 1} "
-                "(V must be positive definite)"
-            ) from None
-        Xf[:, :m] = Ex + member_update(Ax, Ay, gain_in)
+        # the members' analysis against the noise-free nominal observation (row m)
+        Xf[:, :m] = enkf_analysis(Xf[:, :m], Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k=k + 1)
         X[:active] = Xf
         post = Xf[:, :m]
         mu = post.mean(axis=1)

@@ -7,7 +7,7 @@ accumulated in fixed blocks of runs in run order, so every array is bit-identica
 batch size (a multiple of the block).
 
 With an executor the runs are cut into chunks of whole blocks (so every run keeps its position
-within the LQG's BLAS tiles, :data:`~.lqg.TILE`), each chunk simulated by a worker with its own
+within the LQG's BLAS tiles, :data:`~soc_cli.numerics.batching.TILE`), each chunk simulated by a worker with its own
 copy of the controller; a chunk returns its block sums one by one, and this process adds them
 in block order — the very additions of an in-process run, so the statistics are the same bits.
 The controllers' ``report()`` totals of the chunks are merged by :func:`merge_reports`.
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..control.lqg import TILE
+from ..batching import TILE
 from ..cost import bound_arrays
 from ..linear import Nominal, NoiseModel
 
