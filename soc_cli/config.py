@@ -212,13 +212,18 @@ class IdentifySection(_Section):
 
 
 class DesignSection(_Section):
-    output_weight: MatrixSpec = 1.0
-    control_weight: MatrixSpec = 1.0
-    terminal_weight: MatrixSpec = 1.0
+    # null (the default): from the task. control_weight = the task's control weight (R =
+    # cost.control_weight I); output_weight = terminal_weight = 0 with performance outputs (the
+    # task's state weight reaches the ROM through C_z), else 1/n_y on the task's schedule.
+    output_weight: MatrixSpec | None = None
+    control_weight: MatrixSpec | None = None
+    terminal_weight: MatrixSpec | None = None
     initial_cov: NonNegFloat = 0.0
     # How the output weight varies in time: constant = Q_y at every step (the paper); task = Q_y
     # times the task's state weight w_k / max_k w_k (light before the hold window, full in it).
-    weight_schedule: Literal["constant", "task"] = "constant"
+    # Left out (or null): task where output_weight follows the task and there are no performance
+    # outputs, else constant (resolved at load, so the resolved config records it).
+    weight_schedule: Literal["constant", "task"] | None = None
 
 
 class MPCSection(_Section):
@@ -310,6 +315,19 @@ class Config(_Section):
     # the command-line overrides applied to it (recorded in every artifact made from it).
     _base_dir: Path | None = PrivateAttr(default=None)
     _overrides: dict[str, Any] = PrivateAttr(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _design_schedule(cls, data: Any) -> Any:
+        """``design.weight_schedule`` left out follows the output weight (DesignSection)."""
+        if not isinstance(data, dict):
+            return data
+        design = data.get("design", {}) if data.get("design") is not None else {}
+        identify = data.get("identify") if isinstance(data.get("identify"), dict) else {}
+        if not isinstance(design, dict) or design.get("weight_schedule") is not None:
+            return data
+        from_task = design.get("output_weight") is None and identify.get("performance_outputs") is None
+        return {**data, "design": {**design, "weight_schedule": "task" if from_task else "constant"}}
 
     def __eq__(self, other: object) -> bool:
         """Configs are equal when their settings are (where they came from does not count)."""

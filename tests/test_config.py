@@ -41,7 +41,7 @@ def test_defaults_are_the_documented_ones():
     i = cfg.identify
     assert (i.impulse, i.p, i.q, i.order, i.rank_tol) == (0.01, 15, 15, "auto", 1.0e-8)
     d = cfg.design
-    assert (d.output_weight, d.control_weight, d.terminal_weight, d.initial_cov) == (1.0, 1.0, 1.0, 0.0)
+    assert (d.output_weight, d.control_weight, d.terminal_weight, d.initial_cov) == (None, None, None, 0.0)
     e = cfg.evaluate
     assert (e.runs, e.seed, e.controllers) == (1000, 1, ["closed_loop", "open_loop"])
     assert (cfg.executor.kind, cfg.executor.address) == ("local", None)

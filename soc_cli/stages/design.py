@@ -26,6 +26,11 @@ _KEYS = {
 }
 
 
+def control_weight_key(cfg: Config) -> str:
+    """The key behind the design's ``R``: its own, or the task's it follows when null."""
+    return "design.control_weight" if cfg.design.control_weight is not None else "cost.control_weight"
+
+
 def check(cfg: Config, problem: Problem) -> None:
     """The design weights are resolved (and checked) with the problem; a task schedule needs a
     task state weight to follow."""
@@ -44,7 +49,7 @@ def _compute(ctx: StageContext) -> StageResult:
     # The output weights pulled back to the ROM, and the field's (performance outputs) if any.
     Q = rom_state_weights(C, problem.Q_y, problem.Q_f, problem.cost.weights, ctx.cfg.design.weight_schedule,
                           C_z, m.n_x)
-    with naming(_KEYS):
+    with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):
         L, S = lqr_gains(A, B, Q[:-1], problem.R, Q[-1])
         # The filter sees the sensors only: z is a weight, never a measurement.
         K, P = kalman_gains(A, B, C, problem.W, problem.V, problem.design_initial_cov * np.eye(r))

@@ -18,6 +18,7 @@ from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
 from ..numerics.simulation.montecarlo import MonteCarloStats, RunPlan, simulate
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .design import control_weight_key
 from .linear import gains_from, noise_of, nominal_from, rom_from
 from .problem import Problem
 
@@ -116,7 +117,7 @@ def _compute(ctx: StageContext) -> StageResult:
         t_build = time.perf_counter()
         build_task = ctx.progress.task(spec.build_task, N + 1) if spec.build_task else None
         inputs = shared if build_task is None else replace(shared, progress=lambda done, total: build_task.update(done))
-        with naming(_KEYS, what=name):
+        with naming({**_KEYS, "R": control_weight_key(cfg)}, what=name):
             controller, build_steps = spec.build(inputs)
         if build_task is not None:
             build_task.close()

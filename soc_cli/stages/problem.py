@@ -18,7 +18,7 @@ from ..errors import ConfigError, ModelError
 from ..models import CheckedModel
 from ..numerics.cost import TaskCost
 
-__all__ = ["Problem", "build_problem", "cost_settings", "GENERIC_COST", "COST_KEYS"]
+__all__ = ["Problem", "build_problem", "design_weights", "cost_settings", "GENERIC_COST", "COST_KEYS"]
 
 # A plugin model without a cost of its own (DESIGN.md "Cost defaults"): hold the initial state.
 GENERIC_COST: dict[str, Any] = {
@@ -48,7 +48,8 @@ class Problem:
     W, W_sqrt : (n_u, n_u) process noise covariance (on the inputs) and a square root
     V, V_sqrt : (n_y, n_y) measurement noise covariance and a square root
     initial_var, initial_std : (n_x,) variances and standard deviations of the initial state
-    Q_y, R, Q_f : design weights (n_y x n_y, n_u x n_u, n_y x n_y)
+    Q_y, R, Q_f : design weights (n_y x n_y, n_u x n_u, n_y x n_y), the task's where the config
+        leaves them null (:func:`design_weights`)
     design_initial_cov : float, P_0 = design_initial_cov * I_r of the ROM filter
     """
 
@@ -147,8 +148,29 @@ def build_problem(cfg: Config, model: CheckedModel) -> Problem:
         model=model, N=cfg.horizon.steps, cost=cost, cost_settings=merged,
         W=W, W_sqrt=_sqrt(W), V=V, V_sqrt=_sqrt(V),
         initial_var=initial_var, initial_std=np.sqrt(initial_var),
-        Q_y=resolve_matrix(cfg.design.output_weight, model.n_y, "design.output_weight", definite="psd"),
-        R=resolve_matrix(cfg.design.control_weight, model.n_u, "design.control_weight", definite="pd"),
-        Q_f=resolve_matrix(cfg.design.terminal_weight, model.n_y, "design.terminal_weight", definite="psd"),
+        **design_weights(cfg, model, cost),
         design_initial_cov=float(cfg.design.initial_cov),
     )
+
+
+def design_weights(cfg: Config, model: CheckedModel, cost: TaskCost) -> dict[str, np.ndarray]:
+    """The design's ``Q_y``, ``R``, ``Q_f``: the config's where it sets them, else the task's.
+
+    ``R = cost.control_weight I`` (the task charges ``control_weight ||u||^2``); ``Q_y = Q_f = 0``
+    with performance outputs (the task's state weight reaches the ROM through ``C_z``), else
+    ``I / n_y``: the task's mean over states read as a mean over the sensors (and
+    ``design.weight_schedule`` then follows the task's schedule, see the config).
+    """
+    d = cfg.design
+    sensors = 0.0 if cfg.identify.performance_outputs is not None else 1.0 / model.n_y
+    follows = "(null: {})"
+    return {
+        "Q_y": resolve_matrix(sensors if d.output_weight is None else d.output_weight, model.n_y,
+                              "design.output_weight", definite="psd"),
+        "R": resolve_matrix(cost.control_weight if d.control_weight is None else d.control_weight, model.n_u,
+                            "design.control_weight" if d.control_weight is not None
+                            else f"design.control_weight {follows.format('the task cost.control_weight')}",
+                            definite="pd"),
+        "Q_f": resolve_matrix(sensors if d.terminal_weight is None else d.terminal_weight, model.n_y,
+                              "design.terminal_weight", definite="psd"),
+    }

@@ -33,16 +33,20 @@ def _cfg(identify=None, design=None):
     return config_from_dict(tiny_config(identify=identify or {}, design=design or {}))
 
 
+# Explicit unit weights (the settings that are not about the task's defaults).
+UNIT = {"output_weight": 1.0, "terminal_weight": 1.0, "control_weight": 1.0}
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """One nominal, then identify + design under four settings: {name: (cfg, run dir)}."""
     root = tmp_path_factory.mktemp("perf")
     settings = {
         "plain": _cfg(),
-        "task": _cfg(design={"weight_schedule": "task"}),
+        "task": _cfg(design={**UNIT, "weight_schedule": "task"}),
         "pod": _cfg(identify={"performance_outputs": {"kind": "pod", "modes": MODES}}),
         "pod_task": _cfg(identify={"performance_outputs": {"kind": "pod", "modes": MODES}},
-                         design={"weight_schedule": "task"}),
+                         design={**UNIT, "weight_schedule": "task"}),
     }
     run_optimize(settings["plain"], root / "plain")
     out = {}
@@ -81,16 +85,19 @@ def test_without_performance_outputs_rom_h5_is_the_plain_tvera_of_the_experiment
 
 
 def test_without_performance_outputs_the_gains_are_the_sensor_weighted_lqg(runs):
+    """No design weights in the config: the task's. heat1d's cost weighs mean_i dx_i^2 by w_k and
+    ||u||^2 by 0.01, so Q_y = Q_f = I / n_y = 0.2 I on the schedule w_k / max w, R = 0.01 I."""
     rom, gains = _read(runs, "plain", "rom"), _read(runs, "plain", "gains")
     A, B, C = (np.asarray(rom[k]) for k in ("A", "B", "C"))
-    Q_y, Q_f = 1.0 * np.eye(5), 1.0 * np.eye(5)             # design.output_weight, terminal_weight
-    Q = np.swapaxes(C[:-1], 1, 2) @ Q_y @ C[:-1]
-    Q_N = C[-1].T @ Q_f @ C[-1]
-    np.testing.assert_array_equal(gains["Q"][:-1], Q)
-    np.testing.assert_array_equal(gains["Q"][-1], Q_N)
-    L, S = lqr_gains(A, B, Q, np.eye(5), Q_N)
-    np.testing.assert_array_equal(gains["L"], L)
-    np.testing.assert_array_equal(gains["S"], S)
+    s = _w() / 1.0                                           # w_k / max w; max w = hold_weight = 1
+    Q_all = 0.2 * s[:, None, None] * (np.swapaxes(C, 1, 2) @ C)
+    Q, Q_N = Q_all[:-1], Q_all[-1]
+    np.testing.assert_allclose(gains["Q"][:-1], Q, rtol=1e-13, atol=1e-16 * np.abs(Q).max())
+    np.testing.assert_allclose(gains["Q"][-1], Q_N, rtol=1e-13, atol=1e-16 * np.abs(Q_N).max())
+    assert gains.attrs["weight_schedule"] == "task"
+    L, S = lqr_gains(A, B, Q, 0.01 * np.eye(5), Q_N)
+    np.testing.assert_allclose(gains["L"], L, rtol=1e-10, atol=1e-12 * np.abs(L).max())
+    np.testing.assert_allclose(gains["S"], S, rtol=1e-10, atol=1e-12 * np.abs(S).max())
     K, P = kalman_gains(A, B, C, np.eye(5), np.eye(5), 0.0 * np.eye(A.shape[1]))
     np.testing.assert_array_equal(gains["K"], K)
     np.testing.assert_array_equal(gains["P"], P)
@@ -162,9 +169,11 @@ def test_design_with_c_z_weighs_the_field_by_the_task(runs):
     A, B, C, C_z = (np.asarray(rom[k]) for k in ("A", "B", "C", "C_z"))
     w = _w()
     Ct, Czt = np.swapaxes(C, 1, 2), np.swapaxes(C_z, 1, 2)
-    Q = Ct @ C + (w / N_X)[:, None, None] * (Czt @ C_z)      # Q_y = Q_f = I
+    # no design weights: the task's; with performance outputs the sensors get none (Q_y = Q_f = 0)
+    # and R = heat1d's control weight 0.01 I
+    Q = 0.0 * (Ct @ C) + (w / N_X)[:, None, None] * (Czt @ C_z)
     np.testing.assert_allclose(gains["Q"], Q, rtol=1e-12, atol=1e-14 * np.abs(Q).max())
-    L, _ = lqr_gains(A, B, Q[:-1], np.eye(5), Q[-1])
+    L, _ = lqr_gains(A, B, Q[:-1], 0.01 * np.eye(5), Q[-1])
     np.testing.assert_allclose(gains["L"], L, rtol=1e-10, atol=1e-12 * np.abs(L).max())
     # the filter reads the sensors only
     K, _ = kalman_gains(A, B, C, np.eye(5), np.eye(5), np.zeros((A.shape[1],) * 2))
@@ -230,6 +239,6 @@ def test_the_order_cap_counts_the_performance_outputs(tmp_path):
 
 
 def test_a_task_schedule_without_a_task_state_weight_is_refused(tmp_path):
-    data = tiny_config(design={"weight_schedule": "task"}, cost={"transient_weight": 0.0, "hold_weight": 0.0})
+    data = tiny_config(design={**UNIT, "weight_schedule": "task"}, cost={"transient_weight": 0.0, "hold_weight": 0.0})
     with pytest.raises(ConfigError, match=r"design\.weight_schedule"):
         run_design(config_from_dict(data), tmp_path)
