@@ -14,14 +14,12 @@ Python API::
     nominal = load_artifact(result.path)              # nominal["u"], nominal["cost"], nominal.attrs
 """
 
-__version__ = "0.1.0"
-
-from .artifacts import load_artifact  # noqa: E402
-from .config import Config, load_config  # noqa: E402
-from .models import build_model  # noqa: E402
-from .progress import Progress  # noqa: E402
-from .stages import (StageResult, run_design, run_evaluate, run_identify, run_optimize,  # noqa: E402
-                     run_pipeline)
+from ._version import __version__
+from .artifacts import load_artifact
+from .config import Config, load_config
+from .models import build_model
+from .progress import Progress
+from .stages import StageResult, run_design, run_evaluate, run_identify, run_optimize, run_pipeline
 
 __all__ = ["__version__", "Config", "load_config", "build_model", "load_artifact", "Progress", "StageResult",
            "run_optimize", "run_identify", "run_design", "run_evaluate", "run_pipeline"]

@@ -24,7 +24,7 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from .errors import ArtifactError
 from .facts import BY_KIND
 

@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import click
 
-from . import __version__
+from ._version import __version__
 from .config import Config, load_config
 from .errors import ArtifactError, SocError
 from .facts import STAGES

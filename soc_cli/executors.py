@@ -57,12 +57,13 @@ import numpy as np
 
 from .errors import ConfigError, ModelError
 
-__all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "DaskExecutor", "ExecutorSpec", "EXECUTORS",
+__all__ = ["Executor", "ProcessExecutor", "DaskExecutor", "ExecutorSpec", "EXECUTORS",
            "open_executor", "check_executor", "StepTiming", "time_step", "auto_chunk", "ModelRef", "SpreadModel",
            "blas_thread_count", "cores", "version_mismatch", "SAME_VERSIONS", "TASK_SECONDS", "MAX_RESTARTS"]
 
-# A task's own work, at least (auto chunks). Measured on this 2-core machine: Dask schedules
-# ~4 ms per task in bulk and a round trip of two tasks takes ~15 ms; a process pool ~1 ms.
+# A task's own work, at least (auto chunks). Measured 2026-12 with bench/executors.py on a 2-core
+# Linux VM: Dask schedules ~4 ms per task in bulk and a round trip of two tasks takes ~15 ms; a
+# process pool ~1 ms.
 TASK_SECONDS = 0.1
 # Tasks per worker an auto plan aims at (load balance, a lost worker costs little, progress).
 TASKS_PER_WORKER = 4
@@ -383,9 +384,6 @@ class Executor:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close(abort=exc_type is not None)
-
-
-LocalExecutor = Executor
 
 
 class _Remote(Executor):

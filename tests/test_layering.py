@@ -21,6 +21,11 @@ FORBIDDEN = {
     "config": {"cli", "stages", "models", "artifacts", "report"},
     "report": {"cli", "stages"},
     "stages": {"cli"},
+    # executors run a model's steps where the config says; they know models and errors only
+    "executors": {"cli", "stages", "report", "artifacts", "config", "numerics", "progress"},
+    # the package's version, read by the provenance and the CLI without importing the package
+    "_version": {"cli", "stages", "report", "artifacts", "config", "numerics", "progress", "models", "executors",
+                 "errors", "facts"},
 }
 
 
@@ -149,3 +154,11 @@ def test_the_signature_counter_can_fail(tmp_path):
                      "@dataclass(frozen=True)\nclass D:\n    @classmethod\n    def build(cls, *, a, b, c):\n        pass\n"
                      "    def f(self, a):\n        pass\n")
     assert signatures(probe) == [("A.__init__", 5, False), ("D.build", 3, True), ("D.f", 1, False)]
+
+
+def test_executors_and_the_version_have_rows():
+    """The rows above check real files (a renamed module would silently leave its row unchecked)."""
+    layers = {layer_of(p) for p in FILES}
+    assert set(FORBIDDEN) <= layers, set(FORBIDDEN) - layers
+    assert ("soc_cli", "_version") in soc_imports(PACKAGE / "artifacts.py")
+    assert ("soc_cli", "stages") not in {x for x in soc_imports(PACKAGE / "artifacts.py")}

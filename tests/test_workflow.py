@@ -367,7 +367,7 @@ def test_a_toy_optimizer_is_one_registry_entry(tmp_path, monkeypatch):
         return opt.OptimizeResult(z, J, 6, True, "scanned", np.array([J]), np.array([obj.model_steps]))
 
     monkeypatch.setitem(opt.OPTIMIZERS, "toy_scan", opt.OptimizerSpec(
-        run=constant, objective="scalar", knot_spacing=5, memory_bytes=lambda P, N, n_x, n_u: 0,
+        run=constant, objective=opt.Objective, knot_spacing=5, memory_bytes=lambda P, N, n_x, n_u: 0,
         auto_rank=None, summary="a toy"))
     cfg = load_config(write(tmp_path / "tiny.yaml", tiny_config(optimize={"method": "toy_scan"})))
     result = run_optimize(cfg, tmp_path / "run")

@@ -37,8 +37,8 @@ model parameter, so it changes no config hash. :func:`use_kernel` switches for a
 (tests, benchmarks).
 
 Threads: the compiled kernels are serial on purpose (no ``prange``), so there is no thread
-switch to set. On this 2-core machine ``prange`` over blocks of rows reached 2x the serial
-sweep when the other core was idle (heat1d n = 100, B = 1000: 400 against 190 M state updates/s)
+switch to set. Measured 2026-12 with bench/run.py's step benchmark on a 2-core Linux VM,
+``prange`` over blocks of rows reached 2x the serial sweep when the other core was idle (heat1d n = 100, B = 1000: 400 against 190 M state updates/s)
 and half of it when another process held that core (B = 10^4: 93 against 186). Besides,
 numba's default (workqueue) threading layer aborts the process when two Python threads call
 parallel code at once, even with ``set_num_threads(1)`` (numba issues 8563, 9288), and

@@ -8,15 +8,16 @@ One function per stage, each taking a config and a run directory::
     run_evaluate(cfg, run_dir)   -> evaluation.h5, summary.json, report.md, figures/
     run_pipeline(cfg, run_dir)   -> the stages in order, skipping fresh ones
 
-Each takes ``progress=Progress()`` (stderr output; default silent) and ``force=False`` (go on
+(each stage module's ``run``, the one function :mod:`.pipeline` and the CLI call by the stage's
+name). Each takes ``progress=Progress()`` (stderr output; default silent) and ``force=False`` (go on
 past a stale upstream artifact, with a warning) and returns a :class:`StageResult`.
 """
 
 from .common import StageResult
-from .design import run_design
-from .evaluate import run_evaluate
-from .identify import run_identify
-from .optimize import run_optimize
+from .design import run as run_design
+from .evaluate import run as run_evaluate
+from .identify import run as run_identify
+from .optimize import run as run_optimize
 from .pipeline import PipelineStep, run_pipeline
 from .problem import Problem, build_problem
 

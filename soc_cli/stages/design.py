@@ -17,7 +17,7 @@ from .common import StageContext, StageResult, naming, run_stage
 from .linear import rom_from
 from .problem import Problem
 
-__all__ = ["run_design", "run", "check"]
+__all__ = ["run", "check"]
 
 # The config keys behind the quantities of the Riccati recursions (their errors name these).
 _KEYS = {
@@ -75,5 +75,3 @@ def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: boo
     """Run the design stage: reads ``rom.h5``, writes ``gains.h5``."""
     return run_stage("design", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
-
-run_design = run

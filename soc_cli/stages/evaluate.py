@@ -22,13 +22,21 @@ from .design import control_weight_key
 from .linear import gains_from, noise_of, nominal_from, rom_from
 from .problem import Problem
 
-__all__ = ["run_evaluate", "run", "check", "summary_dict"]
+__all__ = ["run", "check", "summary_dict"]
 
 # The config keys behind what a controller's build names in its errors (the oracle's Riccati
 # recursions: its Q is the cost's state term, its R the design's, its P_0 the initial spread).
 _KEYS = {
     "Q": "cost.transient_weight/hold_weight", "Q_N": "cost.hold_weight", "R": "design.control_weight",
     "P_0": "noise.initial_cov", "W": "noise.process_cov", "V": "noise.measurement_cov",
+}
+
+
+# The config key that makes identify give the ROM each feature a controller may need
+# (ControllerSpec.needs): key, an example value, whether the config sets it.
+_ROM_FEATURE_KEYS = {
+    "performance_outputs": ("identify.performance_outputs", "e.g. {kind: pod, modes: 10}",
+                            lambda cfg: cfg.identify.performance_outputs is not None),
 }
 
 
@@ -76,9 +84,12 @@ def check(cfg: Config, problem: Problem) -> None:
     ev = cfg.evaluate
     n_x = problem.model.n_x
     saturation_bounds(cfg, problem)
-    if "replan" in ev.controllers and cfg.identify.performance_outputs is None:
-        raise ConfigError("evaluate.controllers: replan replans from an estimate of the whole field, which "
-                          "needs identify.performance_outputs (e.g. {kind: pod, modes: 10}); set it or drop replan")
+    for name in ev.controllers:
+        for need, why in CONTROLLERS[name].needs.items():
+            key, example, present = _ROM_FEATURE_KEYS[need]
+            if not present(cfg):
+                raise ConfigError(f"evaluate.controllers: {name} {why}, which needs {key} ({example}); "
+                                  f"set it or drop {name}")
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     for name in ev.controllers:
         if CONTROLLERS[name].full_order and n_x > ev.oracle_max_states:
@@ -200,5 +211,3 @@ def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: boo
     summary.json, report.md and figures/."""
     return run_stage("evaluate", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
-
-run_evaluate = run

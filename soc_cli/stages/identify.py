@@ -19,7 +19,7 @@ from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .linear import nominal_from
 from .problem import Problem
 
-__all__ = ["run_identify", "run", "check", "resolve_max_lag"]
+__all__ = ["run", "check", "resolve_max_lag"]
 
 _KEYS = {"rank_tol": "identify.rank_tol", "impulse": "identify.impulse"}
 
@@ -193,5 +193,3 @@ def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: boo
     """Run the identify stage: reads ``nominal.h5``, writes ``rom.h5``."""
     return run_stage("identify", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
-
-run_identify = run

@@ -14,13 +14,13 @@ from ..errors import ConfigError, NumericalError
 from ..executors import Executor
 from ..numerics.planning import enkf
 from ..numerics.planning.belief import BeliefProblem, belief_state_cost
-from ..numerics.planning.optimize import (MEMORY_BUDGET, OBJECTIVES, OPTIMIZERS, KnotBasis, Settings, n_parameters,
+from ..numerics.planning.optimize import (MEMORY_BUDGET, OPTIMIZERS, KnotBasis, Settings, n_parameters,
                                  select_method)
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .problem import Problem
 
-__all__ = ["run_optimize", "run", "check", "plan", "ensemble_noise"]
+__all__ = ["run", "check", "plan", "ensemble_noise"]
 
 # The config keys behind the quantities the EnKF and the optimizers name in their errors.
 _KEYS = {"V": "noise.measurement_cov", "W": "noise.process_cov"}
@@ -87,7 +87,7 @@ def _compute(ctx: StageContext) -> StageResult:
     # it are split by rows over its workers (the rows are independent: the same bits)
     black_box = ctx.executor.spread()
     belief = BeliefProblem(black_box, cost, noise, x0, p.max_rollouts)
-    obj = OBJECTIVES[spec.objective].from_belief(belief, p.basis, opt.fd_step)
+    obj = spec.objective.from_belief(belief, p.basis, opt.fd_step)
     z0 = cost.clip(np.broadcast_to(p.u_init, (p.basis.knots.size, model.n_u)).copy())
 
     task = ctx.progress.task("optimize", opt.max_iter)
@@ -148,5 +148,3 @@ def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: boo
     """Run the optimize stage and write ``nominal.h5`` into ``run_dir`` (created if needed)."""
     return run_stage("optimize", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
-
-run_optimize = run

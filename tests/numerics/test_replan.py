@@ -167,3 +167,19 @@ def test_the_innovation_trigger_waits_for_a_full_window(setup):
     run(s, ctl, runs=50, batch=50)
     np.testing.assert_array_equal(ctl.last, 4)
     assert np.all(ctl.count == 1)
+
+
+def test_a_controller_declares_what_it_needs_from_the_rom(setup):
+    """replan's spec names the ROM's performance outputs (the evaluate stage refuses a config that
+    does not identify them); its constructor refuses a ROM without them; an unknown need is refused."""
+    from soc_cli.numerics.control.controllers import CONTROLLERS, ControllerSpec
+
+    assert set(CONTROLLERS["replan"].needs) == {"performance_outputs"}
+    assert not CONTROLLERS["closed_loop"].needs and not CONTROLLERS["mpc"].needs
+    s = setup
+    with pytest.raises(ValueError, match="needs a ROM with performance outputs"):
+        ReplanController(s["m"], Nominal(u=s["u"], y=s["y"], x=s["x"]), ROM(A=s["A"], B=s["B"], C=s["C"]),
+                         Gains(L=s["L"], K=s["K"], S=s["S"], P=s["P"]),
+                         NoiseModel(W=s["W"], V=s["V"], initial_var=np.zeros(s["m"].n_x)), s["cost"], None)
+    with pytest.raises(ValueError, match=r"needs \['sensor_model'\]"):
+        ControllerSpec(lambda inp: None, "x", "x", needs={"sensor_model": "why"})

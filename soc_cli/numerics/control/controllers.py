@@ -14,8 +14,8 @@ config's ``evaluate.controllers``, the preflight and the evaluate stage all read
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Any, Callable, Protocol
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
@@ -26,7 +26,8 @@ from ..batching import rows_times
 from .lqg import kalman_gains, kalman_step, lqr_gains
 from .weights import design_state_weights, task_state_weight
 
-__all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS"]
+__all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS",
+           "ROM_FEATURES"]
 
 
 class Controller(Protocol):
@@ -183,6 +184,11 @@ def _replan(inp: ControllerInputs) -> tuple[Controller, int]:
                             options), 0
 
 
+# What a ROM may offer beyond A, B, C (ControllerSpec.needs): its performance outputs C_z and
+# their POD basis (ROM.has_performance_outputs).
+ROM_FEATURES = ("performance_outputs",)
+
+
 @dataclass(frozen=True)
 class ControllerSpec:
     """One controller of the Monte Carlo.
@@ -200,6 +206,9 @@ class ControllerSpec:
     summarize : ``(totals, runs) -> fields`` for summary.json, from the totals its controller's
         optional ``report()`` gives (additive over runs; ``*_max`` keys by maximum); None: the
         totals as they are
+    needs : what it needs from the ROM beyond ``A, B, C`` and the gains, each with why:
+        ``{"performance_outputs": "replans from an estimate of the whole field"}`` (the evaluate
+        stage refuses a config that does not identify them, naming the key that does)
     """
 
     build: Callable[[ControllerInputs], tuple[Controller, int]]
@@ -209,6 +218,12 @@ class ControllerSpec:
     build_task: str | None = None
     feedback: bool = True
     summarize: Callable[[dict, int], dict] | None = None
+    needs: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        unknown = set(self.needs) - set(ROM_FEATURES)
+        if unknown:
+            raise ValueError(f"ControllerSpec: needs {sorted(unknown)}; a ROM offers {sorted(ROM_FEATURES)}")
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {
@@ -224,5 +239,6 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "replan": ControllerSpec(_replan, "ROM-LQG with replanning",
                              "ROM-LQG that re-solves a run's open-loop problem from its field estimate when "
                              "its trigger fires (needs identify.performance_outputs)",
-                             summarize=_summarize_replan),
+                             summarize=_summarize_replan,
+                             needs={"performance_outputs": "replans from an estimate of the whole field"}),
 }

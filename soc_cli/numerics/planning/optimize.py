@@ -25,13 +25,13 @@ optimize stage all read that table. ``auto`` is :func:`select_method`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Callable
 
 import numpy as np
 from scipy.optimize import minimize
 
 __all__ = ["KnotBasis", "Objective", "ResidualObjective", "OptimizeResult", "gradient_descent", "lbfgsb",
-           "gauss_newton", "Settings", "OptimizerSpec", "OPTIMIZERS", "OBJECTIVES", "MEMORY_BUDGET",
+           "gauss_newton", "Settings", "OptimizerSpec", "OPTIMIZERS", "MEMORY_BUDGET",
            "select_method", "n_parameters", "NominalObjective", "nominal_gauss_newton"]
 
 
@@ -533,10 +533,9 @@ class OptimizerSpec:
     Attributes
     ----------
     run : ``(objective, z0 (n_knots, n_u), Settings, progress) -> OptimizeResult``
-    objective : ``"scalar"`` (:class:`Objective`: cost and gradient), ``"residual"``
-        (:class:`ResidualObjective`: residuals and their Jacobian) or ``"nominal"``
-        (:class:`NominalObjective`: exact residuals, noise-free normal equations); see
-        :data:`OBJECTIVES`.
+    objective : the class of what it optimizes, built by its ``from_belief(belief, basis, h)``:
+        :class:`Objective` (cost and gradient), :class:`ResidualObjective` (residuals and their
+        Jacobian) or :class:`NominalObjective` (exact residuals, noise-free normal equations).
     knot_spacing : its default control parameterization (``optimize.knot_spacing: null``)
     memory_bytes : ``(P, N, n_x, n_u) -> bytes`` the method holds beyond the rollouts, for
         ``P`` parameters; the preflight refuses a method above :data:`MEMORY_BUDGET`
@@ -545,7 +544,7 @@ class OptimizerSpec:
     """
 
     run: Callable[..., OptimizeResult]
-    objective: Literal["scalar", "residual", "nominal"]
+    objective: type
     knot_spacing: int
     memory_bytes: Callable[[int, int, int, int], int]
     auto_rank: int | None
@@ -562,29 +561,26 @@ def _jacobian_bytes(P: int, N: int, n_x: int, n_u: int) -> int:
 OPTIMIZERS: dict[str, OptimizerSpec] = {
     "gauss_newton_nominal": OptimizerSpec(
         run=lambda obj, z0, s, progress: nominal_gauss_newton(obj, z0, s.tol, s.max_iter, progress),
-        objective="nominal", knot_spacing=10, memory_bytes=lambda P, N, n_x, n_u: 4 * P * P * 8 + P * n_x * 8,
+        objective=NominalObjective, knot_spacing=10, memory_bytes=lambda P, N, n_x, n_u: 4 * P * P * 8 + P * n_x * 8,
         auto_rank=0,
         summary="bounded Levenberg-Marquardt on the EnKF cost, Jacobian from noise-free rollouts (the default)",
     ),
     "gauss_newton": OptimizerSpec(
         run=lambda obj, z0, s, progress: gauss_newton(obj, z0, s.tol, s.max_iter, progress),
-        objective="residual", knot_spacing=10, memory_bytes=_jacobian_bytes, auto_rank=None,
+        objective=ResidualObjective, knot_spacing=10, memory_bytes=_jacobian_bytes, auto_rank=None,
         summary="bounded Gauss-Newton (scipy least_squares, dogbox) on the EnKF cost's residuals",
     ),
     "lbfgsb": OptimizerSpec(
         run=lambda obj, z0, s, progress: lbfgsb(obj, z0, s.tol, s.max_iter, progress),
-        objective="scalar", knot_spacing=10, memory_bytes=lambda P, N, n_x, n_u: 43 * P * 8, auto_rank=1,
+        objective=Objective, knot_spacing=10, memory_bytes=lambda P, N, n_x, n_u: 43 * P * 8, auto_rank=1,
         summary="L-BFGS-B on the knot values with the control bounds",
     ),
     "gd": OptimizerSpec(
         run=lambda obj, z0, s, progress: gradient_descent(obj, z0, s.step_size, s.tol, s.max_iter, progress),
-        objective="scalar", knot_spacing=1, memory_bytes=lambda P, N, n_x, n_u: 3 * P * 8, auto_rank=None,
+        objective=Objective, knot_spacing=1, memory_bytes=lambda P, N, n_x, n_u: 3 * P * 8, auto_rank=None,
         summary="the paper's Algorithm 1 (projected gradient descent), the reference",
     ),
 }
-
-# The objective each kind of method optimizes (each has ``from_belief(belief, basis, h)``).
-OBJECTIVES: dict[str, type] = {"scalar": Objective, "residual": ResidualObjective, "nominal": NominalObjective}
 
 MEMORY_BUDGET = 4 * 2**30
 
