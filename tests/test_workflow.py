@@ -395,7 +395,7 @@ def test_a_toy_controller_is_one_registry_entry(tiny_run, monkeypatch):
             self.dy = dy_next
 
     monkeypatch.setitem(ctl.CONTROLLERS, "toy_p", ctl.ControllerSpec(
-        build=lambda inp: (Proportional(0.5, inp.u_nom.shape[1]), 0), label="toy proportional",
+        build=lambda inp: (Proportional(0.5, inp.nominal.n_u), 0), label="toy proportional",
         summary="a toy"))
     cfg_path, run_dir = tiny_run
     cfg = load_config(cfg_path).with_overrides({"evaluate.controllers": ["closed_loop", "toy_p"]})
