@@ -15,18 +15,28 @@ from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
-from ..numerics.simulation.montecarlo import MonteCarloStats, simulate
+from ..numerics.simulation.montecarlo import MonteCarloStats, RunPlan, simulate
 from ..progress import QUIET, Progress
-from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .design import control_weight_key
+from .linear import gains_from, noise_of, nominal_from, rom_from
 from .problem import Problem
 
-__all__ = ["run_evaluate", "run", "check", "summary_dict"]
+__all__ = ["run", "check", "summary_dict"]
 
 # The config keys behind what a controller's build names in its errors (the oracle's Riccati
 # recursions: its Q is the cost's state term, its R the design's, its P_0 the initial spread).
 _KEYS = {
     "Q": "cost.transient_weight/hold_weight", "Q_N": "cost.hold_weight", "R": "design.control_weight",
     "P_0": "noise.initial_cov", "W": "noise.process_cov", "V": "noise.measurement_cov",
+}
+
+
+# The config key that makes identify give the ROM each feature a controller may need
+# (ControllerSpec.needs): key, an example value, whether the config sets it.
+_ROM_FEATURE_KEYS = {
+    "performance_outputs": ("identify.performance_outputs", "e.g. {kind: pod, modes: 10}",
+                            lambda cfg: cfg.identify.performance_outputs is not None),
 }
 
 
@@ -74,9 +84,12 @@ def check(cfg: Config, problem: Problem) -> None:
     ev = cfg.evaluate
     n_x = problem.model.n_x
     saturation_bounds(cfg, problem)
-    if "replan" in ev.controllers and cfg.identify.performance_outputs is None:
-        raise ConfigError("evaluate.controllers: replan replans from an estimate of the whole field, which "
-                          "needs identify.performance_outputs (e.g. {kind: pod, modes: 10}); set it or drop replan")
+    for name in ev.controllers:
+        for need, why in CONTROLLERS[name].needs.items():
+            key, example, present = _ROM_FEATURE_KEYS[need]
+            if not present(cfg):
+                raise ConfigError(f"evaluate.controllers: {name} {why}, which needs {key} ({example}); "
+                                  f"set it or drop {name}")
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     for name in ev.controllers:
         if CONTROLLERS[name].full_order and n_x > ev.oracle_max_states:
@@ -91,13 +104,13 @@ def _compute(ctx: StageContext) -> StageResult:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
     ev, cost = cfg.evaluate, problem.cost
     N = cfg.horizon.steps
-    n_x, n_u, n_y = model.n_x, model.n_u, model.n_y
+    n_x = model.n_x
     nominal, rom, gains = ctx.read("nominal"), ctx.read("rom"), ctx.read("gains")
-    r = np.shape(rom["A"])[1]
-    expect_shapes(nominal, {"u": (N, n_u), "x": (N + 1, n_x), "y": (N + 1, n_y)}, "the config and the model")
-    expect_shapes(rom, {"A": (N, r, r), "B": (N, r, n_u), "C": (N + 1, n_y, r)}, "the config and the model")
-    expect_shapes(gains, {"L": (N, n_u, r), "K": (N + 1, r, n_y)}, "rom.h5 and the model")
-    x_nom, u_nom, y_nom = (np.asarray(nominal[k], float) for k in ("x", "u", "y"))
+    nom = nominal_from(nominal, problem, states=True)
+    linear = rom_from(rom, problem)
+    designed = gains_from(gains, linear)
+    noise = noise_of(problem)
+    x_nom = nom.x
     # Per run the batch holds a few state-sized arrays; the budget bounds their total.
     batch = batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     bounds = saturation_bounds(cfg, problem)
@@ -106,27 +119,23 @@ def _compute(ctx: StageContext) -> StageResult:
     seconds: dict[str, float] = {}
     timing: dict[str, float] = {}
     shared = ControllerInputs(
-        model=model, x_nom=x_nom, u_nom=u_nom, y_nom=y_nom,
-        rom={k: np.asarray(rom[k], float) for k in ("A", "B", "C", "C_z", "pod_basis") if k in rom.arrays},
-        gains={k: np.asarray(gains[k], float) for k in ("L", "K", "S", "P", "Q") if k in gains.arrays},
-        state_weights=cost.weights, R=problem.R, W=problem.W, V=problem.V, initial_var=problem.initial_var,
-        bounds=bounds, cost=cost, settings=ev, spread=ctx.executor.spread(),
+        model=model, nominal=nom, rom=linear, gains=designed, noise=noise, cost=cost, R=problem.R,
+        bounds=bounds, settings=ev, spread=ctx.executor.spread(),
     )
+    plan = RunPlan(ev.runs, ev.seed, batch, bounds)
     for name in ev.controllers:
         spec = CONTROLLERS[name]
         t_build = time.perf_counter()
         build_task = ctx.progress.task(spec.build_task, N + 1) if spec.build_task else None
         inputs = shared if build_task is None else replace(shared, progress=lambda done, total: build_task.update(done))
-        with naming(_KEYS, what=name):
+        with naming({**_KEYS, "R": control_weight_key(cfg)}, what=name):
             controller, build_steps = spec.build(inputs)
         if build_task is not None:
             build_task.close()
             timing[spec.build_task] = time.perf_counter() - t_build
         t_run = time.perf_counter()
         task = ctx.progress.task(name, ev.runs)
-        st = simulate(model, controller, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, problem.initial_std,
-                      problem.W_sqrt, problem.V_sqrt, batch, progress=task.update, bounds=bounds,
-                      executor=ctx.executor)
+        st = simulate(model, controller, nom, cost, noise, plan, progress=task.update, executor=ctx.executor)
         task.close()
         st.model_steps += build_steps
         stats[name] = st
@@ -202,5 +211,3 @@ def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: boo
     summary.json, report.md and figures/."""
     return run_stage("evaluate", cfg, run_dir, progress, force, check, _compute, problem, executor)
 
-
-run_evaluate = run
