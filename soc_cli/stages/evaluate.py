@@ -12,15 +12,15 @@ import numpy as np
 
 from ..artifacts import write_artifact, write_text_atomic
 from ..config import Config
-from ..errors import ConfigError
+from ..errors import ConfigError, ModelError, NumericalError
 from ..executors import Executor
 from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
-from ..numerics.simulation.montecarlo import MonteCarloStats, simulate
+from ..numerics.simulation.montecarlo import COST_PARTS, MonteCarloStats, simulate
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
 from .problem import Problem
 
-__all__ = ["run_evaluate", "run", "check", "summary_dict"]
+__all__ = ["run_evaluate", "run", "check", "summary_dict", "strict_json", "nominal_notes"]
 
 # The config keys behind what a controller's build names in its errors (the oracle's Riccati
 # recursions: its Q is the cost's state term, its R the design's, its P_0 the initial spread).
@@ -30,9 +30,42 @@ _KEYS = {
 }
 
 
+def strict_json(value):
+    """``value`` with every non-finite float replaced by None (JSON has no Infinity or NaN), numpy
+    scalars and arrays made plain; dicts, lists and tuples walked."""
+    if isinstance(value, dict):
+        return {str(k): strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return strict_json(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
+def nominal_notes(nominal) -> tuple[list[str], dict | None]:
+    """The warnings optimize recorded in nominal.h5 and its check of the nominal against the band
+    (both absent from a nominal.h5 written before them: ``[]`` and None)."""
+    def _load(key, kind):
+        try:
+            value = json.loads(nominal.attrs.get(key, "null"))
+        except (TypeError, ValueError):
+            return None
+        return value if isinstance(value, kind) else None
+
+    warnings = [str(w) for w in (_load("warnings", list) or [])]
+    return warnings, _load("nominal_check", dict)
+
+
 def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: dict[str, float],
-                 seconds: dict[str, float], saturate: bool) -> dict:
-    """The machine-readable headline metrics (DESIGN.md "summary.json")."""
+                 seconds: dict[str, float], saturate: bool, nominal=None) -> dict:
+    """The machine-readable headline metrics (DESIGN.md "summary.json"): strict JSON, a value
+    that is undefined (a timing never measured) is null."""
     controllers = {}
     for name, st in stats.items():
         controllers[name] = {
@@ -43,9 +76,11 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
             "saturated_fraction": st.saturated_fraction,
             "seconds": float(seconds[name]),
         }
+        if st.cost_parts_mean is not None:
+            controllers[name]["cost_parts"] = st.cost_parts_mean
         summarize = CONTROLLERS[name].summarize
         controllers[name].update(summarize(st.extras, st.cost.size) if summarize is not None else st.extras)
-    return {
+    out = {
         "controllers": controllers,
         "rom": {"order": int(np.max(rom["order"])), "markov_rel_error": float(rom.attrs["markov_rel_error"])},
         "runs": cfg.evaluate.runs,
@@ -53,6 +88,17 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
         "saturate": saturate,
         "timing_s": timing,
     }
+    if nominal is not None:
+        warnings, check = nominal_notes(nominal)
+        miss = check if check is not None and (check.get("miss") or 0) > 0 else None
+        out["warnings"] = [f"optimize: {w}" for w in warnings]
+        out["nominal_misses_band"] = None if miss is None else {
+            k: miss.get(k) for k in ("band", "max_deviation", "miss", "at_time", "at_state", "hold_state_share",
+                                     "hold_control_share", "control_weight", "suggested_control_weight",
+                                     "inputs_at_bounds")}
+        if check is not None:
+            out["nominal_cost_parts"] = check.get("cost_parts")
+    return strict_json(out)
 
 
 def saturation_bounds(cfg: Config, problem: Problem) -> tuple[np.ndarray | None, np.ndarray | None] | None:
@@ -124,9 +170,15 @@ def _compute(ctx: StageContext) -> StageResult:
             timing[spec.build_task] = time.perf_counter() - t_build
         t_run = time.perf_counter()
         task = ctx.progress.task(name, ev.runs)
-        st = simulate(model, controller, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, problem.initial_std,
-                      problem.W_sqrt, problem.V_sqrt, batch, progress=task.update, bounds=bounds,
-                      executor=ctx.executor)
+        try:
+            st = simulate(model, controller, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, problem.initial_std,
+                          problem.W_sqrt, problem.V_sqrt, batch, progress=task.update, bounds=bounds,
+                          executor=ctx.executor)
+        except (NumericalError, ModelError) as err:
+            # a diverged run stops the stage (nothing is written): its cost, and every mean over
+            # runs that includes it, is not a number; the message names the controller
+            task.close()
+            raise type(err)(f"evaluate: controller {name}: {err}") from None
         task.close()
         st.model_steps += build_steps
         stats[name] = st
@@ -146,8 +198,12 @@ def _compute(ctx: StageContext) -> StageResult:
             "cost": (st.cost, "run"),
             "saturated": (st.saturated / ev.runs, "time,input"),
         }
+        if st.cost_parts is not None:
+            group["cost_parts"] = (st.cost_parts, "run,part")
         if st.in_band is not None:
             group["in_band"] = (st.in_band, "run")
+        if st.in_band_count is not None:
+            group["in_band_share"] = (st.in_band_count / ev.runs, "time")
         datasets[name] = group
     t_grid = np.arange(N + 1) * model.dt
     coords = model.coords if model.coords is not None else np.arange(n_x, dtype=float)
@@ -161,12 +217,13 @@ def _compute(ctx: StageContext) -> StageResult:
         "evaluate": float(wall),
         **timing,
     }
-    summary = summary_dict(cfg, stats, rom, timing, seconds, bounds is not None)
+    summary = summary_dict(cfg, stats, rom, timing, seconds, bounds is not None, nominal)
     attrs = {
         "runs": ev.runs, "controllers": json.dumps(list(ev.controllers)), "saturate": bounds is not None,
         "controller_labels": json.dumps({name: CONTROLLERS[name].label for name in ev.controllers}),
         "model_steps": int(sum(st.model_steps for st in stats.values())), "wall_time_s": float(wall),
-        "summary_json": json.dumps(summary),
+        "summary_json": json.dumps(summary, allow_nan=False),
+        "cost_parts": json.dumps(list(COST_PARTS)),
         "band": float("nan") if cost.band is None else cost.band,
         "hold_start": float(t_grid[np.argmax(cost.hold)]) if cost.hold.any() else float("nan"),
         "dt": model.dt,
@@ -181,7 +238,7 @@ def _compute(ctx: StageContext) -> StageResult:
         "cost_resolved": json.dumps(problem.cost_settings),
     }
     path = write_artifact(ctx.path, "evaluation", datasets, attrs, ctx.provenance(ev.seed))
-    write_text_atomic(ctx.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(ctx.run_dir / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     if ev.figures:
         from ..report.render import render_report
 
@@ -193,6 +250,10 @@ def _compute(ctx: StageContext) -> StageResult:
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
                      f"in band {band}, rms error {m['rms_error']:.3g}"
                      + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else ""))
+    miss = summary.get("nominal_misses_band")
+    if miss is not None:
+        lines.append(f"  warning: the planned nominal misses the band ± {miss['band']:.3g} over the hold by up to "
+                     f"{miss['miss']:.3g} (optimize's warning; summary.json nominal_misses_band)")
     return StageResult(path, "\n".join(lines), wall)
 
 

@@ -12,6 +12,7 @@ from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
+from ..numerics.cost import TaskCost
 from ..numerics.planning import enkf
 from ..numerics.planning.belief import BeliefProblem, belief_state_cost
 from ..numerics.planning.optimize import (MEMORY_BUDGET, OBJECTIVES, OPTIMIZERS, KnotBasis, Settings, n_parameters,
@@ -20,7 +21,7 @@ from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .problem import Problem
 
-__all__ = ["run_optimize", "run", "check", "plan", "ensemble_noise"]
+__all__ = ["run_optimize", "run", "check", "plan", "ensemble_noise", "nominal_check", "COST_PARTS"]
 
 # The config keys behind the quantities the EnKF and the optimizers name in their errors.
 _KEYS = {"V": "noise.measurement_cov", "W": "noise.process_cov"}
@@ -76,6 +77,126 @@ def ensemble_noise(cfg: Config, problem: Problem) -> enkf.EnsembleNoise:
                            problem.W_sqrt, problem.V_sqrt)
 
 
+# The realized task cost split four ways (the nominal's here, every Monte Carlo run's in evaluate):
+# the state term at t_k and the control term of u_k, each before and within the hold window
+# (u_k counts as in the hold when t_k is; it acts over [t_k, t_{k+1})).
+COST_PARTS = ("state_transient", "state_hold", "control_transient", "control_hold")
+# The deviation the suggested control weight aims the nominal at, as a share of the band: the
+# nominal alone uses this much of the band, the rest is left to the noise and the feedback.
+_AIM = 0.25
+
+
+def nominal_check(cost: TaskCost, x: np.ndarray, u: np.ndarray, dt: float) -> dict:
+    """How the planned (noise-free) nominal meets the task over the hold window.
+
+    Parameters
+    ----------
+    cost : TaskCost
+    x : (N+1, n_x) noise-free nominal state; ``u (N, n_u)`` its control
+    dt : float, seconds per step
+
+    Returns
+    -------
+    dict (JSON-able)
+        ``cost_parts``: the four parts of the task cost on the nominal (:data:`COST_PARTS`);
+        ``hold_state_share`` / ``hold_control_share``: the state and control terms' shares of
+        the nominal's cost over the hold window (None when that cost is 0); with a band,
+        ``max_deviation`` (max over the hold and the states of ``|x - target|``), where it
+        occurs (``at_time``, ``at_state``), ``band`` and ``miss`` (``max_deviation - band``,
+        positive when the nominal misses the band); ``inputs_at_bounds``: the share of the
+        hold's commands on a control bound (None without bounds); ``suggested_control_weight``
+        where the nominal misses: the weight that would bring the deviation to a quarter of
+        the band if the miss were the control weight's price (see Notes).
+
+    Notes
+    -----
+    In a scalar model ``x = g u`` aiming at a distance ``D``, the optimum of ``(D - g u)^2 +
+    c u^2`` falls short of ``D`` by the share ``a = c / (g^2 + c)``, which is also the state
+    term's share of the cost. A weight ``c'`` giving the shortfall ``rho a`` (``rho`` the wanted
+    deviation over the one found) is ``c' = c (1 - a) rho / (1 - a rho)``. Rows are visited one
+    step at a time (no ``(N+1) x n_x`` temporaries).
+    """
+    N = u.shape[0]
+    hold = cost.hold
+    parts = dict.fromkeys(COST_PARTS, 0.0)
+    worst, worst_k, worst_i = -1.0, -1, -1
+    for k in range(N):
+        c = float(cost.control_term(u[k:k + 1])[0])
+        s = float(cost.state_term(k + 1, x[k + 1:k + 2])[0])
+        parts["control_hold" if hold[k] else "control_transient"] += c
+        parts["state_hold" if hold[k + 1] else "state_transient"] += s
+    if cost.band is not None:
+        for k in np.flatnonzero(hold[1:]) + 1:     # as evaluate's band test: x_0 is given, not planned
+            dev = np.abs(x[k] - cost.target)
+            i = int(np.argmax(dev))
+            if dev[i] > worst:
+                worst, worst_k, worst_i = float(dev[i]), int(k), i
+    total_hold = parts["state_hold"] + parts["control_hold"]
+    out: dict = {
+        "cost_parts": parts,
+        "hold_state_share": parts["state_hold"] / total_hold if total_hold > 0 else None,
+        "hold_control_share": parts["control_hold"] / total_hold if total_hold > 0 else None,
+        "control_weight": _scalar(cost.control_weight),
+    }
+    bounded = cost.u_lower is not None or cost.u_upper is not None
+    steps = np.flatnonzero(hold[:N])
+    if bounded and steps.size:
+        lo = -np.inf if cost.u_lower is None else cost.u_lower
+        hi = np.inf if cost.u_upper is None else cost.u_upper
+        tol = 1e-9 * np.maximum(1.0, np.abs(u[steps]))
+        on = (u[steps] <= lo + tol) | (u[steps] >= hi - tol)
+        out["inputs_at_bounds"] = float(on.mean())
+    else:
+        out["inputs_at_bounds"] = None
+    if cost.band is None or worst_k < 0:
+        return out
+    out.update(band=cost.band, max_deviation=worst, at_time=float(worst_k * dt), at_state=worst_i,
+               miss=worst - cost.band)
+    weight = out["control_weight"]
+    if worst > cost.band and out["hold_state_share"] is not None and weight is not None and weight > 0:
+        a = min(max(out["hold_state_share"], 1e-12), 1.0 - 1e-12)
+        rho = _AIM * cost.band / worst
+        out["suggested_control_weight"] = float(weight * (1.0 - a) * rho / (1.0 - a * rho))
+    return out
+
+
+def _scalar(weight) -> float | None:
+    """A control weight as one number (a scalar, or a list or matrix that is a multiple of the
+    identity), else None."""
+    arr = np.asarray(weight, float)
+    if arr.ndim == 0:
+        return float(arr)
+    flat = np.diag(arr) if arr.ndim == 2 and np.count_nonzero(arr - np.diag(np.diag(arr))) == 0 else arr
+    return float(flat.ravel()[0]) if flat.ndim == 1 and np.all(flat == flat.ravel()[0]) else None
+
+
+def miss_warning(check: dict) -> str | None:
+    """The one-line warning when the nominal misses the band over the hold (None when it does
+    not, or when the task has no band)."""
+    miss = check.get("miss")
+    if miss is None or miss <= 0:
+        return None
+    state, control = check["hold_state_share"], check["hold_control_share"]
+    text = (f"the planned nominal misses the band ± {check['band']:.3g} over the hold window by up to "
+            f"{miss:.3g} (max |x - target| = {check['max_deviation']:.3g} at t = {check['at_time']:g} s, "
+            f"state {check['at_state']})")
+    if state is None:
+        return text
+    weight = "as set" if check["control_weight"] is None else f"= {check['control_weight']:.3g}"
+    text += f"; over the hold the state term is {state:.0%} of the nominal's cost and the control term {control:.0%}"
+    if control >= state:
+        text += f": the control weight dominates (cost.control_weight {weight})"
+    else:
+        text += f": the state term dominates (cost.control_weight {weight})"
+    at_bounds = check.get("inputs_at_bounds")
+    if at_bounds:
+        text += f"; {at_bounds:.0%} of the hold's commands sit on a control bound (a smaller weight cannot move those)"
+    suggested = check.get("suggested_control_weight")
+    if suggested is not None:
+        text += f"; try cost.control_weight: {float(f'{suggested:.1g}'):g} (an estimate from the shares and the miss)"
+    return text
+
+
 def _compute(ctx: StageContext) -> StageResult:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
     opt, cost = cfg.optimize, problem.cost
@@ -90,13 +211,17 @@ def _compute(ctx: StageContext) -> StageResult:
     obj = OBJECTIVES[spec.objective].from_belief(belief, p.basis, opt.fd_step)
     z0 = cost.clip(np.broadcast_to(p.u_init, (p.basis.knots.size, model.n_u)).copy())
 
-    task = ctx.progress.task("optimize", opt.max_iter)
+    # a line per iteration off a terminal (iterations are few and slow; each shows its cost)
+    task = ctx.progress.task("optimize", opt.max_iter, each=True)
 
     def report(it: int, J: float, gnorm: float) -> None:
         task.update(it, f"cost {J:.6g}" + ("" if not np.isfinite(gnorm) else f" |grad| {gnorm:.3g}"))
 
     with naming(_KEYS):
         result = spec.run(obj, z0, Settings(opt.max_iter, opt.tol, opt.step_size), report)
+    # the last accepted iterate (a method may stop without reporting it), and how it stopped
+    task.update(result.iterations, f"cost {result.cost:.6g}, "
+                + ("converged" if result.converged else result.message))
     task.close()
     if not np.isfinite(result.cost):
         raise NumericalError(
@@ -120,6 +245,10 @@ def _compute(ctx: StageContext) -> StageResult:
         "steps_history": (result.steps_history, "iteration"),
         "knots": (p.basis.knots, "knot"),
     }
+    check = nominal_check(cost, final.x, U, model.dt)
+    warnings = [w for w in (miss_warning(check),) if w is not None]
+    for w in warnings:
+        ctx.progress.note(f"soc optimize: warning: {w}")
     seconds = ctx.seconds()
     attrs = {
         "cost": float(final.cost[0]),
@@ -133,6 +262,8 @@ def _compute(ctx: StageContext) -> StageResult:
         "wall_time_s": float(seconds),
         "dt": model.dt,
         "cost_resolved": json.dumps(problem.cost_settings),
+        "nominal_check": json.dumps(check, allow_nan=False),
+        "warnings": json.dumps(warnings),
     }
     path = write_artifact(ctx.path, "nominal", datasets, attrs, ctx.provenance(opt.seed))
     summary = (
@@ -140,6 +271,12 @@ def _compute(ctx: StageContext) -> StageResult:
         f"({'converged' if result.converged else result.message}), cost {result.cost_history[0]:.6g} -> "
         f"{final.cost[0]:.6g}, {model_steps:,} model steps, {seconds:.1f} s -> {path}"
     )
+    if check["hold_state_share"] is not None:
+        summary += (f"\n  nominal over the hold: state term {check['hold_state_share']:.0%}, control term "
+                    f"{check['hold_control_share']:.0%} of its cost"
+                    + ("" if check.get("miss") is None else
+                       f"; max |x - target| {check['max_deviation']:.3g} against the band ± {check['band']:.3g}"
+                       + (" (MISSES the band)" if check["miss"] > 0 else "")))
     return StageResult(path, summary, seconds)
 
 

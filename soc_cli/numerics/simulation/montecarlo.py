@@ -28,10 +28,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ...errors import NumericalError
 from ..cost import bound_arrays
 from ..control.lqg import TILE
 
-__all__ = ["RunNoise", "MonteCarloStats", "MonteCarloCase", "simulate", "merge_reports", "BLOCK"]
+__all__ = ["RunNoise", "MonteCarloStats", "MonteCarloCase", "simulate", "merge_reports", "BLOCK", "COST_PARTS"]
+
+# The columns of MonteCarloStats.cost_parts: each run's realized cost split into the state term
+# (at t_k, k >= 1) and the control term (of u_k), before and within the hold window; u_k counts
+# as in the hold when t_k is. Their sum is the run's cost up to rounding.
+COST_PARTS = ("state_transient", "state_hold", "control_transient", "control_hold")
 
 BLOCK = 50  # runs per statistics block (batch sizes are rounded to a multiple of it)
 assert BLOCK % TILE == 0, "batches must keep every run's position within the LQG's BLAS tiles"
@@ -79,6 +85,9 @@ class MonteCarloStats:
     saturated : (N, n_u) int, the runs whose command was clipped, per step and input
     model_steps : int
     extras : dict, what the controller reports about itself (``Controller.report()``, if any)
+    cost_parts : (runs, 4) or None, each run's cost split as :data:`COST_PARTS`
+    in_band_count : (N+1,) int or None, per step the runs whose every state is within
+        ``target +/- band`` (None without a band); the transient steps too
     """
 
     cost: np.ndarray
@@ -92,6 +101,15 @@ class MonteCarloStats:
     saturated: np.ndarray
     model_steps: int = 0
     extras: dict = field(default_factory=dict)
+    cost_parts: np.ndarray | None = None
+    in_band_count: np.ndarray | None = None
+
+    @property
+    def cost_parts_mean(self) -> dict[str, float] | None:
+        """The mean over runs of each part of the cost (:data:`COST_PARTS`)."""
+        if self.cost_parts is None:
+            return None
+        return {name: float(v) for name, v in zip(COST_PARTS, self.cost_parts.mean(axis=0))}
 
     @property
     def rms_error(self) -> float:
@@ -176,6 +194,44 @@ class _Chunk:
     report: dict
     errors: _BlockSums | None = None
     controls: _BlockSums | None = None
+    parts: np.ndarray | None = None          # (runs, 4), COST_PARTS
+    band_count: np.ndarray | None = None     # (N+1,) int
+
+
+class _Watch:
+    """The first non-finite value of a batch, named by run and step (a NumericalError)."""
+
+    def __init__(self, start: int, runs: int, dt: float | None) -> None:
+        self.start, self.runs, self.dt = start, runs, dt
+
+    def _at(self, r: int, k: int) -> str:
+        t = "" if self.dt is None else f", t = {k * self.dt:g} s"
+        return f"run {self.start + r} (of runs 0-{self.runs - 1}) at step k = {k}{t}"
+
+    def command(self, u: np.ndarray, k: int) -> None:
+        bad = ~np.isfinite(u).all(axis=1)
+        if bad.any():
+            r = int(np.argmax(bad))
+            raise NumericalError(f"{self._at(r, k)}: the controller's command is not finite "
+                                 "(its gains or its estimate blew up)")
+
+    def step(self, model, x: np.ndarray, u: np.ndarray, k: int, err: Exception) -> None:
+        """After ``model.step`` refused a batch: find its first run that fails alone (re-stepped
+        row by row, only on this failure path) and name it."""
+        for r in range(x.shape[0]):
+            try:
+                model.step(x[r:r + 1], u[r:r + 1], k)
+            except NumericalError:
+                raise NumericalError(f"{self._at(r, k + 1)}: {err}") from None
+        raise err
+
+    def cost(self, J: np.ndarray, x: np.ndarray, k: int) -> None:
+        if not np.isfinite(J).all():
+            r = int(np.argmax(~np.isfinite(J)))
+            size = float(np.max(np.abs(x[r]))) if np.isfinite(x[r]).all() else float("inf")
+            raise NumericalError(
+                f"{self._at(r, k)}: the realized cost is not finite (the state reached |x| = {size:.3g}): "
+                "the run diverged; try control bounds, smaller noise, or drop this controller")
 
 
 def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.ndarray, cost, runs: int,
@@ -237,7 +293,9 @@ def simulate(model, controller, x_nom: np.ndarray, u_nom: np.ndarray, y_nom: np.
     mean, std = _mean_std(errors.total, errors.squares, runs)
     u_mean, u_std = _mean_std(controls.total, controls.squares, runs)
     return MonteCarloStats(cost_all, band_all, mean, std, float(errors.squares.sum()), chunks[0].first, u_mean,
-                           u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras)
+                           u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras,
+                           cost_parts=np.concatenate([c.parts for c in chunks]),
+                           in_band_count=None if cost.band is None else sum(c.band_count for c in chunks))
 
 
 def merge_reports(reports: list[dict]) -> dict:
@@ -283,6 +341,9 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
     clip = case.bounds is not None and any(b is not None for b in case.bounds)
     lower, upper = bound_arrays(case.bounds, n_u)
     steps = 0
+    parts_all = np.empty((hi - lo, len(COST_PARTS)))
+    band_count = np.zeros(N + 1, dtype=np.int64) if cost.band is not None else None
+    dt = getattr(model, "dt", None)
     for start in range(lo, hi, case.batch):
         stop = min(hi, start + case.batch)
         R = stop - start
@@ -291,7 +352,11 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         x = x_nom[0] + noise.x0
         controller.reset(R)
         J = np.zeros(R)
+        parts = np.zeros((R, len(COST_PARTS)))
+        watch = _Watch(start, case.runs, dt)
         inside = np.ones(R, dtype=bool)
+        if band_count is not None:
+            band_count[0] += int(np.all(np.abs(x - cost.target) <= cost.band, axis=1).sum())
         e = x - x_nom[0]
         errors.add(0, e, block)
         if start == 0:
@@ -310,24 +375,39 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                     # on whether another run of its batch hit a bound
                     du = np.where(hit, applied - u_nom[k], du)
                     u = applied
-            x = model.step(x, u + noise.w[k], k)
+            pushed = u + noise.w[k]
+            watch.command(pushed, k)
+            try:
+                x_next = model.step(x, pushed, k)
+            except NumericalError as err:
+                watch.step(model, x, pushed, k, err)
+            x = x_next
             steps += R
             y = model.observe(x) + noise.v[k + 1]
             controller.update(k, du, y - y_nom[k + 1])
-            J += cost.control_term(u) + cost.state_term(k + 1, x)
-            if band_all is not None and cost.hold[k + 1]:
-                inside &= np.all(np.abs(x - cost.target) <= cost.band, axis=1)
+            with np.errstate(over="ignore", invalid="ignore"):     # a diverged run is named just below
+                control, state = cost.control_term(u), cost.state_term(k + 1, x)
+                J += control + state
+            watch.cost(J, x, k + 1)
+            parts[:, 3 if cost.hold[k] else 2] += control
+            parts[:, 1 if cost.hold[k + 1] else 0] += state
+            if band_count is not None:
+                ok = np.all(np.abs(x - cost.target) <= cost.band, axis=1)
+                band_count[k + 1] += int(ok.sum())
+                if cost.hold[k + 1]:
+                    inside &= ok
             e = x - x_nom[k + 1]
             errors.add(k + 1, e, block)
             controls.add(k, u, block)
             if start == 0:
                 first[k + 1] = e[0]
         cost_all[start - lo:stop - lo] = J
+        parts_all[start - lo:stop - lo] = parts
         if band_all is not None:
             band_all[start - lo:stop - lo] = inside
         if progress is not None:
             progress(stop)
-    return _Chunk(cost_all, band_all, first, saturated, steps, {})
+    return _Chunk(cost_all, band_all, first, saturated, steps, {}, parts=parts_all, band_count=band_count)
 
 
 def _mean_std(total: np.ndarray, squares: np.ndarray, runs: int) -> tuple[np.ndarray, np.ndarray]:
