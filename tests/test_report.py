@@ -24,7 +24,10 @@ N, N_X, N_U, N_Y, R, RUNS, DT = 12, 8, 2, 2, 3, 20, 0.5
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # The figures of a 1-D run, in the report's order (their file names are users' links).
 FIGURES = ["nominal_belief", "nominal_control", "markov_comparison", "mean_vs_nominal", "error_at_0.4L",
-           "error_at_0.9L", "hankel_singular_values", "in_band_fraction"]
+           "error_at_0.9L", "applied_control", "hankel_singular_values", "in_band_fraction"]
+# The figures of a 2-D model (on a grid or scattered): maps, and the error at the worst point.
+FIELD_FIGURES = ["field_nominal", "nominal_control", "markov_comparison", "field_mean", "field_std", "error_at_worst",
+                 "field_worst_deviation", "applied_control", "hankel_singular_values", "in_band_fraction"]
 STAGES = {"optimize": 1.2345, "identify": 0.0567, "design": 0.00891, "evaluate": 3.21}
 CONFIG_YAML = """\
 model:
@@ -62,7 +65,7 @@ def _ltv(rng):
 
 
 def _write_run(run_dir, *, band=True, controllers=("closed_loop", "open_loop", "oracle"), metric_scale=1.0,
-               grid=None, attrs=None, extra_metrics=None, timing=None):
+               grid=None, attrs=None, extra_metrics=None, timing=None, scattered=False, summary_extra=None):
     """A synthetic run directory. ``grid=(rows, cols)``: a 2-D model whose state i = row * cols + col
     sits at (x, y) = (0.1 col, 0.2 row) and varies along both axes; ``attrs``: extra (new) root
     attributes of evaluation.h5; ``extra_metrics``: controller -> more summary.json entries."""
@@ -78,6 +81,10 @@ def _write_run(run_dir, *, band=True, controllers=("closed_loop", "open_loop", "
         row, col = np.divmod(np.arange(n_x), grid[1])
         coords = np.stack([0.1 * col, 0.2 * row], axis=1)
         shape = 10.0 * row + col
+        if scattered:     # the same nodes jittered and shuffled: no grid to reshape onto
+            order = np.random.default_rng(5).permutation(n_x)
+            coords = (coords + 0.02 * np.random.default_rng(6).standard_normal(coords.shape))[order]
+            shape = shape[order]
     x = 100.0 + 50.0 * (1 - np.exp(-t[:, None] / 2.0)) * np.ones(n_x) + shape
     u = np.abs(rng.standard_normal((N, N_U)))
     y = x[:, [2, 6]]
@@ -111,7 +118,7 @@ def _write_run(run_dir, *, band=True, controllers=("closed_loop", "open_loop", "
 
     summary = {
         "controllers": {}, "rom": {"order": R, "markov_rel_error": 1.5e-15}, "runs": RUNS, "seed": 3,
-        "timing_s": dict(timing or STAGES),
+        "timing_s": dict(timing or STAGES), **(summary_extra or {}),
     }
     datasets = {"time": (t, "time"), "target": (np.full(n_x, 150.0), "state"),
                 "coords": (coords, "state" if coords.ndim == 1 else "state,dim")}
@@ -141,7 +148,7 @@ def _write_run(run_dir, *, band=True, controllers=("closed_loop", "open_loop", "
         "output_names": json.dumps(["sensor A", "sensor B"]), "model_label": "toy", "runs": RUNS,
         "controllers": json.dumps(list(controllers)), "summary_json": json.dumps(summary),
         "model_steps": 4321, "wall_time_s": STAGES["evaluate"],
-        **({} if grid is None else {"grid_shape": json.dumps(list(grid))}), **(attrs or {}),
+        **({} if grid is None or scattered else {"grid_shape": json.dumps(list(grid))}), **(attrs or {}),
     }, prov)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return run_dir
@@ -368,9 +375,8 @@ def field_run(tmp_path_factory):
 
 def test_a_plate_gets_field_maps_instead_of_profiles(field_run):
     run_dir, written = field_run
-    shown = [name for name in BUILDERS if name not in ("nominal_belief", "mean_vs_nominal")]
+    shown = FIELD_FIGURES
     assert [p.stem for p in written[:-1]] == shown
-    assert {"field_nominal", "field_mean", "field_std"} <= set(shown)
     for path in written[:-1]:
         assert path.read_bytes()[:8] == PNG_MAGIC, path
     inlined = _inlined(run_dir)
@@ -382,7 +388,8 @@ def test_rerender_overwrites_cleanly(field_run, reduced_run):
     """The plate's run evaluated again on a rod, with other numbers and without the oracle: the
     report follows, and the figures the run cannot show any more are removed."""
     run_dir, written = reduced_run
-    assert {p.stem for p in field_run[1]} - {p.stem for p in written} == {"field_nominal", "field_mean", "field_std"}
+    assert {p.stem for p in field_run[1]} - {p.stem for p in written} == {
+        "field_nominal", "field_mean", "field_std", "field_worst_deviation", "error_at_worst"}
     assert not list((run_dir / "figures").glob("field_*"))
     text = _report(run_dir)
     assert "`oracle`" not in text and "246.9 ± 4.57" in text           # 2 x 123.456789
@@ -425,8 +432,8 @@ def test_error_positions_on_a_plate(field_run):
     run = load_run(field_run[0])
     assert error_state(run.coords, 0.4) == 1 * 4 + 2
     assert error_state(run.coords, 0.9) == 2 * 4 + 3
-    fig, _ = BUILDERS["error_at_0.4L"](run)
-    assert "(x, y) = (0.2, 0.2) m" in fig.axes[0].get_title()
+    # on a plate the fractions of a diagonal mean nothing: no (e)-(f), the worst point instead
+    assert BUILDERS["error_at_0.4L"](run) is None and BUILDERS["error_at_0.9L"](run) is None
 
 
 def _memory_run(rows, cols, steps=2, positions=True):
@@ -527,3 +534,172 @@ def test_inspect_leaves_large_datasets_on_disk(full_run, monkeypatch):
     monkeypatch.setattr(inspect, "LAZY_BYTES", 0)
     text = inspect.describe(run_dir / "nominal.h5", show_config=False)
     assert "not read" in text and "cost history" in text
+
+
+# --- issue 17 §1.9: prose that says only what the numbers say; new figures; scattered nodes ----
+
+def _patch(run_dir, costs=None, metrics=None, summary_extra=None, rom_datasets=None):
+    """Overwrite controllers' per-run costs in evaluation.h5 and their metrics in summary.json."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    with h5py.File(run_dir / "evaluation.h5", "r+") as fh:
+        for name, cost in (costs or {}).items():
+            fh[name]["cost"][...] = cost
+            summary["controllers"][name]["expected_cost"] = float(np.mean(cost))
+            summary["controllers"][name]["cost_std"] = float(np.std(cost, ddof=1))
+    for name, extra in (metrics or {}).items():
+        summary["controllers"][name].update(extra)
+    summary.update(summary_extra or {})
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+    if rom_datasets:
+        with h5py.File(run_dir / "rom.h5", "r+") as fh:
+            for key, value in rom_datasets.items():
+                fh[key] = value
+    render_report(run_dir)
+    return _report(run_dir).split("## Reading the results", 1)[1]
+
+
+def test_a_tiny_but_significant_gap_is_shown_as_such(tmp_path):
+    """ROM-LQG 1e-4 above the oracle in every run: 0.0001% relative, but many standard errors —
+    not "+0.0% (... standard errors)", and with POD outputs not "weighting the sensors"."""
+    run_dir = _write_run(tmp_path)
+    base = 120.0 + np.random.default_rng(1).standard_normal(RUNS)
+    offset = 1e-4 * (1.0 + 0.1 * np.random.default_rng(2).standard_normal(RUNS))
+    reading = _patch(run_dir, costs={"oracle": base, "closed_loop": base + offset},
+                     rom_datasets={"C_z": np.zeros((N + 1, 2, R))})
+    sentence = reading.split("Against the full-order LQG oracle", 1)[1].split(". ", 1)[0]
+    assert "+0.0%" not in reading
+    rel = 100 * offset.mean() / base.mean()
+    assert f"{rel:+.2g}%" in sentence
+    assert "small but measurable price of the reduced model" in sentence
+    assert "sensors" not in sentence                                   # the field is weighed via POD outputs
+
+
+def test_a_sensor_only_rom_names_the_sensor_weighting_and_noise_is_no_difference(tmp_path):
+    run_dir = _write_run(tmp_path)
+    base = 120.0 + np.random.default_rng(1).standard_normal(RUNS)
+    reading = _patch(run_dir, costs={"oracle": base, "closed_loop": base * 1.2})
+    assert "the price of the reduced model and of weighting the sensors instead of the whole state" in reading
+    noise = np.random.default_rng(3).standard_normal(RUNS) * 1e-3
+    reading = _patch(run_dir, costs={"oracle": base, "closed_loop": base + noise - noise.mean() + 1e-6,
+                                     "open_loop": base + noise[::-1] - noise.mean()})
+    assert "no measurable difference" in reading and "price" not in reading
+    assert "does not measurably change the expected cost" in reading and "lowers" not in reading
+    assert "within the noise" in reading
+
+
+@pytest.mark.parametrize("fractions, said, not_said", [
+    ({"closed_loop": 0.0, "open_loop": 0.0, "oracle": 0.0}, "no command reached a bound", "was clipped to them"),
+    ({"closed_loop": 0.125, "open_loop": 0.0, "oracle": 0.0},
+     "was clipped to them before the process noise entered", "no command reached a bound"),
+])
+def test_saturation_prose_follows_the_clipped_share(tmp_path, fractions, said, not_said):
+    run_dir = _write_run(tmp_path)
+    reading = _patch(run_dir, metrics={c: {"saturated_fraction": f} for c, f in fractions.items()},
+                     summary_extra={"saturate": True})
+    assert said in reading and not_said not in reading
+    assert "every applied command" not in reading
+    if fractions["closed_loop"]:
+        assert "ROM-LQG (closed loop) 12.5%" in reading and "open loop 0.0%" not in reading
+
+
+def test_cost_parts_and_warnings_in_the_report(tmp_path):
+    parts = {"state_transient": 10.0, "state_hold": 30.0, "control_transient": 50.0, "control_hold": 10.0}
+    run_dir = _write_run(tmp_path, extra_metrics={"closed_loop": {"cost_parts": parts}},
+                         summary_extra={"warnings": ["optimize: the planned nominal misses the band"],
+                                        "nominal_cost_parts": {k: v / 10 for k, v in parts.items()}})
+    render_report(run_dir)
+    text = _report(run_dir)
+    assert text.split("\n## ")[1].startswith("Warnings\n\n- optimize: the planned nominal misses the band")
+    rows = {r[0]: r[1:] for r in _rows(text, "Where the cost comes from")}
+    assert rows["ROM-LQG (closed loop), `closed_loop`"] == ["10 (10%)", "30 (30%)", "50 (50%)", "10 (10%)", "100"]
+    assert rows["planned nominal (noise-free)"][-1] == "10"
+    assert "open loop, `open_loop`" not in rows             # no parts recorded for it: no row
+
+
+def test_applied_control_against_the_nominal_and_the_bounds(tmp_path):
+    cost = {"u_lower": [0.0, -1.0], "u_upper": 20.0}
+    run_dir = _write_run(tmp_path, attrs={"cost_resolved": json.dumps(cost)})
+    run = load_run(run_dir)
+    fig, caption = BUILDERS["applied_control"](run)
+    axes = [ax for ax in fig.axes if ax.get_title()]
+    assert [ax.get_title() for ax in axes] == ["heater A", "heater B"]
+    ev = read_artifact(run_dir / "evaluation.h5", "evaluation").data
+    u_nom = read_artifact(run_dir / "nominal.h5", "nominal")["u"]
+    for j, ax in enumerate(axes):
+        steps = {p.get_label(): p for p in ax.patches}
+        np.testing.assert_array_equal(steps["nominal"].get_data().values, u_nom[:, j])
+        np.testing.assert_array_equal(steps["ROM-LQG (closed loop): mean"].get_data().values,
+                                      ev["closed_loop"]["control_mean"][:, j])
+        band = steps["ROM-LQG (closed loop): ± std"].get_data()
+        np.testing.assert_allclose(band.values, ev["closed_loop"]["control_mean"][:, j] + 0.1)
+        np.testing.assert_allclose(band.baseline, ev["closed_loop"]["control_mean"][:, j] - 0.1)
+        assert "open loop: mean" not in steps                    # its command is the nominal
+        bounds = sorted(line.get_ydata()[0] for line in ax.get_lines() if "bound" in line.get_label())
+        assert bounds == sorted([cost["u_lower"][j], 20.0])
+    assert "control bounds (dashed)" in caption
+
+
+def test_in_band_share_over_time(tmp_path):
+    run_dir = _write_run(tmp_path)
+    assert BUILDERS["in_band_over_time"](load_run(run_dir)) is None      # an older evaluation.h5: no share
+    share = np.linspace(0.0, 1.0, N + 1)
+    with h5py.File(run_dir / "evaluation.h5", "r+") as fh:
+        fh["closed_loop"]["in_band_share"] = share
+    fig, _ = BUILDERS["in_band_over_time"](load_run(run_dir))
+    (line,) = [line for line in fig.axes[0].get_lines() if line.get_label() == "ROM-LQG (closed loop)"]
+    np.testing.assert_allclose(line.get_ydata(), 100 * share)
+    np.testing.assert_allclose(line.get_xdata(), np.arange(N + 1) * DT)
+
+
+def _worst_by_hand(run_dir, group):
+    """max over the hold (t >= 3 s, k >= 1) of |mean - target| + 2 std, per state, from the files."""
+    ev = read_artifact(run_dir / "evaluation.h5", "evaluation").data
+    hold = np.arange(N + 1) * DT >= 3.0
+    g = ev[group]
+    return (np.abs(g["state_mean"][hold] - 150.0) + 2 * g["state_std"][hold]).max(axis=0)
+
+
+def test_worst_point_and_worst_deviation_map_on_a_plate(field_run):
+    run_dir, _ = field_run
+    run = load_run(run_dir)
+    worst = _worst_by_hand(run_dir, "closed_loop")
+    i = int(np.argmax(worst))
+    fig, caption = BUILDERS["error_at_worst"](run)
+    assert run.position(i) in fig.axes[0].get_title()
+    ev = read_artifact(run_dir / "evaluation.h5", "evaluation").data
+    one = [line for line in fig.axes[0].get_lines() if line.get_label() == "ROM-LQG (closed loop): one run"][0]
+    np.testing.assert_array_equal(one.get_ydata(), ev["closed_loop"]["first_run_error"][:, i])
+    fig, caption = BUILDERS["field_worst_deviation"](run)
+    maps = _maps(fig)
+    np.testing.assert_allclose(maps[1].images[0].get_array(), worst.reshape(GRID))
+    x = read_artifact(run_dir / "nominal.h5", "nominal")["x"]
+    hold = np.arange(N + 1) * DT >= 3.0
+    np.testing.assert_allclose(maps[0].images[0].get_array(), np.abs(x[hold] - 150.0).max(axis=0).reshape(GRID))
+    assert "the band is ± 3" in caption
+
+
+@pytest.fixture(scope="module")
+def scattered_run(tmp_path_factory):
+    """The plate's nodes jittered and shuffled, without grid_shape: an unstructured mesh."""
+    run_dir = _write_run(tmp_path_factory.mktemp("scattered"), grid=GRID, scattered=True)
+    return run_dir, render_report(run_dir)
+
+
+def test_scattered_nodes_get_field_maps_by_triangulation(scattered_run):
+    run_dir, written = scattered_run
+    assert [p.stem for p in written[:-1]] == FIELD_FIGURES
+    run = load_run(run_dir)
+    assert run.is_field and not run.is_grid and run.grid_shape == ()
+    x = read_artifact(run_dir / "nominal.h5", "nominal")["x"]
+    fig, caption = BUILDERS["field_nominal"](run)
+    meshes = [ax for ax in fig.axes if ax.collections and ax.get_title().startswith("t = ")]
+    assert [ax.get_title() for ax in meshes] == ["t = 0 s", "t = 3 s", "t = 6 s"]
+    for ax, k in zip(meshes, (0, 6, 12)):
+        (mesh,) = ax.collections
+        np.testing.assert_array_equal(mesh.get_array(), x[k])          # node values, in node order
+    tri = BUILDERS["field_nominal"].__globals__["triangulation"](run)
+    np.testing.assert_array_equal(np.stack([tri.x, tri.y], axis=1), run.coords)
+    assert "12 scattered nodes" in caption
+    fig, _ = BUILDERS["field_worst_deviation"](run)
+    mesh = [ax for ax in fig.axes if ax.collections and ax.get_title().startswith("ROM-LQG")][0].collections[0]
+    np.testing.assert_allclose(mesh.get_array(), _worst_by_hand(run_dir, "closed_loop"))

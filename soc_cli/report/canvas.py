@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 
 from ..artifacts import write_bytes_atomic
 
-__all__ = ["DPI", "new_figure", "save_png", "stride"]
+__all__ = ["DPI", "new_figure", "new_grid", "save_png", "stride"]
 
 DPI = 110
 
@@ -26,6 +26,19 @@ def new_figure(width: float, height: float, ncols: int = 1, **kw: Any) -> tuple[
     fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     return fig, fig.subplots(1, ncols, **kw)
+
+
+def new_grid(n: int, max_cols: int, width: float, height: float, **kw: Any) -> tuple[Figure, list]:
+    """A constrained-layout figure of ``n`` axes in rows of at most ``max_cols``, each ``width`` x
+    ``height`` inches; the unused axes of the last row are removed. Returns the ``n`` axes."""
+    cols = max(1, min(n, max_cols))
+    rows = math.ceil(n / cols)
+    fig = Figure(figsize=(width * cols + 0.6, height * rows + 0.5), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = list(fig.subplots(rows, cols, squeeze=False, **kw).ravel())
+    for ax in axes[n:]:
+        ax.remove()
+    return fig, axes[:n]
 
 
 def save_png(fig: Figure, path: Path) -> Path:

@@ -16,11 +16,13 @@ attribute              meaning                                     when missing 
 ``controllers``        JSON list, the order controllers are shown  the groups in file order
 ``controller_labels``  JSON dict name -> human label               the name itself
 ``grid_shape``         JSON list of ints, how a state reshapes     none (``[]``)
+``cost_resolved``      JSON dict, the cost in force (bounds)       no bounds drawn
 =====================  ==========================================  =====================================
 
-``coords`` is ``(n_x,)`` for a 1-D model or ``(n_x, d)``; with ``d = 2`` and a two-entry
-``grid_shape`` ``(rows, cols)`` a state vector reshapes in C order (``i = row * cols + col``,
-rows along y, columns along x) and the report draws field maps. A gridded model without
+``coords`` is ``(n_x,)`` for a 1-D model or ``(n_x, d)``; with ``d = 2`` the report draws field
+maps: with a two-entry ``grid_shape`` ``(rows, cols)`` a state vector reshapes in C order
+(``i = row * cols + col``, rows along y, columns along x), without one the nodes are scattered
+and the maps are drawn on their triangulation. A gridded model without
 positions (``coords_unit`` "index", ``coords`` the state indices) is placed at its grid indices.
 """
 
@@ -119,6 +121,8 @@ class Run:
     state_name: str
     state_unit: str                # "" = no unit
     input_name: str
+    u_lower: np.ndarray | None = None     # (n_u,) the task's control bounds (-inf / inf: none)
+    u_upper: np.ndarray | None = None
     n_x: int = field(init=False)
     n_u: int = field(init=False)
     n_y: int = field(init=False)
@@ -180,7 +184,13 @@ class Run:
 
     @property
     def is_field(self) -> bool:
-        """A 2-D model on a grid: the report draws maps instead of profiles along a line."""
+        """A 2-D model: the report draws maps instead of profiles along a line (on its grid, or
+        on a triangulation of scattered nodes)."""
+        return self.dims == 2
+
+    @property
+    def is_grid(self) -> bool:
+        """A 2-D model on a ``(rows, cols)`` grid (maps as images, not triangulations)."""
         return self.dims == 2 and len(self.grid_shape) == 2
 
     def axis_label(self, axis: str) -> str:
@@ -261,6 +271,7 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
     # an older evaluation.h5 without labels: the registry's, for the controllers it knows
     labels = {**{c: CONTROLLERS[c].label for c in listed if c in CONTROLLERS}, **labels}
     band = finite_or_none(a.get("band"))
+    u_lower, u_upper = _bounds(a.get("cost_resolved"), n_u)
     return Run(
         run_dir=run_dir, artifacts=dict(arts), summary=summary, config=config if isinstance(config, dict) else {},
         controllers=controllers, listed=listed, labels=labels, time=time, coords=coords,
@@ -270,8 +281,22 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
         input_names=_names(a.get("input_names"), n_u, "u"), output_names=_names(a.get("output_names"), n_y, "y"),
         model_label=_text(a.get("model_label"), "model"), runs=int(a.get("runs", summary.get("runs", 0))),
         state_name=_text(a.get("state_name"), "state"), state_unit=_text(a.get("state_unit"), ""),
-        input_name=_text(a.get("input_name"), "input"),
+        input_name=_text(a.get("input_name"), "input"), u_lower=u_lower, u_upper=u_upper,
     )
+
+
+def _bounds(value: Any, n_u: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The control bounds in the resolved cost (``cost_resolved`` JSON), each ``(n_u,)`` or None."""
+    cost = _json(value)
+    out = []
+    for key in ("u_lower", "u_upper"):
+        v = cost.get(key) if isinstance(cost, dict) else None
+        try:
+            arr = None if v is None else np.broadcast_to(np.asarray(v, float), (n_u,)).copy()
+        except (TypeError, ValueError):
+            arr = None
+        out.append(arr)
+    return out[0], out[1]
 
 
 def load_run(run_dir: Path) -> Run:

@@ -137,6 +137,54 @@ def _metrics(run: Run) -> list[str]:
     return lines + [""]
 
 
+COST_PARTS = ("state_transient", "state_hold", "control_transient", "control_hold")
+
+
+def _parts_of(run: Run, name: str) -> dict | None:
+    """A controller's mean cost parts: summary.json's, else the means of evaluation.h5's dataset."""
+    parts = run.summary["controllers"][name].get("cost_parts")
+    if isinstance(parts, dict) and all(k in parts for k in COST_PARTS):
+        return parts
+    g = run.group(name)
+    if g is not None and "cost_parts" in g:
+        arr = np.asarray(g["cost_parts"], float)
+        if arr.ndim == 2 and arr.shape[1] == len(COST_PARTS):
+            return dict(zip(COST_PARTS, arr.mean(axis=0)))
+    return None
+
+
+def _cost_parts_section(run: Run) -> list[str]:
+    """The expected cost split into its state and control terms, before and within the hold."""
+    rows = [(run.label(c) if run.label(c) == c else f"{run.label(c)}, `{c}`", _parts_of(run, c))
+            for c in run.controllers]
+    nominal = run.summary.get("nominal_cost_parts")
+    if isinstance(nominal, dict) and all(k in nominal for k in COST_PARTS):
+        rows.append(("planned nominal (noise-free)", nominal))
+    rows = [(n, p) for n, p in rows if p is not None]
+    if not rows:
+        return []
+    hold = f"t ≥ {run.hold_start:g} s" if run.hold_start is not None else "the hold window"
+    lines = ["## Where the cost comes from", "",
+             "| controller | state, transient | state, hold | control, transient | control, hold | total |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for name, p in rows:
+        values = [finite_or_none(p[k]) for k in COST_PARTS]
+        total = sum(v for v in values if v is not None)
+        share = [f"{_g(v)} ({100 * v / total:.0f}%)" if v is not None and total > 0 else _g(v) for v in values]
+        lines.append(f"| {name} | " + " | ".join(share) + f" | {_g(total)} |")
+    lines += ["", f"The task cost's state term (the weighted mean square error over the states) and control term "
+              f"(control_weight · ‖u‖²), before and within the hold window ({hold}), averaged over the runs; "
+              "percentages of each row's total.", ""]
+    return lines
+
+
+def _warnings_section(run: Run) -> list[str]:
+    warnings = [str(w) for w in (run.summary.get("warnings") or [])]
+    if not warnings:
+        return []
+    return ["## Warnings", "", *[f"- {w}" for w in warnings], ""]
+
+
 def _rom_section(run: Run) -> list[str]:
     a = run.rom.attrs
     order = np.asarray(run.rom["order"], int)
@@ -189,8 +237,29 @@ def _timing_section(run: Run) -> list[str]:
 
 
 def _relative(a: float, b: float) -> str:
-    """``a`` relative to ``b`` as a signed percentage."""
-    return f"{100.0 * (a - b) / abs(b):+.1f}%" if b else "n/a"
+    """``a`` relative to ``b`` as a signed percentage: one decimal, or two significant digits
+    where one decimal would show a difference as ``+0.0%``."""
+    if not b:
+        return "n/a"
+    rel = 100.0 * (a - b) / abs(b)
+    if rel == 0.0:
+        return "±0%"
+    return f"{rel:+.1f}%" if abs(rel) >= 0.05 else f"{rel:+.2g}%"
+
+
+def _significance(z: float | None) -> str:
+    """The paired difference's size in standard errors, and whether it is measurable."""
+    if z is None:
+        return ""
+    return f"{abs(z):.1f} paired standard errors" + ("" if abs(z) >= 2 else ", within the noise")
+
+
+def _has_performance_outputs(run: Run) -> bool:
+    """The ROM carries performance outputs (the field weighed through them), not the sensors only."""
+    arrays = getattr(run.rom, "data", {}) or {}
+    if "C_z" in arrays or "pod_basis" in arrays:
+        return True
+    return bool((run.config.get("identify") or {}).get("performance_outputs"))
 
 
 def _paired_z(run: Run, a: str, b: str) -> float | None:
@@ -210,6 +279,39 @@ def _max_deviation(run: Run, hold: np.ndarray) -> float:
     return max(float(np.abs(np.asarray(x[k], float) - run.target).max()) for k in np.flatnonzero(hold))
 
 
+def _oracle_sentence(run: Run, cl: dict, orc: dict, z: float | None) -> str:
+    """The ROM-LQG against the full-order oracle; each clause only where the numbers say it."""
+    c_cl, c_orc = cl["expected_cost"], orc["expected_cost"]
+    rel = _relative(c_cl, c_orc)
+    zt = f" ({_significance(z)})" if z is not None else ""
+    head = (f"Against the full-order LQG oracle on the exact linearization ({_g(c_orc)}), the closed-loop cost is "
+            f"{rel}{zt}")
+    if (z is not None and abs(z) < 2) or c_cl == c_orc:
+        return head + ": no measurable difference."
+    if c_cl < c_orc:
+        return head + ("; the oracle is the best linear feedback only for the linearized dynamics and its own "
+                       "quadratic weights, not for the nonlinear task cost, so it is a reference rather than a bound.")
+    small = abs(c_cl - c_orc) < 0.01 * abs(c_orc)
+    size = "a small but measurable price" if small else "the price"
+    what = ("of the reduced model (its order and its performance outputs standing in for the whole state)"
+            if _has_performance_outputs(run) else
+            "of the reduced model and of weighting the sensors instead of the whole state")
+    return head + f": {size} {what}."
+
+
+def _saturation_sentence(run: Run, m: dict) -> str:
+    """Saturation was on: what was clipped, or that nothing reached a bound."""
+    clipped = [(c, m[c].get("saturated_fraction")) for c in run.controllers]
+    clipped = [(c, f) for c, f in clipped if finite_or_none(f)]
+    if not clipped:
+        return ("Saturation was on (a command beyond the task's control bounds would have been clipped before the "
+                "process noise entered), but no command reached a bound.")
+    shares = ", ".join(f"{run.label(c)} {_pct(f)}" for c, f in clipped)
+    return ("The actuators saturate: a command beyond the task's control bounds was clipped to them before the "
+            f"process noise entered, and the filters were told the clipped command (share of commands clipped: "
+            f"{shares}).")
+
+
 def _reading(run: Run) -> list[str]:
     m = run.summary["controllers"]
     have = set(run.controllers)
@@ -217,44 +319,36 @@ def _reading(run: Run) -> list[str]:
     if {CLOSED_LOOP, OPEN_LOOP} <= have:
         cl, ol = m[CLOSED_LOOP], m[OPEN_LOOP]
         z = _paired_z(run, CLOSED_LOOP, OPEN_LOOP)
-        zt = f", {abs(z):.1f} paired standard errors" if z is not None else ""
-        verb = "lowers" if cl["expected_cost"] < ol["expected_cost"] else "raises"
-        text = (f"The ROM-based feedback {verb} the expected cost from {_g(ol['expected_cost'])} (open loop) to "
-                f"{_g(cl['expected_cost'])} ({_relative(cl['expected_cost'], ol['expected_cost'])}{zt}) and its "
-                f"spread over runs from {_g(ol['cost_std'], 3)} to {_g(cl['cost_std'], 3)}; the rms deviation from "
-                f"the nominal goes from {_g(ol['rms_error'], 3)} to {_g(cl['rms_error'], 3)}.")
+        zt = f", {_significance(z)}" if z is not None else ""
+        c_cl, c_ol = cl["expected_cost"], ol["expected_cost"]
+        if z is not None and abs(z) < 2:
+            verb = "does not measurably change the expected cost:"
+        elif c_cl == c_ol:
+            verb = "leaves the expected cost unchanged:"
+        else:
+            verb = "lowers the expected cost" if c_cl < c_ol else "raises the expected cost"
+        text = (f"The ROM-based feedback {verb} from {_g(c_ol)} (open loop) to {_g(c_cl)} "
+                f"({_relative(c_cl, c_ol)}{zt}) and its spread over runs from {_g(ol['cost_std'], 3)} to "
+                f"{_g(cl['cost_std'], 3)}; the rms deviation from the nominal goes from {_g(ol['rms_error'], 3)} to "
+                f"{_g(cl['rms_error'], 3)}.")
         fcl, fol = finite_or_none(cl.get("in_band_fraction")), finite_or_none(ol.get("in_band_fraction"))
         if fcl is not None and fol is not None:
             text += f" {_pct(fcl)} of closed-loop runs meet the task, against {_pct(fol)} in open loop."
         out.append(text)
     if {CLOSED_LOOP, ORACLE} <= have:
-        cl, orc = m[CLOSED_LOOP], m[ORACLE]
-        z = _paired_z(run, CLOSED_LOOP, ORACLE)
-        zt = f" ({abs(z):.1f} paired standard errors)" if z is not None else ""
-        rel = _relative(cl["expected_cost"], orc["expected_cost"])
-        out.append(f"Against the full-order LQG oracle on the exact linearization ({_g(orc['expected_cost'])}), the "
-                   f"closed-loop cost is {rel}{zt}"
-                   + (": no measurable difference." if z is not None and abs(z) < 2 else
-                      ("; the oracle is the best linear feedback only for the linearized dynamics and its own "
-                       "quadratic weights, not for the nonlinear task cost, so it is a reference rather than a bound."
-                       if cl["expected_cost"] < orc["expected_cost"] else
-                       ": the price of the reduced model and of weighting the sensors instead of the whole state.")))
+        out.append(_oracle_sentence(run, m[CLOSED_LOOP], m[ORACLE], _paired_z(run, CLOSED_LOOP, ORACLE)))
     others = [c for c in run.controllers if c not in (CLOSED_LOOP, OPEN_LOOP, ORACLE)]
     if others and CLOSED_LOOP in have:
         parts = []
         for c in others:
             z = _paired_z(run, c, CLOSED_LOOP)
-            zt = f", {abs(z):.1f} paired standard errors" if z is not None else ""
+            zt = f", {_significance(z)}" if z is not None else ""
             parts.append(f"of {run.label(c)} is {_g(m[c]['expected_cost'])} "
                          f"({_relative(m[c]['expected_cost'], m[CLOSED_LOOP]['expected_cost'])}{zt})")
         out.append(f"Against the ROM-LQG closed loop ({_g(m[CLOSED_LOOP]['expected_cost'])}), the expected cost "
                    f"{'; '.join(parts)}.")
     if run.summary.get("saturate"):
-        shares = ", ".join(f"{run.label(c)} {_pct(m[c].get('saturated_fraction'))}" for c in run.controllers
-                           if m[c].get("saturated_fraction"))
-        out.append("The actuators saturate: every applied command was clipped to the task's control bounds "
-                   "before the process noise entered, and the filters were told the clipped command"
-                   + (f" (commands clipped: {shares})." if shares else "; no command reached a bound."))
+        out.append(_saturation_sentence(run, m))
     order = int(np.max(run.rom["order"]))
     out.append(f"The ROM has order {order} for {run.n_x} states and reproduces the experimental Markov "
                f"parameters to a relative error of {_g(run.rom.attrs.get('markov_rel_error'), 2)}.")
@@ -274,7 +368,8 @@ def _reading(run: Run) -> list[str]:
 def markdown(run: Run, captions: dict[str, str]) -> str:
     """report.md of ``run``; ``captions`` maps each figure drawn (figures/<name>.png) to its caption."""
     lines = [f"# Separation-based stochastic control of `{run.model_label}`", ""]
-    lines += _what_was_done(run) + _metrics(run) + _rom_section(run) + _optimizer_section(run)
+    lines += _warnings_section(run) + _what_was_done(run) + _metrics(run) + _cost_parts_section(run)
+    lines += _rom_section(run) + _optimizer_section(run)
     lines += _timing_section(run)
     lines += ["## Figures", ""]
     for name, caption in captions.items():

@@ -6,8 +6,10 @@ figures reproduce the paper's Fig. "Performance of the Proposed Approach" (Sec. 
 nominal belief, (b) the optimal open-loop control, (c) identified vs experimental Markov
 parameters, (d) the Monte Carlo mean against the nominal, (e)-(f) the error of one run at
 0.4 L and 0.9 L with its 2 sigma bound) and add the Hankel singular values with the ROM order,
-the success rate and expected cost of each controller, and for a 2-D model field maps of the
-nominal, the Monte Carlo mean and its spread.
+the applied command against the nominal and the bounds, the success rate, the in-band share
+over time and the expected cost of each controller, and for a 2-D model (on a grid or on
+scattered nodes) field maps of the nominal, the Monte Carlo mean, its spread and the worst
+deviation from the target, with the error at the worst point in place of (e)-(f).
 
 The package, by figure family: :mod:`.load` (the :class:`~.load.Run` read from the run
 directory, labels and units from evaluation.h5), :mod:`.fig_nominal`, :mod:`.fig_identify`,
@@ -22,8 +24,9 @@ from typing import Any, Callable
 
 from ..artifacts import clean_temporaries, write_text_atomic
 from .canvas import save_png
-from .fig_evaluate import ERROR_FRACTIONS, error_at, error_state, in_band_fraction, mean_vs_nominal
-from .fig_fields import field_mean, field_nominal, field_std
+from .fig_evaluate import (ERROR_FRACTIONS, applied_control, error_at, error_at_worst, error_state, in_band_fraction,
+                           in_band_over_time, mean_vs_nominal)
+from .fig_fields import field_mean, field_nominal, field_std, field_worst_deviation
 from .fig_identify import hankel_singular_values, markov_comparison
 from .fig_nominal import nominal_belief, nominal_control
 from .load import Run, load_run
@@ -44,8 +47,12 @@ FIGURES: dict[str, Callable[[Run], Any]] = {
     "field_std": field_std,
     "error_at_0.4L": error_at(ERROR_FRACTIONS[0], "e"),
     "error_at_0.9L": error_at(ERROR_FRACTIONS[1], "f"),
+    "error_at_worst": error_at_worst,
+    "field_worst_deviation": field_worst_deviation,
+    "applied_control": applied_control,
     "hankel_singular_values": hankel_singular_values,
     "in_band_fraction": in_band_fraction,
+    "in_band_over_time": in_band_over_time,
 }
 
 
