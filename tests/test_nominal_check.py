@@ -163,3 +163,18 @@ def test_suggested_weight_is_exact_on_the_scalar_model(g, c):
     assert check["hold_state_share"] == pytest.approx(c / (g * g + c), rel=1e-12)
     c_new = check["suggested_control_weight"]
     assert c_new / (g * g + c_new) == pytest.approx(0.25 * band, rel=1e-9)
+
+
+def test_the_band_test_is_all_abs_within_exactly():
+    """The Monte Carlo's band test is all(|x - target| <= band) exactly: on the band's edges, one
+    ulp either side of them, and NaN (outside)."""
+    from soc_cli.numerics.simulation.montecarlo import _in_band
+
+    target = np.array([150.0, -2.0, 0.0])
+    band = 3.0
+    edges = [target + band, target - band, np.nextafter(target + band, np.inf), np.nextafter(target - band, -np.inf),
+             np.nextafter(target + band, -np.inf), target]
+    rng = np.random.default_rng(0)
+    x = np.stack([e.copy() for e in edges] + list(target + rng.uniform(-3.2, 3.2, (200, 3))))
+    x[7, 1] = np.nan
+    np.testing.assert_array_equal(_in_band(x, target, band), np.all(np.abs(x - target) <= band, axis=1))

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..artifacts import write_artifact, write_text_atomic
 from ..config import Config
-from ..errors import ConfigError, ModelError, NumericalError
+from ..errors import ConfigError, NumericalError
 from ..executors import Executor
 from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
 from ..numerics.simulation.montecarlo import COST_PARTS, MonteCarloStats, simulate
@@ -174,7 +174,7 @@ def _compute(ctx: StageContext) -> StageResult:
             st = simulate(model, controller, x_nom, u_nom, y_nom, cost, ev.runs, ev.seed, problem.initial_std,
                           problem.W_sqrt, problem.V_sqrt, batch, progress=task.update, bounds=bounds,
                           executor=ctx.executor)
-        except (NumericalError, ModelError) as err:
+        except NumericalError as err:
             # a diverged run stops the stage (nothing is written): its cost, and every mean over
             # runs that includes it, is not a number; the message names the controller
             task.close()
