@@ -11,6 +11,7 @@ import hashlib
 import json
 
 import h5py
+import numpy as np
 import pytest
 import yaml
 
@@ -111,3 +112,26 @@ def test_a_band_override_through_the_api_is_scoring_only(tiny_run):
     for facts in STAGES:
         why = staleness(moved, run_dir, read_header(run_dir / facts.filename, facts.kind))
         assert (why is None) is (not facts.scores), (facts.name, why)
+
+
+def test_a_new_band_is_judged_against_the_nominal_afresh(tiny_run):
+    """optimize's miss-the-band warning follows the band in force when evaluate reruns alone:
+    a band far wider than the field gives none; one half the nominal's own worst deviation over
+    the hold (computed here from nominal.h5's x, heat1d's target 150 F, dt 0.25 s, hold from
+    2 s) gives the warning."""
+    cfg, run_dir = tiny_run
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["nominal_misses_band"] is None and summary["warnings"] == []
+    with h5py.File(run_dir / "nominal.h5") as fh:
+        x = fh["x"][()]
+    k = np.arange(x.shape[0])
+    hold = (k >= 1) & (k * 0.25 >= 2.0)
+    deviation = float(np.abs(x[hold] - 150.0).max())
+    set_cost(cfg, band=deviation / 2)
+    result = invoke("run", "--config", cfg, "--run-dir", run_dir, "--quiet")
+    assert result.exit_code == 0, result.output
+    summary = json.loads((run_dir / "summary.json").read_text())
+    miss = summary["nominal_misses_band"]
+    assert miss is not None and miss["band"] == deviation / 2
+    assert miss["max_deviation"] == pytest.approx(deviation, rel=1e-12)
+    assert any("misses the band" in w for w in summary["warnings"])
