@@ -18,6 +18,7 @@ from . import __version__
 from .config import Config, load_config
 from .errors import ArtifactError, SocError
 from .facts import STAGES
+from .lifetime import Terminated, exit_code, mark_tree, signals_as_interrupts
 from .progress import Progress
 
 __all__ = ["cli", "main"]
@@ -46,21 +47,24 @@ class _Group(click.Group):
 
 
 def _guard(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn SocError into exit 2 and anything else into exit 1 (traceback with --debug)."""
+    """Turn SocError into exit 2 and anything else into exit 1 (traceback with --debug); Ctrl-C,
+    SIGTERM and SIGHUP into 130, 143 and 129, after the same cleanup (soc_cli/lifetime.py)."""
 
     @wraps(fn)
     def wrapper(*args: Any, debug: bool = False, **kwargs: Any) -> int:
         try:
-            fn(*args, **kwargs)
+            with signals_as_interrupts():
+                fn(*args, **kwargs)
         except SocError as err:
             if debug:
                 traceback.print_exc()
             where = click.get_current_context().command_path
             click.echo(f"{where}: error: {err}", err=True)
             return 2
-        except KeyboardInterrupt:
-            click.echo("soc: interrupted", err=True)
-            return 130
+        except KeyboardInterrupt as interrupt:     # Ctrl-C, or SIGTERM / SIGHUP (Terminated)
+            click.echo(f"soc: stopped by {interrupt}" if isinstance(interrupt, Terminated) else "soc: interrupted",
+                       err=True)
+            return exit_code(interrupt)
         except Exception as err:  # a bug: say so, keep the traceback for --debug
             if debug:
                 traceback.print_exc()
@@ -206,6 +210,7 @@ def report(run_dir: Path) -> None:
 
 
 def main() -> None:
+    mark_tree()
     cli(prog_name="soc")
 
 

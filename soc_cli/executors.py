@@ -27,9 +27,14 @@ Failures. A model's own exception in a task comes back as the same exception (a
 :class:`~soc_cli.errors.ModelError` naming the call and ``k``); when several tasks fail, the
 first in task order is raised, as in-process. A worker process that dies (a crash, the OOM
 killer, a kill) loses its task: Dask reschedules it on another worker; the process pool is
-rebuilt and the unfinished tasks resubmitted, up to :data:`MAX_RESTARTS` times. Ctrl-C (and any
-error) closes the executor with ``abort``: the pool's processes are terminated, a LocalCluster
-is shut down, the tasks on an external scheduler cancelled.
+rebuilt and the unfinished tasks resubmitted, up to :data:`MAX_RESTARTS` times. Ctrl-C, SIGTERM,
+SIGHUP (and any error) close the executor with ``abort``: the pool's processes are terminated, a
+LocalCluster is shut down, the tasks on an external scheduler cancelled.
+
+Lifetime (soc_cli/lifetime.py): the pool's forkserver and workers die with this process, on
+SIGKILL too (``PR_SET_PDEATHSIG`` down the chain soc -> forkserver -> workers, and a pipe each
+worker watches); its shared inputs live in a private directory removed at close (a killed run's
+is removed by the next).
 """
 
 from __future__ import annotations
@@ -41,9 +46,7 @@ import math
 import multiprocessing
 import os
 import pickle
-import shutil
 import signal
-import tempfile
 import threading
 import time
 import uuid
@@ -55,6 +58,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
+from . import lifetime
 from .errors import ConfigError, ModelError
 
 __all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "DaskExecutor", "ExecutorSpec", "EXECUTORS",
@@ -239,10 +243,17 @@ def run_task(fn: TaskFn, ref: ModelRef, shared: Any, task: Any) -> Any:
         return fn(_WORKER.model(ref), _WORKER.resolve(shared), task)
 
 
-def _init_process(cwd: str) -> None:
-    """A pool process: Ctrl-C is the main process's to handle (it terminates the pool), and
-    relative factory paths resolve against the main process's working directory."""
+def _init_process(cwd: str, watch) -> None:
+    """A pool process: Ctrl-C and a terminal's hangup are the main process's to handle (it
+    terminates the pool); it dies with the forkserver (``PR_SET_PDEATHSIG``, the forkserver dies
+    with the main process) and when ``watch`` (:func:`~soc_cli.lifetime.parent_watch` of the main
+    process) reads end-of-file; relative factory paths resolve against the main process's
+    working directory."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    lifetime.die_with_parent()
+    lifetime.exit_when_closed(watch)
     try:
         os.chdir(cwd)
     except OSError:
@@ -436,7 +447,7 @@ class ProcessExecutor(_Remote):
                  probe: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         super().__init__(model, workers, chunk, probe)
         self._pool: ProcessPoolExecutor | None = None
-        self._dir: str | None = None
+        self._dir: lifetime.PrivateDir | None = None     # the shared inputs' files
 
     def _started(self) -> bool:
         return self._pool is not None
@@ -450,19 +461,22 @@ class ProcessExecutor(_Remote):
             method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
             context = multiprocessing.get_context(method)
             if method == "forkserver":
-                # the workers fork from a server that imported soc_cli once (not the main script)
+                # the workers fork from a server that imported soc_cli once (not the main script);
+                # started from this thread, which from the main thread makes it die with soc
                 context.set_forkserver_preload(["soc_cli.executors"])
+                lifetime.start_forkserver()
+            if self._dir is None:     # (stale ones of killed runs are removed first)
+                self._dir = lifetime.PrivateDir("soc-executor-")
             self._pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_process,
-                                             initargs=(os.getcwd(),))
+                                             initargs=(os.getcwd(), lifetime.parent_watch()))
         return self._pool
 
     def _share(self, obj: Any) -> _SharedFile | None:
         if obj is None:
             return None
-        if self._dir is None:
-            self._dir = tempfile.mkdtemp(prefix="soc-executor-")
+        self._start()
         token = uuid.uuid4().hex
-        path = os.path.join(self._dir, f"{token}.pickle")
+        path = os.path.join(self._dir.path, f"{token}.pickle")
         with open(path, "wb") as fh:
             pickle.dump(obj, fh, protocol=pickle.HIGHEST_PROTOCOL)
         return _SharedFile(path, token)
@@ -521,7 +535,7 @@ class ProcessExecutor(_Remote):
     def close(self, abort: bool = False) -> None:
         self._discard_pool(terminate=abort)
         if self._dir is not None:
-            shutil.rmtree(self._dir, ignore_errors=True)
+            self._dir.remove()
             self._dir = None
 
 
@@ -601,15 +615,17 @@ class DaskExecutor(_Remote):
                                   "on them")
             self._client = client
         else:
-            # Ctrl-C is the main process's to handle (it shuts the cluster down): the workers are
-            # started ignoring SIGINT, which they inherit (a Ctrl-C while they start is dropped)
+            # Ctrl-C and a terminal's hangup are the main process's to handle (it shuts the
+            # cluster down): the workers are started ignoring SIGINT and SIGHUP, which they
+            # inherit (a Ctrl-C or a hangup while they start is dropped)
             main = threading.current_thread() is threading.main_thread()
             previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
             try:
-                self._cluster = distributed.LocalCluster(
-                    n_workers=self.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                    dashboard_address=None, silence_logs=logging.CRITICAL,   # errors come back as exceptions
-                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})       # no fixed port, loopback only
+                with lifetime.ignoring_hangup():
+                    self._cluster = distributed.LocalCluster(
+                        n_workers=self.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address=None, silence_logs=logging.CRITICAL,  # errors come back as exceptions
+                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})      # no fixed port, loopback only
             finally:
                 if main:
                     signal.signal(signal.SIGINT, previous)

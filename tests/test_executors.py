@@ -380,8 +380,9 @@ def test_a_live_model_is_never_shipped():
 
 def test_executors_import_no_stage_config_or_file_layer():
     tree = ast.parse((ROOT / "soc_cli" / "executors.py").read_text())
-    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level}
-    assert imported <= {"errors", "models"}, imported
+    imported = {name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level
+                for name in ([node.module] if node.module else [a.name for a in node.names])}   # from . import x
+    assert imported <= {"errors", "models", "lifetime"}, imported
     for path in (ROOT / "soc_cli" / "numerics").rglob("*.py"):   # they take an executor, never import one
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.Import, ast.ImportFrom)):

@@ -48,7 +48,10 @@ it), the exit status and the last line the child wrote on stderr, and the child 
 killed (its whole process group) and reaped before the error is raised. On an interrupt in the
 middle of an exchange the child is killed too (the stream is in an unknown state). Otherwise
 it is stopped by BYE (then killed if it has not exited within a second) when the model is
-closed, garbage-collected or the interpreter exits. No threads.
+closed, garbage-collected or the interpreter exits; what it left in its process group is
+killed with it. If soc ends without stopping it (SIGKILL, a crash), its group is killed by
+soc's watchdog process (:class:`soc_cli.lifetime.Reaper`), which reads end-of-file from soc
+then. No threads.
 
 Processes: a model rebuilt from its spec (``build_model(m.spec, base_dir=m.base_dir)``) or
 unpickled (:meth:`SubprocessModel.__reduce__` rebuilds it) starts a child of its own; a model
@@ -81,6 +84,7 @@ try:
 except ImportError:  # pragma: no cover - Windows, where this model does not run (no poll on pipes)
     fcntl = None
 
+from .. import lifetime
 from ..errors import ModelError
 from ._physics import check_step_args
 
@@ -156,8 +160,9 @@ def _describe_exit(code: int) -> str:
     return f"exited with code {code}"
 
 
-def _reap(proc: subprocess.Popen, owner: int, graceful: bool) -> None:
-    """Stop and reap a child (a finalizer: it must not refer to the model)."""
+def _reap(proc: subprocess.Popen, owner: int, graceful: bool, reaper: lifetime.Reaper | None = None) -> None:
+    """Stop and reap a child, and what it left in its process group (a finalizer: it must not
+    refer to the model)."""
     if os.getpid() != owner:  # a copy inherited through fork: the child is not ours to stop
         return
     if proc.returncode is None and proc.poll() is None:
@@ -177,6 +182,12 @@ def _reap(proc: subprocess.Popen, owner: int, graceful: bool) -> None:
             except (ProcessLookupError, PermissionError):
                 proc.kill()
             proc.wait()
+    try:  # the group outlives its leader while it has members (a wrapper script's own children)
+        os.killpg(proc.pid, signal.SIGKILL)
+    except OSError:
+        pass
+    if reaper is not None:
+        reaper.forget(proc.pid)
     for stream in (proc.stdin, proc.stdout, proc.stderr):
         _close(stream)
 
@@ -208,6 +219,10 @@ class _Child:
             raise ModelError(f"{_KEY}: cannot start {argv[0]!r}: {err.strerror or err}") from None
         self.owner = os.getpid()
         self.pid = self.proc.pid
+        # its group is killed when soc ends without stopping it (SIGKILL, a crash): the watchdog
+        self._reaper = lifetime.reaper()
+        if self._reaper is not None:
+            self._reaper.watch(self.pid)
         self._in, self._out, self._err = (s.fileno() for s in (self.proc.stdin, self.proc.stdout, self.proc.stderr))
         for fd in (self._in, self._out, self._err):
             os.set_blocking(fd, False)
@@ -221,7 +236,7 @@ class _Child:
         self._poll.register(self._err, select.POLLIN)
         self._err_open = True
         self._tail = bytearray()
-        self._finalizer = weakref.finalize(self, _reap, self.proc, self.owner, True)
+        self._finalizer = weakref.finalize(self, _reap, self.proc, self.owner, True, self._reaper)
 
     # -- lifetime --------------------------------------------------------------------------
 
@@ -232,7 +247,7 @@ class _Child:
         """BYE (graceful) or kill; always reaped."""
         if self._finalizer.alive:
             self._finalizer.detach()
-            _reap(self.proc, self.owner, graceful)
+            _reap(self.proc, self.owner, graceful, self._reaper)
 
     def abandon(self) -> None:
         """In a process that inherited this child through fork: let go without stopping it."""

@@ -11,6 +11,7 @@ framework against an independent reading of the spec. ``params`` choose the mode
 Misbehaviour for the tests comes from the environment, so that a config (and the freshness of
 its artifacts) stays the same: ``SOC_TEST_MISBEHAVE`` is JSON ``{"at": "hello" | "step" |
 "observe", "k": K (step only; default any), "after": N (that many such calls answered first),
+"min_rows": R (step only: calls of fewer rows are answered),
 "how": ...}`` with ``how`` one of exit3, exit0, segv, hang, garbage, error, rows, nan,
 close_stdout, stderr_flood (answers correctly after 1 MiB on stderr), and for the handshake
 also missing_key (n_y), unknown_key (colour), bad_count (one float64 too many after READY's
@@ -93,10 +94,11 @@ class Misbehave:
     def __init__(self) -> None:
         spec = json.loads(os.environ.get("SOC_TEST_MISBEHAVE") or "{}")
         self.at, self.k, self.after, self.how = spec.get("at"), spec.get("k"), spec.get("after", 0), spec.get("how")
+        self.min_rows = spec.get("min_rows", 0)
         self.calls = 0
 
-    def due(self, at: str, k: int | None = None) -> str | None:
-        if self.how is None or at != self.at or (self.k is not None and k != self.k):
+    def due(self, at: str, k: int | None = None, rows: int = 0) -> str | None:
+        if self.how is None or at != self.at or (self.k is not None and k != self.k) or rows < self.min_rows:
             return None
         self.calls += 1
         return self.how if self.calls > self.after else None
@@ -177,7 +179,7 @@ def main() -> None:
             return
         if kind == STEP:
             where = f"step(k={b})"
-            how = misbehave.due("step", b)
+            how = misbehave.due("step", b, a)
             if how and not act(how, where, a, n_x):
                 continue
             u = np.frombuffer(read(8 * a * n_u), dtype="<f8").reshape(a, n_u)  # U comes first
