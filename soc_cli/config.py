@@ -262,6 +262,16 @@ class EvaluateSection(_Section):
         return v
 
 
+class TLSSection(_Section):
+    """``executor.tls``: this client's credentials for a ``tls://`` ``executor.address`` (PEM
+    files; relative paths are beside the config file; the files are checked when the executor
+    opens, soc_cli/executors.py)."""
+
+    ca_file: str                        # the CA that signed the scheduler's and the workers' certificates
+    cert: str                           # this client's certificate (it may hold the key too)
+    key: str | None = None              # its private key, when not in cert
+
+
 class ExecutorSection(_Section):
     """Where the independent rollouts run (:data:`soc_cli.executors.EXECUTORS`); no stage's
     freshness hash covers it: where the work ran never changes a result."""
@@ -270,6 +280,16 @@ class ExecutorSection(_Section):
     address: str | None = None          # dask: a running scheduler; null = a LocalCluster on 127.0.0.1
     workers: PosInt | None = None       # processes/dask: worker count; null = this machine's cores
     chunk: PosIntOrAuto = "auto"   # rollouts per task; auto = from a quick timing of the model
+    tls: TLSSection | None = None       # dask with a tls:// address: the client's credentials
+
+    @field_validator("tls")
+    @classmethod
+    def _tls_address(cls, v: Any, info: ValidationInfo) -> Any:
+        address = info.data.get("address")
+        if v is not None and not (isinstance(address, str) and address.startswith("tls://")):
+            raise ValueError("only with a tls:// executor.address (soc's own LocalCluster makes its own "
+                             f"credentials), got address {address!r}")
+        return v
 
     @field_validator("kind")
     @classmethod

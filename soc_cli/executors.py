@@ -47,6 +47,7 @@ import multiprocessing
 import os
 import pickle
 import signal
+import sys
 import threading
 import time
 import uuid
@@ -63,7 +64,7 @@ from .errors import ConfigError, ModelError
 
 __all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "DaskExecutor", "ExecutorSpec", "EXECUTORS",
            "open_executor", "check_executor", "StepTiming", "time_step", "auto_chunk", "ModelRef", "SpreadModel",
-           "blas_thread_count", "cores", "version_mismatch", "SAME_VERSIONS", "TASK_SECONDS", "MAX_RESTARTS"]
+           "blas_thread_count", "cores", "version_mismatch", "plain_to_another_host", "SAME_VERSIONS", "TASK_SECONDS", "MAX_RESTARTS"]
 
 # A task's own work, at least (auto chunks). Measured on this 2-core machine: Dask schedules
 # ~4 ms per task in bulk and a round trip of two tasks takes ~15 ms; a process pool ~1 ms.
@@ -566,18 +567,68 @@ def version_mismatch(versions: dict) -> str | None:
     return None
 
 
+def _tls_files(tls, base_dir: str | None) -> dict[str, str]:
+    """``executor.tls``'s files as Dask's client security keywords, each resolved beside the
+    config and checked readable (one ConfigError line naming the key otherwise)."""
+    out = {}
+    for key, keyword in (("ca_file", "tls_ca_file"), ("cert", "tls_client_cert"), ("key", "tls_client_key")):
+        name = getattr(tls, key)
+        if name is None:
+            continue
+        path = os.path.join(base_dir or os.getcwd(), os.path.expanduser(name))
+        if not os.path.isfile(path):
+            raise ConfigError(f"executor.tls.{key}: no such file {path!r} (a PEM file; relative paths are beside "
+                              "the config file)")
+        if not os.access(path, os.R_OK):
+            raise ConfigError(f"executor.tls.{key}: {path!r} is not readable by this user")
+        out[keyword] = path
+    return out
+
+
+def plain_to_another_host(address: str) -> bool:
+    """A scheduler address that is neither encrypted nor authenticated (``tcp://``, ``ws://``, no
+    scheme) to a host that is not this machine's loopback (a name resolving to loopback only is)."""
+    import ipaddress
+    import socket
+
+    scheme, _, rest = address.rpartition("://")
+    if (scheme or "tcp") not in ("tcp", "ws"):
+        return False
+    host = rest.rsplit(":", 1)[0] if rest.count(":") == 1 or rest.startswith("[") else rest
+    host = host.strip("[]")
+    try:
+        return not ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        pass
+    try:
+        found = {info[4][0] for info in socket.getaddrinfo(host, None)}
+    except (OSError, UnicodeError):
+        return True
+    return not found or not all(ipaddress.ip_address(a.split("%")[0]).is_loopback for a in found)
+
+
 class DaskExecutor(_Remote):
-    """Tasks on a Dask cluster: the scheduler at ``address``, or a LocalCluster of ``workers``
-    single-threaded worker processes bound to 127.0.0.1 (started on first need)."""
+    """Tasks on a Dask cluster: the scheduler at ``address`` (with ``tls``, the
+    ``executor.tls`` section, for a ``tls://`` one), or a LocalCluster of ``workers``
+    single-threaded worker processes bound to 127.0.0.1 (started on first need).
+
+    soc's LocalCluster accepts only soc: it speaks TLS with mutual authentication, on a
+    self-signed certificate made for it in memory (``Security.temporary()``) and handed to its
+    workers at their start, so no other process can connect to its scheduler, nanny or workers;
+    they serve nothing over HTTP (no dashboard, no routes); their scratch directory is a private
+    one (:class:`~soc_cli.lifetime.PrivateDir`), removed at close.
+    """
 
     kind = "dask"
 
     def __init__(self, model, workers: int | None = None, address: str | None = None, chunk: int | str = "auto",
-                 probe: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 probe: tuple[np.ndarray, np.ndarray] | None = None, tls=None) -> None:
         super().__init__(model, workers, chunk, probe)
         self.address = address
+        self._security = _tls_files(tls, getattr(model, "base_dir", None)) if tls is not None else None
         self._client = None
         self._cluster = None
+        self._scratch: lifetime.PrivateDir | None = None
         self._threads: tuple[float, int] | None = None
         # measured: a LocalCluster of 2 workers starts in ~2 s; a running scheduler's workers are
         # there already
@@ -602,8 +653,16 @@ class DaskExecutor(_Remote):
             return self._client
         distributed = _distributed()
         if self.address is not None:
+            if plain_to_another_host(self.address):
+                sys.stderr.write(f"soc: warning: executor.address {self.address!r} is plain TCP to another host: "
+                                 "unauthenticated and unencrypted (whoever reaches it can run code in its workers, "
+                                 "and read the tasks); a tls:// address with executor.tls secures it\n")
+                sys.stderr.flush()
+            kwargs = {}
+            if self._security is not None:
+                kwargs["security"] = distributed.security.Security(require_encryption=True, **self._security)
             try:
-                client = distributed.Client(self.address, timeout="10s")
+                client = distributed.Client(self.address, timeout="10s", **kwargs)
             except (OSError, TimeoutError, ValueError) as err:
                 raise ConfigError(f"executor.address: cannot reach a Dask scheduler at {self.address!r} "
                                   f"({type(err).__name__}: {err})") from None
@@ -618,18 +677,29 @@ class DaskExecutor(_Remote):
             # Ctrl-C and a terminal's hangup are the main process's to handle (it shuts the
             # cluster down): the workers are started ignoring SIGINT and SIGHUP, which they
             # inherit (a Ctrl-C or a hangup while they start is dropped)
+            import dask
+
+            security = distributed.security.Security.temporary()     # TLS, credentials in memory only
+            self._scratch = lifetime.PrivateDir("soc-dask-")
             main = threading.current_thread() is threading.main_thread()
             previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
             try:
-                with lifetime.ignoring_hangup():
+                with lifetime.ignoring_hangup(), dask.config.set({"distributed.scheduler.http.routes": [],
+                                                                  "distributed.worker.http.routes": [],
+                                                                  "temporary-directory": self._scratch.path}):
                     self._cluster = distributed.LocalCluster(
                         n_workers=self.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        protocol="tls", security=security, local_directory=self._scratch.path,
                         dashboard_address=None, silence_logs=logging.CRITICAL,  # errors come back as exceptions
                         scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})      # no fixed port, loopback only
+            except BaseException:
+                self._scratch.remove()
+                self._scratch = None
+                raise
             finally:
                 if main:
                     signal.signal(signal.SIGINT, previous)
-            self._client = distributed.Client(self._cluster)
+            self._client = distributed.Client(self._cluster, security=security)
         return self._client
 
     def _completions(self, fn: TaskFn, tasks: list, shared: Any) -> Iterator[tuple[int, bool, Any]]:
@@ -675,12 +745,16 @@ class DaskExecutor(_Remote):
                 client.cancel(ref)
 
     def close(self, abort: bool = False) -> None:
-        client, cluster = self._client, self._cluster
-        self._client = self._cluster = None
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+        client, cluster, scratch = self._client, self._cluster, self._scratch
+        self._client = self._cluster = self._scratch = None
+        try:
+            if client is not None:
+                client.close()
+            if cluster is not None:
+                cluster.close()
+        finally:
+            if scratch is not None:
+                scratch.remove()
 
 
 class SpreadModel:
@@ -751,7 +825,8 @@ EXECUTORS: dict[str, ExecutorSpec] = {
     "processes": ExecutorSpec(lambda s, model, probe: ProcessExecutor(model, s.workers, s.chunk, probe),
                               remote=True, extra=None,
                               summary="a pool of worker processes on this machine (workers: default the cores)"),
-    "dask": ExecutorSpec(lambda s, model, probe: DaskExecutor(model, s.workers, s.address, s.chunk, probe),
+    "dask": ExecutorSpec(lambda s, model, probe: DaskExecutor(model, s.workers, s.address, s.chunk, probe,
+                                                              tls=getattr(s, "tls", None)),
                          remote=True, extra="dask",
                          summary="a Dask cluster: a scheduler's address, or a LocalCluster on 127.0.0.1"),
 }
@@ -761,12 +836,19 @@ def check_executor(section) -> None:
     """What can be checked before any work: the optional extra of the executor is installed
     (found, not imported: a run that never needs a cluster does not pay for the import)."""
     if EXECUTORS[section.kind].extra == "dask":
-        try:
-            found = importlib.util.find_spec("distributed") is not None
-        except (ImportError, ValueError):   # a broken or blocked installation
-            found = False
-        if not found:
+        if not _found("distributed"):
             _distributed()
+        if section.address is None and not _found("cryptography"):
+            raise ConfigError("executor.kind: dask's LocalCluster speaks TLS on a certificate made for it, which "
+                              "needs the package cryptography: pip install 'soc_cli[dask]'")
+
+
+def _found(module: str) -> bool:
+    """``module`` can be imported (found, not imported)."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):   # a broken or blocked installation
+        return False
 
 
 def open_executor(section, model, probe: tuple[np.ndarray, np.ndarray] | None = None) -> Executor:
