@@ -64,7 +64,8 @@ from .errors import ConfigError, ModelError
 
 __all__ = ["Executor", "LocalExecutor", "ProcessExecutor", "DaskExecutor", "ExecutorSpec", "EXECUTORS",
            "open_executor", "check_executor", "StepTiming", "time_step", "auto_chunk", "ModelRef", "SpreadModel",
-           "blas_thread_count", "cores", "version_mismatch", "plain_to_another_host", "SAME_VERSIONS", "TASK_SECONDS", "MAX_RESTARTS"]
+           "blas_thread_count", "cores", "version_mismatch", "plain_to_another_host", "SAME_VERSIONS", "TASK_SECONDS",
+           "MAX_RESTARTS"]
 
 # A task's own work, at least (auto chunks). Measured on this 2-core machine: Dask schedules
 # ~4 ms per task in bulk and a round trip of two tasks takes ~15 ms; a process pool ~1 ms.

@@ -48,9 +48,9 @@ try:
 except ImportError:  # pragma: no cover - not POSIX
     fcntl = None
 
-__all__ = ["Terminated", "signals_as_interrupts", "ignoring_hangup", "exit_code", "MARKER", "mark_tree", "set_pdeathsig",
-           "die_with_parent", "start_forkserver", "multiprocessing_tempdir", "parent_watch", "exit_when_closed", "Reaper", "reaper",
-           "PrivateDir", "sweep_stale"]
+__all__ = ["Terminated", "signals_as_interrupts", "ignoring_hangup", "exit_code", "MARKER", "mark_tree",
+           "set_pdeathsig", "die_with_parent", "start_forkserver", "multiprocessing_tempdir", "parent_watch",
+           "exit_when_closed", "Reaper", "reaper", "PrivateDir", "sweep_stale"]
 
 # Set by soc's command line to its own pid (unless a soc above it set it): every process soc
 # starts inherits it, so the processes of one soc's tree can be found (the tests read /proc).

@@ -129,7 +129,8 @@ def test_without_cryptography_the_local_cluster_is_one_line(monkeypatch):
 @pytest.mark.parametrize("tls, address, message", [
     ({"ca_file": "ca.pem", "cert": "me.pem"}, None,
      "executor.tls: only with a tls:// executor.address (soc's own LocalCluster makes its own credentials)"),
-    ({"ca_file": "ca.pem", "cert": "me.pem"}, "tcp://10.1.2.3:8786", "executor.tls: only with a tls:// executor.address"),
+    ({"ca_file": "ca.pem", "cert": "me.pem"}, "tcp://10.1.2.3:8786",
+     "executor.tls: only with a tls:// executor.address"),
     ({"cert": "me.pem"}, "tls://10.1.2.3:8786", "executor.tls.ca_file: required key is missing"),
     ({"ca_file": "ca.pem", "cert": "me.pem", "keyfile": "k.pem"}, "tls://10.1.2.3:8786",
      "executor.tls.keyfile: unknown key"),
@@ -150,8 +151,8 @@ def test_a_missing_tls_file_is_one_line_exit_2_before_any_work(missing, tmp_path
     for key, name in files.items():
         if key != missing:
             (tmp_path / name).write_text("-----BEGIN CERTIFICATE-----\n")
-    config = write_yaml(tmp_path / "c.yaml", {**SMALL, "executor": {"kind": "dask", "address": "tls://127.0.0.1:9",
-                                                                      "tls": files}})
+    executor = {"kind": "dask", "address": "tls://127.0.0.1:9", "tls": files}
+    config = write_yaml(tmp_path / "c.yaml", {**SMALL, "executor": executor})
     result = invoke("optimize", "--config", config, "--run-dir", tmp_path / "run")
     err = stderr_of(result)
     assert result.exit_code == 2, result.output
@@ -242,7 +243,8 @@ def test_the_tls_cluster_gives_the_in_process_bits(tmp_path):
     def datasets(path):
         out = {}
         with h5py.File(path, "r") as fh:
-            fh.visititems(lambda name, item: out.__setitem__(name, item[()]) if isinstance(item, h5py.Dataset) else None)
+            fh.visititems(lambda name, item: out.__setitem__(name, item[()])
+                          if isinstance(item, h5py.Dataset) else None)
         return out
 
     a, b = datasets(local), datasets(tmp_path / "run" / "evaluation.h5")

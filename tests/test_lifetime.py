@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
 from soc_cli import lifetime
 from tests.clirun import invoke, write_yaml
