@@ -27,9 +27,14 @@ Failures. A model's own exception in a task comes back as the same exception (a
 :class:`~soc_cli.errors.ModelError` naming the call and ``k``); when several tasks fail, the
 first in task order is raised, as in-process. A worker process that dies (a crash, the OOM
 killer, a kill) loses its task: Dask reschedules it on another worker; the process pool is
-rebuilt and the unfinished tasks resubmitted, up to :data:`MAX_RESTARTS` times. Ctrl-C (and any
-error) closes the executor with ``abort``: the pool's processes are terminated, a LocalCluster
-is shut down, the tasks on an external scheduler cancelled.
+rebuilt and the unfinished tasks resubmitted, up to :data:`MAX_RESTARTS` times. Ctrl-C, SIGTERM,
+SIGHUP (and any error) close the executor with ``abort``: the pool's processes are terminated, a
+LocalCluster is shut down, the tasks on an external scheduler cancelled.
+
+Lifetime (soc_cli/lifetime.py): the pool's forkserver and workers die with this process, on
+SIGKILL too (``PR_SET_PDEATHSIG`` down the chain soc -> forkserver -> workers, and a pipe each
+worker watches); its shared inputs live in a private directory removed at close (a killed run's
+is removed by the next).
 """
 
 from __future__ import annotations
@@ -41,9 +46,8 @@ import math
 import multiprocessing
 import os
 import pickle
-import shutil
 import signal
-import tempfile
+import sys
 import threading
 import time
 import uuid
@@ -55,11 +59,13 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
+from . import lifetime
 from .errors import ConfigError, ModelError
 
 __all__ = ["Executor", "ProcessExecutor", "DaskExecutor", "ExecutorSpec", "EXECUTORS",
            "open_executor", "check_executor", "StepTiming", "time_step", "auto_chunk", "ModelRef", "SpreadModel",
-           "blas_thread_count", "cores", "version_mismatch", "SAME_VERSIONS", "TASK_SECONDS", "MAX_RESTARTS"]
+           "blas_thread_count", "cores", "version_mismatch", "plain_to_another_host", "SAME_VERSIONS", "TASK_SECONDS",
+           "MAX_RESTARTS"]
 
 # A task's own work, at least (auto chunks). Measured 2026-12 with bench/executors.py on a 2-core
 # Linux VM: Dask schedules ~4 ms per task in bulk and a round trip of two tasks takes ~15 ms; a
@@ -252,10 +258,17 @@ def run_task(fn: TaskFn, ref: ModelRef, shared: Any, task: Any) -> _Timed:
         return _Timed(value, model.seconds_since(mark))
 
 
-def _init_process(cwd: str) -> None:
-    """A pool process: Ctrl-C is the main process's to handle (it terminates the pool), and
-    relative factory paths resolve against the main process's working directory."""
+def _init_process(cwd: str, watch) -> None:
+    """A pool process: Ctrl-C and a terminal's hangup are the main process's to handle (it
+    terminates the pool); it dies with the forkserver (``PR_SET_PDEATHSIG``, the forkserver dies
+    with the main process) and when ``watch`` (:func:`~soc_cli.lifetime.parent_watch` of the main
+    process) reads end-of-file; relative factory paths resolve against the main process's
+    working directory."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    lifetime.die_with_parent()
+    lifetime.exit_when_closed(watch)
     try:
         os.chdir(cwd)
     except OSError:
@@ -456,7 +469,7 @@ class ProcessExecutor(_Remote):
                  probe: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         super().__init__(model, workers, chunk, probe)
         self._pool: ProcessPoolExecutor | None = None
-        self._dir: str | None = None
+        self._dir: lifetime.PrivateDir | None = None     # the shared inputs' files
 
     def _started(self) -> bool:
         return self._pool is not None
@@ -470,19 +483,22 @@ class ProcessExecutor(_Remote):
             method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
             context = multiprocessing.get_context(method)
             if method == "forkserver":
-                # the workers fork from a server that imported soc_cli once (not the main script)
+                # the workers fork from a server that imported soc_cli once (not the main script);
+                # started from this thread, which from the main thread makes it die with soc
                 context.set_forkserver_preload(["soc_cli.executors"])
+                lifetime.start_forkserver()
+            if self._dir is None:     # (stale ones of killed runs are removed first)
+                self._dir = lifetime.PrivateDir("soc-executor-")
             self._pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_process,
-                                             initargs=(os.getcwd(),))
+                                             initargs=(os.getcwd(), lifetime.parent_watch()))
         return self._pool
 
     def _share(self, obj: Any) -> _SharedFile | None:
         if obj is None:
             return None
-        if self._dir is None:
-            self._dir = tempfile.mkdtemp(prefix="soc-executor-")
+        self._start()
         token = uuid.uuid4().hex
-        path = os.path.join(self._dir, f"{token}.pickle")
+        path = os.path.join(self._dir.path, f"{token}.pickle")
         with open(path, "wb") as fh:
             pickle.dump(obj, fh, protocol=pickle.HIGHEST_PROTOCOL)
         return _SharedFile(path, token)
@@ -541,7 +557,7 @@ class ProcessExecutor(_Remote):
     def close(self, abort: bool = False) -> None:
         self._discard_pool(terminate=abort)
         if self._dir is not None:
-            shutil.rmtree(self._dir, ignore_errors=True)
+            self._dir.remove()
             self._dir = None
 
 
@@ -572,18 +588,68 @@ def version_mismatch(versions: dict) -> str | None:
     return None
 
 
+def _tls_files(tls, base_dir: str | None) -> dict[str, str]:
+    """``executor.tls``'s files as Dask's client security keywords, each resolved beside the
+    config and checked readable (one ConfigError line naming the key otherwise)."""
+    out = {}
+    for key, keyword in (("ca_file", "tls_ca_file"), ("cert", "tls_client_cert"), ("key", "tls_client_key")):
+        name = getattr(tls, key)
+        if name is None:
+            continue
+        path = os.path.join(base_dir or os.getcwd(), os.path.expanduser(name))
+        if not os.path.isfile(path):
+            raise ConfigError(f"executor.tls.{key}: no such file {path!r} (a PEM file; relative paths are beside "
+                              "the config file)")
+        if not os.access(path, os.R_OK):
+            raise ConfigError(f"executor.tls.{key}: {path!r} is not readable by this user")
+        out[keyword] = path
+    return out
+
+
+def plain_to_another_host(address: str) -> bool:
+    """A scheduler address that is neither encrypted nor authenticated (``tcp://``, ``ws://``, no
+    scheme) to a host that is not this machine's loopback (a name resolving to loopback only is)."""
+    import ipaddress
+    import socket
+
+    scheme, _, rest = address.rpartition("://")
+    if (scheme or "tcp") not in ("tcp", "ws"):
+        return False
+    host = rest.rsplit(":", 1)[0] if rest.count(":") == 1 or rest.startswith("[") else rest
+    host = host.strip("[]")
+    try:
+        return not ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        pass
+    try:
+        found = {info[4][0] for info in socket.getaddrinfo(host, None)}
+    except (OSError, UnicodeError):
+        return True
+    return not found or not all(ipaddress.ip_address(a.split("%")[0]).is_loopback for a in found)
+
+
 class DaskExecutor(_Remote):
-    """Tasks on a Dask cluster: the scheduler at ``address``, or a LocalCluster of ``workers``
-    single-threaded worker processes bound to 127.0.0.1 (started on first need)."""
+    """Tasks on a Dask cluster: the scheduler at ``address`` (with ``tls``, the
+    ``executor.tls`` section, for a ``tls://`` one), or a LocalCluster of ``workers``
+    single-threaded worker processes bound to 127.0.0.1 (started on first need).
+
+    soc's LocalCluster accepts only soc: it speaks TLS with mutual authentication, on a
+    self-signed certificate made for it in memory (``Security.temporary()``) and handed to its
+    workers at their start, so no other process can connect to its scheduler, nanny or workers;
+    they serve nothing over HTTP (no dashboard, no routes); their scratch directory is a private
+    one (:class:`~soc_cli.lifetime.PrivateDir`), removed at close.
+    """
 
     kind = "dask"
 
     def __init__(self, model, workers: int | None = None, address: str | None = None, chunk: int | str = "auto",
-                 probe: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 probe: tuple[np.ndarray, np.ndarray] | None = None, tls=None) -> None:
         super().__init__(model, workers, chunk, probe)
         self.address = address
+        self._security = _tls_files(tls, getattr(model, "base_dir", None)) if tls is not None else None
         self._client = None
         self._cluster = None
+        self._scratch: lifetime.PrivateDir | None = None
         self._threads: tuple[float, int] | None = None
         # measured: a LocalCluster of 2 workers starts in ~2 s; a running scheduler's workers are
         # there already
@@ -608,8 +674,16 @@ class DaskExecutor(_Remote):
             return self._client
         distributed = _distributed()
         if self.address is not None:
+            if plain_to_another_host(self.address):
+                sys.stderr.write(f"soc: warning: executor.address {self.address!r} is plain TCP to another host: "
+                                 "unauthenticated and unencrypted (whoever reaches it can run code in its workers, "
+                                 "and read the tasks); a tls:// address with executor.tls secures it\n")
+                sys.stderr.flush()
+            kwargs = {}
+            if self._security is not None:
+                kwargs["security"] = distributed.security.Security(require_encryption=True, **self._security)
             try:
-                client = distributed.Client(self.address, timeout="10s")
+                client = distributed.Client(self.address, timeout="10s", **kwargs)
             except (OSError, TimeoutError, ValueError) as err:
                 raise ConfigError(f"executor.address: cannot reach a Dask scheduler at {self.address!r} "
                                   f"({type(err).__name__}: {err})") from None
@@ -621,19 +695,32 @@ class DaskExecutor(_Remote):
                                   "on them")
             self._client = client
         else:
-            # Ctrl-C is the main process's to handle (it shuts the cluster down): the workers are
-            # started ignoring SIGINT, which they inherit (a Ctrl-C while they start is dropped)
+            # Ctrl-C and a terminal's hangup are the main process's to handle (it shuts the
+            # cluster down): the workers are started ignoring SIGINT and SIGHUP, which they
+            # inherit (a Ctrl-C or a hangup while they start is dropped)
+            import dask
+
+            security = distributed.security.Security.temporary()     # TLS, credentials in memory only
+            self._scratch = lifetime.PrivateDir("soc-dask-")
             main = threading.current_thread() is threading.main_thread()
             previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
             try:
-                self._cluster = distributed.LocalCluster(
-                    n_workers=self.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                    dashboard_address=None, silence_logs=logging.CRITICAL,   # errors come back as exceptions
-                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})       # no fixed port, loopback only
+                with lifetime.ignoring_hangup(), dask.config.set({"distributed.scheduler.http.routes": [],
+                                                                  "distributed.worker.http.routes": [],
+                                                                  "temporary-directory": self._scratch.path}):
+                    self._cluster = distributed.LocalCluster(
+                        n_workers=self.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        protocol="tls", security=security, local_directory=self._scratch.path,
+                        dashboard_address=None, silence_logs=logging.CRITICAL,  # errors come back as exceptions
+                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})      # no fixed port, loopback only
+            except BaseException:
+                self._scratch.remove()
+                self._scratch = None
+                raise
             finally:
                 if main:
                     signal.signal(signal.SIGINT, previous)
-            self._client = distributed.Client(self._cluster)
+            self._client = distributed.Client(self._cluster, security=security)
         return self._client
 
     def _completions(self, fn: TaskFn, tasks: list, shared: Any) -> Iterator[tuple[int, bool, Any]]:
@@ -679,12 +766,16 @@ class DaskExecutor(_Remote):
                 client.cancel(ref)
 
     def close(self, abort: bool = False) -> None:
-        client, cluster = self._client, self._cluster
-        self._client = self._cluster = None
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+        client, cluster, scratch = self._client, self._cluster, self._scratch
+        self._client = self._cluster = self._scratch = None
+        try:
+            if client is not None:
+                client.close()
+            if cluster is not None:
+                cluster.close()
+        finally:
+            if scratch is not None:
+                scratch.remove()
 
 
 class SpreadModel:
@@ -755,7 +846,8 @@ EXECUTORS: dict[str, ExecutorSpec] = {
     "processes": ExecutorSpec(lambda s, model, probe: ProcessExecutor(model, s.workers, s.chunk, probe),
                               remote=True, extra=None,
                               summary="a pool of worker processes on this machine (workers: default the cores)"),
-    "dask": ExecutorSpec(lambda s, model, probe: DaskExecutor(model, s.workers, s.address, s.chunk, probe),
+    "dask": ExecutorSpec(lambda s, model, probe: DaskExecutor(model, s.workers, s.address, s.chunk, probe,
+                                                              tls=getattr(s, "tls", None)),
                          remote=True, extra="dask",
                          summary="a Dask cluster: a scheduler's address, or a LocalCluster on 127.0.0.1"),
 }
@@ -765,12 +857,19 @@ def check_executor(section) -> None:
     """What can be checked before any work: the optional extra of the executor is installed
     (found, not imported: a run that never needs a cluster does not pay for the import)."""
     if EXECUTORS[section.kind].extra == "dask":
-        try:
-            found = importlib.util.find_spec("distributed") is not None
-        except (ImportError, ValueError):   # a broken or blocked installation
-            found = False
-        if not found:
+        if not _found("distributed"):
             _distributed()
+        if section.address is None and not _found("cryptography"):
+            raise ConfigError("executor.kind: dask's LocalCluster speaks TLS on a certificate made for it, which "
+                              "needs the package cryptography: pip install 'soc_cli[dask]'")
+
+
+def _found(module: str) -> bool:
+    """``module`` can be imported (found, not imported)."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):   # a broken or blocked installation
+        return False
 
 
 def open_executor(section, model, probe: tuple[np.ndarray, np.ndarray] | None = None) -> Executor:
