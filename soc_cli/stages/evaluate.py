@@ -115,8 +115,9 @@ def _compute(ctx: StageContext) -> StageResult:
     for name in ev.controllers:
         spec = CONTROLLERS[name]
         t_build = time.perf_counter()
-        build_task = ctx.progress.task(spec.build_task, N + 1) if spec.build_task else None
-        inputs = shared if build_task is None else replace(shared, progress=lambda done, total: build_task.update(done))
+        build_task = ctx.progress.task(spec.build_task, spec.build_total(N)) if spec.build_task else None
+        inputs = shared if build_task is None else replace(
+            shared, progress=lambda done, total, phase="": build_task.update(done, phase))
         with naming(_KEYS, what=name):
             controller, build_steps = spec.build(inputs)
         if build_task is not None:

@@ -90,7 +90,8 @@ class ControllerInputs:
         saturate (``evaluate.saturate``); None when every command is applied as it is
     cost : the task cost (``TaskCost``), for controllers that re-plan against it
     settings : the controllers' options (the config's ``evaluate`` section: ``mpc``, ``replan``)
-    progress : ``(done, total)`` callback for a long build, or None
+    progress : ``(done, total, phase)`` callback for a long build (``phase`` names the part
+        under way, e.g. the oracle's "LQR backward pass"), or None
     spread : the model for a build's own lockstep rollouts (the oracle's linearization), its
         ``step`` calls split by rows over the stage's executor (``Executor.spread()``); None:
         ``model``. Only a build uses it: a controller that steps the black box during the runs
@@ -111,7 +112,7 @@ class ControllerInputs:
     bounds: tuple[np.ndarray | None, np.ndarray | None] | None = None
     cost: Any = None
     settings: Any = None
-    progress: Callable[[int, int], None] | None = None
+    progress: Callable[[int, int, str], None] | None = None
     spread: Any = None
 
     def deviation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -134,20 +135,57 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     """Full-order LQG on the central-difference linearization along the nominal.
 
     Costs ``2 (n_x + n_u)`` rollout-steps per time step (O(n_x) rollouts per step) and
-    ``n_x x n_x`` matrices at every step: for small ``n_x`` only.
+    ``n_x x n_x`` matrices at every step: for small ``n_x`` only. It holds the Jacobians
+    ``A (N, n_x, n_x)`` (the LQR's backward pass, the filter's forward pass and every run's
+    filter step need them: :func:`oracle_bytes`) and the gains; the weights ``w_k I / n_x`` and
+    the Riccati matrices ``S``, ``P`` exist one step at a time. Progress: the linearization's
+    ``N + 1`` steps, then the two passes' ``N`` each (:func:`oracle_progress_total`).
     """
     N = inp.u_nom.shape[0]
-    step = None if inp.progress is None else (lambda k: inp.progress(k, N + 1))
+    total = oracle_progress_total(N)
+
+    def phase(offset: int, text: str):
+        if inp.progress is None:
+            return None
+        return lambda done: inp.progress(offset + done, total, text)
+
     model = inp.model if inp.spread is None else inp.spread
-    A, B, C, steps = jacobians(model, inp.x_nom, inp.u_nom, progress=step)
+    A, B, C, steps = jacobians(model, inp.x_nom, inp.u_nom, progress=phase(0, "linearization"))
     n_x = inp.x_nom.shape[1]
     eye = np.eye(n_x)
-    # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx.
-    Q = inp.state_weights[:-1, None, None] * eye / n_x
-    Q_N = inp.state_weights[-1] * eye / n_x
-    L, _ = lqr_gains(A, B, Q, inp.R, Q_N)
-    K, _ = kalman_gains(A, B, C, inp.W, inp.V, np.diag(inp.initial_var))
+    w = inp.state_weights
+    # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx,
+    # formed per step (the same bits as the (N, n_x, n_x) array w[:, None, None] * eye / n_x).
+    L, _ = lqr_gains(A, B, lambda k: w[k] * eye / n_x, inp.R, w[-1] * eye / n_x, keep=False,
+                     progress=phase(N + 1, "LQR backward pass"))
+    K, _ = kalman_gains(A, B, C, inp.W, inp.V, np.diag(inp.initial_var), keep=False,
+                        progress=phase(2 * N + 1, "Kalman forward pass"))
     return LQGController(A, B, C, L, K), steps
+
+
+def oracle_progress_total(N: int) -> int:
+    """Progress units of the oracle's build: linearization ``N + 1``, LQR ``N``, Kalman ``N``."""
+    return 3 * N + 1
+
+
+def oracle_bytes(N: int, n_x: int, n_u: int, n_y: int) -> int:
+    """Peak bytes the oracle holds (exact for its arrays; Python integers, no overflow).
+
+    Kept: the Jacobians ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)``, ``C (N+1, n_y, n_x)`` and the
+    gains ``L (N, n_u, n_x)``, ``K (N+1, n_x, n_y)``. Transient: the linearization's perturbed
+    batch and its image (``(2 (n_x + n_u)) x n_x`` each, three copies), and the passes' ``n_x x n_x``
+    temporaries (``S``, ``P``, their products, the weight and the PSD check: about 8).
+    """
+    kept = N * n_x * n_x + N * n_x * n_u + (N + 1) * n_y * n_x + N * n_u * n_x + (N + 1) * n_x * n_y
+    transient = max(3 * 2 * (n_x + n_u) * n_x, 8 * n_x * n_x)
+    return 8 * (kept + transient)
+
+
+def oracle_flops(N: int, n_x: int, runs: int) -> int:
+    """Floating-point operations of the oracle's Riccati passes and its filter in the runs:
+    four ``n_x^3`` products per step (``A' S A``, ``A P A'``: 2 n_x^3 flops each), two
+    Cholesky checks (``n_x^3 / 3`` each), and per run and step ``A_k dx`` (``2 n_x^2``)."""
+    return N * (8 * n_x ** 3 + (2 * n_x ** 3) // 3) + 2 * runs * N * n_x * n_x
 
 
 def _rom_state_weights(inp: ControllerInputs) -> np.ndarray:
@@ -217,6 +255,8 @@ class ControllerSpec:
     summarize : ``(totals, runs) -> fields`` for summary.json, from the totals its controller's
         optional ``report()`` gives (additive over runs; ``*_max`` keys by maximum); None: the
         totals as they are
+    build_total : ``N -> `` the progress units of its build (``ControllerInputs.progress`` is
+        called ``(done, total, phase)``), when it has a ``build_task``
     """
 
     build: Callable[[ControllerInputs], tuple[Controller, int]]
@@ -226,6 +266,7 @@ class ControllerSpec:
     build_task: str | None = None
     feedback: bool = True
     summarize: Callable[[dict, int], dict] | None = None
+    build_total: Callable[[int], int] = lambda N: N + 1
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {
@@ -234,7 +275,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "open_loop": ControllerSpec(_open_loop, "open loop", "the nominal control alone", feedback=False),
     "oracle": ControllerSpec(_oracle, "full-order LQG (oracle)",
                              "full-order LQG on the exact linearization along the nominal",
-                             full_order=True, build_task="oracle_linearization"),
+                             full_order=True, build_task="oracle_linearization",
+                             build_total=oracle_progress_total),
     "mpc": ControllerSpec(_mpc, "MPC on the ROM",
                           "receding-horizon constrained LQ on the ROM from its Kalman estimate (the actuator "
                           "bounds on nominal + du), batched over runs", summarize=_summarize_mpc),

@@ -18,8 +18,10 @@ the time step, the quantity and a hint; wrong shapes raise ``ValueError``.
 
 from __future__ import annotations
 
+from typing import Callable, Union
+
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from soc_cli.errors import NumericalError
 
@@ -66,13 +68,18 @@ def _system(routine: str, A: object, B: object) -> tuple[np.ndarray, np.ndarray,
 
 
 def _finite(routine: str, name: str, x: np.ndarray, per_step: bool) -> None:
-    """Raise ``NumericalError`` naming the first time step where ``x`` is not finite."""
-    if np.all(np.isfinite(x)):
-        return
+    """Raise ``NumericalError`` naming the first time step where ``x`` is not finite.
+
+    Checked step by step, so a full-order ``(N, n_x, n_x)`` array costs no ``N n_x^2`` mask.
+    """
     if per_step:
-        k = int(np.argmax(~np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)))
-        where = f"{name}[k={k}]"
+        bad = next((k for k in range(x.shape[0]) if not np.isfinite(x[k]).all()), None)
+        if bad is None:
+            return
+        where = f"{name}[k={bad}]"
     else:
+        if np.all(np.isfinite(x)):
+            return
         where = name
     raise NumericalError(
         f"{routine}: {where} is not finite; the model (ROM or linearization) is corrupt, "
@@ -84,8 +91,19 @@ def _check_psd(routine: str, k: int, name: str, X: np.ndarray, scale: float, hin
     """``NumericalError`` unless the symmetric ``X`` is finite and PSD up to ``_PSD_TOL * scale``."""
     if not np.all(np.isfinite(X)):
         raise NumericalError(f"{routine}: breakdown at k={k}: {name} is not finite; {hint}")
-    w_min = float(np.linalg.eigvalsh(X)[0]) if X.size else 0.0
-    if w_min < -_PSD_TOL * scale:
+    if not X.size:
+        return
+    shift = _PSD_TOL * scale
+    if shift > 0:
+        # X + shift I has a Cholesky factor iff min eig(X) > -shift (up to round-off at that
+        # edge): 3-4x cheaper than the eigenvalues, which are computed only to name a failure.
+        try:
+            cho_factor(X + shift * np.eye(X.shape[0]), lower=True, check_finite=False)
+            return
+        except LinAlgError:
+            pass
+    w_min = float(np.linalg.eigvalsh(X)[0])
+    if w_min < -shift:
         raise NumericalError(
             f"{routine}: breakdown at k={k}: {name} is indefinite (min eigenvalue {w_min:.3g}, "
             f"scale {scale:.3g}); {hint}"
@@ -106,9 +124,14 @@ def _factor_pd(routine: str, k: int, name: str, G: np.ndarray, hint: str):
     return cho_factor(G, lower=True)
 
 
+# A weight given per step without an (N, r, r) array: ``k -> (r, r)`` (the oracle's w_k I / n_x).
+StepWeights = Callable[[int], np.ndarray]
+
+
 def lqr_gains(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, Q_N: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+    A: np.ndarray, B: np.ndarray, Q: Union[np.ndarray, StepWeights], R: np.ndarray, Q_N: np.ndarray,
+    keep: bool = True, progress: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Time-varying LQR gains by the backward Riccati recursion (paper eqs. (r_1), (r_2)).
 
     Minimizes ``sum_{k<N} (da_k' Q_k da_k + du_k' R_k du_k) + da_N' Q_N da_N`` with
@@ -122,18 +145,24 @@ def lqr_gains(
     ----------
     A : ndarray, shape (N, r, r)
     B : ndarray, shape (N, r, n_u)
-    Q : ndarray, shape (N, r, r) or (r, r)
-        State weights for ``k < N`` (one matrix is used at every step).
+    Q : ndarray, shape (N, r, r) or (r, r), or a function ``k -> (r, r)``
+        State weights for ``k < N`` (one matrix is used at every step; a function forms each
+        when its step comes, so a full-order weight needs no ``(N, r, r)`` array).
     R : ndarray, shape (N, n_u, n_u) or (n_u, n_u)
         Control weights.
     Q_N : ndarray, shape (r, r)
         Terminal weight.
+    keep : bool
+        Return every ``S_k``; False: ``S`` is None and the recursion holds only ``S_{k+1}``
+        (memory ``O(r^2)`` besides the gains; the gains are the same bits).
+    progress : callable ``(steps_done)`` or None
+        Called after each step of the recursion (``N`` in all).
 
     Returns
     -------
     L : ndarray, shape (N, n_u, r)
         Feedback gains.
-    S : ndarray, shape (N+1, r, r)
+    S : ndarray, shape (N+1, r, r), or None (``keep=False``)
         Cost-to-go matrices, symmetric PSD; ``S[N] = Q_N``.
 
     Raises
@@ -145,34 +174,45 @@ def lqr_gains(
         non-finite or indefinite.
     """
     A, B, N, r, n_u = _system("lqr_gains", A, B)
-    Q = _per_step("lqr_gains", "Q", Q, N, (r, r))
+    Q_at = Q if callable(Q) else _per_step("lqr_gains", "Q", Q, N, (r, r)).__getitem__
     R = _per_step("lqr_gains", "R", R, N, (n_u, n_u))
     Q_N = _matrix("lqr_gains", "Q_N", Q_N, (r, r))
-    for name, x in (("A", A), ("B", B), ("Q", Q), ("R", R)):
+    for name, x in (("A", A), ("B", B), ("R", R)):
         _finite(_LQR, name, x, per_step=True)
+    if not callable(Q):
+        _finite(_LQR, "Q", np.asarray(Q, dtype=float).reshape((-1, r, r)), per_step=True)
     _finite(_LQR, "Q_N", Q_N, per_step=False)
 
     L = np.zeros((N, n_u, r))
-    S = np.zeros((N + 1, r, r))
-    S[N] = 0.5 * (Q_N + Q_N.T)
-    _check_psd(_LQR, N, "S_N = Q_N", S[N], np.linalg.norm(S[N]),
+    S = np.zeros((N + 1, r, r)) if keep else None
+    S_next = 0.5 * (Q_N + Q_N.T)
+    if keep:
+        S[N] = S_next
+    _check_psd(_LQR, N, "S_N = Q_N", S_next, np.linalg.norm(S_next),
                "the terminal weight Q_N must be positive semi-definite")
     for k in range(N - 1, -1, -1):
-        SB = S[k + 1] @ B[k]
+        Q_k = _matrix("lqr_gains", "Q[k]", Q_at(k), (r, r)) if callable(Q) else Q_at(k)
+        if callable(Q):
+            _finite(_LQR, f"Q[k={k}]", Q_k, per_step=False)
+        SB = S_next @ B[k]
         G = R[k] + B[k].T @ SB
         factor = _factor_pd(
             _LQR, k, "R + B'S B", 0.5 * (G + G.T),
             "R must be positive definite (increase it)",
         )
         L[k] = cho_solve(factor, SB.T @ A[k])
-        ASA = A[k].T @ S[k + 1] @ A[k]
-        S_k = Q[k] + ASA - (A[k].T @ SB) @ L[k]  # = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
-        S[k] = 0.5 * (S_k + S_k.T)
+        ASA = A[k].T @ S_next @ A[k]
+        S_k = Q_k + ASA - (A[k].T @ SB) @ L[k]  # = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+        S_next = 0.5 * (S_k + S_k.T)
+        if keep:
+            S[k] = S_next
         _check_psd(
-            _LQR, k, "cost-to-go S", S[k], np.linalg.norm(Q[k]) + np.linalg.norm(ASA),
+            _LQR, k, "cost-to-go S", S_next, np.linalg.norm(Q_k) + np.linalg.norm(ASA),
             "the state weights Q must be positive semi-definite; "
             "otherwise the model is too ill-conditioned (for a ROM: lower its order)",
         )
+        if progress is not None:
+            progress(N - k)
     return L, S
 
 
@@ -183,7 +223,9 @@ def kalman_gains(
     W: np.ndarray,
     V: np.ndarray,
     P_0: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+    keep: bool = True,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Time-varying Kalman filter gains and covariances (paper eqs. (k_1)-(k_3), corrected).
 
     Measurements arrive at ``k = 1 .. N``; the initial state is known up to ``P_0``::
@@ -207,12 +249,17 @@ def kalman_gains(
         Measurement noise covariance.
     P_0 : ndarray, shape (r, r)
         Initial covariance (0 when the initial state is known).
+    keep : bool
+        Return every ``P[k]``; False: ``P`` is None and the recursion holds only ``P[k]``
+        (memory ``O(r^2)`` besides the gains; the gains are the same bits).
+    progress : callable ``(steps_done)`` or None
+        Called after each step of the recursion (``N`` in all).
 
     Returns
     -------
     K : ndarray, shape (N+1, r, n_y)
         Filter gains; ``K[0] = 0``.
-    P : ndarray, shape (N+1, r, r)
+    P : ndarray, shape (N+1, r, r), or None (``keep=False``)
         Filtered covariances, symmetric PSD.
 
     Raises
@@ -239,12 +286,14 @@ def kalman_gains(
     V = 0.5 * (V + V.T)
 
     K = np.zeros((N + 1, r, n_y))
-    P = np.zeros((N + 1, r, r))
-    P[0] = 0.5 * (P_0 + P_0.T)
-    _check_psd(_KF, 0, "P_0", P[0], np.linalg.norm(P[0]),
+    P = np.zeros((N + 1, r, r)) if keep else None
+    P_k = 0.5 * (P_0 + P_0.T)
+    if keep:
+        P[0] = P_k
+    _check_psd(_KF, 0, "P_0", P_k, np.linalg.norm(P_k),
                "the initial covariance P_0 must be positive semi-definite")
     for k in range(N):
-        P_minus = A[k] @ P[k] @ A[k].T + B[k] @ W @ B[k].T
+        P_minus = A[k] @ P_k @ A[k].T + B[k] @ W @ B[k].T
         P_minus = 0.5 * (P_minus + P_minus.T)
         CP = C[k + 1] @ P_minus
         S_y = CP @ C[k + 1].T + V
@@ -256,12 +305,16 @@ def kalman_gains(
         # S_y is symmetric, so P_minus C' S_y^{-1} = (S_y^{-1} C P_minus)'.
         K[k + 1] = cho_solve(factor, CP).T
         P_next = P_minus - K[k + 1] @ CP
-        P[k + 1] = 0.5 * (P_next + P_next.T)
+        P_k = 0.5 * (P_next + P_next.T)
+        if keep:
+            P[k + 1] = P_k
         _check_psd(
-            _KF, k + 1, "covariance P", P[k + 1], np.linalg.norm(P_minus),
+            _KF, k + 1, "covariance P", P_k, np.linalg.norm(P_minus),
             "W must be positive semi-definite; otherwise the model is too "
             "ill-conditioned (for a ROM: lower its order)",
         )
+        if progress is not None:
+            progress(k + 1)
     return K, P
 
 
