@@ -241,7 +241,9 @@ class EvaluateSection(_Section):
     seed: NonNegInt = 1
     controllers: list[str] = Field(default_factory=lambda: ["closed_loop", "open_loop"])
     batch_size: PosInt | None = None
-    oracle_max_states: PosInt = 500
+    # The full-order oracle's state limit: ~1 GB and ~40 s of Riccati passes at 1000 states and
+    # 120 steps (stages.preflight estimates both); null = no limit.
+    oracle_max_states: PosInt | None = 1000
     figures: StrictBool = True
     # Clip the applied command to the task's control bounds: auto = true where the task has them.
     saturate: StrictBool | Literal["auto"] = "auto"

@@ -36,6 +36,7 @@ from ..executors import Executor, blas_thread_count, check_executor, open_execut
 from ..facts import BY_KIND, STAGE, STAGES, StageFacts, ancestors
 from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
+from .preflight import check_problem
 from .problem import Problem, build_problem
 
 __all__ = ["StageResult", "StageContext", "run_stage", "check_chain", "staleness", "overrides_text", "expect_shapes",
@@ -315,6 +316,7 @@ def prepare(cfg: Config, checks: list[Check]) -> Problem:
     """Build the model and the problem and run ``checks`` (no artifact is opened)."""
     check_executor(cfg.executor)
     model = build_model(cfg.model, base_dir=cfg.base_dir)
+    check_problem(cfg, model)   # the horizon's arrays fit, before the problem allocates them
     problem = build_problem(cfg, model)
     for check in checks:
         check(cfg, problem)

@@ -13,6 +13,7 @@ from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, expect_shapes, naming, run_stage
+from .preflight import check_stage
 from .problem import Problem
 
 __all__ = ["run_design", "run", "check", "state_weights"]
@@ -32,6 +33,7 @@ def check(cfg: Config, problem: Problem) -> None:
             "design.weight_schedule: task scales Q_y by the task's state weight w_k / max w, but every "
             "w_k is 0 (cost.transient_weight, cost.hold_weight); use constant or give the task a state weight"
         )
+    check_stage(cfg, problem.model, "design")
 
 
 def state_weights(C: np.ndarray, Q_y: np.ndarray, Q_f: np.ndarray, w: np.ndarray, schedule: str,

@@ -18,6 +18,7 @@ from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
 from ..numerics.simulation.montecarlo import MonteCarloStats, simulate
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .preflight import check_stage
 from .problem import Problem
 
 __all__ = ["run_evaluate", "run", "check", "summary_dict"]
@@ -78,13 +79,7 @@ def check(cfg: Config, problem: Problem) -> None:
         raise ConfigError("evaluate.controllers: replan replans from an estimate of the whole field, which "
                           "needs identify.performance_outputs (e.g. {kind: pod, modes: 10}); set it or drop replan")
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
-    for name in ev.controllers:
-        if CONTROLLERS[name].full_order and n_x > ev.oracle_max_states:
-            raise ConfigError(
-                f"evaluate.controllers: {name} forms {n_x} x {n_x} matrices at every step; "
-                f"n_x = {n_x} is above evaluate.oracle_max_states = {ev.oracle_max_states} "
-                f"(drop {name}, or raise the limit if memory allows)"
-            )
+    check_stage(cfg, problem.model, "evaluate")   # memory; a full-order controller against oracle_max_states
 
 
 def _compute(ctx: StageContext) -> StageResult:

@@ -15,6 +15,7 @@ from ..numerics.identification.pod import SKETCH_KEY
 from ..numerics.identification.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera, tvera_stacked
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .preflight import check_stage
 from .problem import Problem
 
 __all__ = ["run_identify", "run", "check", "resolve_max_lag"]
@@ -63,6 +64,7 @@ def check(cfg: Config, problem: Problem) -> None:
             "Hankel matrices of TV-ERA need; raise it, or use auto or null (every lag)"
         )
     batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
+    check_stage(cfg, model, "identify")
 
 
 def _compute(ctx: StageContext) -> StageResult:

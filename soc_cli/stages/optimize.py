@@ -18,6 +18,7 @@ from ..numerics.planning.optimize import (MEMORY_BUDGET, OBJECTIVES, OPTIMIZERS,
                                  select_method)
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .preflight import check_stage
 from .problem import Problem
 
 __all__ = ["run_optimize", "run", "check", "plan", "ensemble_noise"]
@@ -67,6 +68,7 @@ def plan(cfg: Config, problem: Problem) -> Plan:
 def check(cfg: Config, problem: Problem) -> None:
     """Every check of the optimize settings that needs only the config and the model."""
     plan(cfg, problem)
+    check_stage(cfg, problem.model, "optimize")
 
 
 def ensemble_noise(cfg: Config, problem: Problem) -> enkf.EnsembleNoise:
