@@ -128,7 +128,7 @@ def test_the_estimate_is_within_a_factor_two_of_the_measured_peak(tmp_path, stag
 
 
 def test_byte_counts_read_as_short_numbers():
-    assert fmt_bytes(35 * 2**20) == "35 MiB"
+    assert fmt_bytes(35 * 2**20) == "35 MiB" and fmt_bytes(12 * 1024) == "12 KiB"
     assert fmt_bytes(int(1.25 * 2**30)) == "1.2 GiB"
     assert fmt_bytes(358 * 2**30) == "358 GiB"
     assert fmt_bytes(10**40) == "9.3e+30 GiB"

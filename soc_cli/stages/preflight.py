@@ -53,7 +53,7 @@ def total_bytes(needs: list[Need]) -> int:
 
 
 def fmt_bytes(n: int) -> str:
-    """``1.2 GiB``, ``35 MiB``, ``7.3e+05 GiB`` (absurd sizes stay one short number)."""
+    """``1.2 GiB``, ``35 MiB``, ``12 KiB``, ``7.3e+05 GiB`` (absurd sizes stay one short number)."""
     gib = n / 2**30
     if gib >= 1e5:
         return f"{gib:.2g} GiB"
@@ -61,7 +61,9 @@ def fmt_bytes(n: int) -> str:
         return f"{gib:.0f} GiB"
     if gib >= 1:
         return f"{gib:.1f} GiB"
-    return f"{n / 2**20:.0f} MiB"
+    if n >= 2**20:
+        return f"{n / 2**20:.0f} MiB"
+    return f"{n / 2**10:.0f} KiB"
 
 
 def available_memory() -> int | None:
