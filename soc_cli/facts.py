@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 __all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "MODEL_SOURCES",
-           "ModelSource", "model_source", "MODEL_KEYS", "DEFAULT_MODEL_SOURCE", "DEFAULT_MODEL", "SCORING_ONLY"]
+           "ModelSource", "model_source", "MODEL_KEYS", "DEFAULT_MODEL_SOURCE", "DEFAULT_MODEL", "SCORING_ONLY", "GUARDS"]
 
 SCHEMA_VERSION = 1
 
@@ -73,6 +73,11 @@ def model_source(section: Mapping[str, Any]) -> str:
 # hashes still cover them (so that artifacts made before this table stay fresh); the freshness
 # check compares the settings an artifact recorded without them (stages.common.staleness).
 SCORING_ONLY: Mapping[str, tuple[str, ...]] = {"cost": ("band",)}
+
+# Keys that change no number any stage computes: limits that refuse work before it starts. Like
+# the scoring-only keys they stay in the hashes (earlier artifacts stay fresh) and are left out
+# when the freshness check compares recorded settings, for every stage.
+GUARDS: Mapping[str, tuple[str, ...]] = {"evaluate": ("oracle_max_states",)}
 
 
 @dataclass(frozen=True)

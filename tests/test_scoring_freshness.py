@@ -135,3 +135,18 @@ def test_a_new_band_is_judged_against_the_nominal_afresh(tiny_run):
     assert miss is not None and miss["band"] == deviation / 2
     assert miss["max_deviation"] == pytest.approx(deviation, rel=1e-12)
     assert any("misses the band" in w for w in summary["warnings"])
+
+
+def test_a_guard_key_makes_nothing_stale(tiny_run):
+    """evaluate.oracle_max_states only refuses work before it starts (facts.GUARDS): an artifact
+    made under another limit (e.g. the old default 500) stays fresh, files byte-identical."""
+    cfg, run_dir = tiny_run
+    before = digests(run_dir)
+    evaluation = hashlib.sha256((run_dir / "evaluation.h5").read_bytes()).hexdigest()
+    data = yaml.safe_load(cfg.read_text())
+    data["evaluate"]["oracle_max_states"] = 500
+    write_yaml(cfg, data)
+    result = invoke("run", "--config", cfg, "--run-dir", run_dir, "--quiet")
+    assert result.exit_code == 0, result.output
+    assert digests(run_dir) == before
+    assert hashlib.sha256((run_dir / "evaluation.h5").read_bytes()).hexdigest() == evaluation

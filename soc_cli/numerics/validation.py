@@ -72,13 +72,18 @@ def system(routine: str, A: object, B: object) -> tuple[np.ndarray, np.ndarray, 
 
 
 def finite(routine: str, name: str, x: np.ndarray, per_step: bool) -> None:
-    """``NumericalError`` naming the first time step (``per_step``: axis 0) where ``x`` is not finite."""
-    if np.all(np.isfinite(x)):
-        return
+    """``NumericalError`` naming the first time step (``per_step``: axis 0) where ``x`` is not finite.
+
+    Checked step by step, so a full-order ``(N, n_x, n_x)`` array costs no ``N n_x^2`` mask.
+    """
     if per_step:
-        k = int(np.argmax(~np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)))
-        where = f"{name}[k={k}]"
+        bad = next((k for k in range(x.shape[0]) if not np.isfinite(x[k]).all()), None)
+        if bad is None:
+            return
+        where = f"{name}[k={bad}]"
     else:
+        if np.all(np.isfinite(x)):
+            return
         where = name
     raise NumericalError(
         f"{routine}: {where} is not finite; the model (ROM or linearization) is corrupt, "

@@ -33,10 +33,11 @@ from ..artifacts import Artifact, Header, Provenance, clean_temporaries, file_sh
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor, blas_thread_count, check_executor, open_executor
-from ..facts import BY_KIND, SCORING_ONLY, STAGE, STAGES, StageFacts, ancestors
+from ..facts import BY_KIND, GUARDS, SCORING_ONLY, STAGE, STAGES, StageFacts, ancestors
 from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
 from ..yamlio import load_yaml_text
+from .preflight import check_problem
 from .problem import Problem, build_problem
 
 __all__ = ["StageResult", "StageContext", "run_stage", "check_chain", "staleness", "overrides_text", "expect_shapes",
@@ -156,8 +157,9 @@ def _changed_sections(header: Header, cfg: Config, stage: str) -> list[str]:
 
 def _feeding(stage: str, section: str, values: Any) -> str:
     """Canonical JSON of a section's settings as far as they feed ``stage`` (as section_hash does)."""
-    if isinstance(values, dict) and not STAGE[stage].scores:
-        values = {k: v for k, v in values.items() if k not in SCORING_ONLY.get(section, ())}
+    if isinstance(values, dict):
+        ignored = set(GUARDS.get(section, ())) | (set() if STAGE[stage].scores else set(SCORING_ONLY.get(section, ())))
+        values = {k: v for k, v in values.items() if k not in ignored}
     return json.dumps(values, sort_keys=True)
 
 
@@ -329,6 +331,7 @@ def prepare(cfg: Config, checks: list[Check]) -> Problem:
     """Build the model and the problem and run ``checks`` (no artifact is opened)."""
     check_executor(cfg.executor)
     model = build_model(cfg.model, base_dir=cfg.base_dir)
+    check_problem(cfg, model)   # the horizon's arrays fit, before the problem allocates them
     problem = build_problem(cfg, model)
     for check in checks:
         check(cfg, problem)

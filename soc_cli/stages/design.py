@@ -15,6 +15,7 @@ from ..numerics.control.weights import rom_state_weights
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, naming, run_stage
 from .linear import rom_from
+from .preflight import check_stage
 from .problem import Problem
 
 __all__ = ["run", "check"]
@@ -39,6 +40,7 @@ def check(cfg: Config, problem: Problem) -> None:
             "design.weight_schedule: task scales Q_y by the task's state weight w_k / max w, but every "
             "w_k is 0 (cost.transient_weight, cost.hold_weight); use constant or give the task a state weight"
         )
+    check_stage(cfg, problem.model, "design")
 
 
 def _compute(ctx: StageContext) -> StageResult:

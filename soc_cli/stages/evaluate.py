@@ -22,6 +22,7 @@ from .design import control_weight_key
 from ..numerics.linear import Nominal
 from .linear import gains_from, noise_of, nominal_from, rom_from
 from .optimize import miss_warning, nominal_check
+from .preflight import check_stage
 from .problem import Problem
 
 __all__ = ["run", "check", "summary_dict", "strict_json", "nominal_notes"]
@@ -133,13 +134,7 @@ def check(cfg: Config, problem: Problem) -> None:
                 raise ConfigError(f"evaluate.controllers: {name} {why}, which needs {key} ({example}); "
                                   f"set it or drop {name}")
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
-    for name in ev.controllers:
-        if CONTROLLERS[name].full_order and n_x > ev.oracle_max_states:
-            raise ConfigError(
-                f"evaluate.controllers: {name} forms {n_x} x {n_x} matrices at every step; "
-                f"n_x = {n_x} is above evaluate.oracle_max_states = {ev.oracle_max_states} "
-                f"(drop {name}, or raise the limit if memory allows)"
-            )
+    check_stage(cfg, problem.model, "evaluate")   # memory; a full-order controller against oracle_max_states
 
 
 def _compute(ctx: StageContext) -> StageResult:
@@ -168,8 +163,9 @@ def _compute(ctx: StageContext) -> StageResult:
     for name in ev.controllers:
         spec = CONTROLLERS[name]
         t_build = time.perf_counter()
-        build_task = ctx.progress.task(spec.build_task, N + 1) if spec.build_task else None
-        inputs = shared if build_task is None else replace(shared, progress=lambda done, total: build_task.update(done))
+        build_task = ctx.progress.task(spec.build_task, spec.build_total(N)) if spec.build_task else None
+        inputs = shared if build_task is None else replace(
+            shared, progress=lambda done, total, phase="": build_task.update(done, phase))
         with naming({**_KEYS, "R": control_weight_key(cfg)}, what=name):
             controller, build_steps = spec.build(inputs)
         if build_task is not None:

@@ -17,6 +17,7 @@ from ..numerics.linear import ROM
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .linear import nominal_from
+from .preflight import check_stage
 from .problem import Problem
 
 __all__ = ["run", "check", "resolve_max_lag"]
@@ -65,6 +66,7 @@ def check(cfg: Config, problem: Problem) -> None:
             "Hankel matrices of TV-ERA need; raise it, or use auto or null (every lag)"
         )
     batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
+    check_stage(cfg, model, "identify")
 
 
 def _compute(ctx: StageContext) -> StageResult:
