@@ -150,3 +150,134 @@ def test_controllers_stay_importable_on_demand():
     if importlib.util.find_spec("torch") is None:
         with pytest.raises(ImportError, match="torch"):
             controlgym.controllers.LQR
+
+
+# --- the benchmark's own problem: performance outputs, disturbance channels, noise statistics ---
+
+BENCH_ENVS = ["he1", "he2", "he4", "ac4", "ac6", "dis1", "toy", "umv", "cm1"]
+
+
+def noisy_env(env_id: str):
+    """The environment as controlgym builds it, with its own noise on (the truth for the statistics)."""
+    import warnings
+
+    envs = adapter.import_envs()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return envs.LinearControlEnv(id=env_id, seed=0)
+
+
+@needs_controlgym
+@pytest.mark.parametrize("env_id", BENCH_ENVS)
+def test_performance_outputs_are_the_environments_and_weigh_its_reward(env_id):
+    model = gym(env_id).inner
+    env = noisy_env(env_id)
+    assert (model.n_w, model.n_z, model.n_steps) == (env.n_disturbance, env.C1.shape[0], env.n_steps)
+    for name in ("Q", "R", "S", "B1", "C1", "D12", "D21"):
+        assert np.array_equal(getattr(model, name), getattr(env, name)), name
+    rng = np.random.default_rng(1)
+    B = 4
+    x = rng.standard_normal((B, model.n_x))
+    u = rng.standard_normal((B, model.n_u))
+    z = model.performance(x, u)
+    assert z.shape == (B, model.n_z)
+    weight = model.benchmark_cost()["control_weight"]
+    extra = np.zeros((model.n_u, model.n_u)) if weight == 0.0 else np.asarray(weight, dtype=float)
+    zero_w = np.zeros(model.n_w)
+    for i in range(B):
+        env.state = x[i].copy()
+        assert np.allclose(z[i], env._get_output(u[i], zero_w), rtol=1e-13, atol=1e-13)
+        # the benchmark cost (||z||^2 plus the part of R that D12'D12 lacks) is minus the env's reward
+        reward = env.get_reward(u[i], None, zero_w, None)
+        mine = z[i] @ z[i] + u[i] @ extra @ u[i]
+        assert abs(mine + reward) <= 1e-12 * max(1.0, abs(reward))
+    assert (extra != 0).any() == (env_id == "ac6")  # R = lambda_max(D12'D12) I on ac1, ac6, ac8
+
+
+@needs_controlgym
+@pytest.mark.parametrize("env_id", BENCH_ENVS)
+def test_a_trajectory_stepped_with_w_is_the_environments_noisy_trajectory(env_id):
+    model = gym(env_id)  # through the framework's wrapper: step(x, u, k) stays the noise-free one
+    inner = model.inner
+    env = noisy_env(env_id)
+    rng = np.random.default_rng(2)
+    x = inner.initial_state() + 0.3 * rng.standard_normal(inner.n_x)
+    env.reset(state=x.copy())
+    env.state = x.copy()
+    mine = x[None].copy()
+    for k in range(25):
+        u = 0.1 * rng.standard_normal(inner.n_u)
+        w = rng.standard_normal(inner.n_w)
+        *_, info = env.step(u, w)
+        mine = inner.step(mine, u[None], k, w[None])
+        assert np.allclose(mine[0], info["state"], rtol=1e-12, atol=1e-12 * np.abs(info["state"]).max())
+    x2 = rng.standard_normal((3, inner.n_x))
+    u2 = rng.standard_normal((3, inner.n_u))
+    assert np.array_equal(inner.step(x2, u2, 0, None), model.step(x2, u2, 0))
+    assert np.allclose(inner.step(x2, u2, 0, np.zeros((3, inner.n_w))), model.step(x2, u2, 0), rtol=0, atol=0)
+
+
+@needs_controlgym
+@pytest.mark.parametrize("env_id", BENCH_ENVS)
+def test_default_noise_and_initial_spread_are_the_environments_statistics(env_id):
+    inner = gym(env_id).inner
+    env = noisy_env(env_id)
+    noise = inner.default_noise()
+    assert set(noise) == {"process_cov", "measurement_cov", "initial_cov"} and noise["initial_cov"] == "model"
+    assert noise["process_cov"] == env.noise_cov  # w ~ N(0, noise_cov I) on the n_w channels
+    V = np.asarray(noise["measurement_cov"])
+    DD = env.noise_cov * env.D21 @ env.D21.T
+    singular = np.linalg.eigvalsh(DD)[0] <= 1e-12 * max(np.linalg.eigvalsh(DD)[-1], 0)
+    assert (inner.measurement_floor > 0) == singular
+    assert np.allclose(V, DD + inner.measurement_floor * np.eye(inner.n_y), rtol=1e-15, atol=0)
+    lam = np.linalg.eigvalsh(V)
+    assert lam[0] > 0 and lam[-1] / lam[0] <= 1.1e10 * max(1.0, np.linalg.eigvalsh(env.C @ env.C.T)[-1] / 0.1 + 1)
+    assert np.allclose(inner.noise_cross_cov, env.noise_cov * env.D21.T, rtol=0, atol=0)
+    F = inner.initial_spread()
+    assert F.shape[0] == inner.n_x
+    assert np.allclose(F @ F.T, env.random_init_state_cov * np.eye(inner.n_x), rtol=1e-15, atol=0)
+    assert np.array_equal(inner.initial_state(), env.init_state)
+    if env_id in ("he1", "toy", "umv", "dis1"):  # noise-free sensors
+        assert singular
+
+
+@needs_controlgym
+def test_the_noise_statistics_match_the_environments_own_draws():
+    """he4: D21 and B1 share w, so the sensor noise is correlated with the disturbance; the
+    environment's own sampler (4000 steps from one state) agrees with the offered covariances."""
+    inner = gym("he4").inner
+    env = noisy_env("he4")
+    x = np.ones(inner.n_x)
+    u = np.zeros(inner.n_u)
+    n = 4000
+    v = np.empty((n, inner.n_y))
+    d = np.empty((n, inner.n_x))
+    for i in range(n):
+        env.state = x.copy()
+        y, *_, info = env.step(u)
+        v[i] = y - env.C @ x
+        d[i] = info["state"] - inner.step(x[None], u[None], 0)[0]
+    V = np.asarray(inner.default_noise()["measurement_cov"]) - inner.measurement_floor * np.eye(inner.n_y)
+    W = inner.default_noise()["process_cov"] * inner.B1 @ inner.B1.T
+    M = inner.B1 @ inner.noise_cross_cov  # E[B1 w v']
+    tol = 4 * np.sqrt(2 / n)
+    assert np.abs(v.T @ v / n - V).max() <= tol * np.abs(V).max()
+    assert np.abs(d.T @ d / n - W).max() <= tol * np.abs(W).max()
+    assert np.abs(d.T @ v / n - M).max() <= tol * np.sqrt(np.abs(W).max() * np.abs(V).max())
+    assert np.abs(M).max() > 5 * tol * np.sqrt(np.abs(W).max() * np.abs(V).max())  # the correlation is real
+
+
+@needs_controlgym
+def test_pdes_offer_their_weights_and_target_and_refuse_w():
+    inner = gym("convection_diffusion_reaction").inner
+    env = inner.env
+    assert np.array_equal(inner.Q, env.Q) and np.array_equal(inner.R, env.R) and not inner.S.any()
+    assert np.array_equal(inner.target, env.target_state) and inner.n_steps == env.n_steps
+    cost = inner.benchmark_cost()
+    assert cost["state_weight"] == env.Q[0, 0] and cost["control_weight"] == env.R[0, 0] and cost["target"] == 0.0
+    assert inner.default_noise() == {}
+    x = inner.initial_state()[None]
+    with pytest.raises(ModelError, match="only on the linear systems"):
+        inner.step(x, np.zeros((1, inner.n_u)), 0, np.zeros((1, 3)))
+    with pytest.raises(ModelError, match="linear systems only"):
+        inner.performance(x, np.zeros((1, inner.n_u)))

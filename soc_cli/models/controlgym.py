@@ -22,7 +22,42 @@ What the adapter changes
   environment's own function at construction; an environment not in the table, or one whose
   check fails (another controlgym version), calls the environment's function row by row
   (correct, slower).
-- ``observe(X) = X C'`` (the environment's sensor matrix; its D21 noise term is zero).
+- ``observe(X) = X C'`` (the environment's sensor matrix; its D21 noise term is zero: soc adds
+  the measurement noise).
+
+The benchmark's own problem (linear systems)
+--------------------------------------------
+The environment's noise is off inside the environment, but its statistics are offered, so that
+soc can state controlgym's problem itself (the noise language of the framework):
+
+- ``performance(x, u) = x C1' + u D12'`` (``n_z`` outputs): the environment's reward is
+  ``-||z||^2 = -(x'Qx + u'Ru + 2x'Su)`` with its ``Q = C1'C1``, ``R = D12'D12`` (ac1, ac6, ac8:
+  ``lambda_max(D12'D12) I``), ``S = C1'D12``, exposed as attributes ``Q``, ``R``, ``S`` (and the
+  environment's ``B1``, ``C1``, ``D11``, ``D12``, ``D21``). :meth:`ControlgymModel.benchmark_cost`
+  states that task in the cost language (``performance_weight`` 1, ``control_weight`` the part of
+  R that ``D12'D12`` lacks, no state weight).
+- Disturbances: ``n_w`` channels, ``step(x, u, k, w)`` adds ``w B1'`` (w None: none, at no cost).
+  controlgym draws ``w_k ~ N(0, noise_cov I)`` and measures ``y_k = C x_k + D21 w_k`` with the
+  same w_k; the sensor noise is therefore correlated with the disturbance, ``E[w_k v_k'] =
+  noise_cov D21'`` (attribute ``noise_cross_cov``, (n_w, n_y); zero where D21 and B1 use separate
+  channels of w). :meth:`ControlgymModel.default_noise` gives ``process_cov = noise_cov`` (on the
+  n_w channels), ``measurement_cov = noise_cov D21 D21' + floor I`` and ``initial_cov: model``.
+- The floor (attribute ``measurement_floor``): where ``D21 D21'`` is singular (noise-free
+  sensors: he1, toy, umv, dis1, psm, bdt1, ...; the Kalman filter's innovation covariance can
+  become singular), an independent sensor noise of variance ``1e-10`` times the largest
+  eigenvalue of ``C (noise_cov B1 B1' + random_init_state_cov I) C' + noise_cov D21 D21'`` (the
+  outputs' fresh noise after one step plus their initial spread): below it the exact LQG's cost
+  changes by less than 0.05 % on the benchmark table's systems (psm, the most sensitive, moves
+  from 25.128 at 1e-10 to 25.126 at 1e-12; 26.1 at 1e-6), and the innovation covariance keeps a
+  condition number <= 1e10 (:func:`soc_cli.numerics.control.exact_lqg.measurement_floor`).
+- ``initial_spread() = sqrt(random_init_state_cov) I`` (n_x, n_x): controlgym draws
+  ``x_0 ~ N(init_state, random_init_state_cov I)``; ``initial_state()`` is ``init_state``.
+- ``n_steps``: the environment's episode length (1000 by default), the benchmark's horizon.
+
+``noise_cov`` and ``random_init_state_cov`` are the constructor's defaults (0.1 and 0.1):
+passing them is still refused (soc's ``noise`` section sets the noise a run uses).
+PDEs: attributes ``Q``, ``R`` (the environment's ``Q_weight I``, ``R_weight I``), ``S = 0``,
+``target`` (its ``target_state``) and ``n_steps``.
 
 Metadata: ``dt = sample_time``; ``coords`` the environment's grid (``wave`` and
 ``schrodinger`` hold two fields on it: ``grid_shape (2, n_state/2)``, coords (field, x));
@@ -57,6 +92,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import ModelError
+from ..numerics.control.exact_lqg import measurement_floor
 
 __all__ = ["make_controlgym", "ControlgymModel", "import_envs", "environment_ids"]
 
@@ -139,6 +175,8 @@ def make_controlgym(env: str | None = None, **params: Any) -> "ControlgymModel":
         raise ModelError(f"model.params: controlgym environment {env!r} does not accept "
                          f"{', '.join(unknown)} (it accepts: env, {', '.join(p for p in accepted if p not in _NOISE_PARAMS)})")
     kwargs = {k: (np.asarray(v, dtype=float) if k in _ARRAY_PARAMS and v is not None else v) for k, v in params.items()}
+    statistics = {name: float(inspect.signature(cls).parameters[name].default)
+                  for name in ("noise_cov", "random_init_state_cov") if name in accepted}
     if env in linear:
         kwargs.update(id=env, noise_cov=0.0, random_init_state_cov=0.0)
     else:
@@ -153,7 +191,7 @@ def make_controlgym(env: str | None = None, **params: Any) -> "ControlgymModel":
     except Exception as err:  # controlgym checks its arguments with asserts
         raise ModelError(f"model.params: controlgym environment {env!r} refused them "
                          f"({type(err).__name__}: {err or 'an assertion failed'})") from None
-    return ControlgymModel(instance, env)
+    return ControlgymModel(instance, env, **statistics)
 
 
 # --- the batched nonlinear terms of the PDEs (ETDRK4's N(v) without the control) --------------
@@ -180,17 +218,35 @@ class ControlgymModel:
     env : controlgym environment
         Built with its noise off (:func:`make_controlgym` does that).
     env_id : str
+    noise_cov, random_init_state_cov : float
+        The environment's noise statistics (linear systems; its constructor's defaults), which
+        the environment itself was built without.
 
     Attributes
     ----------
     env : the environment (never stepped by the model: its ``state`` stays the initial one)
     batched : bool
         False when the nonlinear term is evaluated row by row (module docstring).
+    n_steps : int
+        The environment's episode length.
+    Q, R, S : ndarray
+        (n_x, n_x), (n_u, n_u), (n_x, n_u): the environment's stage-cost weights.
+    n_w, n_z : int
+        Linear systems: disturbance channels (B1's columns) and performance outputs (C1's rows).
+    B1, C1, D11, D12, D21 : ndarray
+        Linear systems: the environment's matrices (discrete time).
+    noise_cross_cov : ndarray
+        Linear systems: (n_w, n_y) ``E[w_k v_k']`` of the environment's noise.
+    measurement_floor : float
+        Linear systems: the variance of the independent sensor noise added to
+        ``noise_cov D21 D21'`` (0 when that is positive definite; module docstring).
+    target : ndarray
+        PDEs: (n_x,) the environment's target state.
     """
 
     input_name = "actuator"
 
-    def __init__(self, env: Any, env_id: str) -> None:
+    def __init__(self, env: Any, env_id: str, noise_cov: float = 0.1, random_init_state_cov: float = 0.1) -> None:
         self.env = env
         self.env_id = env_id
         self.n_x, self.n_u, self.n_y = int(env.n_state), int(env.n_action), int(env.n_observation)
@@ -198,11 +254,18 @@ class ControlgymModel:
         self.C = np.asarray(env.C, dtype=float)
         self.state_name = f"{env_id} state"
         self.batched = True
+        self.n_steps = int(env.n_steps)
+        self.Q = np.asarray(env.Q, dtype=float)
+        self.R = np.asarray(env.R, dtype=float)
+        self.S = np.asarray(env.S, dtype=float) if hasattr(env, "S") else np.zeros((self.n_x, self.n_u))
+        self._B1 = None
         if env.category == "linear":
             self._A, self._B = np.asarray(env.A, dtype=float), np.asarray(env.B2, dtype=float)
             self._x0 = np.asarray(env.init_state, dtype=float).reshape(self.n_x).copy()
+            self._benchmark_noise(env, float(noise_cov), float(random_init_state_cov))
         else:
             self._x0 = np.asarray(env.state, dtype=float).copy()
+            self.target = np.asarray(env.target_state, dtype=float).reshape(self.n_x).copy()
             self._pde_metadata(env)
             if hasattr(env, "A") and hasattr(env, "B2"):  # a linear PDE stepped by its exact matrix
                 self._A, self._B = np.asarray(env.A, dtype=float), np.asarray(env.B2, dtype=float)
@@ -212,6 +275,18 @@ class ControlgymModel:
         if np.isfinite(env.action_limit):
             self.u_lower = np.full(self.n_u, -float(env.action_limit))
             self.u_upper = np.full(self.n_u, float(env.action_limit))
+
+    def _benchmark_noise(self, env: Any, noise_cov: float, init_cov: float) -> None:
+        """The linear system's disturbance channels, performance outputs and noise statistics."""
+        self.B1, self.C1, self.D11, self.D12, self.D21 = (np.asarray(getattr(env, name), dtype=float)
+                                                          for name in ("B1", "C1", "D11", "D12", "D21"))
+        self._B1 = self.B1
+        self.n_w, self.n_z = int(self.B1.shape[1]), int(self.C1.shape[0])
+        self.noise_cov, self.random_init_state_cov = noise_cov, init_cov
+        self.noise_cross_cov = noise_cov * self.D21.T
+        Sigma_w = noise_cov * np.eye(self.n_w)
+        self.measurement_floor = measurement_floor(self.C, self.B1, self.D21, Sigma_w, init_cov * np.eye(self.n_x))
+        self._V = noise_cov * self.D21 @ self.D21.T + self.measurement_floor * np.eye(self.n_y)
 
     def _pde_metadata(self, env: Any) -> None:
         x = np.asarray(env.domain_coordinates, dtype=float)
@@ -288,13 +363,55 @@ class ControlgymModel:
     def initial_state(self) -> np.ndarray:
         return self._x0.copy()
 
-    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """``(B, n_x), (B, n_u) -> (B, n_x)``, noise-free."""
+    def step(self, x: np.ndarray, u: np.ndarray, k: int, w: np.ndarray | None = None) -> np.ndarray:
+        """``(B, n_x), (B, n_u) -> (B, n_x)``; linear systems add ``w B1'`` for ``w`` (B, n_w), if given."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
+        if w is not None and self._B1 is None:
+            raise ModelError(f"controlgym {self.env_id}: step() takes a disturbance w only on the linear systems")
         if self._A is not None:
-            return x @ self._A.T + u @ self._B.T
+            out = x @ self._A.T + u @ self._B.T
+            if w is not None:
+                out += np.asarray(w, dtype=float) @ self._B1.T
+            return out
         return self._step_etdrk4(x, u)
+
+    def performance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``(B, n_x), (B, n_u) -> (B, n_z)``: ``z = x C1' + u D12'`` (linear systems)."""
+        if self._B1 is None:
+            raise ModelError(f"controlgym {self.env_id}: performance() is defined on the linear systems only")
+        return np.asarray(x, dtype=float) @ self.C1.T + np.asarray(u, dtype=float) @ self.D12.T
+
+    def initial_spread(self) -> np.ndarray:
+        """``(n_x, n_x)`` factor F of the initial covariance ``F F' = random_init_state_cov I`` (linear systems)."""
+        if self._B1 is None:
+            raise ModelError(f"controlgym {self.env_id}: initial_spread() is defined on the linear systems only")
+        return np.sqrt(self.random_init_state_cov) * np.eye(self.n_x)
+
+    def default_noise(self) -> dict:
+        """The environment's noise statistics in soc's terms (module docstring; linear systems)."""
+        if self._B1 is None:
+            return {}
+        return {"process_cov": self.noise_cov, "measurement_cov": self._V.tolist(), "initial_cov": "model"}
+
+    def benchmark_cost(self) -> dict:
+        """The environment's own stage cost in the cost language with performance outputs.
+
+        Linear systems: ``sum_k z_k' z_k + u_k' (R - D12'D12) u_k`` = the environment's H2 cost
+        (``performance_weight`` 1 weighs the sum of squares of z, not its mean). PDEs:
+        ``(x - target)' Q (x - target) + u' R u`` with Q, R multiples of the identity
+        (``state_weight`` and ``control_weight`` weigh sums of squares).
+        """
+        if self._B1 is not None:
+            extra = self.R - self.D12.T @ self.D12
+            control = 0.0 if not np.any(np.abs(extra) > 1e-14 * max(np.abs(self.R).max(), 1e-300)) else extra.tolist()
+            return {"target": 0.0, "state_weight": 0.0, "performance_weight": 1.0, "performance_target": 0.0,
+                    "control_weight": control, "hold_start": 0.0, "transient_weight": 1.0, "hold_weight": 1.0,
+                    "covariance_weight": 0.0}
+        target = self.target
+        return {"target": float(target[0]) if np.all(target == target[0]) else target.tolist(),
+                "state_weight": float(self.Q[0, 0]), "control_weight": float(self.R[0, 0]),
+                "hold_start": 0.0, "transient_weight": 1.0, "hold_weight": 1.0, "covariance_weight": 0.0}
 
     def observe(self, x: np.ndarray) -> np.ndarray:
         """``(B, n_x) -> (B, n_y)``: ``X C'``."""
