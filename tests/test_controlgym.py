@@ -281,3 +281,50 @@ def test_pdes_offer_their_weights_and_target_and_refuse_w():
         inner.step(x, np.zeros((1, inner.n_u)), 0, np.zeros((1, 3)))
     with pytest.raises(ModelError, match="linear systems only"):
         inner.performance(x, np.zeros((1, inner.n_u)))
+
+
+# --- degenerate tasks (Q - S R^-1 S' = 0 on unstable modes) and the exact LQG yardstick -------
+
+
+def exact_problem(inner):
+    """The environment's problem as the exact LQG's arguments (its own noise statistics)."""
+    from soc_cli.numerics.control.exact_lqg import measurement_floor
+
+    Sigma_w = inner.noise_cov * np.eye(inner.n_w)
+    Sigma0 = inner.random_init_state_cov * np.eye(inner.n_x)
+    delta = measurement_floor(inner.C, inner.B1, inner.D21, Sigma_w, Sigma0)
+    return dict(A=inner._A, B=inner._B, C=inner.C, Q=inner.Q, R=inner.R, S=inner.S, G=inner.B1, H=inner.D21,
+                Sigma_w=Sigma_w, Sigma_v=delta * np.eye(inner.n_y), m0=inner.initial_state(), Sigma0=Sigma0)
+
+
+@needs_controlgym
+@pytest.mark.parametrize("env_id", ["he1", "he4", "ac4"])
+def test_degenerate_tasks_are_detected_and_their_loop_stays_bounded(env_id):
+    """D12 square and invertible: the finite-horizon optimum with terminal weight 0 lets the
+    uncosted unstable modes grow over the environment's 1000 steps (he1 overflows to NaN); the
+    stabilizing terminal weight keeps the state bounded."""
+    from soc_cli.numerics.control.exact_lqg import exact_lqg, simulate_exact_lqg, stabilizing_terminal_weight
+
+    inner = gym(env_id).inner
+    p = exact_problem(inner)
+    N = inner.n_steps
+    tw = stabilizing_terminal_weight(p["A"], p["B"], p["Q"], p["R"], p["S"])
+    assert tw.degenerate and tw.reason.startswith("degenerate task") and "\n" not in tw.reason
+    assert np.all(np.abs(tw.modes) > 1)
+    with np.errstate(all="ignore"):
+        bare = exact_lqg(**p, N=N)
+        _, _, x_bare = simulate_exact_lqg(bare, **p, runs=20, rng=np.random.default_rng(0))
+    assert not np.all(np.isfinite(x_bare)) or np.abs(x_bare).max() > 1e5
+    sol = exact_lqg(**{**p, "R": tw.R}, N=N, Q_N=tw.Q_N)
+    cost, _, x_N = simulate_exact_lqg(sol, **p, runs=20, rng=np.random.default_rng(0), Q_N=tw.Q_N)
+    assert np.all(np.isfinite(cost)) and np.abs(x_N).max() < 100
+
+
+@needs_controlgym
+@pytest.mark.parametrize("env_id", ["he2", "toy", "dis1"])
+def test_detectable_tasks_keep_terminal_weight_zero(env_id):
+    from soc_cli.numerics.control.exact_lqg import stabilizing_terminal_weight
+
+    p = exact_problem(gym(env_id).inner)
+    tw = stabilizing_terminal_weight(p["A"], p["B"], p["Q"], p["R"], p["S"])
+    assert not tw.degenerate and not tw.Q_N.any() and np.array_equal(tw.R, p["R"])
