@@ -328,3 +328,26 @@ def test_detectable_tasks_keep_terminal_weight_zero(env_id):
     p = exact_problem(gym(env_id).inner)
     tw = stabilizing_terminal_weight(p["A"], p["B"], p["Q"], p["R"], p["S"])
     assert not tw.degenerate and not tw.Q_N.any() and np.array_equal(tw.R, p["R"])
+
+
+@needs_controlgym
+@pytest.mark.parametrize("env_id", ["toy", "he2"])
+def test_the_benchmark_table_on_a_short_horizon(env_id):
+    """bench/controlgym_table.py, CI-sized: its harness of controlgym's LQG is controlgym's own
+    ``run`` (the same seeds give the same costs), the exact TV-LQG's Monte Carlo mean is its
+    analytic expected cost, and no controller with the same information (controlgym's LQG from
+    the mean) beats it."""
+    import importlib.util as iu
+
+    spec = iu.spec_from_file_location("controlgym_table", Path(__file__).resolve().parents[1] / "bench" / "controlgym_table.py")
+    table = iu.module_from_spec(spec)
+    spec.loader.exec_module(table)
+    N, seeds = 150, 6
+    true_x0 = table.controlgym_lqg(env_id, seeds, N)
+    controller = adapter.import_controller_module("lqg").LQG(table._env(env_id, N))
+    theirs = [-controller.run(seed=s) for s in range(seeds)]
+    assert np.allclose(true_x0["costs_run"], theirs, rtol=1e-12, atol=0)
+    exact = table.exact_tvlqg(env_id, runs=400, N=N)
+    assert abs(exact["mean"] - exact["analytic"]) <= 4 * exact["se"]
+    mean = table.controlgym_lqg(env_id, seeds, N, from_mean=True)
+    assert exact["analytic"] <= mean["mean"] + 3 * mean["se"]

@@ -72,7 +72,9 @@ Before the first import, :func:`import_envs` puts a stand-in for ``controlgym.co
 into ``sys.modules``: ``import controlgym`` then works without torch, and the real subpackage
 (and torch) is imported the first time one of its names is used (``controlgym.controllers.LQR``),
 so code that wants controlgym's controllers in the same process still gets them. Nothing is
-done when controlgym was imported already.
+done when controlgym was imported already. :func:`import_controller_module` loads one module of
+the subpackage (``lqg``: controlgym's LQG, numpy and scipy only) through the stand-in, so
+without torch (bench/controlgym_table.py runs controlgym's own LQG that way).
 """
 
 from __future__ import annotations
@@ -94,7 +96,7 @@ import numpy as np
 from ..errors import ModelError
 from ..numerics.control.exact_lqg import measurement_floor
 
-__all__ = ["make_controlgym", "ControlgymModel", "import_envs", "environment_ids"]
+__all__ = ["make_controlgym", "ControlgymModel", "import_envs", "import_controller_module", "environment_ids"]
 
 _INSTALL = ("pip install 'soc_cli[controlgym]' (controlgym declares torch, which soc does not need: "
             "`pip install controlgym --no-deps gymnasium==0.29.1` installs it without)")
@@ -128,16 +130,29 @@ def import_envs() -> types.ModuleType:
     if spec is None or not spec.submodule_search_locations:
         raise ModelError(f"model.name: controlgym is not installed; {_INSTALL}")
     if "controlgym" not in sys.modules and "controlgym.controllers" not in sys.modules:
-        location = [f"{next(iter(spec.submodule_search_locations))}/controllers"]
-        stub = _LazyControllers("controlgym.controllers")
-        stub.__spec__ = importlib.machinery.ModuleSpec("controlgym.controllers", None, is_package=True)
-        stub.__spec__.submodule_search_locations = location
-        stub.__path__ = location
-        sys.modules["controlgym.controllers"] = stub
+        _install_stub(spec)
     try:
         return importlib.import_module("controlgym.envs")
     except ImportError as err:
         raise ModelError(f"model.name: controlgym cannot be imported ({type(err).__name__}: {err}); {_INSTALL}") from None
+
+
+def _install_stub(spec: importlib.machinery.ModuleSpec) -> None:
+    location = [f"{next(iter(spec.submodule_search_locations))}/controllers"]
+    stub = _LazyControllers("controlgym.controllers")
+    stub.__spec__ = importlib.machinery.ModuleSpec("controlgym.controllers", None, is_package=True)
+    stub.__spec__.submodule_search_locations = location
+    stub.__path__ = location
+    sys.modules["controlgym.controllers"] = stub
+
+
+def import_controller_module(name: str) -> types.ModuleType:
+    """``controlgym.controllers.<name>`` (e.g. ``lqg``) without the subpackage's ``__init__`` (so without torch)."""
+    import_envs()
+    if "controlgym.controllers" not in sys.modules:
+        spec = importlib.util.find_spec("controlgym")
+        _install_stub(spec)
+    return importlib.import_module(f"controlgym.controllers.{name}")
 
 
 def environment_ids() -> tuple[list[str], dict[str, type]]:

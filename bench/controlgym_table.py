@@ -1,0 +1,162 @@
+"""controlgym's benchmark systems: the exact TV-LQG against controlgym's own LQG (issue 19, target 1).
+
+For each environment, the mean H2 cost (minus the environment's total reward over its n_steps
+stages) of
+
+- (a) the exact finite-horizon time-varying LQG on the true matrices with the initial state
+  unknown (mean ``init_state``, covariance ``random_init_state_cov I``), the filter seeing y_k
+  before u_k, the environment's noise statistics (w ~ N(0, noise_cov I) driving the state through
+  B1 and the sensors through D21, correlated), the sensor-noise floor where D21 D21' is singular
+  and the stabilizing terminal weight where the task is degenerate
+  (:mod:`soc_cli.numerics.control.exact_lqg`): Monte Carlo over ``--runs`` runs and the analytic
+  expected cost; also (a') the same with the sensor noise drawn independently of the disturbance
+  (what ``default_noise()``'s three keys state when the framework draws w and v apart);
+- (b) controlgym's ``controllers.LQG`` (steady-state gains, its own filter) started at the true
+  initial state, as its ``run`` does, and (c) started at the mean ``init_state``: ``--seeds``
+  seeds each, the environment's own ``step`` and noise. Costs sum all n_steps stages (controlgym's
+  ``run`` leaves out the last stage's reward; the difference is one stage in n_steps).
+
+Every figure with its standard error. Prints a Markdown table and writes JSON
+(``runs/controlgym_table.json``). About 10 minutes for the twelve environments (controlgym's
+environment draws each step's noise with ``multivariate_normal``: ~0.5 s per 1000-step run).
+
+Usage: python bench/controlgym_table.py [--envs he1,he2] [--runs 200] [--seeds 40] [--steps N] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from soc_cli.models.controlgym import import_controller_module, import_envs, make_controlgym
+from soc_cli.numerics.control.exact_lqg import (exact_lqg, measurement_floor, simulate_exact_lqg,
+                                                stabilizing_terminal_weight)
+
+ENVS = ["he1", "he2", "he4", "ac4", "ac6", "dis1", "psm", "toy", "cm1", "lah", "umv", "bdt1"]
+
+# issue 19's table (controlgym 40 seeds, exact LQG 200 runs): true x0, from the mean, exact
+ISSUE = {"he1": (1.025, 36.47, 2.97), "he2": (248.8, 3719, 251.4), "he4": (49.28, 1627, 59.6),
+         "ac4": (2.313, 2.615, 0.370), "ac6": (288.0, 313.0, 279.7), "dis1": (89.48, 97.39, 81.7),
+         "psm": (53.40, 53.98, 25.6), "toy": (26.12, 26.40, 25.7), "cm1": (42.99, 46.82, 29.8),
+         "lah": (191.7, 191.7, 179.5), "umv": (3425, 3425, 0.0), "bdt1": (122.0, 119.1, 106.1)}
+
+
+def _env(env_id: str, n_steps: int | None):
+    envs = import_envs()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return envs.LinearControlEnv(id=env_id, **({} if n_steps is None else {"n_steps": n_steps}))
+
+
+def problem(env_id: str, correlated: bool = True) -> tuple[dict, object, float]:
+    """The exact LQG's arguments for the environment's problem, the terminal-weight finding, the floor."""
+    inner = make_controlgym(env_id)
+    Sigma_w = inner.noise_cov * np.eye(inner.n_w)
+    Sigma0 = inner.random_init_state_cov * np.eye(inner.n_x)
+    G, H = inner.B1, inner.D21
+    delta = measurement_floor(inner.C, G, H, Sigma_w, Sigma0)
+    if not correlated:  # the sensors' share of w drawn independently of the disturbance
+        G = np.hstack([G, np.zeros_like(G)])
+        H = np.hstack([np.zeros_like(H), H])
+        Sigma_w = inner.noise_cov * np.eye(2 * inner.n_w)
+    p = dict(A=inner._A, B=inner._B, C=inner.C, Q=inner.Q, R=inner.R, S=inner.S, G=G, H=H, Sigma_w=Sigma_w,
+             Sigma_v=delta * np.eye(inner.n_y), m0=inner.initial_state(), Sigma0=Sigma0)
+    tw = stabilizing_terminal_weight(p["A"], p["B"], p["Q"], p["R"], p["S"])
+    return p, tw, delta
+
+
+def exact_tvlqg(env_id: str, runs: int, N: int, seed: int = 0, correlated: bool = True) -> dict:
+    """(a): Monte Carlo mean and SE of the H2 cost, and the analytic expected stage cost."""
+    p, tw, delta = problem(env_id, correlated)
+    sol = exact_lqg(**{**p, "R": tw.R}, N=N, Q_N=tw.Q_N)
+    cost, _, _ = simulate_exact_lqg(sol, **p, runs=runs, rng=np.random.default_rng(seed), Q_N=tw.Q_N)
+    return {"mean": float(cost.mean()), "se": float(cost.std(ddof=1) / np.sqrt(runs)), "runs": runs,
+            "analytic": sol.stage_cost, "degenerate": tw.degenerate, "reason": tw.reason, "measurement_floor": delta}
+
+
+def controlgym_lqg(env_id: str, seeds: int, n_steps: int | None = None, from_mean: bool = False) -> dict:
+    """(b)/(c): controlgym's own LQG on the environment's own noisy steps, one run per seed.
+
+    Returns the per-seed costs over all stages and over the first n_steps - 1 (what ``LQG.run``
+    sums).
+    """
+    lqg = import_controller_module("lqg")  # controlgym's own LQG, without torch
+    env = _env(env_id, n_steps)
+    controller = lqg.LQG(env)
+    full, short = [], []
+    for s in range(seeds):
+        _, info = env.reset(seed=s)
+        est = np.asarray(env.init_state, dtype=float).copy() if from_mean else info["state"]
+        total = 0.0
+        for t in range(env.n_steps):
+            action = controller.select_action(est)
+            observation, reward, terminated, truncated, info = env.step(action)
+            if t == env.n_steps - 1:
+                short.append(-total)
+            total += reward
+            if terminated or truncated:
+                break
+            est = controller.evolve_state_estimate(est, action, observation)
+        full.append(-total)
+    full = np.asarray(full)
+    return {"mean": float(full.mean()), "se": float(full.std(ddof=1) / np.sqrt(seeds)), "seeds": seeds,
+            "costs": full.tolist(), "costs_run": short}
+
+
+def _fmt(m: float, se: float) -> str:
+    digits = 4 if abs(m) < 1e4 else 5
+    return f"{m:.{digits}g} ± {se:.2g}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", default=",".join(ENVS))
+    ap.add_argument("--runs", type=int, default=200)
+    ap.add_argument("--seeds", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=None, help="horizon (default: the environment's n_steps)")
+    ap.add_argument("--out", default="runs/controlgym_table.json")
+    args = ap.parse_args(argv)
+    rows = {}
+    t_all = time.perf_counter()
+    for env_id in args.envs.split(","):
+        t0 = time.perf_counter()
+        N = args.steps or _env(env_id, None).n_steps
+        row = {"n_steps": N,
+               "exact": exact_tvlqg(env_id, args.runs, N),
+               "exact_independent_noise": exact_tvlqg(env_id, args.runs, N, correlated=False),
+               "controlgym_true_x0": controlgym_lqg(env_id, args.seeds, args.steps),
+               "controlgym_from_mean": controlgym_lqg(env_id, args.seeds, args.steps, from_mean=True)}
+        row["seconds"] = time.perf_counter() - t0
+        rows[env_id] = row
+        print(f"{env_id}: {row['seconds']:.1f} s", file=sys.stderr, flush=True)
+    print("| env | controlgym LQG, true x0 | controlgym LQG, from the mean | exact TV-LQG, x0 unknown (MC) "
+          "| analytic | sensor noise drawn apart (MC / analytic) | issue: true x0 / mean / exact |")
+    print("|---|---:|---:|---:|---:|---:|---|")
+    for env_id, r in rows.items():
+        a, ai, b, c = r["exact"], r["exact_independent_noise"], r["controlgym_true_x0"], r["controlgym_from_mean"]
+        issue = ISSUE.get(env_id)
+        print(f"| {env_id} | {_fmt(b['mean'], b['se'])} | {_fmt(c['mean'], c['se'])} | {_fmt(a['mean'], a['se'])} "
+              f"| {a['analytic']:.4g} | {_fmt(ai['mean'], ai['se'])} / {ai['analytic']:.4g} "
+              f"| {' / '.join(f'{v:g}' for v in issue) if issue else ''} |")
+    for env_id, r in rows.items():
+        if r["exact"]["degenerate"]:
+            print(f"- {env_id}: {r['exact']['reason']}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for r in rows.values():
+        for key in ("controlgym_true_x0", "controlgym_from_mean"):
+            r[key] = {k: v for k, v in r[key].items() if k not in ("costs", "costs_run")}
+    out.write_text(json.dumps({"envs": rows, "runs": args.runs, "seeds": args.seeds,
+                               "seconds": time.perf_counter() - t_all}, indent=1))
+    print(f"wrote {out} ({time.perf_counter() - t_all:.0f} s)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
