@@ -106,7 +106,7 @@ def controlgym_lqg(env_id: str, seeds: int, n_steps: int | None = None, from_mea
         full.append(-total)
     full = np.asarray(full)
     return {"mean": float(full.mean()), "se": float(full.std(ddof=1) / np.sqrt(seeds)), "seeds": seeds,
-            "costs": full.tolist(), "costs_run": short}
+            "run_mean": float(np.mean(short)), "costs": full.tolist(), "costs_run": short}
 
 
 def _fmt(m: float, se: float) -> str:
