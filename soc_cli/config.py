@@ -340,6 +340,9 @@ class Config(_Section):
     # the command-line overrides applied to it (recorded in every artifact made from it).
     _base_dir: Path | None = PrivateAttr(default=None)
     _overrides: dict[str, Any] = PrivateAttr(default_factory=dict)
+    # whether design.weight_schedule was given, or derived at load from the output weight and the
+    # performance outputs (_design_schedule): a derived one is derived again after an override
+    _schedule_given: bool = PrivateAttr(default=False)
 
     @model_validator(mode="before")
     @classmethod
@@ -398,6 +401,8 @@ class Config(_Section):
         changes = dict(overrides or {})
         changes.update({k.replace("__", "."): v for k, v in dotted.items()})
         data = self.resolved()
+        if not self._schedule_given:
+            data["design"]["weight_schedule"] = None   # derived at load: derive it again
         for key, value in changes.items():
             section, dot, name = key.partition(".")
             if not dot or section not in data or not isinstance(data[section], dict) or "." in name:
@@ -410,6 +415,7 @@ class Config(_Section):
         out = config_from_dict(data, source="override" if changes else "config")
         out._base_dir = self._base_dir
         out._overrides = {**self._overrides, **changes}
+        out._schedule_given = self._schedule_given or changes.get("design.weight_schedule") is not None
         return out
 
 
@@ -519,9 +525,12 @@ def config_from_dict(data: Any, source: str = "config") -> Config:
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the top level must be a mapping of sections, got {type(data).__name__}")
     try:
-        return Config.model_validate(data)
+        cfg = Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_error(err, source)) from None
+    design = data.get("design")
+    cfg._schedule_given = isinstance(design, dict) and design.get("weight_schedule") is not None
+    return cfg
 
 
 def load_config(path: str | Path) -> Config:

@@ -317,6 +317,7 @@ NULLABLE_SET = {  # a config that sets each nullable key to a value
     "optimize": {"knot_spacing": 5, "batch_size": 8},
     "cost": {"band": 2.0, "u_lower": -1.0},
     "evaluate": {"batch_size": 16},
+    "design": {"output_weight": 0.2},   # null: from the task
 }
 
 
@@ -345,7 +346,7 @@ def test_an_override_of_none_for_the_cost_keeps_band_none_not_the_models_default
     assert cost_settings(Config().with_overrides({"cost.band": None}), model)["band"] is None
 
 
-@pytest.mark.parametrize("key", ["evaluate.runs", "optimize.seed", "identify.order", "design.output_weight",
+@pytest.mark.parametrize("key", ["evaluate.runs", "optimize.seed", "identify.order", "design.initial_cov",
                                  "cost.target", "cost.hold_weight", "horizon.steps", "evaluate.figures"])
 def test_an_override_of_none_is_refused_where_null_is_no_value(key):
     with pytest.raises(ConfigError) as info:

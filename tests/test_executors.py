@@ -336,9 +336,13 @@ def test_split_keeps_whole_blocks():
 def test_time_step_sees_the_cost_per_row():
     model = build_model({"factory": "tests.plugins.executor_models:slow",
                          "params": {"n": 4, "row_seconds": 0.002, "call_seconds": 0.004}})
-    t = time_step(model, model.initial_state(), np.zeros(model.n_u))
-    # wall-clock work: a busy machine can only stretch it (loose bounds, not a benchmark)
-    assert 0.001 < t.row_s < 0.02 and 0.002 < t.call_s < 0.04
+    # wall-clock work: a busy machine can only stretch it (loose bounds, not a benchmark); a
+    # machine busy enough to stretch one timing past them gets two more tries
+    for _ in range(3):
+        t = time_step(model, model.initial_state(), np.zeros(model.n_u))
+        if 0.001 < t.row_s < 0.02 and 0.002 < t.call_s < 0.04:
+            break
+    assert 0.001 < t.row_s < 0.02 and 0.002 < t.call_s < 0.04, t
 
 
 def test_saturation_keeps_every_run_independent_of_its_batch():
