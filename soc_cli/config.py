@@ -129,9 +129,14 @@ class HorizonSection(_Section):
 
 
 class NoiseSection(_Section):
+    """The noise (docs/config.md "noise"). ``process_cov`` is n_u-sized (on the inputs), or
+    n_w-sized for a model that declares disturbance channels ``n_w``; ``initial_cov: model``
+    takes the model's ``initial_spread()``. Keys left out take the model's ``default_noise()``
+    where it has one (stages.problem), else the defaults here."""
+
     process_cov: MatrixSpec = 1.0
     measurement_cov: MatrixSpec = 1.0
-    initial_cov: MatrixSpec = 0.0
+    initial_cov: Union[MatrixSpec, Literal["model"]] = 0.0
 
 
 class CostSection(_Section):
@@ -396,6 +401,8 @@ class Config(_Section):
         changes = dict(overrides or {})
         changes.update({k.replace("__", "."): v for k, v in dotted.items()})
         data = self.resolved()
+        # the noise keys left out stay left out (a model's default_noise() fills them)
+        data["noise"] = self.noise.model_dump(mode="json", exclude_unset=True)
         for key, value in changes.items():
             section, dot, name = key.partition(".")
             if not dot or section not in data or not isinstance(data[section], dict) or "." in name:

@@ -275,10 +275,10 @@ def _init_process(cwd: str, watch) -> None:
         pass
 
 
-def step_rows(model, shared: Any, task: tuple[np.ndarray, np.ndarray, int]) -> np.ndarray:
-    """A task of :class:`SpreadModel`: ``model.step`` on a block of rows."""
-    x, u, k = task
-    return model.step(x, u, k)
+def step_rows(model, shared: Any, task: tuple) -> np.ndarray:
+    """A task of :class:`SpreadModel`: ``model.step`` on a block of rows (``(x, u, k)``, or
+    ``(x, u, k, w)`` with a model's disturbance)."""
+    return model.step(*task)
 
 
 # -- the executors -------------------------------------------------------------------------------
@@ -793,17 +793,19 @@ class SpreadModel:
         self._executor = executor
         self._model = model = executor.model
         self.n_x, self.n_u, self.n_y, self.dt = model.n_x, model.n_u, model.n_y, model.dt
+        self.n_w = getattr(model, "n_w", None)
         self.label = model.label
         self._row_bytes = 8 * (2 * model.n_x + model.n_u)
 
     def initial_state(self) -> np.ndarray:
         return self._model.initial_state()
 
-    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+    def step(self, x: np.ndarray, u: np.ndarray, k: int, w: np.ndarray | None = None) -> np.ndarray:
         ranges = self._executor.split(x.shape[0], steps=1, item_bytes=self._row_bytes)
         if len(ranges) <= 1:
-            return self._model.step(x, u, k)
-        parts = self._executor.map(step_rows, [(x[lo:hi], u[lo:hi], k) for lo, hi in ranges])
+            return self._model.step(x, u, k) if w is None else self._model.step(x, u, k, w)
+        tasks = [(x[lo:hi], u[lo:hi], k) if w is None else (x[lo:hi], u[lo:hi], k, w[lo:hi]) for lo, hi in ranges]
+        parts = self._executor.map(step_rows, tasks)
         out = np.concatenate(list(parts))
         # observe() names the time of the state it is given (CheckedModel keeps it from step)
         stepped_to = getattr(self._model, "stepped_to", None)

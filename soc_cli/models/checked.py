@@ -75,6 +75,10 @@ class CheckedModel:
     stochastic : bool
         The model's optional attribute ``stochastic`` (default False): its ``step`` draws noise
         of its own, so two identical calls may differ (not checked for determinism).
+    n_w : int or None
+        The model's optional attribute ``n_w``: its disturbance channels. A model that declares
+        it accepts ``step(x, u, k, w)`` with ``w`` of shape ``(B, n_w)`` or None (no
+        disturbance); None: the process noise enters at the inputs (docs/design.md).
     spec : dict or None
         The plain ``model`` section, so that ``build_model(m.spec, base_dir=m.base_dir)``
         rebuilds the same model (in a worker process, say).
@@ -102,6 +106,8 @@ class CheckedModel:
         self._precision: dict[str, np.dtype] = {}   # per call: the coarsest float type it returned
         self._seconds = 0.0                          # inside step and observe (model_seconds)
         self.stochastic = self._flag("stochastic")
+        self.n_w = self._disturbance_channels()
+        self._spread: np.ndarray | None = None      # initial_spread(), checked on first use
         self._deterministic_checked = False          # the first step is repeated once to check
         x0 = self._call("initial_state()", inner.initial_state)
         self._x0 = np.array(self._check(x0, (self.n_x,), "initial_state()", None, "initial_state"))  # soc's own copy
@@ -177,6 +183,15 @@ class CheckedModel:
                             f"{elide(value)} ({type(value).__name__})")
         return bool(value)
 
+    def _disturbance_channels(self) -> int | None:
+        value = getattr(self.inner, "n_w", None)
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+            raise self._bad("n_w", "a positive integer (the disturbance channels of step(x, u, k, w)) or None",
+                            f"{elide(value)} ({type(value).__name__})")
+        return int(value)
+
     def _text(self, name: str, default: str) -> str:
         value = getattr(self.inner, name, None)
         if value is None:
@@ -244,8 +259,14 @@ class CheckedModel:
         if len(inputs) == 1:
             return [inputs[0][0]]
         copies = [np.array(a) for _, a in inputs]
+        given = list(args)   # each read-only view replaced by a writable copy of its input
+        for pos, a in enumerate(args):
+            for (_, original), c in zip(inputs, copies):
+                if isinstance(a, np.ndarray) and np.may_share_memory(a, original):
+                    given[pos] = c
+                    break
         try:
-            fn(*copies, *args[len(copies):])
+            fn(*given)
         except Exception:
             pass
         return [name for (name, a), c in zip(inputs, copies) if not np.array_equal(a, c, equal_nan=True)]
@@ -326,14 +347,14 @@ class CheckedModel:
         """Seconds inside the model since ``mark``, an earlier :attr:`model_seconds`."""
         return self._seconds - mark
 
-    def _check_deterministic(self, out: np.ndarray, x: np.ndarray, u: np.ndarray, k: int, what: str) -> None:
+    def _check_deterministic(self, out: np.ndarray, args: tuple, inputs: tuple, k: int, what: str) -> None:
         """The first ``step`` call repeated once: a model that is not a function of ``(x, u, k)``
         (it draws noise of its own, or keeps a state between calls) is refused unless it
         declares ``stochastic = True``."""
         self._deterministic_checked = True
         first = out.copy()    # a model that returns one buffer of its own would overwrite it
-        again = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)), step_k=k)
-        again = self._check(again, x.shape, what, k, "step", (x, u))
+        again = self._timed(what, self.inner.step, *args, inputs=inputs, step_k=k)
+        again = self._check(again, out.shape, what, k, "step", tuple(a for _, a in inputs))
         if not np.array_equal(first.view(np.uint64), again.view(np.uint64)):
             diff = float(np.max(np.abs(first - again)))
             scale = float(np.max(np.abs(first)))
@@ -347,9 +368,14 @@ class CheckedModel:
     def initial_state(self) -> np.ndarray:
         return self._x0.copy()
 
-    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+    def step(self, x: np.ndarray, u: np.ndarray, k: int, w: np.ndarray | None = None) -> np.ndarray:
         """``(B, n_x), (B, n_u) -> (B, n_x)``; checked. The model is given read-only views of
-        ``x`` and ``u``."""
+        ``x`` and ``u`` (and ``w``).
+
+        ``w`` ``(B, n_w)``: the disturbance of a model that declares ``n_w`` (None: none; the
+        model is then called ``step(x, u, k, None)``). A model without ``n_w`` is called
+        ``step(x, u, k)`` as always, and given a ``w`` is refused.
+        """
         check_step_args(f"model {self.label}", x, u, self.n_x, self.n_u)
         if not np.isfinite(u).all():
             raise NumericalError(
@@ -357,11 +383,24 @@ class CheckedModel:
                 "(a corrupt upstream artifact, or gains that blew up; rerun the stage that made them)"
             )
         what = f"step(x, u, k={k})"
-        out = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)), step_k=k)
+        if self.n_w is None:
+            if w is not None:
+                raise ModelError(f"model {self.label}: step was given a disturbance w, but the model declares no n_w")
+            args, inputs = (_frozen(x), _frozen(u), k), (("x", x), ("u", u))
+        else:
+            if w is not None:
+                if np.shape(w) != (np.shape(x)[0], self.n_w):
+                    raise ModelError(f"model {self.label}: step expects w (B, {self.n_w}), got {np.shape(w)}")
+                inputs = (("x", x), ("u", u), ("w", w))
+                args = (_frozen(x), _frozen(u), k, _frozen(w))
+            else:
+                args, inputs = (_frozen(x), _frozen(u), k, None), (("x", x), ("u", u))
+            what = f"step(x, u, k={k}, w)"
+        out = self._timed(what, self.inner.step, *args, inputs=inputs, step_k=k)
         self._last_k = k + 1  # observe() has no k; name the time of the state it is given
-        out = self._check(out, x.shape, what, k, "step", (x, u))
+        out = self._check(out, x.shape, what, k, "step", tuple(a for _, a in inputs))
         if not self._deterministic_checked and not self.stochastic:
-            self._check_deterministic(out, x, u, k, what)
+            self._check_deterministic(out, args, inputs, k, what)
         return out
 
     def stepped_to(self, k: int) -> None:
@@ -383,3 +422,41 @@ class CheckedModel:
     def default_cost(self) -> dict | None:
         fn = getattr(self.inner, "default_cost", None)
         return dict(fn()) if callable(fn) else None
+
+    def default_noise(self) -> dict | None:
+        """The model's optional ``default_noise()``: noise keys for those the config leaves out
+        (a dict; its keys and values are checked where the noise is resolved), or None."""
+        fn = getattr(self.inner, "default_noise", None)
+        if not callable(fn):
+            return None
+        value = self._call("default_noise()", fn)
+        if not isinstance(value, Mapping):
+            raise ModelError(f"model {self.label}: default_noise() must return a dict of noise keys, "
+                             f"got {type(value).__name__}")
+        return dict(value)
+
+    @property
+    def has_initial_spread(self) -> bool:
+        """Whether the model offers ``initial_spread()``."""
+        return callable(getattr(self.inner, "initial_spread", None))
+
+    def initial_spread(self) -> np.ndarray:
+        """The model's ``initial_spread()``: a factor ``F (n_x, r)`` of the initial state's
+        covariance ``Sigma_0 = F F'`` (random initial profiles), checked once (float64 or
+        float32, finite, ``r >= 1``) and kept read-only. ModelError when the model has none."""
+        if self._spread is None:
+            fn = getattr(self.inner, "initial_spread", None)
+            if not callable(fn):
+                raise ModelError(f"model {self.label}: noise.initial_cov is 'model', but the model has no method "
+                                 "initial_spread() -> (n_x, r) (see docs/models.md)")
+            out = self._call("initial_spread()", fn)
+            if isinstance(out, np.ndarray) and out.ndim == 2 and out.shape[0] == self.n_x and out.shape[1] >= 1:
+                shape = out.shape
+            else:
+                shape = (self.n_x, "r")
+                raise ModelError(f"model {self.label}: initial_spread() must return an array of shape {shape} "
+                                 f"with r >= 1, got {type(out).__name__} {np.shape(out)}")
+            F = np.array(self._check(out, shape, "initial_spread()", None, "initial_spread"))
+            F.setflags(write=False)
+            self._spread = F
+        return self._spread

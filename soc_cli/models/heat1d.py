@@ -52,6 +52,14 @@ class Heat1D:
         Peak heating rate per unit input [F/s].
     sensor_nodes : sequence of int, optional
         Grid nodes read by the sensors; default the heater nodes.
+    disturbance_channels : int
+        ``n_w``, disturbance channels of a distributed heat-flux field (0, the default: none,
+        and the process noise enters at the heaters). Channel ``i`` is a Gaussian of width
+        ``disturbance_sigma`` and peak ``disturbance_peak`` [F/s per unit] centred at
+        ``(i + 1/2) L / n_w``, between the heaters rather than at them; ``step(x, u, k, w)``
+        adds ``sum_i d_i(x) w_i`` to the right-hand side as the heaters' term.
+    disturbance_sigma, disturbance_peak : float
+        Width [m] and peak [F/s] of each disturbance channel's profile.
 
     Attributes
     ----------
@@ -83,6 +91,9 @@ class Heat1D:
         heater_sigma: float = 0.02,
         heater_peak: float = 4.0,
         sensor_nodes: Sequence[int] | None = None,
+        disturbance_channels: int = 0,
+        disturbance_sigma: float = 0.05,
+        disturbance_peak: float = 1.0,
     ) -> None:
         set_heat_physics(self, n=n, length=length, dt=dt, T_initial=T_initial, T_right=T_right, K0=K0, K_x=K_x,
                          K_T=K_T, T_ref=T_ref, T_scale=T_scale, K_floor=K_floor, eta=eta,
@@ -108,6 +119,23 @@ class Heat1D:
         self.output_names = [f"T@{self.coords[i]:.3f}m" for i in self.sensor_nodes]
         self.u_lower = np.zeros(self.n_u)
         self.u_upper = np.full(self.n_u, 20.0)
+        self._disturbances(disturbance_channels, disturbance_sigma, disturbance_peak)
+
+    def _disturbances(self, n_w: object, sigma: object, peak: object) -> None:
+        """``n_w`` and the profiles ``(n_x, n_u + n_w)`` of heaters and disturbance channels."""
+        if isinstance(n_w, bool) or not isinstance(n_w, (int, np.integer)) or n_w < 0:
+            raise ModelError(f"model.params.disturbance_channels: expected a non-negative integer, got {n_w!r}")
+        for name, value in (("disturbance_sigma", sigma), ("disturbance_peak", peak)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+                raise ModelError(f"model.params.{name}: expected a positive number, got {value!r}")
+        self.n_w = int(n_w) if n_w else None
+        if self.n_w is None:
+            self._profiles = None
+            return
+        centres = (np.arange(self.n_w) + 0.5) * self.length / self.n_w
+        field = float(peak) * np.exp(-0.5 * ((self.coords[:, None] - centres[None, :]) / float(sigma)) ** 2)
+        self.disturbance_profile = field
+        self._profiles = np.ascontiguousarray(np.concatenate([self.heater_profile, field], axis=1))
 
     def _nodes(self, name: str, nodes: Sequence[int]) -> np.ndarray:
         if isinstance(nodes, (str, bytes)) or not hasattr(nodes, "__iter__"):
@@ -130,34 +158,47 @@ class Heat1D:
         factor = np.maximum(self.K_floor, 1.0 + self.K_T * (T - self.T_ref) / self.T_scale)
         return self._K_space * factor
 
-    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """One backward-Euler step: ``(B, n_x), (B, n_u) -> (B, n_x)``, by the kernel in force."""
+    def step(self, x: np.ndarray, u: np.ndarray, k: int, w: np.ndarray | None = None) -> np.ndarray:
+        """One backward-Euler step: ``(B, n_x), (B, n_u) -> (B, n_x)``, by the kernel in force;
+        ``w (B, n_w)`` the disturbance (``disturbance_channels``), None for none."""
         check_step_args("heat1d", x, u, self.n_x, self.n_u)
+        if w is not None:
+            if self.n_w is None:
+                raise ModelError("heat1d: step was given w, but the model has no disturbance channels")
+            if np.shape(w) != (np.shape(x)[0], self.n_w):
+                raise ModelError(f"heat1d: step expects w (B, {self.n_w}), got {np.shape(w)}")
+            # the disturbance enters as heaters of its own: one sum over [u, w] and their profiles
+            return self._STEPS[tridiag.kernel()](self, x, np.concatenate([u, w], axis=1), k, self._profiles)
         return self._STEPS[tridiag.kernel()](self, x, u, k)
 
-    def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """The compiled step: one call of :func:`_sweep_rows` over all rollouts."""
+    def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int, profile: np.ndarray | None = None) -> np.ndarray:
+        """The compiled step: one call of :func:`_sweep_rows` over all rollouts (``profile``: the
+        input profiles of ``u``'s columns, default the heaters')."""
         x = np.ascontiguousarray(x, dtype=np.float64)
         u = np.ascontiguousarray(u, dtype=np.float64)
+        profile = self.heater_profile if profile is None else profile
         B, n = x.shape
         # Workspace of the block of rollouts swept together (see _sweep_rows): O(n), not O(B n).
-        work = np.empty((3 * n + self.n_u, max(1, min(B, tridiag.lanes_for(n, 3)))))
+        work = np.empty((3 * n + u.shape[1], max(1, min(B, tridiag.lanes_for(n, 3)))))
         return tridiag.compiled(_sweep_rows)(
-            x, u, self._K_space, self.heater_profile, self.dt / self.dx**2, 1.0 + self.eta * self.dt,
+            x, u, self._K_space, profile, self.dt / self.dx**2, 1.0 + self.eta * self.dt,
             self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, np.empty((B, n)), work,
         )
 
-    def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+    def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int, profile: np.ndarray | None = None) -> np.ndarray:
         """The numpy/LAPACK reference step.
 
         Large batches are cut into blocks of rollouts that fit in cache (the solve streams
         through ~10 state-sized temporaries; ~2.5x faster than one sweep over 10^6 unknowns).
         """
+        if profile is not None:
+            return in_row_blocks(lambda xb, ub, kb: self._step_block(xb, ub, kb, profile), x, u, k,
+                                 max(1, self._BLOCK_UNKNOWNS // self.n_x))
         return in_row_blocks(self._step_block, x, u, k, max(1, self._BLOCK_UNKNOWNS // self.n_x))
 
     _BLOCK_UNKNOWNS = 1 << 16
 
-    def _system(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _system(self, x: np.ndarray, u: np.ndarray, profile: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
         """The rows of the backward-Euler systems, ``lower, diag, upper, rhs``, each ``(B, n)``
         (:func:`.tridiag.solve_rows`'s convention; ``lower[:, 0] = upper[:, -1] = 0`` for the stack)."""
         r = (self.dt / self.dx**2) * self.diffusivity(x)
@@ -170,14 +211,15 @@ class Heat1D:
         # Sum over the few heaters elementwise (not a BLAS matmul, whose kernels depend on the
         # batch size): each rollout's bits are independent of the batch it is stepped in.
         rhs = x.copy()
-        for i in range(self.n_u):
-            rhs += (self.dt * u[:, i : i + 1]) * self.heater_profile[:, i]
+        profile = self.heater_profile if profile is None else profile
+        for i in range(u.shape[1]):
+            rhs += (self.dt * u[:, i : i + 1]) * profile[:, i]
         rhs[:, -1] += r[:, -1] * self.T_right
         return lower, diag, upper, rhs
 
-    def _step_block(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+    def _step_block(self, x: np.ndarray, u: np.ndarray, k: int, profile: np.ndarray | None = None) -> np.ndarray:
         B, n = x.shape
-        lower, diag, upper, rhs = self._system(x, u)
+        lower, diag, upper, rhs = self._system(x, u, profile)
         _, _, _, sol, info = lapack.dgtsv(
             lower.ravel()[1:], diag.ravel(), upper.ravel()[:-1], rhs.ravel(),
             overwrite_dl=1, overwrite_d=1, overwrite_du=1, overwrite_b=1,

@@ -91,6 +91,12 @@ class ROM:
         Performance outputs ``z = U' dx`` (``identify.performance_outputs``).
     pod_basis : ndarray, shape (n_x, n_z), or None
         The orthonormal basis ``U`` behind ``C_z`` (only with ``C_z``).
+    B_w : ndarray, shape (N, r, n_w), or None
+        The disturbance's channels, ``da_{k+1} = A_k da_k + B_k du_k + B_w,k w_k``, for a model
+        with disturbance channels (None: the process noise enters through ``B``).
+    initial_factor : ndarray, shape (r, r_0), or None
+        ``T``, the ROM's image of the model's initial spread ``F``: ``da_0 = T xi`` for
+        ``dx_0 = F xi``, so the filter starts with ``P_0 = T T'``. None: ``da_0 = 0``.
     """
 
     A: np.ndarray
@@ -100,6 +106,8 @@ class ROM:
     singular_values: np.ndarray | None = None
     C_z: np.ndarray | None = None
     pod_basis: np.ndarray | None = None
+    B_w: np.ndarray | None = None
+    initial_factor: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         A, B, N, r, n_u = check.system("ROM", self.A, self.B)
@@ -114,7 +122,10 @@ class ROM:
             if C_z is None:
                 raise ValueError("ROM: pod_basis is given without C_z, the performance outputs it spans")
             U = check.array("ROM", "pod_basis", U, (None, C_z.shape[1]), ("n_x", "n_z"))
-        _set(self, A=A, B=B, C=C, order=order, singular_values=sv, C_z=C_z, pod_basis=U)
+        B_w = check.optional_array("ROM", "B_w", self.B_w, (N, r, None), ("N", "r", "n_w"))
+        T = check.optional_array("ROM", "initial_factor", self.initial_factor, (r, None), ("r", "r_0"))
+        _set(self, A=A, B=B, C=C, order=order, singular_values=sv, C_z=C_z, pod_basis=U, B_w=B_w,
+             initial_factor=T)
 
     @property
     def N(self) -> int:
@@ -135,6 +146,19 @@ class ROM:
     @property
     def has_performance_outputs(self) -> bool:
         return self.C_z is not None
+
+    @property
+    def noise_input(self) -> np.ndarray:
+        """The channels the process noise enters by: ``B_w`` where the ROM has them, else ``B``."""
+        return self.B if self.B_w is None else self.B_w
+
+    def initial_cov(self, fallback: float) -> np.ndarray:
+        """The filter's ``P_0 (r, r)``: ``T T'`` where the ROM has the initial spread's image
+        ``T``, else ``fallback I_r`` (``design.initial_cov``)."""
+        if self.initial_factor is None:
+            return fallback * np.eye(self.r)
+        T = self.initial_factor
+        return T @ T.T
 
     def markov(self, performance: bool = False) -> np.ndarray:
         """The model's Markov parameters ``C_k A_{k-1} ... A_{j+1} B_j`` (:func:`rom_markov`),
@@ -213,12 +237,14 @@ def square_root(M: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class NoiseModel:
     """The noise of the runs and of the filters (``docs/design.md``: process noise on the inputs,
-    measurement noise on the outputs, a spread of the initial state).
+    or on a model's disturbance channels, measurement noise on the outputs, a spread of the
+    initial state).
 
     Attributes
     ----------
-    W : ndarray, shape (n_u, n_u)
-        Process noise covariance (added to the control).
+    W : ndarray, shape (n_u, n_u), or (n_w, n_w) with ``disturbance``
+        Process noise covariance (added to the control; with ``disturbance`` given to the
+        model's ``step(x, u, k, w)`` instead).
     V : ndarray, shape (n_y, n_y)
         Measurement noise covariance.
     initial_var : ndarray, shape (n_x,)
@@ -227,6 +253,12 @@ class NoiseModel:
         Square roots (``W_sqrt W_sqrt' = W``); None: :func:`square_root`'s.
     initial_std : ndarray, shape (n_x,), derived
         ``sqrt(initial_var)``.
+    disturbance : bool
+        The process noise is the model's disturbance ``w`` (its ``n_w`` channels), not added to
+        the control.
+    initial_factor : ndarray, shape (n_x, r), or None
+        A factor ``F`` of a non-diagonal ``Sigma_0 = F F'`` (the initial draws are ``F xi``,
+        ``xi ~ N(0, I_r)``); None: the diagonal ``initial_var``.
     """
 
     W: np.ndarray
@@ -235,6 +267,8 @@ class NoiseModel:
     W_sqrt: np.ndarray | None = None
     V_sqrt: np.ndarray | None = None
     initial_std: np.ndarray = field(init=False, repr=False)
+    disturbance: bool = False
+    initial_factor: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         W = check.array("NoiseModel", "W", self.W, (None, None), ("n_u", "n_u"))
@@ -247,15 +281,25 @@ class NoiseModel:
             raise ValueError("NoiseModel: initial_var must be >= 0")
         W_sqrt = square_root(W) if self.W_sqrt is None else check.array("NoiseModel", "W_sqrt", self.W_sqrt, W.shape)
         V_sqrt = square_root(V) if self.V_sqrt is None else check.array("NoiseModel", "V_sqrt", self.V_sqrt, V.shape)
-        _set(self, W=W, V=V, initial_var=var, W_sqrt=W_sqrt, V_sqrt=V_sqrt, initial_std=np.sqrt(var))
+        F = check.optional_array("NoiseModel", "initial_factor", self.initial_factor, (var.shape[0], None),
+                                 ("n_x", "r"))
+        _set(self, W=W, V=V, initial_var=var, W_sqrt=W_sqrt, V_sqrt=V_sqrt, initial_std=np.sqrt(var),
+             disturbance=bool(self.disturbance), initial_factor=F)
 
     @property
     def n_u(self) -> int:
+        """The process noise's channels (n_u, or n_w with ``disturbance``)."""
         return self.W.shape[0]
 
     @property
     def n_y(self) -> int:
         return self.V.shape[0]
+
+    @property
+    def initial_cov(self) -> np.ndarray:
+        """``Sigma_0 (n_x, n_x)``, formed: for the full-order oracle only."""
+        F = self.initial_factor
+        return np.diag(self.initial_var) if F is None else F @ F.T
 
 
 def rom_markov(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:

@@ -51,8 +51,9 @@ def _compute(ctx: StageContext) -> StageResult:
                           C_z, m.n_x)
     with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):
         L, S = lqr_gains(A, B, Q[:-1], problem.R, Q[-1])
-        # The filter sees the sensors only: z is a weight, never a measurement.
-        K, P = kalman_gains(A, B, C, problem.W, problem.V, problem.design_initial_cov * np.eye(r))
+        # The filter sees the sensors only: z is a weight, never a measurement. The process noise
+        # enters by B_w where the model has disturbance channels (B W B' otherwise).
+        K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, problem.design_initial_cov * np.eye(r))
     seconds = ctx.seconds()
     datasets = {
         "L": (L, "time,input,rom"), "K": (K, "time,rom,output"),

@@ -13,7 +13,7 @@ from ..executors import Executor
 from ..numerics.identification.markov import impulse_experiments, performance_experiments
 from ..numerics.identification.pod import SKETCH_KEY
 from ..numerics.identification.tvera import markov_rel_error, roundoff_floor, tvera, tvera_stacked
-from ..numerics.linear import ROM
+from ..numerics.linear import ROM, rom_markov
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .linear import nominal_from
@@ -51,11 +51,12 @@ def check(cfg: Config, problem: Problem) -> None:
             f"at most {model.n_x}"
         )
     n_out, rows = (model.n_y, "n_y") if perf is None else (model.n_y + perf.modes, "(n_y + modes)")
-    limit = min(ident.p * n_out, ident.q * model.n_u)
+    n_in, cols = (model.n_u, "n_u") if model.n_w is None else (model.n_u + model.n_w, "(n_u + n_w)")
+    limit = min(ident.p * n_out, ident.q * n_in)
     if ident.order != "auto" and ident.order > limit:
         raise ConfigError(
             f"identify.order: {ident.order} is above what the Hankel blocks allow, "
-            f"min(p {rows}, q n_u) = min({ident.p}*{n_out}, {ident.q}*{model.n_u}) = {limit}; lower it or raise p, q"
+            f"min(p {rows}, q {cols}) = min({ident.p}*{n_out}, {ident.q}*{n_in}) = {limit}; lower it or raise p, q"
         )
     if ident.q > N:
         raise ConfigError(f"identify.q: must not exceed horizon.steps = {N}, got {ident.q}")
@@ -77,34 +78,50 @@ def _compute(ctx: StageContext) -> StageResult:
     u = nominal.u
     K = N + ident.p - 1
     note = ctx.progress.task("identify", 2)
-    n_experiments = model.n_u * N * (2 if ident.difference == "central" else 1)
+    n_w = model.n_w or 0     # the disturbance's channels: n_w more experiments per impulse time
+    n_u = model.n_u
+    n_experiments = (n_u + n_w) * N * (2 if ident.difference == "central" else 1)
     note.update(0, f"{n_experiments} impulse experiments")
     max_lag = resolve_max_lag(cfg)
     central = ident.difference == "central"
     rollouts = batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
     if perf is None:
         exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K, central=central,
-                                  max_rollouts=rollouts, max_lag=max_lag, executor=ctx.executor)
+                                  max_rollouts=rollouts, max_lag=max_lag, executor=ctx.executor, n_w=n_w)
     else:
         note.update(0, f"{n_experiments} impulse experiments, twice (POD of the field, then its {perf.modes} modes)")
         pe = performance_experiments(model, model.initial_state(), u, ident.impulse, K, perf.modes,
                                      central=central, max_rollouts=rollouts, max_lag=max_lag,
-                                     executor=ctx.executor)
+                                     executor=ctx.executor, n_w=n_w)
         exp = pe.outputs
     y_scale = float(np.abs(exp.y_nominal).max())
     eps, precision = model.precision, model.precision_dtype.name   # the model's, float32 or float64
-    floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u, eps=eps)
+    # [B | B_w] are realized jointly: the disturbance's Markov parameters are extra input columns
+    # of the same Hankel matrices (so A, C are shared), scaled to the inputs' Frobenius norm
+    w_scale = _disturbance_scale(exp.markov, N, ident.p, n_u) if n_w else 1.0
+    floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, n_u + n_w, eps=eps) * max(1.0, w_scale)
     note.update(1, "time-varying ERA")
     cap = None if ident.order == "auto" else ident.order
     extra_data: dict = {}
     extra_attrs: dict = {}
     with naming(_KEYS):
         if perf is None:
-            rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor, order=cap)
+            rz = tvera(_scaled(exp.markov, n_u, w_scale), N, ident.p, ident.q, rank_tol=ident.rank_tol,
+                       floor=floor, order=cap)
         else:
             x_scale = float(np.abs(nominal.states).max())
-            rz, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps)
-    markov = exp.markov[: N + 1]
+            rz, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps,
+                                                              n_u, w_scale)
+    if n_w:
+        rz = ROM(A=rz.A, B=np.ascontiguousarray(rz.B[:, :, :n_u]), C=rz.C, order=rz.order,
+                 singular_values=rz.singular_values, C_z=rz.C_z, pod_basis=rz.pod_basis,
+                 B_w=np.ascontiguousarray(rz.B[:, :, n_u:] / w_scale))
+        markov_w = np.ascontiguousarray(exp.markov[: N + 1, :, :, n_u:])
+        err_w = markov_rel_error(rom_markov(rz.A, rz.B_w, rz.C), markov_w, N, max_lag)
+        extra_data["B_w"] = (rz.B_w, "time,rom,disturbance")
+        extra_data["markov_w"] = (markov_w, "time,time,output,disturbance")
+        extra_attrs.update({"n_w": int(n_w), "markov_w_rel_error": err_w, "disturbance_scale": float(w_scale)})
+    markov = np.ascontiguousarray(exp.markov[: N + 1, :, :, :n_u]) if n_w else exp.markov[: N + 1]
     err = markov_rel_error(rz.markov(), markov, N, max_lag)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
     note.close()
@@ -154,6 +171,8 @@ def _compute(ctx: StageContext) -> StageResult:
     if perf is not None:
         how += (f"; outputs [y; z], z = {extra_attrs['pod_modes']} POD modes, "
                 f"z Markov error {extra_attrs['markov_z_rel_error']:.2e}")
+    if n_w:
+        how += f"; B_w of {n_w} disturbance channels, their Markov error {extra_attrs['markov_w_rel_error']:.2e}"
     summary = (
         f"identify: {n_experiments} impulse experiments ({lags}, {exp.model_steps:,} model steps), "
         f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
@@ -163,8 +182,27 @@ def _compute(ctx: StageContext) -> StageResult:
     return StageResult(path, summary, seconds)
 
 
+def _disturbance_scale(markov: np.ndarray, N: int, p: int, n_u: int) -> float:
+    """``||h_u||_F / ||h_w||_F`` over the entries TV-ERA reads (``k < N + p``, ``j < min(k, N)``):
+    the factor that gives the disturbance's columns the inputs' energy in the Hankel SVD, so
+    that neither dominates the basis (1 where either is all zero)."""
+    below = np.tril(np.ones((N + p, N), dtype=bool), k=-1)
+    h = markov[: N + p, :N][below]
+    nu, nw = float(np.linalg.norm(h[..., :n_u])), float(np.linalg.norm(h[..., n_u:]))
+    return nu / nw if nu > 0 and nw > 0 and np.isfinite(nu / nw) else 1.0
+
+
+def _scaled(markov: np.ndarray, n_u: int, w_scale: float) -> np.ndarray:
+    """``markov`` with its disturbance columns (``n_u ..``) times ``w_scale`` (no copy without them)."""
+    if markov.shape[3] == n_u:
+        return markov
+    out = markov.copy()
+    out[..., n_u:] *= w_scale
+    return out
+
+
 def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None,
-                 eps: float):
+                 eps: float, n_u: int, w_scale: float):
     """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM (its sensor rows
     ``C``, its performance outputs ``C_z`` and their POD basis), the stacked floor, and rom.h5's
     extra datasets and attributes.
@@ -182,11 +220,13 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
         raise NumericalError("identify: the impulse experiments move no state (POD of an all-zero field); "
                              "check the impulse size, or drop identify.performance_outputs")
     floor_z = roundoff_floor(x_scale, ident.impulse, ident.p, ident.q, r_z, exp.markov.shape[3], eps=eps)
-    rz, scales = tvera_stacked([exp.markov, pe.markov_z], N, ident.p, ident.q, rank_tol=ident.rank_tol,
-                               floors=[floor_y, floor_z], order=cap)
+    floor_z *= max(1.0, w_scale)
+    rz, scales = tvera_stacked([_scaled(exp.markov, n_u, w_scale), _scaled(pe.markov_z, n_u, w_scale)], N,
+                               ident.p, ident.q, rank_tol=ident.rank_tol, floors=[floor_y, floor_z], order=cap)
     rom = ROM(A=rz.A, B=rz.B, C=rz.C[:, :n_y], order=rz.order, singular_values=rz.singular_values,
               C_z=rz.C[:, n_y:], pod_basis=pod.U)
-    err_z = markov_rel_error(rom.markov(performance=True), pe.markov_z[: N + 1], N, max_lag)
+    err_z = markov_rel_error(rom_markov(rom.A, rom.B[:, :, :n_u], rom.C_z), pe.markov_z[: N + 1, :, :, :n_u],
+                             N, max_lag)
     floor = float(np.sqrt((floor_y / scales[0]) ** 2 + (floor_z / scales[1]) ** 2))
     data = {
         "C_z": (np.ascontiguousarray(rom.C_z), "time,performance,rom"),

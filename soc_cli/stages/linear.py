@@ -48,7 +48,13 @@ def rom_from(artifact: Artifact, problem: Problem) -> ROM:
     m, N = problem.model, problem.N
     r = np.shape(artifact["A"])[1] if np.ndim(artifact["A"]) == 3 else -1
     expect_shapes(artifact, {"A": (N, r, r), "B": (N, r, m.n_u), "C": (N + 1, m.n_y, r)}, "the config and the model")
-    optional = {k: _array(artifact, k) for k in ("C_z", "pod_basis") if k in artifact.arrays}
+    optional = {k: _array(artifact, k) for k in ("C_z", "pod_basis", "B_w", "initial_factor")
+                if k in artifact.arrays}
+    if m.n_w is not None:
+        if "B_w" not in optional:
+            raise ArtifactError(f"{artifact.path}: has no dataset 'B_w', which the model's disturbance channels "
+                                f"(n_w = {m.n_w}) need; rerun `{BY_KIND[artifact.kind].command}`")
+        expect_shapes(artifact, {"B_w": (N, r, m.n_w)}, "the model's disturbance channels n_w")
     if "C_z" in optional:
         n_z = optional["C_z"].shape[1] if optional["C_z"].ndim == 3 else -1
         expect_shapes(artifact, {"C_z": (N + 1, n_z, r)}, "rom.h5's C")
@@ -72,4 +78,5 @@ def gains_from(artifact: Artifact, rom: ROM) -> Gains:
 def noise_of(problem: Problem) -> NoiseModel:
     """The problem's noise (its square roots as the problem resolved them)."""
     return NoiseModel(W=problem.W, V=problem.V, initial_var=problem.initial_var,
-                      W_sqrt=problem.W_sqrt, V_sqrt=problem.V_sqrt)
+                      W_sqrt=problem.W_sqrt, V_sqrt=problem.V_sqrt, disturbance=problem.n_w is not None,
+                      initial_factor=problem.initial_factor)

@@ -74,7 +74,8 @@ def ensemble_noise(cfg: Config, problem: Problem) -> enkf.EnsembleNoise:
     """The ensemble's common random numbers, drawn from ``optimize.seed``."""
     rng = np.random.default_rng(cfg.optimize.seed)
     return enkf.draw_noise(rng, cfg.optimize.ensemble_size, problem.N, problem.initial_std,
-                           problem.W_sqrt, problem.V_sqrt)
+                           problem.W_sqrt, problem.V_sqrt, initial_factor=problem.initial_factor,
+                           disturbance=problem.n_w is not None)
 
 
 # The realized task cost split four ways (the nominal's here, every Monte Carlo run's in evaluate):

@@ -13,12 +13,15 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config, resolve_diagonal, resolve_matrix
-from ..errors import ConfigError, ModelError
+from pydantic import ValidationError
+
+from ..config import Config, NoiseSection, resolve_diagonal, resolve_matrix
+from ..errors import ConfigError, ModelError, elide
 from ..models import CheckedModel
 from ..numerics.cost import TaskCost
 
-__all__ = ["Problem", "build_problem", "design_weights", "cost_settings", "GENERIC_COST", "COST_KEYS"]
+__all__ = ["Problem", "build_problem", "design_weights", "cost_settings", "noise_settings", "GENERIC_COST",
+           "COST_KEYS", "NOISE_KEYS"]
 
 # A plugin model without a cost of its own (docs/design.md "Cost defaults"): hold the initial state.
 GENERIC_COST: dict[str, Any] = {
@@ -33,6 +36,7 @@ GENERIC_COST: dict[str, Any] = {
     "band": None,
 }
 COST_KEYS = tuple(GENERIC_COST)
+NOISE_KEYS = tuple(NoiseSection.model_fields)
 
 
 @dataclass(frozen=True)
@@ -45,9 +49,13 @@ class Problem:
     N : int, the horizon
     cost : TaskCost (target, weights, band, bounds)
     cost_settings : dict, the cost keys in force (JSON-able; stored as ``cost_resolved``)
-    W, W_sqrt : (n_u, n_u) process noise covariance (on the inputs) and a square root
+    W, W_sqrt : (n_u, n_u) process noise covariance (on the inputs) and a square root; (n_w, n_w)
+        for a model with disturbance channels (``n_w``)
     V, V_sqrt : (n_y, n_y) measurement noise covariance and a square root
     initial_var, initial_std : (n_x,) variances and standard deviations of the initial state
+    n_w : int or None, the model's disturbance channels (None: the process noise is on the inputs)
+    initial_factor : (n_x, r) or None, a factor ``F`` of ``Sigma_0 = F F'`` (``initial_cov: model``,
+        the model's ``initial_spread()``, or a full matrix); None: ``Sigma_0`` is diagonal
     Q_y, R, Q_f : design weights (n_y x n_y, n_u x n_u, n_y x n_y), the task's where the config
         leaves them null (:func:`design_weights`)
     design_initial_cov : float, P_0 = design_initial_cov * I_r of the ROM filter
@@ -67,6 +75,8 @@ class Problem:
     R: np.ndarray
     Q_f: np.ndarray
     design_initial_cov: float
+    n_w: int | None = None
+    initial_factor: np.ndarray | None = None
 
 
 def _plain(value: Any) -> Any:
@@ -141,16 +151,68 @@ def build_problem(cfg: Config, model: CheckedModel) -> Problem:
         raise ConfigError("horizon.steps: must be at least 2")
     merged = cost_settings(cfg, model)
     cost = _task_cost(cfg, model, merged)
-    W = resolve_matrix(cfg.noise.process_cov, model.n_u, "noise.process_cov", definite="psd")
-    V = resolve_matrix(cfg.noise.measurement_cov, model.n_y, "noise.measurement_cov", definite="pd")
-    initial_var = resolve_diagonal(cfg.noise.initial_cov, model.n_x, "noise.initial_cov")
+    noise, keys = noise_settings(cfg, model)
+    n_w = model.n_w
+    channels = model.n_u if n_w is None else n_w
+    W = resolve_matrix(noise["process_cov"], channels, keys["process_cov"], definite="psd")
+    V = resolve_matrix(noise["measurement_cov"], model.n_y, keys["measurement_cov"], definite="pd")
+    initial_var, factor = _initial(noise["initial_cov"], model, keys["initial_cov"])
     return Problem(
         model=model, N=cfg.horizon.steps, cost=cost, cost_settings=merged,
         W=W, W_sqrt=_sqrt(W), V=V, V_sqrt=_sqrt(V),
         initial_var=initial_var, initial_std=np.sqrt(initial_var),
         **design_weights(cfg, model, cost),
         design_initial_cov=float(cfg.design.initial_cov),
+        n_w=n_w, initial_factor=factor,
     )
+
+
+def noise_settings(cfg: Config, model: CheckedModel) -> tuple[dict[str, Any], dict[str, str]]:
+    """The noise keys in force, and how messages name each: the config's where it sets them,
+    else the model's ``default_noise()`` (checked as the config's would be, naming the model),
+    else the defaults of :class:`~soc_cli.config.NoiseSection`.
+
+    With disturbance channels (the model's ``n_w``) ``process_cov`` is n_w-sized; its name in
+    messages says so.
+    """
+    given = cfg.noise.model_fields_set
+    out = {k: getattr(cfg.noise, k) for k in NOISE_KEYS}
+    keys = {k: f"noise.{k}" for k in NOISE_KEYS}
+    base = model.default_noise()
+    if base:
+        unknown = sorted(set(base) - set(NOISE_KEYS))
+        if unknown:
+            raise ModelError(f"model {model.label}: default_noise() has unknown keys {unknown}; "
+                             f"expected some of: {', '.join(NOISE_KEYS)}")
+        try:
+            checked = NoiseSection.model_validate({k: _plain(v) for k, v in base.items()})
+        except ValidationError as err:
+            first = err.errors()[0]
+            where = ".".join(str(p) for p in first["loc"][:1])
+            raise ModelError(f"model {model.label}: default_noise()['{where}']: {first['msg']}, "
+                             f"got {elide(_plain(base.get(where)))}") from None
+        for k in base:
+            if k not in given:
+                out[k] = getattr(checked, k)
+                keys[k] = f"noise.{k} (from the model's default_noise())"
+    if model.n_w is not None:
+        keys["process_cov"] += f" (n_w = {model.n_w} disturbance channels of the model)"
+    return out, keys
+
+
+def _initial(spec: Any, model: CheckedModel, key: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """``Sigma_0`` as its diagonal ``(n_x,)`` and, where it is not diagonal, a factor ``F (n_x, r)``
+    with ``Sigma_0 = F F'``: ``model`` takes the model's ``initial_spread()`` (never formed as
+    ``n_x x n_x``); a full matrix (given in the config, so small) is factored."""
+    if isinstance(spec, str):
+        F = model.initial_spread()
+        return np.einsum("ij,ij->i", F, F), F
+    if np.ndim(spec) == 2:
+        M = resolve_matrix(spec, model.n_x, key, definite="psd")
+        F = _sqrt(M)
+        F.setflags(write=False)
+        return np.diag(M).copy(), F
+    return resolve_diagonal(spec, model.n_x, key), None
 
 
 def design_weights(cfg: Config, model: CheckedModel, cost: TaskCost) -> dict[str, np.ndarray]:

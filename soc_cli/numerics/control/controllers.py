@@ -139,7 +139,13 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     N = u_nom.shape[0]
     step = None if inp.progress is None else (lambda k: inp.progress(k, N + 1))
     model = inp.model if inp.spread is None else inp.spread
-    A, B, C, steps = jacobians(model, x_nom, u_nom, progress=step)
+    # the disturbance's own full-order channels B_w (finite differences in w) where it has them
+    n_w = inp.noise.n_u if inp.noise.disturbance else 0
+    if n_w:
+        A, B, G, C, steps = jacobians(model, x_nom, u_nom, progress=step, n_w=n_w)
+    else:
+        A, B, C, steps = jacobians(model, x_nom, u_nom, progress=step)
+        G = B
     n_x = x_nom.shape[1]
     eye = np.eye(n_x)
     # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx.
@@ -147,7 +153,7 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     Q = q[:-1, None, None] * eye
     Q_N = q[-1] * eye
     L, _ = lqr_gains(A, B, Q, inp.R, Q_N)
-    K, _ = kalman_gains(A, B, C, inp.noise.W, inp.noise.V, np.diag(inp.noise.initial_var))
+    K, _ = kalman_gains(A, G, C, inp.noise.W, inp.noise.V, inp.noise.initial_cov)
     return LQGController(A, B, C, L, K), steps
 
 

@@ -156,10 +156,12 @@ def kalman_gains(
     ----------
     A : ndarray, shape (N, r, r)
     B : ndarray, shape (N, r, n_u)
-        Noise enters through the control channels (paper eq. (rom)).
+        The channels the process noise enters by: the control channels (paper eq. (rom)), or a
+        model's disturbance channels ``B_w`` (``(N, r, n_w)``, with ``W`` n_w-sized); only
+        ``B_k W B_k'`` is used.
     C : ndarray, shape (N+1, n_y, r)
     W : ndarray, shape (n_u, n_u)
-        Process noise covariance.
+        Process noise covariance (of the channels of ``B``).
     V : ndarray, shape (n_y, n_y)
         Measurement noise covariance.
     P_0 : ndarray, shape (r, r)

@@ -126,7 +126,8 @@ class ReplanController:
         # The innovation covariance the filter assumes at each step: C P_minus C' + V.
         S_y = np.zeros((N + 1, C.shape[1], C.shape[1]))
         for k in range(N):
-            P_minus = A[k] @ P[k] @ A[k].T + B[k] @ W @ B[k].T
+            G = rom.noise_input[k]           # B_w where the model has disturbance channels
+            P_minus = A[k] @ P[k] @ A[k].T + G @ W @ G.T
             S_y[k + 1] = C[k + 1] @ P_minus @ C[k + 1].T + V
         self.S_y_inv = np.linalg.inv(S_y[1:])
         # Remaining task cost of the shared nominal from step t on (the cost trigger's scale).

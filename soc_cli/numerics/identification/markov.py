@@ -61,8 +61,9 @@ class MarkovExperiments:
 
     Attributes
     ----------
-    markov : (K+1, N, n_y, n_u) array
-        ``markov[k, j] = h_{k,j}`` for ``j < k``; zero for ``j >= k``.
+    markov : (K+1, N, n_y, n_u) array, or (K+1, N, n_y, n_u + n_w) with disturbance channels
+        ``markov[k, j] = h_{k,j}`` for ``j < k``; zero for ``j >= k``. Columns ``n_u ..`` are
+        the disturbance's, ``dy_k / dw_j``.
     y_nominal : (K+1, n_y) array
         Noise-free nominal outputs (the reference of the differences).
     model_steps : int
@@ -75,8 +76,14 @@ class MarkovExperiments:
 
 def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, central: bool = False,
                         max_rollouts: int = 100_000, max_lag: int | None = None,
-                        on_states: StateSink | None = None, executor=None) -> MarkovExperiments:
+                        on_states: StateSink | None = None, executor=None, n_w: int = 0) -> MarkovExperiments:
     """Run the impulse experiments around a nominal control.
+
+    With ``n_w`` disturbance channels (a model's ``step(x, u, k, w)``), every impulse time also
+    has ``n_w`` experiments with the impulse in ``w`` instead of ``u``, in the same j-blocks
+    (channels ``n_u .. n_u + n_w - 1``, after the inputs): their responses are the
+    disturbance's Markov parameters, ``markov[..., n_u:]``. ``n_w = 0``: the inputs only, and
+    every ``step`` call is ``step(x, u, k)`` as without.
 
     Parameters
     ----------
@@ -113,6 +120,7 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         results added here in task order. None: here, one task.
     """
     N, n_u = u.shape
+    n_c = n_u + int(n_w)      # the channels of the experiments: the inputs, then the disturbance's
     if K < N:
         raise ValueError(f"impulse_experiments: K = {K} must be >= N = {N}")
     if max_lag is not None and max_lag < 0:
@@ -120,7 +128,7 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     u_ext = np.concatenate([u, np.repeat(u[-1:], K - N, axis=0)])
     signs = (1.0, -1.0) if central else (1.0,)
     # Experiments ordered by impulse time: (j, i, sign).
-    jj, ii, ss = (a.ravel() for a in np.meshgrid(np.arange(N), np.arange(n_u), np.arange(len(signs)), indexing="ij"))
+    jj, ii, ss = (a.ravel() for a in np.meshgrid(np.arange(N), np.arange(n_c), np.arange(len(signs)), indexing="ij"))
     sign = np.asarray(signs)[ss]
     E = jj.size
     n_y = model.n_y
@@ -135,7 +143,7 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         chunk = max(1, max_rollouts - 1)
         tasks = [(0, E)] if executor is None else executor.split(E, steps=steps_each, multiple=1)
     else:
-        block = n_u * len(signs)
+        block = n_c * len(signs)
         per_block = block + int(getattr(parts, "block_states", 0))
         chunk = block * max(1, (max_rollouts - 1) // per_block)
         tasks = [(0, E)] if executor is None or parts is None else executor.split(
@@ -156,10 +164,10 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         steps += 1
         y_nom[k + 1] = model.observe(x)[0]
 
-    plan = _Plan(u_ext, jj, ii, ss, sign, last, len(signs), eps, K, n_y, x_at, parts)
+    plan = _Plan(u_ext, jj, ii, ss, sign, last, len(signs), eps, K, n_y, x_at, parts, int(n_w))
     # a task: its chunks and its impulse times [j_lo, j_hi)
     work = [(task, int(jj[task[0][0]]), int(jj[task[-1][-1]]) + 1) for task in chunks if task]
-    markov = np.zeros((K + 1, N, n_y, n_u))
+    markov = np.zeros((K + 1, N, n_y, n_c))
     if on_states is not None and parts is None:
         results = [(_run_chunks(model, plan, chunks[0], on_states), None)]
     elif len(work) == 1:
@@ -193,6 +201,7 @@ class _Plan:
     n_y: int
     x_at: dict
     parts: Any = None      # a distributable sink's factory of parts, or None
+    n_w: int = 0           # disturbance channels: experiments ii >= n_u kick w[ii - n_u]
 
 
 def _experiment_task(model, plan: _Plan, task: tuple) -> tuple[list, Any]:
@@ -231,8 +240,17 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
             rows = np.concatenate([[0], np.arange(1 + first, 1 + active)])
             U = np.repeat(plan.u_ext[k][None], rows.size, axis=0)
             kicked = first + np.flatnonzero(start[first:active] == k)
-            U[1 + kicked - first, ii[sel[kicked]]] += sign[sel[kicked]] * eps
-            Xk = model.step(X[rows], U, k)
+            if plan.n_w:
+                n_u = U.shape[1]
+                ch, at = ii[sel[kicked]], 1 + kicked - first
+                Wd = np.zeros((rows.size, plan.n_w))
+                on_u = ch < n_u
+                U[at[on_u], ch[on_u]] += sign[sel[kicked]][on_u] * eps
+                Wd[at[~on_u], ch[~on_u] - n_u] += sign[sel[kicked]][~on_u] * eps
+                Xk = model.step(X[rows], U, k, Wd)
+            else:
+                U[1 + kicked - first, ii[sel[kicked]]] += sign[sel[kicked]] * eps
+                Xk = model.step(X[rows], U, k)
             steps += rows.size
             X[rows] = Xk
             Y = model.observe(Xk)
@@ -421,7 +439,7 @@ class PerformanceExperiments:
 
 def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, modes: int,
                             central: bool = False, max_rollouts: int = 100_000, max_lag: int | None = None,
-                            executor=None) -> PerformanceExperiments:
+                            executor=None, n_w: int = 0) -> PerformanceExperiments:
     """The impulse experiments twice: the POD of their state deviations, then its coefficients.
 
     Pass 1 is :func:`impulse_experiments` with a :class:`~.pod.RangeSketch` of the snapshots
@@ -446,12 +464,12 @@ def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K:
     N, n_u = u.shape
     sketch = RangeSketch(model.n_x, modes + OVERSAMPLE, SKETCH_KEY)
     first = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
-                                max_lag=max_lag, on_states=sketch, executor=executor)
+                                max_lag=max_lag, on_states=sketch, executor=executor, n_w=n_w)
     Q = sketch.basis()
     del sketch   # its n_x x l sketch: Q alone is kept through pass 2
-    proj = StateProjection(Q, K, N, n_u, central)
+    proj = StateProjection(Q, K, N, n_u + n_w, central)   # the disturbance's channels after the inputs
     second = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
-                                 max_lag=max_lag, on_states=proj, executor=executor)
+                                 max_lag=max_lag, on_states=proj, executor=executor, n_w=n_w)
     pod = ritz_pod(Q, proj.snapshots(), modes, proj.energy)
     markov_z = proj.rotated(pod.V)
     outputs = MarkovExperiments(first.markov, first.y_nominal, first.model_steps + second.model_steps)

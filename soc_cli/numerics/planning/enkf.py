@@ -38,19 +38,24 @@ class EnsembleNoise:
     Attributes
     ----------
     x0 : (m, n_x) array
-        Initial anomalies, centred (``Sigma_0^{1/2} z``).
+        Initial anomalies, centred (``Sigma_0^{1/2} z``, or ``F xi`` for a factor ``F``).
     w : (N, m, n_u) array
-        Process noise on the controls, centred across members at each k.
+        Process noise on the controls, centred across members at each k; ``(N, m, n_w)`` with
+        ``disturbance``.
     v : (N+1, m, n_y) array
         Measurement noise, centred across members at each k (row 0 unused).
     V : (n_y, n_y) array
         The measurement noise covariance itself (the innovation covariance uses it exactly).
+    disturbance : bool
+        ``w`` is the model's disturbance, given to ``step(x, u, k, w)`` (the nominal row gets
+        ``w = 0``), not added to the control.
     """
 
     x0: np.ndarray
     w: np.ndarray
     v: np.ndarray
     V: np.ndarray
+    disturbance: bool = False
 
     @property
     def m(self) -> int:
@@ -62,7 +67,8 @@ def _centred(z: np.ndarray) -> np.ndarray:
 
 
 def draw_noise(rng: np.random.Generator, m: int, N: int, initial_std: np.ndarray,
-               W_sqrt: np.ndarray, V_sqrt: np.ndarray) -> EnsembleNoise:
+               W_sqrt: np.ndarray, V_sqrt: np.ndarray, initial_factor: np.ndarray | None = None,
+               disturbance: bool = False) -> EnsembleNoise:
     """Draw the ensemble's noise.
 
     Parameters
@@ -71,15 +77,24 @@ def draw_noise(rng: np.random.Generator, m: int, N: int, initial_std: np.ndarray
     m, N : int
         Ensemble size and horizon.
     initial_std : (n_x,) array
-        Square roots of the diagonal of ``Sigma_0`` (a state-sized covariance is diagonal here).
+        Square roots of the diagonal of ``Sigma_0`` (used when ``initial_factor`` is None).
     W_sqrt : (n_u, n_u) array
         A square root of ``W`` (``W = W_sqrt W_sqrt'``); likewise ``V_sqrt (n_y, n_y)``.
+        ``(n_w, n_w)`` with ``disturbance``.
+    initial_factor : (n_x, r) array or None
+        A factor ``F`` of ``Sigma_0 = F F'``: the initial anomalies are ``F xi_j``, ``xi_j ~
+        N(0, I_r)`` (never an ``n_x x n_x`` matrix).
+    disturbance : bool
+        ``W`` is the covariance of the model's disturbance ``w`` (:class:`EnsembleNoise`).
     """
     n_x, n_u, n_y = initial_std.shape[0], W_sqrt.shape[0], V_sqrt.shape[0]
-    x0 = _centred(rng.standard_normal((m, n_x))) * initial_std
+    if initial_factor is None:
+        x0 = _centred(rng.standard_normal((m, n_x))) * initial_std
+    else:
+        x0 = _centred(rng.standard_normal((m, initial_factor.shape[1]))) @ initial_factor.T
     w = _centred(rng.standard_normal((N, m, n_u))) @ W_sqrt.T
     v = _centred(rng.standard_normal((N + 1, m, n_y))) @ V_sqrt.T
-    return EnsembleNoise(x0, w, v, V_sqrt @ V_sqrt.T)
+    return EnsembleNoise(x0, w, v, V_sqrt @ V_sqrt.T, disturbance)
 
 
 @dataclass
@@ -250,9 +265,15 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         Xa = X[:active]
         u = U[:active, k]                                     # (a, n_u)
         inputs = np.empty((active, m + 1, n_u))
-        inputs[:, :m] = u[:, None, :] + noise.w[k]
-        inputs[:, m] = u
-        flat = model.step(Xa.reshape(-1, n_x), inputs.reshape(-1, n_u), k)
+        if noise.disturbance:    # the members' w, the nominal's none (0), through step's w
+            inputs[:] = u[:, None, :]
+            w = np.zeros((active, m + 1, noise.w.shape[2]))
+            w[:, :m] = noise.w[k]
+            flat = model.step(Xa.reshape(-1, n_x), inputs.reshape(-1, n_u), k, w.reshape(-1, w.shape[2]))
+        else:
+            inputs[:, :m] = u[:, None, :] + noise.w[k]
+            inputs[:, m] = u
+            flat = model.step(Xa.reshape(-1, n_x), inputs.reshape(-1, n_u), k)
         steps += flat.shape[0]
         Xf = flat.reshape(active, m + 1, n_x)
         Y = model.observe(flat).reshape(active, m + 1, -1)

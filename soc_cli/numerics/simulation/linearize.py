@@ -14,8 +14,10 @@ __all__ = ["jacobians"]
 
 
 def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6,
-              progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """``A_k = df/dx``, ``B_k = df/du`` at ``(x_k, u_k)`` and ``C_k = dh/dx`` at ``x_k``.
+              progress: Callable[[int], None] | None = None, n_w: int = 0) -> tuple:
+    """``A_k = df/dx``, ``B_k = df/du`` at ``(x_k, u_k)`` and ``C_k = dh/dx`` at ``x_k``; with
+    ``n_w`` disturbance channels also ``B_w,k = df/dw`` at ``w = 0`` (the ``2 n_w`` rows
+    ``w = +-eps e_i`` ride in the same ``step`` call, every other row with ``w = 0``).
 
     Parameters
     ----------
@@ -28,7 +30,8 @@ def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6,
 
     Returns
     -------
-    A (N, n_x, n_x), B (N, n_x, n_u), C (N+1, n_y, n_x), model_steps
+    A (N, n_x, n_x), B (N, n_x, n_u), C (N+1, n_y, n_x), model_steps; and B_w (N, n_x, n_w)
+    after B when ``n_w`` > 0: ``A, B, B_w, C, model_steps``
     """
     N, n_u = u.shape
     n_x = x.shape[1]
@@ -37,6 +40,8 @@ def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6,
     I_u = np.eye(n_u) * eps
     A = np.empty((N, n_x, n_x))
     B = np.empty((N, n_x, n_u))
+    B_w = np.empty((N, n_x, n_w)) if n_w else None
+    I_w = np.eye(n_w) * eps
     C = np.empty((N + 1, model.n_y, n_x))
     steps = 0
     for k in range(N + 1):
@@ -44,14 +49,23 @@ def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6,
         C[k] = ((model.observe(xs[:n_x]) - model.observe(xs[n_x:])) / (2 * eps)).T
         if k == N:
             break
-        X = np.concatenate([xs, np.repeat(x[k][None], 2 * n_u, axis=0)])
-        U = np.concatenate([np.repeat(u[k][None], 2 * n_x, axis=0), u[k] + I_u, u[k] - I_u])
-        F = model.step(X, U, k)
+        X = np.concatenate([xs, np.repeat(x[k][None], 2 * (n_u + n_w), axis=0)])
+        U = np.concatenate([np.repeat(u[k][None], 2 * n_x, axis=0), u[k] + I_u, u[k] - I_u,
+                            np.repeat(u[k][None], 2 * n_w, axis=0)])
+        if n_w:
+            Wd = np.zeros((X.shape[0], n_w))
+            Wd[2 * (n_x + n_u):] = np.concatenate([I_w, -I_w])
+            F = model.step(X, U, k, Wd)
+        else:
+            F = model.step(X, U, k)
         steps += X.shape[0]
         A[k] = ((F[:n_x] - F[n_x:2 * n_x]) / (2 * eps)).T
-        B[k] = ((F[2 * n_x:2 * n_x + n_u] - F[2 * n_x + n_u:]) / (2 * eps)).T
+        B[k] = ((F[2 * n_x:2 * n_x + n_u] - F[2 * n_x + n_u:2 * (n_x + n_u)]) / (2 * eps)).T
+        if n_w:
+            o = 2 * (n_x + n_u)
+            B_w[k] = ((F[o:o + n_w] - F[o + n_w:]) / (2 * eps)).T
         if progress is not None:
             progress(k + 1)
     if progress is not None:
         progress(N + 1)
-    return A, B, C, steps
+    return (A, B, B_w, C, steps) if n_w else (A, B, C, steps)

@@ -14,7 +14,9 @@ The controllers' ``report()`` totals of the chunks are merged by :func:`merge_re
 
 Controllers act on deviations from the nominal: ``u_k = u_nominal_k + du_k``,
 ``dy_k = y_k - observe(x_nominal_k)``; process noise ``w ~ N(0, W)`` is added to the control
-before ``step``, measurement noise ``v ~ N(0, V)`` to the output of ``observe``.
+before ``step`` (for a model with disturbance channels it is ``step``'s own ``w``, ``(R, n_w)``),
+measurement noise ``v ~ N(0, V)`` to the output of ``observe``. The initial states are
+``x0 + Sigma_0^{1/2} z`` for a diagonal ``Sigma_0``, ``x0 + F xi`` (``xi ~ N(0, I_r)``) for a factor.
 
 With actuator bounds (saturation), the applied command is ``clip(u_nominal_k + du_k)``; the
 process noise still enters after it (a disturbance, not a command), the cost is charged on the
@@ -46,7 +48,8 @@ assert BLOCK % TILE == 0, "batches must keep every run's position within the LQG
 
 @dataclass(frozen=True)
 class RunNoise:
-    """Noise of the runs ``[lo, hi)``: ``x0 (R, n_x)``, ``w (N, R, n_u)``, ``v (N+1, R, n_y)``."""
+    """Noise of the runs ``[lo, hi)``: ``x0 (R, n_x)``, ``w (N, R, n_u)`` (or ``(N, R, n_w)``, a
+    model's disturbance), ``v (N+1, R, n_y)``."""
 
     x0: np.ndarray
     w: np.ndarray
@@ -54,20 +57,24 @@ class RunNoise:
 
     @classmethod
     def draw(cls, seed: int, lo: int, hi: int, total: int, N: int, initial_std: np.ndarray,
-             W_sqrt: np.ndarray, V_sqrt: np.ndarray) -> "RunNoise":
+             W_sqrt: np.ndarray, V_sqrt: np.ndarray, initial_factor: np.ndarray | None = None) -> "RunNoise":
+        """Each run's draws from its own child of the seed: ``w``, ``v``, then the initial
+        deviation, ``initial_std * z`` (z ~ N(0, I_{n_x})) or ``initial_factor @ xi`` (xi ~
+        N(0, I_r)) for a factor ``F (n_x, r)``."""
         children = np.random.SeedSequence(seed).spawn(total)[lo:hi]
         n_x, n_u, n_y = initial_std.shape[0], W_sqrt.shape[0], V_sqrt.shape[0]
         R = hi - lo
         x0 = np.zeros((R, n_x))
         w = np.empty((N, R, n_u))
         v = np.empty((N + 1, R, n_y))
-        draw_x0 = bool(np.any(initial_std > 0))
+        F = initial_factor
+        draw_x0 = bool(np.any(initial_std > 0)) if F is None else bool(np.any(F != 0))
         for r, child in enumerate(children):
             g = np.random.default_rng(child)
             w[:, r] = g.standard_normal((N, n_u)) @ W_sqrt.T
             v[:, r] = g.standard_normal((N + 1, n_y)) @ V_sqrt.T
             if draw_x0:
-                x0[r] = g.standard_normal(n_x) * initial_std
+                x0[r] = g.standard_normal(n_x) * initial_std if F is None else F @ g.standard_normal(F.shape[1])
         return cls(x0, w, v)
 
 
@@ -160,6 +167,8 @@ class MonteCarloCase:
     V_sqrt: np.ndarray
     batch: int
     bounds: tuple[np.ndarray | None, np.ndarray | None] | None
+    initial_factor: np.ndarray | None = None   # F (n_x, r) of Sigma_0 = F F', or None (diagonal)
+    disturbance: bool = False                  # w is step's own (the model's n_w channels)
 
 
 class _Sums:
@@ -237,12 +246,16 @@ class _Watch:
             raise NumericalError(f"{self._at(r, k)}: the controller's command is not finite "
                                  "(its gains or its estimate blew up)")
 
-    def step(self, model, x: np.ndarray, u: np.ndarray, k: int, err: Exception) -> None:
+    def step(self, model, x: np.ndarray, u: np.ndarray, k: int, err: Exception,
+             w: np.ndarray | None = None) -> None:
         """After ``model.step`` refused a batch: find its first run that fails alone (re-stepped
         row by row, only on this failure path) and name it."""
         for r in range(x.shape[0]):
             try:
-                model.step(x[r:r + 1], u[r:r + 1], k)
+                if w is None:
+                    model.step(x[r:r + 1], u[r:r + 1], k)
+                else:
+                    model.step(x[r:r + 1], u[r:r + 1], k, w[r:r + 1])
             except NumericalError:
                 raise NumericalError(f"{self._at(r, k + 1)}: {err}") from None
         raise err
@@ -284,7 +297,8 @@ def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan:
     N, n_u = u_nom.shape
     n_x = x_nom.shape[1]
     case = MonteCarloCase(controller, x_nom, u_nom, y_nom, cost, runs, seed, noise.initial_std, noise.W_sqrt,
-                          noise.V_sqrt, max(BLOCK, (batch // BLOCK) * BLOCK), bounds)
+                          noise.V_sqrt, max(BLOCK, (batch // BLOCK) * BLOCK), bounds,
+                          initial_factor=noise.initial_factor, disturbance=noise.disturbance)
     errors, controls = _Sums(N + 1, n_x), _Sums(N, n_u)
     spans = [(0, runs)] if executor is None else executor.split(
         runs, steps=N, multiple=BLOCK, item_bytes=16 * (N + 1) * n_x // BLOCK)
@@ -368,7 +382,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         stop = min(hi, start + case.batch)
         R = stop - start
         block = start // BLOCK
-        noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt)
+        noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt,
+                              case.initial_factor)
         x = x_nom[0] + noise.x0
         controller.reset(R)
         J = np.zeros(R)
@@ -395,12 +410,13 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                     # on whether another run of its batch hit a bound
                     du = np.where(hit, applied - u_nom[k], du)
                     u = applied
-            pushed = u + noise.w[k]
+            w = noise.w[k] if case.disturbance else None       # the model's own disturbance channels
+            pushed = u if case.disturbance else u + noise.w[k]
             watch.command(pushed, k)
             try:
-                x_next = model.step(x, pushed, k)
+                x_next = model.step(x, pushed, k) if w is None else model.step(x, pushed, k, w)
             except NumericalError as err:
-                watch.step(model, x, pushed, k, err)
+                watch.step(model, x, pushed, k, err, w)
             x = x_next
             steps += R
             y = model.observe(x) + noise.v[k + 1]
