@@ -87,12 +87,12 @@ def _compute(ctx: StageContext) -> StageResult:
     rollouts = batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
     if perf is None:
         exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K, central=central,
-                                  max_rollouts=rollouts, max_lag=max_lag, executor=ctx.executor, n_w=n_w)
+                                  max_rollouts=rollouts, max_lag=max_lag, executor=ctx.executor)
     else:
         note.update(0, f"{n_experiments} impulse experiments, twice (POD of the field, then its {perf.modes} modes)")
         pe = performance_experiments(model, model.initial_state(), u, ident.impulse, K, perf.modes,
                                      central=central, max_rollouts=rollouts, max_lag=max_lag,
-                                     executor=ctx.executor, n_w=n_w)
+                                     executor=ctx.executor)
         exp = pe.outputs
     y_scale = float(np.abs(exp.y_nominal).max())
     eps, precision = model.precision, model.precision_dtype.name   # the model's, float32 or float64

@@ -39,7 +39,7 @@ def test_impulses_in_w_give_the_disturbance_markov_parameters(central, rollouts)
     u = np.random.default_rng(0).uniform(-1, 1, (N, 2))
     K = N + P - 1
     exp = impulse_experiments(CheckedModel(chain, "chain"), chain.x0, u, 0.01, K, central=central,
-                              max_rollouts=rollouts, n_w=3)
+                              max_rollouts=rollouts)
     assert exp.markov.shape == (K + 1, N, 2, 5)
     np.testing.assert_allclose(exp.markov[..., :2], _exact(chain, K, chain.B), rtol=0, atol=1e-10)
     np.testing.assert_allclose(exp.markov[..., 2:], _exact(chain, K, chain.G), rtol=0, atol=1e-10)
@@ -53,7 +53,7 @@ def test_tvera_realizes_b_and_b_w_with_one_a_and_c():
     chain = DisturbedChain(n=6, n_u=2, n_y=2, n_w=3)
     u = np.zeros((N, 2))
     K = N + P - 1
-    exp = impulse_experiments(CheckedModel(chain, "chain"), chain.x0, u, 0.01, K, n_w=3)
+    exp = impulse_experiments(CheckedModel(chain, "chain"), chain.x0, u, 0.01, K)
     rz = tvera(exp.markov, N, P, Q, rank_tol=1e-9)
     B, B_w = rz.B[:, :, :2], rz.B[:, :, 2:]
     assert markov_rel_error(rom_markov(rz.A, B_w, rz.C), _exact(chain, N, chain.G), N) < 1e-8

@@ -76,11 +76,11 @@ class MarkovExperiments:
 
 def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, central: bool = False,
                         max_rollouts: int = 100_000, max_lag: int | None = None,
-                        on_states: StateSink | None = None, executor=None, n_w: int = 0) -> MarkovExperiments:
+                        on_states: StateSink | None = None, executor=None) -> MarkovExperiments:
     """Run the impulse experiments around a nominal control.
 
-    With ``n_w`` disturbance channels (a model's ``step(x, u, k, w)``), every impulse time also
-    has ``n_w`` experiments with the impulse in ``w`` instead of ``u``, in the same j-blocks
+    For a model with ``n_w`` disturbance channels (its attribute ``n_w``; ``step(x, u, k, w)``),
+    every impulse time also has ``n_w`` experiments with the impulse in ``w`` instead of ``u``, in the same j-blocks
     (channels ``n_u .. n_u + n_w - 1``, after the inputs): their responses are the
     disturbance's Markov parameters, ``markov[..., n_u:]``. ``n_w = 0``: the inputs only, and
     every ``step`` call is ``step(x, u, k)`` as without.
@@ -120,7 +120,8 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         results added here in task order. None: here, one task.
     """
     N, n_u = u.shape
-    n_c = n_u + int(n_w)      # the channels of the experiments: the inputs, then the disturbance's
+    n_w = int(getattr(model, "n_w", None) or 0)
+    n_c = n_u + n_w           # the channels of the experiments: the inputs, then the disturbance's
     if K < N:
         raise ValueError(f"impulse_experiments: K = {K} must be >= N = {N}")
     if max_lag is not None and max_lag < 0:
@@ -439,7 +440,7 @@ class PerformanceExperiments:
 
 def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, modes: int,
                             central: bool = False, max_rollouts: int = 100_000, max_lag: int | None = None,
-                            executor=None, n_w: int = 0) -> PerformanceExperiments:
+                            executor=None) -> PerformanceExperiments:
     """The impulse experiments twice: the POD of their state deviations, then its coefficients.
 
     Pass 1 is :func:`impulse_experiments` with a :class:`~.pod.RangeSketch` of the snapshots
@@ -462,14 +463,15 @@ def performance_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K:
     ``max_rollouts``), so ``model_steps`` counts each chunk's own nominal.
     """
     N, n_u = u.shape
+    n_w = int(getattr(model, "n_w", None) or 0)      # the disturbance's channels, after the inputs
     sketch = RangeSketch(model.n_x, modes + OVERSAMPLE, SKETCH_KEY)
     first = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
-                                max_lag=max_lag, on_states=sketch, executor=executor, n_w=n_w)
+                                max_lag=max_lag, on_states=sketch, executor=executor)
     Q = sketch.basis()
     del sketch   # its n_x x l sketch: Q alone is kept through pass 2
     proj = StateProjection(Q, K, N, n_u + n_w, central)   # the disturbance's channels after the inputs
     second = impulse_experiments(model, x0, u, eps, K, central=central, max_rollouts=max_rollouts,
-                                 max_lag=max_lag, on_states=proj, executor=executor, n_w=n_w)
+                                 max_lag=max_lag, on_states=proj, executor=executor)
     pod = ritz_pod(Q, proj.snapshots(), modes, proj.energy)
     markov_z = proj.rotated(pod.V)
     outputs = MarkovExperiments(first.markov, first.y_nominal, first.model_steps + second.model_steps)
