@@ -150,7 +150,13 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
         return lambda done: inp.progress(offset + done, total, text)
 
     model = inp.model if inp.spread is None else inp.spread
-    A, B, C, steps = jacobians(model, x_nom, u_nom, progress=phase(0, "linearization"))
+    # the disturbance's own full-order channels B_w (finite differences in w) where it has them
+    n_w = inp.noise.n_u if inp.noise.disturbance else 0
+    if n_w:
+        A, B, G, C, steps = jacobians(model, x_nom, u_nom, progress=phase(0, "linearization"), n_w=n_w)
+    else:
+        A, B, C, steps = jacobians(model, x_nom, u_nom, progress=phase(0, "linearization"))
+        G = B
     n_x = x_nom.shape[1]
     eye = np.eye(n_x)
     # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx,
@@ -158,7 +164,7 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     q = task_state_weight(inp.cost.weights, n_x)
     L, _ = lqr_gains(A, B, lambda k: q[k] * eye, inp.R, q[-1] * eye, keep=False,
                      progress=phase(N + 1, "LQR backward pass"))
-    K, _ = kalman_gains(A, B, C, inp.noise.W, inp.noise.V, np.diag(inp.noise.initial_var), keep=False,
+    K, _ = kalman_gains(A, G, C, inp.noise.W, inp.noise.V, inp.noise.initial_cov, keep=False,
                         progress=phase(2 * N + 1, "Kalman forward pass"))
     return LQGController(A, B, C, L, K), steps
 
