@@ -131,12 +131,21 @@ def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: b
 @cli.command()
 @_config_option
 @_run_dir_option
+@click.option("--data", "data", type=click.Path(path_type=Path), default=None,
+              help="Identify from recorded deviations (NPZ or HDF5: du (M, T, n_u), dy (M, T+1, n_y)) "
+                   "instead of experiments on the model; its sha256 is recorded in rom.h5.")
 @_quiet_option
 @_force_option
 @_guard
-def identify(config_path: Path, run_dir: Path | None, quiet: bool, force: bool) -> None:
+def identify(config_path: Path, run_dir: Path | None, data: Path | None, quiet: bool, force: bool) -> None:
     """Impulse experiments and time-varying ERA -> rom.h5."""
-    _stage("identify", config_path, run_dir, quiet, force)
+    if data is None:
+        _stage("identify", config_path, run_dir, quiet, force)
+        return
+    from .stages.pipeline import stage_module
+
+    cfg, run_dir = _load(config_path, run_dir)
+    click.echo(stage_module("identify").run(cfg, run_dir, progress=_progress(quiet), force=force, data=data).summary)
 
 
 @cli.command()

@@ -192,8 +192,10 @@ class PerformanceOutputs(_Section):
 
 class IdentifySection(_Section):
     impulse: PosFloat = 0.01
-    p: PosInt = 15
-    q: PosInt = 15
+    # Hankel block rows and columns; auto = the smallest window (5, 10, ... up to max_window) whose
+    # ROM reproduces the measured Markov parameters on lags it was not fitted on (stages.identify).
+    p: PosIntOrAuto = 15
+    q: PosIntOrAuto = 15
     order: PosIntOrAuto = "auto"
     rank_tol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 1.0e-8
     difference: Literal["forward", "central"] = "forward"
@@ -209,6 +211,37 @@ class IdentifySection(_Section):
     # modes: r} adds z = the first r POD coefficients of the field's deviation (from the impulse
     # experiments' snapshots), weighed in the LQR by the task's state weight, never filtered on.
     performance_outputs: PerformanceOutputs | None = None
+    # impulse: one +impulse per channel and time, noise-free differences (today's); random: M
+    # experiments of +-impulse random binary inputs at every time, Markov parameters and their
+    # standard errors by least squares (numerics.identification.lsq), for noisy outputs.
+    experiments: Literal["impulse", "random"] = "impulse"
+    # random: M; auto = from markov_tolerance within max_model_steps, else as many model steps as
+    # the impulse experiments would take (at least twice the unknowns of one output time).
+    experiment_count: PosIntOrAuto = "auto"
+    # random: add noise.process_cov to the inputs and noise.measurement_cov to the outputs.
+    experiment_noise: StrictBool = False
+    experiment_seed: NonNegInt = 0       # random: the inputs', noises' and a stochastic model's seeds
+    # random, experiment_count auto: the relative standard error ||std||_F / ||markov||_F to reach
+    # (a pilot batch, then M from the 1/sqrt(M) law); null = no target.
+    markov_tolerance: PosFloat | None = None
+    # random: the experiments' model-step budget; null = 100 times the impulse experiments'.
+    max_model_steps: PosInt | None = None
+    max_window: Annotated[int, Field(ge=5, strict=True)] = 60   # p, q auto: the largest window tried
+
+    @model_serializer(mode="wrap")
+    def _drop_new_defaults(self, handler: Any) -> dict[str, Any]:
+        # Keys added with the noisy experiments dump (and hash) only when set away from their
+        # defaults, so rom.h5 files made before them stay fresh.
+        data = handler(self)
+        for key, default in _IDENTIFY_NEW_DEFAULTS.items():
+            if key in data and data[key] == default:
+                data.pop(key)
+        return data
+
+
+_IDENTIFY_NEW_DEFAULTS = {"experiments": "impulse", "experiment_count": "auto", "experiment_noise": False,
+                          "experiment_seed": 0, "markov_tolerance": None, "max_model_steps": None,
+                          "max_window": 60}
 
 
 class DesignSection(_Section):
@@ -368,7 +401,10 @@ class Config(_Section):
 def section_hash(cfg: Config, stage: str) -> str:
     """sha256 of the canonical JSON of the sections that feed ``stage`` (:data:`soc_cli.facts.STAGES`)."""
     data = cfg.resolved()
-    blob = json.dumps({s: data[s] for s in STAGE[stage].sections}, sort_keys=True)
+    sections = list(STAGE[stage].sections)
+    if stage == "identify" and cfg.identify.experiment_noise:
+        sections.append("noise")      # the experiments draw the config's own noise
+    blob = json.dumps({s: data[s] for s in sections}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

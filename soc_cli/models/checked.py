@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import inspect
 import time
 from typing import Any, Callable, Mapping
 
@@ -75,6 +76,11 @@ class CheckedModel:
     stochastic : bool
         The model's optional attribute ``stochastic`` (default False): its ``step`` draws noise
         of its own, so two identical calls may differ (not checked for determinism).
+    seeded : bool
+        A stochastic model whose ``step`` takes a keyword ``seeds``: soc gives it ``seeds`` (B,)
+        uint64, one per rollout and the same at every step of that rollout, so that its runs are
+        reproducible; the model draws row ``b``'s noise of step ``k`` from ``(seeds[b], k)``
+        (docs/models.md). Callers pass ``step(x, u, k, seeds=...)`` only to a seeded model.
     spec : dict or None
         The plain ``model`` section, so that ``build_model(m.spec, base_dir=m.base_dir)``
         rebuilds the same model (in a worker process, say).
@@ -102,6 +108,7 @@ class CheckedModel:
         self._precision: dict[str, np.dtype] = {}   # per call: the coarsest float type it returned
         self._seconds = 0.0                          # inside step and observe (model_seconds)
         self.stochastic = self._flag("stochastic")
+        self.seeded = self.stochastic and self._takes_seeds(inner.step)
         self._deterministic_checked = False          # the first step is repeated once to check
         x0 = self._call("initial_state()", inner.initial_state)
         self._x0 = np.array(self._check(x0, (self.n_x,), "initial_state()", None, "initial_state"))  # soc's own copy
@@ -176,6 +183,16 @@ class CheckedModel:
             raise self._bad(name, "True or False (True: step() draws noise of its own)",
                             f"{elide(value)} ({type(value).__name__})")
         return bool(value)
+
+    @staticmethod
+    def _takes_seeds(step: Callable[..., Any]) -> bool:
+        """Whether ``step`` accepts a keyword ``seeds`` (or any keyword)."""
+        try:
+            params = inspect.signature(step).parameters.values()
+        except (TypeError, ValueError):
+            return False
+        return any(p.name == "seeds" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+                   or p.kind is p.VAR_KEYWORD for p in params)
 
     def _text(self, name: str, default: str) -> str:
         value = getattr(self.inner, name, None)
@@ -347,9 +364,10 @@ class CheckedModel:
     def initial_state(self) -> np.ndarray:
         return self._x0.copy()
 
-    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
+    def step(self, x: np.ndarray, u: np.ndarray, k: int, seeds: np.ndarray | None = None) -> np.ndarray:
         """``(B, n_x), (B, n_u) -> (B, n_x)``; checked. The model is given read-only views of
-        ``x`` and ``u``."""
+        ``x`` and ``u``. ``seeds`` (B,) uint64: a rollout's seed, given to a :attr:`seeded`
+        model's ``step`` as the keyword ``seeds`` (ignored by any other model)."""
         check_step_args(f"model {self.label}", x, u, self.n_x, self.n_u)
         if not np.isfinite(u).all():
             raise NumericalError(
@@ -357,7 +375,14 @@ class CheckedModel:
                 "(a corrupt upstream artifact, or gains that blew up; rerun the stage that made them)"
             )
         what = f"step(x, u, k={k})"
-        out = self._timed(what, self.inner.step, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)), step_k=k)
+        fn = self.inner.step
+        if self.seeded and seeds is not None:
+            seeds = np.asarray(seeds, dtype=np.uint64)
+            if seeds.shape != (np.shape(x)[0],):
+                raise ValueError(f"CheckedModel.step: seeds must have shape ({np.shape(x)[0]},), got {seeds.shape}")
+            inner_step, given = fn, _frozen(seeds)
+            fn = lambda x_, u_, k_: inner_step(x_, u_, k_, seeds=given)  # noqa: E731
+        out = self._timed(what, fn, _frozen(x), _frozen(u), k, inputs=(("x", x), ("u", u)), step_k=k)
         self._last_k = k + 1  # observe() has no k; name the time of the state it is given
         out = self._check(out, x.shape, what, k, "step", (x, u))
         if not self._deterministic_checked and not self.stochastic:

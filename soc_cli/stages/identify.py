@@ -2,22 +2,27 @@
 
 from __future__ import annotations
 
+import functools
+import math
 from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import write_artifact
+from ..artifacts import file_sha256, write_artifact
 from ..config import Config
-from ..errors import ConfigError, NumericalError
+from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor
 from ..numerics.identification.markov import impulse_experiments, performance_experiments
 from ..numerics.identification.pod import SKETCH_KEY
-from ..numerics.identification.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera, tvera_stacked
+from ..numerics.identification.lsq import (BLOCK, Moments, markov_lsq, parameters_per_time,
+                                           random_experiments)
+from ..numerics.identification.tvera import (markov_rel_error, noise_floor, rom_markov, roundoff_floor, tvera,
+                                             tvera_stacked)
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
 from .problem import Problem
 
-__all__ = ["run_identify", "run", "check", "resolve_max_lag"]
+__all__ = ["run_identify", "run", "check", "resolve_max_lag", "windows", "read_data"]
 
 _KEYS = {"rank_tol": "identify.rank_tol", "impulse": "identify.impulse"}
 
@@ -31,10 +36,29 @@ def resolve_max_lag(cfg: Config) -> int | None:
     cost of n_u N 2 (p + q) experiment steps instead of about n_u N^2 / 2.
     """
     ident = cfg.identify
-    window = ident.p + ident.q
+    window = max(p + q for p, q in windows(cfg))
     if ident.max_lag == "auto":
         return None if cfg.horizon.steps <= 4 * window else 2 * window
     return ident.max_lag
+
+
+def windows(cfg: Config) -> list[tuple[int, int]]:
+    """The Hankel windows ``(p, q)`` identify may use, smallest first: ``[(p, q)]`` as set, or
+    with ``p`` and/or ``q`` auto the windows 5, 10, 15, ... up to ``identify.max_window`` (``q``
+    at most ``horizon.steps``)."""
+    ident = cfg.identify
+    if ident.p != "auto" and ident.q != "auto":
+        return [(ident.p, ident.q)]
+    N = cfg.horizon.steps
+    sizes = list(range(5, ident.max_window + 1, 5)) or [ident.max_window]
+    if sizes[-1] != ident.max_window:
+        sizes.append(ident.max_window)
+    out = []
+    for w in sizes:
+        pq = (w if ident.p == "auto" else ident.p, min(N, w) if ident.q == "auto" else ident.q)
+        if pq not in out:
+            out.append(pq)
+    return out
 
 
 def check(cfg: Config, problem: Problem) -> None:
@@ -49,38 +73,81 @@ def check(cfg: Config, problem: Problem) -> None:
             f"at most {model.n_x}"
         )
     n_out, rows = (model.n_y, "n_y") if perf is None else (model.n_y + perf.modes, "(n_y + modes)")
-    limit = min(ident.p * n_out, ident.q * model.n_u)
+    p, q = windows(cfg)[-1]
+    limit = min(p * n_out, q * model.n_u)
     if ident.order != "auto" and ident.order > limit:
         raise ConfigError(
             f"identify.order: {ident.order} is above what the Hankel blocks allow, "
-            f"min(p {rows}, q n_u) = min({ident.p}*{n_out}, {ident.q}*{model.n_u}) = {limit}; lower it or raise p, q"
+            f"min(p {rows}, q n_u) = min({p}*{n_out}, {q}*{model.n_u}) = {limit}; lower it or raise p, q"
         )
-    if ident.q > N:
+    if ident.q != "auto" and ident.q > N:
         raise ConfigError(f"identify.q: must not exceed horizon.steps = {N}, got {ident.q}")
-    if isinstance(ident.max_lag, int) and ident.max_lag < ident.p + ident.q - 1:
+    if isinstance(ident.max_lag, int) and ident.max_lag < p + q - 1:
+        what = "p + q - 1" if len(windows(cfg)) == 1 else "p + q - 1 of the largest window (identify.max_window)"
         raise ConfigError(
-            f"identify.max_lag: {ident.max_lag} is below p + q - 1 = {ident.p + ident.q - 1}, the lags the "
+            f"identify.max_lag: {ident.max_lag} is below {what} = {p + q - 1}, the lags the "
             "Hankel matrices of TV-ERA need; raise it, or use auto or null (every lag)"
         )
+    random = ident.experiments == "random"
+    if not random:
+        for key in ("experiment_noise", "markov_tolerance", "max_model_steps"):
+            if getattr(ident, key) not in (False, None):
+                raise ConfigError(f"identify.{key}: applies to identify.experiments: random only (impulse "
+                                  "differences of noisy rollouts carry no error estimate); set experiments: random")
+        if ident.experiment_count != "auto":
+            raise ConfigError("identify.experiment_count: applies to identify.experiments: random only; "
+                              "set experiments: random (the impulse experiments are one per channel and time)")
+        if model.stochastic:
+            raise ConfigError(f"identify.experiments: impulse needs a noise-free model, and model {model.label} "
+                              "declares stochastic = True; set identify.experiments: random")
+    else:
+        if perf is not None:
+            raise ConfigError("identify.performance_outputs: needs identify.experiments: impulse (the POD of the "
+                              "field is taken from the impulse experiments' snapshots); set it to null")
+        if ident.difference != "forward":
+            raise ConfigError("identify.difference: applies to identify.experiments: impulse only; drop it")
+        L = resolve_max_lag(cfg)
+        L = N + p - 2 if L is None else L
+        need = parameters_per_time(L, model.n_u) + 2
+        if ident.experiment_count != "auto" and ident.experiment_count < need:
+            raise ConfigError(
+                f"identify.experiment_count: {ident.experiment_count} experiments for {need - 2} unknowns per output "
+                f"time (lags 0..{L} of {model.n_u} inputs, and the intercept); at least {need}, or lower "
+                "identify.max_lag")
     batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
 
 
-def _compute(ctx: StageContext) -> StageResult:
+def _impulse_steps(N: int, K: int, n_u: int, max_lag: int | None, n_signs: int = 1) -> int:
+    """Model steps of the impulse experiments (their chunks' nominals aside)."""
+    j = np.arange(N)
+    last = np.minimum(j + 1 + (K if max_lag is None else max_lag), K)
+    return int(n_u * n_signs * np.sum(last - j) + K)
+
+
+def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
     cfg, model = ctx.cfg, ctx.model
     ident = cfg.identify
     N = cfg.horizon.steps
     nominal = ctx.read("nominal")
     expect_shapes(nominal, {"u": (N, model.n_u), "x": (N + 1, model.n_x)}, "the config and the model")
     u = np.asarray(nominal["u"], float)
-    K = N + ident.p - 1
+    wins = windows(cfg)
+    K = N + max(p for p, _ in wins) - 1
     note = ctx.progress.task("identify", 2)
     n_experiments = model.n_u * N * (2 if ident.difference == "central" else 1)
-    note.update(0, f"{n_experiments} impulse experiments")
     max_lag = resolve_max_lag(cfg)
     central = ident.difference == "central"
     rollouts = batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
     perf = ident.performance_outputs
-    if perf is None:
+    noisy: dict | None = None      # random experiments or recorded data: their least squares
+    pe = None
+    if data is not None:
+        note.update(0, f"least squares on the records of {data.name}")
+        exp, noisy = _from_data(ctx, data, K, max_lag)
+    elif ident.experiments == "random":
+        exp, noisy = _random(ctx, u, K, max_lag, rollouts, note)
+    elif perf is None:
+        note.update(0, f"{n_experiments} impulse experiments")
         exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K, central=central,
                                   max_rollouts=rollouts, max_lag=max_lag, executor=ctx.executor)
     else:
@@ -90,20 +157,35 @@ def _compute(ctx: StageContext) -> StageResult:
                                      executor=ctx.executor)
         exp = pe.outputs
     y_scale = float(np.abs(exp.y_nominal).max())
-    eps, precision = model.precision, model.precision_dtype.name   # the model's, float32 or float64
-    floor = roundoff_floor(y_scale, ident.impulse, ident.p, ident.q, model.n_y, model.n_u, eps=eps)
+    impulse = ident.impulse if noisy is None else noisy["impulse"]
+    if data is not None:
+        eps, precision = float(np.finfo(float).eps), "float64"     # the records' own, not a model's
+    else:
+        eps, precision = model.precision, model.precision_dtype.name   # the model's, float32 or float64
     note.update(1, "time-varying ERA")
     cap = None if ident.order == "auto" else ident.order
-    extra_data: dict = {}
-    extra_attrs: dict = {}
-    with naming(_KEYS):
-        if perf is None:
-            rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor, order=cap)
-            C = rz.C
-        else:
-            x_scale = float(np.abs(np.asarray(nominal["x"])).max())
-            rz, C, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps)
     markov = exp.markov[: N + 1]
+
+    def realize(p: int, q: int):
+        floor = roundoff_floor(y_scale, impulse, p, q, model.n_y, model.n_u, eps=eps)
+        with naming(_KEYS):
+            if perf is None:
+                if noisy is not None:   # the noise floor where it lies above round-off
+                    floor = np.maximum(floor, noise_floor(noisy["std"], N, p, q))
+                rz = tvera(exp.markov, N, p, q, rank_tol=ident.rank_tol, floor=floor, order=cap)
+                return rz, rz.C, floor, {}, {}
+            x_scale = float(np.abs(np.asarray(nominal["x"])).max())
+            rz, C, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps,
+                                                                 p, q)
+            return rz, C, floor, extra_data, extra_attrs
+
+    window_attrs: dict = {}
+    if len(wins) == 1:
+        p, q = wins[0]
+        rz, C, floor, extra_data, extra_attrs = realize(p, q)
+    else:
+        (p, q), (rz, C, floor, extra_data, extra_attrs), window_attrs = _auto_window(
+            cfg, wins, realize, markov, None if pe is None else pe.markov_z[: N + 1], noisy, max_lag, note)
     err = markov_rel_error(rom_markov(rz.A, rz.B, C), markov, N, max_lag)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
     note.close()
@@ -112,7 +194,12 @@ def _compute(ctx: StageContext) -> StageResult:
     advice = "" if roundoff is None else (
         f"; the model returns {precision} (eps {eps:.2g}): its Markov parameters carry round-off of about "
         f"{roundoff:.2g} of their largest (eps max|y| / identify.impulse), a larger identify.impulse lowers it")
-    if ident.max_markov_error is not None and not err <= ident.max_markov_error:
+    # noisy experiments: a ROM that misses them by their own noise is as good as they allow
+    noise_rel = None if noisy is None else noisy["rel_std"]
+    limit = ident.max_markov_error
+    if limit is not None and noise_rel is not None:
+        limit = max(limit, 2.0 * noise_rel)
+    if limit is not None and not err <= limit:
         order = int(rz.order.max())
         if cap is None:
             hint = "raise identify.p and identify.q (or the order)"
@@ -121,10 +208,12 @@ def _compute(ctx: StageContext) -> StageResult:
                     "or identify.p and identify.q")
         else:
             hint = f"raise identify.p and identify.q (the order cap identify.order = {cap} is not reached)"
+        noise_text = "" if noise_rel is None else (
+            f", twice the experiments' relative standard error {noise_rel:.3g} being below it")
         raise NumericalError(
             f"identify: the order-{order} ROM misses the experiments' Markov parameters by "
-            f"{err:.3g} (relative; identify.max_markov_error = {ident.max_markov_error:g}); the Hankel "
-            f"window p = {ident.p}, q = {ident.q} steps is likely shorter than the system's memory: "
+            f"{err:.3g} (relative; identify.max_markov_error = {ident.max_markov_error:g}{noise_text}); the Hankel "
+            f"window p = {p}, q = {q} steps is likely shorter than the system's memory: "
             f"{hint}{advice}"
         )
     seconds = ctx.seconds()
@@ -138,32 +227,277 @@ def _compute(ctx: StageContext) -> StageResult:
         "y_nominal": (exp.y_nominal, "time,output"),
         **extra_data,
     }
+    floor_attr = float(np.max(floor))
     attrs = {
-        "p": ident.p, "q": ident.q, "impulse": ident.impulse, "difference": ident.difference,
-        "order_setting": str(ident.order), "rank_tol": ident.rank_tol, "roundoff_floor": floor,
+        "p": p, "q": q, "impulse": ident.impulse, "difference": ident.difference,
+        "order_setting": str(ident.order), "rank_tol": ident.rank_tol, "roundoff_floor": floor_attr,
         "markov_rel_error": err, "model_steps": int(exp.model_steps), "wall_time_s": float(seconds),
         "experiment_horizon": K, "model_precision": precision, "model_eps": eps,
         # the largest lag measured (every lag: K - 1); markov[k, j] is zero beyond it
         "max_lag": int(K - 1 if max_lag is None else max_lag), "max_lag_setting": str(ident.max_lag),
-        **extra_attrs,
+        **extra_attrs, **window_attrs,
     }
+    if noisy is not None:
+        datasets["markov_std"] = (noisy["std"][: N + 1], "time,time,output,input")
+        attrs["roundoff_floor"] = float(roundoff_floor(y_scale, impulse, p, q, model.n_y, model.n_u, eps=eps))
+        attrs.update(noisy["attrs"])
+        attrs["noise_floor"] = floor_attr
+        attrs["noise_floor_median"] = float(np.median(floor))
+        attrs["order_supported"] = int(rz.order.max())
     path = write_artifact(ctx.path, "rom", datasets, attrs, ctx.provenance(None))
     how = f"auto, rank_tol {ident.rank_tol:g}" if ident.order == "auto" else f"cap {ident.order}"
     lags = "every lag" if max_lag is None else f"lags <= {max_lag}"
     if perf is not None:
         how += (f"; outputs [y; z], z = {extra_attrs['pod_modes']} POD modes, "
                 f"z Markov error {extra_attrs['markov_z_rel_error']:.2e}")
+    if window_attrs:
+        how += f"; window {window_attrs['window_reason']}"
+    if noisy is None:
+        what = f"{n_experiments} impulse experiments ({lags}, {exp.model_steps:,} model steps)"
+        order_text = f"ROM order {int(rz.order.max())}"
+    else:
+        what = noisy["what"] + f" ({lags}, {exp.model_steps:,} model steps), Markov relative standard error " \
+            f"{noise_rel:.2e}, noise floor {floor_attr:.3g} (largest over k)"
+        order_text = f"ROM order {int(rz.order.max())} supported"
     summary = (
-        f"identify: {n_experiments} impulse experiments ({lags}, {exp.model_steps:,} model steps), "
-        f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
+        f"identify: {what}, {order_text} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
     )
     if roundoff is not None:
         summary += f"\n  round-off floor scaled to the model's precision{advice}"
     return StageResult(path, summary, seconds)
 
 
+def _lag_mask(N: int, lo: int, hi: int) -> np.ndarray:
+    """``(N+1, N)`` mask of the entries ``(k, j)`` with lag ``k - j - 1`` in ``[lo, hi]``."""
+    lag = np.arange(N + 1)[:, None] - np.arange(N)[None, :] - 1
+    return (lag >= lo) & (lag <= hi)
+
+
+def _held_out(rom: np.ndarray, exp: np.ndarray, mask: np.ndarray) -> float:
+    den = float(np.linalg.norm(exp[mask]))
+    num = float(np.linalg.norm((rom - exp)[mask]))
+    return 0.0 if num == 0 else (num / den if den > 0 else float("inf"))
+
+
+def _auto_window(cfg: Config, wins: list[tuple[int, int]], realize, markov: np.ndarray, markov_z, noisy,
+                 max_lag: int | None, note):
+    """``p``, ``q`` auto: the smallest window whose ROM reproduces the measured Markov parameters
+    on the lags it was not fitted on.
+
+    TV-ERA with ``(p, q)`` reads lags ``0 .. p + q - 1`` (the shifted Hankel matrix the last);
+    lags ``p + q .. 2 (p + q)`` (as far as measured) are held out. A window is accepted when the
+    ROM's relative error there is at most :data:`WINDOW_TOL` or, for noisy experiments, three
+    times the held-out entries' own relative standard error (what a ROM with the true Markov
+    parameters would miss them by), whichever is larger. If none is, the window with the
+    smallest held-out error is kept and the reason says so. Returns ``(p, q)``, ``realize``'s
+    result and rom.h5's attributes ``p_setting``, ``q_setting``, ``window_held_out_error``,
+    ``window_target`` and ``window_reason``.
+    """
+    ident = cfg.identify
+    N = cfg.horizon.steps
+    top = N - 1 if max_lag is None else max_lag
+    tried: list[str] = []
+    best = None
+    for p, q in wins:
+        note.update(1, f"time-varying ERA, window p = {p}, q = {q}")
+        try:
+            result = realize(p, q)
+        except NumericalError:
+            tried.append(f"{p}/{q}: no ROM")
+            continue
+        rz, C = result[0], result[1]
+        mask = _lag_mask(N, p + q, min(2 * (p + q), top))
+        if not mask.any():          # nothing left to check on: the horizon is shorter than the window
+            mask = _lag_mask(N, 0, top)
+        err = _held_out(rom_markov(rz.A, rz.B, C), markov, mask)
+        if markov_z is not None and len(result) > 2:
+            C_z = result[3].get("C_z")
+            if C_z is not None:
+                err = max(err, _held_out(rom_markov(rz.A, rz.B, C_z[0]), markov_z, mask))
+        target = WINDOW_TOL
+        if noisy is not None:
+            std = noisy["std"][: N + 1]
+            den = float(np.linalg.norm(markov[mask]))
+            if den > 0:
+                target = max(target, 3.0 * float(np.linalg.norm(std[mask])) / den)
+        tried.append(f"{p}/{q}: {err:.2g}")
+        if best is None or err < best[0]:
+            best = (err, target, (p, q), result)
+        if err <= target:
+            reason = (f"p = {p}, q = {q}: the first of {', '.join(f'{a}/{b}' for a, b in wins)} whose ROM reproduces "
+                      f"the held-out lags {p + q}..{min(2 * (p + q), top)} to {err:.2g} (target {target:.2g})")
+            return (p, q), result, _window_attrs(ident, err, target, reason)
+    if best is None:
+        raise NumericalError(f"identify: p, q auto: no window of {', '.join(f'{a}/{b}' for a, b in wins)} gives a ROM "
+                             "(every Hankel matrix below the floor); check the experiments")
+    err, target, (p, q), result = best
+    reason = (f"p = {p}, q = {q}: no window up to identify.max_window = {ident.max_window} reproduces the held-out "
+              f"lags to {target:.2g}; the best held-out error {err:.2g} (p/q: error: {'; '.join(tried)})")
+    return (p, q), result, _window_attrs(ident, err, target, reason)
+
+
+def _window_attrs(ident, err: float, target: float, reason: str) -> dict:
+    return {"p_setting": str(ident.p), "q_setting": str(ident.q), "window_held_out_error": float(err),
+            "window_target": float(target), "window_reason": reason}
+
+
+# p, q auto: the held-out lags' relative error a noise-free window must reach (the ROM's own
+# truncation at rank_tol leaves about 1e-7 of it on the paper's slab whatever the window).
+WINDOW_TOL = 1.0e-4
+
+
+def _target_count(ident, pilot_rel: float, pilot: int, budget_M: int) -> int:
+    """M for ``identify.markov_tolerance``: the pilot's relative standard error times
+    ``sqrt(pilot / M)`` (the 1/sqrt(M) law) at the tolerance, within the budget."""
+    want = math.ceil(pilot * (pilot_rel / ident.markov_tolerance) ** 2)
+    return int(min(max(want, pilot), budget_M))
+
+
+def _noisy_facts(fit, M: int, impulse: float, what: str, attrs: dict) -> dict:
+    markov, std = fit.markov, fit.markov_std
+    est = std > 0
+    den = float(np.linalg.norm(markov[est]))
+    rel = float(np.linalg.norm(std[est]) / den) if den > 0 else float("inf")
+    return {"std": std, "rel_std": rel, "impulse": impulse, "what": what,
+            "attrs": {**attrs, "experiment_count": int(M), "markov_rel_std": rel,
+                      "lsq_dof": int(fit.dof)}}
+
+
+class _Experiments:
+    """What the ROM is built from (the impulse experiments' :class:`MarkovExperiments` shape)."""
+
+    def __init__(self, markov: np.ndarray, y_nominal: np.ndarray, model_steps: int) -> None:
+        self.markov, self.y_nominal, self.model_steps = markov, y_nominal, model_steps
+
+
+def _random(ctx: StageContext, u: np.ndarray, K: int, max_lag: int | None, rollouts: int, note):
+    """``identify.experiments: random``: M random-input experiments and their least squares."""
+    cfg, model, problem = ctx.cfg, ctx.model, ctx.problem
+    ident = cfg.identify
+    N = cfg.horizon.steps
+    L = K - 1 if max_lag is None else max_lag
+    need = parameters_per_time(L, model.n_u) + 2
+    impulse_steps = _impulse_steps(N, K, model.n_u, max_lag)
+    budget = ident.max_model_steps if ident.max_model_steps is not None else 100 * impulse_steps
+    budget_M = max(need, budget // K)
+    W_sqrt = problem.W_sqrt if ident.experiment_noise else None
+    V_sqrt = problem.V_sqrt if ident.experiment_noise else None
+    run = functools.partial(random_experiments, model, model.initial_state(), u, ident.impulse, K,
+                            max_lag=L, seed=ident.experiment_seed, W_sqrt=W_sqrt, V_sqrt=V_sqrt,
+                            max_rollouts=rollouts, executor=ctx.executor)
+    attrs: dict = {"experiments": "random", "experiment_seed": int(ident.experiment_seed),
+                   "experiment_noise": bool(ident.experiment_noise), "lsq_max_lag": int(L),
+                   "markov_tolerance": "none" if ident.markov_tolerance is None else float(ident.markov_tolerance),
+                   "max_model_steps": int(budget)}
+    steps = 0
+    if ident.experiment_count != "auto":
+        M = int(ident.experiment_count)
+        note.update(0, f"{M} random-input experiments")
+        moments, y_nom, steps = run(M)
+    elif ident.markov_tolerance is None:
+        M = max(2 * need, -(-impulse_steps // K))
+        note.update(0, f"{M} random-input experiments (the impulse experiments' model steps)")
+        moments, y_nom, steps = run(M)
+    else:
+        pilot = min(BLOCK * -(-2 * need // BLOCK), max(need, (budget_M // BLOCK) * BLOCK))
+        note.update(0, f"a pilot of {pilot} random-input experiments")
+        moments, y_nom, steps = run(pilot)
+        fit = markov_lsq(moments)
+        rel = _noisy_facts(fit, pilot, ident.impulse, "", {})["rel_std"]
+        M = _target_count(ident, rel, pilot, budget_M)
+        attrs["pilot_count"], attrs["pilot_rel_std"] = int(pilot), float(rel)
+        if M > pilot:
+            note.update(0, f"{M} random-input experiments (pilot: relative standard error {rel:.2g})")
+            moments, _, more = run(M, moments=moments, start=pilot)
+            steps += more
+    fit = markov_lsq(moments)
+    noise = ", with the config's process and measurement noise" if ident.experiment_noise else ""
+    own = ", the model's own noise" if model.stochastic else ""
+    what = f"{M} random-input experiments (+-{ident.impulse:g} binary{noise}{own})"
+    if ident.markov_tolerance is not None:
+        facts = _noisy_facts(fit, M, ident.impulse, what, attrs)
+        met = facts["rel_std"] <= ident.markov_tolerance
+        facts["what"] += (f", markov_tolerance {ident.markov_tolerance:g} "
+                          f"{'met' if met else 'not met within the budget of ' + format(budget, ',') + ' model steps'}")
+        facts["attrs"]["markov_tolerance_met"] = bool(met)
+    else:
+        facts = _noisy_facts(fit, M, ident.impulse, what, attrs)
+    return _Experiments(fit.markov, y_nom, int(steps)), facts
+
+
+def read_data(path: Path, N: int, n_u: int, n_y: int) -> tuple[np.ndarray, np.ndarray]:
+    """The records of ``soc identify --data FILE``: ``du (M, T, n_u)`` and ``dy (M, T+1, n_y)``
+    with ``T >= N``, from an NPZ or HDF5 file (datasets ``du``, ``dy``); ArtifactError naming
+    what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"{path}: no such data file (expected NPZ or HDF5 with datasets du and dy)")
+    try:
+        if path.suffix.lower() == ".npz":
+            with np.load(path, allow_pickle=False) as fh:
+                arrays = {k: np.asarray(fh[k]) for k in ("du", "dy") if k in fh.files}
+        else:
+            import h5py
+
+            with h5py.File(path, "r") as fh:
+                arrays = {k: np.asarray(fh[k][()]) for k in ("du", "dy") if k in fh}
+    except Exception as err:   # not a readable NPZ/HDF5 file
+        raise ArtifactError(f"{path}: not a readable NPZ or HDF5 file ({type(err).__name__}: {err})") from None
+    missing = [k for k in ("du", "dy") if k not in arrays]
+    if missing:
+        raise ArtifactError(f"{path}: dataset {' and '.join(missing)} missing; expected du (M, T, n_u) and "
+                            "dy (M, T+1, n_y), deviations from nominal.h5's u and y")
+    du, dy = arrays["du"], arrays["dy"]
+    for name, a in (("du", du), ("dy", dy)):
+        if a.dtype.kind not in "fiu":
+            raise ArtifactError(f"{path}: dataset {name} has dtype {a.dtype}, expected numbers")
+    if du.ndim != 3 or du.shape[2] != n_u or du.shape[1] < N:
+        raise ArtifactError(f"{path}: du has shape {du.shape}, expected (M, T, n_u = {n_u}) with T >= "
+                            f"horizon.steps = {N}")
+    M, T = du.shape[:2]
+    if dy.shape != (M, T + 1, n_y):
+        raise ArtifactError(f"{path}: dy has shape {dy.shape}, expected (M, T+1, n_y) = ({M}, {T + 1}, {n_y}) "
+                            "to match du (outputs at times 0..T)")
+    du, dy = du.astype(float), dy.astype(float)
+    if not (np.isfinite(du).all() and np.isfinite(dy).all()):
+        raise ArtifactError(f"{path}: du and dy must be finite")
+    return du, dy
+
+
+def _from_data(ctx: StageContext, path: Path, K: int, max_lag: int | None):
+    """``soc identify --data FILE``: the least squares on recorded deviations (no model step)."""
+    cfg, model = ctx.cfg, ctx.model
+    N = cfg.horizon.steps
+    du, dy = read_data(path, N, model.n_u, model.n_y)
+    M, T = du.shape[:2]
+    L = T - 1 if max_lag is None else min(max_lag, T - 1)
+    need = parameters_per_time(L, model.n_u) + 2
+    if M < need:
+        raise ArtifactError(f"{path}: {M} records for {need - 2} unknowns per output time (lags 0..{L} of "
+                            f"{model.n_u} inputs, and the intercept); at least {need} records, or a smaller "
+                            "identify.max_lag")
+    moments = Moments(T, T, model.n_u, model.n_y, L)
+    for lo in range(0, M, 1024):
+        moments.add(du[lo:lo + 1024], dy[lo:lo + 1024])
+    fit = markov_lsq(moments)
+    # the ROM's experiment horizon: outputs up to K = N + p - 1, zero where the records end
+    rows = max(K + 1, T + 1)
+    markov = np.zeros((rows, N, model.n_y, model.n_u))
+    std = np.zeros_like(markov)
+    markov[: T + 1] = fit.markov[:, :N]
+    std[: T + 1] = fit.markov_std[:, :N]
+    fit.markov, fit.markov_std = markov, std
+    y_nom = np.asarray(ctx.read("nominal")["y"], float)
+    impulse = float(np.sqrt(np.mean(du ** 2))) or 1.0
+    attrs = {"experiments": "data", "data_file": path.name, "data_sha256": file_sha256(path),
+             "data_records": int(M), "data_steps": int(T), "lsq_max_lag": int(L)}
+    short = "" if T >= K else f"; records end at T = {T} < N + p - 1 = {K}: the last Hankel matrices are incomplete"
+    what = f"{M} records of {path.name} ({T} steps, least squares{short})"
+    return _Experiments(markov, y_nom, 0), _noisy_facts(fit, M, impulse, what, attrs)
+
+
 def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None,
-                 eps: float):
+                 eps: float, p: int, q: int):
     """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM, its sensor
     rows ``C``, the stacked floor, and rom.h5's extra datasets and attributes.
 
@@ -179,8 +513,8 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
     if r_z == 0:
         raise NumericalError("identify: the impulse experiments move no state (POD of an all-zero field); "
                              "check the impulse size, or drop identify.performance_outputs")
-    floor_z = roundoff_floor(x_scale, ident.impulse, ident.p, ident.q, r_z, exp.markov.shape[3], eps=eps)
-    rz, scales = tvera_stacked([exp.markov, pe.markov_z], N, ident.p, ident.q, rank_tol=ident.rank_tol,
+    floor_z = roundoff_floor(x_scale, ident.impulse, p, q, r_z, exp.markov.shape[3], eps=eps)
+    rz, scales = tvera_stacked([exp.markov, pe.markov_z], N, p, q, rank_tol=ident.rank_tol,
                                floors=[floor_y, floor_z], order=cap)
     C, C_z = rz.C[:, :n_y], rz.C[:, n_y:]
     err_z = markov_rel_error(rom_markov(rz.A, rz.B, C_z), pe.markov_z[: N + 1], N, max_lag)
@@ -203,9 +537,28 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
-        problem: Problem | None = None, executor: Executor | None = None) -> StageResult:
-    """Run the identify stage: reads ``nominal.h5``, writes ``rom.h5``."""
-    return run_stage("identify", cfg, run_dir, progress, force, check, _compute, problem, executor)
+        problem: Problem | None = None, executor: Executor | None = None,
+        data: str | Path | None = None) -> StageResult:
+    """Run the identify stage: reads ``nominal.h5``, writes ``rom.h5``.
+
+    ``data``: identify from the recorded deviations in this NPZ or HDF5 file (``du (M, T, n_u)``,
+    ``dy (M, T+1, n_y)`` around nominal.h5's ``u`` and ``y``) instead of experiments on the model;
+    rom.h5 records the file's sha256 (``data_sha256``).
+    """
+    if data is not None:
+        data = Path(data)
+        read_data(data, cfg.horizon.steps, *_dims(cfg, problem))   # refused before anything runs
+    compute = _compute if data is None else functools.partial(_compute, data=data)
+    return run_stage("identify", cfg, run_dir, progress, force, check, compute, problem, executor)
+
+
+def _dims(cfg: Config, problem: Problem | None) -> tuple[int, int]:
+    if problem is not None:
+        return problem.model.n_u, problem.model.n_y
+    from ..models import build_model
+
+    model = build_model(cfg.model, base_dir=cfg.base_dir)
+    return model.n_u, model.n_y
 
 
 run_identify = run

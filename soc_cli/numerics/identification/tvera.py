@@ -34,6 +34,7 @@ __all__ = [
     "Realization",
     "hankel",
     "markov_rel_error",
+    "noise_floor",
     "rom_markov",
     "roundoff_floor",
     "select_order",
@@ -225,6 +226,42 @@ def roundoff_floor(
     return float(safety * eps * y_scale / impulse * np.sqrt(p * n_y * q * n_u))
 
 
+def noise_floor(markov_std: np.ndarray, N: int, p: int, q: int, safety: float = 1.0) -> np.ndarray:
+    """Singular-value floor of each Hankel matrix from the Markov parameters' standard errors.
+
+    A Hankel matrix estimated from noisy experiments is ``H_k + E_k``, with the errors of its
+    entries of standard deviations ``S_k`` (the Hankel matrix of ``markov_std``, the same blocks
+    as ``H_k``). Whatever their correlations, ``E ||E_k||_2 <= E ||E_k||_F <= ||S_k||_F``
+    (Jensen), so no singular value that noise alone makes is expected above the Frobenius norm
+    of ``S_k``; for independent errors of equal size the spectral norm is about ``(sqrt(m) +
+    sqrt(n)) sigma`` against ``sqrt(m n) sigma`` for ``m x n`` blocks, a margin of ``sqrt(min(m,
+    n)) / 2`` (about 4 for the paper's 75 x 75) that serves as the safety factor: ``safety`` 1
+    is the default. A direction of the response above the floor is resolved by the experiments.
+
+    Parameters
+    ----------
+    markov_std : ndarray, shape (K+1, N', n_y, n_u)
+        Standard errors of ``markov``, ``K >= N + p - 1``.
+    N, p, q : int
+        Horizon and Hankel blocks.
+    safety : float
+        Multiplier (> 0).
+
+    Returns
+    -------
+    ndarray, shape (N+1,)
+        ``safety * ||S_k||_F`` for ``k = 0 .. N``.
+    """
+    N = _positive_int("noise_floor", "N", N)
+    p = _positive_int("noise_floor", "p", p)
+    q = _positive_int("noise_floor", "q", q)
+    h = _check_markov("noise_floor", markov_std, N, p, rows_needed=N + p)
+    if not (np.isfinite(safety) and safety > 0):
+        raise ValueError(f"noise_floor: safety must be finite and > 0, found {safety!r}")
+    S = _hankels(h, np.arange(N + 1), p, q, shift=0)
+    return safety * np.sqrt(np.einsum("kij,kij->k", S, S))
+
+
 def select_order(s: np.ndarray, rank_tol: float, floor: float, cap: int | None = None) -> int:
     """Number of leading Hankel singular values to keep (docs/design.md, "Order selection").
 
@@ -273,7 +310,7 @@ def tvera(
     p: int,
     q: int,
     rank_tol: float = 1e-8,
-    floor: float = 0.0,
+    floor: float | np.ndarray = 0.0,
     order: int | None = None,
 ) -> Realization:
     """Identify a time-varying ROM from generalized Markov parameters (TV-ERA).
@@ -300,8 +337,9 @@ def tvera(
         Hankel block rows and block columns.
     rank_tol : float, optional
         Relative singular-value threshold at each ``k``.
-    floor : float, optional
-        Absolute singular-value threshold, e.g. :func:`roundoff_floor`.
+    floor : float or ndarray of shape (N+1,), optional
+        Absolute singular-value threshold, e.g. :func:`roundoff_floor`; or one per ``k``
+        (:func:`noise_floor`).
     order : int or None, optional
         Cap on the order at every ``k``; ``None`` for automatic selection. Must not exceed
         ``min(p n_y, q n_u)``.
@@ -337,8 +375,11 @@ def tvera(
             )
     if not (np.isfinite(rank_tol) and 0 <= rank_tol < 1):
         raise ValueError(f"tvera: rank_tol must be in [0, 1), found {rank_tol!r}")
-    if not (np.isfinite(floor) and floor >= 0):
+    floors = np.broadcast_to(np.asarray(floor, dtype=float), (N + 1,)) if np.ndim(floor) else None
+    if floors is None and not (np.isfinite(floor) and floor >= 0):
         raise ValueError(f"tvera: floor must be finite and >= 0, found {floor!r}")
+    if floors is not None and (np.shape(floor) != (N + 1,) or not np.all(np.isfinite(floors) & (floors >= 0))):
+        raise ValueError(f"tvera: floor per k must be (N+1,) = ({N + 1},) finite values >= 0, found shape {np.shape(floor)}")
 
     # Only j < k is meaningful, and only outputs up to N + p - 1 and impulses up to N - 1 are
     # read; whatever the caller stored elsewhere does not matter.
@@ -357,7 +398,8 @@ def tvera(
     H_shift = _hankels(h, ks[:N], p, q, shift=1)
     U, s, Vt = _svd(H)
 
-    n = np.array([select_order(s[k], rank_tol, floor, order) for k in ks], dtype=int)
+    n = np.array([select_order(s[k], rank_tol, floor if floors is None else float(floors[k]), order)
+                  for k in ks], dtype=int)
     r = int(n.max())
     if r == 0:
         raise NumericalError(
