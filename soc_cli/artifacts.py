@@ -296,7 +296,8 @@ def _check_contents(path: Path, kind: str, data: dict[str, Any]) -> None:
     is refused here, naming the dataset, rather than failing deep inside a stage)."""
     sizes: dict[str, tuple[int, str]] = {}
     facts = BY_KIND[kind]
-    for name, spec in facts.datasets.items():
+    present = {n: spec for n, spec in facts.optional.items() if n in data}
+    for name, spec in {**facts.datasets, **present}.items():
         arr = data[name]
         if not isinstance(arr, (np.ndarray, LazyArray)) or arr.dtype.kind not in "fiub":
             raise ArtifactError(f"{path}: dataset {name!r} is not numeric; rerun `{facts.command}`")
@@ -382,7 +383,8 @@ def _attrs(path: Path, kind: str, fh) -> dict[str, Any]:
 
 def _check_datasets(path: Path, kind: str, fh) -> None:
     facts = BY_KIND[kind]
-    for name, spec in facts.datasets.items():
+    present = {n: spec for n, spec in facts.optional.items() if n in fh}
+    for name, spec in {**facts.datasets, **present}.items():
         if name not in fh:
             raise ArtifactError(f"{path}: dataset {name!r} is missing; rerun `{facts.command}`")
         found = _decode(fh[name].attrs.get("dims"))

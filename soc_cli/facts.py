@@ -40,6 +40,8 @@ class StageFacts:
     sections : config sections whose hash makes its artifact fresh or stale
     upstream : artifact kinds it reads (their file hashes are recorded in its artifact)
     datasets : required datasets, validated on every read
+    optional : datasets some artifacts of the kind hold, validated like the required ones when
+        present (rom.h5's ``markov_std`` from noisy experiments or recorded data)
     """
 
     name: str
@@ -47,6 +49,7 @@ class StageFacts:
     sections: tuple[str, ...]
     upstream: tuple[str, ...]
     datasets: Mapping[str, Dataset] = field(default_factory=dict)
+    optional: Mapping[str, Dataset] = field(default_factory=dict)
 
     @property
     def filename(self) -> str:
@@ -84,6 +87,8 @@ STAGES: tuple[StageFacts, ...] = (
             "order": Dataset("time", ("N1",)),
             "singular_values": Dataset("time,index", ("N1", "s")),
         },
+        # standard errors of markov (identify.experiments: random, or soc identify --data)
+        optional={"markov_std": Dataset("time,time,output,input", ("N1", "N", "n_y", "n_u"))},
     ),
     StageFacts(
         "design", "gains", ("noise", "design"), ("rom",),

@@ -384,3 +384,28 @@ def test_non_finite_markov_parameter_names_k(hidden):
 def test_no_response_is_a_numerical_error():
     with pytest.raises(NumericalError, match="order 0"):
         tvera(np.zeros((N + P, N, N_Y, N_U)), N, P, Q)
+
+
+def test_noise_floor_is_the_frobenius_norm_of_the_standard_errors_hankel_matrix():
+    from soc_cli.numerics.identification.tvera import noise_floor
+
+    rng = np.random.default_rng(3)
+    N, p, q = 7, 3, 2
+    std = rng.random((N + p, N, 2, 3))
+    floors = noise_floor(std, N, p, q, safety=2.0)
+    for k in range(N + 1):
+        blocks = [[std[k + r, k - 1 - c] if k - 1 - c >= 0 else np.zeros((2, 3)) for c in range(q)] for r in range(p)]
+        assert np.isclose(floors[k], 2.0 * np.linalg.norm(np.block(blocks)))
+
+
+def test_a_floor_per_k_is_applied_at_its_k():
+    from soc_cli.numerics.identification.tvera import hankel, select_order, tvera
+
+    rng = np.random.default_rng(4)
+    N, p, q = 8, 3, 3
+    h = rng.standard_normal((N + p, N, 2, 2))
+    s = np.array([np.linalg.svd(hankel(h, k, p, q), compute_uv=False) for k in range(N + 1)])
+    floors = np.where(np.arange(N + 1) % 2 == 0, s[:, 1] * 1.0001, s[:, 3] * 1.0001)  # order 1 at even k, 3 at odd
+    rz = tvera(h, N, p, q, floor=floors)
+    want = [select_order(s[k], 1e-8, floors[k]) for k in range(N + 1)]
+    assert list(rz.order) == want and want[2] == 1 and want[3] == 3
