@@ -133,9 +133,10 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
     u = np.asarray(nominal["u"], float)
     wins = windows(cfg)
     K = N + max(p for p, _ in wins) - 1
+    max_lag = resolve_max_lag(cfg)
+    records = None if data is None else read_data(data, N, model.n_u, model.n_y, max_lag)   # before any output
     note = ctx.progress.task("identify", 2)
     n_experiments = model.n_u * N * (2 if ident.difference == "central" else 1)
-    max_lag = resolve_max_lag(cfg)
     central = ident.difference == "central"
     rollouts = batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
     perf = ident.performance_outputs
@@ -143,7 +144,7 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
     pe = None
     if data is not None:
         note.update(0, f"least squares on the records of {data.name}")
-        exp, noisy = _from_data(ctx, data, K, max_lag)
+        exp, noisy = _from_data(ctx, data, records, K, max_lag)
     elif ident.experiments == "random":
         exp, noisy = _random(ctx, u, K, max_lag, rollouts, note)
     elif perf is None:
@@ -356,8 +357,10 @@ def _target_count(ident, pilot_rel: float, pilot: int, budget_M: int) -> int:
 def _noisy_facts(fit, M: int, impulse: float, what: str, attrs: dict) -> dict:
     markov, std = fit.markov, fit.markov_std
     est = std > 0
-    den = float(np.linalg.norm(markov[est]))
-    rel = float(np.linalg.norm(std[est]) / den) if den > 0 else float("inf")
+    # ||h||_F^2 estimated without the noise's own share (E ||h_est||^2 = ||h||^2 + ||std||^2)
+    noise2 = float(np.sum(std[est] ** 2))
+    signal2 = float(np.sum(markov[est] ** 2)) - noise2
+    rel = float(np.sqrt(noise2 / signal2)) if signal2 > 0 else float("inf")
     return {"std": std, "rel_std": rel, "impulse": impulse, "what": what,
             "attrs": {**attrs, "experiment_count": int(M), "markov_rel_std": rel,
                       "lsq_dof": int(fit.dof)}}
@@ -404,12 +407,20 @@ def _random(ctx: StageContext, u: np.ndarray, K: int, max_lag: int | None, rollo
         moments, y_nom, steps = run(pilot)
         fit = markov_lsq(moments)
         rel = _noisy_facts(fit, pilot, ident.impulse, "", {})["rel_std"]
-        M = _target_count(ident, rel, pilot, budget_M)
         attrs["pilot_count"], attrs["pilot_rel_std"] = int(pilot), float(rel)
-        if M > pilot:
-            note.update(0, f"{M} random-input experiments (pilot: relative standard error {rel:.2g})")
-            moments, _, more = run(M, moments=moments, start=pilot)
+        M = pilot
+        for _ in range(3):      # the 1/sqrt(M) law from the estimate so far; once more if it fell short
+            want = _target_count(ident, rel, M, budget_M) if np.isfinite(rel) else budget_M
+            if want <= M or rel <= ident.markov_tolerance:
+                break
+            want = max(want, M + BLOCK) if want < budget_M else want
+            want = -(-want // BLOCK) * BLOCK if want < budget_M else want
+            note.update(0, f"{want} random-input experiments (relative standard error {rel:.2g} after {M})")
+            moments, _, more = run(want, moments=moments, start=M)
             steps += more
+            M = want
+            fit = markov_lsq(moments)
+            rel = _noisy_facts(fit, M, ident.impulse, "", {})["rel_std"]
     fit = markov_lsq(moments)
     noise = ", with the config's process and measurement noise" if ident.experiment_noise else ""
     own = ", the model's own noise" if model.stochastic else ""
@@ -425,10 +436,10 @@ def _random(ctx: StageContext, u: np.ndarray, K: int, max_lag: int | None, rollo
     return _Experiments(fit.markov, y_nom, int(steps)), facts
 
 
-def read_data(path: Path, N: int, n_u: int, n_y: int) -> tuple[np.ndarray, np.ndarray]:
+def read_data(path: Path, N: int, n_u: int, n_y: int, max_lag: int | None) -> tuple[np.ndarray, np.ndarray]:
     """The records of ``soc identify --data FILE``: ``du (M, T, n_u)`` and ``dy (M, T+1, n_y)``
-    with ``T >= N``, from an NPZ or HDF5 file (datasets ``du``, ``dy``); ArtifactError naming
-    what is wrong."""
+    with ``T >= N``, from an NPZ or HDF5 file (datasets ``du``, ``dy``), enough of them for the
+    lags ``0 .. max_lag`` (None: every lag); ArtifactError naming what is wrong."""
     path = Path(path)
     if not path.is_file():
         raise ArtifactError(f"{path}: no such data file (expected NPZ or HDF5 with datasets du and dy)")
@@ -461,21 +472,22 @@ def read_data(path: Path, N: int, n_u: int, n_y: int) -> tuple[np.ndarray, np.nd
     du, dy = du.astype(float), dy.astype(float)
     if not (np.isfinite(du).all() and np.isfinite(dy).all()):
         raise ArtifactError(f"{path}: du and dy must be finite")
+    L = T - 1 if max_lag is None else min(max_lag, T - 1)
+    need = parameters_per_time(L, n_u) + 2
+    if M < need:
+        raise ArtifactError(f"{path}: {M} records for {need - 2} unknowns per output time (lags 0..{L} of "
+                            f"{n_u} inputs, and the intercept); at least {need} records, or a smaller "
+                            "identify.max_lag")
     return du, dy
 
 
-def _from_data(ctx: StageContext, path: Path, K: int, max_lag: int | None):
+def _from_data(ctx: StageContext, path: Path, records, K: int, max_lag: int | None):
     """``soc identify --data FILE``: the least squares on recorded deviations (no model step)."""
     cfg, model = ctx.cfg, ctx.model
     N = cfg.horizon.steps
-    du, dy = read_data(path, N, model.n_u, model.n_y)
+    du, dy = records
     M, T = du.shape[:2]
     L = T - 1 if max_lag is None else min(max_lag, T - 1)
-    need = parameters_per_time(L, model.n_u) + 2
-    if M < need:
-        raise ArtifactError(f"{path}: {M} records for {need - 2} unknowns per output time (lags 0..{L} of "
-                            f"{model.n_u} inputs, and the intercept); at least {need} records, or a smaller "
-                            "identify.max_lag")
     moments = Moments(T, T, model.n_u, model.n_y, L)
     for lo in range(0, M, 1024):
         moments.add(du[lo:lo + 1024], dy[lo:lo + 1024])
@@ -547,18 +559,8 @@ def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: boo
     """
     if data is not None:
         data = Path(data)
-        read_data(data, cfg.horizon.steps, *_dims(cfg, problem))   # refused before anything runs
     compute = _compute if data is None else functools.partial(_compute, data=data)
     return run_stage("identify", cfg, run_dir, progress, force, check, compute, problem, executor)
-
-
-def _dims(cfg: Config, problem: Problem | None) -> tuple[int, int]:
-    if problem is not None:
-        return problem.model.n_u, problem.model.n_y
-    from ..models import build_model
-
-    model = build_model(cfg.model, base_dir=cfg.base_dir)
-    return model.n_u, model.n_y
 
 
 run_identify = run
