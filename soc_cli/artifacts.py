@@ -31,6 +31,7 @@ from .facts import BY_KIND
 __all__ = [
     "Provenance", "Artifact", "Header", "LazyArray", "write_artifact", "read_artifact", "read_header", "load_artifact",
     "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries", "schema_of", "kind_of_schema",
+    "read_h5_arrays",
 ]
 
 _TMP = re.compile(r"^\.(?P<name>.+)\.tmp\.(?P<pid>\d+)$")
@@ -80,6 +81,13 @@ class Artifact:
     @property
     def upstream(self) -> dict[str, str]:
         return self.attrs.get("upstream_sha256", {})
+
+
+def read_h5_arrays(path: str | Path, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The root datasets ``names`` of a plain HDF5 file (not an artifact) that it holds, as
+    arrays (``soc identify --data``); h5py's own errors propagate."""
+    with h5py.File(path, "r") as fh:
+        return {k: np.asarray(fh[k][()]) for k in names if k in fh and isinstance(fh[k], h5py.Dataset)}
 
 
 def file_sha256(path: str | Path) -> str:

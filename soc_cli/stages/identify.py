@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import file_sha256, write_artifact
+from ..artifacts import file_sha256, read_h5_arrays, write_artifact
 from ..config import Config
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor
@@ -173,7 +173,16 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
             if perf is None:
                 if noisy is not None:   # the noise floor where it lies above round-off
                     floor = np.maximum(floor, noise_floor(noisy["std"], N, p, q))
-                rz = tvera(exp.markov, N, p, q, rank_tol=ident.rank_tol, floor=floor, order=cap)
+                try:
+                    rz = tvera(exp.markov, N, p, q, rank_tol=ident.rank_tol, floor=floor, order=cap)
+                except NumericalError as err:
+                    if noisy is None or "order 0 at all k" not in str(err):
+                        raise
+                    raise NumericalError(
+                        f"identify: every Hankel matrix is below the experiments' noise floor (order 0 at all k; "
+                        f"Markov relative standard error {noisy['rel_std']:.3g}): the noise hides the response; "
+                        "use more experiments (identify.experiment_count or markov_tolerance), a larger "
+                        "identify.impulse, or records with less noise") from None
                 return rz, rz.C, floor, {}, {}
             x_scale = float(np.abs(np.asarray(nominal["x"])).max())
             rz, C, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps,
@@ -448,10 +457,7 @@ def read_data(path: Path, N: int, n_u: int, n_y: int, max_lag: int | None) -> tu
             with np.load(path, allow_pickle=False) as fh:
                 arrays = {k: np.asarray(fh[k]) for k in ("du", "dy") if k in fh.files}
         else:
-            import h5py
-
-            with h5py.File(path, "r") as fh:
-                arrays = {k: np.asarray(fh[k][()]) for k in ("du", "dy") if k in fh}
+            arrays = read_h5_arrays(path, ("du", "dy"))
     except Exception as err:   # not a readable NPZ/HDF5 file
         raise ArtifactError(f"{path}: not a readable NPZ or HDF5 file ({type(err).__name__}: {err})") from None
     missing = [k for k in ("du", "dy") if k not in arrays]

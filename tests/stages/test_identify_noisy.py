@@ -229,3 +229,27 @@ def test_p_q_auto_on_the_example_plugin_passes_identify_without_hand_tuning(tmp_
     assert rom["p_setting"] == "auto" and 10 < rom["p"] <= 60 and rom["q"] == rom["p"]
     assert rom["window_held_out_error"] <= rom["window_target"] and f"p = {rom['p']}" in rom["window_reason"]
     assert rom["markov_rel_error"] < 1e-3
+
+
+def test_hdf5_and_npz_records_give_the_same_rom(nominal_dir, tmp_path):
+    import h5py
+
+    rng = np.random.default_rng(2)
+    du = 0.2 * rng.choice([-1.0, 1.0], size=(100, N + 2, 2))
+    dy = 0.01 * rng.standard_normal((100, N + 3, 2))
+    dy[:, 1:] += du                                   # h_{k,k-1} = I, nothing else
+    np.savez(tmp_path / "r.npz", du=du, dy=dy)
+    with h5py.File(tmp_path / "r.h5", "w") as fh:
+        fh["du"], fh["dy"] = du, dy
+    roms = []
+    for name in ("r.npz", "r.h5"):
+        run = tmp_path / name.replace(".", "_")
+        run.mkdir()
+        (run / "nominal.h5").write_bytes((nominal_dir / "run" / "nominal.h5").read_bytes())
+        result = invoke("identify", "--config", chain_config(tmp_path, max_lag=8, max_markov_error=None),
+                        "--run-dir", run, "--data", tmp_path / name, "--quiet")
+        assert result.exit_code == 0, stderr_of(result)
+        roms.append(load_artifact(run / "rom.h5"))
+    assert np.array_equal(roms[0]["markov"], roms[1]["markov"])
+    assert np.array_equal(roms[0]["markov_std"], roms[1]["markov_std"])
+    assert roms[0]["data_sha256"] != roms[1]["data_sha256"]
