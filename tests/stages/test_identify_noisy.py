@@ -253,3 +253,23 @@ def test_hdf5_and_npz_records_give_the_same_rom(nominal_dir, tmp_path):
     assert np.array_equal(roms[0]["markov"], roms[1]["markov"])
     assert np.array_equal(roms[0]["markov_std"], roms[1]["markov_std"])
     assert roms[0]["data_sha256"] != roms[1]["data_sha256"]
+
+
+@pytest.mark.slow
+def test_p_q_auto_on_the_paper_config_chooses_at_most_15_and_the_same_closed_loop(tmp_path):
+    """Slow (~3 min): the paper's identify, design and evaluate with p = q = 15 and with auto."""
+    from soc_cli.stages import run_pipeline
+
+    cfg = load_config("configs/heat1d_paper.yaml").with_overrides({"evaluate.controllers": ["closed_loop"]})
+    hand = tmp_path / "hand"
+    run_pipeline(cfg, hand)
+    auto = tmp_path / "auto"
+    auto.mkdir()
+    (auto / "nominal.h5").write_bytes((hand / "nominal.h5").read_bytes())
+    auto_cfg = cfg.with_overrides({"identify.p": "auto", "identify.q": "auto"})
+    run_pipeline(auto_cfg, auto)
+    rom = load_artifact(auto / "rom.h5")
+    assert rom["p"] <= 15 and rom["q"] <= 15 and rom["p_setting"] == "auto"
+    cost = [json.loads((d / "summary.json").read_text())["controllers"]["closed_loop"]["expected_cost"]
+            for d in (hand, auto)]
+    assert abs(cost[1] - cost[0]) <= 0.005 * cost[0], cost
