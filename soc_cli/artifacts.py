@@ -31,6 +31,7 @@ from .facts import BY_KIND
 __all__ = [
     "Provenance", "Artifact", "Header", "LazyArray", "write_artifact", "read_artifact", "read_header", "load_artifact",
     "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries", "schema_of", "kind_of_schema",
+    "read_h5_arrays",
 ]
 
 _TMP = re.compile(r"^\.(?P<name>.+)\.tmp\.(?P<pid>\d+)$")
@@ -80,6 +81,13 @@ class Artifact:
     @property
     def upstream(self) -> dict[str, str]:
         return self.attrs.get("upstream_sha256", {})
+
+
+def read_h5_arrays(path: str | Path, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The root datasets ``names`` of a plain HDF5 file (not an artifact) that it holds, as
+    arrays (``soc identify --data``); h5py's own errors propagate."""
+    with h5py.File(path, "r") as fh:
+        return {k: np.asarray(fh[k][()]) for k in names if k in fh and isinstance(fh[k], h5py.Dataset)}
 
 
 def file_sha256(path: str | Path) -> str:
@@ -296,7 +304,8 @@ def _check_contents(path: Path, kind: str, data: dict[str, Any]) -> None:
     is refused here, naming the dataset, rather than failing deep inside a stage)."""
     sizes: dict[str, tuple[int, str]] = {}
     facts = BY_KIND[kind]
-    for name, spec in facts.datasets.items():
+    present = {n: spec for n, spec in facts.optional.items() if n in data}
+    for name, spec in {**facts.datasets, **present}.items():
         arr = data[name]
         if not isinstance(arr, (np.ndarray, LazyArray)) or arr.dtype.kind not in "fiub":
             raise ArtifactError(f"{path}: dataset {name!r} is not numeric; rerun `{facts.command}`")
@@ -382,7 +391,8 @@ def _attrs(path: Path, kind: str, fh) -> dict[str, Any]:
 
 def _check_datasets(path: Path, kind: str, fh) -> None:
     facts = BY_KIND[kind]
-    for name, spec in facts.datasets.items():
+    present = {n: spec for n, spec in facts.optional.items() if n in fh}
+    for name, spec in {**facts.datasets, **present}.items():
         if name not in fh:
             raise ArtifactError(f"{path}: dataset {name!r} is missing; rerun `{facts.command}`")
         found = _decode(fh[name].attrs.get("dims"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import inspect
 import time
 from typing import Any, Callable, Mapping
 
@@ -79,6 +80,11 @@ class CheckedModel:
         The model's optional attribute ``n_w``: its disturbance channels. A model that declares
         it accepts ``step(x, u, k, w)`` with ``w`` of shape ``(B, n_w)`` or None (no
         disturbance); None: the process noise enters at the inputs (docs/design.md).
+    seeded : bool
+        A stochastic model whose ``step`` takes a keyword ``seeds``: soc gives it ``seeds`` (B,)
+        uint64, one per rollout and the same at every step of that rollout, so that its runs are
+        reproducible; the model draws row ``b``'s noise of step ``k`` from ``(seeds[b], k)``
+        (docs/models.md). Callers pass ``step(x, u, k, seeds=...)`` only to a seeded model.
     spec : dict or None
         The plain ``model`` section, so that ``build_model(m.spec, base_dir=m.base_dir)``
         rebuilds the same model (in a worker process, say).
@@ -108,6 +114,7 @@ class CheckedModel:
         self.stochastic = self._flag("stochastic")
         self.n_w = self._disturbance_channels()
         self._spread: np.ndarray | None = None      # initial_spread(), checked on first use
+        self.seeded = self.stochastic and self._takes_seeds(inner.step)
         self._deterministic_checked = False          # the first step is repeated once to check
         x0 = self._call("initial_state()", inner.initial_state)
         self._x0 = np.array(self._check(x0, (self.n_x,), "initial_state()", None, "initial_state"))  # soc's own copy
@@ -191,6 +198,16 @@ class CheckedModel:
             raise self._bad("n_w", "a positive integer (the disturbance channels of step(x, u, k, w)) or None",
                             f"{elide(value)} ({type(value).__name__})")
         return int(value)
+
+    @staticmethod
+    def _takes_seeds(step: Callable[..., Any]) -> bool:
+        """Whether ``step`` accepts a keyword ``seeds`` (or any keyword)."""
+        try:
+            params = inspect.signature(step).parameters.values()
+        except (TypeError, ValueError):
+            return False
+        return any(p.name == "seeds" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+                   or p.kind is p.VAR_KEYWORD for p in params)
 
     def _text(self, name: str, default: str) -> str:
         value = getattr(self.inner, name, None)
@@ -368,13 +385,16 @@ class CheckedModel:
     def initial_state(self) -> np.ndarray:
         return self._x0.copy()
 
-    def step(self, x: np.ndarray, u: np.ndarray, k: int, w: np.ndarray | None = None) -> np.ndarray:
+    def step(self, x: np.ndarray, u: np.ndarray, k: int, w: np.ndarray | None = None,
+             seeds: np.ndarray | None = None) -> np.ndarray:
         """``(B, n_x), (B, n_u) -> (B, n_x)``; checked. The model is given read-only views of
         ``x`` and ``u`` (and ``w``).
 
         ``w`` ``(B, n_w)``: the disturbance of a model that declares ``n_w`` (None: none; the
         model is then called ``step(x, u, k, None)``). A model without ``n_w`` is called
-        ``step(x, u, k)`` as always, and given a ``w`` is refused.
+        ``step(x, u, k)`` as always, and given a ``w`` is refused. ``seeds`` (B,) uint64: a
+        rollout's seed, given to a :attr:`seeded` model's ``step`` as the keyword ``seeds``
+        (ignored by any other model).
         """
         check_step_args(f"model {self.label}", x, u, self.n_x, self.n_u)
         if not np.isfinite(u).all():
@@ -396,7 +416,14 @@ class CheckedModel:
             else:
                 args, inputs = (_frozen(x), _frozen(u), k, None), (("x", x), ("u", u))
             what = f"step(x, u, k={k}, w)"
-        out = self._timed(what, self.inner.step, *args, inputs=inputs, step_k=k)
+        fn = self.inner.step
+        if self.seeded and seeds is not None:
+            seeds = np.asarray(seeds, dtype=np.uint64)
+            if seeds.shape != (np.shape(x)[0],):
+                raise ValueError(f"CheckedModel.step: seeds must have shape ({np.shape(x)[0]},), got {seeds.shape}")
+            inner_step, given = fn, _frozen(seeds)
+            fn = lambda *a: inner_step(*a, seeds=given)  # noqa: E731
+        out = self._timed(what, fn, *args, inputs=inputs, step_k=k)
         self._last_k = k + 1  # observe() has no k; name the time of the state it is given
         out = self._check(out, x.shape, what, k, "step", tuple(a for _, a in inputs))
         if not self._deterministic_checked and not self.stochastic:

@@ -124,7 +124,7 @@ def _optimize(cfg: Config, model) -> list[Need]:
 def _identify(cfg: Config, model) -> list[Need]:
     ident, N = cfg.identify, int(cfg.horizon.steps)
     n_x, n_u, n_y = model.n_x, model.n_u, model.n_y
-    p, q = int(ident.p), int(ident.q)
+    p, q = _window(ident, N)
     perf = ident.performance_outputs
     r_z = 0 if perf is None else min(int(perf.modes), n_x)
     n_out = n_y + r_z
@@ -158,7 +158,7 @@ def _design(cfg: Config, model) -> list[Need]:
     ident, N = cfg.identify, int(cfg.horizon.steps)
     n_u, n_y = model.n_u, model.n_y
     n_out = n_y + (0 if ident.performance_outputs is None else int(ident.performance_outputs.modes))
-    r = min(int(ident.p) * n_out, int(ident.q) * n_u) if ident.order == "auto" else int(ident.order)
+    r = min(_window(ident, N)[0] * n_out, _window(ident, N)[1] * n_u) if ident.order == "auto" else int(ident.order)
     # rom.h5's A read, gains.h5's S, P, Q written: (N+1) r^2 each; the gains are smaller.
     return [Need("identify.q", f"the ROM's Riccati matrices (order up to {r})",
                  _F * (4 * (N + 1) * r * r + N * r * (n_u + n_y) * 2))]
@@ -174,7 +174,7 @@ def _evaluate(cfg: Config, model) -> list[Need]:
     rows = _rows(ev.batch_size, n_x, runs)
     ident = cfg.identify
     n_out = n_y + (0 if ident.performance_outputs is None else int(ident.performance_outputs.modes))
-    r = min(int(ident.p) * n_out, int(ident.q) * n_u) if ident.order == "auto" else int(ident.order)
+    r = min(_window(ident, N)[0] * n_out, _window(ident, N)[1] * n_u) if ident.order == "auto" else int(ident.order)
     needs = [
         Need("evaluate.runs", f"{runs} runs' costs and seeds", runs * (n_c * 2 * _F + _SEED_CHILD)),
         Need("evaluate.batch_size", f"one batch of {rows} runs (states and noise)",
@@ -289,3 +289,11 @@ def _seconds(s: float) -> str:
     if s < 7200:
         return f"{s / 60:.0f} min"
     return f"{s / 3600:.2g} h"
+
+
+def _window(ident, N: int) -> tuple[int, int]:
+    """The largest Hankel window identify may use: ``(p, q)`` as set, ``auto`` up to
+    ``identify.max_window`` (``q`` at most ``N``), as :func:`soc_cli.stages.identify.windows`."""
+    p = ident.max_window if ident.p == "auto" else int(ident.p)
+    q = min(N, ident.max_window) if ident.q == "auto" else int(ident.q)
+    return p, q
