@@ -150,10 +150,13 @@ class CostSection(_Section):
     u_lower: Finite | list[Finite] | None = None
     u_upper: Finite | list[Finite] | None = None
     band: PosFloat | None = None
+    # The band as a chance constraint on the closed loop: `soc run` replans the nominal until the
+    # predicted share of runs in band over the hold reaches it (stages/chance.py). null = none.
+    band_probability: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] | None = None
 
     # The keys whose null means "none" (no bound, no band); null for the others is refused when
     # the cost is resolved (stages.problem), and by with_overrides.
-    NULL_MEANS_NONE: ClassVar[tuple[str, ...]] = ("u_lower", "u_upper", "band")
+    NULL_MEANS_NONE: ClassVar[tuple[str, ...]] = ("u_lower", "u_upper", "band", "band_probability")
 
 
 def _choice(value: str, names, what: str) -> str:

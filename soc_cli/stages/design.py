@@ -13,6 +13,7 @@ from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
 from ..numerics.control.weights import rom_state_weights
 from ..progress import QUIET, Progress
+from .chance import round_attrs
 from .common import StageContext, StageResult, naming, run_stage
 from .linear import rom_from
 from .problem import Problem
@@ -60,7 +61,7 @@ def _compute(ctx: StageContext) -> StageResult:
         "Q": (Q, "time,rom,rom"),   # the LQR's state weights, Q[N] = Q_N (an MPC's stage weights)
     }
     attrs = {"wall_time_s": float(seconds), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
-             "performance_weight": C_z is not None}
+             "performance_weight": C_z is not None, **round_attrs(problem, "design")}
     path = write_artifact(ctx.path, "gains", datasets, attrs, ctx.provenance(None))
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"
     if C_z is not None:

@@ -17,6 +17,7 @@ from ..executors import Executor
 from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
 from ..numerics.simulation.montecarlo import COST_PARTS, MonteCarloStats, RunPlan, simulate
 from ..progress import QUIET, Progress
+from . import chance
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .design import control_weight_key
 from ..numerics.linear import Nominal
@@ -158,6 +159,7 @@ def _compute(ctx: StageContext) -> StageResult:
     bounds = saturation_bounds(cfg, problem)
 
     stats: dict[str, MonteCarloStats] = {}
+    predicted: dict = {}
     seconds: dict[str, float] = {}
     timing: dict[str, float] = {}
     shared = ControllerInputs(
@@ -175,6 +177,11 @@ def _compute(ctx: StageContext) -> StageResult:
         if build_task is not None:
             build_task.close()
             timing[spec.build_task] = time.perf_counter() - t_build
+        if cfg.cost.band_probability is not None and spec.feedback:
+            # on the ROM as the plant; not a controller that steps the black box itself
+            predicted[name] = None if hasattr(controller, "with_model") else \
+                chance.predict_for(cfg, problem, controller, nom, linear, bounds,
+                                   chance.PREDICT_RUNS if name == "closed_loop" else chance.OTHER_RUNS)
         t_run = time.perf_counter()
         task = ctx.progress.task(name, ev.runs)
         try:
@@ -224,6 +231,8 @@ def _compute(ctx: StageContext) -> StageResult:
     }
     summary = summary_dict(cfg, stats, rom, timing, seconds, bounds is not None,
                            nominal_notes(problem.cost, nom, model.dt))
+    if cfg.cost.band_probability is not None:
+        summary = chance.summarize(cfg, summary, predicted, nominal.attrs)
     attrs = {
         "runs": ev.runs, "controllers": json.dumps(list(ev.controllers)), "saturate": bounds is not None,
         "controller_labels": json.dumps({name: CONTROLLERS[name].label for name in ev.controllers}),
@@ -256,6 +265,10 @@ def _compute(ctx: StageContext) -> StageResult:
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
                      f"in band {band}, rms error {m['rms_error']:.3g}"
                      + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else ""))
+    for name, m in summary["controllers"].items():
+        if m.get("predicted_in_band_fraction") is not None:
+            lines.append(f"  {name:<12} predicted in band {m['predicted_in_band_fraction']:.1%} "
+                         f"(a Monte Carlo on the ROM, cost.band_probability {cfg.cost.band_probability:g})")
     miss = summary.get("nominal_misses_band")
     if miss is not None:
         lines.append(f"  warning: the planned nominal misses the band ± {miss['band']:.3g} over the hold by up to "

@@ -15,6 +15,7 @@ from ..numerics.identification.pod import SKETCH_KEY
 from ..numerics.identification.tvera import markov_rel_error, roundoff_floor, tvera, tvera_stacked
 from ..numerics.linear import ROM
 from ..progress import QUIET, Progress
+from .chance import round_attrs
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .linear import nominal_from
 from .problem import Problem
@@ -147,6 +148,7 @@ def _compute(ctx: StageContext) -> StageResult:
         # the largest lag measured (every lag: K - 1); markov[k, j] is zero beyond it
         "max_lag": int(K - 1 if max_lag is None else max_lag), "max_lag_setting": str(ident.max_lag),
         **extra_attrs,
+        **round_attrs(ctx.problem, "identify"),
     }
     path = write_artifact(ctx.path, "rom", datasets, attrs, ctx.provenance(None))
     how = f"auto, rank_tol {ident.rank_tol:g}" if ident.order == "auto" else f"cap {ident.order}"

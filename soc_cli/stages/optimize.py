@@ -18,6 +18,7 @@ from ..numerics.planning.belief import BeliefProblem, belief_state_cost
 from ..numerics.planning.optimize import (MEMORY_BUDGET, OPTIMIZERS, KnotBasis, Settings, n_parameters,
                                  select_method)
 from ..progress import QUIET, Progress
+from .chance import planning_cost, round_attrs
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .problem import Problem
 
@@ -199,7 +200,8 @@ def miss_warning(check: dict) -> str | None:
 
 def _compute(ctx: StageContext) -> StageResult:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
-    opt, cost = cfg.optimize, problem.cost
+    # the plan's cost: the task's, or its target moved by a round's offset (cost.band_probability)
+    opt, cost = cfg.optimize, planning_cost(problem)
     p = plan(cfg, problem)
     spec = OPTIMIZERS[p.method]
     noise = ensemble_noise(cfg, problem)
@@ -245,10 +247,13 @@ def _compute(ctx: StageContext) -> StageResult:
         "steps_history": (result.steps_history, "iteration"),
         "knots": (p.basis.knots, "knot"),
     }
-    check = nominal_check(cost, final.x, U, model.dt)
+    check = nominal_check(problem.cost, final.x, U, model.dt)   # against the task itself
     warnings = [w for w in (miss_warning(check),) if w is not None]
     for w in warnings:
         ctx.progress.note(f"soc optimize: warning: {w}")
+    if cfg.cost.band_probability is not None and problem.round is None:
+        ctx.progress.note("soc optimize: note: cost.band_probability is planned for by `soc run` (rounds of "
+                          "optimize, identify and design); this nominal is planned on the task's own target")
     seconds = ctx.seconds()
     attrs = {
         "cost": float(final.cost[0]),
@@ -264,6 +269,7 @@ def _compute(ctx: StageContext) -> StageResult:
         "cost_resolved": json.dumps(problem.cost_settings),
         "nominal_check": json.dumps(check, allow_nan=False),
         "warnings": json.dumps(warnings),
+        **round_attrs(problem, "optimize"),
     }
     path = write_artifact(ctx.path, "nominal", datasets, attrs, ctx.provenance(opt.seed))
     summary = (

@@ -19,6 +19,7 @@ from ..config import Config
 from ..errors import ArtifactError, ConfigError
 from ..facts import STAGE, STAGES
 from ..progress import QUIET, Progress
+from . import chance
 from .common import StageResult, check_chain, overrides_text, prepare, run_directory, stage_executor, staleness
 from .problem import Problem
 
@@ -35,7 +36,7 @@ def preflight(cfg: Config) -> Problem:
 
     A typo in the evaluate section must not cost a user the optimize stage's hours.
     """
-    return prepare(cfg, [stage_module(s.name).check for s in STAGES])
+    return prepare(cfg, [stage_module(s.name).check for s in STAGES] + [chance.check])
 
 
 def freshness(cfg: Config, run_dir: Path, name: str) -> tuple[bool, str]:
@@ -95,6 +96,20 @@ def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, f
             steps += [PipelineStep(s.name, None, "kept: before --from") for s in STAGES[:first]]
         rerun = force or start is not None
         for facts in STAGES[first:]:
+            if cfg.cost.band_probability is not None and facts.name in chance.PLANNING:
+                # the rounds: optimize, identify and design together (stages/chance.py)
+                if facts.name != chance.PLANNING[0]:
+                    continue
+                if not rerun and all(freshness(cfg, run_dir, n)[0] for n in chance.PLANNING) \
+                        and chance.planned(run_dir):
+                    steps += [PipelineStep(n, None, "planned in rounds for cost.band_probability")
+                              for n in chance.PLANNING]
+                    continue
+                rerun = True
+                results, text = chance.run_rounds(cfg, run_dir, progress, force, problem, executor, stage_module)
+                steps += [PipelineStep(chance.PLANNING[i % len(chance.PLANNING)], r) for i, r in enumerate(results)]
+                steps.append(PipelineStep("rounds", StageResult(run_dir, text, 0.0)))
+                continue
             if not rerun:
                 fresh, note = freshness(cfg, run_dir, facts.name)
                 if fresh:

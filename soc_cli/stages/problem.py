@@ -51,6 +51,8 @@ class Problem:
     Q_y, R, Q_f : design weights (n_y x n_y, n_u x n_u, n_y x n_y), the task's where the config
         leaves them null (:func:`design_weights`)
     design_initial_cov : float, P_0 = design_initial_cov * I_r of the ROM filter
+    round : the round of ``soc run``'s planning for ``cost.band_probability`` (stages/chance.py:
+        its planning offset), or None outside the rounds
     """
 
     model: CheckedModel
@@ -67,6 +69,7 @@ class Problem:
     R: np.ndarray
     Q_f: np.ndarray
     design_initial_cov: float
+    round: Any = None
 
 
 def _plain(value: Any) -> Any:
