@@ -204,7 +204,8 @@ def propose(rounds: list[RoundRecord], last: Prediction, aim: float, tol: float)
     least) whose shifted share reaches ``aim``, or, where none does, the one of the highest share.
     Once a round meets the requirement, the least costly offset lies between the met offset
     nearest 0 and the missed offset nearest it on the way to 0: the candidate is kept strictly
-    inside that bracket (its midpoint where the candidate falls outside). The rounds stop when
+    inside that bracket (its midpoint where the candidate falls outside); a round that misses
+    steps at least ``tol`` on. The rounds stop when
     the first round meets the requirement, when the bracket or the step is narrower than
     ``tol`` or the candidate was tried already, and, while no round meets it, when the last
     round's share is no higher than the one before (the prediction stopped improving).
@@ -221,6 +222,10 @@ def propose(rounds: list[RoundRecord], last: Prediction, aim: float, tol: float)
     ok = share >= aim
     pool = offsets[ok] if ok.any() else offsets[share == share.max()]
     nxt = float(pool[np.argmin(np.abs(pool))])
+    if not cur.meets and abs(nxt - cur.offset) < tol:
+        # the shift says "almost there": a step of tol at least (a smaller one is not worth a round)
+        way = np.sign(nxt - cur.offset) or np.sign(cur.offset) or 1.0
+        nxt = cur.offset + tol * way
     if met:
         a = min(met, key=abs)
         missed = [r.offset for r in rounds if not r.meets and r.offset * a >= 0 and abs(r.offset) < abs(a)]
