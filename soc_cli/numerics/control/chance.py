@@ -127,7 +127,8 @@ def predict(rom: ROM, controller, nominal: Nominal, cost: TaskCost, noise: Noise
             du = controller.control(k)
             if clip:
                 applied = np.clip(u_nom[k] + du, lower, upper)
-                saturated += int(np.count_nonzero(np.abs(applied - u_nom[k] - du) > 1e-12 * np.maximum(1.0, np.abs(applied))))
+                off = np.abs(applied - u_nom[k] - du) > 1e-12 * np.maximum(1.0, np.abs(applied))
+                saturated += int(np.count_nonzero(off))
                 du = applied - u_nom[k]
             Jb += cost.control_term(u_nom[k] + du)
             da = da @ A[k].T + (du + w[k]) @ B[k].T
