@@ -96,8 +96,9 @@ def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, f
             steps += [PipelineStep(s.name, None, "kept: before --from") for s in STAGES[:first]]
         rerun = force or start is not None
         for facts in STAGES[first:]:
-            if cfg.cost.band_probability is not None and facts.name in chance.PLANNING:
-                # the rounds: optimize, identify and design together (stages/chance.py)
+            if cfg.cost.band_probability is not None and facts.name in chance.PLANNING and first == 0:
+                # the rounds: optimize, identify and design together (stages/chance.py); a --from
+                # past optimize keeps the nominal and reruns the stages after it as they are
                 if facts.name != chance.PLANNING[0]:
                     continue
                 if not rerun and all(freshness(cfg, run_dir, n)[0] for n in chance.PLANNING) \
