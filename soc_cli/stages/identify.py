@@ -19,6 +19,7 @@ from ..numerics.identification.lsq import (BLOCK, Moments, markov_lsq, parameter
 from ..numerics.identification.tvera import markov_rel_error, noise_floor, roundoff_floor, tvera, tvera_stacked
 from ..numerics.linear import ROM, rom_markov
 from ..progress import QUIET, Progress
+from .chance import round_attrs
 from .common import StageContext, StageResult, batch_limit, naming, run_stage
 from .linear import nominal_from
 from .preflight import check_stage
@@ -276,6 +277,7 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
         # the largest lag measured (every lag: K - 1); markov[k, j] is zero beyond it
         "max_lag": int(K - 1 if max_lag is None else max_lag), "max_lag_setting": str(ident.max_lag),
         **extra_attrs, **window_attrs,
+        **round_attrs(ctx.problem, "identify"),
     }
     if noisy is not None:
         datasets["markov_std"] = (noisy["std"][: N + 1], "time,time,output,input")

@@ -59,6 +59,8 @@ class Problem:
     Q_y, R, Q_f : design weights (n_y x n_y, n_u x n_u, n_y x n_y), the task's where the config
         leaves them null (:func:`design_weights`)
     design_initial_cov : float, P_0 = design_initial_cov * I_r of the ROM filter
+    round : the round of ``soc run``'s planning for ``cost.band_probability`` (stages/chance.py:
+        its planning offset), or None outside the rounds
     """
 
     model: CheckedModel
@@ -77,6 +79,7 @@ class Problem:
     design_initial_cov: float
     n_w: int | None = None
     initial_factor: np.ndarray | None = None
+    round: Any = None
 
 
 def _plain(value: Any) -> Any:
