@@ -1,22 +1,29 @@
-"""HDF5 artifacts: schemas, provenance, atomic writes, validating reads.
+"""HDF5 artifacts: schemas, provenance, checksums, in-memory builds, validating reads.
 
 The only module that imports h5py. Every artifact carries root attributes ``schema``,
 ``soc_version``, ``created``, ``config_yaml`` (resolved config), ``config_sha256`` (hash of the
 config sections that feed its stage), ``upstream_sha256`` (JSON: file hash of each upstream
-artifact) and ``seed``; every dataset carries a ``dims`` attribute (e.g. ``"time,state"``).
+artifact, of the bytes the stage read), ``model_sha256`` (JSON: the model's code, file -> sha256,
+or the built-in's soc version) and ``seed``; every dataset carries a ``dims`` attribute (e.g.
+``"time,state"``) and a ``sha256`` of its bytes (root attribute ``dataset_checksums``), verified
+whenever the dataset is read whole.
 
-Writes go to a temporary file in the same directory, are flushed and fsynced, then renamed over
-the real name, so a crash at any moment leaves either the old file or the new one.
+An artifact is built in memory (HDF5's core driver, no backing store) and its bytes written by
+:mod:`soc_cli.rundir`: the digest recorded downstream is the digest of exactly what was
+published, and a full disk is an ``OSError`` in Python, never inside HDF5's C code.
+
+Reads validate before they use: no links, no external or virtual storage, numeric dtypes,
+storage that holds what the shape claims, a bound on the bytes read (:data:`READ_BUDGET`),
+shapes that agree with each other, finite values, attributes of the right types, checksums.
 """
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
 import hashlib
 import json
 import os
-import re
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -26,14 +33,30 @@ import numpy as np
 
 from . import __version__
 from .errors import ArtifactError
-from .facts import BY_KIND
+from .facts import BY_KIND, EVALUATION_DATASETS, EVALUATION_GROUP, SCHEMA_VERSION, Dataset
+from .rundir import clean_temporaries, write_bytes_atomic
 
 __all__ = [
-    "Provenance", "Artifact", "Header", "LazyArray", "write_artifact", "read_artifact", "read_header", "load_artifact",
-    "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries", "schema_of", "kind_of_schema",
+    "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "write_artifact", "read_artifact",
+    "read_header", "load_artifact", "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries",
+    "schema_of", "kind_of_schema", "newer_schema", "READ_BUDGET", "verify_artifact",
 ]
 
-_TMP = re.compile(r"^\.(?P<name>.+)\.tmp\.(?P<pid>\d+)$")
+CHECKSUMS = "sha256"     # the root attribute dataset_checksums: every dataset has a sha256 attribute
+
+
+def _physical_memory() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 8 * 2**30
+
+
+# The most bytes one read may load into memory: half the machine's memory (a dataset claiming more,
+# e.g. a sparse 32 GiB one, is refused before anything is read).
+READ_BUDGET = _physical_memory() // 2
+_MAX_OBJECTS = 10_000
+_MAX_DEPTH = 2
 
 
 @dataclass(frozen=True)
@@ -47,16 +70,22 @@ class Provenance:
     overrides: Mapping[str, Any] = field(default_factory=dict)
     forced: tuple[str, ...] = ()
     environment: Mapping[str, str] = field(default_factory=dict)
+    model_sha256: Mapping[str, str] | None = None
 
 
 @dataclass
 class Artifact:
-    """A validated artifact read into memory."""
+    """A validated artifact read into memory.
+
+    ``sha256`` is the hash of the file's bytes as this read saw them (hashed through the same
+    open file the datasets were read from).
+    """
 
     path: Path
     kind: str
     data: dict[str, Any]          # dataset name -> array; group name -> dict of arrays
     attrs: dict[str, Any]         # root attributes (provenance decoded)
+    sha256: str = ""
 
     def __getitem__(self, name: str) -> Any:
         if name in self.data:
@@ -84,61 +113,36 @@ class Artifact:
 
 def file_sha256(path: str | Path) -> str:
     """sha256 of a file's bytes (artifacts are identified by their content)."""
-    h = hashlib.sha256()
     with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
+        return _hash_open(fh)
+
+
+def _hash_open(fh) -> str:
+    h = hashlib.sha256()
+    fh.seek(0)
+    for block in iter(lambda: fh.read(1 << 20), b""):
+        h.update(block)
+    fh.seek(0)
     return h.hexdigest()
 
 
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+def _array_sha256(array: np.ndarray) -> str:
+    flat = np.ascontiguousarray(array).reshape(-1)
+    return hashlib.sha256(flat.view(np.uint8) if flat.size else b"").hexdigest()
 
 
-def _temporary(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp.{os.getpid()}")
+def _stored(array: Any) -> np.ndarray:
+    array = np.asarray(array)
+    if array.dtype.kind == "f":
+        array = array.astype(np.float64, copy=False)
+    return array
 
 
-def _writer_alive(pid: int) -> bool:
-    """Whether another process with this pid exists (ours never has a write in flight here)."""
-    if pid == os.getpid():
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def clean_temporaries(run_dir: str | Path) -> list[Path]:
-    """Remove temporary files left by writers that died (their process is gone)."""
-    removed = []
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        return removed
-    for entry in run_dir.iterdir():
-        match = _TMP.match(entry.name)
-        if not match:
-            continue
-        if _writer_alive(int(match["pid"])):
-            continue
-        try:
-            entry.unlink()
-            removed.append(entry)
-        except OSError:
-            pass
-    return removed
+def _nbytes(items: Mapping[str, Any]) -> int:
+    total = 0
+    for value in items.values():
+        total += _nbytes(value) if isinstance(value, Mapping) else _stored(value[0]).nbytes
+    return total
 
 
 def _write_group(group: h5py.Group, items: Mapping[str, Any]) -> None:
@@ -147,80 +151,62 @@ def _write_group(group: h5py.Group, items: Mapping[str, Any]) -> None:
             _write_group(group.create_group(name), value)
             continue
         array, dims = value
-        array = np.asarray(array)
-        if array.dtype.kind == "f":
-            array = array.astype(np.float64, copy=False)
-        ds = group.create_dataset(name, data=array)
+        array = _stored(array)
         if len(dims.split(",")) != array.ndim:
             raise ValueError(f"dims {dims!r} do not match the {array.ndim}-d dataset {name!r}")
+        ds = group.create_dataset(name, data=array)
         ds.attrs["dims"] = dims
+        ds.attrs["sha256"] = _array_sha256(array)
 
 
-def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
-                   provenance: Provenance) -> Path:
-    """Write an artifact atomically.
+def build_artifact(kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
+                   provenance: Provenance) -> bytes:
+    """The bytes of an artifact, built in memory.
 
     Parameters
     ----------
-    path : path of the artifact
     kind : an artifact kind of :data:`soc_cli.facts.STAGES` (``nominal``, ``rom``, ...)
     datasets : mapping name -> ``(array, dims)`` or name -> mapping (an HDF5 group)
     attrs : extra root attributes (numbers, strings, bools)
     provenance : Provenance
     """
-    with _atomic(path) as tmp:
-        with h5py.File(tmp, "w", track_order=True) as fh:
-            fh.attrs["schema"] = BY_KIND[kind].schema
-            fh.attrs["soc_version"] = __version__
-            fh.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-            fh.attrs["config_yaml"] = provenance.config_yaml
-            fh.attrs["config_sha256"] = provenance.config_sha256
-            fh.attrs["upstream_sha256"] = json.dumps(dict(provenance.upstream_sha256), sort_keys=True)
-            if provenance.seed is not None:
-                fh.attrs["seed"] = int(provenance.seed)
-            if provenance.overrides:
-                fh.attrs["overrides"] = json.dumps(dict(provenance.overrides), sort_keys=True)
-            if provenance.forced:
-                fh.attrs["forced"] = json.dumps(list(provenance.forced))
-            if provenance.environment:
-                fh.attrs["environment"] = json.dumps(dict(provenance.environment), sort_keys=True)
-            for key, value in attrs.items():
-                fh.attrs[key] = value
-            _write_group(fh, datasets)
-            fh.flush()
-    return Path(path)
+    size = _nbytes(datasets) + (1 << 20)
+    with h5py.File(f"soc-{kind}-{uuid.uuid4().hex}.h5", "w", driver="core", backing_store=False,
+                   block_size=size, track_order=True) as fh:
+        fh.attrs["schema"] = BY_KIND[kind].schema
+        fh.attrs["soc_version"] = __version__
+        fh.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        fh.attrs["config_yaml"] = provenance.config_yaml
+        fh.attrs["config_sha256"] = provenance.config_sha256
+        fh.attrs["upstream_sha256"] = json.dumps(dict(provenance.upstream_sha256), sort_keys=True)
+        if provenance.model_sha256 is not None:
+            fh.attrs["model_sha256"] = json.dumps(dict(provenance.model_sha256), sort_keys=True)
+        if provenance.seed is not None:
+            fh.attrs["seed"] = int(provenance.seed)
+        if provenance.overrides:
+            fh.attrs["overrides"] = json.dumps(dict(provenance.overrides), sort_keys=True)
+        if provenance.forced:
+            fh.attrs["forced"] = json.dumps(list(provenance.forced))
+        if provenance.environment:
+            fh.attrs["environment"] = json.dumps(dict(provenance.environment), sort_keys=True)
+        fh.attrs["dataset_checksums"] = CHECKSUMS
+        for key, value in attrs.items():
+            fh.attrs[key] = value
+        _write_group(fh, datasets)
+        fh.flush()
+        return fh.id.get_file_image()
+
+
+def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
+                   provenance: Provenance) -> Path:
+    """Build an artifact (:func:`build_artifact`) and write it atomically at ``path`` (one file;
+    the stages publish theirs through :class:`soc_cli.rundir.Publication`)."""
+    return write_bytes_atomic(path, build_artifact(kind, datasets, attrs, provenance))
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
     """Write a text file atomically (same temporary-rename protocol as the artifacts)."""
     return write_bytes_atomic(path, text.encode())
-
-
-def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
-    """Write a file atomically (same temporary-rename protocol as the artifacts)."""
-    with _atomic(path) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-    return Path(path)
-
-
-@contextlib.contextmanager
-def _atomic(path: str | Path):
-    """Yield a temporary path beside ``path``; on success fsync it and rename it over ``path``.
-
-    On any failure the temporary is removed and ``path`` is untouched.
-    """
-    path = Path(path)
-    tmp = _temporary(path)
-    try:
-        yield tmp
-        with open(tmp, "rb+") as raw:
-            os.fsync(raw.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _decode(value: Any) -> Any:
@@ -279,39 +265,181 @@ def _fancy(index: Any) -> bool:
     return False
 
 
-def _read_group(group: h5py.Group, path: Path | None = None, lazy_bytes: int | None = None) -> dict[str, Any]:
+_TYPES = {
+    "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+    "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+    "bool": lambda v: isinstance(v, bool),
+    "str": lambda v: isinstance(v, str),
+    "json": lambda v: isinstance(v, str),
+}
+
+
+def _rerun(kind: str) -> str:
+    return f"rerun `{BY_KIND[kind].command}`"
+
+
+def _survey(path: Path, kind: str, fh: h5py.File) -> dict[str, h5py.Dataset]:
+    """Every dataset of the file by its path, refusing what soc never writes: links (soft or
+    external), external or virtual storage, non-numeric dtypes, storage that does not hold what
+    the shape claims (a sparse or unallocated dataset), deep nesting, too many objects."""
+    found: dict[str, h5py.Dataset] = {}
+    rerun = _rerun(kind)
+
+    def walk(group: h5py.Group, prefix: str, depth: int) -> None:
+        for name in group:
+            full = prefix + name
+            link = group.get(name, getlink=True)
+            if isinstance(link, h5py.ExternalLink):
+                raise ArtifactError(f"{path}: {full!r} is an external link (to {link.filename}:{link.path}); soc "
+                                    f"artifacts hold their own data; {rerun}")
+            if isinstance(link, h5py.SoftLink):
+                raise ArtifactError(f"{path}: {full!r} is a soft link (to {link.path}); soc artifacts hold no links; "
+                                    f"{rerun}")
+            obj = group.get(name)
+            if isinstance(obj, h5py.Group):
+                if depth >= _MAX_DEPTH:
+                    raise ArtifactError(f"{path}: group {full!r} is nested deeper than soc writes; {rerun}")
+                walk(obj, full + "/", depth + 1)
+                continue
+            if not isinstance(obj, h5py.Dataset):
+                raise ArtifactError(f"{path}: {full!r} is neither a dataset nor a group; {rerun}")
+            if obj.is_virtual:
+                raise ArtifactError(f"{path}: dataset {full!r} is virtual (its data lives in other files); {rerun}")
+            if obj.external:
+                where = ", ".join(str(e[0]) for e in obj.external)
+                raise ArtifactError(f"{path}: dataset {full!r} keeps its bytes outside the file (external "
+                                    f"storage: {where}); soc artifacts hold their own data; {rerun}")
+            if obj.shape is None:
+                raise ArtifactError(f"{path}: dataset {full!r} has no shape (a null dataspace); {rerun}")
+            if obj.dtype.kind not in "fiub":
+                raise ArtifactError(f"{path}: dataset {full!r} is not numeric (dtype {obj.dtype}); {rerun}")
+            nbytes = _claimed(obj)
+            if nbytes and obj.compression is None and obj.id.get_storage_size() < nbytes:
+                raise ArtifactError(f"{path}: dataset {full!r} claims {_size(nbytes)} ({obj.shape} x "
+                                    f"{obj.dtype.itemsize} bytes) but the file stores only "
+                                    f"{_size(obj.id.get_storage_size())} of it; {rerun}")
+            found[full] = obj
+            if len(found) > _MAX_OBJECTS:
+                raise ArtifactError(f"{path}: more than {_MAX_OBJECTS} datasets; {rerun}")
+
+    walk(fh, "", 0)
+    return found
+
+
+def _claimed(ds: h5py.Dataset) -> int:
+    n = 1
+    for d in ds.shape:
+        n *= int(d)
+    return n * ds.dtype.itemsize
+
+
+def _size(nbytes: int) -> str:
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:.1f} {unit}"
+    return f"{nbytes} bytes"
+
+
+def _specs(kind: str, names: list[str]) -> dict[str, Dataset]:
+    """The schema of each dataset present: the required ones, and evaluation.h5's optional ones."""
+    specs = dict(BY_KIND[kind].datasets)
+    if kind == "evaluation":
+        for name in names:
+            group, _, leaf = name.rpartition("/")
+            if not group and name in EVALUATION_DATASETS:
+                specs[name] = EVALUATION_DATASETS[name]
+            elif group and "/" not in group and leaf in EVALUATION_GROUP:
+                specs[name] = EVALUATION_GROUP[leaf]
+    return specs
+
+
+def _check_shapes(path: Path, kind: str, shapes: Mapping[str, tuple[int, ...]], attrs: Mapping[str, Any]) -> None:
+    """Dimensions that agree with each other across the datasets (from the shapes alone)."""
+    facts = BY_KIND[kind]
+    sizes: dict[str, tuple[int, str]] = {}
+    if kind == "evaluation" and isinstance(attrs.get("runs"), int):
+        sizes["runs"] = (attrs["runs"], "attribute runs")
+    for name, spec in _specs(kind, list(shapes)).items():
+        shape = shapes[name]
+        if len(shape) != len(spec.shape):
+            raise ArtifactError(f"{path}: dataset {name!r} has {len(shape)} dimensions, expected {len(spec.shape)} "
+                                f"({spec.dims}); {_rerun(kind)}")
+        for sym, n in zip(spec.shape, shape):
+            key, n_val = ("N", n - 1) if sym == "N1" else (sym, n)
+            seen, where = sizes.setdefault(key, (n_val, name))
+            if seen == n_val:
+                continue
+            if where.startswith("attribute"):
+                raise ArtifactError(f"{path}: dataset {name!r} {shape} holds {n_val} runs, the {where} says {seen}; "
+                                    f"{_rerun(kind)}")
+            raise ArtifactError(f"{path}: datasets {where!r} {shapes[where]} and {name!r} {shape} disagree on "
+                                f"{key} ({seen} vs {n_val}); rerun `{facts.command}`")
+
+
+def _check_values(path: Path, kind: str, flat: Mapping[str, np.ndarray]) -> None:
+    """Finite values in the schema's datasets, and values in range where a dataset is an index."""
+    for name in BY_KIND[kind].datasets:
+        arr = flat.get(name)
+        if isinstance(arr, np.ndarray) and arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            raise ArtifactError(f"{path}: dataset {name!r} has non-finite values; {_rerun(kind)}")
+    if kind == "rom" and isinstance(flat.get("order"), np.ndarray) and isinstance(flat.get("A"), np.ndarray):
+        order, r = flat["order"], flat["A"].shape[1]
+        if order.dtype.kind == "f" and not np.array_equal(order, np.round(order)):
+            raise ArtifactError(f"{path}: dataset 'order' holds non-integers; {_rerun(kind)}")
+        if order.size and (order.min() < 0 or order.max() > r):
+            raise ArtifactError(f"{path}: dataset 'order' has values in [{order.min():.6g}, {order.max():.6g}], "
+                                f"outside [0, r = {r}] (the ROM's dimension); {_rerun(kind)}")
+
+
+def _check_attributes(path: Path, kind: str, attrs: Mapping[str, Any]) -> None:
+    for key, spec in BY_KIND[kind].attributes.items():
+        if key not in attrs:
+            if spec.required:
+                raise ArtifactError(f"{path}: attribute {key!r} is missing; {_rerun(kind)}")
+            continue
+        value = attrs[key]
+        if not _TYPES[spec.type](value):
+            raise ArtifactError(f"{path}: attribute {key!r} should be {'a' if spec.type != 'int' else 'an'} "
+                                f"{spec.type}, found {type(value).__name__} {_short(value)}; {_rerun(kind)}")
+        if spec.type == "json":
+            try:
+                json.loads(value)
+            except ValueError:
+                raise ArtifactError(f"{path}: attribute {key!r} is not valid JSON; {_rerun(kind)}") from None
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _verify(path: Path, kind: str, ds: h5py.Dataset, name: str, array: np.ndarray, checksums: bool) -> None:
+    expected = _decode(ds.attrs.get("sha256"))
+    if expected is None:
+        if checksums:
+            raise ArtifactError(f"{path}: dataset {name!r} has no checksum, though soc gave every dataset one: it "
+                                f"was rewritten after soc wrote the file; {_rerun(kind)}")
+        return      # an artifact made before checksums: not recorded
+    if _array_sha256(array) != expected:
+        raise ArtifactError(f"{path}: dataset {name!r} does not match its checksum (sha256): the file was damaged "
+                            f"or edited after soc wrote it; {_rerun(kind)}")
+
+
+def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for name, item in group.items():
-        if isinstance(item, h5py.Group):
-            out[name] = _read_group(item, path, lazy_bytes)
-        elif lazy_bytes is not None and item.size * item.dtype.itemsize > lazy_bytes:
-            out[name] = LazyArray(path, item.name, item.shape, item.dtype)
-        else:
-            out[name] = item[()]
+    for name, value in flat.items():
+        group, _, leaf = name.rpartition("/")
+        target = out
+        for part in group.split("/") if group else []:
+            target = target.setdefault(part, {})
+        target[leaf] = value
     return out
 
 
-def _check_contents(path: Path, kind: str, data: dict[str, Any]) -> None:
-    """Numeric, finite datasets whose shapes agree with each other (a damaged or foreign file
-    is refused here, naming the dataset, rather than failing deep inside a stage)."""
-    sizes: dict[str, tuple[int, str]] = {}
-    facts = BY_KIND[kind]
-    for name, spec in facts.datasets.items():
-        arr = data[name]
-        if not isinstance(arr, (np.ndarray, LazyArray)) or arr.dtype.kind not in "fiub":
-            raise ArtifactError(f"{path}: dataset {name!r} is not numeric; rerun `{facts.command}`")
-        if isinstance(arr, np.ndarray) and arr.dtype.kind == "f" and not np.isfinite(arr).all():
-            raise ArtifactError(f"{path}: dataset {name!r} has non-finite values; rerun `{facts.command}`")
-        if arr.ndim != len(spec.shape):
-            raise ArtifactError(f"{path}: dataset {name!r} has {arr.ndim} dimensions, expected {len(spec.shape)}")
-        for sym, n in zip(spec.shape, arr.shape):
-            key, n_val = ("N", n - 1) if sym == "N1" else (sym, n)
-            seen, where = sizes.setdefault(key, (n_val, name))
-            if seen != n_val:
-                raise ArtifactError(
-                    f"{path}: datasets {where!r} {data[where].shape} and {name!r} {arr.shape} disagree on "
-                    f"{key} ({seen} vs {n_val}); rerun `{facts.command}`"
-                )
+def _empty_groups(fh: h5py.File, out: dict[str, Any]) -> None:
+    for name, item in fh.items():
+        if isinstance(item, h5py.Group):
+            out.setdefault(name, {})
 
 
 @dataclass(frozen=True)
@@ -319,7 +447,8 @@ class Header:
     """An artifact's provenance, read without its datasets (cheap at any size).
 
     ``overrides``: the command-line overrides it was made with (dotted key -> value);
-    ``forced``: the stale upstream artifacts a ``--force`` run accepted.
+    ``forced``: the stale upstream artifacts a ``--force`` run accepted; ``model_code``: the
+    model's code it was made with (file -> sha256), None where not recorded.
     """
 
     path: Path
@@ -343,21 +472,31 @@ class Header:
         return self.attrs["forced"]
 
     @property
+    def model_code(self) -> dict[str, str] | None:
+        return self.attrs.get("model_sha256")
+
+    @property
     def seed(self) -> int | None:
         seed = self.attrs.get("seed")
         return None if seed is None or seed < 0 else int(seed)
 
 
-def _open(path: Path, kind: str):
-    facts = BY_KIND[kind]
+def _not_found(path: Path, kind: str) -> ArtifactError:
+    return ArtifactError(f"{path}: not found; run `{BY_KIND[kind].command}` first (or `soc run`)")
+
+
+def _h5(path: Path, kind: str, fileobj=None):
+    try:
+        return h5py.File(fileobj if fileobj is not None else path, "r")
+    except (OSError, ValueError):
+        raise ArtifactError(f"{path}: not a readable HDF5 file (truncated or corrupt); {_rerun(kind)}") from None
+
+
+def _check_file(path: Path, kind: str) -> None:
     if not path.exists():
-        raise ArtifactError(f"{path}: not found; run `{facts.command}` first (or `soc run`)")
+        raise _not_found(path, kind)
     if not path.is_file():
         raise ArtifactError(f"{path}: is not a file")
-    try:
-        return h5py.File(path, "r")
-    except OSError:
-        raise ArtifactError(f"{path}: not a readable HDF5 file (truncated or corrupt); rerun `{facts.command}`") from None
 
 
 def _attrs(path: Path, kind: str, fh) -> dict[str, Any]:
@@ -374,9 +513,22 @@ def _attrs(path: Path, kind: str, fh) -> dict[str, Any]:
             attrs[key] = json.loads(attrs.get(key, default))
         except (TypeError, json.JSONDecodeError):
             raise ArtifactError(f"{path}: attribute {key} is not valid JSON; rerun `{facts.command}`") from None
+    expected = {"upstream_sha256": dict, "overrides": dict, "forced": list, "environment": dict}
+    for key, typ in expected.items():
+        if not isinstance(attrs[key], typ):
+            raise ArtifactError(f"{path}: attribute {key} should be a JSON {typ.__name__}; rerun `{facts.command}`")
+    if "model_sha256" in attrs:
+        try:
+            code = json.loads(attrs["model_sha256"])
+        except (TypeError, json.JSONDecodeError):
+            code = None
+        if not isinstance(code, dict):
+            raise ArtifactError(f"{path}: attribute model_sha256 is not a JSON mapping; rerun `{facts.command}`")
+        attrs["model_sha256"] = {str(k): str(v) for k, v in code.items()}
     for key in ("config_yaml", "config_sha256"):
         if not isinstance(attrs.get(key), str):
             raise ArtifactError(f"{path}: provenance attribute {key!r} is missing; rerun `{facts.command}`")
+    _check_attributes(path, kind, attrs)
     return attrs
 
 
@@ -385,32 +537,70 @@ def _check_datasets(path: Path, kind: str, fh) -> None:
     for name, spec in facts.datasets.items():
         if name not in fh:
             raise ArtifactError(f"{path}: dataset {name!r} is missing; rerun `{facts.command}`")
+        if not isinstance(fh.get(name), h5py.Dataset):
+            raise ArtifactError(f"{path}: {name!r} is not a dataset; rerun `{facts.command}`")
         found = _decode(fh[name].attrs.get("dims"))
         if found != spec.dims:
             raise ArtifactError(f"{path}: dataset {name!r} has dims {found!r}, expected {spec.dims!r}")
 
 
-def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Root attributes (schema checked, provenance decoded) and, with ``data``, the datasets
-    (contents checked); the required datasets' presence and dims are checked either way."""
-    fh = _open(path, kind)
+def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int | None,
+               budget: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    attrs = _attrs(path, kind, fh)
+    _check_datasets(path, kind, fh)
+    found = _survey(path, kind, fh)
+    _check_shapes(path, kind, {name: ds.shape for name, ds in found.items()}, attrs)
+    if not data:
+        return attrs, {}
+    lazy = {name for name, ds in found.items() if lazy_bytes is not None and _claimed(ds) > lazy_bytes}
+    total = sum(_claimed(ds) for name, ds in found.items() if name not in lazy)
+    if total > budget:
+        biggest = max((n for n in found if n not in lazy), key=lambda n: _claimed(found[n]))
+        raise ArtifactError(f"{path}: reading it would load {_size(total)} (dataset {biggest!r} alone "
+                            f"{found[biggest].shape} = {_size(_claimed(found[biggest]))}), more than the "
+                            f"{_size(budget)} soc allows a read (half this machine's memory); {_rerun(kind)}")
+    checksums = attrs.get("dataset_checksums") == CHECKSUMS
+    flat: dict[str, Any] = {}
+    for name, ds in found.items():
+        if name in lazy:
+            flat[name] = LazyArray(path, "/" + name, ds.shape, ds.dtype)
+            continue
+        array = ds[()]
+        flat[name] = array
+    _check_values(path, kind, flat)
+    for name, ds in found.items():
+        if name not in lazy:
+            _verify(path, kind, ds, name, np.asarray(flat[name]), checksums)
+    out = _nest(flat)
+    _empty_groups(fh, out)
+    return attrs, out
+
+
+def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None,
+          budget: int | None = None) -> tuple[dict[str, Any], dict[str, Any], str]:
+    """Root attributes (schema checked, provenance decoded), the datasets' structure checked and,
+    with ``data``, the datasets (contents checked) and the hash of the bytes read."""
+    _check_file(path, kind)
+    budget = READ_BUDGET if budget is None else budget
     try:
-        with fh:
-            attrs = _attrs(path, kind, fh)
-            _check_datasets(path, kind, fh)
-            datasets = _read_group(fh, path, lazy_bytes) if data else {}
-        if data:
-            _check_contents(path, kind, datasets)
+        if not data:
+            with _h5(path, kind) as fh:
+                attrs, datasets = _read_open(path, kind, fh, False, None, budget)
+            return attrs, datasets, ""
+        with open(path, "rb") as raw:
+            sha = _hash_open(raw)
+            with _h5(path, kind, raw) as fh:
+                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget)
+        return attrs, datasets, sha
     except ArtifactError:
         raise
-    except (OSError, KeyError, ValueError) as err:
-        raise ArtifactError(f"{path}: cannot be read ({err}); rerun `{BY_KIND[kind].command}`") from None
-    return attrs, datasets
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as err:
+        raise ArtifactError(f"{path}: cannot be read ({err}); {_rerun(kind)}") from None
 
 
 def read_header(path: str | Path, kind: str) -> Header:
     """An artifact's schema-checked provenance, without reading its datasets' values (their
-    presence and dims are checked).
+    presence, dims, dtypes, storage and shapes are checked).
 
     Raises
     ------
@@ -418,24 +608,50 @@ def read_header(path: str | Path, kind: str) -> Header:
         Missing, not HDF5, of another kind or schema version, or without provenance.
     """
     path = Path(path)
-    attrs, _ = _read(path, kind, data=False, lazy_bytes=None)
+    attrs, _, _ = _read(path, kind, data=False, lazy_bytes=None)
     return Header(path, kind, attrs)
 
 
-def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None) -> Artifact:
+def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, budget: int | None = None) -> Artifact:
     """Read and validate an artifact of ``kind``.
 
     ``lazy_bytes``: datasets larger than this stay on disk as :class:`LazyArray` (their
-    contents are then not checked for finiteness). None reads everything.
+    contents are then not checked for finiteness nor against their checksum). None reads
+    everything. ``budget``: the most bytes the read may load (default :data:`READ_BUDGET`).
 
     Raises
     ------
     ArtifactError
-        Missing, not HDF5, truncated, of another kind or schema version, or missing datasets.
+        Missing, not HDF5, truncated, of another kind or schema version, missing or malformed
+        datasets or attributes, too large, or a dataset that does not match its checksum.
     """
     path = Path(path)
-    attrs, data = _read(path, kind, data=True, lazy_bytes=lazy_bytes)
-    return Artifact(path, kind, data, attrs)
+    attrs, data, sha = _read(path, kind, data=True, lazy_bytes=lazy_bytes, budget=budget)
+    return Artifact(path, kind, data, attrs, sha)
+
+
+def verify_artifact(path: str | Path, kind: str) -> str:
+    """Read every dataset of an artifact and check it (:func:`read_artifact`); its sha256."""
+    return read_artifact(path, kind).sha256
+
+
+def newer_schema(path: str | Path, kind: str) -> str | None:
+    """The schema of the file at ``path`` if it is a ``kind`` artifact of a newer schema version
+    than this soc writes (so it must not be overwritten without --force), else None."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        schema = schema_of(path)
+    except ArtifactError:
+        return None
+    prefix = f"soc/{kind}/"
+    if isinstance(schema, str) and schema.startswith(prefix):
+        try:
+            return schema if int(schema[len(prefix):]) > SCHEMA_VERSION else None
+        except ValueError:
+            return None
+    return None
 
 
 def kind_of_schema(schema: Any) -> str | None:
@@ -473,5 +689,5 @@ def schema_of(path: str | Path) -> str | None:
     try:
         with h5py.File(path, "r") as fh:
             return _decode(fh.attrs.get("schema"))
-    except OSError:
+    except (OSError, ValueError):
         raise ArtifactError(f"{path}: not a readable HDF5 file (truncated or corrupt)") from None

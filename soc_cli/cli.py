@@ -80,6 +80,10 @@ _run_dir_option = click.option(
     help="Where artifacts go [default: runs/<config file stem>/].",
 )
 _quiet_option = click.option("--quiet", is_flag=True, help="No progress output on stderr.")
+_wait_option = click.option(
+    "--wait", is_flag=True,
+    help="If another soc is writing to the run directory, wait for it (else exit 2 at once, naming it).",
+)
 _force_option = click.option(
     "--force", is_flag=True,
     help="Go on even when an upstream artifact is stale (a warning says which; the artifact records it).",
@@ -107,12 +111,15 @@ def cli() -> None:
     """
 
 
-def _stage(name: str, config_path: Path, run_dir: Path | None, quiet: bool, force: bool, **overrides: Any) -> None:
+def _stage(name: str, config_path: Path, run_dir: Path | None, quiet: bool, force: bool, wait: bool,
+           **overrides: Any) -> None:
     """Load the config, run one stage, print its summary."""
+    from .rundir import waiting
     from .stages.pipeline import stage_module
 
     cfg, run_dir = _load(config_path, run_dir, **overrides)
-    click.echo(stage_module(name).run(cfg, run_dir, progress=_progress(quiet), force=force).summary)
+    with waiting(wait):
+        click.echo(stage_module(name).run(cfg, run_dir, progress=_progress(quiet), force=force).summary)
 
 
 @cli.command()
@@ -122,10 +129,11 @@ def _stage(name: str, config_path: Path, run_dir: Path | None, quiet: bool, forc
               help="Override optimize.seed (recorded in nominal.h5; later stages accept it).")
 @_quiet_option
 @_force_option
+@_wait_option
 @_guard
-def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: bool, force: bool) -> None:
+def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: bool, force: bool, wait: bool) -> None:
     """Open-loop trajectory optimization in belief space -> nominal.h5."""
-    _stage("optimize", config_path, run_dir, quiet, force, **{"optimize.seed": seed})
+    _stage("optimize", config_path, run_dir, quiet, force, wait, **{"optimize.seed": seed})
 
 
 @cli.command()
@@ -133,10 +141,11 @@ def optimize(config_path: Path, run_dir: Path | None, seed: int | None, quiet: b
 @_run_dir_option
 @_quiet_option
 @_force_option
+@_wait_option
 @_guard
-def identify(config_path: Path, run_dir: Path | None, quiet: bool, force: bool) -> None:
+def identify(config_path: Path, run_dir: Path | None, quiet: bool, force: bool, wait: bool) -> None:
     """Impulse experiments and time-varying ERA -> rom.h5."""
-    _stage("identify", config_path, run_dir, quiet, force)
+    _stage("identify", config_path, run_dir, quiet, force, wait)
 
 
 @cli.command()
@@ -144,10 +153,11 @@ def identify(config_path: Path, run_dir: Path | None, quiet: bool, force: bool) 
 @_run_dir_option
 @_quiet_option
 @_force_option
+@_wait_option
 @_guard
-def design(config_path: Path, run_dir: Path | None, quiet: bool, force: bool) -> None:
+def design(config_path: Path, run_dir: Path | None, quiet: bool, force: bool, wait: bool) -> None:
     """Time-varying LQR and Kalman gains on the ROM -> gains.h5."""
-    _stage("design", config_path, run_dir, quiet, force)
+    _stage("design", config_path, run_dir, quiet, force, wait)
 
 
 @cli.command()
@@ -157,11 +167,12 @@ def design(config_path: Path, run_dir: Path | None, quiet: bool, force: bool) ->
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Override evaluate.seed.")
 @_quiet_option
 @_force_option
+@_wait_option
 @_guard
 def evaluate(config_path: Path, run_dir: Path | None, runs: int | None, seed: int | None, quiet: bool,
-             force: bool) -> None:
+             force: bool, wait: bool) -> None:
     """Monte Carlo closed-loop runs on the true simulator -> evaluation.h5, summary.json, report.md."""
-    _stage("evaluate", config_path, run_dir, quiet, force, **{"evaluate.runs": runs, "evaluate.seed": seed})
+    _stage("evaluate", config_path, run_dir, quiet, force, wait, **{"evaluate.runs": runs, "evaluate.seed": seed})
 
 
 @cli.command()
@@ -171,13 +182,17 @@ def evaluate(config_path: Path, run_dir: Path | None, runs: int | None, seed: in
 @click.option("--force", is_flag=True, help="Rerun every stage (from --from on), fresh or not.")
 @click.option("--from", "start", type=click.Choice([s.name for s in STAGES]), default=None,
               help="Rerun this stage and those after it (the ones before must be fresh, unless --force).")
+@_wait_option
 @_guard
-def run(config_path: Path, run_dir: Path | None, quiet: bool, force: bool, start: str | None) -> None:
+def run(config_path: Path, run_dir: Path | None, quiet: bool, force: bool, start: str | None, wait: bool) -> None:
     """Run every stage in order, skipping those whose artifact is fresh."""
+    from .rundir import waiting
     from .stages.pipeline import run_pipeline
 
     cfg, run_dir = _load(config_path, run_dir)
-    for step in run_pipeline(cfg, run_dir, progress=_progress(quiet), force=force, start=start):
+    with waiting(wait):
+        steps = run_pipeline(cfg, run_dir, progress=_progress(quiet), force=force, start=start)
+    for step in steps:
         click.echo(step.summary)
 
 
@@ -194,14 +209,17 @@ def inspect(artifact: Path, config_yaml: bool) -> None:
 
 @cli.command()
 @click.argument("run_dir", type=click.Path(path_type=Path))
+@_wait_option
 @_guard
-def report(run_dir: Path) -> None:
+def report(run_dir: Path, wait: bool) -> None:
     """Redraw figures/ and report.md of a run directory from its artifacts."""
     from .report.render import render_report
+    from .rundir import waiting
 
     if not run_dir.is_dir():
         raise ArtifactError(f"{run_dir}: not a run directory")
-    paths = render_report(run_dir)
+    with waiting(wait):
+        paths = render_report(run_dir)
     click.echo(f"report: {len(paths) - 1} figures and {paths[-1]}")
 
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "MODEL_SOURCES"]
+__all__ = ["SCHEMA_VERSION", "Dataset", "Attribute", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors",
+           "MODEL_SOURCES", "EVALUATION_DATASETS", "EVALUATION_GROUP"]
 
 SCHEMA_VERSION = 1
 
@@ -30,6 +31,15 @@ class Dataset:
 
 
 @dataclass(frozen=True)
+class Attribute:
+    """A root attribute read by soc: its type (``number``, ``int``, ``bool``, ``str``, ``json``)
+    and whether every artifact of the kind must have it (the others are checked when present)."""
+
+    type: str
+    required: bool = False
+
+
+@dataclass(frozen=True)
 class StageFacts:
     """One stage of the pipeline.
 
@@ -40,6 +50,7 @@ class StageFacts:
     sections : config sections whose hash makes its artifact fresh or stale
     upstream : artifact kinds it reads (their file hashes are recorded in its artifact)
     datasets : required datasets, validated on every read
+    attributes : root attributes soc reads, type-checked on every read (the required ones must be there)
     """
 
     name: str
@@ -47,6 +58,7 @@ class StageFacts:
     sections: tuple[str, ...]
     upstream: tuple[str, ...]
     datasets: Mapping[str, Dataset] = field(default_factory=dict)
+    attributes: Mapping[str, Attribute] = field(default_factory=dict)
 
     @property
     def filename(self) -> str:
@@ -73,6 +85,9 @@ STAGES: tuple[StageFacts, ...] = (
             "cost_history": Dataset("iteration", ("I",)),
             "steps_history": Dataset("iteration", ("I",)),
         },
+        {"cost": Attribute("number", True), "iterations": Attribute("int"), "converged": Attribute("bool"),
+         "method": Attribute("str"), "message": Attribute("str"), "model_steps": Attribute("int"),
+         "wall_time_s": Attribute("number"), "dt": Attribute("number"), "cost_resolved": Attribute("json")},
     ),
     StageFacts(
         "identify", "rom", ("model", "horizon", "identify"), ("nominal",),
@@ -84,6 +99,10 @@ STAGES: tuple[StageFacts, ...] = (
             "order": Dataset("time", ("N1",)),
             "singular_values": Dataset("time,index", ("N1", "s")),
         },
+        {"markov_rel_error": Attribute("number", True), "p": Attribute("int"), "q": Attribute("int"),
+         "impulse": Attribute("number"), "rank_tol": Attribute("number"), "roundoff_floor": Attribute("number"),
+         "model_steps": Attribute("int"), "wall_time_s": Attribute("number"), "max_lag": Attribute("int"),
+         "difference": Attribute("str")},
     ),
     StageFacts(
         "design", "gains", ("noise", "design"), ("rom",),
@@ -93,10 +112,29 @@ STAGES: tuple[StageFacts, ...] = (
             "S": Dataset("time,rom,rom", ("N1", "r", "r")),
             "P": Dataset("time,rom,rom", ("N1", "r", "r")),
         },
+        {"wall_time_s": Attribute("number"), "rom_order": Attribute("int")},
     ),
     # Evaluation groups are named after the controllers: checked by the evaluate stage.
-    StageFacts("evaluate", "evaluation", ("noise", "cost", "design", "evaluate"), ("nominal", "rom", "gains")),
+    StageFacts("evaluate", "evaluation", ("noise", "cost", "design", "evaluate"), ("nominal", "rom", "gains"), {},
+               {"runs": Attribute("int", True), "controllers": Attribute("json"), "controller_labels": Attribute("json"),
+                "summary_json": Attribute("json"), "band": Attribute("number"), "hold_start": Attribute("number"),
+                "dt": Attribute("number"), "model_steps": Attribute("int"), "wall_time_s": Attribute("number"),
+                "grid_shape": Attribute("json"), "input_names": Attribute("json"), "output_names": Attribute("json")}),
 )
+
+# evaluation.h5's datasets beside the controllers' groups, and those of each group (named after
+# its controller): each optional, checked when present like the required datasets above.
+EVALUATION_DATASETS: Mapping[str, Dataset] = {
+    "time": Dataset("time", ("N1",)),
+    "target": Dataset("state", ("n_x",)),
+}
+EVALUATION_GROUP: Mapping[str, Dataset] = {
+    **{name: Dataset("time,state", ("N1", "n_x"))
+       for name in ("state_mean", "state_std", "error_mean", "error_std", "first_run_error")},
+    **{name: Dataset("time,input", ("N", "n_u")) for name in ("control_mean", "control_std", "saturated")},
+    "cost": Dataset("run", ("runs",)),
+    "in_band": Dataset("run", ("runs",)),
+}
 
 STAGE: Mapping[str, StageFacts] = {s.name: s for s in STAGES}
 BY_KIND: Mapping[str, StageFacts] = {s.kind: s for s in STAGES}

@@ -82,7 +82,7 @@ def test_arrays_are_stored_as_float64_and_groups_round_trip(tmp_path):
     x = np.arange(12, dtype=np.float32).reshape(4, 3)
     datasets = {"closed_loop": {"state_mean": (x, "time,state"),
                                 "in_band": (np.array([True, False]), "run")}}
-    write_artifact(path, "evaluation", datasets, {}, Provenance("a: 1\n", "0" * 64, None, {}))
+    write_artifact(path, "evaluation", datasets, {"runs": 2}, Provenance("a: 1\n", "0" * 64, None, {}))
     art = read_artifact(path, "evaluation")
     group = art["closed_loop"]
     assert group["state_mean"].dtype == np.float64
@@ -144,7 +144,7 @@ def test_failed_rename_of_text_keeps_old_text(tmp_path, monkeypatch):
         raise OSError("rename failed")
 
     monkeypatch.setattr(os, "replace", broken_replace)
-    with pytest.raises(OSError):
+    with pytest.raises(ArtifactError, match=r"summary\.json: cannot be written \(rename failed\); nothing was replaced"):
         write_text_atomic(path, '{"a": 2}')
     assert path.read_text() == '{"a": 1}' and _temporaries(tmp_path) == []
     monkeypatch.undo()
@@ -160,13 +160,15 @@ _CHILD = textwrap.dedent(
     from soc_cli.artifacts import Provenance, write_artifact
 
     class Slow(Mapping):
-        # 40 datasets of 2 MB, a pause before each: the write takes about 2 s
+        # 40 datasets of 2 MB, a pause before each: the build takes about 2 s
         names = [f"D{i}" for i in range(40)] + ["L", "K", "S", "P"]
         def __iter__(self):
             return iter(self.names)
         def __len__(self):
             return len(self.names)
         def __getitem__(self, name):
+            if name == "D20":
+                open(sys.argv[2], "w").close()
             time.sleep(0.05)
             return np.full((1000, 256), 1.0), "time,index"
 
@@ -176,42 +178,60 @@ _CHILD = textwrap.dedent(
 )
 
 
-def test_sigkill_mid_write_leaves_the_old_file_and_a_removable_temporary(tmp_path):
+def test_sigkill_mid_build_leaves_the_old_file_and_nothing_else(tmp_path):
+    """An artifact is built in memory: a writer killed while building leaves no temporary at all."""
     path = _write_gains(tmp_path / "gains.h5")
     old = path.read_bytes()
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(path)])
-    tmp = tmp_path / f".gains.h5.tmp.{proc.pid}"
+    marker = tmp_path / "halfway"
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(path), str(marker)])
     try:
         deadline = time.monotonic() + 30
-        while not (tmp.exists() and tmp.stat().st_size > 4 << 20):
+        while not marker.exists():
             assert proc.poll() is None, "the writer ended before it could be killed"
-            assert time.monotonic() < deadline, "the writer never started writing"
+            assert time.monotonic() < deadline, "the writer never started building"
             time.sleep(0.01)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
-        proc.wait()  # reaped: its pid no longer exists
+        proc.wait()
     assert proc.returncode == -signal.SIGKILL
     assert path.read_bytes() == old
     assert read_artifact(path, "gains").attrs["marker"] == "old"
-    assert tmp.exists()
-    (tmp_path / "notes.txt").write_text("not a temporary")
-    removed = clean_temporaries(tmp_path)
-    assert removed == [tmp] and not tmp.exists()
-    assert path.read_bytes() == old and (tmp_path / "notes.txt").exists()
+    assert _temporaries(tmp_path) == []
 
 
-def test_clean_temporaries_keeps_those_of_live_writers(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
-    try:
-        live = tmp_path / f".gains.h5.tmp.{proc.pid}"
-        live.write_bytes(b"in progress")
-        assert clean_temporaries(tmp_path) == []
-        assert live.exists()
-    finally:
-        proc.kill()
-        proc.wait()
-    assert clean_temporaries(tmp_path) == [live]
+def test_clean_temporaries_removes_every_temporary_and_nothing_else(tmp_path):
+    """Called only under the writer lock, so every temporary is a dead writer's (whatever pid or
+    namespace made it); other files stay."""
+    path = _write_gains(tmp_path / "gains.h5")
+    leftovers = [tmp_path / ".gains.h5.tmp.1", tmp_path / ".nominal.h5.tmp.k3j_x9"]
+    for p in leftovers:
+        p.write_bytes(b"half")
+    (tmp_path / "notes.tmp.txt").write_text("not ours")   # not hidden: not a soc temporary
+    assert clean_temporaries(tmp_path) == leftovers
+    assert _temporaries(tmp_path) == [tmp_path / "notes.tmp.txt"]
+    assert read_artifact(path, "gains").attrs["marker"] == "old"
     assert clean_temporaries(tmp_path / "missing") == []
+
+
+def test_temporaries_cannot_collide(tmp_path, monkeypatch):
+    """Two writers that see the same pid (two PID namespaces) still get distinct temporaries:
+    the name is random and the file made with O_EXCL."""
+    import tempfile
+
+    names = []
+    real = tempfile.mkstemp
+
+    def spy(*args, **kwargs):
+        fd, name = real(*args, **kwargs)
+        names.append(name)
+        return fd, name
+
+    monkeypatch.setattr(tempfile, "mkstemp", spy)
+    monkeypatch.setattr(os, "getpid", lambda: 1)
+    for seed in range(3):
+        _write_gains(tmp_path / "gains.h5", seed=seed)
+    assert len(set(names)) == 3 and all(".gains.h5.tmp." in n for n in names)
+    assert _temporaries(tmp_path) == []
 
 
 def test_completed_write_replaces_the_old_file(tmp_path):

@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 
 from ..artifacts import write_bytes_atomic
 
-__all__ = ["DPI", "new_figure", "save_png", "stride"]
+__all__ = ["DPI", "new_figure", "save_png", "png_bytes", "stride"]
 
 DPI = 110
 
@@ -28,11 +28,16 @@ def new_figure(width: float, height: float, ncols: int = 1, **kw: Any) -> tuple[
     return fig, fig.subplots(1, ncols, **kw)
 
 
-def save_png(fig: Figure, path: Path) -> Path:
-    """Write ``fig`` as a PNG at ``path`` atomically."""
+def png_bytes(fig: Figure) -> bytes:
+    """``fig`` as PNG bytes."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)
-    return write_bytes_atomic(path, buffer.getvalue())
+    return buffer.getvalue()
+
+
+def save_png(fig: Figure, path: Path) -> Path:
+    """Write ``fig`` as a PNG at ``path`` atomically."""
+    return write_bytes_atomic(path, png_bytes(fig))
 
 
 def stride(n: int, limit: int) -> int:

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from ..artifacts import LazyArray, load_artifact
+from ..rundir import reading
 
 # Datasets above this stay on disk (a 10^6-state run: state-sized datasets of ~0.5 GB each).
 LAZY_BYTES = 256 * 2**20
@@ -134,7 +135,8 @@ def describe(path: str | Path, show_config: bool = True) -> str:
         Not found, not HDF5, not a soc artifact, or damaged.
     """
     path = Path(path)
-    art = load_artifact(path, lazy_bytes=LAZY_BYTES)
+    with reading(path.parent):    # never a file of a half-published set
+        art = load_artifact(path, lazy_bytes=LAZY_BYTES)
     a = art.attrs
     lines = [
         f"{path}: {a.get('schema')}",

@@ -89,6 +89,40 @@ def _grid_shape(value: Any) -> tuple[int, ...]:
         return ()
 
 
+_YAML_MAX_CHARS = 1 << 20
+_YAML_MAX_DEPTH = 64
+
+
+def _bounded_yaml(text: str) -> Any:
+    """``yaml.safe_load`` within the limits a config gets: bounded size and nesting, no aliases
+    (a YAML bomb expands through them). Stands in for ``soc_cli.config.load_yaml_text`` until
+    that lands (then this function goes and :func:`_config_yaml` calls it)."""
+    if len(text) > _YAML_MAX_CHARS:
+        raise ValueError(f"longer than {_YAML_MAX_CHARS} characters")
+    depth = 0
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.AliasEvent):
+            raise ValueError("it uses aliases")
+        if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            depth += 1
+            if depth > _YAML_MAX_DEPTH:
+                raise ValueError(f"nested deeper than {_YAML_MAX_DEPTH}")
+        elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+    return yaml.safe_load(text)
+
+
+def _config_yaml(text: Any) -> dict[str, Any]:
+    """The resolved config an artifact carries (``config_yaml``), or {} when it is not a readable one."""
+    if not isinstance(text, str):
+        return {}
+    try:
+        config = _bounded_yaml(text)
+    except (yaml.YAMLError, ValueError, RecursionError):
+        return {}
+    return config if isinstance(config, dict) else {}
+
+
 def _text(value: Any, default: str) -> str:
     return value if isinstance(value, str) and value else default
 
@@ -226,10 +260,7 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
     rerun = f"rerun `{BY_KIND['evaluation'].command}`"
     if not isinstance(summary.get("controllers"), dict):
         raise ArtifactError(f"{run_dir / 'summary.json'}: has no 'controllers' mapping; {rerun}")
-    try:
-        config = yaml.safe_load(a.get("config_yaml", "")) or {}
-    except yaml.YAMLError:
-        config = {}
+    config = _config_yaml(a.get("config_yaml", ""))
     groups = [name for name, value in ev.data.items() if isinstance(value, dict)]
     listed = _json_list(a.get("controllers")) or groups
     controllers = [c for c in listed if c in groups and c in summary["controllers"]]
@@ -274,25 +305,41 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
     )
 
 
+def check_chain(run_dir: Path, arts: Mapping[str, Artifact]) -> None:
+    """Every artifact was made from the upstream files beside it (the hashes it recorded are
+    those of the files read now), as the stages check: a report never mixes runs."""
+    for s in STAGES:
+        art = arts[s.kind]
+        for name, sha in art.upstream.items():
+            upstream = next((a for a in arts.values() if a.path.name == name), None)
+            found = upstream.sha256 if upstream is not None and upstream.sha256 else None
+            if found is not None and found != sha:
+                raise ArtifactError(f"{art.path}: made from another {name} than the one in {run_dir}; rerun "
+                                    f"`{s.command}` and what follows it (or `soc run`)")
+
+
 def load_run(run_dir: Path) -> Run:
-    """Read the four artifacts and summary.json of ``run_dir`` (summary.json falls back to the
-    copy evaluation.h5 carries).
+    """Read the four artifacts of ``run_dir``, check that each was made from the others, and take
+    the summary evaluation.h5 carries (summary.json is its copy: the fallback for an
+    evaluation.h5 without one).
 
     Raises
     ------
     ArtifactError
-        A file is missing, corrupt or of the wrong kind.
+        A file is missing, corrupt, of the wrong kind, or made from another upstream file.
     """
     # State-sized datasets stay on disk (the figures read a few rows or columns of them).
     arts = {s.kind: read_artifact(run_dir / s.filename, s.kind, lazy_bytes=LAZY_BYTES) for s in STAGES}
+    check_chain(run_dir, arts)
     path = run_dir / "summary.json"
-    if path.is_file():
+    carried = arts["evaluation"].attrs.get("summary_json")
+    if isinstance(carried, str):
+        summary = json.loads(carried)
+    elif path.is_file():
         try:
             summary = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise ArtifactError(f"{path}: not valid JSON ({err}); rerun `{BY_KIND['evaluation'].command}`") from None
-    elif isinstance(arts["evaluation"].attrs.get("summary_json"), str):
-        summary = json.loads(arts["evaluation"].attrs["summary_json"])
     else:
         raise ArtifactError(f"{path}: not found; run `{BY_KIND['evaluation'].command}` first")
     return build_run(run_dir, arts, summary if isinstance(summary, dict) else {})

@@ -20,8 +20,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
-from ..artifacts import clean_temporaries, write_text_atomic
-from .canvas import save_png
+from ..rundir import Publication, recover, writer_lock
+from .canvas import png_bytes
 from .fig_evaluate import ERROR_FRACTIONS, error_at, error_state, in_band_fraction, mean_vs_nominal
 from .fig_fields import field_mean, field_nominal, field_std
 from .fig_identify import hankel_singular_values, markov_comparison
@@ -29,7 +29,7 @@ from .fig_nominal import nominal_belief, nominal_control
 from .load import Run, load_run
 from .markdown import markdown
 
-__all__ = ["render_report", "FIGURES", "error_state"]
+__all__ = ["render_report", "render_files", "FIGURES", "REPORT_FILES", "error_state"]
 
 # figures/<name>.png -> its builder: Run -> (Figure, caption), or None when the run lacks what
 # the figure shows (a 1-D model has no field maps, a 2-D one no profile along a line). The
@@ -49,6 +49,29 @@ FIGURES: dict[str, Callable[[Run], Any]] = {
 }
 
 
+# The files of a report: members of evaluate's set in the run directory (soc_cli.rundir).
+REPORT_FILES: tuple[str, ...] = ("report.md", *(f"figures/{name}.png" for name in FIGURES))
+
+
+def render_files(run: Run, progress=None) -> dict[str, bytes]:
+    """``figures/*.png`` and ``report.md`` of ``run``, as bytes by their path in the run
+    directory (figures first, report.md last). A figure that the run cannot show (e.g. no
+    controller to compare) is left out."""
+    files: dict[str, bytes] = {}
+    captions: dict[str, str] = {}
+    for name, build in FIGURES.items():
+        made = build(run)
+        if made is None:
+            continue
+        fig, caption = made
+        files[f"figures/{name}.png"] = png_bytes(fig)
+        captions[name] = caption
+    files["report.md"] = markdown(run, captions).encode()
+    if progress is not None:
+        progress.note(f"report: {len(captions)} figures -> {run.run_dir / 'figures'}, {run.run_dir / 'report.md'}")
+    return files
+
+
 def render_report(run_dir: str | Path, progress=None) -> list[Path]:
     """Write ``figures/*.png`` and ``report.md`` of a finished run.
 
@@ -62,30 +85,29 @@ def render_report(run_dir: str | Path, progress=None) -> list[Path]:
     -------
     list of Path
         The files written, figures first and report.md last. A figure that the run cannot show
-        (e.g. no controller to compare) is left out, and an old copy of it removed.
+        (e.g. no controller to compare) is left out, and an old copy of it removed. They are
+        published as members of evaluate's set (with the run directory's writer lock held).
 
     Raises
     ------
     ArtifactError
-        An input file is missing, corrupt or of the wrong kind.
+        An input file is missing, corrupt, of the wrong kind, or not made from the others.
     """
     run_dir = Path(run_dir)
-    run = load_run(run_dir)
-    fig_dir = run_dir / "figures"
-    fig_dir.mkdir(exist_ok=True)
-    clean_temporaries(fig_dir)
-    written: list[Path] = []
-    captions: dict[str, str] = {}
-    for name, build in FIGURES.items():
-        path = fig_dir / f"{name}.png"
-        made = build(run)
-        if made is None:
-            path.unlink(missing_ok=True)
-            continue
-        fig, caption = made
-        written.append(save_png(fig, path))
-        captions[name] = caption
-    written.append(write_text_atomic(run_dir / "report.md", markdown(run, captions)))
-    if progress is not None:
-        progress.note(f"report: {len(captions)} figures -> {fig_dir}, {written[-1]}")
-    return written
+    note = progress.note if progress is not None else None
+    with writer_lock(run_dir, note=note):
+        for line in recover(run_dir):
+            if note is not None:
+                note(line)
+        run = load_run(run_dir)
+        files = render_files(run, progress)
+        publication = Publication(run_dir, "evaluate", keep=("evaluation.h5", "summary.json"),
+                                  candidates=REPORT_FILES)
+        try:
+            for rel, data in files.items():
+                publication.add(rel, data)
+            publication.publish()
+        except BaseException:
+            publication.discard()
+            raise
+    return [run_dir / rel for rel in files]

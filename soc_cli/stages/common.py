@@ -11,8 +11,12 @@ A stage runs in this order (:func:`run_stage`), so that each mistake is reported
    against the files it was made from (:func:`check_chain`); the first stale one is named with
    the command that refreshes it (``--force`` goes on with a warning instead);
 4. the stage computes — its independent rollouts on the config's executor
-   (:mod:`soc_cli.executors`), opened here and closed when the stage ends — and writes its
-   artifact atomically.
+   (:mod:`soc_cli.executors`), opened here and closed when the stage ends — and returns its
+   outputs (:class:`StageOutput`: datasets, attributes and, for evaluate, the rest of its set);
+   :func:`run_stage` writes them, with their provenance, as one set (:mod:`soc_cli.rundir`).
+
+From step 2 on the stage holds the run directory's writer lock: no other soc writes there while
+it checks, reads and publishes, and what dead writers left is repaired first.
 """
 
 from __future__ import annotations
@@ -29,16 +33,19 @@ import numpy as np
 import yaml
 from threadpoolctl import threadpool_limits
 
-from ..artifacts import Artifact, Header, Provenance, clean_temporaries, file_sha256, read_artifact, read_header
+from ..artifacts import (Artifact, Header, Provenance, build_artifact, file_sha256, newer_schema, read_artifact,
+                         read_header, verify_artifact)
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor, blas_thread_count, check_executor, open_executor
 from ..facts import BY_KIND, STAGE, STAGES, StageFacts, ancestors
 from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
+from ..rundir import MANIFEST, Publication, check_target, published, recover, writer_lock
+from .model_code import code_staleness, model_code
 from .problem import Problem, build_problem
 
-__all__ = ["StageResult", "StageContext", "run_stage", "check_chain", "staleness", "overrides_text", "expect_shapes",
+__all__ = ["StageResult", "StageOutput", "StageContext", "run_stage", "provenance_staleness", "set_staleness", "check_chain", "staleness", "overrides_text", "expect_shapes",
            "batch_limit", "naming", "run_directory", "stage_executor"]
 
 # Memory budget of one batched model call when a stage's batch_size is not set.
@@ -59,6 +66,32 @@ class StageResult:
     path: Path
     summary: str
     seconds: float
+
+
+@dataclass(frozen=True)
+class StageOutput:
+    """What a stage's compute returns: its artifact's datasets and attributes (and for evaluate
+    the rest of its set); :func:`run_stage` writes them with their provenance.
+
+    Attributes
+    ----------
+    datasets : mapping name -> ``(array, dims)`` or name -> mapping (a group)
+    attrs : the artifact's own root attributes
+    summary : the paragraph ``soc`` prints on stdout
+    seed : the seed recorded (None: the chain's)
+    files : more members of the set, relative path -> bytes (evaluate: ``summary.json``)
+    render : files drawn from the staged artifact (its path) -> relative path -> bytes
+        (evaluate: ``report.md`` and ``figures/*.png``), or None
+    candidates : files an older version of the set may have had (removed when this one has not)
+    """
+
+    datasets: Any
+    attrs: Any
+    summary: str
+    seed: int | None = None
+    files: Any = field(default_factory=dict)
+    render: Callable[[Path], Any] | None = None
+    candidates: tuple[str, ...] = ()
 
 
 def _memory_bytes() -> int | None:
@@ -107,12 +140,17 @@ def naming(keys: dict[str, str], what: str = "") -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def run_directory(run_dir: str | Path, create: bool) -> Iterator[Path]:
-    """The run directory, checked; created only when ``create`` (and removed again, with any
+def run_directory(run_dir: str | Path, create: bool, progress: Progress = QUIET) -> Iterator[Path]:
+    """The run directory, checked and locked for writing (:func:`soc_cli.rundir.writer_lock`),
+    what dead writers left repaired; created only when ``create`` (and removed again, with any
     parent it created, if the stage fails before leaving a file in it)."""
     run_dir = Path(run_dir)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ConfigError(f"--run-dir {run_dir}: exists and is not a directory")
+    for parent in [run_dir, *run_dir.parents]:
+        if parent.exists() and not parent.is_dir():
+            what = "exists and is not a directory" if parent == run_dir else f"{parent} is a file, not a directory"
+            raise ConfigError(f"--run-dir {run_dir}: {what}")
+        if parent.exists():
+            break
     made: list[Path] = []
     if not run_dir.exists():
         if not create:
@@ -120,15 +158,17 @@ def run_directory(run_dir: str | Path, create: bool) -> Iterator[Path]:
                                 f"with this --run-dir first (or `soc run`)")
         missing = [p for p in [run_dir, *run_dir.parents] if not p.exists()]
         try:
-            run_dir.mkdir(parents=True)
+            run_dir.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise ConfigError(f"--run-dir {run_dir}: cannot be created ({err.strerror})") from None
         made = missing  # innermost first
     if not os.access(run_dir, os.W_OK | os.X_OK):
         raise ConfigError(f"--run-dir {run_dir}: is not writable")
-    clean_temporaries(run_dir)
     try:
-        yield run_dir
+        with writer_lock(run_dir, note=progress.note):
+            for note in recover(run_dir):
+                progress.note(note)
+            yield run_dir
     except BaseException:
         for directory in made:
             try:
@@ -192,20 +232,67 @@ def _refresh_hint(stale: StageFacts, stage: str) -> str:
     return hint + " (or `soc run`)"
 
 
+def provenance_staleness(run_dir: Path, header: Header, code: dict[str, str] | None,
+                         hashes: dict[Path, str] | None = None) -> str | None:
+    """Why an artifact is stale beyond its config and upstream files, or None: the model's code
+    changed (``code``, :func:`~.model_code.model_code`; None skips the check), or the file is
+    not the one soc published here (``manifest.json``). A file whose datasets are damaged is
+    an ArtifactError naming the dataset (never a mere staleness that ``--force`` accepts)."""
+    hashes = {} if hashes is None else hashes
+    if code is not None:
+        why = code_staleness(header.model_code, code)
+        if why is not None:
+            return why
+    name = header.path.name
+    expected = published(run_dir).get(name)
+    if expected is None or _sha(header.path, hashes) == expected:
+        return None
+    verify_artifact(header.path, header.kind)
+    return (f"it is not the {name} soc published here (its sha256 differs from the one {MANIFEST} records): "
+            "another program changed or replaced it")
+
+
+def set_staleness(run_dir: Path, stage: str) -> str | None:
+    """Why the rest of a stage's published set (evaluate: ``summary.json``) no longer goes with
+    its artifact, or None. Figures and report.md are not checked (``soc report`` redraws them)."""
+    members = published(run_dir)
+    artifact = STAGE[stage].filename
+    for rel, sha in members.items():
+        if rel == artifact or not rel.endswith(".json") or "/" in rel or rel == MANIFEST:
+            continue
+        if not _belongs(rel, stage):
+            continue
+        path = run_dir / rel
+        if not path.is_file():
+            return f"{rel}, published with it, is missing"
+        if file_sha256(path) != sha:
+            return f"{rel} is not the one published with it (changed since)"
+    return None
+
+
+_SET_FILES = {"evaluate": ("summary.json", "report.md", "figures/")}
+
+
+def _belongs(rel: str, stage: str) -> bool:
+    return any(rel == f or (f.endswith("/") and rel.startswith(f)) for f in _SET_FILES.get(stage, ()))
+
+
 def check_chain(cfg: Config, run_dir: Path, stage: str, force: bool = False, progress: Progress = QUIET,
-                hashes: dict[Path, str] | None = None) -> tuple[dict[str, Header], list[str]]:
+                hashes: dict[Path, str] | None = None,
+                code: dict[str, str] | None = None) -> tuple[dict[str, Header], list[str]]:
     """Check every artifact ``stage`` depends on, transitively, furthest upstream first.
 
     Returns the headers by kind and the staleness messages that ``force`` accepted. Without
     ``force`` the first stale artifact is an ArtifactError naming it and the command that
-    refreshes it. Missing or damaged artifacts are refused even with ``force``.
+    refreshes it. Missing or damaged artifacts are refused even with ``force``. ``code``: the
+    model's code now (:func:`~.model_code.model_code`), checked against each artifact's.
     """
     headers: dict[str, Header] = {}
     forced: list[str] = []
     hashes = {} if hashes is None else hashes   # the files' hashes, for the caller to reuse
     for facts in ancestors(stage):
         header = read_header(run_dir / facts.filename, facts.kind)
-        why = staleness(cfg, run_dir, header, hashes)
+        why = staleness(cfg, run_dir, header, hashes) or provenance_staleness(run_dir, header, code, hashes)
         if why is not None:
             message = f"{header.path}: stale — {why}"
             if not force:
@@ -242,6 +329,7 @@ class StageContext:
     t0: float
     hashes: dict[Path, str] = field(default_factory=dict)   # upstream files hashed by check_chain
     executor: Executor | None = None   # where the stage's independent rollouts run (run_stage: always one)
+    code: dict[str, str] | None = None  # the model's code (file -> sha256), recorded in the provenance
     _read: dict[str, Artifact] = field(default_factory=dict)
 
     @property
@@ -250,10 +338,21 @@ class StageContext:
         return self.run_dir / STAGE[self.stage].filename
 
     def read(self, kind: str) -> Artifact:
-        """An upstream artifact, read and validated (once)."""
+        """An upstream artifact, read and validated (once); its hash is that of the bytes read."""
         if kind not in self._read:
             self._read[kind] = read_artifact(self.run_dir / BY_KIND[kind].filename, kind)
         return self._read[kind]
+
+    def _upstream_sha(self, kind: str) -> str:
+        path = self.run_dir / BY_KIND[kind].filename
+        checked = _sha(path, self.hashes)
+        art = self._read.get(kind)
+        if art is None:
+            return checked
+        if art.sha256 != checked:
+            raise ArtifactError(f"{path}: changed while soc {self.stage} ran (the file checked is not the one read: "
+                                f"another program replaced it); rerun `soc {self.stage}`")
+        return art.sha256
 
     def provenance(self, seed: int | None) -> Provenance:
         """Provenance of this stage's artifact; ``seed`` None = the seed of the chain above."""
@@ -264,11 +363,11 @@ class StageContext:
             config_yaml=self.cfg.to_yaml(),
             config_sha256=section_hash(self.cfg, self.stage),
             seed=seed,
-            upstream_sha256={BY_KIND[k].filename: _sha(self.run_dir / BY_KIND[k].filename, self.hashes)
-                             for k in direct},
+            upstream_sha256={BY_KIND[k].filename: self._upstream_sha(k) for k in direct},
             overrides=self.cfg.overrides,
             forced=tuple(self.forced),
             environment=environment(),
+            model_sha256=self.code,
         )
 
     def seconds(self) -> float:
@@ -308,7 +407,7 @@ def environment() -> dict[str, str]:
 
 
 Check = Callable[[Config, Problem], None]
-Compute = Callable[[StageContext], StageResult]
+Compute = Callable[[StageContext], StageOutput]
 
 
 def prepare(cfg: Config, checks: list[Check]) -> Problem:
@@ -343,10 +442,45 @@ def _executor_for(cfg: Config, problem: Problem, given: Executor | None) -> Iter
         yield executor
 
 
+def _check_outputs(run_dir: Path, stage: str, force: bool) -> None:
+    """Before any work: the stage's outputs can be written there, and its artifact is not one of
+    a newer schema (which this soc would destroy) unless ``force``."""
+    facts = STAGE[stage]
+    path = run_dir / facts.filename
+    check_target(path, run_dir)
+    for rel in _SET_FILES.get(stage, ()):
+        check_target(run_dir / (rel + "x" if rel.endswith("/") else rel), run_dir)
+    newer = newer_schema(path, facts.kind)
+    if newer is not None and not force:
+        raise ArtifactError(f"{path}: made by a newer soc (schema {newer!r}; this soc writes {facts.schema!r}); "
+                            f"use that soc, or pass --force to overwrite it")
+
+
+def _publish(ctx: StageContext, output: StageOutput) -> Path:
+    """Write the stage's set: its artifact with provenance, then the rest, published together."""
+    facts = STAGE[ctx.stage]
+    publication = Publication(ctx.run_dir, ctx.stage, candidates=tuple(output.candidates))
+    try:
+        data = build_artifact(facts.kind, output.datasets, output.attrs, ctx.provenance(output.seed))
+        staged = publication.add(facts.filename, data)
+        for rel, blob in dict(output.files).items():
+            publication.add(rel, blob)
+        if output.render is not None:
+            for rel, blob in dict(output.render(staged)).items():
+                publication.add(rel, blob)
+        gone = publication.publish()
+    except BaseException:
+        publication.discard()
+        raise
+    if gone:
+        ctx.progress.note(f"{ctx.stage}: removed {', '.join(gone)} of the previous set (this one has none)")
+    return ctx.path
+
+
 def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, force: bool,
               check: Check, compute: Compute, problem: Problem | None = None,
               executor: Executor | None = None) -> StageResult:
-    """Run one stage in the order of this module's docstring.
+    """Run one stage in the order of this module's docstring and publish its outputs.
 
     ``problem``: an already prepared problem (``soc run`` prepares it once for every stage);
     ``executor``: one shared by several stages (else the stage opens and closes its own).
@@ -354,14 +488,18 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
     t0 = time.perf_counter()
     if problem is None:
         problem = prepare(cfg, [check])
-    with run_directory(run_dir, create=not STAGE[stage].upstream) as run_dir, blas_threads():
+    with run_directory(run_dir, create=not STAGE[stage].upstream, progress=progress) as run_dir, blas_threads():
+        _check_outputs(run_dir, stage, force)
+        code = model_code(problem.model.spec, problem.model.base_dir)
         hashes: dict[Path, str] = {}
-        headers, forced = check_chain(cfg, run_dir, stage, force, progress, hashes)
+        headers, forced = check_chain(cfg, run_dir, stage, force, progress, hashes, code)
         with _executor_for(cfg, problem, executor) as ex:
             before = ex.counts()
-            result = compute(StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced,
-                                          t0, hashes, ex))
+            ctx = StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced, t0, hashes,
+                               ex, code)
+            output = compute(ctx)
             where = ex.describe(since=before)
             if where is not None:
                 progress.note(f"{stage}: {where}")
-            return result
+        path = _publish(ctx, output)
+        return StageResult(path, output.summary, ctx.seconds())

@@ -6,13 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
 from ..progress import QUIET, Progress
-from .common import StageContext, StageResult, expect_shapes, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, expect_shapes, naming, run_stage
 from .problem import Problem
 
 __all__ = ["run_design", "run", "check", "state_weights"]
@@ -57,7 +56,7 @@ def state_weights(C: np.ndarray, Q_y: np.ndarray, Q_f: np.ndarray, w: np.ndarray
     return Q
 
 
-def _compute(ctx: StageContext) -> StageResult:
+def _compute(ctx: StageContext) -> StageOutput:
     problem = ctx.problem
     rom = ctx.read("rom")
     A, B, C = (np.asarray(rom[k], float) for k in ("A", "B", "C"))
@@ -85,13 +84,12 @@ def _compute(ctx: StageContext) -> StageResult:
     }
     attrs = {"wall_time_s": float(seconds), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
              "performance_weight": C_z is not None}
-    path = write_artifact(ctx.path, "gains", datasets, attrs, ctx.provenance(None))
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"
     if C_z is not None:
         weights += f", the field weighed through {C_z.shape[1]} performance outputs"
     summary = (f"design: LQR and Kalman gains on the order-{r} ROM over {A.shape[0]} steps{weights}, "
-               f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {path}")
-    return StageResult(path, summary, seconds)
+               f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {ctx.path}")
+    return StageOutput(datasets, attrs, summary)
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,

@@ -10,14 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import write_artifact, write_text_atomic
+from ..artifacts import read_artifact
 from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
 from ..numerics.simulation.montecarlo import MonteCarloStats, simulate
 from ..progress import QUIET, Progress
-from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, batch_limit, expect_shapes, naming, run_stage
 from .problem import Problem
 
 __all__ = ["run_evaluate", "run", "check", "summary_dict"]
@@ -87,7 +87,7 @@ def check(cfg: Config, problem: Problem) -> None:
             )
 
 
-def _compute(ctx: StageContext) -> StageResult:
+def _compute(ctx: StageContext) -> StageOutput:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
     ev, cost = cfg.evaluate, problem.cost
     N = cfg.horizon.steps
@@ -180,20 +180,27 @@ def _compute(ctx: StageContext) -> StageResult:
         "model_label": model.label,
         "cost_resolved": json.dumps(problem.cost_settings),
     }
-    path = write_artifact(ctx.path, "evaluation", datasets, attrs, ctx.provenance(ev.seed))
-    write_text_atomic(ctx.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
-    if ev.figures:
-        from ..report.render import render_report
+    files = {"summary.json": (json.dumps(summary, indent=2) + "\n").encode()}
 
-        render_report(ctx.run_dir, progress=ctx.progress)
+    def render(staged: Path) -> dict[str, bytes]:
+        """report.md and figures/, drawn from the staged evaluation.h5 (published with it)."""
+        from ..report.load import LAZY_BYTES, build_run
+        from ..report.render import render_files
 
-    lines = [f"evaluate: {ev.runs} runs per controller, {wall:.1f} s -> {path}"]
+        arts = {"nominal": nominal, "rom": rom, "gains": gains,
+                "evaluation": read_artifact(staged, "evaluation", lazy_bytes=LAZY_BYTES)}
+        return render_files(build_run(ctx.run_dir, arts, summary), progress=ctx.progress)
+
+    lines = [f"evaluate: {ev.runs} runs per controller, {wall:.1f} s -> {ctx.path}"]
     for name, m in summary["controllers"].items():
         band = "n/a" if m["in_band_fraction"] is None else f"{m['in_band_fraction']:.1%}"
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
                      f"in band {band}, rms error {m['rms_error']:.3g}"
                      + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else ""))
-    return StageResult(path, "\n".join(lines), wall)
+    from ..report.render import REPORT_FILES
+
+    return StageOutput(datasets, attrs, "\n".join(lines), seed=ev.seed, files=files,
+                       render=render if ev.figures else None, candidates=REPORT_FILES)
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,

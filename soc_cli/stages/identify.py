@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
@@ -14,7 +13,7 @@ from ..numerics.identification.markov import impulse_experiments, performance_ex
 from ..numerics.identification.pod import SKETCH_KEY
 from ..numerics.identification.tvera import markov_rel_error, rom_markov, roundoff_floor, tvera, tvera_stacked
 from ..progress import QUIET, Progress
-from .common import StageContext, StageResult, batch_limit, expect_shapes, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, batch_limit, expect_shapes, naming, run_stage
 from .problem import Problem
 
 __all__ = ["run_identify", "run", "check", "resolve_max_lag"]
@@ -65,7 +64,7 @@ def check(cfg: Config, problem: Problem) -> None:
     batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
 
 
-def _compute(ctx: StageContext) -> StageResult:
+def _compute(ctx: StageContext) -> StageOutput:
     cfg, model = ctx.cfg, ctx.model
     ident = cfg.identify
     N = cfg.horizon.steps
@@ -133,7 +132,6 @@ def _compute(ctx: StageContext) -> StageResult:
         "max_lag": int(K - 1 if max_lag is None else max_lag), "max_lag_setting": str(ident.max_lag),
         **extra_attrs,
     }
-    path = write_artifact(ctx.path, "rom", datasets, attrs, ctx.provenance(None))
     how = f"auto, rank_tol {ident.rank_tol:g}" if ident.order == "auto" else f"cap {ident.order}"
     lags = "every lag" if max_lag is None else f"lags <= {max_lag}"
     if perf is not None:
@@ -141,9 +139,9 @@ def _compute(ctx: StageContext) -> StageResult:
                 f"z Markov error {extra_attrs['markov_z_rel_error']:.2e}")
     summary = (
         f"identify: {n_experiments} impulse experiments ({lags}, {exp.model_steps:,} model steps), "
-        f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
+        f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {ctx.path}"
     )
-    return StageResult(path, summary, seconds)
+    return StageOutput(datasets, attrs, summary)
 
 
 def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None):

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
@@ -17,7 +16,7 @@ from ..numerics.planning.belief import BeliefProblem, belief_state_cost
 from ..numerics.planning.optimize import (MEMORY_BUDGET, OBJECTIVES, OPTIMIZERS, KnotBasis, Settings, n_parameters,
                                  select_method)
 from ..progress import QUIET, Progress
-from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, batch_limit, naming, run_stage
 from .problem import Problem
 
 __all__ = ["run_optimize", "run", "check", "plan", "ensemble_noise"]
@@ -76,7 +75,7 @@ def ensemble_noise(cfg: Config, problem: Problem) -> enkf.EnsembleNoise:
                            problem.W_sqrt, problem.V_sqrt)
 
 
-def _compute(ctx: StageContext) -> StageResult:
+def _compute(ctx: StageContext) -> StageOutput:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
     opt, cost = cfg.optimize, problem.cost
     p = plan(cfg, problem)
@@ -134,13 +133,12 @@ def _compute(ctx: StageContext) -> StageResult:
         "dt": model.dt,
         "cost_resolved": json.dumps(problem.cost_settings),
     }
-    path = write_artifact(ctx.path, "nominal", datasets, attrs, ctx.provenance(opt.seed))
     summary = (
         f"optimize: {p.method}, {result.iterations} iterations "
         f"({'converged' if result.converged else result.message}), cost {result.cost_history[0]:.6g} -> "
-        f"{final.cost[0]:.6g}, {model_steps:,} model steps, {seconds:.1f} s -> {path}"
+        f"{final.cost[0]:.6g}, {model_steps:,} model steps, {seconds:.1f} s -> {ctx.path}"
     )
-    return StageResult(path, summary, seconds)
+    return StageOutput(datasets, attrs, summary, seed=opt.seed)
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,

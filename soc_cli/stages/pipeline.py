@@ -19,7 +19,9 @@ from ..config import Config
 from ..errors import ArtifactError, ConfigError
 from ..facts import STAGE, STAGES
 from ..progress import QUIET, Progress
-from .common import StageResult, check_chain, overrides_text, prepare, run_directory, stage_executor, staleness
+from .common import (StageResult, check_chain, overrides_text, prepare, provenance_staleness, run_directory,
+                     set_staleness, stage_executor, staleness)
+from .model_code import model_code
 from .problem import Problem
 
 __all__ = ["run_pipeline", "preflight", "stage_module", "freshness", "PipelineStep"]
@@ -38,8 +40,10 @@ def preflight(cfg: Config) -> Problem:
     return prepare(cfg, [stage_module(s.name).check for s in STAGES])
 
 
-def freshness(cfg: Config, run_dir: Path, name: str) -> tuple[bool, str]:
-    """Whether stage ``name``'s artifact is fresh, and why not (or, if fresh, how it was made)."""
+def freshness(cfg: Config, run_dir: Path, name: str, code: dict[str, str] | None = None) -> tuple[bool, str]:
+    """Whether stage ``name``'s artifact is fresh, and why not (or, if fresh, how it was made).
+
+    ``code``: the model's code (:func:`~.model_code.model_code`; None: taken from ``cfg``)."""
     facts = STAGE[name]
     path = run_dir / facts.filename
     if not path.exists():
@@ -48,7 +52,9 @@ def freshness(cfg: Config, run_dir: Path, name: str) -> tuple[bool, str]:
         header = read_header(path, facts.kind)
     except ArtifactError as err:
         return False, str(err)
-    why = staleness(cfg, run_dir, header)
+    if code is None:
+        code = model_code(cfg.model.model_dump(), cfg.base_dir)
+    why = staleness(cfg, run_dir, header) or provenance_staleness(run_dir, header, code) or set_staleness(run_dir, name)
     if why is not None:
         return False, why
     if header.overrides:
@@ -88,15 +94,16 @@ def run_pipeline(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, f
     problem = preflight(cfg)
     first = [s.name for s in STAGES].index(start) if start is not None else 0
     steps: list[PipelineStep] = []
-    with run_directory(run_dir, create=True) as run_dir, stage_executor(cfg, problem) as executor:
+    code = model_code(problem.model.spec, problem.model.base_dir)
+    with run_directory(run_dir, create=True, progress=progress) as run_dir, stage_executor(cfg, problem) as executor:
         if first:
             # The stages before --from are kept as they are: the first one run checks them.
-            check_chain(cfg, run_dir, start, force, progress)
+            check_chain(cfg, run_dir, start, force, progress, code=code)
             steps += [PipelineStep(s.name, None, "kept: before --from") for s in STAGES[:first]]
         rerun = force or start is not None
         for facts in STAGES[first:]:
             if not rerun:
-                fresh, note = freshness(cfg, run_dir, facts.name)
+                fresh, note = freshness(cfg, run_dir, facts.name, code)
                 if fresh:
                     steps.append(PipelineStep(facts.name, None, note))
                     continue
