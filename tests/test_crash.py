@@ -1,131 +1,143 @@
-"""A real stage killed (SIGKILL) while it writes its artifact never damages the artifact.
+"""A real soc killed (SIGKILL) at chosen points of a publication never leaves a mixed set.
 
-``python -m soc_cli optimize`` runs in a subprocess over a run directory that already holds a
-good ``nominal.h5``. A small wrapper makes the write slow (it patches, inside the child only,
-``h5py.File.flush`` or the final ``os.replace`` to sleep); the test waits for the writer's
-temporary ``.nominal.h5.tmp.<pid>`` to appear and kills the process. The real name must still
-hold the old artifact byte for byte, and the next stage must clean the leftover and succeed.
+``python -m soc_cli`` runs in a subprocess over a run directory that holds a complete run; the
+environment variable ``SOC_TEST_KILL_AT`` (checked at the publish points of
+:mod:`soc_cli.rundir`, inert otherwise) makes it kill itself there. Before the journal is
+written nothing of the new set is visible; after it, a reader refuses the half-published set
+and the next writer finishes it, so the set is always whole: evaluation.h5, summary.json,
+report.md and the figures of one evaluation.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
-import textwrap
-import time
 from pathlib import Path
 
 import pytest
-import yaml
 
-from soc_cli.artifacts import clean_temporaries, read_artifact
-from tests.clirun import invoke
+from soc_cli.artifacts import file_sha256, read_artifact
+from tests.clirun import invoke, stderr_of, write_yaml
 from tests.tiny import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
-
-TINY = tiny_config()
-
-# Runs `python -m soc_cli ARGS...` with one slow point in the artifact write; touches MARKER on
-# reaching it.
-WRAPPER = textwrap.dedent(
-    """
-    import os, runpy, sys, time
-
-    import h5py
-
-    point, marker = sys.argv[1], sys.argv[2]
-    sys.argv = ["soc", *sys.argv[3:]]
+TINY = tiny_config(evaluate={"figures": True, "runs": 20})
 
 
-    def reached():
-        open(marker, "w").close()
-
-    if point == "flush":          # inside the HDF5 write, before anything is flushed
-        original_flush = h5py.File.flush
-
-        def slow_flush(self):
-            reached()
-            time.sleep(60)
-            return original_flush(self)
-
-        h5py.File.flush = slow_flush
-    elif point == "replace":      # the temporary is complete and fsynced, not yet renamed
-        original_replace = os.replace
-
-        def slow_replace(src, dst, *args, **kwargs):
-            if ".tmp." in os.fspath(src):
-                reached()
-                time.sleep(60)
-            return original_replace(src, dst, *args, **kwargs)
-
-        os.replace = slow_replace
-    else:
-        raise SystemExit(f"unknown point {point}")
-    runpy.run_module("soc_cli", run_name="__main__", alter_sys=True)
-    """
-)
-
-
-
-
-@pytest.mark.parametrize("point", ["flush", "replace"])
-def test_sigkill_while_writing_keeps_the_old_artifact(tmp_path, point):
-    config = tmp_path / "tiny.yaml"
-    config.write_text(yaml.safe_dump(TINY, sort_keys=False))
-    run = tmp_path / "run"
-    result = invoke("optimize", "--config", config, "--run-dir", run, "--quiet")
-    assert result.exit_code == 0, result.output
-    good = run / "nominal.h5"
-    old_bytes = good.read_bytes()
-    old_mtime = good.stat().st_mtime_ns
-
-    wrapper = tmp_path / "slow_write.py"
-    wrapper.write_text(WRAPPER)
+def soc(*args, kill_at: str | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    """``python -m soc_cli ARGS`` in a child process (killed at ``kill_at``)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    marker = tmp_path / "slow-point-reached"
-    proc = subprocess.Popen(
-        [sys.executable, str(wrapper), point, str(marker), "optimize", "--config", str(config), "--run-dir", str(run),
-         "--seed", "5", "--quiet"],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-    )
-    tmp = run / f".nominal.h5.tmp.{proc.pid}"
-    try:
-        deadline = time.monotonic() + 15
-        while not (tmp.exists() and marker.exists()):
-            if proc.poll() is not None:
-                out, err = proc.communicate()
-                pytest.fail(f"the writer exited ({proc.returncode}) before its temporary appeared:\n{err.decode()}")
-            if time.monotonic() > deadline:
-                pytest.fail(f"the temporary ({tmp.exists()}) or the slow point ({marker.exists()}) never came")
-            time.sleep(0.005)
-        # While the writer lives, its temporary is not anybody's leftover.
-        assert tmp not in clean_temporaries(run)
-        assert tmp.exists()
-        assert proc.poll() is None, "the writer finished before it could be killed"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stdout.close()
-        proc.stderr.close()
-    assert proc.returncode == -signal.SIGKILL
+    env.pop("SOC_TEST_KILL_AT", None)
+    if kill_at is not None:
+        env["SOC_TEST_KILL_AT"] = kill_at
+    return subprocess.run([sys.executable, "-m", "soc_cli", *map(str, args)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
 
-    # The real name still holds the old artifact, byte for byte; the leftover is still there.
-    assert good.read_bytes() == old_bytes
-    assert good.stat().st_mtime_ns == old_mtime
-    art = read_artifact(good, "nominal")
-    assert art.attrs["seed"] == 0
-    assert tmp.exists(), "SIGKILL cannot clean up: the temporary must be left behind"
 
-    # The next stage cleans the dead writer's temporary and succeeds on the old nominal.
-    result = invoke("identify", "--config", config, "--run-dir", run, "--quiet")
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("crash")
+    cfg = write_yaml(root / "tiny.yaml", TINY)
+    run = root / "run"
+    result = invoke("run", "--config", cfg, "--run-dir", run, "--quiet")
     assert result.exit_code == 0, result.output
-    assert not tmp.exists()
-    assert not [p for p in run.iterdir() if ".tmp." in p.name]
-    assert good.read_bytes() == old_bytes
+    return cfg, run
+
+
+@pytest.fixture
+def run_copy(base, tmp_path) -> tuple[Path, Path]:
+    cfg, run = base
+    shutil.copytree(run, tmp_path / "run")
+    return cfg, tmp_path / "run"
+
+
+def _set(run: Path) -> dict[str, str]:
+    """Every published file of evaluate's set and its sha256."""
+    names = ["evaluation.h5", "summary.json", "report.md", *(f"figures/{p.name}" for p in (run / "figures").glob("*.png"))]
+    return {n: file_sha256(run / n) for n in names if (run / n).is_file()}
+
+
+def _runs(run: Path) -> tuple[int, int, str]:
+    """The runs evaluation.h5 holds, those summary.json reports, and the line of report.md that says it."""
+    ev = read_artifact(run / "evaluation.h5", "evaluation")
+    summary = json.loads((run / "summary.json").read_text())
+    line = next((ln for ln in (run / "report.md").read_text().splitlines() if " times (seed" in ln), "")
+    return int(ev.attrs["runs"]), int(summary["runs"]), line
+
+
+def _leftovers(run: Path) -> list[str]:
+    return [str(p.relative_to(run)) for p in run.rglob("*") if ".tmp." in p.name]
+
+
+@pytest.mark.parametrize("point", ["after-evaluation.h5", "after-summary.json", "before-manifest"])
+def test_kill_between_renames_is_refused_by_readers_and_finished_by_the_next_writer(run_copy, point):
+    cfg, run = run_copy
+    old = _set(run)
+    killed = soc("evaluate", "--config", cfg, "--run-dir", run, "--runs", 40, "--quiet", kill_at=point)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    assert _leftovers(run), "the journal and the unpublished members stay for the next writer"
+    # a reader never takes a half-published set for a whole one
+    for argv in (["inspect", run / "evaluation.h5"], ["inspect", run / "nominal.h5"]):
+        result = invoke(*argv)
+        assert result.exit_code == 2, result.output
+        assert "interrupted" in stderr_of(result) and "soc report" in stderr_of(result)
+    # the next writer finishes the publication first, then does its own work
+    result = invoke("report", run)
+    assert result.exit_code == 0, result.output
+    assert "finished publishing evaluate's outputs" in stderr_of(result)
+    assert _leftovers(run) == []
+    ev_runs, summary_runs, line = _runs(run)
+    assert ev_runs == summary_runs == 40, (ev_runs, summary_runs)
+    assert "run 40 times" in line, line
+    new = _set(run)
+    assert new["evaluation.h5"] != old["evaluation.h5"] and new["summary.json"] != old["summary.json"]
+    # fresh for `soc run` (made with the --runs override it records), and consistent
+    result = invoke("inspect", run / "evaluation.h5")
+    assert result.exit_code == 0, result.output
+
+
+@pytest.mark.parametrize("point", ["staged", "after-journal"])
+def test_kill_before_the_first_rename(run_copy, point):
+    """Killed with everything staged: before the journal nothing is published (the old set stays);
+    after it, the publication is committed and the next writer completes it."""
+    cfg, run = run_copy
+    old = _set(run)
+    killed = soc("evaluate", "--config", cfg, "--run-dir", run, "--runs", 40, "--quiet", kill_at=point)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    assert _set(run) == old, "nothing of the new set is visible before the renames"
+    result = invoke("run", "--config", cfg, "--run-dir", run)   # not --quiet: the repair is reported
+    assert result.exit_code == 0, result.output
+    assert _leftovers(run) == []
+    ev_runs, summary_runs, _ = _runs(run)
+    if point == "staged":      # never published: the old 20-run set, and `soc run` found it fresh
+        assert _set(run) == old and ev_runs == summary_runs == 20
+        assert "finished publishing" not in stderr_of(result)
+    else:                      # committed: finished, then fresh (made with the recorded --runs 40)
+        assert ev_runs == summary_runs == 40
+        assert "finished publishing" in stderr_of(result)
+
+
+def test_kill_while_optimize_publishes_keeps_the_old_nominal_and_the_chain_works(run_copy):
+    cfg, run = run_copy
+    good = run / "nominal.h5"
+    old_bytes, old_mtime = good.read_bytes(), good.stat().st_mtime_ns
+    killed = soc("optimize", "--config", cfg, "--run-dir", run, "--seed", 5, "--quiet", kill_at="staged")
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    assert good.read_bytes() == old_bytes and good.stat().st_mtime_ns == old_mtime
+    assert read_artifact(good, "nominal").attrs["seed"] == 0
+    assert _leftovers(run), "SIGKILL cannot clean up: the staging directory is left behind"
+    result = invoke("identify", "--config", cfg, "--run-dir", run, "--quiet")
+    assert result.exit_code == 0, result.output
+    assert _leftovers(run) == [] and good.read_bytes() == old_bytes
     read_artifact(run / "rom.h5", "rom")
+
+
+def test_the_kill_hook_is_inert_without_the_variable(run_copy):
+    cfg, run = run_copy
+    done = soc("design", "--config", cfg, "--run-dir", run, "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert _leftovers(run) == []

@@ -17,6 +17,7 @@ directory, labels and units from evaluation.h5), :mod:`.fig_nominal`, :mod:`.fig
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
@@ -72,6 +73,10 @@ def render_files(run: Run, progress=None) -> dict[str, bytes]:
     return files
 
 
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
 def render_report(run_dir: str | Path, progress=None) -> list[Path]:
     """Write ``figures/*.png`` and ``report.md`` of a finished run.
 
@@ -94,11 +99,10 @@ def render_report(run_dir: str | Path, progress=None) -> list[Path]:
         An input file is missing, corrupt, of the wrong kind, or not made from the others.
     """
     run_dir = Path(run_dir)
-    note = progress.note if progress is not None else None
+    note = progress.note if progress is not None else _stderr
     with writer_lock(run_dir, note=note):
         for line in recover(run_dir):
-            if note is not None:
-                note(line)
+            note(line)
         run = load_run(run_dir)
         files = render_files(run, progress)
         publication = Publication(run_dir, "evaluate", keep=("evaluation.h5", "summary.json"),
