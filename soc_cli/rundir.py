@@ -141,8 +141,11 @@ def _holder_text(fd: int) -> str:
 
 
 def _command() -> str:
-    argv = [Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "python", *sys.argv[1:]]
-    if argv[0] in ("__main__.py", "-c", "-m") or argv[0].startswith("python"):
+    first = Path(sys.argv[0]) if sys.argv and sys.argv[0] else Path("python")
+    argv = [first.name, *sys.argv[1:]]
+    if first.name == "__main__.py" and first.parent.name == "soc_cli":
+        argv[0] = "soc"
+    elif argv[0] in ("__main__.py", "-c", "-m") or argv[0].startswith("python"):
         argv[0] = "python"
     text = " ".join(argv)
     return text if len(text) <= 200 else text[:197] + "..."
