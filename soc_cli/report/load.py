@@ -112,14 +112,16 @@ def _bounded_yaml(text: str) -> Any:
     return yaml.safe_load(text)
 
 
-def _config_yaml(text: Any) -> dict[str, Any]:
-    """The resolved config an artifact carries (``config_yaml``), or {} when it is not a readable one."""
+def _config_yaml(text: Any, path: Path) -> dict[str, Any]:
+    """The resolved config an artifact carries (``config_yaml``), parsed within a config's limits."""
     if not isinstance(text, str):
         return {}
     try:
         config = _bounded_yaml(text)
-    except (yaml.YAMLError, ValueError, RecursionError):
-        return {}
+    except (yaml.YAMLError, ValueError, RecursionError) as err:
+        why = str(err).splitlines()[0] if isinstance(err, ValueError) else "not valid YAML"
+        raise ArtifactError(f"{path}: attribute config_yaml is not a config soc wrote ({why}); "
+                            f"rerun `{BY_KIND['evaluation'].command}`") from None
     return config if isinstance(config, dict) else {}
 
 
@@ -260,7 +262,7 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
     rerun = f"rerun `{BY_KIND['evaluation'].command}`"
     if not isinstance(summary.get("controllers"), dict):
         raise ArtifactError(f"{run_dir / 'summary.json'}: has no 'controllers' mapping; {rerun}")
-    config = _config_yaml(a.get("config_yaml", ""))
+    config = _config_yaml(a.get("config_yaml", ""), ev.path)
     groups = [name for name, value in ev.data.items() if isinstance(value, dict)]
     listed = _json_list(a.get("controllers")) or groups
     controllers = [c for c in listed if c in groups and c in summary["controllers"]]
