@@ -283,7 +283,9 @@ def test_ctrl_c_stops_the_workers_and_writes_nothing(kind, tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 130, err
     assert err.strip().splitlines() == ["soc: interrupted"], err
-    assert sorted(p.name for p in run.iterdir()) == ["gains.h5", "nominal.h5", "rom.h5"]
+    # (manifest.json and .soc.publish: the run directory's record of what was published, unchanged)
+    assert sorted(p.name for p in run.iterdir() if p.name not in ("manifest.json", ".soc.publish")) == \
+        ["gains.h5", "nominal.h5", "rom.h5"]
     deadline = time.time() + 10
     while _group_processes(proc.pid) and time.time() < deadline:
         time.sleep(0.1)

@@ -20,6 +20,8 @@ FORBIDDEN = {
     # config reads the numerics' registries (optimizers, controllers) to validate choices
     "config": {"cli", "stages", "models", "artifacts", "report"},
     "report": {"cli", "stages"},
+    # the run directory's lock, temporaries and publications: files only, below everything
+    "rundir": {"cli", "stages", "numerics", "models", "config", "report", "artifacts"},
     "stages": {"cli"},
 }
 
@@ -73,8 +75,8 @@ def test_imports_point_one_way(path):
 
 
 def test_the_checker_sees_relative_imports():
-    """The check must be able to fail: stages/optimize.py imports numerics and artifacts."""
-    imports = soc_imports(PACKAGE / "stages" / "optimize.py")
+    """The check must be able to fail: stages/evaluate.py imports numerics and artifacts."""
+    imports = soc_imports(PACKAGE / "stages" / "evaluate.py")
     assert ("soc_cli", "numerics") in imports and ("soc_cli", "artifacts") in imports
 
 
