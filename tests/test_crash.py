@@ -25,7 +25,8 @@ from tests.clirun import invoke, stderr_of, write_yaml
 from tests.tiny import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = tiny_config(evaluate={"figures": True, "runs": 20})
+TINY = tiny_config(evaluate={"runs": 20})
+FIGURES = tiny_config(evaluate={"runs": 20, "figures": True})
 
 
 def soc(*args, kill_at: str | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -65,7 +66,9 @@ def _runs(run: Path) -> tuple[int, int, str]:
     """The runs evaluation.h5 holds, those summary.json reports, and the line of report.md that says it."""
     ev = read_artifact(run / "evaluation.h5", "evaluation")
     summary = json.loads((run / "summary.json").read_text())
-    line = next((ln for ln in (run / "report.md").read_text().splitlines() if " times (seed" in ln), "")
+    report = run / "report.md"
+    lines = report.read_text().splitlines() if report.is_file() else []
+    line = next((ln for ln in lines if " times (seed" in ln), "")
     return int(ev.attrs["runs"]), int(summary["runs"]), line
 
 
@@ -73,9 +76,13 @@ def _leftovers(run: Path) -> list[str]:
     return [str(p.relative_to(run)) for p in run.rglob("*") if ".tmp." in p.name]
 
 
-@pytest.mark.parametrize("point", ["after-evaluation.h5", "after-summary.json", "before-manifest"])
-def test_kill_between_renames_is_refused_by_readers_and_finished_by_the_next_writer(run_copy, point):
+@pytest.mark.parametrize("point,figures", [("after-evaluation.h5", True), ("after-summary.json", False),
+                                           ("before-manifest", False)])
+def test_kill_between_renames_is_refused_by_readers_and_finished_by_the_next_writer(run_copy, tmp_path, point,
+                                                                                    figures):
     cfg, run = run_copy
+    if figures:     # the set with report.md and figures/ (evaluate.figures only makes evaluate stale)
+        cfg = write_yaml(tmp_path / "figures.yaml", FIGURES)
     old = _set(run)
     killed = soc("evaluate", "--config", cfg, "--run-dir", run, "--runs", 40, "--quiet", kill_at=point)
     assert killed.returncode == -signal.SIGKILL, killed.stderr
@@ -86,16 +93,20 @@ def test_kill_between_renames_is_refused_by_readers_and_finished_by_the_next_wri
         assert result.exit_code == 2, result.output
         assert "interrupted" in stderr_of(result) and "soc report" in stderr_of(result)
     # the next writer finishes the publication first, then does its own work
-    result = invoke("report", run)
+    if figures:
+        result = invoke("report", run)
+    else:
+        result = invoke("design", "--config", cfg, "--run-dir", run)
     assert result.exit_code == 0, result.output
     assert "finished publishing evaluate's outputs" in stderr_of(result)
     assert _leftovers(run) == []
     ev_runs, summary_runs, line = _runs(run)
     assert ev_runs == summary_runs == 40, (ev_runs, summary_runs)
-    assert "run 40 times" in line, line
+    if figures:
+        assert "run 40 times" in line, line
+        assert len(list((run / "figures").glob("*.png"))) >= 5
     new = _set(run)
     assert new["evaluation.h5"] != old["evaluation.h5"] and new["summary.json"] != old["summary.json"]
-    # fresh for `soc run` (made with the --runs override it records), and consistent
     result = invoke("inspect", run / "evaluation.h5")
     assert result.exit_code == 0, result.output
 
