@@ -545,7 +545,7 @@ def _check_datasets(path: Path, kind: str, fh) -> None:
 
 
 def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int | None,
-               budget: int) -> tuple[dict[str, Any], dict[str, Any]]:
+               budget: int, verify: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
     attrs = _attrs(path, kind, fh)
     _check_datasets(path, kind, fh)
     found = _survey(path, kind, fh)
@@ -569,17 +569,19 @@ def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int
         flat[name] = array
     _check_values(path, kind, flat)
     for name, ds in found.items():
-        if name not in lazy:
+        if verify and name not in lazy:
             _verify(path, kind, ds, name, np.asarray(flat[name]), checksums)
     out = _nest(flat)
     _empty_groups(fh, out)
     return attrs, out
 
 
-def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None,
-          budget: int | None = None) -> tuple[dict[str, Any], dict[str, Any], str]:
+def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None, budget: int | None = None,
+          published: str | None = None) -> tuple[dict[str, Any], dict[str, Any], str]:
     """Root attributes (schema checked, provenance decoded), the datasets' structure checked and,
-    with ``data``, the datasets (contents checked) and the hash of the bytes read."""
+    with ``data``, the datasets (contents checked) and the hash of the bytes read. The datasets'
+    checksums are verified unless the file's hash is ``published`` (the bytes soc published:
+    their datasets are the ones it wrote)."""
     _check_file(path, kind)
     budget = READ_BUDGET if budget is None else budget
     try:
@@ -590,7 +592,7 @@ def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None,
         with open(path, "rb") as raw:
             sha = _hash_open(raw)
             with _h5(path, kind, raw) as fh:
-                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget)
+                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget, verify=sha != published)
         return attrs, datasets, sha
     except ArtifactError:
         raise
@@ -612,12 +614,15 @@ def read_header(path: str | Path, kind: str) -> Header:
     return Header(path, kind, attrs)
 
 
-def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, budget: int | None = None) -> Artifact:
+def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, budget: int | None = None,
+                  published: str | None = None) -> Artifact:
     """Read and validate an artifact of ``kind``.
 
     ``lazy_bytes``: datasets larger than this stay on disk as :class:`LazyArray` (their
     contents are then not checked for finiteness nor against their checksum). None reads
     everything. ``budget``: the most bytes the read may load (default :data:`READ_BUDGET`).
+    ``published``: the sha256 the run directory's manifest records for the file; when the bytes
+    read have it, the per-dataset checksums (which it covers) are not computed again.
 
     Raises
     ------
@@ -626,7 +631,7 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, bu
         datasets or attributes, too large, or a dataset that does not match its checksum.
     """
     path = Path(path)
-    attrs, data, sha = _read(path, kind, data=True, lazy_bytes=lazy_bytes, budget=budget)
+    attrs, data, sha = _read(path, kind, data=True, lazy_bytes=lazy_bytes, budget=budget, published=published)
     return Artifact(path, kind, data, attrs, sha)
 
 

@@ -36,6 +36,7 @@ import numpy as np
 import yaml
 
 from ..artifacts import Artifact, read_artifact
+from ..rundir import published
 from ..errors import ArtifactError
 from ..facts import BY_KIND, STAGES
 from ..numerics.control.controllers import CONTROLLERS
@@ -331,7 +332,9 @@ def load_run(run_dir: Path) -> Run:
         A file is missing, corrupt, of the wrong kind, or made from another upstream file.
     """
     # State-sized datasets stay on disk (the figures read a few rows or columns of them).
-    arts = {s.kind: read_artifact(run_dir / s.filename, s.kind, lazy_bytes=LAZY_BYTES) for s in STAGES}
+    members = published(run_dir)
+    arts = {s.kind: read_artifact(run_dir / s.filename, s.kind, lazy_bytes=LAZY_BYTES, published=members.get(s.filename))
+            for s in STAGES}
     check_chain(run_dir, arts)
     path = run_dir / "summary.json"
     carried = arts["evaluation"].attrs.get("summary_json")

@@ -340,16 +340,17 @@ class StageContext:
     def read(self, kind: str) -> Artifact:
         """An upstream artifact, read and validated (once); its hash is that of the bytes read."""
         if kind not in self._read:
-            self._read[kind] = read_artifact(self.run_dir / BY_KIND[kind].filename, kind)
+            name = BY_KIND[kind].filename
+            self._read[kind] = read_artifact(self.run_dir / name, kind, published=published(self.run_dir).get(name))
         return self._read[kind]
 
     def _upstream_sha(self, kind: str) -> str:
         path = self.run_dir / BY_KIND[kind].filename
-        checked = _sha(path, self.hashes)
         art = self._read.get(kind)
         if art is None:
-            return checked
-        if art.sha256 != checked:
+            return _sha(path, self.hashes)
+        checked = self.hashes.get(path)
+        if checked is not None and art.sha256 != checked:
             raise ArtifactError(f"{path}: changed while soc {self.stage} ran (the file checked is not the one read: "
                                 f"another program replaced it); rerun `soc {self.stage}`")
         return art.sha256
