@@ -11,8 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-__all__ = ["SCHEMA_VERSION", "Dataset", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors", "MODEL_SOURCES",
-           "ModelSource", "model_source", "MODEL_KEYS", "DEFAULT_MODEL_SOURCE", "DEFAULT_MODEL", "SCORING_ONLY", "GUARDS"]
+__all__ = ["SCHEMA_VERSION", "Dataset", "Attribute", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors",
+           "MODEL_SOURCES", "ModelSource", "model_source", "MODEL_KEYS", "DEFAULT_MODEL_SOURCE", "DEFAULT_MODEL",
+           "SCORING_ONLY", "GUARDS", "EVALUATION_DATASETS", "EVALUATION_GROUP"]
 
 SCHEMA_VERSION = 1
 
@@ -89,6 +90,15 @@ class Dataset:
 
 
 @dataclass(frozen=True)
+class Attribute:
+    """A root attribute read by soc: its type (``number``, ``int``, ``bool``, ``str``, ``json``)
+    and whether every artifact of the kind must have it (the others are checked when present)."""
+
+    type: str
+    required: bool = False
+
+
+@dataclass(frozen=True)
 class StageFacts:
     """One stage of the pipeline.
 
@@ -99,6 +109,7 @@ class StageFacts:
     sections : config sections whose hash makes its artifact fresh or stale
     upstream : artifact kinds it reads (their file hashes are recorded in its artifact)
     datasets : required datasets, validated on every read
+    attributes : root attributes soc reads, type-checked on every read (the required ones must be there)
     scores : whether it reads the keys of :data:`SCORING_ONLY` (the others ignore a change to them)
     optional : datasets some artifacts of the kind hold, validated like the required ones when
         present (rom.h5's ``markov_std`` from noisy experiments or recorded data)
@@ -109,6 +120,7 @@ class StageFacts:
     sections: tuple[str, ...]
     upstream: tuple[str, ...]
     datasets: Mapping[str, Dataset] = field(default_factory=dict)
+    attributes: Mapping[str, Attribute] = field(default_factory=dict)
     scores: bool = False
     optional: Mapping[str, Dataset] = field(default_factory=dict)
 
@@ -137,6 +149,9 @@ STAGES: tuple[StageFacts, ...] = (
             "cost_history": Dataset("iteration", ("I",)),
             "steps_history": Dataset("iteration", ("I",)),
         },
+        {"cost": Attribute("number", True), "iterations": Attribute("int"), "converged": Attribute("bool"),
+         "method": Attribute("str"), "message": Attribute("str"), "model_steps": Attribute("int"),
+         "wall_time_s": Attribute("number"), "dt": Attribute("number"), "cost_resolved": Attribute("json")},
     ),
     StageFacts(
         "identify", "rom", ("model", "horizon", "identify"), ("nominal",),
@@ -148,6 +163,10 @@ STAGES: tuple[StageFacts, ...] = (
             "order": Dataset("time", ("N1",)),
             "singular_values": Dataset("time,index", ("N1", "s")),
         },
+        {"markov_rel_error": Attribute("number", True), "p": Attribute("int"), "q": Attribute("int"),
+         "impulse": Attribute("number"), "rank_tol": Attribute("number"), "roundoff_floor": Attribute("number"),
+         "model_steps": Attribute("int"), "wall_time_s": Attribute("number"), "max_lag": Attribute("int"),
+         "difference": Attribute("str")},
         # standard errors of markov (identify.experiments: random, or soc identify --data)
         optional={"markov_std": Dataset("time,time,output,input", ("N1", "N", "n_y", "n_u"))},
     ),
@@ -159,11 +178,30 @@ STAGES: tuple[StageFacts, ...] = (
             "S": Dataset("time,rom,rom", ("N1", "r", "r")),
             "P": Dataset("time,rom,rom", ("N1", "r", "r")),
         },
+        {"wall_time_s": Attribute("number"), "rom_order": Attribute("int")},
     ),
     # Evaluation groups are named after the controllers: checked by the evaluate stage.
-    StageFacts("evaluate", "evaluation", ("noise", "cost", "design", "evaluate"), ("nominal", "rom", "gains"),
+    StageFacts("evaluate", "evaluation", ("noise", "cost", "design", "evaluate"), ("nominal", "rom", "gains"), {},
+               {"runs": Attribute("int", True), "controllers": Attribute("json"), "controller_labels": Attribute("json"),
+                "summary_json": Attribute("json"), "band": Attribute("number"), "hold_start": Attribute("number"),
+                "dt": Attribute("number"), "model_steps": Attribute("int"), "wall_time_s": Attribute("number"),
+                "grid_shape": Attribute("json"), "input_names": Attribute("json"), "output_names": Attribute("json")},
                scores=True),
 )
+
+# evaluation.h5's datasets beside the controllers' groups, and those of each group (named after
+# its controller): each optional, checked when present like the required datasets above.
+EVALUATION_DATASETS: Mapping[str, Dataset] = {
+    "time": Dataset("time", ("N1",)),
+    "target": Dataset("state", ("n_x",)),
+}
+EVALUATION_GROUP: Mapping[str, Dataset] = {
+    **{name: Dataset("time,state", ("N1", "n_x"))
+       for name in ("state_mean", "state_std", "error_mean", "error_std", "first_run_error")},
+    **{name: Dataset("time,input", ("N", "n_u")) for name in ("control_mean", "control_std", "saturated")},
+    "cost": Dataset("run", ("runs",)),
+    "in_band": Dataset("run", ("runs",)),
+}
 
 STAGE: Mapping[str, StageFacts] = {s.name: s for s in STAGES}
 BY_KIND: Mapping[str, StageFacts] = {s.kind: s for s in STAGES}

@@ -538,6 +538,16 @@ def test_inspect_leaves_large_datasets_on_disk(full_run, monkeypatch):
 
 # --- issue 17 §1.9: prose that says only what the numbers say; new figures; scattered nodes ----
 
+def _resign(path):
+    """Give every dataset of a file edited in place here its checksum again (artifacts verify
+    each dataset's sha256 on read, so a test that rewrites one must sign it as soc would)."""
+    from soc_cli.artifacts import _array_sha256
+
+    with h5py.File(path, "r+") as fh:
+        fh.visititems(lambda name, item: item.attrs.__setitem__("sha256", _array_sha256(item[()]))
+                      if isinstance(item, h5py.Dataset) else None)
+
+
 def _patch(run_dir, costs=None, metrics=None, summary_extra=None, rom_datasets=None):
     """Overwrite controllers' per-run costs in evaluation.h5 and their metrics in summary.json."""
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -546,14 +556,18 @@ def _patch(run_dir, costs=None, metrics=None, summary_extra=None, rom_datasets=N
             fh[name]["cost"][...] = cost
             summary["controllers"][name]["expected_cost"] = float(np.mean(cost))
             summary["controllers"][name]["cost_std"] = float(np.std(cost, ddof=1))
+    _resign(run_dir / "evaluation.h5")
     for name, extra in (metrics or {}).items():
         summary["controllers"][name].update(extra)
     summary.update(summary_extra or {})
     (run_dir / "summary.json").write_text(json.dumps(summary))
+    with h5py.File(run_dir / "evaluation.h5", "r+") as fh:   # the report trusts evaluation.h5's own copy
+        fh.attrs["summary_json"] = json.dumps(summary)
     if rom_datasets:
         with h5py.File(run_dir / "rom.h5", "r+") as fh:
             for key, value in rom_datasets.items():
                 fh[key] = value
+        _resign(run_dir / "rom.h5")
     render_report(run_dir)
     return _report(run_dir).split("## Reading the results", 1)[1]
 
@@ -645,6 +659,7 @@ def test_in_band_share_over_time(tmp_path):
     share = np.linspace(0.0, 1.0, N + 1)
     with h5py.File(run_dir / "evaluation.h5", "r+") as fh:
         fh["closed_loop"]["in_band_share"] = share
+    _resign(run_dir / "evaluation.h5")
     fig, _ = BUILDERS["in_band_over_time"](load_run(run_dir))
     (line,) = [line for line in fig.axes[0].get_lines() if line.get_label() == "ROM-LQG (closed loop)"]
     np.testing.assert_allclose(line.get_ydata(), 100 * share)

@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 
 from ..artifacts import write_bytes_atomic
 
-__all__ = ["DPI", "new_figure", "new_grid", "save_png", "stride"]
+__all__ = ["DPI", "new_figure", "new_grid", "save_png", "png_bytes", "stride"]
 
 DPI = 110
 
@@ -41,11 +41,16 @@ def new_grid(n: int, max_cols: int, width: float, height: float, **kw: Any) -> t
     return fig, axes[:n]
 
 
-def save_png(fig: Figure, path: Path) -> Path:
-    """Write ``fig`` as a PNG at ``path`` atomically."""
+def png_bytes(fig: Figure) -> bytes:
+    """``fig`` as PNG bytes."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)
-    return write_bytes_atomic(path, buffer.getvalue())
+    return buffer.getvalue()
+
+
+def save_png(fig: Figure, path: Path) -> Path:
+    """Write ``fig`` as a PNG at ``path`` atomically."""
+    return write_bytes_atomic(path, png_bytes(fig))
 
 
 def stride(n: int, limit: int) -> int:

@@ -29,7 +29,8 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 
-from ..artifacts import read_artifact, read_header, write_bytes_atomic
+from ..artifacts import read_artifact, read_header
+from ..rundir import Publication
 from ..config import Config
 from ..errors import ConfigError
 from ..facts import STAGE
@@ -178,7 +179,9 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
     b = best_round(history)
     if b != len(history) - 1:
         for n, data in kept.items():    # upstream files first: each one's sha matches what its successor recorded
-            write_bytes_atomic(run_dir / STAGE[n].filename, data)
+            publication = Publication(run_dir, n)   # as run_stage publishes it: the manifest follows
+            publication.add(STAGE[n].filename, data)
+            publication.publish()
     best = history[b]
     spent = sum(r.model_steps for r in history)
     text = ("band_probability: " + "; ".join(lines) + f"\n  kept round {b} (planning offset {best.offset:+.4g}); "

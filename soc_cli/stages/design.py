@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
@@ -14,7 +13,7 @@ from ..numerics.control.lqg import kalman_gains, lqr_gains
 from ..numerics.control.weights import rom_state_weights
 from ..progress import QUIET, Progress
 from .chance import round_attrs
-from .common import StageContext, StageResult, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, naming, run_stage
 from .linear import rom_from
 from .preflight import check_stage
 from .problem import Problem
@@ -44,7 +43,7 @@ def check(cfg: Config, problem: Problem) -> None:
     check_stage(cfg, problem.model, "design")
 
 
-def _compute(ctx: StageContext) -> StageResult:
+def _compute(ctx: StageContext) -> StageOutput:
     problem = ctx.problem
     rom = rom_from(ctx.read("rom"), problem)
     A, B, C, C_z, r = rom.A, rom.B, rom.C, rom.C_z, rom.r
@@ -65,13 +64,12 @@ def _compute(ctx: StageContext) -> StageResult:
     }
     attrs = {"wall_time_s": float(seconds), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
              "performance_weight": C_z is not None, **round_attrs(problem, "design")}
-    path = write_artifact(ctx.path, "gains", datasets, attrs, ctx.provenance(None))
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"
     if C_z is not None:
         weights += f", the field weighed through {C_z.shape[1]} performance outputs"
     summary = (f"design: LQR and Kalman gains on the order-{r} ROM over {A.shape[0]} steps{weights}, "
-               f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {path}")
-    return StageResult(path, summary, seconds)
+               f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {ctx.path}")
+    return StageOutput(datasets, attrs, summary)
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,

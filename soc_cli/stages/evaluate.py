@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import write_artifact, write_text_atomic
+from ..artifacts import read_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
@@ -18,7 +18,7 @@ from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
 from ..numerics.simulation.montecarlo import COST_PARTS, MonteCarloStats, RunPlan, simulate
 from ..progress import QUIET, Progress
 from . import chance
-from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, batch_limit, naming, run_stage
 from .design import control_weight_key
 from ..numerics.linear import Nominal
 from .linear import gains_from, noise_of, nominal_from, rom_from
@@ -138,7 +138,7 @@ def check(cfg: Config, problem: Problem) -> None:
     check_stage(cfg, problem.model, "evaluate")   # memory; a full-order controller against oracle_max_states
 
 
-def _compute(ctx: StageContext) -> StageResult:
+def _compute(ctx: StageContext) -> StageOutput:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
     ev, cost = cfg.evaluate, problem.cost
     N = cfg.horizon.steps
@@ -248,14 +248,18 @@ def _compute(ctx: StageContext) -> StageResult:
         "model_label": model.label,
         "cost_resolved": json.dumps(problem.cost_settings),
     }
-    path = write_artifact(ctx.path, "evaluation", datasets, attrs, ctx.provenance(ev.seed))
-    write_text_atomic(ctx.run_dir / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    if ev.figures:
-        from ..report.render import render_report
+    files = {"summary.json": (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode()}
 
-        render_report(ctx.run_dir, progress=ctx.progress)
+    def render(staged: Path) -> dict[str, bytes]:
+        """report.md and figures/, drawn from the staged evaluation.h5 (published with it)."""
+        from ..report.load import LAZY_BYTES, build_run
+        from ..report.render import render_files
 
-    lines = [f"evaluate: {ev.runs} runs per controller, {wall:.1f} s -> {path}"]
+        arts = {"nominal": nominal, "rom": rom, "gains": gains,
+                "evaluation": read_artifact(staged, "evaluation", lazy_bytes=LAZY_BYTES)}
+        return render_files(build_run(ctx.run_dir, arts, summary), progress=ctx.progress)
+
+    lines = [f"evaluate: {ev.runs} runs per controller, {wall:.1f} s -> {ctx.path}"]
     for name, m in summary["controllers"].items():
         band = "n/a" if m["in_band_fraction"] is None else f"{m['in_band_fraction']:.1%}"
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
@@ -269,7 +273,10 @@ def _compute(ctx: StageContext) -> StageResult:
     if miss is not None:
         lines.append(f"  warning: the planned nominal misses the band ± {miss['band']:.3g} over the hold by up to "
                      f"{miss['miss']:.3g} (optimize's warning; summary.json nominal_misses_band)")
-    return StageResult(path, "\n".join(lines), wall)
+    from ..report.render import REPORT_FILES
+
+    return StageOutput(datasets, attrs, "\n".join(lines), seed=ev.seed, files=files,
+                       render=render if ev.figures else None, candidates=REPORT_FILES)
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import file_sha256, read_h5_arrays, write_artifact
+from ..artifacts import file_sha256, read_h5_arrays
 from ..config import Config
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor
@@ -20,7 +20,7 @@ from ..numerics.identification.tvera import markov_rel_error, noise_floor, round
 from ..numerics.linear import ROM, rom_markov
 from ..progress import QUIET, Progress
 from .chance import round_attrs
-from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, batch_limit, naming, run_stage
 from .linear import nominal_from
 from .preflight import check_stage
 from .problem import Problem
@@ -132,7 +132,7 @@ def _impulse_steps(N: int, K: int, n_u: int, max_lag: int | None, n_signs: int =
     return int(n_u * n_signs * np.sum(last - j) + K)
 
 
-def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
+def _compute(ctx: StageContext, data: Path | None = None) -> StageOutput:
     cfg, model = ctx.cfg, ctx.model
     ident = cfg.identify
     N = cfg.horizon.steps
@@ -286,7 +286,6 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
         attrs["noise_floor"] = floor_attr
         attrs["noise_floor_median"] = float(np.median(floor))
         attrs["order_supported"] = int(rz.order.max())
-    path = write_artifact(ctx.path, "rom", datasets, attrs, ctx.provenance(None))
     how = f"auto, rank_tol {ident.rank_tol:g}" if ident.order == "auto" else f"cap {ident.order}"
     lags = "every lag" if max_lag is None else f"lags <= {max_lag}"
     if perf is not None:
@@ -304,11 +303,11 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
             f"{noise_rel:.2e}, noise floor {floor_attr:.3g} (largest over k)"
         order_text = f"ROM order {int(rz.order.max())} supported"
     summary = (
-        f"identify: {what}, {order_text} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
+        f"identify: {what}, {order_text} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {ctx.path}"
     )
     if roundoff is not None:
         summary += f"\n  round-off floor scaled to the model's precision{advice}"
-    return StageResult(path, summary, seconds)
+    return StageOutput(datasets, attrs, summary)
 
 
 def _lag_mask(N: int, lo: int, hi: int) -> np.ndarray:

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
@@ -19,7 +18,7 @@ from ..numerics.planning.optimize import (MEMORY_BUDGET, OPTIMIZERS, KnotBasis, 
                                  select_method)
 from ..progress import QUIET, Progress
 from .chance import planning_cost, round_attrs
-from .common import StageContext, StageResult, batch_limit, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, batch_limit, naming, run_stage
 from .preflight import check_stage
 from .problem import Problem
 
@@ -201,7 +200,7 @@ def miss_warning(check: dict) -> str | None:
     return text
 
 
-def _compute(ctx: StageContext) -> StageResult:
+def _compute(ctx: StageContext) -> StageOutput:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
     # the plan's cost: the task's, or its target moved by a round's offset (cost.band_probability)
     opt, cost = cfg.optimize, planning_cost(problem)
@@ -274,11 +273,10 @@ def _compute(ctx: StageContext) -> StageResult:
         "warnings": json.dumps(warnings),
         **round_attrs(problem, "optimize"),
     }
-    path = write_artifact(ctx.path, "nominal", datasets, attrs, ctx.provenance(opt.seed))
     summary = (
         f"optimize: {p.method}, {result.iterations} iterations "
         f"({'converged' if result.converged else result.message}), cost {result.cost_history[0]:.6g} -> "
-        f"{final.cost[0]:.6g}, {model_steps:,} model steps, {seconds:.1f} s -> {path}"
+        f"{final.cost[0]:.6g}, {model_steps:,} model steps, {seconds:.1f} s -> {ctx.path}"
     )
     if check["hold_state_share"] is not None:
         summary += (f"\n  nominal over the hold: state term {check['hold_state_share']:.0%}, control term "
@@ -286,7 +284,7 @@ def _compute(ctx: StageContext) -> StageResult:
                     + ("" if check.get("miss") is None else
                        f"; max |x - target| {check['max_deviation']:.3g} against the band ± {check['band']:.3g}"
                        + (" (MISSES the band)" if check["miss"] > 0 else "")))
-    return StageResult(path, summary, seconds)
+    return StageOutput(datasets, attrs, summary, seed=opt.seed)
 
 
 def run(cfg: Config, run_dir: str | Path, progress: Progress = QUIET, force: bool = False,
