@@ -145,15 +145,36 @@ class CostSection(_Section):
     hold_start: NonNegFloat | None = None
     transient_weight: NonNegFloat | None = None
     hold_weight: NonNegFloat | None = None
-    control_weight: NonNegFloat | None = None
+    # A number (R = control_weight I), a list (diagonal) or an n_u x n_u matrix (checked PSD
+    # when the cost is resolved).
+    control_weight: NonNegFloat | list[Finite] | list[list[Finite]] | None = None
     covariance_weight: NonNegFloat | None = None
     u_lower: Finite | list[Finite] | None = None
     u_upper: Finite | list[Finite] | None = None
     band: PosFloat | None = None
+    # The task's per-state weight: a number, a list of n_x, or the name of a region of the
+    # model's optional ``regions`` (mean square over the region); null/left out: 1, or 0 when the
+    # task is stated on the performance outputs (performance_weight given).
+    state_weight: NonNegFloat | list[Finite] | str | None = None
+    # The model's performance outputs z = performance(x, u): their weight (number, list or
+    # n_z x n_z) and target (number, list of n_z, a time table [[t, z_1..z_nz], ...], or the name
+    # of a CSV/NPY file beside the config holding that table), interpolated to the steps.
+    performance_weight: MatrixSpec | None = None
+    performance_target: Finite | list[Finite] | list[list[Finite]] | str | None = None
+    control_reference: Finite | list[Finite] | None = None     # u_ref: the control term charges u - u_ref
+    rate_weight: MatrixSpec | None = None                      # R_d on u_k - u_{k-1}
+    # Bounds on the performance outputs (held softly by mpc with an exact penalty), over the
+    # whole horizon or the hold window only.
+    performance_lower: Finite | list[Finite] | None = None
+    performance_upper: Finite | list[Finite] | None = None
+    performance_bounds_window: Literal["horizon", "hold"] | None = None
 
     # The keys whose null means "none" (no bound, no band); null for the others is refused when
     # the cost is resolved (stages.problem), and by with_overrides.
-    NULL_MEANS_NONE: ClassVar[tuple[str, ...]] = ("u_lower", "u_upper", "band")
+    NULL_MEANS_NONE: ClassVar[tuple[str, ...]] = (
+        "u_lower", "u_upper", "band", "state_weight", "performance_weight", "performance_target",
+        "control_reference", "rate_weight", "performance_lower", "performance_upper", "performance_bounds_window",
+    )
 
 
 def _choice(value: str, names, what: str) -> str:

@@ -723,6 +723,14 @@ class SpreadModel:
     def observe(self, x: np.ndarray) -> np.ndarray:
         return self._model.observe(x)
 
+    def performance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The model's performance outputs (here, as ``observe``)."""
+        return self._model.performance(x, u)
+
+    @property
+    def n_z(self) -> int:
+        return self._model.n_z
+
     def __reduce__(self):
         raise TypeError("a live model is never shipped to the workers: they rebuild it from its spec "
                         "(a controller that steps the model gives a with_model(model) copy)")

@@ -383,3 +383,60 @@ class CheckedModel:
     def default_cost(self) -> dict | None:
         fn = getattr(self.inner, "default_cost", None)
         return dict(fn()) if callable(fn) else None
+
+    # -- the task's optional extras: performance outputs and regions ------------------------
+
+    @property
+    def has_performance(self) -> bool:
+        """Whether the model offers performance outputs ``performance(x, u) -> (B, n_z)``."""
+        return callable(getattr(self.inner, "performance", None))
+
+    @property
+    def n_z(self) -> int:
+        """The number of performance outputs (one probe call on the initial state, once)."""
+        if not self.has_performance:
+            raise ModelError(f"model {self.label}: has no method performance(x, u) (see docs/models.md)")
+        if getattr(self, "_n_z", None) is None:
+            out = self._call("performance(x, u)", self.inner.performance, _frozen(self._x0[None]),
+                             _frozen(np.zeros((1, self.n_u))))
+            if not isinstance(out, np.ndarray) or out.ndim != 2 or out.shape[0] != 1 or out.shape[1] < 1:
+                raise ModelError(f"model {self.label}: performance(x, u) must return an array of shape (B, n_z) "
+                                 f"with n_z >= 1, got {getattr(out, 'shape', type(out).__name__)} for B = 1")
+            self._n_z = int(out.shape[1])
+        return self._n_z
+
+    def performance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``(B, n_x), (B, n_u) -> (B, n_z)``; checked as ``observe`` is."""
+        check_step_args(f"model {self.label}", x, u, self.n_x, self.n_u)
+        n_z = self.n_z
+        k = self._last_k
+        out = self._timed("performance(x, u)", self.inner.performance, _frozen(x), _frozen(u), k=k,
+                          inputs=(("x", x), ("u", u)))
+        return self._check(out, (x.shape[0], n_z), "performance(x, u)", k, "performance", (x, u))
+
+    @property
+    def regions(self) -> dict[str, np.ndarray]:
+        """The model's optional ``regions`` (name -> mask or weights over the states), each as
+        non-negative weights ``(n_x,)`` with a positive sum; validated on first use."""
+        if getattr(self, "_regions", None) is None:
+            raw = getattr(self.inner, "regions", None)
+            if raw is None:
+                self._regions = {}
+                return self._regions
+            expected = f"a mapping of names to masks or non-negative weights over the {self.n_x} states"
+            if not hasattr(raw, "items"):
+                raise self._bad("regions", expected, type(raw).__name__)
+            out = {}
+            for name, value in raw.items():
+                try:
+                    arr = np.asarray(value, dtype=float)
+                except (TypeError, ValueError):
+                    raise self._bad("regions", expected, f"{name!r}: not numbers") from None
+                if not isinstance(name, str) or arr.shape != (self.n_x,):
+                    raise self._bad("regions", expected, f"{name!r}: shape {arr.shape}")
+                if not np.isfinite(arr).all() or (arr < 0).any() or not arr.sum() > 0:
+                    raise self._bad("regions", expected, f"{name!r}: negative, non-finite or all-zero weights")
+                arr.setflags(write=False)
+                out[name] = arr
+            self._regions = out
+        return self._regions

@@ -192,6 +192,11 @@ class Heat1D:
         """Sensor temperatures, ``(B, n_x) -> (B, n_y)``."""
         return x[:, self.sensor_nodes]
 
+    def performance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Performance outputs ``z = `` the sensor temperatures (noise-free), ``(B, n_x), (B, n_u)
+        -> (B, n_y)``: a task may weigh them against a reference (``cost.performance_*``)."""
+        return x[:, self.sensor_nodes]
+
     def default_cost(self) -> dict:
         """The paper's task: 150 F everywhere by 37.5 s, held until the end, heaters in [0, 20]."""
         return {

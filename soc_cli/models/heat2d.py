@@ -111,6 +111,9 @@ class Heat2D:
         the plate at 150 F, and a few units heat it from 100 F in well under a minute.
     sensor_nodes : sequence of (ix, iy) pairs, optional
         Grid nodes read by the sensors; default the heater nodes.
+    regions : mapping of name -> [x_lo, x_hi, y_lo, y_hi], optional
+        Rectangles of the plate [m] offered as ``regions`` (masks of the nodes inside, edges
+        included), which ``cost.state_weight`` may name: the task then weighs that region only.
 
     Inputs are ordered as ``heater_nodes`` (the default grid in C order: ``a = ay * m + ax``).
     """
@@ -139,6 +142,7 @@ class Heat2D:
         heater_sigma: float = 0.07,
         heater_peak: float = 2.0,
         sensor_nodes: Sequence[Sequence[int]] | None = None,
+        regions: dict | None = None,
     ) -> None:
         set_heat_physics(self, n=n, length=length, dt=dt, T_initial=T_initial, T_right=T_right, K0=K0, K_x=K_x,
                          K_T=K_T, T_ref=T_ref, T_scale=T_scale, K_floor=K_floor, eta=eta,
@@ -185,6 +189,26 @@ class Heat2D:
         self.output_names = [f"T@({self.coords[i, 0]:.3f},{self.coords[i, 1]:.3f})m" for i in self._sensor_index]
         self.u_lower = np.zeros(self.n_u)
         self.u_upper = np.full(self.n_u, 20.0)
+        if regions is not None:
+            self.regions = self._regions(regions)
+
+    def _regions(self, regions) -> dict[str, np.ndarray]:
+        expected = "model.params.regions: expected a mapping of names to [x_lo, x_hi, y_lo, y_hi] in m"
+        if not isinstance(regions, dict) or not regions:
+            raise ModelError(f"{expected}, got {regions!r}")
+        out = {}
+        for name, box in regions.items():
+            if (not isinstance(name, str) or isinstance(box, (str, bytes)) or not hasattr(box, "__len__")
+                    or len(box) != 4 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in box)):
+                raise ModelError(f"{expected}, got {name!r}: {box!r}")
+            x_lo, x_hi, y_lo, y_hi = (float(v) for v in box)
+            tol = 1e-9 * self.length
+            mask = ((self.coords[:, 0] >= x_lo - tol) & (self.coords[:, 0] <= x_hi + tol)
+                    & (self.coords[:, 1] >= y_lo - tol) & (self.coords[:, 1] <= y_hi + tol))
+            if not mask.any():
+                raise ModelError(f"model.params.regions: {name!r} = {list(box)} holds no grid node")
+            out[name] = mask.astype(float)
+        return out
 
     def _default_nodes(self, m: int) -> list[tuple[int, int]]:
         """Nodes nearest ``(2a+1)/(2m) L`` (ties up; integer arithmetic, no float rounding), the

@@ -91,6 +91,9 @@ class ROM:
         Performance outputs ``z = U' dx`` (``identify.performance_outputs``).
     pod_basis : ndarray, shape (n_x, n_z), or None
         The orthonormal basis ``U`` behind ``C_z`` (only with ``C_z``).
+    D_z : ndarray, shape (N, n_z, n_u), or None
+        The direct term of the model's own performance outputs,
+        ``dz_k = C_z,k da_k + D_z,k du_k`` (``k < N``); None for POD outputs (no direct term).
     """
 
     A: np.ndarray
@@ -100,6 +103,7 @@ class ROM:
     singular_values: np.ndarray | None = None
     C_z: np.ndarray | None = None
     pod_basis: np.ndarray | None = None
+    D_z: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         A, B, N, r, n_u = check.system("ROM", self.A, self.B)
@@ -114,7 +118,15 @@ class ROM:
             if C_z is None:
                 raise ValueError("ROM: pod_basis is given without C_z, the performance outputs it spans")
             U = check.array("ROM", "pod_basis", U, (None, C_z.shape[1]), ("n_x", "n_z"))
-        _set(self, A=A, B=B, C=C, order=order, singular_values=sv, C_z=C_z, pod_basis=U)
+        D_z = self.D_z
+        if D_z is not None:
+            if C_z is None:
+                raise ValueError("ROM: D_z is given without C_z, the performance outputs it belongs to")
+            if U is not None:
+                raise ValueError("ROM: D_z (the model's performance outputs) and pod_basis (POD outputs) exclude "
+                                 "each other")
+            D_z = check.array("ROM", "D_z", D_z, (N, C_z.shape[1], n_u), ("N", "n_z", "n_u"))
+        _set(self, A=A, B=B, C=C, order=order, singular_values=sv, C_z=C_z, pod_basis=U, D_z=D_z)
 
     @property
     def N(self) -> int:
@@ -161,6 +173,11 @@ class Gains:
     Q : ndarray, shape (N+1, r, r), or None
         The LQR's state weights, ``Q[N] = Q_N`` (a gains.h5 made before they were stored has
         none: :func:`~soc_cli.numerics.control.weights.rom_state_weights_of` recovers them).
+    R : ndarray, shape (N, n_u, n_u), or None
+        Per-step control weights where the task's performance outputs add to them (None: the
+        design's constant ``R``).
+    M : ndarray, shape (N, r, n_u), or None
+        The LQR's cross weights ``2 da' M du`` (the task on performance outputs with a direct term).
     """
 
     L: np.ndarray
@@ -168,6 +185,8 @@ class Gains:
     S: np.ndarray | None = None
     P: np.ndarray | None = None
     Q: np.ndarray | None = None
+    R: np.ndarray | None = None
+    M: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         L = check.array("Gains", "L", self.L, (None, None, None), ("N", "n_u", "r"))
@@ -176,7 +195,9 @@ class Gains:
         square = ((N + 1, r, r), ("N+1", "r", "r"))
         S, P, Q = (check.optional_array("Gains", name, value, *square)
                    for name, value in (("S", self.S), ("P", self.P), ("Q", self.Q)))
-        _set(self, L=L, K=K, S=S, P=P, Q=Q)
+        R = check.optional_array("Gains", "R", self.R, (N, L.shape[1], L.shape[1]), ("N", "n_u", "n_u"))
+        M = check.optional_array("Gains", "M", self.M, (N, r, L.shape[1]), ("N", "r", "n_u"))
+        _set(self, L=L, K=K, S=S, P=P, Q=Q, R=R, M=M)
 
     @property
     def N(self) -> int:

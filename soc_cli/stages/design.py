@@ -11,7 +11,7 @@ from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
-from ..numerics.control.weights import rom_state_weights
+from ..numerics.control.weights import performance_weights, pod_state_weight, rom_state_weights
 from ..progress import QUIET, Progress
 from .common import StageContext, StageResult, naming, run_stage
 from .linear import rom_from
@@ -34,7 +34,7 @@ def control_weight_key(cfg: Config) -> str:
 def check(cfg: Config, problem: Problem) -> None:
     """The design weights are resolved (and checked) with the problem; a task schedule needs a
     task state weight to follow."""
-    if cfg.design.weight_schedule == "task" and not np.max(problem.cost.weights) > 0:
+    if cfg.design.weight_schedule == "task" and np.any(problem.Q_y) and not np.max(problem.cost.weights) > 0:
         raise ConfigError(
             "design.weight_schedule: task scales Q_y by the task's state weight w_k / max w, but every "
             "w_k is 0 (cost.transient_weight, cost.hold_weight); use constant or give the task a state weight"
@@ -47,10 +47,16 @@ def _compute(ctx: StageContext) -> StageResult:
     A, B, C, C_z, r = rom.A, rom.B, rom.C, rom.C_z, rom.r
     m = ctx.model
     # The output weights pulled back to the ROM, and the field's (performance outputs) if any.
-    Q = rom_state_weights(C, problem.Q_y, problem.Q_f, problem.cost.weights, ctx.cfg.design.weight_schedule,
-                          C_z, m.n_x)
+    cost = problem.cost
+    G = pod_state_weight(rom.pod_basis, cost.state_weight) if rom.pod_basis is not None else None
+    Q = rom_state_weights(C, problem.Q_y, problem.Q_f, cost.weights, ctx.cfg.design.weight_schedule,
+                          C_z if rom.pod_basis is not None else None, m.n_x, G)
+    R, M = problem.R, None
+    if rom.D_z is not None and cost.performance is not None:
+        # the task on the model's performance outputs: Q, R and the cross term from C_z, D_z
+        Q, R, M = performance_weights(Q, problem.R, C_z, rom.D_z, cost.performance.weight, cost.w)
     with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):
-        L, S = lqr_gains(A, B, Q[:-1], problem.R, Q[-1])
+        L, S = lqr_gains(A, B, Q[:-1], R, Q[-1], M)
         # The filter sees the sensors only: z is a weight, never a measurement.
         K, P = kalman_gains(A, B, C, problem.W, problem.V, problem.design_initial_cov * np.eye(r))
     seconds = ctx.seconds()
@@ -59,11 +65,16 @@ def _compute(ctx: StageContext) -> StageResult:
         "S": (S, "time,rom,rom"), "P": (P, "time,rom,rom"),
         "Q": (Q, "time,rom,rom"),   # the LQR's state weights, Q[N] = Q_N (an MPC's stage weights)
     }
+    if M is not None:   # the task on performance outputs: per-step control weights and the cross term
+        datasets["R"] = (R, "time,input,input")
+        datasets["M"] = (M, "time,rom,input")
     attrs = {"wall_time_s": float(seconds), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
              "performance_weight": C_z is not None}
     path = write_artifact(ctx.path, "gains", datasets, attrs, ctx.provenance(None))
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"
-    if C_z is not None:
+    if M is not None:
+        weights += f", the task's {C_z.shape[1]} performance outputs (Q, R and the cross term from C_z, D_z)"
+    elif C_z is not None:
         weights += f", the field weighed through {C_z.shape[1]} performance outputs"
     summary = (f"design: LQR and Kalman gains on the order-{r} ROM over {A.shape[0]} steps{weights}, "
                f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {path}")

@@ -53,6 +53,8 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
             "saturated_fraction": st.saturated_fraction,
             "seconds": float(seconds[name]),
         }
+        if st.constraint_violation_fraction is not None:   # the task bounds its performance outputs
+            controllers[name]["constraint_violation_fraction"] = st.constraint_violation_fraction
         summarize = CONTROLLERS[name].summarize
         controllers[name].update(summarize(st.extras, st.cost.size) if summarize is not None else st.extras)
     return {
@@ -201,7 +203,9 @@ def _compute(ctx: StageContext) -> StageResult:
         band = "n/a" if m["in_band_fraction"] is None else f"{m['in_band_fraction']:.1%}"
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
                      f"in band {band}, rms error {m['rms_error']:.3g}"
-                     + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else ""))
+                     + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else "")
+                     + (f", output bounds violated {m['constraint_violation_fraction']:.2%} of run-steps"
+                        if "constraint_violation_fraction" in m else ""))
     return StageResult(path, "\n".join(lines), wall)
 
 

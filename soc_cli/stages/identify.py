@@ -10,7 +10,8 @@ from ..artifacts import write_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
-from ..numerics.identification.markov import impulse_experiments, performance_experiments
+from ..numerics.identification.markov import (MarkovExperiments, WithPerformance, direct_term, impulse_experiments,
+                                              performance_experiments)
 from ..numerics.identification.pod import SKETCH_KEY
 from ..numerics.identification.tvera import markov_rel_error, roundoff_floor, tvera, tvera_stacked
 from ..numerics.linear import ROM
@@ -45,6 +46,11 @@ def check(cfg: Config, problem: Problem) -> None:
     model = problem.model
     N = cfg.horizon.steps
     perf = ident.performance_outputs
+    if perf is not None and problem.cost.performance is not None:
+        raise ConfigError(
+            "identify.performance_outputs: POD outputs and the task's performance outputs (cost.performance_*) "
+            "cannot be identified together yet; drop one (the model's own z carries the task to the ROM)"
+        )
     if perf is not None and perf.modes > model.n_x:
         raise ConfigError(
             f"identify.performance_outputs.modes: {perf.modes} POD modes of a field of n_x = {model.n_x} states; "
@@ -72,8 +78,9 @@ def _compute(ctx: StageContext) -> StageResult:
     ident = cfg.identify
     N = cfg.horizon.steps
     perf = ident.performance_outputs
-    # the states only for the field's round-off scale (performance outputs)
-    nominal = nominal_from(ctx.read("nominal"), ctx.problem, states=perf is not None)
+    task_z = ctx.problem.cost.performance is not None     # the model's own performance outputs
+    # the states only for the field's round-off scale (performance outputs) or the direct term
+    nominal = nominal_from(ctx.read("nominal"), ctx.problem, states=perf is not None or task_z)
     u = nominal.u
     K = N + ident.p - 1
     note = ctx.progress.task("identify", 2)
@@ -83,8 +90,13 @@ def _compute(ctx: StageContext) -> StageResult:
     central = ident.difference == "central"
     rollouts = batch_limit(ident.batch_size, model.n_x, "identify.batch_size")
     if perf is None:
-        exp = impulse_experiments(model, model.initial_state(), u, ident.impulse, K, central=central,
+        source = WithPerformance(model) if task_z else model
+        exp = impulse_experiments(source, model.initial_state(), u, ident.impulse, K, central=central,
                                   max_rollouts=rollouts, max_lag=max_lag, executor=ctx.executor)
+        if task_z:
+            note.update(0, f"{n_experiments} impulse experiments of [y; z], z the model's {model.n_z} "
+                           "performance outputs")
+            exp, exp_z = _split_outputs(exp, model.n_y)
     else:
         note.update(0, f"{n_experiments} impulse experiments, twice (POD of the field, then its {perf.modes} modes)")
         pe = performance_experiments(model, model.initial_state(), u, ident.impulse, K, perf.modes,
@@ -99,7 +111,9 @@ def _compute(ctx: StageContext) -> StageResult:
     extra_data: dict = {}
     extra_attrs: dict = {}
     with naming(_KEYS):
-        if perf is None:
+        if task_z:
+            rz, floor, extra_data, extra_attrs = _task_rom(cfg, model, nominal, exp, exp_z, floor, cap, max_lag, eps)
+        elif perf is None:
             rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor, order=cap)
         else:
             x_scale = float(np.abs(nominal.states).max())
@@ -154,6 +168,9 @@ def _compute(ctx: StageContext) -> StageResult:
     if perf is not None:
         how += (f"; outputs [y; z], z = {extra_attrs['pod_modes']} POD modes, "
                 f"z Markov error {extra_attrs['markov_z_rel_error']:.2e}")
+    elif task_z:
+        how += (f"; outputs [y; z], z = the model's {model.n_z} performance outputs, "
+                f"z Markov error {extra_attrs['markov_z_rel_error']:.2e}")
     summary = (
         f"identify: {n_experiments} impulse experiments ({lags}, {exp.model_steps:,} model steps), "
         f"ROM order {int(rz.order.max())} ({how}), Markov error {err:.2e}, {seconds:.1f} s -> {path}"
@@ -161,6 +178,53 @@ def _compute(ctx: StageContext) -> StageResult:
     if roundoff is not None:
         summary += f"\n  round-off floor scaled to the model's precision{advice}"
     return StageResult(path, summary, seconds)
+
+
+def _split_outputs(exp: MarkovExperiments, n_y: int) -> tuple[MarkovExperiments, MarkovExperiments]:
+    """The experiments of ``[y; z]`` as the sensors' and the performance outputs' (same steps)."""
+    y = MarkovExperiments(np.ascontiguousarray(exp.markov[:, :, :n_y]), np.ascontiguousarray(exp.y_nominal[:, :n_y]),
+                          exp.model_steps)
+    z = MarkovExperiments(np.ascontiguousarray(exp.markov[:, :, n_y:]), np.ascontiguousarray(exp.y_nominal[:, n_y:]),
+                          0)
+    return y, z
+
+
+def _task_rom(cfg: Config, model, nominal, exp, exp_z, floor_y: float, cap: int | None, max_lag: int | None,
+              eps: float):
+    """TV-ERA on ``[y; z]`` with ``z`` the model's performance outputs (the task is stated on
+    them), as the POD path does (:func:`_stacked_rom`): the ROM's ``C``, ``C_z`` and the direct
+    term ``D_z`` (from the impulse step itself, :func:`direct_term`), the stacked floor, and
+    rom.h5's extra datasets and attributes."""
+    ident = cfg.identify
+    N, n_y, n_u = cfg.horizon.steps, exp.y_nominal.shape[1], exp.markov.shape[3]
+    n_z = exp_z.markov.shape[2]
+    z_scale = max(float(np.abs(exp_z.y_nominal).max()), np.finfo(float).tiny)
+    floor_z = roundoff_floor(z_scale, ident.impulse, ident.p, ident.q, n_z, n_u, eps=eps)
+    if not np.any(exp_z.markov):
+        rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor_y, order=cap)
+        C_z, scales, floor = np.zeros((N + 1, n_z, rz.r)), np.array([1.0, 1.0]), floor_y
+    else:
+        rz, scales = tvera_stacked([exp.markov, exp_z.markov], N, ident.p, ident.q, rank_tol=ident.rank_tol,
+                                   floors=[floor_y, floor_z], order=cap)
+        C_z = rz.C[:, n_y:]
+        floor = float(np.sqrt((floor_y / scales[0]) ** 2 + (floor_z / scales[1]) ** 2))
+    D_z = direct_term(model, nominal.states[:N], nominal.u, ident.impulse, central=ident.difference == "central",
+                      max_rollouts=batch_limit(ident.batch_size, model.n_x, "identify.batch_size"))
+    rom = ROM(A=rz.A, B=rz.B, C=rz.C[:, :n_y], order=rz.order, singular_values=rz.singular_values,
+              C_z=np.ascontiguousarray(C_z), D_z=D_z)
+    err_z = markov_rel_error(rom.markov(performance=True), exp_z.markov[: N + 1], N, max_lag)
+    data = {
+        "C_z": (rom.C_z, "time,performance,rom"),
+        "D_z": (D_z, "time,performance,input"),
+        "markov_z": (np.ascontiguousarray(exp_z.markov[: N + 1]), "time,time,performance,input"),
+        "z_nominal": (exp_z.y_nominal, "time,performance"),
+    }
+    attrs = {
+        "performance_outputs": "model", "performance_count": int(n_z),
+        "output_scale_y": float(scales[0]), "output_scale_z": float(scales[1]),
+        "roundoff_floor_y": floor_y, "roundoff_floor_z": floor_z, "markov_z_rel_error": err_z,
+    }
+    return rom, floor, data, attrs
 
 
 def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None,

@@ -48,10 +48,12 @@ def rom_from(artifact: Artifact, problem: Problem) -> ROM:
     m, N = problem.model, problem.N
     r = np.shape(artifact["A"])[1] if np.ndim(artifact["A"]) == 3 else -1
     expect_shapes(artifact, {"A": (N, r, r), "B": (N, r, m.n_u), "C": (N + 1, m.n_y, r)}, "the config and the model")
-    optional = {k: _array(artifact, k) for k in ("C_z", "pod_basis") if k in artifact.arrays}
+    optional = {k: _array(artifact, k) for k in ("C_z", "pod_basis", "D_z") if k in artifact.arrays}
     if "C_z" in optional:
         n_z = optional["C_z"].shape[1] if optional["C_z"].ndim == 3 else -1
         expect_shapes(artifact, {"C_z": (N + 1, n_z, r)}, "rom.h5's C")
+    if "D_z" in optional and "C_z" in optional:
+        expect_shapes(artifact, {"D_z": (N, optional["C_z"].shape[1], m.n_u)}, "rom.h5's C_z and the model")
     if "pod_basis" in optional and "C_z" in optional:
         expect_shapes(artifact, {"pod_basis": (m.n_x, optional["C_z"].shape[1])}, "the model and rom.h5's C_z")
     return _built(artifact, ROM, A=_array(artifact, "A"), B=_array(artifact, "B"), C=_array(artifact, "C"),
@@ -65,7 +67,9 @@ def gains_from(artifact: Artifact, rom: ROM) -> Gains:
                              "P": (N + 1, r, r)}, "rom.h5 and the model")
     if "Q" in artifact.arrays:
         expect_shapes(artifact, {"Q": (N + 1, r, r)}, "rom.h5")
-    return _built(artifact, Gains, **{k: _array(artifact, k) for k in ("L", "K", "S", "P", "Q")
+    if "M" in artifact.arrays:
+        expect_shapes(artifact, {"M": (N, r, rom.n_u), "R": (N, rom.n_u, rom.n_u)}, "rom.h5 and the model")
+    return _built(artifact, Gains, **{k: _array(artifact, k) for k in ("L", "K", "S", "P", "Q", "R", "M")
                                       if k in artifact.arrays})
 
 

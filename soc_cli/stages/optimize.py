@@ -13,7 +13,7 @@ from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
 from ..numerics.planning import enkf
-from ..numerics.planning.belief import BeliefProblem, belief_state_cost
+from ..numerics.planning.belief import BeliefProblem, belief_input_cost, belief_state_cost
 from ..numerics.planning.optimize import (MEMORY_BUDGET, OPTIMIZERS, KnotBasis, Settings, n_parameters,
                                  select_method)
 from ..progress import QUIET, Progress
@@ -107,7 +107,8 @@ def _compute(ctx: StageContext) -> StageResult:
     U = obj.controls(result.z)
     with naming(_KEYS):
         final = enkf.propagate(black_box, U[None], x0, noise, belief_state_cost(cost, model.n_x),
-                               cost.control_term, keep_first=True)
+                               cost.control_term, keep_first=True,
+                               input_cost=belief_input_cost(cost, black_box, U[None]))
     model_steps = obj.model_steps + final.model_steps
     y = model.observe(final.x)
     datasets = {

@@ -9,6 +9,7 @@ itself (naming its key), never as a symptom downstream.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,7 +17,7 @@ import numpy as np
 from ..config import Config, resolve_diagonal, resolve_matrix
 from ..errors import ConfigError, ModelError
 from ..models import CheckedModel
-from ..numerics.cost import TaskCost
+from ..numerics.cost import PerformanceTask, TaskCost
 
 __all__ = ["Problem", "build_problem", "design_weights", "cost_settings", "GENERIC_COST", "COST_KEYS"]
 
@@ -32,7 +33,11 @@ GENERIC_COST: dict[str, Any] = {
     "u_upper": None,
     "band": None,
 }
-COST_KEYS = tuple(GENERIC_COST)
+# Keys of the general task (docs/config.md "cost"): in force only where the config or the model's
+# default_cost() sets them, so that a task without them resolves (and records) as before.
+TASK_KEYS = ("state_weight", "performance_weight", "performance_target", "control_reference", "rate_weight",
+             "performance_lower", "performance_upper", "performance_bounds_window")
+COST_KEYS = tuple(GENERIC_COST) + TASK_KEYS
 
 
 @dataclass(frozen=True)
@@ -107,25 +112,104 @@ def _vector(value: Any, n: int, key: str) -> np.ndarray | None:
     return arr
 
 
+def _state_weight(value: Any, model: CheckedModel, on_performance: bool) -> float | np.ndarray:
+    """``q``: a scalar, ``(n_x,)`` weights, or a region's weights scaled to mean 1 over the states
+    (so the state term is the region's weighted mean square); null: 1, or 0 with a task on the
+    performance outputs."""
+    if value is None:
+        return 0.0 if on_performance else 1.0
+    if isinstance(value, str):
+        regions = model.regions
+        if value not in regions:
+            offered = f"the model offers: {', '.join(sorted(regions))}" if regions else \
+                "the model has no regions attribute (docs/models.md)"
+            raise ConfigError(f"cost.state_weight: no region {value!r}; {offered}")
+        g = regions[value]
+        return g * (model.n_x / float(g.sum()))
+    q = _vector(value, model.n_x, "cost.state_weight")
+    if np.ndim(value) == 0:
+        return float(value)
+    if np.any(q < 0) or not np.any(q > 0):
+        raise ConfigError("cost.state_weight: weights must be >= 0, not all 0 (leave it out, or give 0, for none)")
+    return q
+
+
+def _performance_target(value: Any, n_z: int, N: int, dt: float, base_dir) -> np.ndarray:
+    """``r_k`` (N, n_z): a number, a list of n_z, a time table ``[[t, z_1..z_nz], ...]`` (or a
+    CSV/NPY file of one beside the config), interpolated linearly to ``t_k = k dt`` and held
+    constant outside the table."""
+    key = "cost.performance_target"
+    if value is None:
+        return np.zeros((N, n_z))
+    if isinstance(value, str):
+        path = Path(value) if base_dir is None or Path(value).is_absolute() else Path(base_dir) / value
+        if not path.is_file():
+            raise ConfigError(f"{key}: file {value!r} not found (looked in {path.parent})")
+        try:
+            table = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, delimiter=",", ndmin=2)
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"{key}: cannot read {path.name} as a table of rows [t, z_1..z_{n_z}] ({err})") from None
+        value = np.asarray(table, float)
+    arr = np.asarray(value, float)
+    if arr.ndim == 0 or arr.ndim == 1:
+        vec = _vector(arr if arr.ndim else float(arr), n_z, key)
+        return np.repeat(vec[None], N, axis=0)
+    if arr.ndim != 2 or arr.shape[1] != n_z + 1 or arr.shape[0] < 1:
+        raise ConfigError(f"{key}: a time table needs rows [t, z_1..z_{n_z}] ({n_z + 1} numbers each), "
+                          f"got shape {arr.shape}")
+    if not np.isfinite(arr).all() or np.any(np.diff(arr[:, 0]) <= 0):
+        raise ConfigError(f"{key}: the table's times must be finite and increasing")
+    t = np.arange(N) * dt
+    return np.stack([np.interp(t, arr[:, 0], arr[:, 1 + i]) for i in range(n_z)], axis=1)
+
+
+def _performance_task(cfg: Config, model: CheckedModel, merged: dict[str, Any], N: int):
+    """The performance part of the task, or None when the task names no performance key."""
+    keys = ("performance_weight", "performance_target", "performance_lower", "performance_upper")
+    given = [k for k in keys if merged.get(k) is not None]
+    if not given:
+        return None
+    if not model.has_performance:
+        raise ConfigError(f"cost.{given[0]}: the model has no performance outputs (an optional method "
+                          "performance(x, u) -> (B, n_z), docs/models.md)")
+    n_z = model.n_z
+    weight = resolve_matrix(merged.get("performance_weight") or 0.0, n_z, "cost.performance_weight",
+                            definite="psd")
+    target = _performance_target(merged.get("performance_target"), n_z, N, model.dt, cfg.base_dir)
+    lower = _vector(merged.get("performance_lower"), n_z, "cost.performance_lower")
+    upper = _vector(merged.get("performance_upper"), n_z, "cost.performance_upper")
+    if lower is not None and upper is not None and np.any(lower > upper):
+        raise ConfigError("cost.performance_lower: must not exceed cost.performance_upper")
+    return PerformanceTask(weight, target, lower, upper, merged.get("performance_bounds_window") == "hold")
+
+
 def _task_cost(cfg: Config, model: CheckedModel, merged: dict[str, Any]) -> TaskCost:
     for key in ("target", "hold_start", "transient_weight", "hold_weight", "control_weight", "covariance_weight"):
         if merged[key] is None:
             raise ConfigError(f"cost.{key}: must be given (null is only for u_lower, u_upper and band)")
+    N = cfg.horizon.steps
+    perf = _performance_task(cfg, model, merged, N)
+    q = _state_weight(merged.get("state_weight"), model, perf is not None and perf.weighted)
+    cw = merged["control_weight"]
+    control = float(cw) if np.ndim(cw) == 0 else resolve_matrix(cw, model.n_u, "cost.control_weight", definite="psd")
+    ref = _vector(merged.get("control_reference"), model.n_u, "cost.control_reference")
+    rate = merged.get("rate_weight")
+    rate = None if rate is None else resolve_matrix(rate, model.n_u, "cost.rate_weight", definite="psd")
     target = merged["target"]
     target_vec = model.initial_state() if isinstance(target, str) else _vector(target, model.n_x, "cost.target")
     lower = _vector(merged["u_lower"], model.n_u, "cost.u_lower")
     upper = _vector(merged["u_upper"], model.n_u, "cost.u_upper")
     if lower is not None and upper is not None and np.any(lower > upper):
         raise ConfigError("cost.u_lower: must not exceed cost.u_upper")
-    N = cfg.horizon.steps
     hold_start = merged["hold_start"]
     if hold_start > N * model.dt:
         raise ConfigError(f"cost.hold_start: must be within the horizon [0, {N * model.dt:g}] s, got {hold_start!r}")
     return TaskCost.build(
         target=target_vec, N=N, dt=model.dt, hold_start=float(hold_start),
         transient_weight=merged["transient_weight"], hold_weight=merged["hold_weight"],
-        control_weight=merged["control_weight"], covariance_weight=merged["covariance_weight"],
-        band=merged["band"], u_lower=lower, u_upper=upper,
+        control_weight=control, covariance_weight=merged["covariance_weight"],
+        band=merged["band"], u_lower=lower, u_upper=upper, state_weight=q,
+        control_reference=ref, rate_weight=rate, performance=perf,
     )
 
 
@@ -162,12 +246,16 @@ def design_weights(cfg: Config, model: CheckedModel, cost: TaskCost) -> dict[str
     ``design.weight_schedule`` then follows the task's schedule, see the config).
     """
     d = cfg.design
-    sensors = 0.0 if cfg.identify.performance_outputs is not None else 1.0 / model.n_y
+    # The model's performance outputs carry the task to the ROM (C_z, D_z) where the task is
+    # stated on them alone; the sensors stand in for the states otherwise.
+    through_z = cfg.identify.performance_outputs is not None or (cost.on_performance and not np.any(cost.weights))
+    sensors = 0.0 if through_z else 1.0 / model.n_y
     follows = "(null: {})"
+    task_R = cost.control_weight if cost.control_matrix is None else cost.control_matrix
     return {
         "Q_y": resolve_matrix(sensors if d.output_weight is None else d.output_weight, model.n_y,
                               "design.output_weight", definite="psd"),
-        "R": resolve_matrix(cost.control_weight if d.control_weight is None else d.control_weight, model.n_u,
+        "R": resolve_matrix(task_R if d.control_weight is None else d.control_weight, model.n_u,
                             "design.control_weight" if d.control_weight is not None
                             else f"design.control_weight {follows.format('the task cost.control_weight')}",
                             definite="pd"),

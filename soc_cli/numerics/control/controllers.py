@@ -21,10 +21,10 @@ import numpy as np
 
 from ..cost import bound_arrays
 from ..linear import ROM, Gains, Nominal, NoiseModel
-from ..simulation.linearize import jacobians
+from ..simulation.linearize import jacobians, performance_jacobians
 from ..batching import rows_times
 from .lqg import kalman_gains, kalman_step, lqr_gains
-from .weights import design_state_weights, task_state_weight
+from .weights import design_state_weights, performance_weights, task_state_weight
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS",
            "ROM_FEATURES"]
@@ -141,12 +141,20 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
     model = inp.model if inp.spread is None else inp.spread
     A, B, C, steps = jacobians(model, x_nom, u_nom, progress=step)
     n_x = x_nom.shape[1]
-    eye = np.eye(n_x)
-    # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx.
-    q = task_state_weight(inp.cost.weights, n_x)
+    cost = inp.cost
+    eye = np.eye(n_x) if cost.state_weight is None else np.diag(cost.state_weight)
+    # The task's own state weight on the whole state: w_k mean_i q_i dx_i^2 = dx' (w_k / n_x) diag(q) dx.
+    q = task_state_weight(cost.weights, n_x)
     Q = q[:-1, None, None] * eye
     Q_N = q[-1] * eye
-    L, _ = lqr_gains(A, B, Q, inp.R, Q_N)
+    R, M = inp.R, None
+    if cost.performance is not None:
+        # the task's performance outputs, linearized: the LQ standard form's Q, R and cross term
+        C1, D12 = performance_jacobians(model, x_nom, u_nom)
+        Qp, R, M = performance_weights(np.concatenate([Q, Q_N[None]]), inp.R, C1, D12, cost.performance.weight,
+                                       cost.w)
+        Q = Qp[:-1]
+    L, _ = lqr_gains(A, B, Q, R, Q_N, M)
     K, _ = kalman_gains(A, B, C, inp.noise.W, inp.noise.V, np.diag(inp.noise.initial_var))
     return LQGController(A, B, C, L, K), steps
 

@@ -64,16 +64,20 @@ def _factor_pd(routine: str, k: int, name: str, G: np.ndarray, hint: str):
 
 
 def lqr_gains(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, Q_N: np.ndarray
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, Q_N: np.ndarray, M: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Time-varying LQR gains by the backward Riccati recursion (paper eqs. (r_1), (r_2)).
 
-    Minimizes ``sum_{k<N} (da_k' Q_k da_k + du_k' R_k du_k) + da_N' Q_N da_N`` with
-    ``du_k = -L_k da_k``::
+    Minimizes ``sum_{k<N} (da_k' Q_k da_k + du_k' R_k du_k + 2 da_k' M_k du_k) + da_N' Q_N da_N``
+    with ``du_k = -L_k da_k``::
 
         S_N = Q_N
-        L_k = (R_k + B_k' S_{k+1} B_k)^{-1} B_k' S_{k+1} A_k,     k = N-1 ... 0
-        S_k = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+        L_k = (R_k + B_k' S_{k+1} B_k)^{-1} (B_k' S_{k+1} A_k + M_k'),     k = N-1 ... 0
+        S_k = Q_k + A_k' S_{k+1} A_k - (A_k' S_{k+1} B_k + M_k) L_k
+
+    (``M = 0``: ``S_k = Q_k + A_k' S_{k+1} (A_k - B_k L_k)``). The cross term ``M`` is the
+    LQ standard form's ``S = C_1' D_12`` (scipy's ``solve_discrete_are(..., s=M)``); the stage
+    weight ``[Q M; M' R]`` must be PSD.
 
     Parameters
     ----------
@@ -85,6 +89,8 @@ def lqr_gains(
         Control weights.
     Q_N : ndarray, shape (r, r)
         Terminal weight.
+    M : ndarray, shape (N, r, n_u) or (r, n_u), optional
+        Cross weights (None: none).
 
     Returns
     -------
@@ -108,6 +114,9 @@ def lqr_gains(
     for name, x in (("A", A), ("B", B), ("Q", Q), ("R", R)):
         check.finite(_LQR, name, x, per_step=True)
     check.finite(_LQR, "Q_N", Q_N, per_step=False)
+    if M is not None:
+        M = check.per_step("lqr_gains", "M", M, N, (r, n_u))
+        check.finite(_LQR, "M", M, per_step=True)
 
     L = np.zeros((N, n_u, r))
     S = np.zeros((N + 1, r, r))
@@ -121,9 +130,14 @@ def lqr_gains(
             _LQR, k, "R + B'S B", 0.5 * (G + G.T),
             "R must be positive definite (increase it)",
         )
-        L[k] = cho_solve(factor, SB.T @ A[k])
-        ASA = A[k].T @ S[k + 1] @ A[k]
-        S_k = Q[k] + ASA - (A[k].T @ SB) @ L[k]  # = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+        if M is None:
+            L[k] = cho_solve(factor, SB.T @ A[k])
+            ASA = A[k].T @ S[k + 1] @ A[k]
+            S_k = Q[k] + ASA - (A[k].T @ SB) @ L[k]  # = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+        else:
+            L[k] = cho_solve(factor, SB.T @ A[k] + M[k].T)
+            ASA = A[k].T @ S[k + 1] @ A[k]
+            S_k = Q[k] + ASA - (A[k].T @ SB + M[k]) @ L[k]
         S[k] = 0.5 * (S_k + S_k.T)
         _check_psd(
             _LQR, k, "cost-to-go S", S[k], np.linalg.norm(Q[k]) + np.linalg.norm(ASA),

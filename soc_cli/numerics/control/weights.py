@@ -19,7 +19,8 @@ import numpy as np
 
 from ..linear import ROM, Gains
 
-__all__ = ["task_state_weight", "rom_state_weights", "design_state_weights", "SCHEDULES"]
+__all__ = ["task_state_weight", "rom_state_weights", "design_state_weights", "pod_state_weight",
+           "performance_weights", "SCHEDULES"]
 
 SCHEDULES = ("constant", "task")
 
@@ -30,14 +31,17 @@ def task_state_weight(w: np.ndarray, n_x: int) -> np.ndarray:
 
 
 def rom_state_weights(C: np.ndarray, Q_y: np.ndarray, Q_f: np.ndarray, w: np.ndarray, schedule: str,
-                      C_z: np.ndarray | None = None, n_x: int | None = None) -> np.ndarray:
+                      C_z: np.ndarray | None = None, n_x: int | None = None,
+                      G: np.ndarray | None = None) -> np.ndarray:
     """The ROM's LQR state weights ``Q[k]`` (k < N) and ``Q[N] = Q_N``, shape (N+1, r, r).
 
     Sensors: ``Q_k = s_k C_k' Q_y C_k``, ``Q_N = s_N C_N' Q_f C_N`` with ``s_k = 1``
     (``schedule = "constant"``, ``docs/design.md`` "Conventions of the linear stages") or
     ``s_k = w_k / max w`` (``"task"``), ``w`` (N+1,) the task's state weight. Performance outputs
     ``z = U' dx`` (``C_z`` (N+1, r_z, r), U orthonormal) add the task's own weight on the field,
-    ``w_k mean_i dx_i^2 ~ (w_k / n_x) ||z_k||^2``: ``+ (w_k / n_x) C_z,k' C_z,k`` at every k.
+    ``w_k mean_i dx_i^2 ~ (w_k / n_x) ||z_k||^2``: ``+ (w_k / n_x) C_z,k' C_z,k`` at every k; with
+    a per-state weight ``q`` (``w_k mean_i q_i dx_i^2``), ``G = U' diag(q) U`` (r_z, r_z) in
+    between: ``+ (w_k / n_x) C_z,k' G C_z,k``.
     """
     if schedule not in SCHEDULES:
         raise ValueError(f"rom_state_weights: schedule must be one of {SCHEDULES}, found {schedule!r}")
@@ -48,8 +52,43 @@ def rom_state_weights(C: np.ndarray, Q_y: np.ndarray, Q_f: np.ndarray, w: np.nda
     if schedule == "task":
         Q *= (w / np.max(w))[:, None, None]
     if C_z is not None:
-        Q += task_state_weight(w, n_x)[:, None, None] * (np.swapaxes(C_z, 1, 2) @ C_z)
+        Czt = np.swapaxes(C_z, 1, 2)
+        Q += task_state_weight(w, n_x)[:, None, None] * (Czt @ C_z if G is None else Czt @ G @ C_z)
     return Q
+
+
+def pod_state_weight(U: np.ndarray, q: np.ndarray | None) -> np.ndarray | None:
+    """``G = U' diag(q) U`` (r_z, r_z) of a per-state weight ``q (n_x,)`` in POD coordinates
+    ``z = U' dx``; None for a uniform weight (``U' U = I``)."""
+    return None if q is None else U.T @ (q[:, None] * U)
+
+
+def performance_weights(Q: np.ndarray, R: np.ndarray, C_z: np.ndarray, D_z: np.ndarray, W_z: np.ndarray,
+                        s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The task's term on the model's performance outputs added to an LQR's weights.
+
+    ``s_k (dz_k' W_z dz_k)`` with ``dz_k = C_z,k da_k + D_z,k du_k`` (k < N) is the LQ standard
+    form: ``Q_k += s_k C_z,k' W_z C_z,k``, ``R_k = R + s_k D_z,k' W_z D_z,k`` and the cross term
+    ``M_k = s_k C_z,k' W_z D_z,k``.
+
+    Parameters
+    ----------
+    Q : (N+1, r, r) state weights (Q[N] the terminal one: untouched, z is charged at k < N)
+    R : (n_u, n_u) the task's control weight
+    C_z : (N+1, n_z, r); D_z : (N, n_z, n_u); W_z : (n_z, n_z); s : (N+1,) the schedule
+
+    Returns
+    -------
+    Q (N+1, r, r), R (N, n_u, n_u), M (N, r, n_u)
+    """
+    N = D_z.shape[0]
+    sk = s[:N, None, None]
+    CW = np.swapaxes(C_z[:N], 1, 2) @ W_z            # (N, r, n_z)
+    Q = Q.copy()
+    Q[:N] += sk * (CW @ C_z[:N])
+    M = sk * (CW @ D_z)
+    R_k = R + sk * (np.swapaxes(D_z, 1, 2) @ W_z @ D_z)
+    return Q, 0.5 * (R_k + np.swapaxes(R_k, 1, 2)), M
 
 
 def design_state_weights(rom: ROM, gains: Gains) -> np.ndarray:

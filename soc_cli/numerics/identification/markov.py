@@ -42,7 +42,18 @@ import numpy as np
 from .pod import OVERSAMPLE, SKETCH_KEY, PODBasis, RangeSketch, ritz_pod
 
 __all__ = ["MarkovExperiments", "PerformanceExperiments", "ProjectionPart", "ProjectionParts", "StateProjection",
-           "impulse_experiments", "performance_experiments"]
+           "WithPerformance", "impulse_experiments", "performance_experiments", "direct_term"]
+
+
+@dataclass(frozen=True)
+class WithPerformance:
+    """A model seen with its performance outputs as extra outputs: :func:`impulse_experiments`
+    of ``WithPerformance(model)`` measure ``[y_k; z_k]``, ``z_k = model.performance(x_k, u_k)``
+    with the nominal control at ``k`` (held at ``u[N-1]`` for ``k >= N``), so ``markov[k, j]``'s
+    last ``n_z`` rows are ``dz_k / du_j`` (``j < k``). The direct term ``dz_j / du_j`` is
+    :func:`direct_term`'s."""
+
+    model: Any
 
 # on_states(k, j, i, D): at output time k, the experiments with impulses at times j (b,) on
 # channels i (b,) report D (b, n_x) = sign (x_k - xbar_k) / eps, their one-sided estimates of
@@ -115,6 +126,10 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     N, n_u = u.shape
     if K < N:
         raise ValueError(f"impulse_experiments: K = {K} must be >= N = {N}")
+    z_controls = None
+    if isinstance(model, WithPerformance):   # [y; z]: z at time k with the control applied at k
+        model = model.model
+        z_controls = np.concatenate([u, np.repeat(u[-1:], K + 1 - N, axis=0)])
     if max_lag is not None and max_lag < 0:
         raise ValueError(f"impulse_experiments: max_lag must be >= 0, found {max_lag}")
     u_ext = np.concatenate([u, np.repeat(u[-1:], K - N, axis=0)])
@@ -123,7 +138,7 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     jj, ii, ss = (a.ravel() for a in np.meshgrid(np.arange(N), np.arange(n_u), np.arange(len(signs)), indexing="ij"))
     sign = np.asarray(signs)[ss]
     E = jj.size
-    n_y = model.n_y
+    n_y = model.n_y + (0 if z_controls is None else model.n_z)
     last = np.minimum(jj + 1 + (K if max_lag is None else max_lag), K)   # last output time of each
     steps_each = max(1, int(np.mean(last - jj)))
     # Tasks of experiments (one in-process, or as the executor cuts them), each run in chunks of
@@ -147,16 +162,16 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
     x_at: dict[int, np.ndarray] = {}
     y_nom = np.empty((K + 1, n_y))
     x = x0[None].copy()
-    y_nom[0] = model.observe(x)[0]
+    y_nom[0] = _outputs(model, x, z_controls, 0)[0]
     steps = 0
     for k in range(K):
         if k in starts:
             x_at[k] = x[0].copy()
         x = model.step(x, u_ext[k][None], k)
         steps += 1
-        y_nom[k + 1] = model.observe(x)[0]
+        y_nom[k + 1] = _outputs(model, x, z_controls, k + 1)[0]
 
-    plan = _Plan(u_ext, jj, ii, ss, sign, last, len(signs), eps, K, n_y, x_at, parts)
+    plan = _Plan(u_ext, jj, ii, ss, sign, last, len(signs), eps, K, n_y, x_at, parts, z_controls)
     # a task: its chunks and its impulse times [j_lo, j_hi)
     work = [(task, int(jj[task[0][0]]), int(jj[task[-1][-1]]) + 1) for task in chunks if task]
     markov = np.zeros((K + 1, N, n_y, n_u))
@@ -193,6 +208,45 @@ class _Plan:
     n_y: int
     x_at: dict
     parts: Any = None      # a distributable sink's factory of parts, or None
+    z_controls: Any = None  # (K+1, n_u): the controls of the performance outputs z_k, or None (y only)
+
+
+def _outputs(model, X: np.ndarray, z_controls: np.ndarray | None, k: int) -> np.ndarray:
+    """``y_k`` of the states ``X (b, n_x)`` at time ``k``, and ``z_k`` below it with performance outputs."""
+    Y = model.observe(X)
+    if z_controls is None:
+        return Y
+    return np.concatenate([Y, model.performance(X, np.repeat(z_controls[k][None], X.shape[0], axis=0))], axis=1)
+
+
+def direct_term(model, x: np.ndarray, u: np.ndarray, eps: float, central: bool = False,
+                max_rollouts: int = 100_000) -> np.ndarray:
+    """``D_k = d performance(x_k, u_k) / d u_k`` (N, n_z, n_u) along a nominal, by differences of
+    size ``eps`` (forward, or central): the performance outputs' direct term, the impulse's
+    own step.
+
+    Parameters
+    ----------
+    model : with ``performance(x, u) -> (B, n_z)``
+    x : (N+1, n_x) or (N, n_x) nominal states; u : (N, n_u) nominal control
+    """
+    N, n_u = u.shape
+    signs = (1.0, -1.0) if central else (1.0,)
+    rows = 1 + n_u * len(signs)
+    per = max(1, max_rollouts // rows)
+    out = np.empty((N, model.n_z, n_u))
+    kick = np.concatenate([np.zeros((1, n_u))] + [s * eps * np.eye(n_u) for s in signs])    # (rows, n_u)
+    for lo in range(0, N, per):
+        hi = min(N, lo + per)
+        X = np.repeat(x[lo:hi], rows, axis=0)
+        U = (u[lo:hi, None, :] + kick[None]).reshape(-1, n_u)
+        Z = model.performance(X, U).reshape(hi - lo, rows, -1)
+        if central:
+            D = (Z[:, 1:1 + n_u] - Z[:, 1 + n_u:]) / (2 * eps)
+        else:
+            D = (Z[:, 1:] - Z[:, :1]) / eps
+        out[lo:hi] = np.swapaxes(D, 1, 2)
+    return out
 
 
 def _experiment_task(model, plan: _Plan, task: tuple) -> tuple[list, Any]:
@@ -235,7 +289,7 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
             Xk = model.step(X[rows], U, k)
             steps += rows.size
             X[rows] = Xk
-            Y = model.observe(Xk)
+            Y = _outputs(model, Xk, plan.z_controls, k + 1)
             Y0[k + 1] = Y[0]
             resp[k + 1, first:active] = Y[1:]
             if on_states is not None:

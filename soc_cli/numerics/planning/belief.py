@@ -15,8 +15,10 @@ import numpy as np
 from . import enkf
 from ..batching import in_row_blocks
 from ..cost import TaskCost
+from ..linear import square_root
 
-__all__ = ["make_evaluator", "cost_residuals", "belief_state_cost", "BeliefProblem"]
+__all__ = ["make_evaluator", "cost_residuals", "belief_state_cost", "belief_input_cost", "control_residuals",
+           "performance_residuals", "BeliefProblem"]
 
 Evaluator = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
 
@@ -35,9 +37,12 @@ def make_evaluator(model, cost: TaskCost, noise: enkf.EnsembleNoise, x0: np.ndar
     state_cost = belief_state_cost(cost, model.n_x)
 
     def run(U: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
-        res = enkf.propagate(model, U, x0, noise, state_cost, cost.control_term, start, keep_all=residuals)
-        out = cost_residuals(cost, res.means, res.traces, U) if residuals else res.cost
-        return out, res.model_steps
+        res = enkf.propagate(model, U, x0, noise, state_cost, cost.control_term, start, keep_all=residuals,
+                             input_cost=belief_input_cost(cost, model, U))
+        if not residuals:
+            return res.cost, res.model_steps
+        mu_0 = (x0 + noise.x0).mean(axis=0)
+        return cost_residuals(cost, res.means, res.traces, U, model, mu_0), res.model_steps
 
     def evaluate(U: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
         C = U.shape[0]
@@ -54,17 +59,67 @@ def make_evaluator(model, cost: TaskCost, noise: enkf.EnsembleNoise, x0: np.ndar
     return evaluate
 
 
-def cost_residuals(cost: TaskCost, means: np.ndarray, traces: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """Residuals ``r`` with ``||r||^2 = J``: ``(C, N n_x + N + N n_u)``.
+def cost_residuals(cost: TaskCost, means: np.ndarray, traces: np.ndarray, U: np.ndarray, model=None,
+                   mu_0: np.ndarray | None = None) -> np.ndarray:
+    """Residuals ``r`` with ``||r||^2 = J``: ``(C, N n_x + N + N n_u [+ N n_z] [+ (N-1) n_u])``.
 
-    ``sqrt(w_k / n_x) (mu_k - target)``, ``sqrt(covariance_weight tr(Sigma_k) / n_x)`` and
-    ``sqrt(control_weight) u_k``; ``means (C, N, n_x)``, ``traces (C, N)``, ``U (C, N, n_u)``.
+    ``sqrt(w_k q / n_x) (mu_k - target)``, ``sqrt(covariance_weight tr(Sigma_k) / n_x)`` and
+    ``F' (u_k - u_ref)`` (``F F' = R``; ``sqrt(control_weight) u_k`` by default); then, where the
+    task has them, ``sqrt(s_k) G' (z_k - r_k)`` (``G G' = W_z``, ``z_k = performance(mu_k, u_k)``,
+    k < N; needs ``model`` and the initial mean ``mu_0``) and ``F_d' (u_k - u_{k-1})``, k >= 1.
+    ``means (C, N, n_x)`` (k = 1..N), ``traces (C, N)``, ``U (C, N, n_u)``.
     """
     C, N, n_x = means.shape
-    state = (np.sqrt(cost.weights[1:] / n_x)[None, :, None] * (means - cost.target)).reshape(C, -1)
+    if cost.state_weight is None:
+        state = (np.sqrt(cost.weights[1:] / n_x)[None, :, None] * (means - cost.target)).reshape(C, -1)
+    else:
+        root = np.sqrt(cost.weights[1:] / n_x)[None, :, None] * np.sqrt(cost.state_weight)
+        state = (root * (means - cost.target)).reshape(C, -1)
     cov = np.sqrt(cost.covariance_weight * np.maximum(traces, 0.0) / n_x)
-    ctrl = np.sqrt(cost.control_weight) * U.reshape(C, -1)
-    return np.concatenate([state, cov, ctrl], axis=1)
+    parts = [state, cov, control_residuals(cost, U)]
+    if cost.performance is not None:
+        mu = np.concatenate([np.broadcast_to(mu_0, (C, 1, n_x)), means[:, :N - 1]], axis=1)
+        Z = model.performance(mu.reshape(C * N, n_x), U.reshape(C * N, -1)).reshape(C, N, -1)
+        parts.append(performance_residuals(cost, Z))
+    if cost.rate_weight is not None:
+        parts.append(((U[:, 1:] - U[:, :-1]) @ square_root(cost.rate_weight)).reshape(C, -1))
+    return np.concatenate(parts, axis=1)
+
+
+def control_residuals(cost: TaskCost, U: np.ndarray) -> np.ndarray:
+    """``F' (u_k - u_ref)`` with ``F F' = R`` (``sqrt(control_weight) u_k`` by default), ``(C, N n_u)``."""
+    C = U.shape[0]
+    if cost.control_matrix is None and cost.control_reference is None:
+        return np.sqrt(cost.control_weight) * U.reshape(C, -1)
+    D = U if cost.control_reference is None else U - cost.control_reference
+    if cost.control_matrix is None:
+        return np.sqrt(cost.control_weight) * D.reshape(C, -1)
+    return (D @ square_root(cost.control_matrix)).reshape(C, -1)
+
+
+def performance_residuals(cost: TaskCost, Z: np.ndarray) -> np.ndarray:
+    """``sqrt(s_k) G' (z_k - r_k)`` (``G G' = W_z``) of ``Z (C, N, n_z)``, k < N -> ``(C, N n_z)``."""
+    p = cost.performance
+    C, N = Z.shape[:2]
+    return (np.sqrt(cost.w[:N])[None, :, None] * ((Z - p.target[None]) @ square_root(p.weight))).reshape(C, -1)
+
+
+def belief_input_cost(cost: TaskCost, model, U: np.ndarray) -> enkf.StageCost | None:
+    """The task's terms on the pairs ``(mu_k, u_k)`` of candidates ``U (C, N, n_u)``: the
+    performance outputs ``s_k (z_k - r_k)' W_z (z_k - r_k)``, ``z_k = performance(mu_k, u_k)``,
+    and the rate weight on ``u_k - u_{k-1}`` (k >= 1); None without either (the default task)."""
+    if cost.performance is None and cost.rate_weight is None:
+        return None
+
+    def input_cost(k: int, mu: np.ndarray, u: np.ndarray) -> np.ndarray:
+        out = np.zeros(u.shape[0])
+        if cost.performance is not None:
+            out += cost.performance_term(k, model.performance(mu, u))
+        if cost.rate_weight is not None and k > 0:
+            out += cost.rate_term(u, U[:u.shape[0], k - 1])
+        return out
+
+    return input_cost
 
 
 def belief_state_cost(cost: TaskCost, n_x: int) -> enkf.StageCost:
@@ -102,7 +157,8 @@ class BeliefProblem:
         return r[0], steps
 
     def nominal_normal_equations(self, U: np.ndarray, start: np.ndarray, step: np.ndarray,
-                                 r_state: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+                                 r_state: np.ndarray, r_perf: np.ndarray | None = None
+                                 ) -> tuple[np.ndarray, np.ndarray, int]:
         """``J'J`` and ``J'r`` of the state residuals, the Jacobian taken on the noise-free rollout.
 
         The belief mean follows the noise-free rollout closely (the planning EnKF updates with
@@ -118,7 +174,9 @@ class BeliefProblem:
             perturbing parameter ``p - 1`` (as :func:`soc_cli.numerics.planning.optimize.perturbations`)
         start : (P+1,) non-decreasing first step each candidate differs from candidate 0
         step : (P,) signed perturbation sizes
-        r_state : (N, n_x) state residuals ``sqrt(w_k / n_x) (mu_k - target)``, k = 1..N
+        r_state : (N, n_x) state residuals ``sqrt(w_k q / n_x) (mu_k - target)``, k = 1..N
+        r_perf : (N, n_z) performance residuals ``sqrt(s_k) G' (z_k - r_k)``, k = 0..N-1, where the
+            task has performance outputs (their Jacobian from the same noise-free rollouts)
 
         Returns
         -------
@@ -128,6 +186,11 @@ class BeliefProblem:
         P = C - 1
         n_x = self.x0.shape[0]
         root_w = np.sqrt(self.cost.weights[1:] / n_x)
+        root_q = None if self.cost.state_weight is None else np.sqrt(self.cost.state_weight)
+        perf = self.cost.performance
+        if perf is not None:
+            G = square_root(perf.weight)
+            root_s = np.sqrt(self.cost.w[:N])
         X = np.empty((C, n_x))
         X[0] = self.x0
         JtJ = np.zeros((P, P))
@@ -139,11 +202,19 @@ class BeliefProblem:
             if joining > active:
                 X[active:joining] = X[0]
                 active = joining
+            if perf is not None and active > 1:
+                # z_k = performance(x_k, u_k) before the step: its rows differ through x and u
+                Z = self.model.performance(X[:active], U[:active, k])
+                Dz = ((Z[1:] - Z[0]) @ G) * (root_s[k] / step[:active - 1, None])
+                JtJ[:active - 1, :active - 1] += Dz @ Dz.T
+                Jtr[:active - 1] += Dz @ r_perf[k]
             X[:active] = in_row_blocks(self.model.step, X[:active], U[:active, k], k, self.max_rollouts)
             steps += active
             a = active - 1                   # perturbed rows that differ from the reference
             if a:
                 D = (X[1:active] - X[0]) * (root_w[k] / step[:a, None])
+                if root_q is not None:
+                    D *= root_q
                 JtJ[:a, :a] += D @ D.T
                 Jtr[:a] += D @ r_state[k]
         return JtJ, Jtr, steps

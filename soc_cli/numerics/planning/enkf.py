@@ -189,7 +189,8 @@ StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
 def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_cost: StageCost,
               control_cost: Callable[[np.ndarray], np.ndarray], start: np.ndarray | None = None,
-              keep_first: bool = False, keep_all: bool = False) -> BeliefRollout:
+              keep_first: bool = False, keep_all: bool = False,
+              input_cost: StageCost | None = None) -> BeliefRollout:
     """Propagate the EnKF belief along each candidate control sequence (paper Algorithm 2).
 
     Parameters
@@ -212,6 +213,9 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     keep_all : bool
         Also return the belief mean and trace of every candidate at every time (memory
         ``C N n_x``).
+    input_cost : callable ``(k, mu_k (a, n_x), u_k (a, n_u)) -> (a,)``, optional
+        Cost of the pair ``(mu_k, u_k)`` at ``k = 0..N-1`` (the task's performance outputs and
+        rate weight), for the first ``a`` candidates, before the step; None: none.
     """
     C, N, n_u = U.shape
     n_x = x0.shape[0]
@@ -249,6 +253,8 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
             active = joining
         Xa = X[:active]
         u = U[:active, k]                                     # (a, n_u)
+        if input_cost is not None:
+            cost[:active] += input_cost(k, Xa[:, :m].mean(axis=1), u)
         inputs = np.empty((active, m + 1, n_u))
         inputs[:, :m] = u[:, None, :] + noise.w[k]
         inputs[:, m] = u

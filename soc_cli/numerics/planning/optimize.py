@@ -377,9 +377,20 @@ class NominalObjective:
         N, n_x = basis.N, belief.x0.shape[0]
         self._n_state = N * n_x
         self._shape = (N, n_x)
-        cw = belief.cost.control_weight
-        # the control residuals sqrt(cw) U = sqrt(cw) Phi z: their part of J'J is exact
-        self._JtJ_control = cw * np.kron(self._Phi.T @ self._Phi, np.eye(self.n_u))
+        cost = belief.cost
+        cw = cost.control_weight
+        # the control residuals sqrt(cw) U = sqrt(cw) Phi z: their part of J'J is exact (with a
+        # matrix R: kron(Phi' Phi, R); a rate weight R_d on the differences D Phi z likewise)
+        R = cw * np.eye(self.n_u) if cost.control_matrix is None else cost.control_matrix
+        self._JtJ_control = (cw * np.kron(self._Phi.T @ self._Phi, np.eye(self.n_u)) if cost.control_matrix is None
+                             else np.kron(self._Phi.T @ self._Phi, R))
+        self._R = R
+        self._dPhi = None
+        if cost.rate_weight is not None:
+            self._dPhi = self._Phi[1:] - self._Phi[:-1]
+            self._JtJ_control = self._JtJ_control + np.kron(self._dPhi.T @ self._dPhi, cost.rate_weight)
+        # where the performance residuals start in r: after state, covariance and control
+        self._n_perf_at = N * n_x + N + N * self.n_u
 
     @classmethod
     def from_belief(cls, belief, basis: KnotBasis, h: float) -> "NominalObjective":
@@ -397,12 +408,24 @@ class NominalObjective:
     def normal_equations(self, z: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``J'J (P, P)`` and ``J'r (P,)`` of the Gauss-Newton model at ``z`` with residuals ``r``."""
         U, start, step = perturbations(z, self.h, self.upper, self.basis, self._Phi)
+        cost = self.belief.cost
+        r_perf = None
+        if cost.performance is not None:
+            n_z = cost.performance.n_z
+            N = self._shape[0]
+            r_perf = r[self._n_perf_at:self._n_perf_at + N * n_z].reshape(N, n_z)
         JtJ, Jtr, steps = self.belief.nominal_normal_equations(U, start, step,
-                                                               r[: self._n_state].reshape(self._shape))
+                                                               r[: self._n_state].reshape(self._shape), r_perf)
         self.model_steps += steps
         self.jacobians += 1
-        cw = self.belief.cost.control_weight
-        return JtJ + self._JtJ_control, Jtr + cw * (self._Phi.T @ U[0]).ravel()
+        cw = cost.control_weight
+        if cost.control_matrix is None and cost.control_reference is None and cost.rate_weight is None:
+            return JtJ + self._JtJ_control, Jtr + cw * (self._Phi.T @ U[0]).ravel()
+        D = U[0] if cost.control_reference is None else U[0] - cost.control_reference
+        g = (self._Phi.T @ (D @ self._R)).ravel()
+        if self._dPhi is not None:
+            g = g + (self._dPhi.T @ ((U[0][1:] - U[0][:-1]) @ cost.rate_weight)).ravel()
+        return JtJ + self._JtJ_control, Jtr + g
 
     def exact_gradient(self, z: np.ndarray) -> np.ndarray:
         """The forward-difference gradient of the exact EnKF cost (``(P + 1)(m + 1)`` rollouts)."""

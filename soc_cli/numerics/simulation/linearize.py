@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["jacobians"]
+__all__ = ["jacobians", "performance_jacobians"]
 
 
 def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6,
@@ -55,3 +55,27 @@ def jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6,
     if progress is not None:
         progress(N + 1)
     return A, B, C, steps
+
+
+def performance_jacobians(model, x: np.ndarray, u: np.ndarray, rel_step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """``C_1,k = dz/dx`` and ``D_12,k = dz/du`` of ``z = performance(x, u)`` at ``(x_k, u_k)``,
+    ``k < N``, by central differences of the step :func:`jacobians` takes.
+
+    Returns
+    -------
+    C1 (N, n_z, n_x), D12 (N, n_z, n_u)
+    """
+    N, n_u = u.shape
+    n_x = x.shape[1]
+    eps = rel_step * max(1.0, float(np.abs(x).max()))
+    I_x = np.eye(n_x) * eps
+    I_u = np.eye(n_u) * eps
+    C1 = np.empty((N, model.n_z, n_x))
+    D12 = np.empty((N, model.n_z, n_u))
+    for k in range(N):
+        X = np.concatenate([x[k] + I_x, x[k] - I_x, np.repeat(x[k][None], 2 * n_u, axis=0)])
+        U = np.concatenate([np.repeat(u[k][None], 2 * n_x, axis=0), u[k] + I_u, u[k] - I_u])
+        Z = model.performance(X, U)
+        C1[k] = ((Z[:n_x] - Z[n_x:2 * n_x]) / (2 * eps)).T
+        D12[k] = ((Z[2 * n_x:2 * n_x + n_u] - Z[2 * n_x + n_u:]) / (2 * eps)).T
+    return C1, D12

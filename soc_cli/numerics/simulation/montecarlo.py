@@ -101,6 +101,9 @@ class MonteCarloStats:
     saturated : (N, n_u) int, the runs whose command was clipped, per step and input
     model_steps : int
     extras : dict, what the controller reports about itself (``Controller.report()``, if any)
+    constraint_violation_fraction : float or None
+        Share of the run-steps where the task's performance-output bounds hold that have a bound
+        violated (None without output bounds).
     """
 
     cost: np.ndarray
@@ -114,6 +117,7 @@ class MonteCarloStats:
     saturated: np.ndarray
     model_steps: int = 0
     extras: dict = field(default_factory=dict)
+    constraint_violation_fraction: float | None = None
 
     @property
     def rms_error(self) -> float:
@@ -198,6 +202,8 @@ class _Chunk:
     report: dict
     errors: _BlockSums | None = None
     controls: _BlockSums | None = None
+    violations: int = 0          # run-steps with an output bound violated
+    bounded: int = 0             # run-steps where the output bounds hold
 
 
 def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan: RunPlan, progress=None,
@@ -256,8 +262,11 @@ def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan:
     band_all = None if cost.band is None else np.concatenate([c.in_band for c in chunks])
     mean, std = _mean_std(errors.total, errors.squares, runs)
     u_mean, u_std = _mean_std(controls.total, controls.squares, runs)
+    bounded = sum(c.bounded for c in chunks)
+    violation = None if not bounded else sum(c.violations for c in chunks) / bounded
     return MonteCarloStats(cost_all, band_all, mean, std, float(errors.squares.sum()), chunks[0].first, u_mean,
-                           u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras)
+                           u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras,
+                           constraint_violation_fraction=violation)
 
 
 def merge_reports(reports: list[dict]) -> dict:
@@ -303,6 +312,12 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
     clip = case.bounds is not None and any(b is not None for b in case.bounds)
     lower, upper = bound_arrays(case.bounds, n_u)
     steps = 0
+    # the task on the model's performance outputs z_k = performance(x_k, u_k), k < N: their cost,
+    # their band (when the task is stated on them) and their bounds
+    perf = cost.performance is not None
+    z_band = band_all is not None and cost.on_performance
+    rate = cost.rate_weight is not None
+    violations = bounded = 0
     for start in range(lo, hi, case.batch):
         stop = min(hi, start + case.batch)
         R = stop - start
@@ -330,13 +345,25 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                     # on whether another run of its batch hit a bound
                     du = np.where(hit, applied - u_nom[k], du)
                     u = applied
+            if perf:
+                z = model.performance(x, u)
+                J += cost.performance_term(k, z)
+                if z_band and cost.hold[k]:
+                    inside &= cost.performance_in_band(k, z)
+                if cost.bounds_apply(k):
+                    violations += int(cost.violated(z).sum())
+                    bounded += R
+            if rate and k > 0:
+                J += cost.rate_term(u, u_prev)
+            u_prev = u
             x = model.step(x, u + noise.w[k], k)
             steps += R
             y = model.observe(x) + noise.v[k + 1]
             controller.update(k, du, y - y_nom[k + 1])
             J += cost.control_term(u) + cost.state_term(k + 1, x)
-            if band_all is not None and cost.hold[k + 1]:
-                inside &= np.all(np.abs(x - cost.target) <= cost.band, axis=1)
+            if band_all is not None and not z_band and cost.hold[k + 1]:
+                inside &= cost.state_in_band(x) if cost.state_weight is not None else \
+                    np.all(np.abs(x - cost.target) <= cost.band, axis=1)
             e = x - x_nom[k + 1]
             errors.add(k + 1, e, block)
             controls.add(k, u, block)
@@ -347,7 +374,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             band_all[start - lo:stop - lo] = inside
         if progress is not None:
             progress(stop)
-    return _Chunk(cost_all, band_all, first, saturated, steps, {})
+    return _Chunk(cost_all, band_all, first, saturated, steps, {}, violations=violations, bounded=bounded)
 
 
 def _mean_std(total: np.ndarray, squares: np.ndarray, runs: int) -> tuple[np.ndarray, np.ndarray]:
