@@ -55,6 +55,8 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
         }
         if st.constraint_violation_fraction is not None:   # the task bounds its performance outputs
             controllers[name]["constraint_violation_fraction"] = st.constraint_violation_fraction
+        if st.tracking_rms_error is not None:              # the task is stated on its performance outputs
+            controllers[name]["tracking_rms_error"] = st.tracking_rms_error
         summarize = CONTROLLERS[name].summarize
         controllers[name].update(summarize(st.extras, st.cost.size) if summarize is not None else st.extras)
     return {
@@ -204,6 +206,7 @@ def _compute(ctx: StageContext) -> StageResult:
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
                      f"in band {band}, rms error {m['rms_error']:.3g}"
                      + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else "")
+                     + (f", tracking rms {m['tracking_rms_error']:.3g}" if "tracking_rms_error" in m else "")
                      + (f", output bounds violated {m['constraint_violation_fraction']:.2%} of run-steps"
                         if "constraint_violation_fraction" in m else ""))
     return StageResult(path, "\n".join(lines), wall)

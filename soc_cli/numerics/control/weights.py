@@ -49,7 +49,7 @@ def rom_state_weights(C: np.ndarray, Q_y: np.ndarray, Q_f: np.ndarray, w: np.nda
     Q = np.empty((C.shape[0], C.shape[2], C.shape[2]))
     Q[:-1] = Ct[:-1] @ Q_y @ C[:-1]
     Q[-1] = Ct[-1] @ Q_f @ C[-1]
-    if schedule == "task":
+    if schedule == "task" and np.max(w) > 0:    # (all w_k = 0: a task on performance outputs only)
         Q *= (w / np.max(w))[:, None, None]
     if C_z is not None:
         Czt = np.swapaxes(C_z, 1, 2)

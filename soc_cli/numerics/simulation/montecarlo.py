@@ -104,6 +104,9 @@ class MonteCarloStats:
     constraint_violation_fraction : float or None
         Share of the run-steps where the task's performance-output bounds hold that have a bound
         violated (None without output bounds).
+    tracking_rms_error : float or None
+        Root mean square over runs, steps ``k < N`` and outputs of ``z_k - r_k`` (None unless the
+        task is stated on the performance outputs).
     """
 
     cost: np.ndarray
@@ -118,6 +121,7 @@ class MonteCarloStats:
     model_steps: int = 0
     extras: dict = field(default_factory=dict)
     constraint_violation_fraction: float | None = None
+    tracking_rms_error: float | None = None
 
     @property
     def rms_error(self) -> float:
@@ -204,6 +208,7 @@ class _Chunk:
     controls: _BlockSums | None = None
     violations: int = 0          # run-steps with an output bound violated
     bounded: int = 0             # run-steps where the output bounds hold
+    tracking: float = 0.0        # sum of (z_k - r_k)^2 over run-steps and outputs
 
 
 def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan: RunPlan, progress=None,
@@ -264,9 +269,12 @@ def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan:
     u_mean, u_std = _mean_std(controls.total, controls.squares, runs)
     bounded = sum(c.bounded for c in chunks)
     violation = None if not bounded else sum(c.violations for c in chunks) / bounded
+    tracking = None
+    if cost.on_performance:
+        tracking = float(np.sqrt(sum(c.tracking for c in chunks) / (runs * N * cost.performance.n_z)))
     return MonteCarloStats(cost_all, band_all, mean, std, float(errors.squares.sum()), chunks[0].first, u_mean,
                            u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras,
-                           constraint_violation_fraction=violation)
+                           constraint_violation_fraction=violation, tracking_rms_error=tracking)
 
 
 def merge_reports(reports: list[dict]) -> dict:
@@ -318,6 +326,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
     z_band = band_all is not None and cost.on_performance
     rate = cost.rate_weight is not None
     violations = bounded = 0
+    tracking = 0.0
     for start in range(lo, hi, case.batch):
         stop = min(hi, start + case.batch)
         R = stop - start
@@ -348,6 +357,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             if perf:
                 z = model.performance(x, u)
                 J += cost.performance_term(k, z)
+                if cost.on_performance:
+                    tracking += float(np.sum((z - cost.performance.target[k]) ** 2))
                 if z_band and cost.hold[k]:
                     inside &= cost.performance_in_band(k, z)
                 if cost.bounds_apply(k):
@@ -374,7 +385,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             band_all[start - lo:stop - lo] = inside
         if progress is not None:
             progress(stop)
-    return _Chunk(cost_all, band_all, first, saturated, steps, {}, violations=violations, bounded=bounded)
+    return _Chunk(cost_all, band_all, first, saturated, steps, {}, violations=violations, bounded=bounded,
+                  tracking=tracking)
 
 
 def _mean_std(total: np.ndarray, squares: np.ndarray, runs: int) -> tuple[np.ndarray, np.ndarray]:
