@@ -254,6 +254,17 @@ class MPCSection(_Section):
     horizon: PosInt = 10           # steps of the receding-horizon QP (shorter near the end)
     max_iter: PosInt = 200         # iterations of the batched box-QP solver per step
     tol: PosFloat = 1.0e-8         # its stopping tolerance (relative KKT residual)
+    # Output bounds (cost.performance_lower/upper): held on the prediction tightened by this many
+    # standard deviations of the filter's one-step prediction of z (0: the bounds as given)
+    output_margin: NonNegFloat = 0.0
+
+    @model_serializer(mode="wrap")
+    def _drop_default_margin(self, handler: Any) -> dict[str, Any]:
+        # without output bounds' margin the section dumps (and hashes) as before the key existed
+        data = handler(self)
+        if data.get("output_margin") == 0.0:
+            data.pop("output_margin", None)
+        return data
 
 
 class ReplanSection(_Section):

@@ -52,7 +52,7 @@ def _compute(ctx: StageContext) -> StageResult:
     Q = rom_state_weights(C, problem.Q_y, problem.Q_f, cost.weights, ctx.cfg.design.weight_schedule,
                           C_z if rom.pod_basis is not None else None, m.n_x, G)
     R, M = problem.R, None
-    if rom.D_z is not None and cost.performance is not None:
+    if rom.D_z is not None and cost.on_performance:
         # the task on the model's performance outputs: Q, R and the cross term from C_z, D_z
         Q, R, M = performance_weights(Q, problem.R, C_z, rom.D_z, cost.performance.weight, cost.w)
     with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):

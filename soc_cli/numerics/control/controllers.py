@@ -164,9 +164,34 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
     from .mpc import MPCController
 
     opts = inp.settings.mpc
+    if inp.gains.M is not None:
+        raise ValueError("mpc: the design has a cross term (a task on performance outputs with a direct term "
+                         "D_z); the MPC's condensed QP does not take one yet: drop mpc or the performance weight")
     gains = replace(inp.gains, Q=design_state_weights(inp.rom, inp.gains))
+    cost, rom = inp.cost, inp.rom
+    if cost.performance is not None and cost.performance.bounded:
+        from .mpc import OutputBounds, OutputMPC, prediction_std
+
+        x_nom, u_nom = inp.nominal.states, inp.nominal.u
+        N = u_nom.shape[0]
+        outputs = OutputBounds(
+            C_z=rom.C_z, D_z=rom.D_z, z_nominal=inp.model.performance(x_nom[:N], u_nom),
+            lower=cost.performance.lower, upper=cost.performance.upper,
+            active=np.array([cost.bounds_apply(k) for k in range(N)]), penalty=_output_penalty(rom, gains, inp.R),
+            margin=None if not opts.output_margin else
+            opts.output_margin * prediction_std(rom, inp.gains, inp.noise.W, rom.C_z),
+        )
+        return OutputMPC(rom, gains, inp.R, inp.deviation_bounds(), opts.horizon, opts.max_iter, opts.tol,
+                         outputs), 0
     return MPCController(inp.rom, gains, inp.R, inp.deviation_bounds(), horizon=opts.horizon,
                          max_iter=opts.max_iter, tol=opts.tol), 0
+
+
+def _output_penalty(rom: ROM, gains: Gains, R: np.ndarray) -> float:
+    """The exact penalty's weight on an output bound's violation: 10^4 times the scale of the
+    QP's curvature (the LQR's cost-to-go and ``R``), far above any multiplier a feasible bound
+    needs, so the bounds hold wherever the moves can hold them."""
+    return 1e4 * max(float(np.max(np.abs(gains.S))), float(np.max(np.abs(R))), 1.0)
 
 
 def _summarize_mpc(totals: dict, runs: int) -> dict:

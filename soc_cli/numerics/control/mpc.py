@@ -37,7 +37,7 @@ from ..linear import ROM, Gains
 from .boxqp import BoxQP, BoxQPResult
 from .lqg import kalman_step
 
-__all__ = ["condense", "MPCController", "MPCCounters", "summarize"]
+__all__ = ["condense", "MPCController", "MPCCounters", "OutputBounds", "OutputMPC", "summarize"]
 
 
 def condense(
@@ -298,3 +298,150 @@ def summarize(totals: dict, runs: int) -> dict:
         "first_move_on_bound_fraction": totals.get("qp_first_move_on_bound", 0) / per,
         "qp_unconverged": int(totals.get("qp_unconverged", 0)),
     }
+
+
+@dataclass(frozen=True)
+class OutputBounds:
+    """Bounds on the ROM's performance outputs for :class:`OutputMPC`, held softly.
+
+    ``z_k = z_nominal_k + C_z,k da_k + D_z,k du_k`` must stay within ``[lower, upper]`` at the
+    steps ``active[k]``; a violation costs ``penalty`` per unit (an exact L1 penalty: with
+    ``penalty`` above the constraints' multipliers the bounds hold wherever they can, and the QP
+    is feasible whatever the estimate).
+
+    Attributes
+    ----------
+    C_z : (N+1, n_z, r); D_z : (N, n_z, n_u) or None (no direct term)
+    z_nominal : (N, n_z) the outputs along the nominal
+    lower, upper : (n_z,) or None (-inf / +inf allowed)
+    active : (N,) bool, the steps the bounds hold at
+    penalty : float, the L1 weight (in the units of the QP's objective ``J / 2``)
+    margin : (N, n_z) or None, a back-off: the bounds the QP holds are tightened by it
+        (``output_margin`` times :func:`prediction_std`), so the true outputs keep them with
+        the filter's one-step uncertainty
+    """
+
+    C_z: np.ndarray
+    D_z: np.ndarray | None
+    z_nominal: np.ndarray
+    lower: np.ndarray | None
+    upper: np.ndarray | None
+    active: np.ndarray
+    penalty: float
+    margin: np.ndarray | None = None
+
+
+def prediction_std(rom: ROM, gains: Gains, W: np.ndarray, C_z: np.ndarray) -> np.ndarray:
+    """``sigma (N, n_z)``: standard deviations of ``z_i`` predicted one step ahead by the ROM's
+    Kalman filter, ``sqrt(diag(C_z,i (A P_{i-1} A' + B W B') C_z,i'))`` (``sigma_0`` from
+    ``P_0``): the back-off of a chance constraint on the outputs."""
+    gains.require("prediction_std", "P")
+    A, B, P = rom.A, rom.B, gains.P
+    N = rom.N
+    prior = np.empty_like(P[:N])
+    prior[0] = P[0]
+    prior[1:] = A[:N - 1] @ P[:N - 1] @ np.swapaxes(A[:N - 1], 1, 2) + B[:N - 1] @ W @ np.swapaxes(B[:N - 1], 1, 2)
+    var = np.einsum("kzr,krs,kzs->kz", C_z[:N], prior, C_z[:N])
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+# The dual's regularization, relative to its Hessian's largest diagonal entry: the primal
+# constraints are then met up to eps * lambda (a relative 1e-9 of the move's scale).
+_DUAL_EPS = 1e-6
+
+
+class OutputMPC(MPCController):
+    """:class:`MPCController` with soft bounds on the performance outputs (:class:`OutputBounds`).
+
+    Each step's problem is ``min J/2 + penalty sum_i max(0, a_i' U - b_i)`` over the output rows
+    and ``lower <= U <= upper`` (hard) on the moves; it is solved through its dual, a box QP in
+    the multipliers ``lambda`` (``0 <= lambda_i <= penalty`` on the output rows: the exact
+    penalty's dual; ``>= 0`` on the moves' bounds)::
+
+        min 0.5 lambda' (A H^{-1} A' + eps I) lambda + (A H^{-1} g + b)' lambda,
+        U = -H^{-1} (g + A' lambda),
+
+    by the same batched :class:`BoxQP` (every run's problem shares ``A H^{-1} A'``), then ``U``
+    clipped to the moves' bounds. Always feasible: the dual box is never empty.
+    """
+
+    def __init__(self, rom: ROM, gains: Gains, R: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], horizon: int,
+                 max_iter: int, tol: float, outputs: OutputBounds) -> None:
+        super().__init__(rom, gains, R, bounds, horizon, max_iter, tol)
+        A, B = rom.A, rom.B
+        N, r, n_u = rom.N, rom.r, rom.n_u
+        H = min(int(horizon), N)
+        n_z = outputs.C_z.shape[1]
+        self.dual: list[BoxQP | None] = []
+        self.maps: list[tuple] = []
+        self.violations = 0
+        for k in range(N):
+            Hk = min(H, N - k)
+            n = Hk * n_u
+            # z_{k+s} - z_nom = Gz da_hat + Ez U, s = 0 .. Hk-1 (prediction of the ROM)
+            Gz = np.zeros((Hk, n_z, r))
+            Ez = np.zeros((Hk, n_z, n))
+            Phi = np.eye(r)                  # da_{k+s} = Phi da_hat + Psi U
+            Psi = np.zeros((r, n))
+            for s in range(Hk):
+                i = k + s
+                Gz[s] = outputs.C_z[i] @ Phi
+                Ez[s] = outputs.C_z[i] @ Psi
+                if outputs.D_z is not None:
+                    Ez[s][:, s * n_u:(s + 1) * n_u] += outputs.D_z[i]
+                Psi = A[i] @ Psi
+                Psi[:, s * n_u:(s + 1) * n_u] += B[i]
+                Phi = A[i] @ Phi
+            rows_A, rows_G, rows_b, caps = [], [], [], []
+            for s in range(Hk):
+                if not outputs.active[k + s]:
+                    continue
+                zn = outputs.z_nominal[k + s]
+                back = 0.0 if outputs.margin is None else outputs.margin[k + s]
+                for side, bound in ((1.0, outputs.upper), (-1.0, outputs.lower)):
+                    if bound is None:
+                        continue
+                    bound = bound - side * back
+                    # rows the moves cannot change (z_k without a direct term) are left out
+                    keep = np.isfinite(bound) & np.any(Ez[s] != 0, axis=1)
+                    rows_A.append(side * Ez[s][keep])
+                    rows_G.append(side * Gz[s][keep])            # b = side (bound - zn) - side Gz da
+                    rows_b.append(side * (bound - zn)[keep])
+                    caps.append(np.full(int(keep.sum()), outputs.penalty))
+            if not rows_A:
+                self.dual.append(None)
+                self.maps.append(())
+                continue
+            lo, up = self.lower[k], self.upper[k]
+            for side, bound in ((1.0, up), (-1.0, lo)):
+                keep = np.isfinite(bound)
+                rows_A.append(side * np.eye(n)[keep])
+                rows_G.append(np.zeros((int(keep.sum()), r)))
+                rows_b.append(side * bound[keep])
+                caps.append(np.full(int(keep.sum()), np.inf))
+            Am, Gm, b0, cap = (np.concatenate(x) for x in (rows_A, rows_G, rows_b, caps))
+            Hinv = self.qp[k].Hinv
+            AHi = Am @ Hinv
+            M = AHi @ Am.T
+            M = 0.5 * (M + M.T)
+            M[np.diag_indices_from(M)] += _DUAL_EPS * max(float(np.max(np.diag(M))), 1e-300)
+            self.dual.append(BoxQP(M))
+            # dual linear term c = A H^{-1} g + b = (A H^{-1} F_k - Gm) da_hat + b0
+            self.maps.append((np.ascontiguousarray(AHi @ self.F[k] - Gm), b0, cap, np.ascontiguousarray(Am.T),
+                              int(outputs.active[k])))
+
+    def control(self, k: int) -> np.ndarray:
+        if self.dual[k] is None:
+            return super().control(k)
+        P, b0, cap, At, _ = self.maps[k]
+        g = rows_times(self.da_hat, self.F[k])
+        c = rows_times(self.da_hat, P) + b0
+        res = self.dual[k].solve(c, np.zeros_like(cap), cap, max_iter=self.max_iter, tol=self.tol)
+        U = -rows_times(g + rows_times(res.x, At), self.qp[k].Hinv)
+        U = np.clip(U, self.lower[k], self.upper[k])
+        self.plan = U
+        self.last = res
+        du = U[:, :self.n_u].copy()
+        on_bound = (du == self.lower[k][:self.n_u]) | (du == self.upper[k][:self.n_u])
+        self.counters.add(res, np.any(on_bound, axis=1))
+        return du
