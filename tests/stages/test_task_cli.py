@@ -1,0 +1,123 @@
+"""The general task through the command line (issue 19): performance outputs identified from the
+same experiments, the design from the task, regions, output bounds held by mpc, bad inputs."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from tests.clirun import invoke, stderr_of, write_yaml
+
+CHAIN = "tests.plugins.performance:make"
+
+
+def _chain_config(tmp_path, cost, controllers=("closed_loop", "open_loop", "oracle"), **extra):
+    data = {
+        "model": {"factory": CHAIN},
+        "horizon": {"steps": 30},
+        "noise": {"process_cov": 0.01, "measurement_cov": 0.01, "initial_cov": 0.0},
+        "cost": cost,
+        "optimize": {"max_iter": 5, "ensemble_size": 8},
+        "identify": {"p": 10, "q": 10},
+        "evaluate": {"runs": 100, "controllers": list(controllers), "figures": False},
+        **extra,
+    }
+    return write_yaml(tmp_path / "task.yaml", data)
+
+
+def test_performance_outputs_markov_parameters_direct_term_and_the_oracle(tmp_path):
+    """z = C1 x + D12 u: identify measures z's Markov parameters C1 A^(k-j-1) B and D_z = D12 from
+    the experiments; ROM-LQG designed from the task (Q, R, cross term) matches the oracle."""
+    cfg = _chain_config(tmp_path, {"performance_weight": 1.0, "performance_target": 0.5, "control_weight": 0.01})
+    res = invoke("run", "--config", cfg, "--run-dir", tmp_path / "run", "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    from tests.plugins.performance import PerformanceChain
+
+    m = PerformanceChain()
+    with h5py.File(tmp_path / "run" / "rom.h5") as f:
+        mz, D_z, C_z = f["markov_z"][()], f["D_z"][()], f["C_z"][()]
+        assert f.attrs["performance_outputs"] == "model"
+    for k, j in [(1, 0), (5, 2), (20, 3)]:
+        exact = m.C1 @ np.linalg.matrix_power(m.A, k - j - 1) @ m.B
+        np.testing.assert_allclose(mz[k, j], exact, atol=1e-9)
+    np.testing.assert_allclose(D_z, np.broadcast_to(m.D12, D_z.shape), atol=1e-10)
+    assert C_z.shape[1] == 3
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())["controllers"]
+    assert s["closed_loop"]["expected_cost"] == pytest.approx(s["oracle"]["expected_cost"], rel=2e-3)
+    assert s["closed_loop"]["tracking_rms_error"] < s["open_loop"]["tracking_rms_error"]
+
+
+def test_a_region_weighs_its_states_and_the_band_is_the_regions(tmp_path):
+    cfg = _chain_config(tmp_path, {"state_weight": "front", "band": 0.05, "target": 1.5},
+                        identify={"p": 10, "q": 10, "performance_outputs": {"kind": "pod", "modes": 6}})
+    res = invoke("run", "--config", cfg, "--run-dir", tmp_path / "run", "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    from soc_cli import build_model, load_config
+    from soc_cli.numerics.control.weights import pod_state_weight, rom_state_weights
+    from soc_cli.stages.problem import build_problem
+
+    c = load_config(cfg)
+    p = build_problem(c, build_model(c.model, base_dir=c.base_dir))
+    # the region's weights scaled to mean 1: the state term is the region's mean square
+    np.testing.assert_array_equal(p.cost.state_weight, np.r_[np.full(4, 2.0), np.zeros(4)])
+    with h5py.File(tmp_path / "run" / "rom.h5") as f, h5py.File(tmp_path / "run" / "gains.h5") as g:
+        U, C_z, C = f["pod_basis"][()], f["C_z"][()], f["C"][()]
+        G = U.T @ np.diag(p.cost.state_weight) @ U
+        expect = rom_state_weights(C, p.Q_y, p.Q_f, p.cost.weights, c.design.weight_schedule, C_z, 8, G)
+        np.testing.assert_allclose(g["Q"][()], expect, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(pod_state_weight(U, p.cost.state_weight), G)
+
+
+def test_output_bounds_held_by_mpc_through_the_cli(tmp_path):
+    """configs/heat1d_output_bound.yaml at 200 runs: mpc's violation fraction <= 1 %, ROM-LQG's above."""
+    from soc_cli import load_config
+
+    cfg = load_config("configs/heat1d_output_bound.yaml").with_overrides({"evaluate.runs": 200,
+                                                                         "evaluate.figures": False})
+    path = write_yaml(tmp_path / "ob.yaml", cfg.resolved())
+    res = invoke("run", "--config", path, "--run-dir", tmp_path / "run", "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())["controllers"]
+    assert s["mpc"]["constraint_violation_fraction"] <= 0.01
+    assert s["closed_loop"]["constraint_violation_fraction"] > 0.03
+    assert s["mpc"]["qp_unconverged"] == 0
+
+
+@pytest.mark.parametrize("cost, needle", [
+    ({"state_weight": "nowhere"}, "cost.state_weight: no region 'nowhere'; the model offers: front, tail"),
+    ({"state_weight": [1.0, 2.0]}, "cost.state_weight: expected a scalar or a list of 8"),
+    ({"performance_target": [[0.0, 1.0]]}, "cost.performance_target: a time table needs rows [t, z_1..z_3]"),
+    ({"performance_target": "missing.csv"}, "cost.performance_target: file 'missing.csv' not found"),
+    ({"performance_lower": 2.0, "performance_upper": 1.0}, "cost.performance_lower: must not exceed"),
+    ({"control_weight": [[1.0, 2.0], [0.0, 1.0]]}, "cost.control_weight: the matrix must be symmetric"),
+])
+def test_bad_task_values_are_one_line_naming_the_key(tmp_path, cost, needle):
+    cfg = _chain_config(tmp_path, cost)
+    res = invoke("optimize", "--config", cfg, "--run-dir", tmp_path / "run")
+    assert res.exit_code == 2
+    err = stderr_of(res)
+    assert needle in err and "Traceback" not in err and err.count("\n") == 1
+
+
+def test_performance_keys_on_a_model_without_performance_outputs(tmp_path):
+    cfg = write_yaml(tmp_path / "c.yaml", {"model": {"factory": "tests.plugins.linear:LinearChain"},
+                                           "horizon": {"steps": 10}, "cost": {"performance_weight": 1.0}})
+    res = invoke("optimize", "--config", cfg, "--run-dir", tmp_path / "run")
+    assert res.exit_code == 2
+    assert "cost.performance_weight: the model has no performance outputs" in stderr_of(res)
+
+
+def test_performance_target_from_a_csv_table_beside_the_config(tmp_path):
+    from soc_cli import build_model, load_config
+    from soc_cli.stages.problem import build_problem
+
+    (tmp_path / "ref.csv").write_text("0.0, 1, 2, 3\n1.0, 3, 2, 1\n")
+    cfg = load_config(_chain_config(tmp_path, {"performance_weight": 1.0, "performance_target": "ref.csv"}))
+    p = build_problem(cfg, build_model(cfg.model, base_dir=cfg.base_dir))
+    t = np.arange(30) * 0.1
+    np.testing.assert_allclose(p.cost.performance.target[:, 0], np.interp(t, [0, 1], [1, 3]))
+    np.testing.assert_allclose(p.cost.performance.target[:, 2], np.interp(t, [0, 1], [3, 1]))
+    assert p.cost.weights.max() == 0.0      # the task is on z alone: state weight 0
