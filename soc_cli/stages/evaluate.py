@@ -86,6 +86,10 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
         }
         if st.cost_parts_mean is not None:
             controllers[name]["cost_parts"] = st.cost_parts_mean
+        if st.constraint_violation_fraction is not None:   # the task bounds its performance outputs
+            controllers[name]["constraint_violation_fraction"] = st.constraint_violation_fraction
+        if st.tracking_rms_error is not None:              # the task is stated on its performance outputs
+            controllers[name]["tracking_rms_error"] = st.tracking_rms_error
         summarize = CONTROLLERS[name].summarize
         controllers[name].update(summarize(st.extras, st.cost.size) if summarize is not None else st.extras)
     out = {
@@ -134,6 +138,10 @@ def check(cfg: Config, problem: Problem) -> None:
             if not present(cfg):
                 raise ConfigError(f"evaluate.controllers: {name} {why}, which needs {key} ({example}); "
                                   f"set it or drop {name}")
+    if "mpc" in ev.controllers and problem.cost.on_performance:
+        raise ConfigError("evaluate.controllers: mpc does not take a task weighed on performance outputs yet "
+                          "(cost.performance_weight: the LQR's cross term); drop mpc, or bound the outputs "
+                          "(cost.performance_lower/upper) without weighing them")
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     check_stage(cfg, problem.model, "evaluate")   # memory; a full-order controller against oracle_max_states
 
@@ -264,7 +272,10 @@ def _compute(ctx: StageContext) -> StageOutput:
         band = "n/a" if m["in_band_fraction"] is None else f"{m['in_band_fraction']:.1%}"
         lines.append(f"  {name:<12} expected cost {m['expected_cost']:10.4g} (std {m['cost_std']:.3g}), "
                      f"in band {band}, rms error {m['rms_error']:.3g}"
-                     + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else ""))
+                     + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else "")
+                     + (f", tracking rms {m['tracking_rms_error']:.3g}" if "tracking_rms_error" in m else "")
+                     + (f", output bounds violated {m['constraint_violation_fraction']:.2%} of run-steps"
+                        if "constraint_violation_fraction" in m else ""))
     for name, m in summary["controllers"].items():
         if m.get("predicted_in_band_fraction") is not None:
             lines.append(f"  {name:<12} predicted in band {m['predicted_in_band_fraction']:.1%} "

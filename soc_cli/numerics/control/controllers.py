@@ -21,10 +21,10 @@ import numpy as np
 
 from ..cost import bound_arrays
 from ..linear import ROM, Gains, Nominal, NoiseModel
-from ..simulation.linearize import jacobians
+from ..simulation.linearize import jacobians, performance_jacobians
 from ..batching import rows_times
 from .lqg import kalman_gains, kalman_step, lqr_gains
-from .weights import design_state_weights, task_state_weight
+from .weights import design_state_weights, performance_weights, task_state_weight
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS",
            "ROM_FEATURES"]
@@ -158,12 +158,19 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
         A, B, C, steps = jacobians(model, x_nom, u_nom, progress=phase(0, "linearization"))
         G = B
     n_x = x_nom.shape[1]
-    eye = np.eye(n_x)
-    # The task's own state weight on the whole state: w_k mean_i dx_i^2 = dx' (w_k / n_x) I dx,
+    cost = inp.cost
+    eye = np.eye(n_x) if cost.state_weight is None else np.diag(cost.state_weight)
+    # The task's own state weight on the whole state: w_k mean_i q_i dx_i^2 = dx' (w_k / n_x) diag(q) dx,
     # formed per step (the same bits as the (N, n_x, n_x) array q[:, None, None] * eye).
-    q = task_state_weight(inp.cost.weights, n_x)
-    L, _ = lqr_gains(A, B, lambda k: q[k] * eye, inp.R, q[-1] * eye, keep=False,
-                     progress=phase(N + 1, "LQR backward pass"))
+    q = task_state_weight(cost.weights, n_x)
+    Q_at, Q_N, R, M = (lambda k: q[k] * eye), q[-1] * eye, inp.R, None
+    if cost.performance is not None:
+        # the task's performance outputs, linearized: the LQ standard form's Q, R and cross term
+        C1, D12 = performance_jacobians(model, x_nom, u_nom)
+        Qp, R, M = performance_weights(np.concatenate([q[:-1, None, None] * eye, Q_N[None]]), inp.R, C1, D12,
+                                       cost.performance.weight, cost.w)
+        Q_at = Qp[:-1]
+    L, _ = lqr_gains(A, B, Q_at, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
     K, _ = kalman_gains(A, G, C, inp.noise.W, inp.noise.V, inp.noise.initial_cov, keep=False,
                         progress=phase(2 * N + 1, "Kalman forward pass"))
     return LQGController(A, B, C, L, K), steps
@@ -199,9 +206,34 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
     from .mpc import MPCController
 
     opts = inp.settings.mpc
+    if inp.gains.M is not None:
+        raise ValueError("mpc: the design has a cross term (a task on performance outputs with a direct term "
+                         "D_z); the MPC's condensed QP does not take one yet: drop mpc or the performance weight")
     gains = replace(inp.gains, Q=design_state_weights(inp.rom, inp.gains))
+    cost, rom = inp.cost, inp.rom
+    if cost.performance is not None and cost.performance.bounded:
+        from .mpc import OutputBounds, OutputMPC, prediction_std
+
+        x_nom, u_nom = inp.nominal.states, inp.nominal.u
+        N = u_nom.shape[0]
+        outputs = OutputBounds(
+            C_z=rom.C_z, D_z=rom.D_z, z_nominal=inp.model.performance(x_nom[:N], u_nom),
+            lower=cost.performance.lower, upper=cost.performance.upper,
+            active=np.array([cost.bounds_apply(k) for k in range(N)]), penalty=_output_penalty(rom, gains, inp.R),
+            margin=None if not opts.output_margin else
+            opts.output_margin * prediction_std(rom, inp.gains, inp.noise.W, rom.C_z),
+        )
+        return OutputMPC(rom, gains, inp.R, inp.deviation_bounds(), opts.horizon, opts.max_iter, opts.tol,
+                         outputs), 0
     return MPCController(inp.rom, gains, inp.R, inp.deviation_bounds(), horizon=opts.horizon,
                          max_iter=opts.max_iter, tol=opts.tol), 0
+
+
+def _output_penalty(rom: ROM, gains: Gains, R: np.ndarray) -> float:
+    """The exact penalty's weight on an output bound's violation: 10^4 times the scale of the
+    QP's curvature (the LQR's cost-to-go and ``R``), far above any multiplier a feasible bound
+    needs, so the bounds hold wherever the moves can hold them."""
+    return 1e4 * max(float(np.max(np.abs(gains.S))), float(np.max(np.abs(R))), 1.0)
 
 
 def _summarize_mpc(totals: dict, runs: int) -> dict:

@@ -82,16 +82,20 @@ StepWeights = Callable[[int], np.ndarray]
 
 def lqr_gains(
     A: np.ndarray, B: np.ndarray, Q: Union[np.ndarray, StepWeights], R: np.ndarray, Q_N: np.ndarray,
-    keep: bool = True, progress: Callable[[int], None] | None = None,
+    M: np.ndarray | None = None, keep: bool = True, progress: Callable[[int], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Time-varying LQR gains by the backward Riccati recursion (paper eqs. (r_1), (r_2)).
 
-    Minimizes ``sum_{k<N} (da_k' Q_k da_k + du_k' R_k du_k) + da_N' Q_N da_N`` with
-    ``du_k = -L_k da_k``::
+    Minimizes ``sum_{k<N} (da_k' Q_k da_k + du_k' R_k du_k + 2 da_k' M_k du_k) + da_N' Q_N da_N``
+    with ``du_k = -L_k da_k``::
 
         S_N = Q_N
-        L_k = (R_k + B_k' S_{k+1} B_k)^{-1} B_k' S_{k+1} A_k,     k = N-1 ... 0
-        S_k = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+        L_k = (R_k + B_k' S_{k+1} B_k)^{-1} (B_k' S_{k+1} A_k + M_k'),     k = N-1 ... 0
+        S_k = Q_k + A_k' S_{k+1} A_k - (A_k' S_{k+1} B_k + M_k) L_k
+
+    (``M = 0``: ``S_k = Q_k + A_k' S_{k+1} (A_k - B_k L_k)``). The cross term ``M`` is the
+    LQ standard form's ``S = C_1' D_12`` (scipy's ``solve_discrete_are(..., s=M)``); the stage
+    weight ``[Q M; M' R]`` must be PSD.
 
     Parameters
     ----------
@@ -104,6 +108,8 @@ def lqr_gains(
         Control weights.
     Q_N : ndarray, shape (r, r)
         Terminal weight.
+    M : ndarray, shape (N, r, n_u) or (r, n_u), optional
+        Cross weights (None: none).
     keep : bool
         Return every ``S_k``; False: ``S`` is None and the recursion holds only ``S_{k+1}``
         (memory ``O(r^2)`` besides the gains; the gains are the same bits).
@@ -134,6 +140,9 @@ def lqr_gains(
     if not callable(Q):
         check.finite(_LQR, "Q", np.asarray(Q, dtype=float).reshape((-1, r, r)), per_step=True)
     check.finite(_LQR, "Q_N", Q_N, per_step=False)
+    if M is not None:
+        M = check.per_step("lqr_gains", "M", M, N, (r, n_u))
+        check.finite(_LQR, "M", M, per_step=True)
 
     L = np.zeros((N, n_u, r))
     S = np.zeros((N + 1, r, r)) if keep else None
@@ -152,9 +161,14 @@ def lqr_gains(
             _LQR, k, "R + B'S B", 0.5 * (G + G.T),
             "R must be positive definite (increase it)",
         )
-        L[k] = cho_solve(factor, SB.T @ A[k])
-        ASA = A[k].T @ S_next @ A[k]
-        S_k = Q_k + ASA - (A[k].T @ SB) @ L[k]  # = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+        if M is None:
+            L[k] = cho_solve(factor, SB.T @ A[k])
+            ASA = A[k].T @ S_next @ A[k]
+            S_k = Q_k + ASA - (A[k].T @ SB) @ L[k]  # = Q_k + A_k' S_{k+1} (A_k - B_k L_k)
+        else:
+            L[k] = cho_solve(factor, SB.T @ A[k] + M[k].T)
+            ASA = A[k].T @ S_next @ A[k]
+            S_k = Q_k + ASA - (A[k].T @ SB + M[k]) @ L[k]
         S_next = 0.5 * (S_k + S_k.T)
         if keep:
             S[k] = S_next

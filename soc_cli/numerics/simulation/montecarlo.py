@@ -117,6 +117,12 @@ class MonteCarloStats:
     cost_parts : (runs, 4) or None, each run's cost split as :data:`COST_PARTS`
     in_band_count : (N+1,) int or None, per step the runs whose every state is within
         ``target +/- band`` (None without a band); the transient steps too
+    constraint_violation_fraction : float or None
+        Share of the run-steps where the task's performance-output bounds hold that have a bound
+        violated (None without output bounds).
+    tracking_rms_error : float or None
+        Root mean square over runs, steps ``k < N`` and outputs of ``z_k - r_k`` (None unless the
+        task is stated on the performance outputs).
     """
 
     cost: np.ndarray
@@ -132,6 +138,8 @@ class MonteCarloStats:
     extras: dict = field(default_factory=dict)
     cost_parts: np.ndarray | None = None
     in_band_count: np.ndarray | None = None
+    constraint_violation_fraction: float | None = None
+    tracking_rms_error: float | None = None
 
     @property
     def cost_parts_mean(self) -> dict[str, float] | None:
@@ -227,6 +235,9 @@ class _Chunk:
     controls: _BlockSums | None = None
     parts: np.ndarray | None = None          # (runs, 4), COST_PARTS
     band_count: np.ndarray | None = None     # (N+1,) int
+    violations: int = 0          # run-steps with an output bound violated
+    bounded: int = 0             # run-steps where the output bounds hold
+    tracking: float = 0.0        # sum of (z_k - r_k)^2 over run-steps and outputs
 
 
 class _Watch:
@@ -326,10 +337,16 @@ def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan:
     band_all = None if cost.band is None else np.concatenate([c.in_band for c in chunks])
     mean, std = _mean_std(errors.total, errors.squares, runs)
     u_mean, u_std = _mean_std(controls.total, controls.squares, runs)
+    bounded = sum(c.bounded for c in chunks)
+    violation = None if not bounded else sum(c.violations for c in chunks) / bounded
+    tracking = None
+    if cost.on_performance:
+        tracking = float(np.sqrt(sum(c.tracking for c in chunks) / (runs * N * cost.performance.n_z)))
     return MonteCarloStats(cost_all, band_all, mean, std, float(errors.squares.sum()), chunks[0].first, u_mean,
                            u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras,
                            cost_parts=np.concatenate([c.parts for c in chunks]),
-                           in_band_count=None if cost.band is None else sum(c.band_count for c in chunks))
+                           in_band_count=None if cost.band is None else sum(c.band_count for c in chunks),
+                           constraint_violation_fraction=violation, tracking_rms_error=tracking)
 
 
 def merge_reports(reports: list[dict]) -> dict:
@@ -378,6 +395,18 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
     parts_all = np.empty((hi - lo, len(COST_PARTS)))
     band_count = np.zeros(N + 1, dtype=np.int64) if cost.band is not None else None
     dt = getattr(model, "dt", None)
+    # the task on the model's performance outputs z_k = performance(x_k, u_k), k < N: their cost,
+    # their band (when the task is stated on them) and their bounds
+    perf = cost.performance is not None
+    z_band = band_all is not None and cost.on_performance
+    rate = cost.rate_weight is not None
+    violations = bounded = 0
+    tracking = 0.0
+
+    def state_ok(x: np.ndarray) -> np.ndarray:
+        """(B,) bool: the task's states (its region's, where it weighs one) within the band."""
+        return cost.state_in_band(x) if cost.state_weight is not None else _in_band(x, cost.target, cost.band)
+
     for start in range(lo, hi, case.batch):
         stop = min(hi, start + case.batch)
         R = stop - start
@@ -390,12 +419,13 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         parts = np.zeros((R, len(COST_PARTS)))
         watch = _Watch(start, case.runs, dt)
         inside = np.ones(R, dtype=bool)
-        if band_count is not None:
-            band_count[0] += int(_in_band(x, cost.target, cost.band).sum())
+        if band_count is not None and not z_band:
+            band_count[0] += int(state_ok(x).sum())
         e = x - x_nom[0]
         errors.add(0, e, block)
         if start == 0:
             first[0] = e[0]
+        u_prev = None       # the command before u_k, for the rate weight (k >= 1)
         for k in range(N):
             du = controller.control(k)
             u = u_nom[k] + du
@@ -410,6 +440,28 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                     # on whether another run of its batch hit a bound
                     du = np.where(hit, applied - u_nom[k], du)
                     u = applied
+            if perf:
+                z = model.performance(x, u)
+                with np.errstate(over="ignore", invalid="ignore"):
+                    performance = cost.performance_term(k, z)
+                    J += performance
+                parts[:, 1 if cost.hold[k] else 0] += performance
+                if cost.on_performance:
+                    tracking += float(np.sum((z - cost.performance.target[k]) ** 2))
+                if z_band:
+                    ok = cost.performance_in_band(k, z)
+                    band_count[k] += int(ok.sum())
+                    if cost.hold[k]:
+                        inside &= ok
+                if cost.bounds_apply(k):
+                    violations += int(cost.violated(z).sum())
+                    bounded += R
+            if rate and k > 0:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    change = cost.rate_term(u, u_prev)
+                    J += change
+                parts[:, 3 if cost.hold[k] else 2] += change
+            u_prev = u
             w = noise.w[k] if case.disturbance else None       # the model's own disturbance channels
             pushed = u if case.disturbance else u + noise.w[k]
             watch.command(pushed, k)
@@ -427,8 +479,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             watch.cost(J, x, k + 1)
             parts[:, 3 if cost.hold[k] else 2] += control
             parts[:, 1 if cost.hold[k + 1] else 0] += state
-            if band_count is not None:
-                ok = _in_band(x, cost.target, cost.band)
+            if band_count is not None and not z_band:
+                ok = state_ok(x)
                 band_count[k + 1] += int(ok.sum())
                 if cost.hold[k + 1]:
                     inside &= ok
@@ -443,7 +495,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             band_all[start - lo:stop - lo] = inside
         if progress is not None:
             progress(stop)
-    return _Chunk(cost_all, band_all, first, saturated, steps, {}, parts=parts_all, band_count=band_count)
+    return _Chunk(cost_all, band_all, first, saturated, steps, {}, parts=parts_all, band_count=band_count,
+                  violations=violations, bounded=bounded, tracking=tracking)
 
 
 def _in_band(x: np.ndarray, target: np.ndarray, band: float) -> np.ndarray:
