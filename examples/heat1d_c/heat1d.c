@@ -1,7 +1,9 @@
 /* heat1d.c: soc's built-in heat1d slab as an external simulator speaking soc's stdin/stdout
- * protocol (docs/models.md "The protocol (version 1)"). C99, libc and libm only.
+ * protocol (docs/models.md "The protocol (version 1)"; version 2 with disturbance_channels > 0:
+ * READY declares "protocol": 2 and n_w, and every STEP brings W (B, n_w) between U and X).
+ * C99, libc and libm only.
  *
- *   dT/dt = K(x, T) d2T/dx2 - eta T + sum_i b_i(x) u_i     on [0, L]
+ *   dT/dt = K(x, T) d2T/dx2 - eta T + sum_i b_i(x) u_i + sum_i g_i(x) w_i     on [0, L]
  *   dT/dx = 0 at x = 0 (ghost node), T(L) = T_right (not a state), unknowns at x_i = i L / n.
  *   Backward Euler with K lagged at the old temperature; each rollout's tridiagonal system is
  *   built and eliminated in one forward pass (Thomas), then back-substituted.
@@ -85,6 +87,7 @@ static void *xmalloc(size_t n) {
 typedef struct {
     long n;
     double length, dt, T_initial, T_right, K0, K_x, K_T, T_ref, T_scale, K_floor, eta, sigma, peak;
+    double n_w, w_sigma, w_peak; /* disturbance_channels (an integer), _sigma, _peak */
     long heaters[MAX_NODES], sensors[MAX_NODES];
     int n_heaters, n_sensors; /* -1: the default */
 } Params;
@@ -120,6 +123,7 @@ static void parse_params(const char *json, Params *P) {
         {"length", &P->length}, {"dt", &P->dt}, {"T_initial", &P->T_initial}, {"T_right", &P->T_right},
         {"K0", &P->K0}, {"K_x", &P->K_x}, {"K_T", &P->K_T}, {"T_ref", &P->T_ref}, {"T_scale", &P->T_scale},
         {"K_floor", &P->K_floor}, {"eta", &P->eta}, {"heater_sigma", &P->sigma}, {"heater_peak", &P->peak},
+        {"disturbance_channels", &P->n_w}, {"disturbance_sigma", &P->w_sigma}, {"disturbance_peak", &P->w_peak},
     };
     const int n_scalars = (int)(sizeof scalars / sizeof scalars[0]);
     const char *p = skip(json);
@@ -150,7 +154,7 @@ static void parse_params(const char *json, Params *P) {
             if (i == n_scalars && strcmp(key, "n") != 0) {
                 snprintf(msg, sizeof msg, "model.params: heat1d_c does not accept '%s' (it accepts n, length, dt, "
                          "T_initial, T_right, K0, K_x, K_T, T_ref, T_scale, K_floor, eta, heater_nodes, heater_sigma, "
-                         "heater_peak, sensor_nodes)", key);
+                         "heater_peak, sensor_nodes, disturbance_channels, disturbance_sigma, disturbance_peak)", key);
                 fail(msg);
             }
             if (!(p = number(p, &v, err)) || !isfinite(v)) {
@@ -173,9 +177,9 @@ static void parse_params(const char *json, Params *P) {
 /* ---- the model --------------------------------------------------------------------------- */
 
 typedef struct {
-    long n, n_u, n_y;
+    long n, n_u, n_y, n_w; /* n_w: 0 = no disturbance channels (protocol version 1) */
     double dx, c_r, c_diag, K_floor, K_T, T_ref, T_scale, dt, T_right;
-    double *coords, *K_space, *heater; /* heater: (n, n_u) row-major */
+    double *coords, *K_space, *heater; /* heater: (n, n_u + n_w) row-major: heaters, then disturbances */
     long *heaters, *sensors;
 } Model;
 
@@ -199,6 +203,11 @@ static void build(const Params *P, Model *M) {
     if (!(P->sigma > 0)) fail("model.params.heater_sigma: must be a finite number > 0");
     if (P->K0 < 0 || P->K_floor < 0 || P->eta < 0) fail("model.params: K0, K_floor and eta must be >= 0");
     if (1 + P->K_x < 0) fail("model.params.K_x: diffusivity would be negative at x = L");
+    if (P->n_w != floor(P->n_w) || P->n_w < 0 || P->n_w > MAX_NODES)
+        fail("model.params.disturbance_channels: expected a non-negative integer");
+    if (!(P->w_sigma > 0) || !(P->w_peak > 0))
+        fail("model.params: disturbance_sigma and disturbance_peak must be positive numbers");
+    M->n_w = (long)P->n_w;
     M->n = n;
     M->n_u = P->n_heaters < 0 ? 5 : P->n_heaters;
     M->heaters = xmalloc((size_t)M->n_u * sizeof(long));
@@ -213,7 +222,7 @@ static void build(const Params *P, Model *M) {
     M->dx = P->length / (double)n;
     M->coords = xmalloc((size_t)n * sizeof(double));
     M->K_space = xmalloc((size_t)n * sizeof(double));
-    M->heater = xmalloc((size_t)(n * M->n_u) * sizeof(double));
+    M->heater = xmalloc((size_t)(n * (M->n_u + M->n_w)) * sizeof(double));
     for (i = 0; i < n; i++) {
         M->coords[i] = (double)i * M->dx;
         M->K_space[i] = P->K0 * (1.0 + P->K_x * M->coords[i] / P->length);
@@ -221,7 +230,12 @@ static void build(const Params *P, Model *M) {
     for (i = 0; i < n; i++)
         for (j = 0; j < M->n_u; j++) {
             double z = (M->coords[i] - M->coords[M->heaters[j]]) / P->sigma;
-            M->heater[i * M->n_u + j] = P->peak * exp(-0.5 * (z * z));
+            M->heater[i * (M->n_u + M->n_w) + j] = P->peak * exp(-0.5 * (z * z));
+        }
+    for (i = 0; i < n; i++)  /* channel j centred at (j + 1/2) L / n_w, as the built-in's */
+        for (j = 0; j < M->n_w; j++) {
+            double z = (M->coords[i] - ((double)j + 0.5) * P->length / (double)M->n_w) / P->w_sigma;
+            M->heater[i * (M->n_u + M->n_w) + M->n_u + j] = P->w_peak * exp(-0.5 * (z * z));
         }
     M->c_r = P->dt / pow(M->dx, 2.0);
     M->c_diag = 1.0 + P->eta * P->dt;
@@ -229,9 +243,9 @@ static void build(const Params *P, Model *M) {
     M->dt = P->dt; M->T_right = P->T_right;
 }
 
-/* One backward-Euler step of one rollout: x, u -> out; work holds 3n doubles. */
+/* One backward-Euler step of one rollout: x, u (n_u + n_w: the inputs, then w) -> out; work holds 3n doubles. */
 static void step_row(const Model *M, const double *x, const double *u, double *out, double *work) {
-    const long n = M->n, n_u = M->n_u;
+    const long n = M->n, n_u = M->n_u + M->n_w;
     double *b = work, *d = work + n, *r = work + 2 * n; /* rhs -> b' -> T_new, d', r */
     long i, j;
     for (i = 0; i < n; i++) b[i] = x[i];
@@ -285,6 +299,7 @@ static void ready(const Model *M, const Params *P) {
     add(&t, "{\"n_x\":%ld,\"n_u\":%ld,\"n_y\":%ld,\"dt\":%.17g,\"coords_dim\":1,\"coords_unit\":\"m\","
         "\"state_name\":\"temperature\",\"state_unit\":\"\xc2\xb0" "F\",\"input_name\":\"heater input\",",
         M->n, M->n_u, M->n_y, M->dt);
+    if (M->n_w) add(&t, "\"protocol\":2,\"n_w\":%ld,", M->n_w);
     add(&t, "\"u_lower\":[");
     for (j = 0; j < M->n_u; j++) add(&t, "%s0.0", j ? "," : "");
     add(&t, "],\"u_upper\":[");
@@ -309,7 +324,7 @@ static void ready(const Model *M, const Params *P) {
 
 int main(void) {
     Params P = {100, 0.6, 0.25, 100.0, 150.0, 1.5e-3, 0.5, 0.6, 100.0, 50.0, 0.2, 0.005, 0.02, 4.0,
-                {0}, {0}, -1, -1};
+                0.0, 0.05, 1.0, {0}, {0}, -1, -1};
     Model M;
     uint32_t type, a, b;
     char *json;
@@ -335,14 +350,18 @@ int main(void) {
         if (B > rows_cap) {
             free(x); free(u); free(out);
             x = xmalloc(B * (size_t)M.n * sizeof(double));
-            u = xmalloc(B * (size_t)M.n_u * sizeof(double));
+            u = xmalloc(B * (size_t)(M.n_u + M.n_w) * sizeof(double));
             out = xmalloc(B * (size_t)M.n * sizeof(double));
             rows_cap = B;
         }
-        if (type == STEP) read_exact(u, B * (size_t)M.n_u * sizeof(double)); /* U comes first */
+        if (type == STEP) { /* U comes first, then W (version 2), then X; each row of u holds [u, w] */
+            size_t m = (size_t)(M.n_u + M.n_w);
+            for (r = 0; r < B; r++) read_exact(u + r * m, (size_t)M.n_u * sizeof(double));
+            for (r = 0; r < B && M.n_w; r++) read_exact(u + r * m + M.n_u, (size_t)M.n_w * sizeof(double));
+        }
         read_exact(x, B * (size_t)M.n * sizeof(double));
         if (type == STEP) {
-            for (r = 0; r < B; r++) step_row(&M, x + r * M.n, u + r * M.n_u, out + r * M.n, work);
+            for (r = 0; r < B; r++) step_row(&M, x + r * M.n, u + r * (M.n_u + M.n_w), out + r * M.n, work);
             write_header(STATE, a, 0);
             write_doubles(out, B * (size_t)M.n);
         } else {

@@ -2,7 +2,16 @@
 
 ``model: {command: [program, arg, ...], params: {...}, timeout_s: 60}`` starts ``program`` as a
 child process and talks to it in binary frames (docs/models.md "The protocol (version 1)" is the spec a
-simulator's author reads; this docstring is the implementer's summary).
+simulator's author reads; this docstring is the implementer's summary, version 2 included).
+
+Versions
+--------
+HELLO's ``b`` is 1, the version every child speaks, so a version-1 child (which may refuse any
+other number) works unchanged. A child that speaks version 2 says so in READY: ``"protocol": 2``
+(optional) and ``"n_w": N`` (its disturbance channels; declaring ``n_w`` *is* choosing version
+2). Then every STEP carries W (B, n_w) as well, between U and X (``U, W, X``: the rows of X
+still come last, so that a child can step each as it arrives); the disturbance of a noise-free
+call (``w`` None) is sent as zeros. Nothing else changes.
 
 Frames
 ------
@@ -22,7 +31,7 @@ type  name     direction    a                    b                         paylo
 ====  =======  ===========  ===================  ========================  =============================
 1     HELLO    soc -> sim   JSON length          protocol version (1)      ``model.params`` as JSON
 2     READY    sim -> soc   JSON length          float64 count after it    JSON metadata, x0, coords
-3     STEP     soc -> sim   B                    k                         U (B, n_u), then X (B, n_x)
+3     STEP     soc -> sim   B                    k                         U (B, n_u), [W (B, n_w)], X (B, n_x)
 4     STATE    sim -> soc   B                    0                         X' (B, n_x)
 5     OBSERVE  soc -> sim   B                    0                         X (B, n_x)
 6     OUTPUT   sim -> soc   B                    0                         Y (B, n_y)
@@ -30,7 +39,8 @@ type  name     direction    a                    b                         paylo
 9     ERROR    sim -> soc   message length       0                         UTF-8 text, instead of a reply
 ====  =======  ===========  ===================  ========================  =============================
 
-READY's JSON holds ``n_x, n_u, n_y, dt`` and optionally :data:`OPTIONAL_KEYS`; after it come
+READY's JSON holds ``n_x, n_u, n_y, dt`` and optionally :data:`OPTIONAL_KEYS` (``n_w`` and
+``protocol``: version 2, above); after it come
 ``b = n_x (1 + coords_dim)`` float64: the initial state, then the coordinates (``coords_dim``
 per state, none by default).
 
@@ -88,11 +98,12 @@ from .. import lifetime
 from ..errors import ModelError
 from .checked import check_step_args
 
-__all__ = ["SubprocessModel", "Msg", "MAGIC", "PROTOCOL_VERSION", "HEADER", "DEFAULT_TIMEOUT_S",
+__all__ = ["SubprocessModel", "Msg", "MAGIC", "PROTOCOL_VERSION", "PROTOCOL_VERSIONS", "HEADER", "DEFAULT_TIMEOUT_S",
            "REQUIRED_KEYS", "OPTIONAL_KEYS", "resolve_command"]
 
 MAGIC = b"SOCP"
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 1          # what HELLO offers: the version every child speaks
+PROTOCOL_VERSIONS = (1, 2)    # what a child may declare in READY ("protocol"; n_w means 2)
 HEADER = struct.Struct("<4sIII")
 DEFAULT_TIMEOUT_S = 60.0
 
@@ -119,7 +130,8 @@ REQUIRED_KEYS = ("n_x", "n_u", "n_y", "dt")
 # The optional metadata of the plugin interface (docs/models.md "Optional attributes"), checked by CheckedModel, and
 # coords_dim: how many float64 per state follow the initial state (0: no coords; 1: (n_x,)).
 OPTIONAL_KEYS = ("coords_dim", "grid_shape", "coords_unit", "state_name", "state_unit", "input_name",
-                 "u_lower", "u_upper", "input_names", "output_names", "default_cost", "stochastic")
+                 "u_lower", "u_upper", "input_names", "output_names", "default_cost", "stochastic",
+                 "n_w", "protocol")
 
 
 def resolve_command(command: Sequence[str], base_dir: str | None) -> list[str]:
@@ -521,9 +533,10 @@ class SubprocessModel:
         n_x = meta["n_x"]  # what the float64 count is checked against; CheckedModel checks the rest
         if isinstance(n_x, bool) or not isinstance(n_x, int) or not 0 < n_x < _U32:
             raise ModelError(f"{bad}: n_x must be a positive integer, got {n_x!r}")
-        dims = (n_x, meta["n_u"], meta["n_y"], meta["dt"])
+        n_w = self._protocol(meta, bad)
+        dims = (n_x, meta["n_u"], meta["n_y"], meta["dt"], n_w)
         if self._dims is not None and dims != self._dims:
-            raise ModelError(f"{bad}: a restarted simulator gives n_x, n_u, n_y, dt = {dims}, "
+            raise ModelError(f"{bad}: a restarted simulator gives n_x, n_u, n_y, dt, n_w = {dims}, "
                              f"the first gave {self._dims}")
         coords_dim = meta.get("coords_dim", 0)
         if isinstance(coords_dim, bool) or not isinstance(coords_dim, int) or coords_dim < 0:
@@ -532,13 +545,15 @@ class SubprocessModel:
             raise ModelError(f"{bad} is followed by {b} float64, expected n_x (1 + coords_dim) = "
                              f"{n_x * (1 + coords_dim)} (the initial state, then the coords)")
         values = np.frombuffer(payload, dtype="<f8", count=b, offset=a).astype(np.float64)
-        self.n_x, self.n_u, self.n_y, self.dt = dims  # CheckedModel checks n_u, n_y and dt
+        self.n_x, self.n_u, self.n_y, self.dt = dims[:4]  # CheckedModel checks n_u, n_y and dt
+        if n_w is not None:  # a model without disturbance channels has no attribute n_w
+            self.n_w = n_w
         self._x0 = values[:n_x]
         if coords_dim:
             self.coords = values[n_x:] if coords_dim == 1 else values[n_x:].reshape(n_x, coords_dim)
         for key in OPTIONAL_KEYS:  # as given (CheckedModel validates them), but for what JSON cannot say
             value = meta.get(key)
-            if value is None or key == "coords_dim":
+            if value is None or key in ("coords_dim", "n_w", "protocol"):
                 continue
             if key in ("u_lower", "u_upper") and isinstance(value, list):  # JSON has no infinity: null is unbounded
                 value = [(-math.inf if key == "u_lower" else math.inf) if v is None else v for v in value]
@@ -548,6 +563,24 @@ class SubprocessModel:
                 value = lambda cost=value: cost
             setattr(self, key, value)
         self._dims = dims
+
+    @staticmethod
+    def _protocol(meta: dict, bad: str) -> int | None:
+        """READY's version keys: ``n_w`` (version 2's disturbance channels) or None (version 1)."""
+        version = meta.get("protocol", 1)
+        if isinstance(version, bool) or version not in PROTOCOL_VERSIONS:
+            raise ModelError(f"{bad}: protocol must be one of {', '.join(map(str, PROTOCOL_VERSIONS))} "
+                             f"(the version the simulator speaks), got {version!r}")
+        if "n_w" not in meta or meta["n_w"] is None:
+            return None
+        n_w = meta["n_w"]
+        if isinstance(n_w, bool) or not isinstance(n_w, int) or not 0 < n_w < _U32:
+            raise ModelError(f"{bad}: n_w must be a positive integer (the disturbance channels of "
+                             f"STEP's W rows, protocol version 2), got {n_w!r}")
+        if meta.get("protocol", 2) != 2:
+            raise ModelError(f"{bad}: n_w = {n_w} needs protocol version 2 (STEP with W rows), "
+                             f"but the simulator declares protocol {version}")
+        return n_w
 
     def _live_child(self) -> _Child:
         child = self._child
@@ -580,10 +613,19 @@ class SubprocessModel:
     def initial_state(self) -> np.ndarray:
         return self._x0.copy()
 
-    def step(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """``(B, n_x), (B, n_u) -> (B, n_x)`` by one STEP exchange."""
+    def step(self, x: np.ndarray, u: np.ndarray, k: int, w: np.ndarray | None = None) -> np.ndarray:
+        """``(B, n_x), (B, n_u) -> (B, n_x)`` by one STEP exchange; ``w`` ``(B, n_w)`` (None:
+        zeros) for a version-2 child that declared ``n_w``."""
         check_step_args(_KEY, x, u, self.n_x, self.n_u)
         B = x.shape[0]
+        n_w = getattr(self, "n_w", None)
+        if n_w is None and w is not None:
+            raise ModelError(f"{_KEY}: step was given a disturbance w, but the simulator declared no n_w")
+        if n_w is not None:
+            if w is None:
+                w = np.zeros((B, n_w), dtype="<f8")
+            elif np.shape(w) != (B, n_w):
+                raise ModelError(f"{_KEY}: step expects w (B, {n_w}), got {np.shape(w)}")
         if not 0 <= k < _U32 or B >= _U32:
             raise ModelError(f"{_KEY}: step(k={k}) with B = {B} does not fit the protocol's uint32 fields")
         if B == 0:
@@ -592,7 +634,9 @@ class SubprocessModel:
         u = np.ascontiguousarray(u, dtype="<f8")
         out = np.empty((B, self.n_x), dtype="<f8")
         with self._lock:
-            self._live_child().exchange([HEADER.pack(MAGIC, Msg.STEP, B, k), u, x], Msg.STATE, B, out, f"step(k={k})")
+            frames = [HEADER.pack(MAGIC, Msg.STEP, B, k), u, x] if n_w is None else \
+                [HEADER.pack(MAGIC, Msg.STEP, B, k), u, np.ascontiguousarray(w, dtype="<f8"), x]
+            self._live_child().exchange(frames, Msg.STATE, B, out, f"step(k={k})")
         return out
 
     def observe(self, x: np.ndarray) -> np.ndarray:

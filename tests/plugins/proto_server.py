@@ -6,7 +6,9 @@ framework against an independent reading of the spec. ``params`` choose the mode
 
 - ``{"model": "linear", ...}``: tests/plugins/linear.py's LinearChain with the other params;
 - ``{"model": "heat1d", ...}``: soc's built-in Heat1D with the other params and its metadata
-  (the reference the C example is held to).
+  (the reference the C example is held to). With ``disturbance_channels`` it speaks protocol
+  version 2: READY declares ``"protocol": 2`` and ``n_w``, and every STEP brings W (B, n_w)
+  between U and X.
 
 Misbehaviour for the tests comes from the environment, so that a config (and the freshness of
 its artifacts) stays the same: ``SOC_TEST_MISBEHAVE`` is JSON ``{"at": "hello" | "step" |
@@ -15,7 +17,7 @@ its artifacts) stays the same: ``SOC_TEST_MISBEHAVE`` is JSON ``{"at": "hello" |
 "how": ...}`` with ``how`` one of exit3, exit0, segv, hang, garbage, error, rows, nan,
 close_stdout, stderr_flood (answers correctly after 1 MiB on stderr), and for the handshake
 also missing_key (n_y), unknown_key (colour), bad_count (one float64 too many after READY's
-JSON), zero_n_y. ``SOC_TEST_PID_DIR``: write a file named by the process id there.
+JSON), zero_n_y, bad_n_w (READY declares n_w = 0). ``SOC_TEST_PID_DIR``: write a file named by the process id there.
 ``SOC_TEST_STREAM=1``: answer STEP row by row while still reading it (a simulator that never
 holds the whole batch).
 """
@@ -85,6 +87,8 @@ def serve_model(params: dict):
                 "u_lower": model.u_lower.tolist(), "u_upper": model.u_upper.tolist(),
                 "input_names": model.input_names, "output_names": model.output_names,
                 "default_cost": model.default_cost()}
+        if model.n_w is not None:  # protocol version 2: STEP brings W
+            meta.update({"protocol": 2, "n_w": model.n_w})
     else:
         raise ValueError(f"unknown model {kind!r}")
     return model, meta, coords
@@ -167,6 +171,9 @@ def main() -> None:
         head["colour"] = "red"
     if how == "zero_n_y":
         head["n_y"] = 0
+    if how == "bad_n_w":
+        head.update({"protocol": 2, "n_w": 0})
+    n_w = head.get("n_w") or 0
     values = np.concatenate([model.initial_state(), [] if coords is None else coords]).astype("<f8")
     text = json.dumps(head).encode()
     send(READY, len(text), values.size + (1 if how == "bad_count" else 0), text, values.tobytes(),
@@ -183,15 +190,17 @@ def main() -> None:
             if how and not act(how, where, a, n_x):
                 continue
             u = np.frombuffer(read(8 * a * n_u), dtype="<f8").reshape(a, n_u)  # U comes first
+            w = np.frombuffer(read(8 * a * n_w), dtype="<f8").reshape(a, n_w) if n_w else None  # then W (v2)
+            wargs = (lambda i, j: (w[i:j],)) if n_w else (lambda i, j: ())
             if stream:  # one row of X in, one row of X' out
                 stdout.write(b"SOCP" + struct.pack("<III", STATE, a, 0))
                 for i in range(a):
                     row = np.frombuffer(read(8 * n_x), dtype="<f8")[None, :]
-                    stdout.write(np.asarray(model.step(row, u[i : i + 1], b), dtype="<f8").tobytes())
+                    stdout.write(np.asarray(model.step(row, u[i : i + 1], b, *wargs(i, i + 1)), dtype="<f8").tobytes())
                 stdout.flush()
                 continue
             x = np.frombuffer(read(8 * a * n_x), dtype="<f8").reshape(a, n_x)
-            out = np.array(model.step(x, u, b), dtype="<f8")
+            out = np.array(model.step(x, u, b, *wargs(0, a)), dtype="<f8")
             if how == "nan":
                 out[:, 0] = np.nan
             send(STATE, a, 0, out.tobytes())
