@@ -44,6 +44,15 @@ def check(cfg: Config, problem: Problem) -> None:
     check_stage(cfg, problem.model, "design")
 
 
+def p_0(rom, extra: float) -> np.ndarray:
+    """The ROM filter's ``P_0``: ``T T' + design.initial_cov I_r`` where rom.h5 has the initial
+    spread's image ``T`` (``noise.initial_cov: model``; design.initial_cov then adds isotropic
+    uncertainty on top, 0 by default), else ``design.initial_cov I_r`` (docs/design.md)."""
+    if rom.initial_factor is None:
+        return extra * np.eye(rom.r)
+    return rom.initial_cov(0.0) + extra * np.eye(rom.r)
+
+
 def _compute(ctx: StageContext) -> StageResult:
     problem = ctx.problem
     rom = rom_from(ctx.read("rom"), problem)
@@ -56,7 +65,7 @@ def _compute(ctx: StageContext) -> StageResult:
         L, S = lqr_gains(A, B, Q[:-1], problem.R, Q[-1])
         # The filter sees the sensors only: z is a weight, never a measurement. The process noise
         # enters by B_w where the model has disturbance channels (B W B' otherwise).
-        K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, problem.design_initial_cov * np.eye(r))
+        K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, p_0(rom, problem.design_initial_cov))
     seconds = ctx.seconds()
     datasets = {
         "L": (L, "time,input,rom"), "K": (K, "time,rom,output"),

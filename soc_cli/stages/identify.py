@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from pathlib import Path
@@ -12,7 +13,8 @@ from ..artifacts import file_sha256, read_h5_arrays, write_artifact
 from ..config import Config
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor
-from ..numerics.identification.markov import impulse_experiments, performance_experiments
+from ..numerics.identification.markov import (MarkovExperiments, impulse_experiments, initial_experiments,
+                                              performance_experiments)
 from ..numerics.identification.pod import SKETCH_KEY
 from ..numerics.identification.lsq import (BLOCK, Moments, markov_lsq, parameters_per_time,
                                            random_experiments)
@@ -170,6 +172,15 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
                                      central=central, max_rollouts=rollouts, max_lag=max_lag,
                                      executor=ctx.executor)
         exp = pe.outputs
+    # the initial spread's image T (initial_cov: model): r_0 more experiments from x0 + impulse F,
+    # realized as columns of every Hankel matrix that are always past (tvera's ``initial``)
+    F = ctx.problem.initial_factor if (perf is None and noisy is None) else None
+    g_0, g_scale = None, 1.0
+    if F is not None:
+        note.update(0, f"{F.shape[1]} experiments from the initial spread's directions")
+        g_0, g_steps = initial_experiments(model, model.initial_state(), u, F, ident.impulse, K)
+        exp = MarkovExperiments(exp.markov, exp.y_nominal, exp.model_steps + g_steps)
+        g_scale = _initial_scale(exp.markov, g_0, N, max(p for p, _ in wins), n_u)
     y_scale = float(np.abs(exp.y_nominal).max())
     impulse = ident.impulse if noisy is None else noisy["impulse"]
     if data is not None:
@@ -188,7 +199,7 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
         if n_w:   # the disturbance's columns apart, back to their own scale
             rom = ROM(A=rom.A, B=np.ascontiguousarray(rom.B[:, :, :n_u]), C=rom.C, order=rom.order,
                       singular_values=rom.singular_values, C_z=rom.C_z, pod_basis=rom.pod_basis,
-                      B_w=np.ascontiguousarray(rom.B[:, :, n_u:] / w_scale))
+                      B_w=np.ascontiguousarray(rom.B[:, :, n_u:] / w_scale), initial_factor=rom.initial_factor)
         return rom, C, floor, extra_data, extra_attrs
 
     def _realize(p: int, q: int):
@@ -199,7 +210,7 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
                     floor = np.maximum(floor, noise_floor(noisy["std"], N, p, q))
                 try:
                     rz = tvera(_scaled(exp.markov, n_u, w_scale), N, p, q, rank_tol=ident.rank_tol, floor=floor,
-                               order=cap)
+                           order=cap, initial=None if g_0 is None else g_0 * g_scale)
                 except NumericalError as err:
                     if noisy is None or "order 0 at all k" not in str(err):
                         raise
@@ -208,6 +219,8 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
                         f"Markov relative standard error {noisy['rel_std']:.3g}): the noise hides the response; "
                         "use more experiments (identify.experiment_count or markov_tolerance), a larger "
                         "identify.impulse, or records with less noise") from None
+                if g_0 is not None:   # T back to xi's own scale
+                    rz = dataclasses.replace(rz, initial_factor=rz.initial_factor / g_scale)
                 return rz, rz.C, floor, {}, {}
             x_scale = float(np.abs(nominal.states).max())
             rom, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps,
@@ -227,6 +240,13 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
         extra_data["B_w"] = (rz.B_w, "time,rom,disturbance")
         extra_data["markov_w"] = (markov_w, "time,time,output,disturbance")
         extra_attrs.update({"n_w": int(n_w), "markov_w_rel_error": err_w, "disturbance_scale": float(w_scale)})
+    if rz.initial_factor is not None:
+        g_rom = np.einsum("kyr,kri->kyi", rz.C, _propagated(rz.A, rz.initial_factor))
+        err_0 = float(np.linalg.norm(g_rom - g_0[: N + 1]) / max(np.linalg.norm(g_0[: N + 1]), 1e-300))
+        extra_data["initial_factor"] = (rz.initial_factor, "rom,spread")
+        extra_data["initial_response"] = (np.ascontiguousarray(g_0[: N + 1]), "time,output,spread")
+        extra_attrs.update({"initial_spread_rank": int(F.shape[1]), "initial_rel_error": err_0,
+                            "initial_scale": float(g_scale)})
     err = markov_rel_error(rz.markov(), markov, N, max_lag)
     note.update(2, f"order {int(rz.order.max())}, Markov error {err:.2e}")
     note.close()
@@ -546,6 +566,23 @@ def _from_data(ctx: StageContext, path: Path, records, K: int, max_lag: int | No
     short = "" if T >= K else f"; records end at T = {T} < N + p - 1 = {K}: the last Hankel matrices are incomplete"
     what = f"{M} records of {path.name} ({T} steps, least squares{short})"
     return _Experiments(markov, y_nom, 0), _noisy_facts(fit, M, impulse, what, attrs)
+
+
+def _initial_scale(markov: np.ndarray, g: np.ndarray, N: int, p: int, n_u: int) -> float:
+    """``||h_u||_F / ||g||_F`` over what TV-ERA reads: the initial spread's columns scaled to the
+    inputs' (as the disturbance's), so that the order selection weighs them alike."""
+    h = np.linalg.norm(markov[: N + p, :N, :, :n_u])
+    gn = np.linalg.norm(g[: N + p])
+    return float(h / gn) if np.isfinite(h / gn) and h > 0 and gn > 0 else 1.0
+
+
+def _propagated(A: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """``Phi(k, 0) T`` for ``k = 0 .. N``, ``(N+1, r, r_0)``."""
+    out = np.empty((A.shape[0] + 1, *T.shape))
+    out[0] = T
+    for k in range(A.shape[0]):
+        out[k + 1] = A[k] @ out[k]
+    return out
 
 
 def _disturbance_scale(markov: np.ndarray, N: int, p: int, n_u: int) -> float:

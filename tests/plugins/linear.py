@@ -204,3 +204,20 @@ def constructor_fails(**params):
 
 
 not_callable = 42
+
+
+class _SpreadChain(LinearChain):
+    """A linear chain with an initial spread ``Sigma_0 = F F'`` of ``spread`` smooth profiles
+    (``initial_spread()``, for ``noise.initial_cov: model``)."""
+
+    def __init__(self, spread: int = 2, spread_std: float = 0.5, **params):
+        super().__init__(**params)
+        s = np.linspace(0.0, 1.0, self.n_x)
+        self.F = spread_std * np.stack([np.cos(np.pi * i * s) for i in range(spread)], axis=1)
+
+    def initial_spread(self):
+        return self.F.copy()
+
+
+def spread_chain(**params):
+    return _SpreadChain(**params)

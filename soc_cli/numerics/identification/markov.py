@@ -42,7 +42,7 @@ import numpy as np
 from .pod import OVERSAMPLE, SKETCH_KEY, PODBasis, RangeSketch, ritz_pod
 
 __all__ = ["MarkovExperiments", "PerformanceExperiments", "ProjectionPart", "ProjectionParts", "StateProjection",
-           "impulse_experiments", "performance_experiments"]
+           "impulse_experiments", "initial_experiments", "performance_experiments"]
 
 # on_states(k, j, i, D): at output time k, the experiments with impulses at times j (b,) on
 # channels i (b,) report D (b, n_x) = sign (x_k - xbar_k) / eps, their one-sided estimates of
@@ -184,6 +184,47 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         if part is not None:
             on_states.merge(part)
     return MarkovExperiments(markov, y_nom, steps)
+
+
+def initial_experiments(model, x0: np.ndarray, u: np.ndarray, F: np.ndarray, eps: float,
+                        K: int) -> tuple[np.ndarray, int]:
+    """The outputs' response to the directions of an initial spread ``Sigma_0 = F F'``.
+
+    ``r_0`` experiments from ``x0 + eps F[:, i]`` under the nominal control (held at
+    ``u[N-1]`` for ``k >= N``, as :func:`impulse_experiments`), in one batch with the nominal
+    (the model's own noise-free ``step``; ``w`` None for a model with disturbance channels).
+
+    Parameters
+    ----------
+    model : black box with ``step`` and ``observe``
+    x0 : (n_x,) array
+    u : (N, n_u) array
+    F : (n_x, r_0) array
+        The initial spread's factor (the model's ``initial_spread()``).
+    eps : float
+        Size of the initial kick, in units of ``xi`` (``dx_0 = F xi``).
+    K : int
+        Last output time.
+
+    Returns
+    -------
+    g : (K+1, n_y, r_0) array
+        ``g[k, :, i] = (y_k(x0 + eps F_i) - y_k(x0)) / eps``, ``k = 0 .. K`` (``g[0] = C F``
+        to rounding for a linear observation).
+    model_steps : int
+    """
+    N, n_u = u.shape
+    r_0 = F.shape[1]
+    u_ext = np.concatenate([u, np.repeat(u[-1:], max(K - N, 0), axis=0)])
+    X = np.concatenate([x0[None], x0[None] + eps * F.T])
+    g = np.empty((K + 1, model.n_y, r_0))
+    Y = model.observe(X)
+    g[0] = ((Y[1:] - Y[0]) / eps).T
+    for k in range(K):
+        X = model.step(X, np.repeat(u_ext[k][None], r_0 + 1, axis=0), k)
+        Y = model.observe(X)
+        g[k + 1] = ((Y[1:] - Y[0]) / eps).T
+    return g, K * (r_0 + 1)
 
 
 @dataclass(frozen=True)

@@ -276,6 +276,7 @@ def tvera(
     rank_tol: float = 1e-8,
     floor: float | np.ndarray = 0.0,
     order: int | None = None,
+    initial: np.ndarray | None = None,
 ) -> ROM:
     """Identify a time-varying ROM from generalized Markov parameters (TV-ERA).
 
@@ -306,7 +307,16 @@ def tvera(
         (:func:`noise_floor`).
     order : int or None, optional
         Cap on the order at every ``k``; ``None`` for automatic selection. Must not exceed
-        ``min(p n_y, q n_u)``.
+        ``min(p n_y, q n_u)`` (``q n_u + r_0`` with ``initial``).
+    initial : ndarray, shape (K'+1, n_y, r_0), or None
+        ``g[k] = dy_k / dxi``, the outputs' response to the ``r_0`` directions of an initial
+        deviation ``dx_0 = F xi`` (``K' >= N + p - 1``; ``g[0]`` is the response at ``k = 0``,
+        before any step). Each ``H_k`` gets ``r_0`` more columns, ``[g[k]; ...; g[k+p-1]]``,
+        and ``H_k^shift`` the same one step later: columns that are always "past" (their
+        state at ``k`` is ``Phi(k, 0) T``), so A and C are shared with the inputs' and the
+        returned ROM's ``initial_factor`` is ``T`` (r, r_0), the initial deviation's
+        coordinates at ``k = 0`` (``H_0`` holds only these columns: ``T = S_0^{1/2} V_0'``).
+        Without them the ROM has order 0 at ``k = 0`` and no coordinates for ``dx_0``.
 
     Returns
     -------
@@ -327,14 +337,24 @@ def tvera(
     q = check.positive_int("tvera", "q", q)
     h = _check_markov("tvera", markov, N, p, rows_needed=N + p)
     n_y, n_u = h.shape[2:]
-    m = min(p * n_y, q * n_u)
+    r_0 = 0
+    if initial is not None:
+        initial = np.asarray(initial, dtype=float)
+        if initial.ndim != 3 or initial.shape[0] < N + p or initial.shape[1] != n_y or initial.shape[2] < 1:
+            raise ValueError(f"tvera: initial must have shape (>= N + p = {N + p}, n_y = {n_y}, r_0 >= 1), "
+                             f"found {initial.shape}")
+        if not np.all(np.isfinite(initial[: N + p])):
+            raise NumericalError("TV-ERA (tvera): the initial-spread response is not finite; "
+                                 "the experiment from x0 + impulse F diverged")
+        r_0 = initial.shape[2]
+    m = min(p * n_y, q * n_u + r_0)
     if order is not None:
         order = operator.index(order)
         if order < 1:
             raise ValueError(f"tvera: order must be >= 1 or None, found {order}")
         if order > m:
             raise ValueError(
-                f"tvera: order = {order} exceeds min(p n_y, q n_u) = min({p * n_y}, {q * n_u}) "
+                f"tvera: order = {order} exceeds min(p n_y, q n_u) = min({p * n_y}, {q * n_u + r_0}) "
                 f"= {m}, the largest rank a Hankel matrix can have; increase p or q"
             )
     if not (np.isfinite(rank_tol) and 0 <= rank_tol < 1):
@@ -360,6 +380,11 @@ def tvera(
     ks = np.arange(N + 1)
     H = _hankels(h, ks, p, q, shift=0)
     H_shift = _hankels(h, ks[:N], p, q, shift=1)
+    if r_0:   # the initial spread's columns after the inputs' (always past: read at every k)
+        rows = ks[:, None] + np.arange(p)[None, :]
+        G = initial[rows].reshape(N + 1, p * n_y, r_0)
+        H = np.concatenate([H, G], axis=2)
+        H_shift = np.concatenate([H_shift, G[1:]], axis=2)
     U, s, Vt = _svd(H)
 
     n = np.array([select_order(s[k], rank_tol, floor if floors is None else float(floors[k]), order)
@@ -390,7 +415,11 @@ def tvera(
             "TV-ERA (tvera): non-finite ROM matrices; singular values too close to zero were "
             "kept (raise rank_tol or use the round-off floor)"
         )
-    return ROM(A=A, B=B, C=C, order=n, singular_values=s)
+    T = None
+    if r_0:
+        T = np.zeros((r, r_0))
+        T[: n[0]] = root[0][:, None] * Vt[0, : n[0], q * n_u:]
+    return ROM(A=A, B=B, C=C, order=n, singular_values=s, initial_factor=T)
 
 
 def tvera_stacked(
