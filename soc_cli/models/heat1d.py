@@ -60,6 +60,12 @@ class Heat1D:
         adds ``sum_i d_i(x) w_i`` to the right-hand side as the heaters' term.
     disturbance_sigma, disturbance_peak : float
         Width [m] and peak [F/s] of each disturbance channel's profile.
+    initial_profiles : int
+        ``r_0`` smooth random initial profiles (0, the default: none): the model then offers
+        ``initial_spread() -> F (n_x, r_0)``, ``F[:, i] = initial_profile_std cos((i + 1/2) pi x / L)``
+        (the slab's own modes: insulated at 0, fixed at L), for ``noise.initial_cov: model``.
+    initial_profile_std : float
+        Standard deviation [F] of each profile's amplitude.
 
     Attributes
     ----------
@@ -94,6 +100,8 @@ class Heat1D:
         disturbance_channels: int = 0,
         disturbance_sigma: float = 0.05,
         disturbance_peak: float = 1.0,
+        initial_profiles: int = 0,
+        initial_profile_std: float = 5.0,
     ) -> None:
         set_heat_physics(self, n=n, length=length, dt=dt, T_initial=T_initial, T_right=T_right, K0=K0, K_x=K_x,
                          K_T=K_T, T_ref=T_ref, T_scale=T_scale, K_floor=K_floor, eta=eta,
@@ -120,6 +128,23 @@ class Heat1D:
         self.u_lower = np.zeros(self.n_u)
         self.u_upper = np.full(self.n_u, 20.0)
         self._disturbances(disturbance_channels, disturbance_sigma, disturbance_peak)
+        self._initial_profiles(initial_profiles, initial_profile_std)
+
+    def _initial_profiles(self, r_0: object, std: object) -> None:
+        """The optional ``initial_spread`` (only with ``initial_profiles > 0``: a model without
+        it has no such method, as the plugin interface's optional methods)."""
+        if isinstance(r_0, bool) or not isinstance(r_0, (int, np.integer)) or r_0 < 0:
+            raise ModelError(f"model.params.initial_profiles: expected a non-negative integer, got {r_0!r}")
+        if isinstance(std, bool) or not isinstance(std, (int, float)) or not np.isfinite(std) or std <= 0:
+            raise ModelError(f"model.params.initial_profile_std: expected a positive number, got {std!r}")
+        if r_0:
+            modes = (np.arange(int(r_0)) + 0.5) * np.pi / self.length
+            self._spread = float(std) * np.cos(self.coords[:, None] * modes[None, :])
+            self.initial_spread = self._initial_spread
+
+    def _initial_spread(self) -> np.ndarray:
+        """``F (n_x, r_0)``: ``Sigma_0 = F F'`` (``initial_profiles``)."""
+        return self._spread.copy()
 
     def _disturbances(self, n_w: object, sigma: object, peak: object) -> None:
         """``n_w`` and the profiles ``(n_x, n_u + n_w)`` of heaters and disturbance channels."""

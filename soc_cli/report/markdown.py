@@ -46,6 +46,8 @@ def _matrix_text(spec: Any, n: int, symbol: str) -> str:
         return f"{symbol} = 0"
     if isinstance(spec, (int, float)):
         return f"{symbol} = {spec:g}·I_{n}"
+    if spec == "model":   # noise.initial_cov: model
+        return f"{symbol} = F F' from the model's initial_spread()"
     arr = np.asarray(spec, float)
     if arr.ndim == 1:
         shown = ", ".join(f"{v:g}" for v in arr[:6]) + (", ..." if arr.size > 6 else "")

@@ -174,11 +174,12 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
         exp = pe.outputs
     # the initial spread's image T (initial_cov: model): r_0 more experiments from x0 + impulse F,
     # realized as columns of every Hankel matrix that are always past (tvera's ``initial``)
-    F = ctx.problem.initial_factor if (perf is None and noisy is None) else None
-    g_0, g_scale = None, 1.0
+    F = ctx.problem.initial_factor if noisy is None else None
+    g_0, g_z, g_scale = None, None, 1.0
     if F is not None:
         note.update(0, f"{F.shape[1]} experiments from the initial spread's directions")
-        g_0, g_steps = initial_experiments(model, model.initial_state(), u, F, ident.impulse, K)
+        g_0, g_z, g_steps = initial_experiments(model, model.initial_state(), u, F, ident.impulse, K,
+                                                basis=None if pe is None else pe.pod.U)
         exp = MarkovExperiments(exp.markov, exp.y_nominal, exp.model_steps + g_steps)
         g_scale = _initial_scale(exp.markov, g_0, N, max(p for p, _ in wins), n_u)
     y_scale = float(np.abs(exp.y_nominal).max())
@@ -224,7 +225,10 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
                 return rz, rz.C, floor, {}, {}
             x_scale = float(np.abs(nominal.states).max())
             rom, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps,
-                                                               p, q, n_u, w_scale)
+                                                               p, q, n_u, w_scale, None if g_0 is None else
+                                                               (g_0 * g_scale, g_z * g_scale))
+            if g_0 is not None:   # T back to xi's own scale
+                rom = dataclasses.replace(rom, initial_factor=rom.initial_factor / g_scale)
             return rom, rom.C, floor, extra_data, extra_attrs
 
     window_attrs: dict = {}
@@ -605,7 +609,7 @@ def _scaled(markov: np.ndarray, n_u: int, w_scale: float) -> np.ndarray:
 
 
 def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None,
-                 eps: float, p: int, q: int, n_u: int, w_scale: float):
+                 eps: float, p: int, q: int, n_u: int, w_scale: float, initial: tuple | None = None):
     """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM (its sensor rows
     ``C``, its performance outputs ``C_z`` and their POD basis), the stacked floor, and rom.h5's
     extra datasets and attributes.
@@ -614,6 +618,7 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
     the n_y sensors and the r_z field modes weigh alike in the Hankel SVD. The z block's round-off
     floor is :func:`roundoff_floor` with ``max |x_nominal|`` for ``max |y|``: a coefficient
     ``u' dx`` of a unit vector ``u`` carries about the round-off of one state's difference.
+    ``initial``: the initial spread's responses of y and z (scaled as the inputs'), or None.
     """
     ident = cfg.identify
     N, n_y = cfg.horizon.steps, exp.y_nominal.shape[1]
@@ -624,9 +629,10 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
                              "check the impulse size, or drop identify.performance_outputs")
     floor_z = roundoff_floor(x_scale, ident.impulse, p, q, r_z, exp.markov.shape[3], eps=eps) * max(1.0, w_scale)
     rz, scales = tvera_stacked([_scaled(exp.markov, n_u, w_scale), _scaled(pe.markov_z, n_u, w_scale)], N,
-                               p, q, rank_tol=ident.rank_tol, floors=[floor_y, floor_z], order=cap)
+                               p, q, rank_tol=ident.rank_tol, floors=[floor_y, floor_z], order=cap,
+                               initial=initial)
     rom = ROM(A=rz.A, B=rz.B, C=rz.C[:, :n_y], order=rz.order, singular_values=rz.singular_values,
-              C_z=rz.C[:, n_y:], pod_basis=pod.U)
+              C_z=rz.C[:, n_y:], pod_basis=pod.U, initial_factor=rz.initial_factor)
     err_z = markov_rel_error(rom_markov(rom.A, rom.B[:, :, :n_u], rom.C_z), pe.markov_z[: N + 1, :, :, :n_u],
                              N, max_lag)
     floor = float(np.sqrt((floor_y / scales[0]) ** 2 + (floor_z / scales[1]) ** 2))

@@ -29,7 +29,7 @@ def test_tvera_realizes_the_initial_spread_response_with_the_inputs_a_and_c():
     N, p, q = 20, 6, 6
     u = np.zeros((N, 2))
     exp = impulse_experiments(m, m.x0, u, 1.0, N + p - 1)
-    g, _ = initial_experiments(m, m.x0, u, m.F, 1.0, N + p - 1)
+    g, _, _ = initial_experiments(m, m.x0, u, m.F, 1.0, N + p - 1)
     assert np.allclose(g[0], m.C @ m.F, rtol=1e-12)          # the response at k = 0, before a step
     plain = tvera(exp.markov, N, p, q, rank_tol=1e-10)
     rz = tvera(exp.markov, N, p, q, rank_tol=1e-10, initial=g)
@@ -88,3 +88,30 @@ def test_switching_to_the_model_spread_reruns_identify(tmp_path):
     result = invoke("run", "--config", write_yaml(tmp_path / "c.yaml", CONFIG), *args)
     assert result.exit_code == 0, result.output
     assert "initial_factor" in load_artifact(tmp_path / "r" / "rom.h5").arrays
+
+
+def test_with_performance_outputs_the_rom_s_z_sees_the_spread_too(tmp_path):
+    data = {**CONFIG, "identify": {"p": 4, "q": 4, "performance_outputs": {"kind": "pod", "modes": 4}}}
+    result = invoke("run", "--config", write_yaml(tmp_path / "c.yaml", data), "--run-dir", tmp_path / "r", "--quiet")
+    assert result.exit_code == 0, result.output
+    rom = load_artifact(tmp_path / "r" / "rom.h5")
+    T, A, C = (np.asarray(rom[k]) for k in ("initial_factor", "A", "C"))
+    U, C_z = np.asarray(rom["pod_basis"]), np.asarray(rom["C_z"])
+    m = spread_chain(n=8, spread=2, spread_std=0.5)
+    exact_y, got_y = _output_covariances(m.A, m.C, m.F, 12), _output_covariances(A, C, T, 12)
+    assert np.abs(got_y - exact_y).max() <= 1e-8 * np.abs(exact_y).max()
+    exact_z, got_z = _output_covariances(m.A, U.T, m.F, 12), _output_covariances(A, C_z, T, 12)
+    assert np.abs(got_z - exact_z).max() <= 1e-6 * np.abs(exact_z).max()
+
+
+def test_heat1d_initial_profiles_are_the_slab_s_modes_and_off_by_default(tmp_path):
+    from soc_cli import build_model
+
+    assert not hasattr(build_model({"name": "heat1d"}).inner, "initial_spread")
+    m = build_model({"name": "heat1d", "params": {"n": 20, "initial_profiles": 2, "initial_profile_std": 3.0}})
+    x = np.arange(20) * 0.6 / 20
+    F = np.asarray(m.inner.initial_spread())
+    assert np.allclose(F, 3.0 * np.stack([np.cos(np.pi * 0.5 * x / 0.6), np.cos(np.pi * 1.5 * x / 0.6)], axis=1))
+    data = {**CONFIG, "model": {"name": "heat1d", "params": {"initial_profiles": -1}}}
+    result = invoke("optimize", "--config", write_yaml(tmp_path / "bad.yaml", data), "--run-dir", tmp_path / "r")
+    assert result.exit_code == 2 and "model.params.initial_profiles: expected a non-negative integer" in result.output

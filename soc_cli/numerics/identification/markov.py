@@ -187,7 +187,7 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
 
 
 def initial_experiments(model, x0: np.ndarray, u: np.ndarray, F: np.ndarray, eps: float,
-                        K: int) -> tuple[np.ndarray, int]:
+                        K: int, basis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, int]:
     """The outputs' response to the directions of an initial spread ``Sigma_0 = F F'``.
 
     ``r_0`` experiments from ``x0 + eps F[:, i]`` under the nominal control (held at
@@ -205,12 +205,16 @@ def initial_experiments(model, x0: np.ndarray, u: np.ndarray, F: np.ndarray, eps
         Size of the initial kick, in units of ``xi`` (``dx_0 = F xi``).
     K : int
         Last output time.
+    basis : (n_x, n_z) array or None
+        Performance outputs ``z = basis' dx`` (the POD basis): their response too.
 
     Returns
     -------
     g : (K+1, n_y, r_0) array
         ``g[k, :, i] = (y_k(x0 + eps F_i) - y_k(x0)) / eps``, ``k = 0 .. K`` (``g[0] = C F``
         to rounding for a linear observation).
+    g_z : (K+1, n_z, r_0) array or None
+        ``basis' (x_k(x0 + eps F_i) - x_k(x0)) / eps`` (None without ``basis``).
     model_steps : int
     """
     N, n_u = u.shape
@@ -218,13 +222,15 @@ def initial_experiments(model, x0: np.ndarray, u: np.ndarray, F: np.ndarray, eps
     u_ext = np.concatenate([u, np.repeat(u[-1:], max(K - N, 0), axis=0)])
     X = np.concatenate([x0[None], x0[None] + eps * F.T])
     g = np.empty((K + 1, model.n_y, r_0))
-    Y = model.observe(X)
-    g[0] = ((Y[1:] - Y[0]) / eps).T
-    for k in range(K):
-        X = model.step(X, np.repeat(u_ext[k][None], r_0 + 1, axis=0), k)
+    g_z = None if basis is None else np.empty((K + 1, basis.shape[1], r_0))
+    for k in range(K + 1):
+        if k:
+            X = model.step(X, np.repeat(u_ext[k - 1][None], r_0 + 1, axis=0), k - 1)
         Y = model.observe(X)
-        g[k + 1] = ((Y[1:] - Y[0]) / eps).T
-    return g, K * (r_0 + 1)
+        g[k] = ((Y[1:] - Y[0]) / eps).T
+        if g_z is not None:
+            g_z[k] = basis.T @ ((X[1:] - X[0]) / eps).T
+    return g, g_z, K * (r_0 + 1)
 
 
 @dataclass(frozen=True)

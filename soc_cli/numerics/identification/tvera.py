@@ -430,6 +430,7 @@ def tvera_stacked(
     rank_tol: float = 1e-8,
     floors: Sequence[float] | None = None,
     order: int | None = None,
+    initial: Sequence[np.ndarray] | None = None,
 ) -> tuple[ROM, np.ndarray]:
     """TV-ERA on several output blocks at once, ``[h_1; h_2; ...]``, each of equal weight.
 
@@ -451,6 +452,9 @@ def tvera_stacked(
         Each block's own round-off floor (:func:`roundoff_floor` with its ``n_b``); the scaled
         stack's floor is ``sqrt(sum_b (floor_b / scale_b)^2)``, the Frobenius bound of the
         scaled entries' round-off. None: no floor.
+    initial : sequence of ndarray, shapes (K'+1, n_b, r_0), optional
+        Each block's response to the initial spread (:func:`tvera`'s ``initial``), divided by
+        its block's scale; the ROM's ``initial_factor`` is then ``T``.
 
     Returns
     -------
@@ -477,10 +481,16 @@ def tvera_stacked(
     scales = np.where(np.isfinite(scales) & (scales > 0), scales, 1.0)
     floor = 0.0 if floors is None else float(np.sqrt(sum((f / s) ** 2 for f, s in zip(floors, scales))))
     stacked = np.concatenate([h[: N + p, :N] / s for h, s in zip(hs, scales)], axis=2)
-    rz = tvera(stacked, N, p, q, rank_tol=rank_tol, floor=floor, order=order)
+    g = None
+    if initial is not None:   # each block's initial-spread response (tvera's initial), scaled as its block
+        if len(initial) != len(hs):
+            raise ValueError(f"tvera_stacked: initial must have one entry per block ({len(hs)}), found {len(initial)}")
+        g = np.concatenate([np.asarray(gb, dtype=float)[: N + p] / s for gb, s in zip(initial, scales)], axis=1)
+    rz = tvera(stacked, N, p, q, rank_tol=rank_tol, floor=floor, order=order, initial=g)
     row_scale = np.concatenate([np.full(h.shape[2], s) for h, s in zip(hs, scales)])
     C = rz.C * row_scale[None, :, None]
-    return ROM(A=rz.A, B=rz.B, C=C, order=rz.order, singular_values=rz.singular_values), scales
+    return ROM(A=rz.A, B=rz.B, C=C, order=rz.order, singular_values=rz.singular_values,
+               initial_factor=rz.initial_factor), scales
 
 
 def _svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
