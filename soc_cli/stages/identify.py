@@ -174,7 +174,10 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageResult:
         exp = pe.outputs
     # the initial spread's image T (initial_cov: model): r_0 more experiments from x0 + impulse F,
     # realized as columns of every Hankel matrix that are always past (tvera's ``initial``)
+    # (only a low-rank factor, r_0 < n_x: a full n_x x n_x initial_cov keeps design.initial_cov, as a
+    # scalar or a list does; random experiments and recorded data carry no such experiments)
     F = ctx.problem.initial_factor if noisy is None else None
+    F = F if F is not None and F.shape[1] < model.n_x else None
     g_0, g_z, g_scale = None, None, 1.0
     if F is not None:
         note.update(0, f"{F.shape[1]} experiments from the initial spread's directions")

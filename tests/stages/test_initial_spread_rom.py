@@ -115,3 +115,28 @@ def test_heat1d_initial_profiles_are_the_slab_s_modes_and_off_by_default(tmp_pat
     data = {**CONFIG, "model": {"name": "heat1d", "params": {"initial_profiles": -1}}}
     result = invoke("optimize", "--config", write_yaml(tmp_path / "bad.yaml", data), "--run-dir", tmp_path / "r")
     assert result.exit_code == 2 and "model.params.initial_profiles: expected a non-negative integer" in result.output
+
+
+def test_a_full_initial_cov_matrix_keeps_design_initial_cov(tmp_path):
+    """A matrix initial_cov factors as n_x columns (no low-rank image to measure): rom.h5 has no
+    T and P_0 is design.initial_cov I, as for a scalar."""
+    M = (np.eye(8) * 0.2).tolist()
+    data = {**CONFIG, "noise": {**CONFIG["noise"], "initial_cov": M}, "design": {"initial_cov": 0.5}}
+    cfg = write_yaml(tmp_path / "c.yaml", data)
+    for stage in ("optimize", "identify", "design"):
+        result = invoke(stage, "--config", cfg, "--run-dir", tmp_path / "r", "--quiet")
+        assert result.exit_code == 0, result.output
+    assert "initial_factor" not in load_artifact(tmp_path / "r" / "rom.h5").arrays
+    P0 = np.asarray(load_artifact(tmp_path / "r" / "gains.h5")["P"])[0]
+    assert np.array_equal(P0, 0.5 * np.eye(P0.shape[0]))
+
+
+def test_design_initial_cov_adds_to_t_t(tmp_path):
+    data = {**CONFIG, "design": {"initial_cov": 0.25}}
+    cfg = write_yaml(tmp_path / "c.yaml", data)
+    for stage in ("optimize", "identify", "design"):
+        result = invoke(stage, "--config", cfg, "--run-dir", tmp_path / "r", "--quiet")
+        assert result.exit_code == 0, result.output
+    T = np.asarray(load_artifact(tmp_path / "r" / "rom.h5")["initial_factor"])
+    P0 = np.asarray(load_artifact(tmp_path / "r" / "gains.h5")["P"])[0]
+    assert np.allclose(P0, T @ T.T + 0.25 * np.eye(T.shape[0]), rtol=0, atol=1e-14)
