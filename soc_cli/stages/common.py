@@ -259,6 +259,15 @@ class StageContext:
     hashes: dict[Path, str] = field(default_factory=dict)   # upstream files hashed by check_chain
     executor: Executor | None = None   # where the stage's independent rollouts run (run_stage: always one)
     _read: dict[str, Artifact] = field(default_factory=dict)
+    _model_mark: float = 0.0           # the executor's model seconds when the stage began
+
+    def __post_init__(self) -> None:
+        self._model_mark = self._model_total()
+
+    def _model_total(self) -> float:
+        if self.executor is not None:
+            return float(self.executor.model_seconds())
+        return float(getattr(self.model, "model_seconds", 0.0))
 
     @property
     def path(self) -> Path:
@@ -289,6 +298,11 @@ class StageContext:
 
     def seconds(self) -> float:
         return time.perf_counter() - self.t0
+
+    def model_seconds(self) -> float:
+        """Seconds inside the model's ``step`` and ``observe`` since the stage began, here and on
+        the executor's workers (summed over workers: it may exceed :meth:`seconds` on several)."""
+        return self._model_total() - self._model_mark
 
 
 @contextlib.contextmanager

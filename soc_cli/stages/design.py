@@ -61,7 +61,7 @@ def _compute(ctx: StageContext) -> StageResult:
         "S": (S, "time,rom,rom"), "P": (P, "time,rom,rom"),
         "Q": (Q, "time,rom,rom"),   # the LQR's state weights, Q[N] = Q_N (an MPC's stage weights)
     }
-    attrs = {"wall_time_s": float(seconds), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
+    attrs = {"wall_time_s": float(seconds), "model_time_s": ctx.model_seconds(), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
              "performance_weight": C_z is not None}
     path = write_artifact(ctx.path, "gains", datasets, attrs, ctx.provenance(None))
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"

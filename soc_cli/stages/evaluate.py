@@ -70,7 +70,8 @@ def nominal_notes(cost, nom: Nominal, dt: float) -> tuple[list[str], dict]:
 
 
 def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: dict[str, float],
-                 seconds: dict[str, float], saturate: bool, notes: tuple[list[str], dict] | None = None) -> dict:
+                 seconds: dict[str, float], saturate: bool, notes: tuple[list[str], dict] | None = None,
+                 model_time: dict[str, float] | None = None) -> dict:
     """The machine-readable headline metrics (docs/design.md "summary.json"): strict JSON, a value
     that is undefined (a timing never measured) is null."""
     controllers = {}
@@ -95,6 +96,8 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
         "saturate": saturate,
         "timing_s": timing,
     }
+    if model_time is not None:   # seconds inside the model's step and observe, per stage
+        out["model_time_s"] = model_time
     if notes is not None:
         warnings, check = notes
         miss = check if check is not None and (check.get("miss") or 0) > 0 else None
@@ -186,6 +189,9 @@ def _compute(ctx: StageContext) -> StageResult:
         seconds[name] = time.perf_counter() - t_run
 
     wall = ctx.seconds()
+    model_time = {stage: float(art.attrs.get("model_time_s", float("nan")))
+                  for stage, art in (("optimize", nominal), ("identify", rom), ("design", gains))}
+    model_time["evaluate"] = ctx.model_seconds()
     datasets: dict = {}
     for name, st in stats.items():
         group = {
@@ -219,11 +225,12 @@ def _compute(ctx: StageContext) -> StageResult:
         **timing,
     }
     summary = summary_dict(cfg, stats, rom, timing, seconds, bounds is not None,
-                           nominal_notes(problem.cost, nom, model.dt))
+                           nominal_notes(problem.cost, nom, model.dt), model_time)
     attrs = {
         "runs": ev.runs, "controllers": json.dumps(list(ev.controllers)), "saturate": bounds is not None,
         "controller_labels": json.dumps({name: CONTROLLERS[name].label for name in ev.controllers}),
         "model_steps": int(sum(st.model_steps for st in stats.values())), "wall_time_s": float(wall),
+        "model_time_s": model_time["evaluate"],
         "summary_json": json.dumps(summary, allow_nan=False),
         "cost_parts": json.dumps(list(COST_PARTS)),
         "band": float("nan") if cost.band is None else cost.band,

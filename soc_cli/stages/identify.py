@@ -145,6 +145,7 @@ def _compute(ctx: StageContext) -> StageResult:
         "p": ident.p, "q": ident.q, "impulse": ident.impulse, "difference": ident.difference,
         "order_setting": str(ident.order), "rank_tol": ident.rank_tol, "roundoff_floor": floor,
         "markov_rel_error": err, "model_steps": int(exp.model_steps), "wall_time_s": float(seconds),
+        "model_time_s": ctx.model_seconds(),
         "experiment_horizon": K, "model_precision": precision, "model_eps": eps,
         # the largest lag measured (every lag: K - 1); markov[k, j] is zero beyond it
         "max_lag": int(K - 1 if max_lag is None else max_lag), "max_lag_setting": str(ident.max_lag),

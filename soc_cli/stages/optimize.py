@@ -262,6 +262,7 @@ def _compute(ctx: StageContext) -> StageResult:
         "knot_spacing": int(p.basis.spacing),
         "model_steps": int(model_steps),
         "wall_time_s": float(seconds),
+        "model_time_s": ctx.model_seconds(),
         "dt": model.dt,
         "cost_resolved": json.dumps(problem.cost_settings),
         "nominal_check": json.dumps(check, allow_nan=False),

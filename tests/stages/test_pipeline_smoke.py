@@ -87,3 +87,23 @@ def test_run_reruns_exactly_the_stale_stages(smoke_run, tmp_path, section, key, 
     ran = [line.split(":")[0] for line in result.output.splitlines() if line and not line.startswith(" ")
            and "fresh, skipped" not in line]
     assert ran == rerun, result.output
+
+
+def test_each_stage_records_its_model_time_within_its_wall_time(smoke_run):
+    """model_time_s (seconds inside the model's step and observe) is in every stage's attributes
+    and in summary.json beside timing_s: positive for the stages that step the model, zero for
+    design (it never calls the model), and never more than the stage's wall time in-process."""
+    import json
+
+    run_dir, _ = smoke_run
+    summary = json.loads((run_dir / "summary.json").read_text())
+    model_time, wall = summary["model_time_s"], summary["timing_s"]
+    assert set(model_time) == {"optimize", "identify", "design", "evaluate"}
+    for stage, kind, filename in (("optimize", "nominal", "nominal.h5"), ("identify", "rom", "rom.h5"),
+                                  ("design", "gains", "gains.h5"), ("evaluate", "evaluation", "evaluation.h5")):
+        attrs = read_artifact(run_dir / filename, kind).attrs
+        assert attrs["model_time_s"] == model_time[stage]
+        assert 0.0 <= model_time[stage] <= wall[stage] == attrs["wall_time_s"]
+        if stage != "design":
+            assert model_time[stage] > 0.0
+    assert model_time["design"] == 0.0
