@@ -28,14 +28,22 @@ from soc_cli.stages.pipeline import preflight, stage_module
 stages, config, run_dir = sys.argv[1].split(","), sys.argv[2], sys.argv[3]
 cfg = load_config(config)
 problem = preflight(cfg)
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 for stage in stages:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu()
     result = stage_module(stage).run(cfg, run_dir, problem=problem)
-    seconds = time.perf_counter() - t0
+    seconds, cpu_seconds = time.perf_counter() - t0, cpu() - c0
     art = load_artifact(result.path)
-    print(json.dumps({"stage": stage, "seconds": seconds, "model_steps": int(art.attrs.get("model_steps", 0)),
+    model_s = float(art.attrs.get("model_time_s", float("nan")))
+    wall_s = float(art.attrs.get("wall_time_s", seconds))
+    print(json.dumps({"stage": stage, "seconds": seconds, "cpu_seconds": cpu_seconds,
+                      "stage_wall_s": wall_s, "model_time_s": model_s,
+                      "model_share": model_s / wall_s if wall_s > 0 else None,
+                      "model_steps": int(art.attrs.get("model_steps", 0)),
                       "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
-print(json.dumps({"wall_seconds": time.perf_counter() - t_start}))
+print(json.dumps({"wall_seconds": time.perf_counter() - t_start, "cpu_seconds": cpu()}))
 """
 STAGES = ("optimize", "identify", "design", "evaluate")
 
@@ -70,14 +78,14 @@ def _config(path: str, changes: dict, directory: Path, name: str) -> Path:
     return out
 
 
-def run_stages(stages, config: Path, run_dir: Path) -> tuple[list[dict], float]:
-    """Run ``stages`` in one fresh process: per-stage records and the process's wall time."""
+def run_stages(stages, config: Path, run_dir: Path) -> tuple[list[dict], float, float]:
+    """Run ``stages`` in one fresh process: per-stage records, the process's wall and CPU seconds."""
     done = subprocess.run([sys.executable, "-c", _PIPELINE, ",".join(stages), str(config), str(run_dir)],
                           cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"{stages} failed: {done.stderr.strip()[-2000:]}")
     records = [json.loads(line) for line in done.stdout.strip().splitlines() if line.startswith("{")]
-    return records[:-1], records[-1]["wall_seconds"]
+    return records[:-1], records[-1]["wall_seconds"], records[-1]["cpu_seconds"]
 
 
 def bench_pipeline(name: str) -> dict:
@@ -87,11 +95,12 @@ def bench_pipeline(name: str) -> dict:
         tmp = Path(tmp)
         config = _config(base, changes, tmp, name)
         run_dir = tmp / "run"
-        stages, wall = run_stages(STAGES, config, run_dir)
+        stages, wall, cpu = run_stages(STAGES, config, run_dir)
         summary = json.loads((run_dir / "summary.json").read_text())
     peak = max(s["peak_rss_bytes"] for s in stages)
     return {
         "case": f"pipeline.{name}", "config": base, "changes": changes, "wall_seconds": wall,
+        "cpu_seconds": cpu,
         "target_seconds": target_s, "met_time": wall <= target_s, "peak_rss_bytes": peak,
         "target_rss_bytes": target_rss, "met_rss": None if target_rss is None else peak <= target_rss,
         "stages": stages,
@@ -115,7 +124,7 @@ def bench_optimizers(methods=(("gauss_newton_nominal", 50), ("gauss_newton", 50)
             if method == "gd":
                 changes["optimize"].update({"step_size": 5e-4})
             config = _config("configs/heat1d_paper.yaml", changes, tmp, method)
-            (stage,), _ = run_stages(["optimize"], config, tmp / method)
+            (stage,), _, _ = run_stages(["optimize"], config, tmp / method)
             nominal = load_artifact(tmp / method / "nominal.h5")
             out[method] = {"seconds": stage["seconds"], "model_steps": stage["model_steps"],
                            "iterations": int(nominal["iterations"]), "final_cost": float(nominal["cost"]),
@@ -127,6 +136,20 @@ def bench_optimizers(methods=(("gauss_newton_nominal", 50), ("gauss_newton", 50)
             f"{level:g}": next((s for c, s in zip(res["cost_history"], res["steps_history"]) if c <= level), None)
             for level in levels}
     return {"case": "optimize.methods", "config": "configs/heat1d_paper.yaml", "methods": out}
+
+
+def share_table(results: list[dict]) -> str:
+    """The model's share of each stage's wall time (seconds inside the model's step and observe
+    over the stage's own wall time, both from its artifact), with the stage's CPU seconds."""
+    lines = ["| case | stage | wall [s] | CPU [s] | model [s] | model share |", "|---|---|---:|---:|---:|---:|"]
+    for r in results:
+        if not r["case"].startswith("pipeline."):
+            continue
+        for s in r["stages"]:
+            share = s.get("model_share")
+            lines.append(f"| {r['case'][9:]} | {s['stage']} | {s['stage_wall_s']:.1f} | {s['cpu_seconds']:.1f} | "
+                         f"{s['model_time_s']:.1f} | {'n/a' if share is None else f'{share:.0%}'} |")
+    return "\n".join(lines)
 
 
 def table(results: list[dict]) -> str:
@@ -163,6 +186,7 @@ def main() -> None:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
     print(table(results))
+    print(share_table(results))
 
 
 if __name__ == "__main__":

@@ -205,6 +205,7 @@ def main() -> None:
     out.write_text(json.dumps(report, indent=2) + "\n")
     print(step_table(results))
     print(pipeline.table(results))
+    print(pipeline.share_table(results))
     print(f"wrote {out}")
 
 

@@ -62,6 +62,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from ..errors import ModelError, NumericalError
+from ..numerics import jit
 
 __all__ = ["KERNELS", "available", "kernel", "use_kernel", "solve_rows", "compiled", "lanes_for"]
 
@@ -70,14 +71,9 @@ _ENV = "SOC_KERNEL"
 _active: str | None = None  # resolved from the environment at the first solve
 
 
-@functools.cache
 def _numba():
     """The numba module, or ``None`` with the reason when it cannot be imported here."""
-    try:
-        import numba
-    except Exception as err:  # not installed, or no build for this platform/numpy: use LAPACK
-        return None, f"{type(err).__name__}: {err}"
-    return numba, None
+    return jit.numba_module()
 
 
 def _resolve(value: str | None) -> str:
@@ -116,25 +112,7 @@ def use_kernel(name: str) -> Iterator[str]:
         _active = previous
 
 
-_compiled: dict[Callable, Callable] = {}
-
-
-def compiled(py_func: Callable) -> Callable:
-    """``py_func`` compiled by numba (once per process; machine code cached on disk).
-
-    Serial, IEEE (no fastmath) and with numpy's error model: a float division is a plain
-    division (inf/nan), not a zero test with an exception path, which would keep LLVM from
-    vectorizing the loops over lanes. Call only when :func:`kernel` is ``"numba"``.
-    """
-    fn = _compiled.get(py_func)
-    if fn is None:
-        jit = functools.partial(_numba()[0].njit, error_model="numpy", nogil=True)
-        try:
-            fn = jit(cache=True)(py_func)
-        except RuntimeError:  # no writable cache directory anywhere: compile in every process
-            fn = jit(cache=False)(py_func)
-        _compiled[py_func] = fn
-    return fn
+compiled = jit.compiled   # numba's compile, shared with the numerics' kernels
 
 
 def lanes_for(n: int, rows_per_node: int) -> int:

@@ -32,6 +32,7 @@ from ..batching import TILE
 from ...errors import NumericalError
 from ..cost import bound_arrays
 from ..linear import Nominal, NoiseModel
+from .kernels import step_statistics
 
 __all__ = ["RunNoise", "RunPlan", "MonteCarloStats", "MonteCarloCase", "simulate", "merge_reports", "BLOCK", "COST_PARTS"]
 
@@ -176,6 +177,12 @@ class _Sums:
             self.total[k] += blk.sum(axis=0)
             self.squares[k] += (blk * blk).sum(axis=0)
 
+    def add_blocks(self, k: int, total: np.ndarray, squares: np.ndarray, block: int) -> None:
+        """:meth:`add` of block sums already made (``(blocks, d)``, :mod:`.kernels`)."""
+        for j in range(total.shape[0]):
+            self.total[k] += total[j]
+            self.squares[k] += squares[j]
+
     def merge(self, blocks: "_BlockSums") -> None:
         """Add a chunk's block sums in block order: the same additions as :meth:`add` makes."""
         for j in range(blocks.total.shape[0]):
@@ -197,6 +204,10 @@ class _BlockSums:
             blk = e[b:b + BLOCK]
             self.total[block - self.first + j, k] = blk.sum(axis=0)
             self.squares[block - self.first + j, k] = (blk * blk).sum(axis=0)
+
+    def add_blocks(self, k: int, total: np.ndarray, squares: np.ndarray, block: int) -> None:
+        self.total[block - self.first:block - self.first + total.shape[0], k] = total
+        self.squares[block - self.first:block - self.first + total.shape[0], k] = squares
 
 
 # Relative distance to a bound within which a clipped command counts as on it, not beyond it
@@ -405,22 +416,23 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             steps += R
             y = model.observe(x) + noise.v[k + 1]
             controller.update(k, du, y - y_nom[k + 1])
+            # the state term, band test and deviation sums in one sweep (kernels.py; cost.state_term's bits)
+            swept = step_statistics(x, x_nom[k + 1], cost.target, cost.band, cost.weights[k + 1], BLOCK)
             with np.errstate(over="ignore", invalid="ignore"):     # a diverged run is named just below
-                control, state = cost.control_term(u), cost.state_term(k + 1, x)
+                control, state = cost.control_term(u), swept.state
                 J += control + state
             watch.cost(J, x, k + 1)
             parts[:, 3 if cost.hold[k] else 2] += control
             parts[:, 1 if cost.hold[k + 1] else 0] += state
             if band_count is not None:
-                ok = _in_band(x, cost.target, cost.band)
+                ok = swept.in_band
                 band_count[k + 1] += int(ok.sum())
                 if cost.hold[k + 1]:
                     inside &= ok
-            e = x - x_nom[k + 1]
-            errors.add(k + 1, e, block)
+            errors.add_blocks(k + 1, swept.total, swept.squares, block)
             controls.add(k, u, block)
             if start == 0:
-                first[k + 1] = e[0]
+                first[k + 1] = x[0] - x_nom[k + 1]
         cost_all[start - lo:stop - lo] = J
         parts_all[start - lo:stop - lo] = parts
         if band_all is not None:

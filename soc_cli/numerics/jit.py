@@ -1,0 +1,53 @@
+"""numba, imported on first need, and the one way soc compiles a kernel with it.
+
+Shared by the models' step kernels (:mod:`soc_cli.models.tridiag`, which also chooses between
+its kernels by ``SOC_KERNEL``) and the numerics' fused per-step passes
+(:mod:`soc_cli.numerics.simulation.kernels`). numba is imported at the first compiled call, not
+at import: a process that never needs it does not pay its ~0.25 s.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Callable
+
+__all__ = ["numba_module", "compiled", "enabled"]
+
+
+@functools.cache
+def numba_module():
+    """``(numba, None)``, or ``(None, reason)`` when it cannot be imported here."""
+    try:
+        import numba
+    except Exception as err:  # not installed, or no build for this platform/numpy
+        return None, f"{type(err).__name__}: {err}"
+    return numba, None
+
+
+def enabled() -> bool:
+    """Whether the numerics' compiled kernels run: numba imports and ``SOC_KERNEL`` is not
+    ``lapack`` (the setting that keeps the models off numba keeps these off it too)."""
+    return (os.environ.get("SOC_KERNEL") or "auto").strip().lower() != "lapack" and numba_module()[0] is not None
+
+
+_compiled: dict[Callable, Callable] = {}
+
+
+def compiled(py_func: Callable) -> Callable:
+    """``py_func`` compiled by numba (once per process; machine code cached on disk).
+
+    Serial, IEEE (no fastmath: no reassociation, no FMA contraction, so a kernel's bits are its
+    source's scalar operations in order) and with numpy's error model: a float division is a
+    plain division (inf/nan), not a zero test with an exception path, which would keep LLVM from
+    vectorizing the loops. Call only when numba imports.
+    """
+    fn = _compiled.get(py_func)
+    if fn is None:
+        jit = functools.partial(numba_module()[0].njit, error_model="numpy", nogil=True)
+        try:
+            fn = jit(cache=True)(py_func)
+        except RuntimeError:  # no writable cache directory anywhere: compile in every process
+            fn = jit(cache=False)(py_func)
+        _compiled[py_func] = fn
+    return fn

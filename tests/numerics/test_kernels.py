@@ -1,0 +1,82 @@
+"""The fused per-step sweep of evaluate (soc_cli/numerics/simulation/kernels.py) against numpy.
+
+The truths are numpy's own operations: the task's state term (TaskCost.state_term), the band
+test ``all(|x - target| <= band)`` and the block sums ``sum(axis=0)`` of ``e`` and ``e * e`` —
+bit for bit, since the compiled sweep must not move any figure of an artifact.
+"""
+
+import numpy as np
+import pytest
+
+from soc_cli.numerics import jit
+from soc_cli.numerics.cost import TaskCost
+from soc_cli.numerics.simulation import kernels
+
+needs_numba = pytest.mark.skipif(jit.numba_module()[0] is None, reason="numba is not importable here")
+
+# sizes across numpy's pairwise-sum cases: < 8, one leaf (<= 128), split halves, deep trees
+SIZES = [(1, 1), (3, 7), (7, 9), (50, 100), (51, 128), (120, 129), (100, 1000), (53, 10_007), (2, 300_001)]
+
+
+def batch(seed, R, n):
+    rng = np.random.default_rng(seed)
+    x = 150.0 + 3.0 * rng.standard_normal((R, n))
+    x[0, :: max(1, n // 3)] = 150.0 + 3.0          # exactly on the band's edge: inside
+    return x, 150.0 + rng.standard_normal(n), np.full(n, 150.0) + rng.uniform(-1, 1, n)
+
+
+def numpy_truth(x, x_ref, target, band, w, k, block):
+    cost = TaskCost(target, np.full(k + 1, w), 0.01, 0.0, band, np.ones(k + 1, bool), None, None)
+    d = x - target
+    ok = None if band is None else np.all(np.abs(d) <= band, axis=1)
+    e = x - x_ref
+    blocks = [e[b:b + block] for b in range(0, x.shape[0], block)]
+    return (cost.state_term(k, x), ok, np.array([b.sum(axis=0) for b in blocks]),
+            np.array([(b * b).sum(axis=0) for b in blocks]))
+
+
+@needs_numba
+@pytest.mark.parametrize("R, n", SIZES)
+@pytest.mark.parametrize("band", [None, 3.0, 0.5])
+def test_the_compiled_sweep_gives_numpys_bits(R, n, band):
+    x, x_ref, target = batch(R * 7 + n, R, n)
+    state, ok, total, squares = numpy_truth(x, x_ref, target, band, 0.37, 4, 50)
+    got = kernels._compiled_statistics(x, x_ref, target, band, 0.37, 50)
+    assert np.array_equal(got.state, state)
+    assert np.array_equal(got.total, total) and np.array_equal(got.squares, squares)
+    assert (got.in_band is None) == (band is None)
+    if band is not None:
+        assert np.array_equal(got.in_band, ok)
+
+
+@pytest.mark.parametrize("R, n", SIZES[:6])
+def test_the_numpy_reference_is_numpys_passes(R, n):
+    x, x_ref, target = batch(R + n, R, n)
+    state, ok, total, squares = numpy_truth(x, x_ref, target, 3.0, 2.0, 1, 50)
+    got = kernels._reference(x, x_ref, target, 3.0, 2.0, 50)
+    assert np.array_equal(got.state, state) and np.array_equal(got.in_band, ok)
+    assert np.array_equal(got.total, total) and np.array_equal(got.squares, squares)
+
+
+@needs_numba
+def test_a_runs_results_do_not_depend_on_its_batch():
+    x, x_ref, target = batch(3, 100, 1000)
+    whole = kernels._compiled_statistics(x, x_ref, target, 3.0, 1.0, 50)
+    for lo in (0, 50):
+        part = kernels._compiled_statistics(x[lo:lo + 50], x_ref, target, 3.0, 1.0, 50)
+        assert np.array_equal(part.state, whole.state[lo:lo + 50])
+        assert np.array_equal(part.total[0], whole.total[lo // 50])
+
+
+@needs_numba
+def test_nan_is_outside_the_band_and_the_state_term_is_nan():
+    x, x_ref, target = batch(5, 4, 200)
+    x[2, 17] = np.nan
+    got = kernels._compiled_statistics(x, x_ref, target, 1e9, 1.0, 50)
+    assert got.in_band.tolist() == [True, True, False, True]
+    assert np.isnan(got.state[2]) and np.isfinite(got.state[[0, 1, 3]]).all()
+
+
+def test_soc_kernel_lapack_keeps_the_numerics_off_numba(monkeypatch):
+    monkeypatch.setenv("SOC_KERNEL", "lapack")
+    assert not jit.enabled()
