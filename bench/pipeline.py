@@ -32,15 +32,17 @@ def cpu():
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
 for stage in stages:
-    t0, c0 = time.perf_counter(), cpu()
+    t0, c0, m0 = time.perf_counter(), cpu(), getattr(problem.model, "model_cpu_seconds", float("nan"))
     result = stage_module(stage).run(cfg, run_dir, problem=problem)
     seconds, cpu_seconds = time.perf_counter() - t0, cpu() - c0
+    model_cpu = getattr(problem.model, "model_cpu_seconds", float("nan")) - m0
     art = load_artifact(result.path)
     model_s = float(art.attrs.get("model_time_s", float("nan")))
     wall_s = float(art.attrs.get("wall_time_s", seconds))
     print(json.dumps({"stage": stage, "seconds": seconds, "cpu_seconds": cpu_seconds,
                       "stage_wall_s": wall_s, "model_time_s": model_s,
                       "model_share": model_s / wall_s if wall_s > 0 else None,
+                      "model_cpu_s": model_cpu, "model_cpu_share": model_cpu / cpu_seconds if cpu_seconds > 0 and model_cpu == model_cpu else None,
                       "model_steps": int(art.attrs.get("model_steps", 0)),
                       "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
 print(json.dumps({"wall_seconds": time.perf_counter() - t_start, "cpu_seconds": cpu()}))
@@ -141,14 +143,16 @@ def bench_optimizers(methods=(("gauss_newton_nominal", 50), ("gauss_newton", 50)
 def share_table(results: list[dict]) -> str:
     """The model's share of each stage's wall time (seconds inside the model's step and observe
     over the stage's own wall time, both from its artifact), with the stage's CPU seconds."""
-    lines = ["| case | stage | wall [s] | CPU [s] | model [s] | model share |", "|---|---|---:|---:|---:|---:|"]
+    lines = ["| case | stage | wall [s] | CPU [s] | model wall [s] | model share (wall) | model CPU [s] | model share (CPU) |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         if not r["case"].startswith("pipeline."):
             continue
         for s in r["stages"]:
-            share = s.get("model_share")
+            share, cpu_share = s.get("model_share"), s.get("model_cpu_share")
             lines.append(f"| {r['case'][9:]} | {s['stage']} | {s['stage_wall_s']:.1f} | {s['cpu_seconds']:.1f} | "
-                         f"{s['model_time_s']:.1f} | {'n/a' if share is None else f'{share:.0%}'} |")
+                         f"{s['model_time_s']:.1f} | {'n/a' if share is None else f'{share:.0%}'} | "
+                         f"{s['model_cpu_s']:.1f} | {'n/a' if cpu_share is None else f'{cpu_share:.0%}'} |")
     return "\n".join(lines)
 
 

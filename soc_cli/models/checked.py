@@ -9,6 +9,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ..errors import ModelError, NumericalError, elide
+from ..numerics import jit
 
 __all__ = ["CheckedModel", "check_step_args", "EXPECTED_DTYPE"]
 
@@ -101,6 +102,7 @@ class CheckedModel:
         self._last_k: int | None = None  # time of the state observe() is given, for messages
         self._precision: dict[str, np.dtype] = {}   # per call: the coarsest float type it returned
         self._seconds = 0.0                          # inside step and observe (model_seconds)
+        self._cpu_seconds = 0.0                      # this thread's CPU time there (model_cpu_seconds)
         self.stochastic = self._flag("stochastic")
         self._deterministic_checked = False          # the first step is repeated once to check
         x0 = self._call("initial_state()", inner.initial_state)
@@ -253,11 +255,12 @@ class CheckedModel:
     def _timed(self, what: str, fn: Callable[..., Any], *args: Any, k: int | None = None,
                inputs: tuple[tuple[str, np.ndarray], ...] = (), step_k: int | None = None) -> Any:
         """:meth:`_call`, its wall seconds added to :attr:`model_seconds`."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             return self._call(what, fn, *args, k=k, inputs=inputs, step_k=step_k)
         finally:
             self._seconds += time.perf_counter() - t0
+            self._cpu_seconds += time.thread_time() - c0
 
     def _check(self, out: Any, shape: tuple[int, ...], what: str, k: int | None, call: str,
                inputs: tuple[np.ndarray, ...] = ()) -> np.ndarray:
@@ -282,7 +285,7 @@ class CheckedModel:
         arr = np.ascontiguousarray(out, dtype=np.float64)     # no copy for a C-ordered float64 result
         if arr is out and (not arr.flags.writeable or any(np.may_share_memory(arr, a) for a in inputs)):
             arr = arr.copy()
-        if not np.isfinite(arr).all():
+        if not jit.all_finite(arr):      # one compiled pass, no boolean temporary
             where = f" at k={k}" if k is not None else ""
             raise NumericalError(
                 f"model {self.label}: {what} returned non-finite values{where} "
@@ -321,6 +324,12 @@ class CheckedModel:
         """Wall seconds spent inside the model's ``step`` and ``observe`` in this process so far
         (its rollouts on an executor's workers: :meth:`~soc_cli.executors.Executor.model_seconds`)."""
         return self._seconds
+
+    @property
+    def model_cpu_seconds(self) -> float:
+        """CPU seconds of this process's calling thread inside ``step`` and ``observe`` (a
+        benchmark's measure on a shared machine, where wall time includes waiting for a core)."""
+        return self._cpu_seconds
 
     def seconds_since(self, mark: float) -> float:
         """Seconds inside the model since ``mark``, an earlier :attr:`model_seconds`."""

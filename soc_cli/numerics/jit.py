@@ -51,3 +51,22 @@ def compiled(py_func: Callable) -> Callable:
             fn = jit(cache=False)(py_func)
         _compiled[py_func] = fn
     return fn
+
+
+def all_finite(a) -> bool:
+    """``np.isfinite(a).all()`` for a float64 array, one compiled pass without the boolean
+    temporary where numba runs (the exponent bits of every element; an OR reduction of integers
+    vectorizes, a float one does not without fastmath)."""
+    import numpy as np
+
+    if not enabled() or a.dtype != np.float64 or not a.flags.c_contiguous:
+        return bool(np.isfinite(a).all())
+    return not compiled(_any_nonfinite)(a.reshape(-1).view(np.uint64))
+
+
+def _any_nonfinite(bits):  # pragma: no cover - compiled by numba
+    mask = 0x7FF0000000000000
+    bad = 0
+    for i in range(bits.size):
+        bad |= (bits[i] & mask) == mask
+    return bad != 0

@@ -171,20 +171,57 @@ _leaf = _leaf_source
 
 def _sweep(x, x_ref, target, band, weight, block, state, ok, total, squares, stack,
            values):  # pragma: no cover - compiled by numba
-    """The compiled sweep: per run the band test and block sums (one loop over its states), then
-    the pairwise sum of its squared distances to the target (the row again, now in cache)."""
+    """The compiled sweep: the band test and block sums (one loop over the states of four runs),
+    then per run the pairwise sum of its squared distances to the target."""
     R, n = x.shape
+    # Rows of a block in groups of four: each group adds its rows to the block sums one after
+    # another (run order, numpy's sequential sum(axis=0)) with one load and store of the sums.
+    g = 0
+    while g < R:
+        b = g // block
+        rows = min(4, R - g, (b + 1) * block - g)
+        if rows == 4:
+            in0 = in1 = in2 = in3 = True
+            for j in range(n):
+                t, xr, xn = total[b, j], x_ref[j], target[j]
+                q = squares[b, j]
+                x0, x1, x2, x3 = x[g, j], x[g + 1, j], x[g + 2, j], x[g + 3, j]
+                d = x0 - xn
+                in0 = in0 & (d <= band) & (d >= -band)
+                d = x1 - xn
+                in1 = in1 & (d <= band) & (d >= -band)
+                d = x2 - xn
+                in2 = in2 & (d <= band) & (d >= -band)
+                d = x3 - xn
+                in3 = in3 & (d <= band) & (d >= -band)
+                e = x0 - xr
+                t += e
+                q += e * e
+                e = x1 - xr
+                t += e
+                q += e * e
+                e = x2 - xr
+                t += e
+                q += e * e
+                e = x3 - xr
+                t += e
+                q += e * e
+                total[b, j] = t
+                squares[b, j] = q
+            ok[g], ok[g + 1], ok[g + 2], ok[g + 3] = in0, in1, in2, in3
+        else:
+            for r in range(g, g + rows):
+                inside = True
+                for j in range(n):
+                    xj = x[r, j]
+                    d = xj - target[j]
+                    inside = inside & (d <= band) & (d >= -band)
+                    e = xj - x_ref[j]
+                    total[b, j] += e
+                    squares[b, j] += e * e
+                ok[r] = inside
+        g += rows
     for r in range(R):
-        b = r // block
-        inside = True
-        for j in range(n):
-            xj = x[r, j]
-            d = xj - target[j]
-            inside = inside & (d <= band) & (d >= -band)
-            e = xj - x_ref[j]
-            total[b, j] += e
-            squares[b, j] += e * e
-        ok[r] = inside
         # numpy's recursive pairwise_sum over the row, as an explicit post-order walk:
         # stack rows are (lo, m, phase); values holds a node's finished left half
         top = 0
