@@ -220,9 +220,10 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     if start.shape != (C,) or start[0] != 0 or np.any(np.diff(start) < 0) or start[-1] > N:
         raise ValueError("propagate: start must be non-decreasing, start[0] = 0 and start <= N")
 
-    # Members and the noise-free nominal of each candidate ride in one batch: (C, m + 1, n_x),
-    # row m is the nominal.
-    X = np.empty((C, m + 1, n_x))
+    # Members and the noise-free nominal of each active candidate ride in one batch:
+    # (active, m + 1, n_x), row m is the nominal. The model's result becomes the next batch
+    # (no copy); a joining candidate copies candidate 0's state.
+    X = np.empty((1, m + 1, n_x))
     X[0, :m] = x0 + noise.x0
     X[0, m] = x0
     cost = np.zeros(C)
@@ -241,13 +242,13 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     for k in range(N):
         joining = int(np.searchsorted(start, k, side="right"))
         if joining > active:
-            X[active:joining] = X[0]
+            X = np.concatenate([X, np.broadcast_to(X[0], (joining - active, m + 1, n_x))])
             cost[active:joining] = cost_prefix[k]
             if keep_all:  # the shared prefix
                 means[active:joining, :k] = means[0, :k]
                 traces[active:joining, :k] = traces[0, :k]
             active = joining
-        Xa = X[:active]
+        Xa = X
         u = U[:active, k]                                     # (a, n_u)
         inputs = np.empty((active, m + 1, n_u))
         inputs[:, :m] = u[:, None, :] + noise.w[k]
@@ -258,7 +259,7 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         Y = model.observe(flat).reshape(active, m + 1, -1)
         # the members' analysis against the noise-free nominal observation (row m)
         Xf[:, :m] = enkf_analysis(Xf[:, :m], Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k=k + 1)
-        X[:active] = Xf
+        X = Xf
         post = Xf[:, :m]
         mu = post.mean(axis=1)
         dev = post - mu[:, None, :]
