@@ -220,20 +220,24 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
         resp = np.zeros((K + 1, sel.size, plan.n_y))   # y_k of each experiment (valid for j < k <= last)
         first, active = 0, 0                      # experiments first..active-1 are running
         steps = 0
+        # The reference rides in row `first` (a finished experiment's row, or row 0), so the batch
+        # X[first:1 + active] (reference, then the running experiments) is a slice, not a gather.
         for k in range(k0, k1):
             active = int(np.searchsorted(start, k, side="right"))
-            X[1 + first:1 + active][start[first:active] == k] = X[0]
+            X[1 + first:1 + active][start[first:active] == k] = X[first]
             done = first
             while first < active and stop[first] <= k:   # done: its last output was at stop <= k
                 first += 1
+            if first > done:
+                X[first] = X[done]
             if retire is not None and first > done:
                 retire(int(start[first - 1]))
-            rows = np.concatenate([[0], np.arange(1 + first, 1 + active)])
-            U = np.repeat(plan.u_ext[k][None], rows.size, axis=0)
+            rows = slice(first, 1 + active)
+            U = np.repeat(plan.u_ext[k][None], 1 + active - first, axis=0)
             kicked = first + np.flatnonzero(start[first:active] == k)
             U[1 + kicked - first, ii[sel[kicked]]] += sign[sel[kicked]] * eps
             Xk = model.step(X[rows], U, k)
-            steps += rows.size
+            steps += Xk.shape[0]
             X[rows] = Xk
             Y = model.observe(Xk)
             Y0[k + 1] = Y[0]
