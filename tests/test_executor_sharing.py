@@ -161,7 +161,7 @@ def test_mpc_and_replan_on_processes_give_the_in_process_bits(tmp_path):
     assert set(a) == set(b)
     for name in a:
         assert np.array_equal(a[name], b[name]), f"{name} differs from the in-process run"
-    assert {k: v for k, v in local.items() if k != "timing_s"} == {k: v for k, v in procs.items() if k != "timing_s"}
+    assert {k: v for k, v in local.items() if k not in ("timing_s", "model_time_s")} == {k: v for k, v in procs.items() if k not in ("timing_s", "model_time_s")}
 
 
 def test_a_stage_says_when_its_rollouts_stayed_here():

@@ -73,6 +73,7 @@ def datasets(run_dir: Path) -> dict[str, np.ndarray]:
 def summary(run_dir: Path) -> dict:
     data = json.loads((run_dir / "summary.json").read_text())
     data.pop("timing_s")
+    data.pop("model_time_s")
     for metrics in data["controllers"].values():
         for key in [k for k in metrics if "seconds" in k]:
             metrics.pop(key)
