@@ -1,5 +1,7 @@
-"""Whole-pipeline benchmarks: ``soc run`` in a fresh process, with each stage's wall time, model
-steps and the process's peak resident memory after it; and the optimizers side by side.
+"""Whole-pipeline benchmarks: ``soc run`` in a fresh process, with each stage's wall and CPU time,
+the seconds inside the model (wall: the artifact's ``model_time_s``; CPU: CheckedModel's
+``model_cpu_seconds``) and their share of the stage, model steps and the process's peak
+resident memory after it; and the optimizers side by side.
 
 Used by bench/run.py (``make bench``); runnable alone:
 ``python bench/pipeline.py --case paper --out runs/bench_pipeline.json``.
@@ -61,8 +63,9 @@ CASES = {
     "heat1d_1000": ("configs/heat1d_paper.yaml",
                     {"model": {"params": {"n": 1000}}, "evaluate": {"runs": 200, "controllers": ["closed_loop", "open_loop"]}},
                     30.0, None),
-    "heat2d_100": ("configs/heat2d_100.yaml", {}, 180.0, None),
-    "heat2d_1000": ("configs/heat2d_1000.yaml", {}, 3600.0, 8 * 10**9),
+    # issue 22's targets (2 cores, alone): 40 s; 5 min and 4 GB peak RSS
+    "heat2d_100": ("configs/heat2d_100.yaml", {}, 40.0, None),
+    "heat2d_1000": ("configs/heat2d_1000.yaml", {}, 300.0, 4 * 10**9),
 }
 
 

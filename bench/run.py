@@ -11,9 +11,10 @@ by numpy, so tracemalloc sees it too. heat1d.first_step is numba's first-call co
 process, with an empty and with a warm cache.
 
 The pipeline cases (bench/pipeline.py) run ``soc run``'s stages in a fresh process each: the paper
-config (target <= 10 s), heat1d with n = 1000 (<= 30 s), heat2d_100 (<= 3 min) and, with
-``--huge``, heat2d_1000 (<= 60 min, peak RSS <= 8 GB); and the optimizers side by side on the
-paper's problem (model steps to reach the same costs).
+config (target <= 10 s), heat1d with n = 1000 (<= 30 s), heat2d_100 (<= 40 s) and, with
+``--huge``, heat2d_1000 (<= 5 min, peak RSS <= 4 GB), each stage with the model's share of its
+wall and CPU time (the table printed last); and the optimizers side by side on the paper's
+problem (model steps to reach the same costs).
 
 Usage: python bench/run.py [--out runs/bench.json] [--quick] [--huge]
 """
