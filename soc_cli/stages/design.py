@@ -80,7 +80,7 @@ def _compute(ctx: StageContext) -> StageOutput:
     if M is not None:   # the task on performance outputs: per-step control weights and the cross term
         datasets["R"] = (R, "time,input,input")
         datasets["M"] = (M, "time,rom,input")
-    attrs = {"wall_time_s": float(seconds), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
+    attrs = {"wall_time_s": float(seconds), "model_time_s": ctx.model_seconds(), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
              "performance_weight": C_z is not None, **round_attrs(problem, "design")}
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"
     if M is not None:
