@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from soc_cli.models.controlgym import import_controller_module, import_envs, make_controlgym
-from soc_cli.numerics.control.exact_lqg import (exact_lqg, measurement_floor, simulate_exact_lqg,
+from soc_cli.numerics.control.exact_lqg import (LQGSystem, exact_lqg, measurement_floor, simulate_exact_lqg,
                                                 stabilizing_terminal_weight)
 
 ENVS = ["he1", "he2", "he4", "ac4", "ac6", "dis1", "psm", "toy", "cm1", "lah", "umv", "bdt1"]
@@ -74,8 +74,8 @@ def problem(env_id: str, correlated: bool = True) -> tuple[dict, object, float]:
 def exact_tvlqg(env_id: str, runs: int, N: int, seed: int = 0, correlated: bool = True) -> dict:
     """(a): Monte Carlo mean and SE of the H2 cost, and the analytic expected stage cost."""
     p, tw, delta = problem(env_id, correlated)
-    sol = exact_lqg(**{**p, "R": tw.R}, N=N, Q_N=tw.Q_N)
-    cost, _, _ = simulate_exact_lqg(sol, **p, runs=runs, rng=np.random.default_rng(seed), Q_N=tw.Q_N)
+    sol = exact_lqg(LQGSystem(**{**p, "R": tw.R}), N=N, Q_N=tw.Q_N)
+    cost, _, _ = simulate_exact_lqg(sol, LQGSystem(**p), runs=runs, rng=np.random.default_rng(seed), Q_N=tw.Q_N)
     return {"mean": float(cost.mean()), "se": float(cost.std(ddof=1) / np.sqrt(runs)), "runs": runs,
             "analytic": sol.stage_cost, "degenerate": tw.degenerate, "reason": tw.reason, "measurement_floor": delta}
 

@@ -303,7 +303,7 @@ def test_degenerate_tasks_are_detected_and_their_loop_stays_bounded(env_id):
     """D12 square and invertible: the finite-horizon optimum with terminal weight 0 lets the
     uncosted unstable modes grow over the environment's 1000 steps (he1 overflows to NaN); the
     stabilizing terminal weight keeps the state bounded."""
-    from soc_cli.numerics.control.exact_lqg import exact_lqg, simulate_exact_lqg, stabilizing_terminal_weight
+    from soc_cli.numerics.control.exact_lqg import LQGSystem, exact_lqg, simulate_exact_lqg, stabilizing_terminal_weight
 
     inner = gym(env_id).inner
     p = exact_problem(inner)
@@ -312,11 +312,11 @@ def test_degenerate_tasks_are_detected_and_their_loop_stays_bounded(env_id):
     assert tw.degenerate and tw.reason.startswith("degenerate task") and "\n" not in tw.reason
     assert np.all(np.abs(tw.modes) > 1)
     with np.errstate(all="ignore"):
-        bare = exact_lqg(**p, N=N)
-        _, _, x_bare = simulate_exact_lqg(bare, **p, runs=20, rng=np.random.default_rng(0))
+        bare = exact_lqg(LQGSystem(**p), N=N)
+        _, _, x_bare = simulate_exact_lqg(bare, LQGSystem(**p), runs=20, rng=np.random.default_rng(0))
     assert not np.all(np.isfinite(x_bare)) or np.abs(x_bare).max() > 1e5
-    sol = exact_lqg(**{**p, "R": tw.R}, N=N, Q_N=tw.Q_N)
-    cost, _, x_N = simulate_exact_lqg(sol, **p, runs=20, rng=np.random.default_rng(0), Q_N=tw.Q_N)
+    sol = exact_lqg(LQGSystem(**{**p, "R": tw.R}), N=N, Q_N=tw.Q_N)
+    cost, _, x_N = simulate_exact_lqg(sol, LQGSystem(**p), runs=20, rng=np.random.default_rng(0), Q_N=tw.Q_N)
     assert np.all(np.isfinite(cost)) and np.abs(x_N).max() < 100
 
 

@@ -9,7 +9,7 @@ import pytest
 from scipy.linalg import solve_discrete_are
 
 from soc_cli.errors import NumericalError
-from soc_cli.numerics.control.exact_lqg import (exact_lqg, measurement_floor, simulate_exact_lqg,
+from soc_cli.numerics.control.exact_lqg import (LQGSystem, exact_lqg, measurement_floor, simulate_exact_lqg,
                                                 stabilizing_terminal_weight)
 
 
@@ -32,7 +32,7 @@ def system(seed=3, n_x=4, n_u=2, n_y=2, n_w=3, rho=1.05):
 def test_long_horizon_gains_and_covariance_are_the_dares():
     p = system()
     N = 400
-    sol = exact_lqg(**p, N=N)
+    sol = exact_lqg(LQGSystem(**p), N=N)
     A, B, C, Q, R, S, G, H = (p[k] for k in "A B C Q R S G H".split())
     X = solve_discrete_are(A, B, Q, R, s=S)
     Gx = R + B.T @ X @ B
@@ -55,7 +55,7 @@ def test_long_horizon_gains_and_covariance_are_the_dares():
 def test_backward_and_forward_expected_costs_agree():
     p = system()
     Q_N = 2.0 * np.eye(4)
-    sol = exact_lqg(**p, N=60, Q_N=Q_N)
+    sol = exact_lqg(LQGSystem(**p), N=60, Q_N=Q_N)
     assert abs(sol.expected_cost - (sol.stage_cost + sol.terminal_cost)) <= 1e-10 * sol.expected_cost
     assert sol.terminal_cost > 0 and sol.stage_costs.shape == (60,)
 
@@ -64,8 +64,9 @@ def test_monte_carlo_mean_is_the_analytic_expected_cost():
     p = system()
     Q_N = np.eye(4)
     N, runs = 30, 20000
-    sol = exact_lqg(**p, N=N, Q_N=Q_N)
-    stage, terminal, x_N = simulate_exact_lqg(sol, **p, runs=runs, rng=np.random.default_rng(11), Q_N=Q_N)
+    sol = exact_lqg(LQGSystem(**p), N=N, Q_N=Q_N)
+    stage, terminal, x_N = simulate_exact_lqg(sol, LQGSystem(**p), runs=runs, rng=np.random.default_rng(11),
+                                              Q_N=Q_N)
     total = stage + terminal
     se = total.std(ddof=1) / np.sqrt(runs)
     assert abs(total.mean() - sol.expected_cost) <= 4 * se
@@ -74,9 +75,28 @@ def test_monte_carlo_mean_is_the_analytic_expected_cost():
     # the same runs without the input's reaction to the news about w_k (F = 0) cost more: the
     # exact optimum is not the usual LQG when sensor and process noise are correlated
     plain = dataclasses.replace(sol, F=np.zeros_like(sol.F))
-    stage0, terminal0, _ = simulate_exact_lqg(plain, **p, runs=runs, rng=np.random.default_rng(11), Q_N=Q_N)
+    stage0, terminal0, _ = simulate_exact_lqg(plain, LQGSystem(**p), runs=runs, rng=np.random.default_rng(11),
+                                              Q_N=Q_N)
     diff = stage0 + terminal0 - total
     assert diff.mean() > 4 * diff.std(ddof=1) / np.sqrt(runs)
+
+
+def test_the_system_is_checked_once_and_names_the_wrong_array():
+    p = system()
+    sys_ = LQGSystem(**{**p, "S": None, "m0": p["m0"][:, None]})
+    assert sys_.S.shape == (4, 2) and not sys_.S.any() and sys_.m0.shape == (4,)
+    assert (sys_.n_x, sys_.n_u, sys_.n_y, sys_.n_w) == (4, 2, 2, 3)
+    assert LQGSystem(**p).A is p["A"]       # a float64 array is kept as it is
+    with pytest.raises(ValueError, match=r"LQGSystem: H must have shape \(2, 3\), found \(2, 2\)"):
+        LQGSystem(**{**p, "H": np.zeros((2, 2))})
+    with pytest.raises(ValueError, match=r"LQGSystem: Sigma_v must have shape \(2, 2\), found \(3, 3\)"):
+        LQGSystem(**{**p, "Sigma_v": np.eye(3)})
+    with pytest.raises(ValueError, match="LQGSystem: m0 must have 4 entries"):
+        LQGSystem(**{**p, "m0": np.zeros(3)})
+    sol = exact_lqg(LQGSystem(**p), N=3)
+    other = system(n_x=5)
+    with pytest.raises(ValueError, match="simulate_exact_lqg: the solution's gains"):
+        simulate_exact_lqg(sol, LQGSystem(**other), runs=2, rng=np.random.default_rng(0))
 
 
 def test_measurement_floor():
@@ -89,8 +109,8 @@ def test_measurement_floor():
     # with the floor the noise-free-sensor problem is solvable; without it the filter breaks down
     q = {**p, "H": H, "Sigma_v": np.zeros((2, 2)), "Sigma0": np.zeros((4, 4))}
     with pytest.raises(NumericalError, match="innovation covariance"):
-        exact_lqg(**q, N=5)
-    sol = exact_lqg(**{**q, "Sigma_v": delta * np.eye(2)}, N=5)
+        exact_lqg(LQGSystem(**q), N=5)
+    sol = exact_lqg(LQGSystem(**{**q, "Sigma_v": delta * np.eye(2)}), N=5)
     assert np.isfinite(sol.expected_cost)
 
 

@@ -42,7 +42,9 @@ from scipy.linalg import cho_factor, cho_solve, solve_discrete_are
 
 from soc_cli.errors import NumericalError
 
-__all__ = ["ExactLQG", "TerminalWeight", "exact_lqg", "simulate_exact_lqg", "measurement_floor",
+from .. import validation as check
+
+__all__ = ["LQGSystem", "ExactLQG", "TerminalWeight", "exact_lqg", "simulate_exact_lqg", "measurement_floor",
            "stabilizing_terminal_weight", "MEASUREMENT_FLOOR_REL"]
 
 # Sensor-noise floor relative to the largest eigenvalue of the output's one-step noise: 1e-6
@@ -204,6 +206,89 @@ def stabilizing_terminal_weight(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: 
 
 
 @dataclass(frozen=True)
+class LQGSystem:
+    """The known linear system, its quadratic cost and its noise (the module docstring), as one value.
+
+    The arrays are checked once, here, against each other (float arrays; a float64 array is kept
+    as it is). ``S`` None is zeros; ``m0`` may be given in any shape of ``n_x`` entries.
+
+    Attributes
+    ----------
+    A : (n_x, n_x)
+    B : (n_x, n_u)
+    C : (n_y, n_x)
+    Q : (n_x, n_x)
+    R : (n_u, n_u)
+    S : (n_x, n_u), or None for zeros
+        Cross weight.
+    G : (n_x, n_w)
+        Disturbance channel into the state.
+    H : (n_y, n_w)
+        The same disturbance into the sensors.
+    Sigma_w : (n_w, n_w)
+    Sigma_v : (n_y, n_y)
+        Independent sensor noise (a floor, :func:`measurement_floor`).
+    m0 : (n_x,)
+    Sigma0 : (n_x, n_x)
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    S: np.ndarray | None
+    G: np.ndarray
+    H: np.ndarray
+    Sigma_w: np.ndarray
+    Sigma_v: np.ndarray
+    m0: np.ndarray
+    Sigma0: np.ndarray
+
+    def __post_init__(self) -> None:
+        name = "LQGSystem"
+        A = np.asarray(self.A, dtype=float)
+        if A.ndim != 2 or A.shape[0] != A.shape[1]:
+            raise ValueError(f"{name}: A must have shape (n_x, n_x), found {A.shape}")
+        n_x = A.shape[0]
+        B = check.array(name, "B", self.B, (n_x, None), ("n_x", "n_u"))
+        n_u = B.shape[1]
+        C = check.array(name, "C", self.C, (None, n_x), ("n_y", "n_x"))
+        n_y = C.shape[0]
+        G = check.array(name, "G", self.G, (n_x, None), ("n_x", "n_w"))
+        n_w = G.shape[1]
+        H = check.array(name, "H", self.H, (n_y, n_w), ("n_y", "n_w"))
+        Q = check.array(name, "Q", self.Q, (n_x, n_x), ("n_x", "n_x"))
+        R = check.array(name, "R", self.R, (n_u, n_u), ("n_u", "n_u"))
+        S = np.zeros((n_x, n_u)) if self.S is None else check.array(name, "S", self.S, (n_x, n_u), ("n_x", "n_u"))
+        Sigma_w = check.array(name, "Sigma_w", self.Sigma_w, (n_w, n_w), ("n_w", "n_w"))
+        Sigma_v = check.array(name, "Sigma_v", self.Sigma_v, (n_y, n_y), ("n_y", "n_y"))
+        m0 = np.asarray(self.m0, dtype=float)
+        if m0.size != n_x:
+            raise ValueError(f"{name}: m0 must have {n_x} entries (n_x), found shape {m0.shape}")
+        Sigma0 = check.array(name, "Sigma0", self.Sigma0, (n_x, n_x), ("n_x", "n_x"))
+        for key, value in dict(A=A, B=B, C=C, Q=Q, R=R, S=S, G=G, H=H, Sigma_w=Sigma_w, Sigma_v=Sigma_v,
+                               m0=m0.reshape(n_x), Sigma0=Sigma0).items():
+            object.__setattr__(self, key, value)
+
+    @property
+    def n_x(self) -> int:
+        return self.B.shape[0]
+
+    @property
+    def n_u(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def n_y(self) -> int:
+        return self.H.shape[0]
+
+    @property
+    def n_w(self) -> int:
+        return self.H.shape[1]
+
+
+@dataclass(frozen=True)
 class ExactLQG:
     """The exact finite-horizon LQG (module docstring) and its expected cost.
 
@@ -252,26 +337,12 @@ def _chol(M: np.ndarray, what: str, k: int):
                              "noise-free sensors a floor (measurement_floor)") from None
 
 
-def exact_lqg(A, B, C, Q, R, S, G, H, Sigma_w, Sigma_v, m0, Sigma0, N: int, Q_N=None) -> ExactLQG:
+def exact_lqg(system: LQGSystem, N: int, Q_N=None) -> ExactLQG:
     """The exact time-varying LQG over N steps of the system in the module docstring.
 
     Parameters
     ----------
-    A : (n_x, n_x)
-    B : (n_x, n_u)
-    C : (n_y, n_x)
-    Q : (n_x, n_x)
-    R : (n_u, n_u)
-    S : (n_x, n_u) or None
-    G : (n_x, n_w)
-        Disturbance channel into the state.
-    H : (n_y, n_w)
-        The same disturbance into the sensors.
-    Sigma_w : (n_w, n_w)
-    Sigma_v : (n_y, n_y)
-        Independent sensor noise (a floor, :func:`measurement_floor`).
-    m0 : (n_x,)
-    Sigma0 : (n_x, n_x)
+    system : LQGSystem
     N : int
     Q_N : (n_x, n_x), optional
         Terminal weight (zeros when None).
@@ -280,12 +351,9 @@ def exact_lqg(A, B, C, Q, R, S, G, H, Sigma_w, Sigma_v, m0, Sigma0, N: int, Q_N=
     -------
     ExactLQG
     """
-    A, B, C, Q, R, G, H, Sigma_w, Sigma_v, Sigma0 = (np.asarray(M, dtype=float) for M in
-                                                     (A, B, C, Q, R, G, H, Sigma_w, Sigma_v, Sigma0))
-    n_x, n_u = B.shape
-    n_y, n_w = H.shape
-    S = np.zeros((n_x, n_u)) if S is None else np.asarray(S, dtype=float)
-    m0 = np.asarray(m0, dtype=float).reshape(n_x)
+    A, B, C, Q, R, S, G, H = system.A, system.B, system.C, system.Q, system.R, system.S, system.G, system.H
+    Sigma_w, Sigma_v, m0, Sigma0 = system.Sigma_w, system.Sigma_v, system.m0, system.Sigma0
+    n_x, n_u, n_y, n_w = system.n_x, system.n_u, system.n_y, system.n_w
     Q_N = np.zeros((n_x, n_x)) if Q_N is None else np.asarray(Q_N, dtype=float)
 
     P = np.empty((N + 1, n_x, n_x))
@@ -352,15 +420,15 @@ def _factor(M: np.ndarray) -> np.ndarray:
     return V * np.sqrt(np.clip(lam, 0.0, None))
 
 
-def simulate_exact_lqg(sol: ExactLQG, A, B, C, Q, R, S, G, H, Sigma_w, Sigma_v, m0, Sigma0,
-                       runs: int, rng: np.random.Generator, Q_N=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def simulate_exact_lqg(sol: ExactLQG, system: LQGSystem, runs: int, rng: np.random.Generator,
+                       Q_N=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Monte Carlo of the closed loop of :func:`exact_lqg`, batched over runs.
 
     Parameters
     ----------
     sol : ExactLQG
-    A, B, C, Q, R, S, G, H, Sigma_w, Sigma_v, m0, Sigma0 :
-        As for :func:`exact_lqg` (the true system and noise drawn).
+    system : LQGSystem
+        The true system and the noise drawn (its ``R`` is the one the cost is evaluated with).
     runs : int
     rng : numpy Generator
     Q_N : (n_x, n_x), optional
@@ -374,13 +442,15 @@ def simulate_exact_lqg(sol: ExactLQG, A, B, C, Q, R, S, G, H, Sigma_w, Sigma_v, 
     x_N : (runs, n_x)
         The final states.
     """
-    A, B, C, Q, R, G, H = (np.asarray(M, dtype=float) for M in (A, B, C, Q, R, G, H))
+    A, B, C, Q, R, S, G, H = system.A, system.B, system.C, system.Q, system.R, system.S, system.G, system.H
     N, n_u, n_x = sol.L.shape
-    n_y, n_w = H.shape
-    S = np.zeros((n_x, n_u)) if S is None else np.asarray(S, dtype=float)
-    Tw, Tv, T0 = _factor(np.asarray(Sigma_w, float)), _factor(np.asarray(Sigma_v, float)), _factor(np.asarray(Sigma0, float))
-    x = np.asarray(m0, float).reshape(n_x) + rng.standard_normal((runs, n_x)) @ T0.T
-    xh = np.broadcast_to(np.asarray(m0, float).reshape(n_x), (runs, n_x)).copy()
+    if (n_u, n_x) != (system.n_u, system.n_x):
+        raise ValueError(f"simulate_exact_lqg: the solution's gains L are (N, {n_u}, {n_x}) (N, n_u, n_x), "
+                         f"the system has n_u = {system.n_u}, n_x = {system.n_x}")
+    n_y, n_w = system.n_y, system.n_w
+    Tw, Tv, T0 = _factor(system.Sigma_w), _factor(system.Sigma_v), _factor(system.Sigma0)
+    x = system.m0 + rng.standard_normal((runs, n_x)) @ T0.T
+    xh = np.broadcast_to(system.m0, (runs, n_x)).copy()
     cost = np.zeros(runs)
     for k in range(N):
         w = rng.standard_normal((runs, n_w)) @ Tw.T
