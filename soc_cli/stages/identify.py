@@ -14,7 +14,7 @@ from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor
 from ..numerics.identification.markov import impulse_experiments, performance_experiments
 from ..numerics.identification.pod import SKETCH_KEY
-from ..numerics.identification.lsq import (BLOCK, Moments, markov_lsq, parameters_per_time,
+from ..numerics.identification.lsq import (BLOCK, ExperimentDesign, Moments, markov_lsq, parameters_per_time,
                                            random_experiments)
 from ..numerics.identification.tvera import markov_rel_error, noise_floor, roundoff_floor, tvera, tvera_stacked
 from ..numerics.linear import ROM, rom_markov
@@ -427,9 +427,9 @@ def _random(ctx: StageContext, u: np.ndarray, K: int, max_lag: int | None, rollo
     budget_M = max(need, budget // K)
     W_sqrt = problem.W_sqrt if ident.experiment_noise else None
     V_sqrt = problem.V_sqrt if ident.experiment_noise else None
-    run = functools.partial(random_experiments, model, model.initial_state(), u, ident.impulse, K,
-                            max_lag=L, seed=ident.experiment_seed, W_sqrt=W_sqrt, V_sqrt=V_sqrt,
-                            max_rollouts=rollouts, executor=ctx.executor)
+    design = ExperimentDesign(ident.impulse, K, L, seed=ident.experiment_seed, W_sqrt=W_sqrt, V_sqrt=V_sqrt,
+                              max_rollouts=rollouts)
+    run = functools.partial(random_experiments, model, model.initial_state(), u, design, executor=ctx.executor)
     attrs: dict = {"experiments": "random", "experiment_seed": int(ident.experiment_seed),
                    "experiment_noise": bool(ident.experiment_noise), "lsq_max_lag": int(L),
                    "markov_tolerance": "none" if ident.markov_tolerance is None else float(ident.markov_tolerance),

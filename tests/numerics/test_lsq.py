@@ -1,11 +1,13 @@
 """Least-squares Markov parameters from random-input experiments (numerics/identification/lsq.py),
 against known linear systems and an explicit least-squares solve."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from soc_cli.models.checked import CheckedModel
-from soc_cli.numerics.identification.lsq import BLOCK, Moments, markov_lsq, random_experiments
+from soc_cli.numerics.identification.lsq import BLOCK, ExperimentDesign, Moments, markov_lsq, random_experiments
 from soc_cli.numerics.identification.tvera import hankel, noise_floor, tvera
 from tests.plugins.linear import LinearChain
 
@@ -86,7 +88,8 @@ def test_moments_solve_equals_an_explicit_least_squares_with_intercept():
 def test_noise_free_random_experiments_recover_the_exact_markov_parameters():
     lin = LinearChain(n=4, decay=0.5)
     N, K = 12, 14
-    mom, _, steps = random_experiments(CheckedModel(lin, "lin"), lin.x0, np.zeros((N, 2)), 0.1, K, 128, K - 1, seed=1)
+    mom, _, steps = random_experiments(CheckedModel(lin, "lin"), lin.x0, np.zeros((N, 2)),
+                                       ExperimentDesign(0.1, K, K - 1, seed=1), 128)
     fit = markov_lsq(mom)
     h = exact_markov(lin.A, lin.B, lin.C, K, N)
     assert np.abs(fit.markov - h).max() < 1e-10 * np.abs(h).max()
@@ -103,8 +106,8 @@ def test_least_squares_error_falls_like_one_over_sqrt_M_and_the_standard_errors_
     Ms = np.unique(np.round(np.logspace(2, 4, 5)).astype(int))       # 100 .. 10000: two decades
     errors = []
     for M in Ms:
-        mom, _, _ = random_experiments(model, lin.x0, np.zeros((N, 2)), 0.2, K, int(M), L, seed=7,
-                                       W_sqrt=0.1 * np.eye(2), V_sqrt=0.1 * np.eye(2))
+        design = ExperimentDesign(0.2, K, L, seed=7, W_sqrt=0.1 * np.eye(2), V_sqrt=0.1 * np.eye(2))
+        mom, _, _ = random_experiments(model, lin.x0, np.zeros((N, 2)), design, int(M))
         fit = markov_lsq(mom)
         e = (fit.markov - h)[mask]
         errors.append(np.linalg.norm(e))
@@ -126,8 +129,8 @@ def test_the_noise_floor_keeps_the_true_order_when_the_noise_allows_it():
     assert s_true[2] > 1e-3 * s_true[0] and s_true[3] < 1e-12 * s_true[0]   # minimal order 3
     orders = {}
     for M in (192, 19200):
-        mom, _, _ = random_experiments(model, sys_.initial_state(), np.zeros((N, 2)), 0.5, K, M, L, seed=2,
-                                       W_sqrt=0.05 * np.eye(2), V_sqrt=0.2 * np.eye(2))
+        design = ExperimentDesign(0.5, K, L, seed=2, W_sqrt=0.05 * np.eye(2), V_sqrt=0.2 * np.eye(2))
+        mom, _, _ = random_experiments(model, sys_.initial_state(), np.zeros((N, 2)), design, M)
         fit = markov_lsq(mom)
         floor = noise_floor(fit.markov_std, N, p, q)
         rz = tvera(fit.markov, N, p, q, floor=floor)
@@ -146,16 +149,29 @@ def test_results_do_not_depend_on_batches_tasks_or_a_pilot():
     lin = LinearChain(n=4, decay=0.5)
     model = CheckedModel(lin, "lin")
     N, K, L = 10, 12, 6
-    run = lambda M, **kw: random_experiments(model, lin.x0, np.zeros((N, 2)), 0.1, K, M, L, seed=4,  # noqa: E731
-                                             V_sqrt=0.1 * np.eye(2), **kw)
+    design = ExperimentDesign(0.1, K, L, seed=4, V_sqrt=0.1 * np.eye(2))
+    run = lambda M, d=design, **kw: random_experiments(model, lin.x0, np.zeros((N, 2)), d, M, **kw)  # noqa: E731
     whole = markov_lsq(run(3 * BLOCK + 10)[0])
-    small = markov_lsq(run(3 * BLOCK + 10, max_rollouts=BLOCK + 5)[0])
+    small = markov_lsq(run(3 * BLOCK + 10, dataclasses.replace(design, max_rollouts=BLOCK + 5))[0])
     pilot, _, _ = run(2 * BLOCK)
     resumed = markov_lsq(run(3 * BLOCK + 10, moments=pilot, start=2 * BLOCK)[0])
     for other in (small, resumed):
         assert np.array_equal(whole.markov, other.markov) and np.array_equal(whole.markov_std, other.markov_std)
-    assert not np.array_equal(whole.markov, markov_lsq(random_experiments(
-        model, lin.x0, np.zeros((N, 2)), 0.1, K, 3 * BLOCK + 10, L, seed=5, V_sqrt=0.1 * np.eye(2))[0]).markov)
+    other_seed = markov_lsq(run(3 * BLOCK + 10, dataclasses.replace(design, seed=5))[0])
+    assert not np.array_equal(whole.markov, other_seed.markov)
+
+
+def test_the_design_is_checked_once_and_names_the_wrong_setting():
+    with pytest.raises(ValueError, match="ExperimentDesign: eps must be a finite number > 0, found 0"):
+        ExperimentDesign(0, 12, 6)
+    with pytest.raises(ValueError, match="ExperimentDesign: max_lag must be >= 0, found -1"):
+        ExperimentDesign(0.1, 12, -1)
+    with pytest.raises(ValueError, match=r"ExperimentDesign: V_sqrt must be square, found \(2, 3\)"):
+        ExperimentDesign(0.1, 12, 6, V_sqrt=np.ones((2, 3)))
+    lin = LinearChain(n=4, decay=0.5)
+    with pytest.raises(ValueError, match=r"random_experiments: the design's W_sqrt must have shape \(2, 2\)"):
+        random_experiments(CheckedModel(lin, "lin"), lin.x0, np.zeros((10, 2)),
+                           ExperimentDesign(0.1, 12, 6, W_sqrt=np.eye(3)), 64)
 
 
 def test_a_stochastic_model_is_seeded_per_rollout_and_reproducible():
@@ -163,10 +179,11 @@ def test_a_stochastic_model_is_seeded_per_rollout_and_reproducible():
     model = CheckedModel(inner, "noisy")
     assert model.stochastic and model.seeded
     N, K, L = 10, 12, 6
-    a = markov_lsq(random_experiments(model, inner.x0, np.zeros((N, 2)), 0.1, K, 100, L, seed=1)[0])
+    d1, d2 = ExperimentDesign(0.1, K, L, seed=1), ExperimentDesign(0.1, K, L, seed=2)
+    a = markov_lsq(random_experiments(model, inner.x0, np.zeros((N, 2)), d1, 100)[0])
     b = markov_lsq(random_experiments(CheckedModel(SeededNoisy(n=4, decay=0.5), "noisy"), inner.x0,
-                                      np.zeros((N, 2)), 0.1, K, 100, L, seed=1)[0])
-    c = markov_lsq(random_experiments(model, inner.x0, np.zeros((N, 2)), 0.1, K, 100, L, seed=2)[0])
+                                      np.zeros((N, 2)), d1, 100)[0])
+    c = markov_lsq(random_experiments(model, inner.x0, np.zeros((N, 2)), d2, 100)[0])
     assert np.array_equal(a.markov, b.markov)
     assert not np.array_equal(a.markov, c.markov)
     h = exact_markov(inner.A, inner.B, inner.C, K, N)

@@ -29,13 +29,17 @@ output time (Cholesky); a random binary design is well conditioned, ``Phi' Phi ~
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import operator
+
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from soc_cli.errors import NumericalError
 
-__all__ = ["BLOCK", "Moments", "NoisyMarkov", "markov_lsq", "parameters_per_time", "random_experiments",
-           "experiment_steps"]
+from .. import validation as check
+
+__all__ = ["BLOCK", "Moments", "NoisyMarkov", "ExperimentDesign", "markov_lsq", "parameters_per_time",
+           "random_experiments", "experiment_steps"]
 
 # Experiments per block: the unit the statistics are summed in (and drawn from the generator in).
 BLOCK = 64
@@ -209,6 +213,65 @@ def experiment_steps(K: int) -> int:
 
 
 @dataclass(frozen=True)
+class ExperimentDesign:
+    """What each random-input experiment of :func:`random_experiments` is, and how they are run.
+
+    Attributes
+    ----------
+    eps : float
+        The inputs' perturbation, ``+-eps`` (> 0).
+    K : int
+        Steps per experiment (>= the nominal's horizon ``N``).
+    max_lag : int
+        ``L``: the lags ``0 .. L`` kept in the statistics (>= 0).
+    seed : int
+        Every draw comes from ``SeedSequence(seed, ...)`` (>= 0).
+    W_sqrt : (n_u, n_u) ndarray, or None
+        Factor of the process noise on the inputs (``identify.experiment_noise``), or None.
+    V_sqrt : (n_y, n_y) ndarray, or None
+        Factor of the measurement noise on the outputs, or None.
+    max_rollouts : int
+        Rollouts per batch at most (>= 1; the results do not depend on it).
+    """
+
+    eps: float
+    K: int
+    max_lag: int
+    seed: int = 0
+    W_sqrt: np.ndarray | None = None
+    V_sqrt: np.ndarray | None = None
+    max_rollouts: int = 100_000
+
+    def __post_init__(self) -> None:
+        name = "ExperimentDesign"
+        eps = float(self.eps)
+        if not (np.isfinite(eps) and eps > 0):
+            raise ValueError(f"{name}: eps must be a finite number > 0, found {self.eps!r}")
+        K = check.positive_int(name, "K", self.K)
+        max_lag = _nonnegative_int(name, "max_lag", self.max_lag)
+        seed = _nonnegative_int(name, "seed", self.seed)
+        W = check.optional_array(name, "W_sqrt", self.W_sqrt, (None, None), ("n_u", "n_u"))
+        V = check.optional_array(name, "V_sqrt", self.V_sqrt, (None, None), ("n_y", "n_y"))
+        for key, M in (("W_sqrt", W), ("V_sqrt", V)):
+            if M is not None and M.shape[0] != M.shape[1]:
+                raise ValueError(f"{name}: {key} must be square, found {M.shape}")
+        rows = check.positive_int(name, "max_rollouts", self.max_rollouts)
+        for key, value in dict(eps=eps, K=K, max_lag=max_lag, seed=seed, W_sqrt=W, V_sqrt=V,
+                               max_rollouts=rows).items():
+            object.__setattr__(self, key, value)
+
+
+def _nonnegative_int(routine: str, name: str, value: object) -> int:
+    try:
+        n = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{routine}: {name} must be an integer, found {value!r}") from None
+    if n < 0:
+        raise ValueError(f"{routine}: {name} must be >= 0, found {n}")
+    return n
+
+
+@dataclass(frozen=True)
 class _Plan:
     """What every task of random experiments shares (sent once to each worker)."""
 
@@ -277,18 +340,17 @@ def _random_task(model, plan: _Plan, task: tuple[int, int, int]) -> tuple[list[M
     return out, steps
 
 
-def random_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int, M: int, max_lag: int,
-                       seed: int = 0, W_sqrt: np.ndarray | None = None, V_sqrt: np.ndarray | None = None,
-                       max_rollouts: int = 100_000, executor=None, moments: Moments | None = None,
-                       start: int = 0) -> tuple[Moments, np.ndarray, int]:
+def random_experiments(model, x0: np.ndarray, u: np.ndarray, design: ExperimentDesign, M: int, executor=None,
+                       moments: Moments | None = None, start: int = 0) -> tuple[Moments, np.ndarray, int]:
     """Run random-input experiments ``start .. M-1`` around a nominal control.
 
     Experiment ``i`` applies ``u_k + eps s_k^(i) (+ w_k^(i))`` for ``k < N`` (``s`` a random
     binary sequence of +-1 per time and channel) and the nominal control (held at ``u[N-1]``)
     past the horizon, from ``x0``, for ``K`` steps, and records ``dy_k = y_k^(i) (+ v_k^(i)) -
     ybar_k`` with ``ybar`` the nominal's outputs (one rollout without perturbation; a
-    stochastic model's, seeded too). ``W_sqrt``, ``V_sqrt``: factors of the process noise on the
-    inputs and the measurement noise on the outputs (``identify.experiment_noise``), or None.
+    stochastic model's, seeded too). ``eps``, ``K``, the lag window, the seed, the noises'
+    factors ``W_sqrt``, ``V_sqrt`` and the batch size are the ``design``'s
+    (:class:`ExperimentDesign`).
 
     Every draw (the signs, the noises, a stochastic model's seeds) comes from the generator of
     its block of :data:`BLOCK` experiments, ``SeedSequence(seed, spawn_key=(1, block))``, and
@@ -301,6 +363,21 @@ def random_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int,
     is given ``seeds`` (B,) uint64, one per rollout and the same at every step of it; it should
     draw its noise of step ``k`` for row ``b`` from ``(seeds[b], k)`` (docs/models.md).
 
+    Parameters
+    ----------
+    model : the black box (``step``, ``observe``, ``n_y``)
+    x0 : (n_x,) initial state
+    u : (N, n_u) nominal control
+    design : ExperimentDesign
+    M : int
+        Experiments in all (``0 .. M-1``).
+    executor : Executor, optional
+        Runs the experiments in tasks of whole blocks (None: in this process).
+    moments : Moments, optional
+        The statistics of experiments ``0 .. start-1``, added to (None: new statistics).
+    start : int
+        The first experiment to run, a multiple of :data:`BLOCK` (or ``M``).
+
     Returns
     -------
     moments : Moments
@@ -309,11 +386,15 @@ def random_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int,
     model_steps : int
         Of this call (the nominal rollout included).
     """
+    eps, K, max_lag, seed = design.eps, design.K, design.max_lag, design.seed
     N, n_u = u.shape
     if K < N:
         raise ValueError(f"random_experiments: K = {K} must be >= N = {N}")
     if start % BLOCK and start != M:
         raise ValueError(f"random_experiments: start = {start} must be a multiple of {BLOCK}")
+    for key, F, n in (("W_sqrt", design.W_sqrt, n_u), ("V_sqrt", design.V_sqrt, model.n_y)):
+        if F is not None and F.shape != (n, n):
+            raise ValueError(f"random_experiments: the design's {key} must have shape ({n}, {n}), found {F.shape}")
     seeded = bool(getattr(model, "seeded", False))
     u_ext = np.concatenate([u, np.repeat(u[-1:], K - N, axis=0)])
     # the nominal's outputs: the reference the deviations are taken from
@@ -325,11 +406,11 @@ def random_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int,
         x = _step(model, x, u_ext[k][None], k, nominal_seed, seeded)
         y_nom[k + 1] = model.observe(x)[0]
     steps = K
-    plan = _Plan(np.asarray(x0, float), u_ext, y_nom, float(eps), N, int(K), int(max_lag), int(seed),
-                 W_sqrt, V_sqrt, seeded)
+    plan = _Plan(np.asarray(x0, float), u_ext, y_nom, eps, N, K, max_lag, seed, design.W_sqrt, design.V_sqrt,
+                 seeded)
     if moments is None:
-        moments = Moments(N, K, n_u, model.n_y, int(max_lag))
-    rows = max(1, int(max_rollouts))
+        moments = Moments(N, K, n_u, model.n_y, max_lag)
+    rows = design.max_rollouts
     total = M - start
     if total > 0:
         if executor is None:
