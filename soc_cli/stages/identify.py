@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import functools
 import math
 from pathlib import Path
@@ -209,9 +210,9 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageOutput:
                         "use more experiments (identify.experiment_count or markov_tolerance), a larger "
                         "identify.impulse, or records with less noise") from None
                 return rz, rz.C, floor, {}, {}
-            x_scale = float(np.abs(nominal.states).max())
-            rom, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps,
-                                                               p, q, n_u, w_scale)
+            stacking = _Stacking(x_scale=float(np.abs(nominal.states).max()), cap=cap, max_lag=max_lag, eps=eps,
+                                 n_u=n_u, w_scale=w_scale)
+            rom, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, p, q, stacking)
             return rom, rom.C, floor, extra_data, extra_attrs
 
     window_attrs: dict = {}
@@ -566,8 +567,21 @@ def _scaled(markov: np.ndarray, n_u: int, w_scale: float) -> np.ndarray:
     return out
 
 
-def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None,
-                 eps: float, p: int, q: int, n_u: int, w_scale: float):
+@dataclass(frozen=True)
+class _Stacking:
+    """What every window's :func:`_stacked_rom` shares: ``max |x_nominal|`` (the field's round-off
+    scale), the order cap (None: auto), the lag window (None: every lag), the model's machine
+    epsilon, its inputs ``n_u`` and the disturbance columns' scale (1 without them)."""
+
+    x_scale: float
+    cap: int | None
+    max_lag: int | None
+    eps: float
+    n_u: int
+    w_scale: float
+
+
+def _stacked_rom(cfg: Config, exp, pe, floor_y: float, p: int, q: int, stacking: _Stacking):
     """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM (its sensor rows
     ``C``, its performance outputs ``C_z`` and their POD basis), the stacked floor, and rom.h5's
     extra datasets and attributes.
@@ -579,6 +593,8 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
     """
     ident = cfg.identify
     N, n_y = cfg.horizon.steps, exp.y_nominal.shape[1]
+    x_scale, cap, max_lag, eps = stacking.x_scale, stacking.cap, stacking.max_lag, stacking.eps
+    n_u, w_scale = stacking.n_u, stacking.w_scale
     pod = pe.pod
     r_z = pod.U.shape[1]
     if r_z == 0:
