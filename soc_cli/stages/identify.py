@@ -17,7 +17,7 @@ from ..numerics.identification.markov import (MarkovExperiments, WithPerformance
                                               initial_experiments,
                                               performance_experiments)
 from ..numerics.identification.pod import SKETCH_KEY
-from ..numerics.identification.lsq import (BLOCK, Moments, markov_lsq, parameters_per_time,
+from ..numerics.identification.lsq import (BLOCK, ExperimentDesign, Moments, markov_lsq, parameters_per_time,
                                            random_experiments)
 from ..numerics.identification.tvera import markov_rel_error, noise_floor, roundoff_floor, tvera, tvera_stacked
 from ..numerics.linear import ROM, rom_markov
@@ -247,10 +247,10 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageOutput:
                 if g_0 is not None:   # T back to xi's own scale
                     rz = dataclasses.replace(rz, initial_factor=rz.initial_factor / g_scale)
                 return rz, rz.C, floor, {}, {}
-            x_scale = float(np.abs(nominal.states).max())
-            rom, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, x_scale, cap, max_lag, eps,
-                                                               p, q, n_u, w_scale, None if g_0 is None else
-                                                               (g_0 * g_scale, g_z * g_scale))
+            stacking = _Stacking(x_scale=float(np.abs(nominal.states).max()), cap=cap, max_lag=max_lag, eps=eps,
+                                 n_u=n_u, w_scale=w_scale,
+                                 initial=None if g_0 is None else (g_0 * g_scale, g_z * g_scale))
+            rom, floor, extra_data, extra_attrs = _stacked_rom(cfg, exp, pe, floor, p, q, stacking)
             if g_0 is not None:   # T back to xi's own scale
                 rom = dataclasses.replace(rom, initial_factor=rom.initial_factor / g_scale)
             return rom, rom.C, floor, extra_data, extra_attrs
@@ -479,9 +479,9 @@ def _random(ctx: StageContext, u: np.ndarray, K: int, max_lag: int | None, rollo
     budget_M = max(need, budget // K)
     W_sqrt = problem.W_sqrt if ident.experiment_noise else None
     V_sqrt = problem.V_sqrt if ident.experiment_noise else None
-    run = functools.partial(random_experiments, model, model.initial_state(), u, ident.impulse, K,
-                            max_lag=L, seed=ident.experiment_seed, W_sqrt=W_sqrt, V_sqrt=V_sqrt,
-                            max_rollouts=rollouts, executor=ctx.executor)
+    design = ExperimentDesign(ident.impulse, K, L, seed=ident.experiment_seed, W_sqrt=W_sqrt, V_sqrt=V_sqrt,
+                              max_rollouts=rollouts)
+    run = functools.partial(random_experiments, model, model.initial_state(), u, design, executor=ctx.executor)
     attrs: dict = {"experiments": "random", "experiment_seed": int(ident.experiment_seed),
                    "experiment_noise": bool(ident.experiment_noise), "lsq_max_lag": int(L),
                    "markov_tolerance": "none" if ident.markov_tolerance is None else float(ident.markov_tolerance),
@@ -682,8 +682,23 @@ def _task_rom(cfg: Config, model, nominal, exp, exp_z, floor_y: float, cap: int 
     return rom, floor, data, attrs
 
 
-def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int | None, max_lag: int | None,
-                 eps: float, p: int, q: int, n_u: int, w_scale: float, initial: tuple | None = None):
+@dataclasses.dataclass(frozen=True)
+class _Stacking:
+    """What every window's :func:`_stacked_rom` shares: ``max |x_nominal|`` (the field's round-off
+    scale), the order cap (None: auto), the lag window (None: every lag), the model's machine
+    epsilon, its inputs ``n_u``, the disturbance columns' scale (1 without them) and the initial
+    spread's responses of y and z (scaled as the inputs'), or None."""
+
+    x_scale: float
+    cap: int | None
+    max_lag: int | None
+    eps: float
+    n_u: int
+    w_scale: float
+    initial: tuple | None = None
+
+
+def _stacked_rom(cfg: Config, exp, pe, floor_y: float, p: int, q: int, stacking: _Stacking):
     """TV-ERA on the outputs ``[y; z]`` (``identify.performance_outputs``): the ROM (its sensor rows
     ``C``, its performance outputs ``C_z`` and their POD basis), the stacked floor, and rom.h5's
     extra datasets and attributes.
@@ -696,6 +711,8 @@ def _stacked_rom(cfg: Config, exp, pe, floor_y: float, x_scale: float, cap: int 
     """
     ident = cfg.identify
     N, n_y = cfg.horizon.steps, exp.y_nominal.shape[1]
+    x_scale, cap, max_lag, eps = stacking.x_scale, stacking.cap, stacking.max_lag, stacking.eps
+    n_u, w_scale, initial = stacking.n_u, stacking.w_scale, stacking.initial
     pod = pe.pod
     r_z = pod.U.shape[1]
     if r_z == 0:

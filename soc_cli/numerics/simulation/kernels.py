@@ -100,7 +100,7 @@ def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistic
     _kernel()(x, np.ascontiguousarray(x_ref, dtype=np.float64),
                          np.ascontiguousarray(target, dtype=np.float64),
                          np.inf if band is None else float(band), float(weight), int(block),
-                         state, ok, total, squares, stack, values)
+                         (state, ok, total, squares), (stack, values))
     return StepStatistics(state, None if band is None else ok, total, squares)
 
 
@@ -169,10 +169,12 @@ def _leaf_source(x, r, target, lo, m):  # pragma: no cover - compiled by numba
 _leaf = _leaf_source
 
 
-def _sweep(x, x_ref, target, band, weight, block, state, ok, total, squares, stack,
-           values):  # pragma: no cover - compiled by numba
+def _sweep(x, x_ref, target, band, weight, block, out, scratch):  # pragma: no cover - compiled by numba
     """The compiled sweep: the band test and block sums (one loop over the states of four runs),
-    then per run the pairwise sum of its squared distances to the target."""
+    then per run the pairwise sum of its squared distances to the target. ``out``: the results
+    ``(state, ok, total, squares)``; ``scratch``: the pairwise sum's ``(stack, values)``."""
+    state, ok, total, squares = out
+    stack, values = scratch
     R, n = x.shape
     # Rows of a block in groups of four: each group adds its rows to the block sums one after
     # another (run order, numpy's sequential sum(axis=0)) with one load and store of the sums.
