@@ -308,7 +308,7 @@ CASES: list[Case] = [
       # gains.h5 is stale too, but the bad value is named first (it needs no artifact)
       config=setkey("design.control_weight", 0.0)),
     # --- the model section ----------------------------------------------------------------------
-    C("model-unknown-name", "optimize", ("model.name", "heat3d"), config=setkey("model.name", "heat3d")),
+    C("model-unknown-name", "optimize", ("model.name", "heat9d"), config=setkey("model.name", "heat9d")),
     C("model-name-and-factory", "optimize", ("model", "factory"),
       config=setkey("model.factory", "tests.plugins.linear:make_model")),
     C("model-factory-no-colon", "optimize", ("model", "factory", "package.module:callable", "tests.plugins.linear.make_model"),

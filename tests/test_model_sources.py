@@ -62,12 +62,12 @@ def test_an_unknown_key_in_a_plain_dict_is_named():
 
 def test_an_unknown_built_in_names_the_other_sources(tmp_path):
     with pytest.raises(ModelError) as info:
-        build_model({"name": "heat3d"})
-    assert str(info.value) == ("model.name: unknown model 'heat3d'; built-ins are controlgym, heat1d, heat2d "
+        build_model({"name": "heat9d"})
+    assert str(info.value) == ("model.name: unknown model 'heat9d'; built-ins are controlgym, heat1d, heat2d, heat3d "
                                "(or use model.factory or model.command)")
-    cfg = write_yaml(tmp_path / "cfg.yaml", tiny_config() | {"model": {"name": "heat3d"}})
+    cfg = write_yaml(tmp_path / "cfg.yaml", tiny_config() | {"model": {"name": "heat9d"}})
     result = invoke("optimize", "--config", cfg, "--run-dir", tmp_path / "run", "--quiet")
-    assert result.exit_code == 2 and "model.name: unknown model 'heat3d'" in stderr_of(result)
+    assert result.exit_code == 2 and "model.name: unknown model 'heat9d'" in stderr_of(result)
 
 
 def test_no_source_is_the_default_built_in():

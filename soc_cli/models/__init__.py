@@ -71,6 +71,7 @@ from .checked import CheckedModel
 from .controlgym import make_controlgym
 from .heat1d import Heat1D
 from .heat2d import Heat2D
+from .heat3d import Heat3D
 from .loading import load_factory
 from .subprocess import SubprocessModel
 
@@ -91,7 +92,7 @@ class Model(Protocol):
     def observe(self, x: np.ndarray) -> np.ndarray: ...
 
 
-BUILTIN_MODELS: Mapping[str, Callable[..., Any]] = {"heat1d": Heat1D, "heat2d": Heat2D, "controlgym": make_controlgym}
+BUILTIN_MODELS: Mapping[str, Callable[..., Any]] = {"heat1d": Heat1D, "heat2d": Heat2D, "heat3d": Heat3D, "controlgym": make_controlgym}
 
 
 def _construct(factory: Callable[..., Any], params: Mapping[str, Any], label: str) -> Any:
