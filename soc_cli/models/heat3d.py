@@ -97,12 +97,15 @@ class Heat3D:
     heater_nodes : sequence of (ix, iy, iz) triples, optional
         Grid nodes of the heater centres, instead of ``heaters_per_side``.
     heater_sigma : float
-        Width of each Gaussian heater [m]. The default 0.1 m (the 2 x 2 x 2 heaters are 0.3 m
-        apart) lets them make a field flat to well within 1 F at 150 F.
+        Width of each Gaussian heater [m]. The default 0.15 m (the 2 x 2 x 2 heaters are 0.3 m
+        apart) spreads each input's noise (a narrower heater kicks its node harder per unit of
+        noise). No width makes eight Gaussians flat: the best steady field at 150 F (least squares
+        over the inputs, n = 20) is off by up to ~1.6 F, in the corners of the insulated face
+        ``x = 0`` where three insulated faces meet, whatever the width in 0.08 .. 0.15 m.
     heater_peak : float
-        Peak heating rate per unit input [F/s]. The default 4 F/s gives the default heaters
-        ~1.6 F/s of cube-mean heating per unit input (heat2d's plate: ~1.5 F/s): about 0.5 holds
-        the cube at 150 F.
+        Peak heating rate per unit input [F/s]. The default 1.5 F/s gives the default heaters
+        ~1.8 F/s of cube-mean heating per unit input (heat2d's plate: ~1.5 F/s): about 0.4 holds
+        the cube at 150 F, and a few units heat it from 100 F in well under a minute.
     sensor_nodes : sequence of (ix, iy, iz) triples, optional
         Grid nodes read by the sensors; default the heater nodes.
 
@@ -131,8 +134,8 @@ class Heat3D:
         eta: float = 0.005,
         heaters_per_side: int | None = None,
         heater_nodes: Sequence[Sequence[int]] | None = None,
-        heater_sigma: float = 0.1,
-        heater_peak: float = 4.0,
+        heater_sigma: float = 0.15,
+        heater_peak: float = 1.5,
         sensor_nodes: Sequence[Sequence[int]] | None = None,
     ) -> None:
         set_heat_physics(self, n=n, length=length, dt=dt, T_initial=T_initial, T_right=T_right, K0=K0, K_x=K_x,

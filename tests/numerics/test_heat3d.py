@@ -343,9 +343,24 @@ def test_default_geometry_and_heating():
     np.testing.assert_array_equal(model.u_upper, 20.0)
     assert set(model.default_cost()) == {"target", "hold_start", "transient_weight", "hold_weight",
                                          "control_weight", "covariance_weight", "u_lower", "u_upper", "band"}
-    # The docstring's ~1.6 F/s of cube-mean heating per unit input (Gaussians integrated over the cube).
-    mean_rate = sum(model.heater_profile(a).mean() for a in range(model.n_u))
-    assert 1.4 < mean_rate < 2.0
+    # The docstring's ~1.8 F/s of cube-mean heating per unit input: the grid mean of the profiles
+    # against the Gaussians integrated over the cube (erf), to the grid's quadrature error.
+    from scipy.special import erf
+    L, sig = model.length, model.heater_sigma
+    centres = model.heater_nodes * np.array([L / 20, L / 19, L / 19])
+    integral = np.prod(sig * np.sqrt(np.pi / 2) * (erf((L - centres) / (sig * np.sqrt(2)))
+                                                   + erf(centres / (sig * np.sqrt(2)))), axis=1)
+    exact = model.heater_peak * integral.sum() / L**3
+    # trapezoid weights on the grid: y and z have nodes on both faces, x on x = 0 only (x = L,
+    # the Dirichlet plane, is not a state; its half weight is left out: ~2 % here)
+    w_yz = np.full(20, L / 19)
+    w_yz[[0, -1]] /= 2
+    w_x = np.full(20, L / 20)
+    w_x[0] /= 2
+    weights = (w_yz[:, None, None] * w_yz[None, :, None] * w_x[None, None, :]).ravel() / L**3
+    rate = sum(model.heater_profile(a) @ weights for a in range(model.n_u))
+    assert 1.7 < exact < 1.9
+    np.testing.assert_allclose(rate, exact, rtol=0.025)
 
 
 def test_is_a_built_in_with_its_metadata():
