@@ -24,6 +24,7 @@ from ..artifacts import clean_temporaries, write_text_atomic
 from .canvas import save_png
 from .fig_evaluate import ERROR_FRACTIONS, error_at, error_state, in_band_fraction, mean_vs_nominal
 from .fig_fields import field_mean, field_nominal, field_std
+from .fig_slices import slices_deviation, slices_mean
 from .fig_identify import hankel_singular_values, markov_comparison
 from .fig_nominal import nominal_belief, nominal_control
 from .load import Run, load_run
@@ -42,6 +43,8 @@ FIGURES: dict[str, Callable[[Run], Any]] = {
     "mean_vs_nominal": mean_vs_nominal,
     "field_mean": field_mean,
     "field_std": field_std,
+    "slices_mean": slices_mean,            # a 3-D model: slices through the cube (fig_slices)
+    "slices_deviation": slices_deviation,
     "error_at_0.4L": error_at(ERROR_FRACTIONS[0], "e"),
     "error_at_0.9L": error_at(ERROR_FRACTIONS[1], "f"),
     "hankel_singular_values": hankel_singular_values,
