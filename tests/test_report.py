@@ -368,7 +368,7 @@ def field_run(tmp_path_factory):
 
 def test_a_plate_gets_field_maps_instead_of_profiles(field_run):
     run_dir, written = field_run
-    shown = [name for name in BUILDERS if name not in ("nominal_belief", "mean_vs_nominal")]
+    shown = [name for name in BUILDERS if name not in ("nominal_belief", "mean_vs_nominal", "slices_mean", "slices_deviation")]
     assert [p.stem for p in written[:-1]] == shown
     assert {"field_nominal", "field_mean", "field_std"} <= set(shown)
     for path in written[:-1]:
