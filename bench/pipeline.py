@@ -53,6 +53,9 @@ CASES = {
                     30.0, None),
     "heat2d_100": ("configs/heat2d_100.yaml", {}, 180.0, None),
     "heat2d_1000": ("configs/heat2d_1000.yaml", {}, 3600.0, 8 * 10**9),
+    # heat3d (issue 22): 8,000 states in the normal bench, 10^6 in --huge (<= 10 min, <= 6 GB).
+    "heat3d_20": ("configs/heat3d_20.yaml", {}, 120.0, None),
+    "heat3d_100": ("configs/heat3d_100.yaml", {}, 600.0, 6 * 10**9),
 }
 
 

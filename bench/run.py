@@ -11,9 +11,10 @@ by numpy, so tracemalloc sees it too. heat1d.first_step is numba's first-call co
 process, with an empty and with a warm cache.
 
 The pipeline cases (bench/pipeline.py) run ``soc run``'s stages in a fresh process each: the paper
-config (target <= 10 s), heat1d with n = 1000 (<= 30 s), heat2d_100 (<= 3 min) and, with
-``--huge``, heat2d_1000 (<= 60 min, peak RSS <= 8 GB); and the optimizers side by side on the
-paper's problem (model steps to reach the same costs).
+config (target <= 10 s), heat1d with n = 1000 (<= 30 s), heat2d_100 (<= 3 min), heat3d_20
+(<= 2 min) and, with ``--huge``, heat2d_1000 (<= 60 min, peak RSS <= 8 GB) and heat3d_100
+(<= 10 min, <= 6 GB); and the optimizers side by side on the paper's problem (model steps to
+reach the same costs). heat3d.step is heat3d's step throughput per kernel at 8,000 and 10^6 states.
 
 Usage: python bench/run.py [--out runs/bench.json] [--quick] [--huge]
 """
@@ -80,6 +81,26 @@ def bench_heat1d_step(n: int, batch: int, kernel: str) -> dict:
     return {"case": "heat1d.step", "kernel": kernel, "n_x": n, "batch": batch, "seconds": seconds,
             "state_updates_per_s": batch * n / seconds, "ns_per_state_step": seconds / (batch * n) * 1e9,
             "peak_bytes": peak, "peak_bytes_per_rollout_state": peak / (batch * n)}
+
+
+def bench_heat3d_step(n: int, batch: int, kernel: str) -> dict:
+    """heat3d's step throughput (three tridiagonal sweeps per step) of one kernel."""
+    model = build_model({"name": "heat3d", "params": {"n": n, "dt": 1.0}})
+    rng = np.random.default_rng(0)
+    x = rng.uniform(100.0, 150.0, (batch, model.n_x))
+    u = rng.uniform(0.0, 5.0, (batch, model.n_u))
+    calls = max(1, 4 * 10**6 // (batch * model.n_x))
+
+    def run():
+        for _ in range(calls):
+            model.step(x, u, 0)
+
+    with tridiag.use_kernel(kernel):
+        seconds, peak = measure(run, repeats=3)
+    seconds /= calls
+    return {"case": "heat3d.step", "kernel": kernel, "n_x": model.n_x, "batch": batch, "seconds": seconds,
+            "state_updates_per_s": batch * model.n_x / seconds, "ms_per_rollout_step": seconds / batch * 1e3,
+            "peak_bytes": peak, "peak_bytes_per_rollout_state": peak / (batch * model.n_x)}
 
 
 _FIRST_STEP = """
@@ -187,9 +208,13 @@ def main() -> None:
             lambda: pipeline.bench_pipeline("paper_sensors"),
             lambda: pipeline.bench_pipeline("heat1d_1000"),
             lambda: pipeline.bench_pipeline("heat2d_100"),
+            *(lambda n=n, b=b, k=k: bench_heat3d_step(n, b, k) for n, b in ((20, 100), (100, 2))
+              for k in tridiag.available()),
+            lambda: pipeline.bench_pipeline("heat3d_20"),
         ]
     if args.huge:
         cases.append(lambda: pipeline.bench_pipeline("heat2d_1000"))
+        cases.append(lambda: pipeline.bench_pipeline("heat3d_100"))
     results = []
     for case in cases:
         res = case()
