@@ -28,6 +28,7 @@ from .canvas import png_bytes
 from .fig_evaluate import (ERROR_FRACTIONS, applied_control, error_at, error_at_worst, error_state, in_band_fraction,
                            in_band_over_time, mean_vs_nominal)
 from .fig_fields import field_mean, field_nominal, field_std, field_worst_deviation
+from .fig_slices import slices_deviation, slices_mean
 from .fig_identify import hankel_singular_values, markov_comparison
 from .fig_nominal import nominal_belief, nominal_control
 from .load import Run, load_run
@@ -46,6 +47,8 @@ FIGURES: dict[str, Callable[[Run], Any]] = {
     "mean_vs_nominal": mean_vs_nominal,
     "field_mean": field_mean,
     "field_std": field_std,
+    "slices_mean": slices_mean,            # a 3-D model: slices through the cube (fig_slices)
+    "slices_deviation": slices_deviation,
     "error_at_0.4L": error_at(ERROR_FRACTIONS[0], "e"),
     "error_at_0.9L": error_at(ERROR_FRACTIONS[1], "f"),
     "error_at_worst": error_at_worst,
