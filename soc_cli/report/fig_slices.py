@@ -103,7 +103,8 @@ def _figure(run: Run, name: str, values: np.ndarray, *, label: str, title: str, 
             if row == 1:
                 wl, wj, wi = worst
                 at = (pos[0][wi], pos[1][wj], pos[2][wl])
-                ax.plot(at[h], at[v], marker="x", color="cyan" if cmap == "inferno" else "k", ms=9, mew=2)
+                ax.plot(at[h], at[v], marker="x", color="cyan" if cmap == "inferno" else "k", ms=9, mew=2,
+                        clip_on=False)  # a corner node stays visible
             unit = f" {run.coords_unit}" if run.coords_unit else ""
             ax.set(xlabel=run.axis_label(_AXES[h]), ylabel=run.axis_label(_AXES[v]),
                    title=f"{_AXES[fixed]} = {pos[fixed][index]:.3g}{unit} ({what})")
