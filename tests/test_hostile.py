@@ -141,7 +141,7 @@ CASES = [
          ("nominal.h5", "dataset 'u' keeps its bytes outside the file", "/etc/hostname")),
     Case("sparse-32-gib-report", _sparse_32_gib, _report, ("'target' claims 32.0 GiB", "stores only 0 bytes")),
     Case("sparse-32-gib-inspect", _sparse_32_gib, _inspect("evaluation.h5"), ("'target' claims 32.0 GiB",)),
-    Case("yaml-bomb", _yaml_bomb, _report, ("config_yaml is not a config soc wrote", "aliases")),
+    Case("yaml-bomb", _yaml_bomb, _report, ("config_yaml: line", "a YAML bomb?", "not a config soc wrote")),
 ]
 
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pytest
 
+from soc_cli.rundir import MANIFEST, PUBLISH_LOCK
+
 from soc_cli import lifetime
 from tests.clirun import invoke, write_yaml
 
@@ -158,7 +160,9 @@ def test_a_signal_mid_stage_on_a_pool_is_an_interrupt(signum, group, pool_run, t
     assert proc.returncode == 128 + signum, err
     assert err.strip().splitlines()[-1] == f"soc: stopped by {name}", err
     assert "Traceback" not in err, err
-    assert sorted(p.name for p in run.iterdir()) == ["gains.h5", "nominal.h5", "rom.h5"]
+    # (manifest.json and .soc.publish: the run directory's record of what was published, unchanged)
+    assert sorted(p.name for p in run.iterdir() if p.name not in (MANIFEST, PUBLISH_LOCK)) == \
+        ["gains.h5", "nominal.h5", "rom.h5"]
     assert wait_for(lambda: not tree(proc.pid), 10), tree(proc.pid)
     assert scratch(tmp_path / "tmp") == []
 
