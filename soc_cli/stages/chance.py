@@ -33,7 +33,7 @@ from ..artifacts import read_artifact, read_header, write_bytes_atomic
 from ..config import Config
 from ..errors import ConfigError
 from ..facts import STAGE
-from ..numerics.control.chance import Prediction, RoundRecord, best_round, meets, predict, propose
+from ..numerics.control.chance import Prediction, RoundRecord, best_round, meets, predict, propose, required
 from ..numerics.control.controllers import LQGController
 from ..numerics.cost import TaskCost
 from ..progress import Progress
@@ -138,6 +138,7 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
     p = float(cfg.cost.band_probability)
     bounds = saturation_bounds(cfg, problem)
     tol = _TOL * problem.cost.band
+    aim = required(p, PREDICT_RUNS)     # p and the margin for the prediction's own noise
     history: list[RoundRecord] = []
     results = []
     kept: dict[str, bytes] = {}
@@ -157,7 +158,7 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
         gains = gains_from(read_artifact(run_dir / STAGE["design"].filename, "gains"), rom)
         pred = predict_for(cfg, problem, LQGController(rom.A, rom.B, rom.C, gains.L, gains.K), nom, rom, bounds)
         rec = RoundRecord(offset, pred.in_band_fraction, pred.expected_cost,
-                          meets(pred.in_band_fraction, p), steps)
+                          meets(pred.in_band_fraction, p, pred.cost.size), steps)
         history.append(rec)
         line = (f"round {i}: planning offset {offset:+.4g}: predicted in band {rec.probability:.1%}, expected cost "
                 f"{rec.cost:.5g}, {steps:,} model steps" + (" (meets p)" if rec.meets else ""))
@@ -171,7 +172,7 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
         spent = sum(r.model_steps for r in history)
         if spent + steps + evaluate > budget:
             break
-        nxt = propose(history, pred, p, tol)
+        nxt = propose(history, pred, aim, tol)
         if nxt is None:
             break
         offset = nxt
@@ -217,7 +218,9 @@ def summarize(cfg: Config, summary: dict, predicted: dict[str, Prediction | None
         "predicted_expected_cost": None if first is None else predicted[first].expected_cost,
         "rounds_before": history,
     }
-    record["met"] = None if first is None else meets(record["predicted_in_band_fraction"], p)
+    record["required"] = None if first is None else required(p, int(predicted[first].cost.size))
+    record["met"] = None if first is None else meets(record["predicted_in_band_fraction"], p,
+                                                    int(predicted[first].cost.size))
     summary["band_probability"] = record
     if record["met"] is False:
         best = RoundRecord(float(record["planning_offset"] or 0.0), record["predicted_in_band_fraction"],

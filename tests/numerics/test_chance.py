@@ -4,7 +4,7 @@ on the true model, and the rounds' search and stopping logic on made-up predicti
 import numpy as np
 import pytest
 
-from soc_cli.numerics.control.chance import (Prediction, RoundRecord, best_round, predict, propose,
+from soc_cli.numerics.control.chance import (Prediction, RoundRecord, best_round, meets, predict, propose, required,
                                              shift_fractions)
 from soc_cli.numerics.control.controllers import LQGController
 from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
@@ -126,3 +126,21 @@ def test_propose_stops_when_the_prediction_stops_improving():
     near = _pred(np.r_[np.full(90, 0.5), np.full(10, 1.001)], np.full(100, -0.5))
     nxt = propose([RoundRecord(0.0, 0.94, 10.0, False), RoundRecord(-0.2, 0.949, 10.5, False)], near, 0.95, 0.01)
     assert nxt is not None and nxt <= -0.21 + 1e-12
+
+
+def test_the_margin_is_a_one_sided_binomial_test_at_five_percent():
+    # A ROM closed loop whose true share is exactly p passes the margin in ~5 % of predictions
+    # (scipy's binomial tail, not the normal approximation the margin is built from).
+    from scipy.stats import binom
+
+    for p, n in [(0.95, 4000), (0.9, 4000), (0.95, 1000), (0.8, 2000)]:
+        need = required(p, n)
+        k = int(np.ceil(need * n - 1e-9))            # the fewest in-band runs that meet
+        false_pass = binom.sf(k - 1, n, p)
+        assert 0.03 < false_pass < 0.07, (p, n, false_pass)
+        assert meets(k / n, p, n) and not meets((k - 1) / n, p, n)
+    # and a share at p itself no longer meets; without the runs there is no margin
+    assert not meets(0.95, 0.95, 4000) and meets(0.95, 0.95)
+    assert required(0.95, None) == 0.95 and required(0.95, 4000, z=0.0) == 0.95
+    with pytest.raises(ValueError, match="runs"):
+        required(0.95, 0)

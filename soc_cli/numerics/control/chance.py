@@ -29,10 +29,14 @@ import numpy as np
 from ..cost import TaskCost, bound_arrays
 from ..linear import ROM, Nominal, NoiseModel
 
-__all__ = ["Prediction", "predict", "shift_fractions", "RoundRecord", "meets", "propose", "best_round",
-           "PREDICT_BATCH"]
+__all__ = ["Prediction", "predict", "shift_fractions", "RoundRecord", "meets", "required", "propose", "best_round",
+           "PREDICT_BATCH", "MARGIN_Z"]
 
 PREDICT_BATCH = 1000    # surrogate runs per batch (each batch draws from its own child of the seed)
+# The one-sided normal quantile of the margin for the prediction's own Monte Carlo noise
+# (:func:`required`): a ROM closed loop whose true share is exactly p is called "meets" in 5 % of
+# predictions, not in half of them.
+MARGIN_Z = 1.645
 
 
 @dataclass(frozen=True)
@@ -174,9 +178,27 @@ class RoundRecord:
     model_steps: int = 0
 
 
-def meets(probability: float, p: float) -> bool:
-    """Whether a predicted share meets the requirement ``p``."""
-    return bool(probability >= p)
+def required(p: float, runs: int | None, z: float = MARGIN_Z) -> float:
+    """The predicted share a prediction from ``runs`` surrogate runs must reach to meet ``p``.
+
+    ``p + z sqrt(p (1 - p) / runs)``: the one-sided binomial test of "the ROM closed loop's true
+    share exceeds p" at level ``Phi(-z)`` (5 % at the default ``z``), with the standard error
+    taken at the boundary ``p`` (the test's null; it does not shrink when the estimate does, as
+    ``p_hat``'s own would near 1). At ``p = 0.95`` and 4000 runs the margin is 0.57 points; with
+    ``runs`` None (or ``z = 0``) there is none.
+    """
+    if runs is None or z == 0.0:
+        return float(p)
+    if runs < 1:
+        raise ValueError(f"required: runs must be at least 1, got {runs}")
+    return float(p + z * np.sqrt(p * (1.0 - p) / runs))
+
+
+def meets(probability: float, p: float, runs: int | None = None, z: float = MARGIN_Z) -> bool:
+    """Whether a share predicted from ``runs`` surrogate runs meets the requirement ``p``, with the
+    margin of :func:`required` for the prediction's own Monte Carlo noise (none when ``runs`` is
+    None)."""
+    return bool(probability >= required(p, runs, z))
 
 
 def best_round(rounds: list[RoundRecord]) -> int:
@@ -195,7 +217,8 @@ def propose(rounds: list[RoundRecord], last: Prediction, aim: float, tol: float)
     ----------
     rounds : the rounds so far (the first planned with offset 0)
     last : the prediction of the last round
-    aim : the share a round must be predicted to reach (``p``)
+    aim : the share a round must be predicted to reach (:func:`required`: ``p`` and the margin
+        for the prediction's noise)
     tol : the smallest change of offset worth a round (units of the state)
 
     Notes
