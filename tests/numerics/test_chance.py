@@ -128,19 +128,21 @@ def test_propose_stops_when_the_prediction_stops_improving():
     assert nxt is not None and nxt <= -0.21 + 1e-12
 
 
-def test_the_margin_is_a_one_sided_binomial_test_at_five_percent():
-    # A ROM closed loop whose true share is exactly p passes the margin in ~5 % of predictions
-    # (scipy's binomial tail, not the normal approximation the margin is built from).
-    from scipy.stats import binom
+def test_the_margin_is_a_one_sided_binomial_test_of_z_standard_errors():
+    # A ROM closed loop whose true share is exactly p passes the margin of z standard errors in
+    # ~Phi(-z) of predictions (scipy's binomial tail, not the normal approximation it is built from).
+    from scipy.stats import binom, norm
 
     for p, n in [(0.95, 4000), (0.9, 4000), (0.95, 1000), (0.8, 2000)]:
-        need = required(p, n)
-        k = int(np.ceil(need * n - 1e-9))            # the fewest in-band runs that meet
-        false_pass = binom.sf(k - 1, n, p)
-        assert 0.03 < false_pass < 0.07, (p, n, false_pass)
-        assert meets(k / n, p, n) and not meets((k - 1) / n, p, n)
+        for z in (1.0, 1.645):
+            need = required(p, n, z)
+            k = int(np.ceil(need * n - 1e-9))            # the fewest in-band runs that meet
+            false_pass = binom.sf(k - 1, n, p)
+            assert abs(false_pass - norm.sf(z)) < 0.025, (p, n, z, false_pass)
+            assert meets(k / n, p, n, z) and not meets((k - 1) / n, p, n, z)
     # and a share at p itself no longer meets; without the runs there is no margin
     assert not meets(0.95, 0.95, 4000) and meets(0.95, 0.95)
+    assert required(0.95, 16000) == pytest.approx(0.95 + np.sqrt(0.95 * 0.05 / 16000))
     assert required(0.95, None) == 0.95 and required(0.95, 4000, z=0.0) == 0.95
     with pytest.raises(ValueError, match="runs"):
         required(0.95, 0)
