@@ -158,6 +158,9 @@ class CostSection(_Section):
     # The band as a chance constraint on the closed loop: `soc run` replans the nominal until the
     # predicted share of runs in band over the hold reaches it (stages/chance.py). null = none.
     band_probability: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] | None = None
+    # How the rounds move the planning target: one offset for every state, or per state as well
+    # (against the closed loop's predicted mean error in the hold).
+    band_offsets: Literal["uniform", "per_state"] = "uniform"
 
     # The keys whose null means "none" (no bound, no band); null for the others is refused when
     # the cost is resolved (stages.problem), and by with_overrides.

@@ -28,12 +28,13 @@ import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import numpy as np
 
 from ..artifacts import read_artifact, read_header, write_bytes_atomic
 from ..config import Config
 from ..errors import ConfigError
 from ..facts import STAGE
-from ..numerics.control.chance import Prediction, RoundRecord, best_round, meets, predict, propose, required
+from ..numerics.control.chance import Prediction, RoundRecord, best_round, meets, predict, propose, required, reshape
 from ..numerics.control.controllers import LQGController
 from ..numerics.cost import TaskCost
 from ..progress import Progress
@@ -62,9 +63,12 @@ class Round:
     index: int
     offset: float
     history: tuple[RoundRecord, ...] = ()
+    shape: tuple[float, ...] | None = None   # per-state offsets on top (cost.band_offsets: per_state)
 
     def attrs(self, stage: str) -> dict:
         out = {"chance_round": int(self.index), "planning_offset": float(self.offset)}
+        if self.shape is not None:
+            out["planning_shape_max"] = float(np.abs(np.asarray(self.shape)).max())
         if stage == "optimize":
             out["chance_history"] = json.dumps([asdict(r) for r in self.history], allow_nan=False)
         return out
@@ -77,9 +81,12 @@ def round_attrs(problem: Problem, stage: str) -> dict:
 
 def planning_cost(problem: Problem) -> TaskCost:
     """The cost optimize plans with: the task's, its target moved by the round's offset."""
-    if problem.round is None or problem.round.offset == 0.0:
+    if problem.round is None or (problem.round.offset == 0.0 and problem.round.shape is None):
         return problem.cost
-    return replace(problem.cost, target=problem.cost.target + problem.round.offset)
+    target = problem.cost.target + problem.round.offset
+    if problem.round.shape is not None:
+        target = target + np.asarray(problem.round.shape, float)
+    return replace(problem.cost, target=target)
 
 
 def check(cfg: Config, problem: Problem) -> None:
@@ -143,11 +150,14 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
     results = []
     kept: dict[str, bytes] = {}
     offset = 0.0
+    shape = None
+    per_state = cfg.cost.band_offsets == "per_state"
     evaluate = _evaluate_steps(cfg, problem)
     budget = one = None
     lines = []
     for i in range(MAX_ROUNDS):
-        stage_problem = replace(problem, round=Round(i, offset, tuple(history)))
+        stage_problem = replace(problem, round=Round(i, offset, tuple(history),
+                                                     None if shape is None else tuple(map(float, shape))))
         for name in PLANNING:
             results.append(stage_module(name).run(cfg, run_dir, progress=progress, force=force,
                                                   problem=stage_problem, executor=executor))
@@ -176,6 +186,8 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
         if nxt is None:
             break
         offset = nxt
+        if per_state:
+            shape = reshape(shape, pred)
     b = best_round(history)
     if b != len(history) - 1:
         for n, data in kept.items():    # upstream files first: each one's sha matches what its successor recorded

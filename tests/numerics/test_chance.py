@@ -4,7 +4,7 @@ on the true model, and the rounds' search and stopping logic on made-up predicti
 import numpy as np
 import pytest
 
-from soc_cli.numerics.control.chance import (Prediction, RoundRecord, best_round, meets, predict, propose, required,
+from soc_cli.numerics.control.chance import (Prediction, RoundRecord, best_round, meets, predict, propose, required, reshape,
                                              shift_fractions)
 from soc_cli.numerics.control.controllers import LQGController
 from soc_cli.numerics.control.lqg import kalman_gains, lqr_gains
@@ -52,6 +52,10 @@ def test_prediction_matches_brute_force_monte_carlo_with_clipping():
     hold = cost.hold
     assert np.abs(pred.mean_error[hold] - st.error_mean[hold].mean(axis=1)).max() < 0.01
     assert np.abs(st.error_mean[hold]).max() > 0.03
+    # per state, the mean of x - target over the runs and the hold (the per-state offsets read it)
+    truth = (st.error_mean[hold] + nom.x[hold] - cost.target).mean(axis=0)
+    assert np.abs(pred.hold_bias - truth).max() < 0.01
+    assert np.ptp(truth) > 0.05                  # the bias is not the same on every state
     # and a prediction without the clipping would be wrong: the test can fail
     free = predict(rom, ctl, nom, cost, noise, None, RUNS, seed=7)
     assert abs(free.in_band_fraction - p_mc) > 3 * se
@@ -146,3 +150,15 @@ def test_the_margin_is_a_one_sided_binomial_test_of_z_standard_errors():
     assert required(0.95, None) == 0.95 and required(0.95, 4000, z=0.0) == 0.95
     with pytest.raises(ValueError, match="runs"):
         required(0.95, 0)
+
+
+def test_reshape_moves_each_state_against_its_bias_less_the_mean():
+    bias = np.array([0.3, -0.1, 0.0, 0.2])
+    pred = Prediction(np.zeros(2), np.zeros(2), np.zeros(2), 1.0, 0.0, np.zeros(3), bias)
+    first = reshape(None, pred)
+    assert np.allclose(first, [-0.2, 0.2, 0.1, -0.1]) and abs(first.sum()) < 1e-12
+    assert np.allclose(reshape(first, pred), 2 * first)
+    flat = Prediction(np.zeros(2), np.zeros(2), np.zeros(2), 1.0, 0.0, np.zeros(3), np.full(4, 0.7))
+    assert np.allclose(reshape(first, flat), first)       # a uniform bias is the offset's, not the shape's
+    with pytest.raises(ValueError, match="hold_bias"):
+        reshape(None, _pred([0.0], [0.0]))

@@ -29,7 +29,7 @@ import numpy as np
 from ..cost import TaskCost, bound_arrays
 from ..linear import ROM, Nominal, NoiseModel
 
-__all__ = ["Prediction", "predict", "shift_fractions", "RoundRecord", "meets", "required", "propose", "best_round",
+__all__ = ["Prediction", "predict", "reshape", "shift_fractions", "RoundRecord", "meets", "required", "propose", "best_round",
            "PREDICT_BATCH", "MARGIN_Z"]
 
 PREDICT_BATCH = 1000    # surrogate runs per batch (each batch draws from its own child of the seed)
@@ -54,6 +54,9 @@ class Prediction:
     band : float, the band's half-width
     saturated_fraction : float, the share of run x step x input commands clipped
     mean_error : (N+1,) the mean over runs and states of ``x - x_nominal`` at each step
+    hold_bias : (n_x,) or None, per state the mean over runs and the hold's steps of ``x - target``
+        (the closed loop's bias in the hold: the nominal's own distance from the target and what
+        clipping adds)
     """
 
     cost: np.ndarray
@@ -62,6 +65,7 @@ class Prediction:
     band: float
     saturated_fraction: float
     mean_error: np.ndarray
+    hold_bias: np.ndarray | None = None
 
     @property
     def in_band(self) -> np.ndarray:
@@ -119,6 +123,7 @@ def predict(rom: ROM, controller, nominal: Nominal, cost: TaskCost, noise: Noise
     cold = np.full(runs, np.inf)
     saturated = 0
     err_sum = np.zeros(N + 1)
+    bias_sum = np.zeros(x_nom.shape[1])
     children = np.random.SeedSequence(seed).spawn(-(-runs // PREDICT_BATCH))
     for b, child in enumerate(children):
         lo, hi = b * PREDICT_BATCH, min(runs, (b + 1) * PREDICT_BATCH)
@@ -146,10 +151,28 @@ def predict(rom: ROM, controller, nominal: Nominal, cost: TaskCost, noise: Noise
             Jb += cost.state_term(k + 1, x)
             if hold[k + 1]:
                 e = x - target
+                bias_sum += e.sum(axis=0)
                 np.maximum(hb, e.max(axis=1), out=hb)
                 np.minimum(cb, e.min(axis=1), out=cb)
         J[lo:hi], hot[lo:hi], cold[lo:hi] = Jb, hb, cb
-    return Prediction(J, hot, cold, float(band), saturated / (runs * N * n_u), err_sum / runs)
+    n_hold = max(1, int(np.count_nonzero(hold[1:])))
+    return Prediction(J, hot, cold, float(band), saturated / (runs * N * n_u), err_sum / runs,
+                      bias_sum / (runs * n_hold))
+
+
+def reshape(shape: np.ndarray | None, pred: Prediction) -> np.ndarray:
+    """The next round's per-state planning offsets (``cost.band_offsets: per_state``).
+
+    ``shape - (b - mean(b))`` with ``b`` the last prediction's ``hold_bias``: a fixed-point step
+    that moves each state's planning target against the closed loop's predicted mean error in the
+    hold, less its mean over the states (the uniform part is the planning offset's, chosen by
+    :func:`propose`). Where the closed loop's mean is flat over the field, the shape stays.
+    """
+    if pred.hold_bias is None:
+        raise ValueError("reshape: the prediction has no hold_bias")
+    b = np.asarray(pred.hold_bias, float)
+    base = np.zeros_like(b) if shape is None else np.asarray(shape, float)
+    return base - (b - b.mean())
 
 
 def shift_fractions(pred: Prediction, shifts: np.ndarray) -> np.ndarray:
