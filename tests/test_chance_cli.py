@@ -85,6 +85,7 @@ def test_without_band_probability_nothing_of_the_rounds(tmp_path):
     ({"band_probability": 1.5}, POD, "cost.band_probability"),
     ({"band_probability": 0.9, "band": None}, POD, "cost.band_probability: the task has no band"),
     ({"band_probability": 0.9}, {"performance_outputs": None}, "identify.performance_outputs"),
+    ({"band_probability": 0.9, "band_offsets": "per_region"}, POD, "cost.band_offsets"),
 ])
 def test_bad_settings_are_one_line(tmp_path, cost, identify, match):
     data = tiny_config(identify=identify, cost={"band": 1.0, **cost})
