@@ -29,7 +29,10 @@ identify:
   q: 15
   order: auto
   rank_tol: 1.0e-8
-  performance_outputs: {kind: pod, modes: 10}
+  # 40 modes, not heat1d's 10: the in-band share is a max over 400 states, and the field outside
+  # 10 modes (7 % of the spread at the worst states) made the prediction 79.6 % against 63.0 %
+  # measured; with 40 modes it predicts 62.7 %
+  performance_outputs: {kind: pod, modes: 40}
 design:
   output_weight: 0.1111111111111111
   control_weight: 0.01

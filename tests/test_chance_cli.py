@@ -7,6 +7,7 @@ import json
 import h5py
 import pytest
 
+from soc_cli.numerics.control.chance import MARGIN_Z
 from soc_cli.stages import chance
 from tests.clirun import invoke, stderr_of, write_yaml
 from tests.tiny import tiny_config
@@ -53,8 +54,8 @@ def test_rounds_record_their_round_and_summary_gives_the_prediction(rounds_run):
     record = summary["band_probability"]
     assert record["p"] == 0.99 and record["round"] == rounds["optimize"]
     assert record["planning_offset"] == pytest.approx(nominal["planning_offset"])
-    # "met" carries the margin for the prediction's own noise: one binomial standard error at p
-    need = 0.99 + (0.99 * 0.01 / chance.PREDICT_RUNS) ** 0.5
+    # "met" carries the margin for the prediction's own noise: MARGIN_Z binomial standard errors at p
+    need = 0.99 + MARGIN_Z * (0.99 * 0.01 / chance.PREDICT_RUNS) ** 0.5
     assert record["required"] == pytest.approx(need, rel=1e-12)
     assert record["met"] == (record["predicted_in_band_fraction"] >= need)
     assert all(r["meets"] == (r["probability"] >= need) for r in history)

@@ -45,7 +45,7 @@ __all__ = ["Round", "check", "planning_cost", "round_attrs", "planned", "run_rou
            "PLANNING", "PREDICT_RUNS", "MAX_ROUNDS", "BUDGET"]
 
 PLANNING = ("optimize", "identify", "design")   # the stages a round reruns
-PREDICT_RUNS = 16000    # surrogate runs per prediction (a standard error of 0.17 points at p = 0.95: the margin)
+PREDICT_RUNS = 4000     # surrogate runs per prediction (a standard error of 0.34 points at p = 0.95)
 # evaluate's predictions for the other feedback controllers (an MPC's QPs on 4000 runs would
 # cost more than its 1000 true runs)
 OTHER_RUNS = 1000

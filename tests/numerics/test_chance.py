@@ -145,8 +145,8 @@ def test_the_margin_is_a_one_sided_binomial_test_of_z_standard_errors():
             assert abs(false_pass - norm.sf(z)) < 0.025, (p, n, z, false_pass)
             assert meets(k / n, p, n, z) and not meets((k - 1) / n, p, n, z)
     # and a share at p itself no longer meets; without the runs there is no margin
-    assert not meets(0.95, 0.95, 4000) and meets(0.95, 0.95)
-    assert required(0.95, 16000) == pytest.approx(0.95 + np.sqrt(0.95 * 0.05 / 16000))
+    assert not meets(0.95, 0.95, 4000, z=1.0) and meets(0.95, 0.95)
+    assert required(0.95, 16000, z=1.0) == pytest.approx(0.95 + np.sqrt(0.95 * 0.05 / 16000))
     assert required(0.95, None) == 0.95 and required(0.95, 4000, z=0.0) == 0.95
     with pytest.raises(ValueError, match="runs"):
         required(0.95, 0)

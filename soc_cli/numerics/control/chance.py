@@ -34,12 +34,12 @@ __all__ = ["Prediction", "predict", "reshape", "shift_fractions", "RoundRecord",
 
 PREDICT_BATCH = 1000    # surrogate runs per batch (each batch draws from its own child of the seed)
 # The margin for the prediction's own Monte Carlo noise, in binomial standard errors at p
-# (:func:`required`): a ROM closed loop whose true share is exactly p is called "meets" in 16 % of
-# predictions, not in half of them. One, not 1.645: the rounds' cost grows steeply with the
-# offset near p (paper config, p = 0.95: 1.645 se of a 4000-run prediction moved the plan from
-# -0.23 F at 160.0 to -0.33 F at 164.0), and the prediction's model error (about 1 point) is
-# larger than its sampling noise anyway, so no binomial margin covers it.
-MARGIN_Z = 1.0
+# (:func:`required`). Off by default (0): on the paper config the predicted share of the best
+# uniform offset plateaus at 95.1-95.5 % while the cost climbs steeply past -0.23 F, so any margin
+# moved the plan past the cost the hand search allows (1.645 se on 4000 runs: -0.33 F, measured
+# 95.6 % in band at 164.0; 1 se on 16000 runs: p = 0.95 out of reach, kept -0.29 F at a predicted
+# 162.3), and the prediction's model error (about a point) is larger than its sampling noise.
+MARGIN_Z = 0.0
 
 
 @dataclass(frozen=True)
@@ -208,10 +208,10 @@ def required(p: float, runs: int | None, z: float = MARGIN_Z) -> float:
     """The predicted share a prediction from ``runs`` surrogate runs must reach to meet ``p``.
 
     ``p + z sqrt(p (1 - p) / runs)``: the one-sided binomial test of "the ROM closed loop's true
-    share exceeds p" at level ``Phi(-z)`` (16 % at the default ``z = 1``), with the standard error
+    share exceeds p" at level ``Phi(-z)`` (``Phi(-z)``: 16 % at ``z = 1``, 5 % at 1.645), with the standard error
     taken at the boundary ``p`` (the test's null; it does not shrink when the estimate does, as
-    ``p_hat``'s own would near 1). At ``p = 0.95``, 16000 runs and ``z = 1`` the margin is 0.17
-    points; with ``runs`` None (or ``z = 0``) there is none.
+    ``p_hat``'s own would near 1). At ``p = 0.95``, 4000 runs and ``z = 1`` the margin is 0.34
+    points; with ``runs`` None or ``z = 0`` (the default, :data:`MARGIN_Z`) there is none.
     """
     if runs is None or z == 0.0:
         return float(p)
