@@ -213,10 +213,10 @@ def required(p: float, runs: int | None, z: float = MARGIN_Z) -> float:
     ``p_hat``'s own would near 1). At ``p = 0.95``, 4000 runs and ``z = 1`` the margin is 0.34
     points; with ``runs`` None or ``z = 0`` (the default, :data:`MARGIN_Z`) there is none.
     """
+    if runs is not None and runs < 1:
+        raise ValueError(f"required: runs must be at least 1, got {runs}")
     if runs is None or z == 0.0:
         return float(p)
-    if runs < 1:
-        raise ValueError(f"required: runs must be at least 1, got {runs}")
     return float(p + z * np.sqrt(p * (1.0 - p) / runs))
 
 
