@@ -7,6 +7,7 @@ import json
 import h5py
 import pytest
 
+from soc_cli.numerics.control.chance import MARGIN_Z
 from soc_cli.stages import chance
 from tests.clirun import invoke, stderr_of, write_yaml
 from tests.tiny import tiny_config
@@ -53,6 +54,11 @@ def test_rounds_record_their_round_and_summary_gives_the_prediction(rounds_run):
     record = summary["band_probability"]
     assert record["p"] == 0.99 and record["round"] == rounds["optimize"]
     assert record["planning_offset"] == pytest.approx(nominal["planning_offset"])
+    # "met" carries the margin for the prediction's own noise: MARGIN_Z binomial standard errors at p
+    need = 0.99 + MARGIN_Z * (0.99 * 0.01 / chance.PREDICT_RUNS) ** 0.5
+    assert record["required"] == pytest.approx(need, rel=1e-12)
+    assert record["met"] == (record["predicted_in_band_fraction"] >= need)
+    assert all(r["meets"] == (r["probability"] >= need) for r in history)
     if not record["met"]:       # out of reach: one line on stderr, and a warning in summary.json
         assert stderr_of(result).count("cost.band_probability 0.99 is out of reach") == 1
         assert any("out of reach" in w for w in summary["warnings"])
@@ -80,6 +86,7 @@ def test_without_band_probability_nothing_of_the_rounds(tmp_path):
     ({"band_probability": 1.5}, POD, "cost.band_probability"),
     ({"band_probability": 0.9, "band": None}, POD, "cost.band_probability: the task has no band"),
     ({"band_probability": 0.9}, {"performance_outputs": None}, "identify.performance_outputs"),
+    ({"band_probability": 0.9, "band_offsets": "per_region"}, POD, "cost.band_offsets"),
 ])
 def test_bad_settings_are_one_line(tmp_path, cost, identify, match):
     data = tiny_config(identify=identify, cost={"band": 1.0, **cost})

@@ -28,13 +28,14 @@ import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import numpy as np
 
 from ..artifacts import read_artifact, read_header
 from ..rundir import Publication
 from ..config import Config
 from ..errors import ConfigError
 from ..facts import STAGE
-from ..numerics.control.chance import Prediction, RoundRecord, best_round, meets, predict, propose
+from ..numerics.control.chance import Prediction, RoundRecord, best_round, meets, predict, propose, required, reshape
 from ..numerics.control.controllers import LQGController
 from ..numerics.cost import TaskCost
 from ..progress import Progress
@@ -63,9 +64,12 @@ class Round:
     index: int
     offset: float
     history: tuple[RoundRecord, ...] = ()
+    shape: tuple[float, ...] | None = None   # per-state offsets on top (cost.band_offsets: per_state)
 
     def attrs(self, stage: str) -> dict:
         out = {"chance_round": int(self.index), "planning_offset": float(self.offset)}
+        if self.shape is not None:
+            out["planning_shape_max"] = float(np.abs(np.asarray(self.shape)).max())
         if stage == "optimize":
             out["chance_history"] = json.dumps([asdict(r) for r in self.history], allow_nan=False)
         return out
@@ -78,9 +82,12 @@ def round_attrs(problem: Problem, stage: str) -> dict:
 
 def planning_cost(problem: Problem) -> TaskCost:
     """The cost optimize plans with: the task's, its target moved by the round's offset."""
-    if problem.round is None or problem.round.offset == 0.0:
+    if problem.round is None or (problem.round.offset == 0.0 and problem.round.shape is None):
         return problem.cost
-    return replace(problem.cost, target=problem.cost.target + problem.round.offset)
+    target = problem.cost.target + problem.round.offset
+    if problem.round.shape is not None:
+        target = target + np.asarray(problem.round.shape, float)
+    return replace(problem.cost, target=target)
 
 
 def check(cfg: Config, problem: Problem) -> None:
@@ -139,15 +146,19 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
     p = float(cfg.cost.band_probability)
     bounds = saturation_bounds(cfg, problem)
     tol = _TOL * problem.cost.band
+    aim = required(p, PREDICT_RUNS)     # p and the margin for the prediction's own noise
     history: list[RoundRecord] = []
     results = []
     kept: dict[str, bytes] = {}
     offset = 0.0
+    shape = None
+    per_state = cfg.cost.band_offsets == "per_state"
     evaluate = _evaluate_steps(cfg, problem)
     budget = one = None
     lines = []
     for i in range(MAX_ROUNDS):
-        stage_problem = replace(problem, round=Round(i, offset, tuple(history)))
+        stage_problem = replace(problem, round=Round(i, offset, tuple(history),
+                                                     None if shape is None else tuple(map(float, shape))))
         for name in PLANNING:
             results.append(stage_module(name).run(cfg, run_dir, progress=progress, force=force,
                                                   problem=stage_problem, executor=executor))
@@ -158,7 +169,7 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
         gains = gains_from(read_artifact(run_dir / STAGE["design"].filename, "gains"), rom)
         pred = predict_for(cfg, problem, LQGController(rom.A, rom.B, rom.C, gains.L, gains.K), nom, rom, bounds)
         rec = RoundRecord(offset, pred.in_band_fraction, pred.expected_cost,
-                          meets(pred.in_band_fraction, p), steps)
+                          meets(pred.in_band_fraction, p, pred.cost.size), steps)
         history.append(rec)
         line = (f"round {i}: planning offset {offset:+.4g}: predicted in band {rec.probability:.1%}, expected cost "
                 f"{rec.cost:.5g}, {steps:,} model steps" + (" (meets p)" if rec.meets else ""))
@@ -172,10 +183,12 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
         spent = sum(r.model_steps for r in history)
         if spent + steps + evaluate > budget:
             break
-        nxt = propose(history, pred, p, tol)
+        nxt = propose(history, pred, aim, tol)
         if nxt is None:
             break
         offset = nxt
+        if per_state:
+            shape = reshape(shape, pred)
     b = best_round(history)
     if b != len(history) - 1:
         for n, data in kept.items():    # upstream files first: each one's sha matches what its successor recorded
@@ -220,7 +233,9 @@ def summarize(cfg: Config, summary: dict, predicted: dict[str, Prediction | None
         "predicted_expected_cost": None if first is None else predicted[first].expected_cost,
         "rounds_before": history,
     }
-    record["met"] = None if first is None else meets(record["predicted_in_band_fraction"], p)
+    record["required"] = None if first is None else required(p, int(predicted[first].cost.size))
+    record["met"] = None if first is None else meets(record["predicted_in_band_fraction"], p,
+                                                    int(predicted[first].cost.size))
     summary["band_probability"] = record
     if record["met"] is False:
         best = RoundRecord(float(record["planning_offset"] or 0.0), record["predicted_in_band_fraction"],

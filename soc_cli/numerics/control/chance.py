@@ -29,10 +29,17 @@ import numpy as np
 from ..cost import TaskCost, bound_arrays
 from ..linear import ROM, Nominal, NoiseModel
 
-__all__ = ["Prediction", "predict", "shift_fractions", "RoundRecord", "meets", "propose", "best_round",
-           "PREDICT_BATCH"]
+__all__ = ["Prediction", "predict", "reshape", "shift_fractions", "RoundRecord", "meets", "required", "propose", "best_round",
+           "PREDICT_BATCH", "MARGIN_Z"]
 
 PREDICT_BATCH = 1000    # surrogate runs per batch (each batch draws from its own child of the seed)
+# The margin for the prediction's own Monte Carlo noise, in binomial standard errors at p
+# (:func:`required`). Off by default (0): on the paper config the predicted share of the best
+# uniform offset plateaus at 95.1-95.5 % while the cost climbs steeply past -0.23 F, so any margin
+# moved the plan past the cost the hand search allows (1.645 se on 4000 runs: -0.33 F, measured
+# 95.6 % in band at 164.0; 1 se on 16000 runs: p = 0.95 out of reach, kept -0.29 F at a predicted
+# 162.3), and the prediction's model error (about a point) is larger than its sampling noise.
+MARGIN_Z = 0.0
 
 
 @dataclass(frozen=True)
@@ -47,6 +54,9 @@ class Prediction:
     band : float, the band's half-width
     saturated_fraction : float, the share of run x step x input commands clipped
     mean_error : (N+1,) the mean over runs and states of ``x - x_nominal`` at each step
+    hold_bias : (n_x,) or None, per state the mean over runs and the hold's steps of ``x - target``
+        (the closed loop's bias in the hold: the nominal's own distance from the target and what
+        clipping adds)
     """
 
     cost: np.ndarray
@@ -55,6 +65,7 @@ class Prediction:
     band: float
     saturated_fraction: float
     mean_error: np.ndarray
+    hold_bias: np.ndarray | None = None
 
     @property
     def in_band(self) -> np.ndarray:
@@ -112,6 +123,7 @@ def predict(rom: ROM, controller, nominal: Nominal, cost: TaskCost, noise: Noise
     cold = np.full(runs, np.inf)
     saturated = 0
     err_sum = np.zeros(N + 1)
+    bias_sum = np.zeros(x_nom.shape[1])
     children = np.random.SeedSequence(seed).spawn(-(-runs // PREDICT_BATCH))
     for b, child in enumerate(children):
         lo, hi = b * PREDICT_BATCH, min(runs, (b + 1) * PREDICT_BATCH)
@@ -139,10 +151,28 @@ def predict(rom: ROM, controller, nominal: Nominal, cost: TaskCost, noise: Noise
             Jb += cost.state_term(k + 1, x)
             if hold[k + 1]:
                 e = x - target
+                bias_sum += e.sum(axis=0)
                 np.maximum(hb, e.max(axis=1), out=hb)
                 np.minimum(cb, e.min(axis=1), out=cb)
         J[lo:hi], hot[lo:hi], cold[lo:hi] = Jb, hb, cb
-    return Prediction(J, hot, cold, float(band), saturated / (runs * N * n_u), err_sum / runs)
+    n_hold = max(1, int(np.count_nonzero(hold[1:])))
+    return Prediction(J, hot, cold, float(band), saturated / (runs * N * n_u), err_sum / runs,
+                      bias_sum / (runs * n_hold))
+
+
+def reshape(shape: np.ndarray | None, pred: Prediction) -> np.ndarray:
+    """The next round's per-state planning offsets (``cost.band_offsets: per_state``).
+
+    ``shape - (b - mean(b))`` with ``b`` the last prediction's ``hold_bias``: a fixed-point step
+    that moves each state's planning target against the closed loop's predicted mean error in the
+    hold, less its mean over the states (the uniform part is the planning offset's, chosen by
+    :func:`propose`). Where the closed loop's mean is flat over the field, the shape stays.
+    """
+    if pred.hold_bias is None:
+        raise ValueError("reshape: the prediction has no hold_bias")
+    b = np.asarray(pred.hold_bias, float)
+    base = np.zeros_like(b) if shape is None else np.asarray(shape, float)
+    return base - (b - b.mean())
 
 
 def shift_fractions(pred: Prediction, shifts: np.ndarray) -> np.ndarray:
@@ -174,9 +204,27 @@ class RoundRecord:
     model_steps: int = 0
 
 
-def meets(probability: float, p: float) -> bool:
-    """Whether a predicted share meets the requirement ``p``."""
-    return bool(probability >= p)
+def required(p: float, runs: int | None, z: float = MARGIN_Z) -> float:
+    """The predicted share a prediction from ``runs`` surrogate runs must reach to meet ``p``.
+
+    ``p + z sqrt(p (1 - p) / runs)``: the one-sided binomial test of "the ROM closed loop's true
+    share exceeds p" at level ``Phi(-z)`` (``Phi(-z)``: 16 % at ``z = 1``, 5 % at 1.645), with the standard error
+    taken at the boundary ``p`` (the test's null; it does not shrink when the estimate does, as
+    ``p_hat``'s own would near 1). At ``p = 0.95``, 4000 runs and ``z = 1`` the margin is 0.34
+    points; with ``runs`` None or ``z = 0`` (the default, :data:`MARGIN_Z`) there is none.
+    """
+    if runs is not None and runs < 1:
+        raise ValueError(f"required: runs must be at least 1, got {runs}")
+    if runs is None or z == 0.0:
+        return float(p)
+    return float(p + z * np.sqrt(p * (1.0 - p) / runs))
+
+
+def meets(probability: float, p: float, runs: int | None = None, z: float = MARGIN_Z) -> bool:
+    """Whether a share predicted from ``runs`` surrogate runs meets the requirement ``p``, with the
+    margin of :func:`required` for the prediction's own Monte Carlo noise (none when ``runs`` is
+    None)."""
+    return bool(probability >= required(p, runs, z))
 
 
 def best_round(rounds: list[RoundRecord]) -> int:
@@ -195,7 +243,8 @@ def propose(rounds: list[RoundRecord], last: Prediction, aim: float, tol: float)
     ----------
     rounds : the rounds so far (the first planned with offset 0)
     last : the prediction of the last round
-    aim : the share a round must be predicted to reach (``p``)
+    aim : the share a round must be predicted to reach (:func:`required`: ``p`` and the margin
+        for the prediction's noise)
     tol : the smallest change of offset worth a round (units of the state)
 
     Notes
