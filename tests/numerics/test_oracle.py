@@ -24,14 +24,15 @@ def inputs(m, N=N, progress=None):
     u = np.full((N, m.n_u), 0.5)
     x = m.nominal(u)
     w = np.linspace(0.1, 1.0, N + 1)
-    # the oracle reads the nominal, the task's weights, R and the noise; the ROM and its gains
-    # are not its business (order-1 stand-ins)
+    # the oracle reads the nominal, the task (uniform state weight, no performance outputs), R and
+    # the noise; the ROM and its gains are not its business (order-1 stand-ins)
     rom = ROM(A=np.zeros((N, 1, 1)), B=np.zeros((N, 1, m.n_u)), C=np.zeros((N + 1, m.n_y, 1)))
     gains = Gains(L=np.zeros((N, m.n_u, 1)), K=np.zeros((N + 1, 1, m.n_y)))
     return ControllerInputs(
         model=m, nominal=Nominal(u=u, y=m.observe(x), x=x), rom=rom, gains=gains,
         noise=NoiseModel(W=0.05 * np.eye(m.n_u), V=0.02 * np.eye(m.n_y), initial_var=np.full(m.n_x, 0.3)),
-        cost=SimpleNamespace(weights=w), R=0.1 * np.eye(m.n_u), progress=progress,
+        cost=SimpleNamespace(weights=w, state_weight=None, performance=None), R=0.1 * np.eye(m.n_u),
+        progress=progress,
     )
 
 
