@@ -179,7 +179,9 @@ def test_code_cites_only_pages_and_sections_that_exist():
         if source == Path(__file__):
             continue
         text = source.read_text(encoding="utf-8")
-        for name in ("DESIGN.md", "STYLE.md"):
+        # the two contract files kept outside the repository (spelt in parts, so that this test
+        # itself is no citation of them)
+        for name in ("DESIGN" + ".md", "STYLE" + ".md"):
             if name in text:
                 problems.append(f"{source.relative_to(ROOT)} cites {name}, which is not in the repository")
         for m in _CITATION.finditer(text):
