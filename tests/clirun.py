@@ -1,7 +1,9 @@
-"""The command line run in-process for the tests: ``invoke``, its stderr, a YAML file written."""
+"""The command line run in-process for the tests: ``invoke``, its stderr, a YAML file written, a
+finished run directory and a private copy of it."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -28,3 +30,20 @@ def write_yaml(path: Path, data: Any) -> Path:
     """``data`` as YAML at ``path`` (keys in their order); the path."""
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
+
+
+def finished_run(root: Path, config: dict) -> tuple[Path, Path]:
+    """``soc run`` of ``config`` in ``root`` (quiet, must succeed): the config file and the run directory."""
+    cfg = write_yaml(root / "tiny.yaml", config)
+    run = root / "run"
+    result = invoke("run", "--config", cfg, "--run-dir", run, "--quiet")
+    assert result.exit_code == 0, result.output
+    return cfg, run
+
+
+def copy_of(finished: tuple[Path, Path], where: Path) -> tuple[Path, Path]:
+    """A test's own copy of a finished run directory (the config is shared, read only)."""
+    cfg, run = finished
+    shutil.copytree(run, where / "run")
+    return cfg, where / "run"
+

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -21,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from soc_cli.artifacts import file_sha256, read_artifact
-from tests.clirun import invoke, stderr_of, write_yaml
+from tests.clirun import copy_of, finished_run, invoke, stderr_of, write_yaml
 from tests.tiny import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,19 +40,12 @@ def soc(*args, kill_at: str | None = None, timeout: float = 120) -> subprocess.C
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("crash")
-    cfg = write_yaml(root / "tiny.yaml", TINY)
-    run = root / "run"
-    result = invoke("run", "--config", cfg, "--run-dir", run, "--quiet")
-    assert result.exit_code == 0, result.output
-    return cfg, run
+    return finished_run(tmp_path_factory.mktemp("crash"), TINY)
 
 
 @pytest.fixture
 def run_copy(base, tmp_path) -> tuple[Path, Path]:
-    cfg, run = base
-    shutil.copytree(run, tmp_path / "run")
-    return cfg, tmp_path / "run"
+    return copy_of(base, tmp_path)
 
 
 def _set(run: Path) -> dict[str, str]:

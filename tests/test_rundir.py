@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import os
 import resource
-import shutil
 import signal
 import subprocess
 import sys
@@ -23,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from soc_cli.rundir import LOCK_NAME
-from tests.clirun import invoke, stderr_of, write_yaml
+from tests.clirun import copy_of, finished_run, invoke, stderr_of, write_yaml
 from tests.tiny import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,19 +51,12 @@ HOLDER = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("rundir")
-    cfg = write_yaml(root / "tiny.yaml", TINY)
-    run = root / "run"
-    result = invoke("run", "--config", cfg, "--run-dir", run, "--quiet")
-    assert result.exit_code == 0, result.output
-    return cfg, run
+    return finished_run(tmp_path_factory.mktemp("rundir"), TINY)
 
 
 @pytest.fixture
 def run_copy(base, tmp_path) -> tuple[Path, Path]:
-    cfg, run = base
-    shutil.copytree(run, tmp_path / "run")
-    return cfg, tmp_path / "run"
+    return copy_of(base, tmp_path)
 
 
 def snapshot(directory: Path) -> dict[str, str]:

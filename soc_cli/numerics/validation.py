@@ -93,12 +93,21 @@ def finite(routine: str, name: str, x: np.ndarray, per_step: bool) -> None:
 
 def positive_int(routine: str, name: str, value: object) -> int:
     """``value`` as an int ``>= 1``, else ``ValueError``."""
+    return _int_at_least(routine, name, value, 1)
+
+
+def nonnegative_int(routine: str, name: str, value: object) -> int:
+    """``value`` as an int ``>= 0``, else ``ValueError``."""
+    return _int_at_least(routine, name, value, 0)
+
+
+def _int_at_least(routine: str, name: str, value: object, low: int) -> int:
     try:
         n = operator.index(value)
     except TypeError:
         raise ValueError(f"{routine}: {name} must be an integer, found {value!r}") from None
-    if n < 1:
-        raise ValueError(f"{routine}: {name} must be >= 1, found {n}")
+    if n < low:
+        raise ValueError(f"{routine}: {name} must be >= {low}, found {n}")
     return n
 
 

@@ -29,7 +29,6 @@ output time (Cholesky); a random binary design is well conditioned, ``Phi' Phi ~
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import operator
 
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
@@ -248,8 +247,8 @@ class ExperimentDesign:
         if not (np.isfinite(eps) and eps > 0):
             raise ValueError(f"{name}: eps must be a finite number > 0, found {self.eps!r}")
         K = check.positive_int(name, "K", self.K)
-        max_lag = _nonnegative_int(name, "max_lag", self.max_lag)
-        seed = _nonnegative_int(name, "seed", self.seed)
+        max_lag = check.nonnegative_int(name, "max_lag", self.max_lag)
+        seed = check.nonnegative_int(name, "seed", self.seed)
         W = check.optional_array(name, "W_sqrt", self.W_sqrt, (None, None), ("n_u", "n_u"))
         V = check.optional_array(name, "V_sqrt", self.V_sqrt, (None, None), ("n_y", "n_y"))
         for key, M in (("W_sqrt", W), ("V_sqrt", V)):
@@ -260,15 +259,6 @@ class ExperimentDesign:
                                max_rollouts=rows).items():
             object.__setattr__(self, key, value)
 
-
-def _nonnegative_int(routine: str, name: str, value: object) -> int:
-    try:
-        n = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{routine}: {name} must be an integer, found {value!r}") from None
-    if n < 0:
-        raise ValueError(f"{routine}: {name} must be >= 0, found {n}")
-    return n
 
 
 @dataclass(frozen=True)
