@@ -8,7 +8,7 @@ RUN    := runs/$(basename $(notdir $(CONFIG)))
 SMOKE  := configs/heat1d_smoke.yaml
 SMOKE_RUN := runs/heat1d_smoke
 
-.PHONY: run smoke test test-paper bench bench-huge bench-executors install dev clean examples
+.PHONY: run smoke test test-heavy test-paper bench bench-huge bench-executors install dev clean examples
 
 # --- environments -------------------------------------------------------------------------
 $(BIN)/python:
@@ -52,7 +52,11 @@ examples:
 
 # --- checks ----------------------------------------------------------------------------------
 test: $(VENV)/.installed-dev
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m 'not slow and not heavy'
+
+# real processes, signals, pools, kills and the cube's pipeline (tests/conftest.py): CI runs it too
+test-heavy: $(VENV)/.installed-dev
+	$(BIN)/python -m pytest -q -m heavy
 
 test-paper: $(VENV)/.installed-dev
 	$(BIN)/python -m pytest -q -m slow
