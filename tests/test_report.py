@@ -718,3 +718,20 @@ def test_scattered_nodes_get_field_maps_by_triangulation(scattered_run):
     fig, _ = BUILDERS["field_worst_deviation"](run)
     mesh = [ax for ax in fig.axes if ax.collections and ax.get_title().startswith("ROM-LQG")][0].collections[0]
     np.testing.assert_allclose(mesh.get_array(), _worst_by_hand(run_dir, "closed_loop"))
+
+
+@pytest.mark.parametrize("cost, subject", [
+    (None, "every state"),
+    ({"band": 1.0}, "every state"),
+    ({"state_weight": 2.0}, "every state"),
+    ({"state_weight": "core"}, "every state of the region 'core'"),
+    ({"state_weight": [1.0, 0.0, 3.0, 0.0]}, "the 2 of 4 states the task weighs"),
+    ({"state_weight": [1.0, 1.0, 1.0, 1.0]}, "every state"),
+    ({"performance_weight": 1.0, "state_weight": 0.0}, "every performance output"),
+])
+def test_the_band_names_what_it_checks(cost, subject):
+    """The in-band test is the one soc_cli/numerics/cost.py applies: the performance outputs when the
+    task weighs them, else the states the task weighs."""
+    from soc_cli.report.load import band_subject
+
+    assert band_subject(None if cost is None else json.dumps(cost), 4) == subject

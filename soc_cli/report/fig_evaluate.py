@@ -215,10 +215,10 @@ def in_band_over_time(run: Run):
     if run.hold_start is not None:
         ax.axvline(run.hold_start, color="0.5", ls=":", lw=1, label=f"hold starts ({run.hold_start:g} s)")
     ax.set(xlabel="time [s]", ylabel="runs in band [%]", ylim=(-2, 105),
-           title=f"Share of runs with every state within target ± {run.band:g}")
+           title=f"Share of runs with {run.band_subject} within target ± {run.band:g}")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    return fig, (f"At each time, the share of the {run.runs} Monte Carlo runs whose whole state is within the band "
+    return fig, (f"At each time, the share of the {run.runs} Monte Carlo runs with {run.band_subject} within the band "
                  f"(target ± {run.band:g}); a run meets the task when it stays there over the whole hold window.")
 
 
@@ -250,6 +250,6 @@ def in_band_fraction(run: Run):
     ax.set_xticks(x, ticks, fontsize=8)
     for a in fig.axes:
         a.grid(alpha=0.3, axis="y")
-    first = "Share of Monte Carlo runs that kept the whole field in the band (left) and expected" if with_band \
+    first = f"Share of Monte Carlo runs that kept {run.band_subject} in the band (left) and expected" if with_band \
         else "Expected"
     return fig, f"{first} cost of each controller with its standard error (cost std / sqrt(runs))."

@@ -137,6 +137,7 @@ class Run:
     input_name: str
     u_lower: np.ndarray | None = None     # (n_u,) the task's control bounds (-inf / inf: none)
     u_upper: np.ndarray | None = None
+    band_subject: str = "every state"     # what the band checks: the states the task weighs, or its outputs
     n_x: int = field(init=False)
     n_u: int = field(init=False)
     n_y: int = field(init=False)
@@ -283,6 +284,7 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
     labels = {**{c: CONTROLLERS[c].label for c in listed if c in CONTROLLERS}, **labels}
     band = finite_or_none(a.get("band"))
     u_lower, u_upper = _bounds(a.get("cost_resolved"), n_u)
+    subject = band_subject(a.get("cost_resolved"), n_x)
     return Run(
         run_dir=run_dir, artifacts=dict(arts), summary=summary, config=config if isinstance(config, dict) else {},
         controllers=controllers, listed=listed, labels=labels, time=time, coords=coords,
@@ -293,7 +295,27 @@ def build_run(run_dir: Path, arts: dict[str, Artifact], summary: dict[str, Any])
         model_label=_text(a.get("model_label"), "model"), runs=int(a.get("runs", summary.get("runs", 0))),
         state_name=_text(a.get("state_name"), "state"), state_unit=_text(a.get("state_unit"), ""),
         input_name=_text(a.get("input_name"), "input"), u_lower=u_lower, u_upper=u_upper,
+        band_subject=subject,
     )
+
+
+def band_subject(value: Any, n_x: int) -> str:
+    """What the success band checks, in words, from the resolved cost (``cost_resolved`` JSON):
+    the performance outputs when the task weighs them, else the states it weighs (all of them
+    with a uniform weight, a region's, or those of a per-state weight above 0)
+    (soc_cli/numerics/cost.py)."""
+    cost = _json(value)
+    if not isinstance(cost, dict):
+        return "every state"
+    if cost.get("performance_weight") is not None:
+        return "every performance output"
+    weight = cost.get("state_weight")
+    if isinstance(weight, str):
+        return f"every state of the region {weight!r}"
+    if isinstance(weight, list):
+        count = int(np.count_nonzero(np.asarray(weight, float) > 0))
+        return "every state" if count == n_x else f"the {count} of {n_x} states the task weighs"
+    return "every state"
 
 
 def _bounds(value: Any, n_u: int) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -64,7 +64,9 @@ def _what_was_done(run: Run) -> list[str]:
         start = f"from t = {run.hold_start:g} s" if run.hold_start is not None else "over the horizon"
         target = np.unique(run.target)
         tgt = f"{target[0]:g}" if target.size == 1 else "the target"
-        task = (f" The task is to bring every state to {tgt} ± {run.band:g} {run.state_unit}".rstrip()
+        if run.band_subject == "every performance output":
+            tgt = "its reference"
+        task = (f" The task is to bring {run.band_subject} to {tgt} ± {run.band:g} {run.state_unit}".rstrip()
                 + f" and hold it there {start} to the end.")
     method = run.nominal.attrs.get("method", "?")
     others = [run.label(c) for c in run.controllers if c != CLOSED_LOOP]
@@ -125,7 +127,7 @@ def _metrics(run: Run) -> list[str]:
                  _pct(mc.get("in_band_fraction")), _g(mc.get("rms_error"), 3)]
         cells += [OPTIONAL_METRICS[k][1](mc.get(k)) for k in extra]
         lines.append("| " + " | ".join(cells) + " |")
-    band = (f"the whole field within target ± {run.band:g} at every step of the hold window"
+    band = (f"{run.band_subject} within target ± {run.band:g} at every step of the hold window"
             if run.band is not None else "n/a here: the config defines no band")
     lines += [
         "",

@@ -69,6 +69,11 @@ def test_a_region_weighs_its_states_and_the_band_is_the_regions(tmp_path):
         expect = rom_state_weights(C, p.Q_y, p.Q_f, p.cost.weights, c.design.weight_schedule, C_z, 8, G)
         np.testing.assert_allclose(g["Q"][()], expect, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(pod_state_weight(U, p.cost.state_weight), G)
+    # the report says what the band checks: the region's states, not the whole field
+    assert invoke("report", str(tmp_path / "run")).exit_code == 0
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "every state of the region 'front' within target ± 0.05" in report
+    assert "whole field" not in report and "bring every state to" not in report
 
 
 def test_output_bounds_held_by_mpc_through_the_cli(tmp_path):
