@@ -13,11 +13,12 @@ from typing import Any, Callable
 import numpy as np
 
 from . import enkf
+from .. import jit
 from ..batching import in_row_blocks
 from ..cost import TaskCost
 from ..linear import square_root
 
-__all__ = ["make_evaluator", "cost_residuals", "belief_state_cost", "belief_input_cost", "control_residuals",
+__all__ = ["make_evaluator", "scaled_differences", "cost_residuals", "belief_state_cost", "belief_input_cost", "control_residuals",
            "performance_residuals", "BeliefProblem"]
 
 Evaluator = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
@@ -102,6 +103,39 @@ def performance_residuals(cost: TaskCost, Z: np.ndarray) -> np.ndarray:
     p = cost.performance
     C, N = Z.shape[:2]
     return (np.sqrt(cost.w[:N])[None, :, None] * ((Z - p.target[None]) @ square_root(p.weight))).reshape(C, -1)
+
+
+def scaled_differences(X: np.ndarray, scale: np.ndarray, root_q: np.ndarray | None, out: np.ndarray) -> None:
+    """``out[p] = (X[p + 1] - X[0]) * scale[p]`` (then ``* root_q``, where given) for ``out (a, n_x)``.
+
+    numpy's ``(X[1:a+1] - X[0]) * scale[:, None]`` (``*= root_q``) without its temporaries: one
+    compiled sweep where numba runs (:func:`soc_cli.numerics.jit.enabled`), the same operations
+    in the same order (no fastmath), so the same bits; numpy into ``out`` otherwise.
+    """
+    a = out.shape[0]
+    if jit.enabled() and X.flags.c_contiguous and out.flags.c_contiguous:
+        q = _NO_WEIGHT if root_q is None else np.ascontiguousarray(root_q, dtype=np.float64)
+        jit.compiled(_differences_kernel)(X, np.ascontiguousarray(scale, dtype=np.float64), q, root_q is not None, out)
+        return
+    np.subtract(X[1:a + 1], X[0], out=out)
+    np.multiply(out, scale[:, None], out=out)
+    if root_q is not None:
+        np.multiply(out, root_q, out=out)
+
+
+_NO_WEIGHT = np.zeros(0)
+
+
+def _differences_kernel(X, scale, root_q, weighted, out):  # pragma: no cover - compiled by numba
+    a, n = out.shape
+    for p in range(a):
+        s = scale[p]
+        if weighted:
+            for i in range(n):
+                out[p, i] = ((X[p + 1, i] - X[0, i]) * s) * root_q[i]
+        else:
+            for i in range(n):
+                out[p, i] = (X[p + 1, i] - X[0, i]) * s
 
 
 def belief_input_cost(cost: TaskCost, model, U: np.ndarray) -> enkf.StageCost | None:
@@ -191,8 +225,8 @@ class BeliefProblem:
         if perf is not None:
             G = square_root(perf.weight)
             root_s = np.sqrt(self.cost.w[:N])
-        X = np.empty((C, n_x))
-        X[0] = self.x0
+        X = self.x0[None].copy()         # the active rows; the model's result is the next X
+        D = np.empty((P, n_x))           # the scaled differences, one buffer for every step
         JtJ = np.zeros((P, P))
         Jtr = np.zeros(P)
         steps = 0
@@ -200,22 +234,21 @@ class BeliefProblem:
         for k in range(N):
             joining = int(np.searchsorted(start, k, side="right"))
             if joining > active:
-                X[active:joining] = X[0]
+                X = np.concatenate([X, np.broadcast_to(X[0], (joining - active, n_x))])
                 active = joining
             if perf is not None and active > 1:
                 # z_k = performance(x_k, u_k) before the step: its rows differ through x and u
-                Z = self.model.performance(X[:active], U[:active, k])
+                Z = self.model.performance(X, U[:active, k])
                 Dz = ((Z[1:] - Z[0]) @ G) * (root_s[k] / step[:active - 1, None])
                 JtJ[:active - 1, :active - 1] += Dz @ Dz.T
                 Jtr[:active - 1] += Dz @ r_perf[k]
-            X[:active] = in_row_blocks(self.model.step, X[:active], U[:active, k], k, self.max_rollouts)
+            X = in_row_blocks(self.model.step, X, U[:active, k], k, self.max_rollouts)
             steps += active
             a = active - 1                   # perturbed rows that differ from the reference
             if a:
-                D = (X[1:active] - X[0]) * (root_w[k] / step[:a, None])
-                if root_q is not None:
-                    D *= root_q
-                JtJ[:a, :a] += D @ D.T
-                Jtr[:a] += D @ r_state[k]
+                Da = D[:a]
+                scaled_differences(X, root_w[k] / step[:a], root_q, Da)
+                JtJ[:a, :a] += Da @ Da.T
+                Jtr[:a] += Da @ r_state[k]
         return JtJ, Jtr, steps
 

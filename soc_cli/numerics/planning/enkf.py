@@ -26,9 +26,11 @@ from typing import Callable
 
 import numpy as np
 
+from .. import jit
 from ...errors import NumericalError
 
-__all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "enkf_analysis", "member_update"]
+__all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "enkf_analysis", "member_update",
+           "member_anomalies"]
 
 
 @dataclass(frozen=True)
@@ -124,7 +126,8 @@ class BeliefRollout:
     traces: np.ndarray | None = None
 
 
-def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str | None = None) -> np.ndarray:
+def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str | None = None,
+                  out: np.ndarray | None = None) -> np.ndarray:
     """``P^xy (P^y)^{-1} innov_j`` for every member, ``(a, m, n_x)``, with ``P^xy = Ax' Ay / (m-1)``.
 
     Parameters
@@ -134,15 +137,52 @@ def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str 
     via : "outputs" (``2 m n_y n_x`` flops through ``Ay' Ax``), "members" (``m^2 n_x`` through
         m x m weights) or None for the cheaper. Both keep the state axis contiguous and never
         form the ``n_x x n_y`` gain by a transposed product.
+    out : (a, m, n_x) array to write the result into (the same bits as without), or None
     """
     m, n_y = Ay.shape[1], Ay.shape[2]
     if via is None:
         via = "outputs" if 2 * n_y < m else "members"
     if via == "outputs":
-        S = np.swapaxes(Ay, 1, 2) @ Ax / (m - 1)              # (a, n_y, n_x)
-        return np.swapaxes(gain_in, 1, 2) @ S
+        S = np.matmul(np.swapaxes(Ay, 1, 2), Ax)              # (a, n_y, n_x)
+        np.divide(S, m - 1, out=S)
+        return np.matmul(np.swapaxes(gain_in, 1, 2), S, out=out)
     weights = Ay @ gain_in / (m - 1)                          # (a, m, m)
-    return np.swapaxes(weights, 1, 2) @ Ax
+    return np.matmul(np.swapaxes(weights, 1, 2), Ax, out=out)
+
+
+def member_anomalies(E: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The members' mean ``(a, n_x)`` and anomalies ``E - mean`` ``(a, m, n_x)`` of ``E (a, m, n_x)``.
+
+    numpy's ``E.mean(axis=1)`` (the members added one after another in order, then divided by
+    ``m``) and ``E - mean[:, None]``: where numba runs (:func:`soc_cli.numerics.jit.enabled`) one
+    compiled sweep without temporaries and the same operations in the same order (no
+    fastmath), so the same bits; ``out`` receives the anomalies (a new array when None).
+    """
+    a, m, n_x = E.shape
+    if out is None:
+        out = np.empty((a, m, n_x))
+    if jit.enabled() and E.strides[2] == E.itemsize and out.flags.c_contiguous:
+        mean = np.empty((a, n_x))
+        jit.compiled(_anomalies_kernel)(E, mean, out)
+        return mean, out
+    mean = E.mean(axis=1)
+    np.subtract(E, mean[:, None, :], out=out)
+    return mean, out
+
+
+def _anomalies_kernel(E, mean, out):  # pragma: no cover - compiled by numba
+    a, m, n = E.shape
+    for c in range(a):
+        for i in range(n):
+            mean[c, i] = E[c, 0, i]
+        for j in range(1, m):
+            for i in range(n):
+                mean[c, i] += E[c, j, i]
+        for i in range(n):
+            mean[c, i] /= m
+        for j in range(m):
+            for i in range(n):
+                out[c, j, i] = E[c, j, i] - mean[c, i]
 
 
 def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V: np.ndarray,
@@ -184,8 +224,14 @@ def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V
     NumericalError
         ``P^y`` is singular.
     """
+    return _analysis(E, Eo, y, v, V, k, E.copy())
+
+
+def _analysis(E, Eo, y, v, V, k, out, work=None):
+    """:func:`enkf_analysis` written into ``out`` (``out`` may be ``E`` itself: in place);
+    ``work``: two ``(a, m, n_x)`` scratch arrays (or None). The same bits either way."""
     m = E.shape[1]
-    Ax = E - E.mean(axis=1, keepdims=True)                # (a, m, n_x) anomalies
+    Ax = member_anomalies(E, None if work is None else work[0])[1]     # (a, m, n_x) anomalies
     Ay = Eo - Eo.mean(axis=1, keepdims=True)              # (a, m, n_y)
     Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + V         # (a, n_y, n_y)
     innov = y[:, None, :] - (Eo + v)                      # (a, m, n_y), perturbed observations
@@ -196,7 +242,8 @@ def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V
         raise NumericalError(
             f"EnKF: the innovation covariance cov(h(x)) + V is singular{at} (V must be positive definite)"
         ) from None
-    return E + member_update(Ax, Ay, gain_in)
+    update = member_update(Ax, Ay, gain_in, out=None if work is None else work[1])
+    return np.add(E, update, out=out)
 
 
 StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -258,6 +305,7 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         std[0] = X[0, :m].std(axis=0, ddof=1)
         xs[0] = x0
     active = 1
+    work = None
     for k in range(N):
         joining = int(np.searchsorted(start, k, side="right"))
         if joining > active:
@@ -284,12 +332,13 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         steps += flat.shape[0]
         Xf = flat.reshape(active, m + 1, n_x)
         Y = model.observe(flat).reshape(active, m + 1, -1)
-        # the members' analysis against the noise-free nominal observation (row m)
-        Xf[:, :m] = enkf_analysis(Xf[:, :m], Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k=k + 1)
-        X = Xf
+        if work is None or work[0].shape[0] != active:     # scratch for the analysis, per batch size
+            work = (np.empty((active, m, n_x)), np.empty((active, m, n_x)))
+        # the members' analysis against the noise-free nominal observation (row m), in place
         post = Xf[:, :m]
-        mu = post.mean(axis=1)
-        dev = post - mu[:, None, :]
+        _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, post, work)
+        X = Xf
+        mu, dev = member_anomalies(post, work[0])
         trace = np.einsum("amn,amn->a", dev, dev) / (m - 1)
         cost[:active] += control_cost(u) + state_cost(k + 1, mu, trace)
         cost_prefix[k + 1] = cost[0]

@@ -1,0 +1,90 @@
+"""The optimize stage's fused per-step passes against the numpy expressions they replace, bit for bit.
+
+The truths are numpy's own operations: the EnKF's member mean and anomalies ``E.mean(axis=1)``,
+``E - mean`` (soc_cli/numerics/planning/enkf.py: member_anomalies), the Gauss-Newton normal
+equations' scaled differences ``(X[1:a+1] - X[0]) * scale[:, None] (* root_q)``
+(soc_cli/numerics/planning/belief.py: scaled_differences) and the analysis step's own formula —
+since a compiled pass must not move any figure of an artifact.
+"""
+
+import numpy as np
+import pytest
+
+from soc_cli.numerics import jit
+from soc_cli.numerics.planning import enkf
+from soc_cli.numerics.planning.belief import scaled_differences
+
+needs_numba = pytest.mark.skipif(jit.numba_module()[0] is None, reason="numba is not importable here")
+
+SHAPES = [(1, 2, 1), (1, 20, 10_000), (3, 7, 129), (5, 31, 1001)]
+
+
+def ensemble(seed, a, m, n, nominal=True):
+    """An (a, m, n) ensemble; with ``nominal`` a strided view (a nominal row after the members,
+    as propagate's batch holds it)."""
+    rng = np.random.default_rng(seed)
+    X = 150.0 + 3.0 * rng.standard_normal((a, m + 1, n))
+    return X[:, :m] if nominal else np.ascontiguousarray(X[:, :m])
+
+
+@pytest.mark.parametrize("compiled", [pytest.param(True, marks=needs_numba), False])
+@pytest.mark.parametrize("a, m, n", SHAPES)
+@pytest.mark.parametrize("nominal", [True, False])
+def test_member_anomalies_give_numpys_bits(monkeypatch, compiled, a, m, n, nominal):
+    if not compiled:
+        monkeypatch.setenv("SOC_KERNEL", "lapack")
+    E = ensemble(a * m + n, a, m, n, nominal)
+    mean, A = enkf.member_anomalies(E)
+    truth = E.mean(axis=1)
+    assert np.array_equal(mean, truth)
+    assert np.array_equal(A, E - E.mean(axis=1, keepdims=True))
+    out = np.full((a, m, n), np.nan)
+    assert enkf.member_anomalies(E, out)[1] is out and np.array_equal(out, A)
+
+
+@pytest.mark.parametrize("compiled", [pytest.param(True, marks=needs_numba), False])
+@pytest.mark.parametrize("a, n", [(1, 1), (9, 10_000), (117, 333)])
+@pytest.mark.parametrize("weighted", [False, True])
+def test_scaled_differences_give_numpys_bits(monkeypatch, compiled, a, n, weighted):
+    if not compiled:
+        monkeypatch.setenv("SOC_KERNEL", "lapack")
+    rng = np.random.default_rng(a + n)
+    X = 150.0 + rng.standard_normal((a + 4, n))        # rows beyond a + 1 are not read
+    step = rng.choice([-1e-2, 1e-2], a) * rng.uniform(0.5, 2.0, a)
+    root_w = 0.37
+    root_q = np.sqrt(rng.uniform(0.0, 2.0, n)) if weighted else None
+    truth = (X[1:a + 1] - X[0]) * (root_w / step[:, None])   # what belief.py computed before
+    if weighted:
+        truth *= root_q
+    out = np.full((a, n), np.nan)
+    scaled_differences(X, root_w / step, root_q, out)
+    assert np.array_equal(out, truth)
+
+
+@pytest.mark.parametrize("via", ["outputs", "members"])
+def test_analysis_in_place_is_the_analysis(via, monkeypatch):
+    """The in-place analysis propagate runs (scratch buffers, ``out=`` products) is
+    ``E + P^xy (P^y)^-1 innov`` computed the textbook way, bit for bit."""
+    a, m, n, n_y = 2, 12, 500, 4 if via == "outputs" else 9
+    rng = np.random.default_rng(7)
+    X = 100.0 + rng.standard_normal((a, m + 1, n))
+    E = X[:, :m]
+    H = rng.standard_normal((n_y, n))
+    Eo = E @ H.T
+    y = rng.standard_normal((a, n_y))
+    v = rng.standard_normal((m, n_y))
+    V = np.eye(n_y)
+    # the textbook expressions (the code before the in-place version)
+    Ax = E - E.mean(axis=1, keepdims=True)
+    Ay = Eo - Eo.mean(axis=1, keepdims=True)
+    Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + V
+    gain_in = np.linalg.solve(Py, np.swapaxes(y[:, None, :] - (Eo + v), 1, 2))
+    if via == "outputs":
+        upd = np.swapaxes(gain_in, 1, 2) @ (np.swapaxes(Ay, 1, 2) @ Ax / (m - 1))
+    else:
+        upd = np.swapaxes(Ay @ gain_in / (m - 1), 1, 2) @ Ax
+    truth = E + upd
+    assert np.array_equal(enkf.enkf_analysis(E, Eo, y, v, V), truth)
+    work = (np.empty((a, m, n)), np.empty((a, m, n)))
+    enkf._analysis(E, Eo, y, v, V, None, E, work)      # in place, as propagate runs it
+    assert np.array_equal(X[:, :m], truth)
