@@ -225,3 +225,19 @@ def test_bounds_that_never_bind_change_no_bit(chain):
     np.testing.assert_array_equal(free.cost, wide.cost)
     np.testing.assert_array_equal(free.error_std, wide.error_std)
     assert wide.saturated_fraction == 0.0 and free.saturated_fraction == 0.0
+
+
+def test_each_runs_noise_is_its_child_of_the_seed_whatever_the_batch():
+    """Run ``i`` draws from ``SeedSequence(seed).spawn(total)[i]`` (numpy's own children, the
+    truth), in whatever batch ``[lo, hi)`` it is drawn: ``w``, ``v``, then the initial deviation."""
+    from soc_cli.numerics.simulation.montecarlo import RunNoise
+    seed, total, N, n_x = 11, 230, 4, 5
+    std, W_sqrt, V_sqrt = np.linspace(0.5, 1.5, n_x), np.array([[0.3, 0.0], [0.1, 0.2]]), 0.1 * np.eye(3)
+    children = np.random.SeedSequence(seed).spawn(total)
+    for lo, hi in [(0, 50), (150, 230), (199, 201)]:
+        got = RunNoise.draw(seed, lo, hi, total, N, std, W_sqrt, V_sqrt)
+        for r, i in enumerate(range(lo, hi)):
+            g = np.random.default_rng(children[i])
+            assert np.array_equal(got.w[:, r], g.standard_normal((N, 2)) @ W_sqrt.T)
+            assert np.array_equal(got.v[:, r], g.standard_normal((N + 1, 3)) @ V_sqrt.T)
+            assert np.array_equal(got.x0[r], g.standard_normal(n_x) * std)

@@ -61,8 +61,13 @@ class RunNoise:
              W_sqrt: np.ndarray, V_sqrt: np.ndarray, initial_factor: np.ndarray | None = None) -> "RunNoise":
         """Each run's draws from its own child of the seed: ``w``, ``v``, then the initial
         deviation, ``initial_std * z`` (z ~ N(0, I_{n_x})) or ``initial_factor @ xi`` (xi ~
-        N(0, I_r)) for a factor ``F (n_x, r)``."""
-        children = np.random.SeedSequence(seed).spawn(total)[lo:hi]
+        N(0, I_r)) for a factor ``F (n_x, r)``.
+
+        Child ``i`` is ``SeedSequence(seed).spawn(total)[i]``, made directly (the seed's
+        entropy, spawn key ``(i,)``): ``hi - lo`` children per batch, not ``total``."""
+        root = np.random.SeedSequence(seed)
+        children = [np.random.SeedSequence(root.entropy, spawn_key=root.spawn_key + (i,), pool_size=root.pool_size)
+                    for i in range(lo, hi)]
         n_x, n_u, n_y = initial_std.shape[0], W_sqrt.shape[0], V_sqrt.shape[0]
         R = hi - lo
         x0 = np.zeros((R, n_x))
