@@ -23,6 +23,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import tempfile
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,10 +35,11 @@ import numpy as np
 from ._version import __version__
 from .errors import ArtifactError
 from .facts import BY_KIND, EVALUATION_DATASETS, EVALUATION_GROUP, SCHEMA_VERSION, Dataset
-from .rundir import clean_temporaries, write_bytes_atomic
+from .rundir import TMP_MARK as _TMP_MARK, clean_temporaries, write_bytes_atomic
 
 __all__ = [
-    "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "write_artifact", "read_artifact",
+    "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "build_artifact_file", "artifact_nbytes", "SpillFile",
+    "write_artifact", "read_artifact",
     "read_header", "load_artifact", "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries",
     "schema_of", "kind_of_schema", "newer_schema", "READ_BUDGET", "verify_artifact", "read_h5_arrays",
 ]
@@ -148,7 +150,12 @@ def _stored(array: Any) -> np.ndarray:
 def _nbytes(items: Mapping[str, Any]) -> int:
     total = 0
     for value in items.values():
-        total += _nbytes(value) if isinstance(value, Mapping) else _stored(value[0]).nbytes
+        if isinstance(value, Mapping):
+            total += _nbytes(value)
+        elif isinstance(value[0], (h5py.Dataset, LazyArray)):     # on disk: not read to be measured
+            total += int(np.prod(value[0].shape, dtype=np.int64)) * 8
+        else:
+            total += _stored(value[0]).nbytes
     return total
 
 
@@ -158,12 +165,62 @@ def _write_group(group: h5py.Group, items: Mapping[str, Any]) -> None:
             _write_group(group.create_group(name), value)
             continue
         array, dims = value
+        if isinstance(array, (h5py.Dataset, LazyArray)) and array.ndim:
+            _copy_rows(group, name, array, dims)
+            continue
         array = _stored(array)
         if len(dims.split(",")) != array.ndim:
             raise ValueError(f"dims {dims!r} do not match the {array.ndim}-d dataset {name!r}")
         ds = group.create_dataset(name, data=array)
         ds.attrs["dims"] = dims
         ds.attrs["sha256"] = _array_sha256(array)
+
+
+# Bytes per block when a dataset already on disk (a SpillFile's) is copied into an artifact.
+_COPY_BYTES = 32 * 2**20
+
+
+def _copy_rows(group: h5py.Group, name: str, source: Any, dims: str) -> None:
+    """A dataset on disk copied into ``group`` a block of rows at a time (never whole in memory):
+    the same stored array and the same checksum (the hash of its bytes in order) as if it had
+    been given in memory."""
+    shape = tuple(source.shape)
+    dtype = np.dtype(np.float64) if np.dtype(source.dtype).kind == "f" else np.dtype(source.dtype)
+    if len(dims.split(",")) != len(shape):
+        raise ValueError(f"dims {dims!r} do not match the {len(shape)}-d dataset {name!r}")
+    ds = group.create_dataset(name, shape=shape, dtype=dtype)
+    digest = hashlib.sha256()
+    rows = max(1, _COPY_BYTES // max(1, int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize))
+    for lo in range(0, shape[0], rows):
+        block = np.ascontiguousarray(source[lo:lo + rows], dtype=dtype)
+        ds[lo:lo + block.shape[0]] = block
+        digest.update(block.reshape(-1).view(np.uint8))
+    ds.attrs["dims"] = dims
+    ds.attrs["sha256"] = digest.hexdigest()
+
+
+def _fill(fh: h5py.File, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
+          provenance: Provenance) -> None:
+    fh.attrs["schema"] = BY_KIND[kind].schema
+    fh.attrs["soc_version"] = __version__
+    fh.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    fh.attrs["config_yaml"] = provenance.config_yaml
+    fh.attrs["config_sha256"] = provenance.config_sha256
+    fh.attrs["upstream_sha256"] = json.dumps(dict(provenance.upstream_sha256), sort_keys=True)
+    if provenance.model_sha256 is not None:
+        fh.attrs["model_sha256"] = json.dumps(dict(provenance.model_sha256), sort_keys=True)
+    if provenance.seed is not None:
+        fh.attrs["seed"] = int(provenance.seed)
+    if provenance.overrides:
+        fh.attrs["overrides"] = json.dumps(dict(provenance.overrides), sort_keys=True)
+    if provenance.forced:
+        fh.attrs["forced"] = json.dumps(list(provenance.forced))
+    if provenance.environment:
+        fh.attrs["environment"] = json.dumps(dict(provenance.environment), sort_keys=True)
+    fh.attrs["dataset_checksums"] = CHECKSUMS
+    for key, value in attrs.items():
+        fh.attrs[key] = value
+    _write_group(fh, datasets)
 
 
 def build_artifact(kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
@@ -173,35 +230,81 @@ def build_artifact(kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, A
     Parameters
     ----------
     kind : an artifact kind of :data:`soc_cli.facts.STAGES` (``nominal``, ``rom``, ...)
-    datasets : mapping name -> ``(array, dims)`` or name -> mapping (an HDF5 group)
+    datasets : mapping name -> ``(array, dims)`` or name -> mapping (an HDF5 group); an array
+        may be a dataset already on disk (:class:`SpillFile`), copied a block of rows at a time
     attrs : extra root attributes (numbers, strings, bools)
     provenance : Provenance
     """
     size = _nbytes(datasets) + (1 << 20)
     with h5py.File(f"soc-{kind}-{uuid.uuid4().hex}.h5", "w", driver="core", backing_store=False,
                    block_size=size, track_order=True) as fh:
-        fh.attrs["schema"] = BY_KIND[kind].schema
-        fh.attrs["soc_version"] = __version__
-        fh.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-        fh.attrs["config_yaml"] = provenance.config_yaml
-        fh.attrs["config_sha256"] = provenance.config_sha256
-        fh.attrs["upstream_sha256"] = json.dumps(dict(provenance.upstream_sha256), sort_keys=True)
-        if provenance.model_sha256 is not None:
-            fh.attrs["model_sha256"] = json.dumps(dict(provenance.model_sha256), sort_keys=True)
-        if provenance.seed is not None:
-            fh.attrs["seed"] = int(provenance.seed)
-        if provenance.overrides:
-            fh.attrs["overrides"] = json.dumps(dict(provenance.overrides), sort_keys=True)
-        if provenance.forced:
-            fh.attrs["forced"] = json.dumps(list(provenance.forced))
-        if provenance.environment:
-            fh.attrs["environment"] = json.dumps(dict(provenance.environment), sort_keys=True)
-        fh.attrs["dataset_checksums"] = CHECKSUMS
-        for key, value in attrs.items():
-            fh.attrs[key] = value
-        _write_group(fh, datasets)
+        _fill(fh, kind, datasets, attrs, provenance)
         fh.flush()
         return fh.id.get_file_image()
+
+
+def build_artifact_file(path: str | Path, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
+                        provenance: Provenance) -> Path:
+    """:func:`build_artifact` written straight into a new file at ``path`` (a staging path: not
+    atomic by itself), never whole in memory: a stage's artifact of several GB costs no more
+    memory than its arrays (the in-memory image and its bytes were two more copies)."""
+    path = Path(path)
+    _room_for(path, artifact_nbytes(datasets) + (1 << 20))
+    with h5py.File(path, "w", track_order=True) as fh:
+        _fill(fh, kind, datasets, attrs, provenance)
+    return path
+
+
+def artifact_nbytes(datasets: Mapping[str, Any]) -> int:
+    """The bytes of an artifact's datasets (its file is this plus about a kilobyte per dataset)."""
+    return _nbytes(datasets)
+
+
+def _room_for(path: Path, size: int) -> None:
+    """Refuse (OSError ENOSPC / EFBIG) a file of ``size`` bytes that the disk or the process's
+    file-size limit cannot take, before HDF5 writes any of it: HDF5 handles a write that fails
+    halfway badly (errors at every close, at worst a crash), where the in-memory build fails
+    cleanly in one write."""
+    import errno
+    import resource
+
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and size > limit:
+        raise OSError(errno.EFBIG, os.strerror(errno.EFBIG), str(path))
+    st = os.statvfs(path.parent)
+    if size > st.f_bavail * st.f_frsize:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+
+class SpillFile:
+    """Arrays parked on disk until an artifact copies them (:func:`build_artifact_file`), so a
+    stage need not hold all its state-sized results at once (evaluate at 10^6 states).
+
+    The file is made in ``directory`` (a run directory: a temporary that a dead writer leaves
+    is cleaned with the others) and unlinked at once: it is gone when the last of its datasets
+    is dropped, or the process dies.
+    """
+
+    def __init__(self, directory: str | Path) -> None:
+        fd, name = tempfile.mkstemp(prefix=".spill.h5" + _TMP_MARK, dir=directory)
+        os.close(fd)
+        try:
+            self._fh = h5py.File(name, "w")
+        finally:
+            os.unlink(name)
+
+    def put(self, name: str, array: np.ndarray) -> h5py.Dataset:
+        """``array`` (float64) on disk; the dataset to give :func:`build_artifact_file`."""
+        return self._fh.create_dataset(name, data=_stored(array))
+
+    def put_sum(self, name: str, a: np.ndarray, b: np.ndarray) -> h5py.Dataset:
+        """``a + b`` (two float64 arrays of one shape) on disk, made a block of rows at a time
+        (the same values as the sum made whole)."""
+        ds = self._fh.create_dataset(name, shape=a.shape, dtype=np.float64)
+        rows = max(1, _COPY_BYTES // max(1, a[0].nbytes if a.ndim > 1 else 8))
+        for lo in range(0, a.shape[0], rows):
+            ds[lo:lo + rows] = a[lo:lo + rows] + b[lo:lo + rows]
+        return ds
 
 
 def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],

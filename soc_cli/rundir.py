@@ -512,6 +512,27 @@ class Publication:
         self.members[rel] = hashlib.sha256(data).hexdigest()
         return target
 
+    def add_file(self, rel: str, write: Callable[[Path], Any]) -> Path:
+        """Stage member ``rel`` as the file ``write(path)`` makes at the staging path (an artifact
+        too large to build in memory); fsynced and hashed from the file. Its path."""
+        rel = _safe_member(rel)
+        check_target(self.run_dir / rel, self.run_dir)
+        target = self._dir() / rel
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write(target)
+            digest = hashlib.sha256()
+            with open(target, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 22), b""):
+                    digest.update(block)
+                os.fsync(fh.fileno())
+        except OSError as err:
+            self.discard()
+            raise ArtifactError(f"{self.run_dir / rel}: cannot be written ({cause(err)}); nothing was "
+                                "replaced") from None
+        self.members[rel] = digest.hexdigest()
+        return target
+
     def discard(self) -> None:
         """Drop what was staged (nothing published); once the journal is written the staging
         stays for the next writer to finish."""

@@ -33,8 +33,8 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ..artifacts import (Artifact, Header, Provenance, build_artifact, file_sha256, newer_schema, read_artifact,
-                         read_header, verify_artifact)
+from ..artifacts import (Artifact, Header, Provenance, artifact_nbytes, build_artifact, build_artifact_file,
+                         file_sha256, newer_schema, read_artifact, read_header, verify_artifact)
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor, blas_thread_count, check_executor, open_executor
@@ -488,13 +488,23 @@ def _check_outputs(run_dir: Path, stage: str, force: bool) -> None:
                             f"use that soc, or pass --force to overwrite it")
 
 
+# An artifact whose datasets hold more bytes than this is written straight to disk, not built in
+# memory first (that build held two more copies of the file: its image and the image's bytes).
+DIRECT_BYTES = 256 * 2**20
+
+
 def _publish(ctx: StageContext, output: StageOutput) -> Path:
     """Write the stage's set: its artifact with provenance, then the rest, published together."""
     facts = STAGE[ctx.stage]
     publication = Publication(ctx.run_dir, ctx.stage, candidates=tuple(output.candidates))
     try:
-        data = build_artifact(facts.kind, output.datasets, output.attrs, ctx.provenance(output.seed))
-        staged = publication.add(facts.filename, data)
+        provenance = ctx.provenance(output.seed)
+        if artifact_nbytes(output.datasets) <= DIRECT_BYTES:     # built in memory, written in one go
+            staged = publication.add(facts.filename, build_artifact(facts.kind, output.datasets, output.attrs,
+                                                                    provenance))
+        else:   # written straight into the staging directory: no in-memory image (and its bytes) of GBs
+            staged = publication.add_file(facts.filename, lambda path: build_artifact_file(
+                path, facts.kind, output.datasets, output.attrs, provenance))
         for rel, blob in dict(output.files).items():
             publication.add(rel, blob)
         if output.render is not None:

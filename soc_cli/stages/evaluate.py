@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import read_artifact
+from ..artifacts import SpillFile, read_artifact
 from ..config import Config
 from ..errors import ConfigError, NumericalError
 from ..executors import Executor
@@ -149,6 +149,27 @@ def check(cfg: Config, problem: Problem) -> None:
     check_stage(cfg, problem.model, "evaluate")   # memory; a full-order controller against oracle_max_states
 
 
+# A controller's state-sized results (state_mean, error_mean, error_std, first_run_error: four
+# (N+1, n_x) arrays) above this many bytes go to a SpillFile as soon as its runs are done, so
+# evaluate holds one controller's at a time (at 10^6 states and 61 steps each is 0.5 GB).
+SPILL_BYTES = 64 * 2**20
+
+
+def _state_fields(name: str, st: MonteCarloStats, x_nom: np.ndarray, spill: SpillFile | None) -> dict:
+    """A controller's state-sized datasets: in memory, or (``spill`` a SpillFile) on disk, the
+    statistics' own arrays then dropped (their values are the same either way)."""
+    if spill is None:
+        return {"state_mean": x_nom + st.error_mean, "error_mean": st.error_mean, "error_std": st.error_std,
+                "first_run_error": st.first_run_error}
+    out = {"state_mean": spill.put_sum(f"{name}/state_mean", x_nom, st.error_mean),
+           "error_mean": spill.put(f"{name}/error_mean", st.error_mean),
+           "error_std": spill.put(f"{name}/error_std", st.error_std),
+           "first_run_error": spill.put(f"{name}/first_run_error", st.first_run_error)}
+    # MonteCarloStats.rms_error reads only the size of error_mean
+    st.error_mean, st.error_std, st.first_run_error = out["error_mean"], out["error_std"], out["first_run_error"]
+    return out
+
+
 def _compute(ctx: StageContext) -> StageOutput:
     cfg, problem, model = ctx.cfg, ctx.problem, ctx.model
     ev, cost = cfg.evaluate, problem.cost
@@ -173,6 +194,9 @@ def _compute(ctx: StageContext) -> StageOutput:
         bounds=bounds, settings=ev, spread=ctx.executor.spread(),
     )
     plan = RunPlan(ev.runs, ev.seed, batch, bounds)
+    # each controller's state-sized results, parked on disk when they are large (SPILL_BYTES)
+    spill = SpillFile(ctx.run_dir) if 4 * x_nom.nbytes > SPILL_BYTES else None
+    fields: dict[str, dict] = {}
     for name in ev.controllers:
         spec = CONTROLLERS[name]
         t_build = time.perf_counter()
@@ -201,6 +225,7 @@ def _compute(ctx: StageContext) -> StageOutput:
         task.close()
         st.model_steps += build_steps
         stats[name] = st
+        fields[name] = _state_fields(name, st, x_nom, spill)
         seconds[name] = time.perf_counter() - t_run
 
     wall = ctx.seconds()
@@ -209,12 +234,13 @@ def _compute(ctx: StageContext) -> StageOutput:
     model_time["evaluate"] = ctx.model_seconds()
     datasets: dict = {}
     for name, st in stats.items():
+        state = fields[name]
         group = {
-            "state_mean": (x_nom + st.error_mean, "time,state"),
-            "state_std": (st.error_std, "time,state"),
-            "error_mean": (st.error_mean, "time,state"),
-            "error_std": (st.error_std, "time,state"),
-            "first_run_error": (st.first_run_error, "time,state"),
+            "state_mean": (state["state_mean"], "time,state"),
+            "state_std": (state["error_std"], "time,state"),
+            "error_mean": (state["error_mean"], "time,state"),
+            "error_std": (state["error_std"], "time,state"),
+            "first_run_error": (state["first_run_error"], "time,state"),
             "control_mean": (st.control_mean, "time,input"),
             "control_std": (st.control_std, "time,input"),
             "cost": (st.cost, "run"),

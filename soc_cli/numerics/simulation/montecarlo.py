@@ -351,14 +351,15 @@ def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan:
         extras = merge_reports([c.report for c in chunks])
     cost_all = np.concatenate([c.cost for c in chunks])
     band_all = None if cost.band is None else np.concatenate([c.in_band for c in chunks])
-    mean, std = _mean_std(errors.total, errors.squares, runs)
+    sq_error_sum = float(errors.squares.sum())
+    mean, std = _mean_std(errors.total, errors.squares, runs)      # in place: errors is spent
     u_mean, u_std = _mean_std(controls.total, controls.squares, runs)
     bounded = sum(c.bounded for c in chunks)
     violation = None if not bounded else sum(c.violations for c in chunks) / bounded
     tracking = None
     if cost.on_performance:
         tracking = float(np.sqrt(sum(c.tracking for c in chunks) / (runs * N * cost.performance.n_z)))
-    return MonteCarloStats(cost_all, band_all, mean, std, float(errors.squares.sum()), chunks[0].first, u_mean,
+    return MonteCarloStats(cost_all, band_all, mean, std, sq_error_sum, chunks[0].first, u_mean,
                            u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras,
                            cost_parts=np.concatenate([c.parts for c in chunks]),
                            in_band_count=None if cost.band is None else sum(c.band_count for c in chunks),
@@ -533,7 +534,19 @@ def _in_band(x: np.ndarray, target: np.ndarray, band: float) -> np.ndarray:
 
 
 def _mean_std(total: np.ndarray, squares: np.ndarray, runs: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and sample standard deviation over runs from the sums of values and squares."""
-    mean = total / runs
-    var = np.maximum(squares / runs - mean**2, 0.0) * (runs / max(runs - 1, 1))
-    return mean, np.sqrt(var)
+    """Mean and sample standard deviation over runs from the sums of values and squares
+    ``(T, d)``, computed in place: ``total`` becomes the mean, ``squares`` the deviation.
+
+    The arithmetic of ``mean = total / runs``, ``sqrt(max(squares / runs - mean**2, 0) * runs /
+    (runs - 1))`` element by element, one row (time) at a time, so no temporary is larger than a
+    row (at 10^6 states a whole ``(T, d)`` temporary is 0.5 GB per controller, and there were four).
+    """
+    mean = np.divide(total, runs, out=total)
+    scale = runs / max(runs - 1, 1)
+    for k in range(squares.shape[0]):
+        var = np.divide(squares[k], runs, out=squares[k])
+        var -= mean[k] ** 2
+        np.maximum(var, 0.0, out=var)
+        var *= scale
+        np.sqrt(var, out=var)
+    return mean, squares
