@@ -27,7 +27,7 @@ import tempfile
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Collection, Mapping
 
 import h5py
 import numpy as np
@@ -657,14 +657,15 @@ def _check_datasets(path: Path, kind: str, fh) -> None:
 
 
 def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int | None,
-               budget: int, verify: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+               budget: int, verify: bool = True, on_disk: Collection[str] = ()) -> tuple[dict[str, Any], dict[str, Any]]:
     attrs = _attrs(path, kind, fh)
     _check_datasets(path, kind, fh)
     found = _survey(path, kind, fh)
     _check_shapes(path, kind, {name: ds.shape for name, ds in found.items()}, attrs)
     if not data:
         return attrs, {}
-    lazy = {name for name, ds in found.items() if lazy_bytes is not None and _claimed(ds) > lazy_bytes}
+    lazy = {name for name, ds in found.items()
+            if name in on_disk or (lazy_bytes is not None and _claimed(ds) > lazy_bytes)}
     total = sum(_claimed(ds) for name, ds in found.items() if name not in lazy)
     if total > budget:
         biggest = max((n for n in found if n not in lazy), key=lambda n: _claimed(found[n]))
@@ -689,7 +690,7 @@ def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int
 
 
 def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None, budget: int | None = None,
-          published: str | None = None) -> tuple[dict[str, Any], dict[str, Any], str]:
+          published: str | None = None, on_disk: Collection[str] = ()) -> tuple[dict[str, Any], dict[str, Any], str]:
     """Root attributes (schema checked, provenance decoded), the datasets' structure checked and,
     with ``data``, the datasets (contents checked) and the hash of the bytes read. The datasets'
     checksums are verified unless the file's hash is ``published`` (the bytes soc published:
@@ -704,7 +705,8 @@ def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None, budget: int
         with open(path, "rb") as raw:
             sha = _hash_open(raw)
             with _h5(path, kind, raw) as fh:
-                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget, verify=sha != published)
+                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget, verify=sha != published,
+                                             on_disk=on_disk)
         return attrs, datasets, sha
     except ArtifactError:
         raise
@@ -727,7 +729,7 @@ def read_header(path: str | Path, kind: str) -> Header:
 
 
 def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, budget: int | None = None,
-                  published: str | None = None) -> Artifact:
+                  published: str | None = None, on_disk: Collection[str] = ()) -> Artifact:
     """Read and validate an artifact of ``kind``.
 
     ``lazy_bytes``: datasets larger than this stay on disk as :class:`LazyArray` (their
@@ -735,6 +737,8 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, bu
     everything. ``budget``: the most bytes the read may load (default :data:`READ_BUDGET`).
     ``published``: the sha256 the run directory's manifest records for the file; when the bytes
     read have it, the per-dataset checksums (which it covers) are not computed again.
+    ``on_disk``: datasets (by path) left on disk as :class:`LazyArray` whatever their size (a
+    reader that does not need them: evaluate and nominal.h5's belief at 10^6 states).
 
     Raises
     ------
@@ -743,7 +747,8 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, bu
         datasets or attributes, too large, or a dataset that does not match its checksum.
     """
     path = Path(path)
-    attrs, data, sha = _read(path, kind, data=True, lazy_bytes=lazy_bytes, budget=budget, published=published)
+    attrs, data, sha = _read(path, kind, data=True, lazy_bytes=lazy_bytes, budget=budget, published=published,
+                             on_disk=on_disk)
     return Artifact(path, kind, data, attrs, sha)
 
 

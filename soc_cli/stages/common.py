@@ -362,11 +362,13 @@ class StageContext:
         """Where this stage's artifact goes."""
         return self.run_dir / STAGE[self.stage].filename
 
-    def read(self, kind: str) -> Artifact:
-        """An upstream artifact, read and validated (once); its hash is that of the bytes read."""
+    def read(self, kind: str, on_disk: tuple[str, ...] = ()) -> Artifact:
+        """An upstream artifact, read and validated (once); its hash is that of the bytes read.
+        ``on_disk``: datasets the stage does not need, left on disk (:func:`read_artifact`)."""
         if kind not in self._read:
             name = BY_KIND[kind].filename
-            self._read[kind] = read_artifact(self.run_dir / name, kind, published=published(self.run_dir).get(name))
+            self._read[kind] = read_artifact(self.run_dir / name, kind, published=published(self.run_dir).get(name),
+                                             on_disk=on_disk)
         return self._read[kind]
 
     def _upstream_sha(self, kind: str) -> str:

@@ -175,7 +175,9 @@ def _compute(ctx: StageContext) -> StageOutput:
     ev, cost = cfg.evaluate, problem.cost
     N = cfg.horizon.steps
     n_x = model.n_x
-    nominal, rom, gains = ctx.read("nominal"), ctx.read("rom"), ctx.read("gains")
+    # the nominal's belief (two (N+1, n_x) arrays) is the report's, read lazily there
+    nominal = ctx.read("nominal", on_disk=("belief_mean", "belief_std"))
+    rom, gains = ctx.read("rom"), ctx.read("gains")
     nom = nominal_from(nominal, problem, states=True)
     linear = rom_from(rom, problem)
     designed = gains_from(gains, linear)

@@ -1,0 +1,73 @@
+"""Large artifacts written without holding them whole in memory: evaluate's state-sized results
+spilled to disk per controller (stages/evaluate.py SPILL_BYTES) and an artifact written straight
+into the staging directory (stages/common.py DIRECT_BYTES) give the very datasets, checksums and
+summary of the in-memory path (the truth: that path, which every other test exercises); a file
+the disk or the file-size limit cannot take is one clear line, nothing written."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from soc_cli.stages import common, evaluate
+from tests.clirun import copy_of, finished_run, invoke
+from tests.tiny import tiny_config
+
+
+def _datasets(path: Path) -> dict[str, tuple[np.ndarray, str]]:
+    out = {}
+    with h5py.File(path, "r") as fh:
+        fh.visititems(lambda k, v: out.__setitem__(k, (v[()], v.attrs["sha256"]))
+                      if isinstance(v, h5py.Dataset) else None)
+    return out
+
+
+def test_spilled_and_direct_writes_give_the_in_memory_artifacts(tmp_path, monkeypatch):
+    (tmp_path / "a").mkdir()
+    cfg, run = finished_run(tmp_path / "a", tiny_config())
+    (tmp_path / "b").mkdir()
+    _, other = copy_of((cfg, run), tmp_path / "b")
+    monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
+    monkeypatch.setattr(common, "DIRECT_BYTES", 0)
+    result = invoke("run", "--config", cfg, "--run-dir", other, "--quiet", "--force")
+    assert result.exit_code == 0, result.output
+    for name in ("nominal.h5", "rom.h5", "gains.h5", "evaluation.h5"):
+        want, got = _datasets(run / name), _datasets(other / name)
+        assert want.keys() == got.keys() and want
+        for key, (array, sha) in want.items():
+            assert np.array_equal(got[key][0], array) and got[key][0].dtype == array.dtype, key
+            assert got[key][1] == sha, key
+    summary = [json.loads((d / "summary.json").read_text()) for d in (run, other)]
+    for s in summary:
+        s.pop("timing_s"), s.pop("model_time_s")
+        for c in s["controllers"].values():
+            c.pop("seconds")
+    assert summary[0] == summary[1]
+    assert not [p for p in other.rglob("*") if ".tmp." in p.name]       # the spill left nothing
+
+
+def test_a_direct_write_the_file_size_limit_cannot_take_is_refused_before_writing(tmp_path):
+    script = textwrap.dedent(f"""
+        import resource, signal, numpy as np
+        from pathlib import Path
+        from soc_cli.artifacts import Provenance, build_artifact_file
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
+        path = Path({str(tmp_path / "big.h5")!r})
+        try:
+            build_artifact_file(path, "nominal", {{"x": (np.zeros((300, 1000)), "time,state")}}, {{}},
+                                Provenance("", "", None, {{}}))
+        except OSError as err:
+            print("refused", err.errno, path.exists())
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    import errno
+    assert proc.stdout.split() == ["refused", str(errno.EFBIG), "False"], proc.stdout + proc.stderr
