@@ -23,10 +23,11 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import tempfile
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Collection, Mapping
 
 import h5py
 import numpy as np
@@ -34,10 +35,11 @@ import numpy as np
 from ._version import __version__
 from .errors import ArtifactError
 from .facts import BY_KIND, EVALUATION_DATASETS, EVALUATION_GROUP, SCHEMA_VERSION, Dataset
-from .rundir import clean_temporaries, write_bytes_atomic
+from .rundir import TMP_MARK as _TMP_MARK, clean_temporaries, write_bytes_atomic
 
 __all__ = [
-    "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "write_artifact", "read_artifact",
+    "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "build_artifact_file", "artifact_nbytes", "SpillFile",
+    "write_artifact", "read_artifact",
     "read_header", "load_artifact", "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries",
     "schema_of", "kind_of_schema", "newer_schema", "READ_BUDGET", "verify_artifact", "read_h5_arrays",
 ]
@@ -148,7 +150,12 @@ def _stored(array: Any) -> np.ndarray:
 def _nbytes(items: Mapping[str, Any]) -> int:
     total = 0
     for value in items.values():
-        total += _nbytes(value) if isinstance(value, Mapping) else _stored(value[0]).nbytes
+        if isinstance(value, Mapping):
+            total += _nbytes(value)
+        elif isinstance(value[0], (h5py.Dataset, LazyArray)):     # on disk: not read to be measured
+            total += int(np.prod(value[0].shape, dtype=np.int64)) * 8
+        else:
+            total += _stored(value[0]).nbytes
     return total
 
 
@@ -158,12 +165,62 @@ def _write_group(group: h5py.Group, items: Mapping[str, Any]) -> None:
             _write_group(group.create_group(name), value)
             continue
         array, dims = value
+        if isinstance(array, (h5py.Dataset, LazyArray)) and array.ndim:
+            _copy_rows(group, name, array, dims)
+            continue
         array = _stored(array)
         if len(dims.split(",")) != array.ndim:
             raise ValueError(f"dims {dims!r} do not match the {array.ndim}-d dataset {name!r}")
         ds = group.create_dataset(name, data=array)
         ds.attrs["dims"] = dims
         ds.attrs["sha256"] = _array_sha256(array)
+
+
+# Bytes per block when a dataset already on disk (a SpillFile's) is copied into an artifact.
+_COPY_BYTES = 32 * 2**20
+
+
+def _copy_rows(group: h5py.Group, name: str, source: Any, dims: str) -> None:
+    """A dataset on disk copied into ``group`` a block of rows at a time (never whole in memory):
+    the same stored array and the same checksum (the hash of its bytes in order) as if it had
+    been given in memory."""
+    shape = tuple(source.shape)
+    dtype = np.dtype(np.float64) if np.dtype(source.dtype).kind == "f" else np.dtype(source.dtype)
+    if len(dims.split(",")) != len(shape):
+        raise ValueError(f"dims {dims!r} do not match the {len(shape)}-d dataset {name!r}")
+    ds = group.create_dataset(name, shape=shape, dtype=dtype)
+    digest = hashlib.sha256()
+    rows = max(1, _COPY_BYTES // max(1, int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize))
+    for lo in range(0, shape[0], rows):
+        block = np.ascontiguousarray(source[lo:lo + rows], dtype=dtype)
+        ds[lo:lo + block.shape[0]] = block
+        digest.update(block.reshape(-1).view(np.uint8))
+    ds.attrs["dims"] = dims
+    ds.attrs["sha256"] = digest.hexdigest()
+
+
+def _fill(fh: h5py.File, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
+          provenance: Provenance) -> None:
+    fh.attrs["schema"] = BY_KIND[kind].schema
+    fh.attrs["soc_version"] = __version__
+    fh.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    fh.attrs["config_yaml"] = provenance.config_yaml
+    fh.attrs["config_sha256"] = provenance.config_sha256
+    fh.attrs["upstream_sha256"] = json.dumps(dict(provenance.upstream_sha256), sort_keys=True)
+    if provenance.model_sha256 is not None:
+        fh.attrs["model_sha256"] = json.dumps(dict(provenance.model_sha256), sort_keys=True)
+    if provenance.seed is not None:
+        fh.attrs["seed"] = int(provenance.seed)
+    if provenance.overrides:
+        fh.attrs["overrides"] = json.dumps(dict(provenance.overrides), sort_keys=True)
+    if provenance.forced:
+        fh.attrs["forced"] = json.dumps(list(provenance.forced))
+    if provenance.environment:
+        fh.attrs["environment"] = json.dumps(dict(provenance.environment), sort_keys=True)
+    fh.attrs["dataset_checksums"] = CHECKSUMS
+    for key, value in attrs.items():
+        fh.attrs[key] = value
+    _write_group(fh, datasets)
 
 
 def build_artifact(kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
@@ -173,35 +230,81 @@ def build_artifact(kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, A
     Parameters
     ----------
     kind : an artifact kind of :data:`soc_cli.facts.STAGES` (``nominal``, ``rom``, ...)
-    datasets : mapping name -> ``(array, dims)`` or name -> mapping (an HDF5 group)
+    datasets : mapping name -> ``(array, dims)`` or name -> mapping (an HDF5 group); an array
+        may be a dataset already on disk (:class:`SpillFile`), copied a block of rows at a time
     attrs : extra root attributes (numbers, strings, bools)
     provenance : Provenance
     """
     size = _nbytes(datasets) + (1 << 20)
     with h5py.File(f"soc-{kind}-{uuid.uuid4().hex}.h5", "w", driver="core", backing_store=False,
                    block_size=size, track_order=True) as fh:
-        fh.attrs["schema"] = BY_KIND[kind].schema
-        fh.attrs["soc_version"] = __version__
-        fh.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-        fh.attrs["config_yaml"] = provenance.config_yaml
-        fh.attrs["config_sha256"] = provenance.config_sha256
-        fh.attrs["upstream_sha256"] = json.dumps(dict(provenance.upstream_sha256), sort_keys=True)
-        if provenance.model_sha256 is not None:
-            fh.attrs["model_sha256"] = json.dumps(dict(provenance.model_sha256), sort_keys=True)
-        if provenance.seed is not None:
-            fh.attrs["seed"] = int(provenance.seed)
-        if provenance.overrides:
-            fh.attrs["overrides"] = json.dumps(dict(provenance.overrides), sort_keys=True)
-        if provenance.forced:
-            fh.attrs["forced"] = json.dumps(list(provenance.forced))
-        if provenance.environment:
-            fh.attrs["environment"] = json.dumps(dict(provenance.environment), sort_keys=True)
-        fh.attrs["dataset_checksums"] = CHECKSUMS
-        for key, value in attrs.items():
-            fh.attrs[key] = value
-        _write_group(fh, datasets)
+        _fill(fh, kind, datasets, attrs, provenance)
         fh.flush()
         return fh.id.get_file_image()
+
+
+def build_artifact_file(path: str | Path, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
+                        provenance: Provenance) -> Path:
+    """:func:`build_artifact` written straight into a new file at ``path`` (a staging path: not
+    atomic by itself), never whole in memory: a stage's artifact of several GB costs no more
+    memory than its arrays (the in-memory image and its bytes were two more copies)."""
+    path = Path(path)
+    _room_for(path, artifact_nbytes(datasets) + (1 << 20))
+    with h5py.File(path, "w", track_order=True) as fh:
+        _fill(fh, kind, datasets, attrs, provenance)
+    return path
+
+
+def artifact_nbytes(datasets: Mapping[str, Any]) -> int:
+    """The bytes of an artifact's datasets (its file is this plus about a kilobyte per dataset)."""
+    return _nbytes(datasets)
+
+
+def _room_for(path: Path, size: int) -> None:
+    """Refuse (OSError ENOSPC / EFBIG) a file of ``size`` bytes that the disk or the process's
+    file-size limit cannot take, before HDF5 writes any of it: HDF5 handles a write that fails
+    halfway badly (errors at every close, at worst a crash), where the in-memory build fails
+    cleanly in one write."""
+    import errno
+    import resource
+
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and size > limit:
+        raise OSError(errno.EFBIG, os.strerror(errno.EFBIG), str(path))
+    st = os.statvfs(path.parent)
+    if size > st.f_bavail * st.f_frsize:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+
+class SpillFile:
+    """Arrays parked on disk until an artifact copies them (:func:`build_artifact_file`), so a
+    stage need not hold all its state-sized results at once (evaluate at 10^6 states).
+
+    The file is made in ``directory`` (a run directory: a temporary that a dead writer leaves
+    is cleaned with the others) and unlinked at once: it is gone when the last of its datasets
+    is dropped, or the process dies.
+    """
+
+    def __init__(self, directory: str | Path) -> None:
+        fd, name = tempfile.mkstemp(prefix=".spill.h5" + _TMP_MARK, dir=directory)
+        os.close(fd)
+        try:
+            self._fh = h5py.File(name, "w")
+        finally:
+            os.unlink(name)
+
+    def put(self, name: str, array: np.ndarray) -> h5py.Dataset:
+        """``array`` (float64) on disk; the dataset to give :func:`build_artifact_file`."""
+        return self._fh.create_dataset(name, data=_stored(array))
+
+    def put_sum(self, name: str, a: np.ndarray, b: np.ndarray) -> h5py.Dataset:
+        """``a + b`` (two float64 arrays of one shape) on disk, made a block of rows at a time
+        (the same values as the sum made whole)."""
+        ds = self._fh.create_dataset(name, shape=a.shape, dtype=np.float64)
+        rows = max(1, _COPY_BYTES // max(1, a[0].nbytes if a.ndim > 1 else 8))
+        for lo in range(0, a.shape[0], rows):
+            ds[lo:lo + rows] = a[lo:lo + rows] + b[lo:lo + rows]
+        return ds
 
 
 def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],
@@ -554,14 +657,15 @@ def _check_datasets(path: Path, kind: str, fh) -> None:
 
 
 def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int | None,
-               budget: int, verify: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
+               budget: int, verify: bool = True, on_disk: Collection[str] = ()) -> tuple[dict[str, Any], dict[str, Any]]:
     attrs = _attrs(path, kind, fh)
     _check_datasets(path, kind, fh)
     found = _survey(path, kind, fh)
     _check_shapes(path, kind, {name: ds.shape for name, ds in found.items()}, attrs)
     if not data:
         return attrs, {}
-    lazy = {name for name, ds in found.items() if lazy_bytes is not None and _claimed(ds) > lazy_bytes}
+    lazy = {name for name, ds in found.items()
+            if name in on_disk or (lazy_bytes is not None and _claimed(ds) > lazy_bytes)}
     total = sum(_claimed(ds) for name, ds in found.items() if name not in lazy)
     if total > budget:
         biggest = max((n for n in found if n not in lazy), key=lambda n: _claimed(found[n]))
@@ -586,7 +690,7 @@ def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int
 
 
 def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None, budget: int | None = None,
-          published: str | None = None) -> tuple[dict[str, Any], dict[str, Any], str]:
+          published: str | None = None, on_disk: Collection[str] = ()) -> tuple[dict[str, Any], dict[str, Any], str]:
     """Root attributes (schema checked, provenance decoded), the datasets' structure checked and,
     with ``data``, the datasets (contents checked) and the hash of the bytes read. The datasets'
     checksums are verified unless the file's hash is ``published`` (the bytes soc published:
@@ -601,7 +705,8 @@ def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None, budget: int
         with open(path, "rb") as raw:
             sha = _hash_open(raw)
             with _h5(path, kind, raw) as fh:
-                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget, verify=sha != published)
+                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget, verify=sha != published,
+                                             on_disk=on_disk)
         return attrs, datasets, sha
     except ArtifactError:
         raise
@@ -624,7 +729,7 @@ def read_header(path: str | Path, kind: str) -> Header:
 
 
 def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, budget: int | None = None,
-                  published: str | None = None) -> Artifact:
+                  published: str | None = None, on_disk: Collection[str] = ()) -> Artifact:
     """Read and validate an artifact of ``kind``.
 
     ``lazy_bytes``: datasets larger than this stay on disk as :class:`LazyArray` (their
@@ -632,6 +737,8 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, bu
     everything. ``budget``: the most bytes the read may load (default :data:`READ_BUDGET`).
     ``published``: the sha256 the run directory's manifest records for the file; when the bytes
     read have it, the per-dataset checksums (which it covers) are not computed again.
+    ``on_disk``: datasets (by path) left on disk as :class:`LazyArray` whatever their size (a
+    reader that does not need them: evaluate and nominal.h5's belief at 10^6 states).
 
     Raises
     ------
@@ -640,7 +747,8 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, bu
         datasets or attributes, too large, or a dataset that does not match its checksum.
     """
     path = Path(path)
-    attrs, data, sha = _read(path, kind, data=True, lazy_bytes=lazy_bytes, budget=budget, published=published)
+    attrs, data, sha = _read(path, kind, data=True, lazy_bytes=lazy_bytes, budget=budget, published=published,
+                             on_disk=on_disk)
     return Artifact(path, kind, data, attrs, sha)
 
 

@@ -33,8 +33,8 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ..artifacts import (Artifact, Header, Provenance, build_artifact, file_sha256, newer_schema, read_artifact,
-                         read_header, verify_artifact)
+from ..artifacts import (Artifact, Header, Provenance, artifact_nbytes, build_artifact, build_artifact_file,
+                         file_sha256, newer_schema, read_artifact, read_header, verify_artifact)
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor, blas_thread_count, check_executor, open_executor
@@ -362,11 +362,13 @@ class StageContext:
         """Where this stage's artifact goes."""
         return self.run_dir / STAGE[self.stage].filename
 
-    def read(self, kind: str) -> Artifact:
-        """An upstream artifact, read and validated (once); its hash is that of the bytes read."""
+    def read(self, kind: str, on_disk: tuple[str, ...] = ()) -> Artifact:
+        """An upstream artifact, read and validated (once); its hash is that of the bytes read.
+        ``on_disk``: datasets the stage does not need, left on disk (:func:`read_artifact`)."""
         if kind not in self._read:
             name = BY_KIND[kind].filename
-            self._read[kind] = read_artifact(self.run_dir / name, kind, published=published(self.run_dir).get(name))
+            self._read[kind] = read_artifact(self.run_dir / name, kind, published=published(self.run_dir).get(name),
+                                             on_disk=on_disk)
         return self._read[kind]
 
     def _upstream_sha(self, kind: str) -> str:
@@ -488,13 +490,23 @@ def _check_outputs(run_dir: Path, stage: str, force: bool) -> None:
                             f"use that soc, or pass --force to overwrite it")
 
 
+# An artifact whose datasets hold more bytes than this is written straight to disk, not built in
+# memory first (that build held two more copies of the file: its image and the image's bytes).
+DIRECT_BYTES = 256 * 2**20
+
+
 def _publish(ctx: StageContext, output: StageOutput) -> Path:
     """Write the stage's set: its artifact with provenance, then the rest, published together."""
     facts = STAGE[ctx.stage]
     publication = Publication(ctx.run_dir, ctx.stage, candidates=tuple(output.candidates))
     try:
-        data = build_artifact(facts.kind, output.datasets, output.attrs, ctx.provenance(output.seed))
-        staged = publication.add(facts.filename, data)
+        provenance = ctx.provenance(output.seed)
+        if artifact_nbytes(output.datasets) <= DIRECT_BYTES:     # built in memory, written in one go
+            staged = publication.add(facts.filename, build_artifact(facts.kind, output.datasets, output.attrs,
+                                                                    provenance))
+        else:   # written straight into the staging directory: no in-memory image (and its bytes) of GBs
+            staged = publication.add_file(facts.filename, lambda path: build_artifact_file(
+                path, facts.kind, output.datasets, output.attrs, provenance))
         for rel, blob in dict(output.files).items():
             publication.add(rel, blob)
         if output.render is not None:
