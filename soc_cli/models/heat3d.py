@@ -51,8 +51,10 @@ Each sweep is ``B n^2`` independent tridiagonal systems of size ``n``. Two kerne
 (:meth:`Heat3D._step_block`) builds the coefficients as state-sized arrays and solves each
 sweep's systems by :func:`.tridiag.solve_rows` (the y and z sweeps on transposed layouts): under
 ``lapack`` one ``gtsv`` call on the block-diagonal stack. The compiled step (numba,
-:func:`_douglas3_rollouts`) builds and eliminates every system in place, one rollout at a time,
-with ``O(n)`` workspace per block of rows instead of ~10 state-sized temporaries. It runs the
+:func:`_douglas3_rollouts`) builds and eliminates every system as it goes, one rollout at a time,
+in two passes over the cube (x sweep, y sweep and the z sweep's elimination plane by plane, then
+the z sweep's back substitution) with two state-sized workspaces (``r dx^2/dy^2`` and the z
+sweep's pivots) and a few planes, instead of ~10 state-sized temporaries. It runs the
 reference's operations in the same order with Thomas elimination (``gtsv`` without its
 pivoting): bitwise the reference solved by ``tridiag``'s compiled Thomas, to rounding the LAPACK
 reference where ``gtsv`` swaps rows. In both, each rollout's bits do not depend on the batch.
@@ -236,26 +238,16 @@ class Heat3D:
         x = np.ascontiguousarray(x, dtype=np.float64)
         u = np.ascontiguousarray(u, dtype=np.float64)
         B, n = x.shape[0], self.n
-        lanes, width = self._numba_blocks()
         n_columns = len(self._columns)
         out = np.empty((B, n, n, n))
         tridiag.compiled(_douglas3_rollouts)(
             x.reshape(B, n, n, n), u, self._K_space, self._column_gx, self._gyz, self._column_order,
             self._column_starts, self.dt / self.dx**2, self.dx**2 / self.dy**2, 1.0 + self.eta * self.dt,
             self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, out,
-            np.empty((n_columns, n, n)), np.empty((n_columns, lanes)), np.empty((n, lanes + 2)),
-            np.empty((2, n, lanes)), np.empty((4, n, lanes)), np.empty((2, n, width)),
+            np.empty((n_columns, n, n)), np.empty((n, n, n)), np.empty((n, n, n)), np.empty((3, n, n)),
+            np.empty((3, n, n)),
         )
         return out.reshape(B, self.n_x)
-
-    def _numba_blocks(self) -> tuple[int, int]:
-        """Rows per block of the compiled x sweep (lanes) and columns per strip of its y and z
-        sweeps. Any values give the same bits; these are for speed (heat2d's rule, for a
-        workspace of 8 lane-major rows per node)."""
-        n = self.n
-        blocks = -(-n // tridiag.lanes_for(n, 8))
-        lanes = -(-n // blocks)
-        return lanes + (-lanes % 4), min(n, 256)
 
     def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """The numpy reference step (its tridiagonal solves by :func:`.tridiag.solve_rows`), on
@@ -344,34 +336,39 @@ class Heat3D:
 
 
 def _douglas3_rollouts(x, u, K_space, gx, gyz, order, starts, c_r, c_y, c_diag, K_floor, K_T, T_ref, T_scale,
-                       dt, T_right, out, P, Pb, Tb, Tz, xw, yw):  # pragma: no cover - compiled by numba
+                       dt, T_right, out, P, RY, DZ, plane, tplane):  # pragma: no cover - compiled by numba
     """The numba kernel of :meth:`Heat3D.step`: ``x (B, n, n, n), u (B, n_u) -> out (B, n, n, n)``.
 
-    One rollout at a time, the three sweeps of :meth:`Heat3D._step_block` with their operations in
-    the same order, each tridiagonal system built as it is eliminated (Thomas: ``dgtsv`` without
-    pivoting). The x sweep takes, in each z plane ``l``, a block of ``lanes`` rows ``j`` at a time,
-    one row per lane of a lane-major workspace (heat2d's kernel: the eliminations of independent
-    rows overlap), the last block padded with copies of valid rows whose results are dropped; it
-    writes ``T1 - dt A_y T^n`` to ``out``. The y sweep runs down strips of ``width`` columns of each
-    z plane, in place, and subtracts ``dt A_z T^n`` as it finishes a strip; the z sweep runs along
-    ``l`` on strips of each y row, in place. A node's arithmetic is the same scalar IEEE sequence
-    whatever its lane, block or strip, so a rollout's bits depend on it alone.
+    One rollout at a time, the three sweeps of :meth:`Heat3D._step_block` with each node's
+    operations in the reference's order, each tridiagonal system built as it is eliminated (Thomas:
+    ``dgtsv`` without pivoting). Two passes over the cube per rollout, every inner loop over ``x``
+    (contiguous) or over the ``n`` rows of a transposed plane, i.e. over independent systems (the
+    loops LLVM vectorizes):
 
-    Workspace: ``P (n_columns, n, n)`` the heater sums over ``(z, y)`` of each column of heaters,
-    ``Pb (n_columns, lanes)`` their values on the block's rows; ``Tb (n, lanes + 2)`` the block's
-    rows of ``T^n`` with a neighbour row in ``y`` on either side (mirrored at the faces);
-    ``Tz (2, n, lanes)`` the rows below and above in ``z``; ``xw (4, n, lanes)``: ``r = dt/dx^2 K``,
-    the right-hand side (then ``b'``, then ``T1``), ``d'`` (then ``T1 - dt A_y T^n``) and
-    ``dt A_y T^n``; ``yw (2, n, width)``: ``r dx^2/dy^2`` and ``d'`` of the y and z sweeps.
+    - forward, plane by plane ``l``: the x sweep's coefficients and right-hand side on the plane
+      (the diffusivity once per node: ``r dx^2/dy^2`` goes to ``RY`` for the y and z sweeps),
+      transposed so that the elimination along ``x`` runs over the plane's ``n`` rows at once, and
+      ``T1 - dt A_y T^n`` transposed back into ``out``; the y sweep on the plane, in place, its
+      back substitution giving ``T2 - dt A_z T^n`` row by row, and on each such row the forward
+      elimination of the z sweep (its ``d'`` to ``DZ``), which needs the plane below only;
+    - backward, planes ``l = n-1 .. 0``: the z sweep's back substitution, in place.
+
+    A node's arithmetic is the same scalar IEEE sequence whatever its place in a loop, so a
+    rollout's bits depend on it alone (and equal the reference solved by compiled Thomas).
+
+    Workspace: ``P (n_columns, n, n)`` the heater sums over ``(z, y)`` of each column of heaters;
+    ``RY, DZ (n, n, n)`` ``r dx^2/dy^2`` and the z sweep's ``d'``; ``plane (3, n, n)`` indexed
+    ``[j, i]``: ``r = dt/dx^2 K``, the right-hand side, ``dt A_y T^n`` (then the y sweep's ``d'``
+    in the first); ``tplane (3, n, n)`` indexed ``[i, j]``: ``r``, ``b'`` (then ``T1``) and ``d'``
+    of the x sweep.
     """
     B, n = x.shape[0], x.shape[1]
     n_columns = starts.shape[0] - 1
-    lanes = Tb.shape[1] - 2
-    width = yw.shape[2]
-    r, w, d, A = xw[0], xw[1], xw[2], xw[3]
-    Tlo, Thi = Tz[0], Tz[1]
-    ry, dy = yw[0], yw[1]
+    rP, wP, AP = plane[0], plane[1], plane[2]
+    rT, wT, dT = tplane[0], tplane[1], tplane[2]
+    dy = rP   # the y sweep's d' (rP is spent once transposed)
     for b in range(B):
+        xb, ob = x[b], out[b]
         # Heater sums over (z, y) per column of heaters, in the reference's order.
         for c in range(n_columns):
             a = order[starts[c]]
@@ -385,137 +382,111 @@ def _douglas3_rollouts(x, u, K_space, gx, gyz, order, starts, c_r, c_y, c_diag, 
                 for l in range(n):
                     for j in range(n):
                         P[c, l, j] += s * gyz[a, l, j]
-        # x sweep: (I - dt A_x) T1 = T^n + dt (A_y T^n + A_z T^n + g), plane l, rows j0 .. j0 + lanes - 1.
         for l in range(n):
             l_lo = 1 if l == 0 else l - 1              # ghost planes mirrored at z = 0 and z = L
             l_hi = n - 2 if l == n - 1 else l + 1
-            for j0 in range(0, n, lanes):
-                for g in range(lanes + 2):
-                    jj = j0 - 1 + g
-                    if jj < 0:
-                        jj = 1                  # ghost row T[-1] = T[1] (y = 0)
-                    elif jj == n:
-                        jj = n - 2              # ghost row T[n] = T[n-2] (y = L)
-                    elif jj > n:
-                        jj = n - 1              # padding
-                    row = x[b, l, jj]
-                    for i in range(n):
-                        Tb[i, g] = row[i]
-                for g in range(lanes):
-                    jj = min(j0 + g, n - 1)
-                    row_lo, row_hi = x[b, l_lo, jj], x[b, l_hi, jj]
-                    for i in range(n):
-                        Tlo[i, g] = row_lo[i]
-                        Thi[i, g] = row_hi[i]
-                    for c in range(n_columns):
-                        Pb[c, g] = P[c, l, jj]
-                # With mirrored ghosts, (T[m-1] + T[m+1]) - 2 T[m] is the reference's edge formula
-                # 2 (T[1] - T[0]) bitwise (doubling is exact).
+            # x sweep, coefficients: (I - dt A_x) T1 = T^n + dt (A_y T^n + A_z T^n + g). With
+            # mirrored ghosts, (T[m-1] + T[m+1]) - 2 T[m] is the reference's edge formula
+            # 2 (T[1] - T[0]) bitwise (doubling is exact).
+            for j in range(n):
+                j_lo = 1 if j == 0 else j - 1
+                j_hi = n - 2 if j == n - 1 else j + 1
+                row, row_s, row_n = xb[l, j], xb[l, j_lo], xb[l, j_hi]
+                row_lo, row_hi = xb[l_lo, j], xb[l_hi, j]
+                ry_row, r_row, w_row, A_row = RY[l, j], rP[j], wP[j], AP[j]
                 for i in range(n):
-                    K_i = K_space[i]
-                    for g in range(lanes):
-                        T = Tb[i, g + 1]
-                        factor = 1.0 + K_T * (T - T_ref) / T_scale
-                        rr = c_r * (K_i * (K_floor if factor < K_floor else factor))  # nan stays nan
-                        ryz = rr * c_y
-                        Ay = ((Tb[i, g] + Tb[i, g + 2]) - 2.0 * T) * ryz
-                        Az = ((Tlo[i, g] + Thi[i, g]) - 2.0 * T) * ryz
-                        r[i, g] = rr
-                        A[i, g] = Ay
-                        w[i, g] = (T + Ay) + Az
-                    for c in range(n_columns):
-                        h = gx[c, i]
-                        for g in range(lanes):
-                            w[i, g] += Pb[c, g] * h
-                for g in range(lanes):
-                    w[n - 1, g] += r[n - 1, g] * T_right
-                    d[0, g] = c_diag + 2.0 * r[0, g]
-                for i in range(1, n):
-                    ghost = 2.0 if i == 1 else 1.0  # upper_0 = -2 r_0 (ghost column at x = 0)
-                    for g in range(lanes):
-                        rr = r[i, g]
-                        fact = -rr / d[i - 1, g]
-                        d[i, g] = (c_diag + 2.0 * rr) - fact * -(ghost * r[i - 1, g])
-                        w[i, g] = w[i, g] - fact * w[i - 1, g]
-                # Back substitution; d' is spent as it goes and takes T1 - dt A_y T^n.
-                for g in range(lanes):
-                    s = w[n - 1, g] / d[n - 1, g]
-                    w[n - 1, g] = s
-                    d[n - 1, g] = s - A[n - 1, g]
-                for i in range(n - 2, -1, -1):
-                    ghost = 2.0 if i == 0 else 1.0
-                    for g in range(lanes):
-                        s = (w[i, g] - -(ghost * r[i, g]) * w[i + 1, g]) / d[i, g]
-                        w[i, g] = s
-                        d[i, g] = s - A[i, g]
-                for g in range(min(lanes, n - j0)):
-                    row = out[b, l, j0 + g]
+                    T = row[i]
+                    factor = 1.0 + K_T * (T - T_ref) / T_scale
+                    rr = c_r * (K_space[i] * (K_floor if factor < K_floor else factor))  # nan stays nan
+                    ryz = rr * c_y
+                    Ay = ((row_s[i] + row_n[i]) - 2.0 * T) * ryz
+                    Az = ((row_lo[i] + row_hi[i]) - 2.0 * T) * ryz
+                    ry_row[i] = ryz
+                    r_row[i] = rr
+                    A_row[i] = Ay
+                    w_row[i] = (T + Ay) + Az
+                for c in range(n_columns):
+                    p = P[c, l, j]
+                    h = gx[c]
                     for i in range(n):
-                        row[i] = d[i, g]
-        # y sweep: (I - dt A_y) T2 = T1 - dt A_y T^n, plane l, columns i0 .. i0 + q - 1, in place;
-        # then out = T2 - dt A_z T^n on the strip.
-        for l in range(n):
-            l_lo = 1 if l == 0 else l - 1
-            l_hi = n - 2 if l == n - 1 else l + 1
-            for i0 in range(0, n, width):
-                q = min(width, n - i0)
-                K = K_space[i0:i0 + q]
+                        w_row[i] += p * h[i]
+                w_row[n - 1] += r_row[n - 1] * T_right
+            # Transpose r and the right-hand side: the x sweep's systems become the columns.
+            for i in range(n):
                 for j in range(n):
-                    row = x[b, l, j, i0:i0 + q]
-                    for t in range(q):
-                        factor = 1.0 + K_T * (row[t] - T_ref) / T_scale
-                        ry[j, t] = (c_r * (K[t] * (K_floor if factor < K_floor else factor))) * c_y
-                for t in range(q):
-                    dy[0, t] = 2.0 * ry[0, t] + 1.0
-                for j in range(1, n):
-                    lo = 2.0 if j == n - 1 else 1.0   # lower_{n-1} = -2 r_y (ghost row at y = L)
-                    up = 2.0 if j == 1 else 1.0       # upper_0 = -2 r_y (ghost row at y = 0)
-                    row, prev = out[b, l, j, i0:i0 + q], out[b, l, j - 1, i0:i0 + q]
-                    for t in range(q):
-                        rr = ry[j, t]
-                        fact = -(lo * rr) / dy[j - 1, t]
-                        dy[j, t] = (2.0 * rr + 1.0) - fact * -(up * ry[j - 1, t])
-                        row[t] = row[t] - fact * prev[t]
-                row = out[b, l, n - 1, i0:i0 + q]
-                for t in range(q):
-                    row[t] = row[t] / dy[n - 1, t]
-                for j in range(n - 2, -1, -1):
-                    up = 2.0 if j == 0 else 1.0
-                    row, below = out[b, l, j, i0:i0 + q], out[b, l, j + 1, i0:i0 + q]
-                    for t in range(q):
-                        row[t] = (row[t] - -(up * ry[j, t]) * below[t]) / dy[j, t]
+                    rT[i, j] = rP[j, i]
+                    wT[i, j] = wP[j, i]
+            # x sweep, elimination over the plane's rows at once (upper_0 = -2 r_0: ghost at x = 0).
+            for j in range(n):
+                dT[0, j] = c_diag + 2.0 * rT[0, j]
+            for i in range(1, n):
+                ghost = 2.0 if i == 1 else 1.0
                 for j in range(n):
-                    row = out[b, l, j, i0:i0 + q]
-                    T0, T_lo, T_hi = x[b, l, j, i0:i0 + q], x[b, l_lo, j, i0:i0 + q], x[b, l_hi, j, i0:i0 + q]
-                    for t in range(q):
-                        row[t] = row[t] - ((T_lo[t] + T_hi[t]) - 2.0 * T0[t]) * ry[j, t]
-        # z sweep: (I - dt A_z) T^{n+1} = T2 - dt A_z T^n, row j, columns i0 .. i0 + q - 1, along l.
-        for j in range(n):
-            for i0 in range(0, n, width):
-                q = min(width, n - i0)
-                K = K_space[i0:i0 + q]
-                for l in range(n):
-                    row = x[b, l, j, i0:i0 + q]
-                    for t in range(q):
-                        factor = 1.0 + K_T * (row[t] - T_ref) / T_scale
-                        ry[l, t] = (c_r * (K[t] * (K_floor if factor < K_floor else factor))) * c_y
-                for t in range(q):
-                    dy[0, t] = 2.0 * ry[0, t] + 1.0
-                for l in range(1, n):
+                    rr = rT[i, j]
+                    fact = -rr / dT[i - 1, j]
+                    dT[i, j] = (c_diag + 2.0 * rr) - fact * -(ghost * rT[i - 1, j])
+                    wT[i, j] = wT[i, j] - fact * wT[i - 1, j]
+            for j in range(n):
+                wT[n - 1, j] = wT[n - 1, j] / dT[n - 1, j]
+            for i in range(n - 2, -1, -1):
+                ghost = 2.0 if i == 0 else 1.0
+                for j in range(n):
+                    wT[i, j] = (wT[i, j] - -(ghost * rT[i, j]) * wT[i + 1, j]) / dT[i, j]
+            # T1 - dt A_y T^n, transposed back into out.
+            op = ob[l]
+            for j in range(n):
+                for i in range(n):
+                    op[j, i] = wT[i, j] - AP[j, i]
+            # y sweep on the plane, in place: (I - dt A_y) T2 = T1 - dt A_y T^n.
+            ry = RY[l]
+            for i in range(n):
+                dy[0, i] = 2.0 * ry[0, i] + 1.0
+            for j in range(1, n):
+                lo = 2.0 if j == n - 1 else 1.0   # lower_{n-1} = -2 r_y (ghost row at y = L)
+                up = 2.0 if j == 1 else 1.0       # upper_0 = -2 r_y (ghost row at y = 0)
+                row, prev, r_row, r_prev, d_row, d_prev = op[j], op[j - 1], ry[j], ry[j - 1], dy[j], dy[j - 1]
+                for i in range(n):
+                    rr = r_row[i]
+                    fact = -(lo * rr) / d_prev[i]
+                    d_row[i] = (2.0 * rr + 1.0) - fact * -(up * r_prev[i])
+                    row[i] = row[i] - fact * prev[i]
+            # Back substitution row by row (T2 kept in s, the plane's last row of wT), each row
+            # then made T2 - dt A_z T^n and eliminated in z against the plane below.
+            s = wT[n - 1]
+            for j in range(n - 1, -1, -1):
+                up = 2.0 if j == 0 else 1.0
+                row, r_row, d_row = op[j], ry[j], dy[j]
+                if j == n - 1:
+                    for i in range(n):
+                        s[i] = row[i] / d_row[i]
+                else:
+                    for i in range(n):
+                        s[i] = (row[i] - -(up * r_row[i]) * s[i]) / d_row[i]
+                T0, T_lo, T_hi = xb[l, j], xb[l_lo, j], xb[l_hi, j]
+                dz_row = DZ[l, j]
+                if l == 0:
+                    for i in range(n):
+                        row[i] = s[i] - ((T_lo[i] + T_hi[i]) - 2.0 * T0[i]) * r_row[i]
+                        dz_row[i] = 2.0 * r_row[i] + 1.0
+                else:
                     lo = 2.0 if l == n - 1 else 1.0
-                    up = 2.0 if l == 1 else 1.0
-                    row, prev = out[b, l, j, i0:i0 + q], out[b, l - 1, j, i0:i0 + q]
-                    for t in range(q):
-                        rr = ry[l, t]
-                        fact = -(lo * rr) / dy[l - 1, t]
-                        dy[l, t] = (2.0 * rr + 1.0) - fact * -(up * ry[l - 1, t])
-                        row[t] = row[t] - fact * prev[t]
-                row = out[b, n - 1, j, i0:i0 + q]
-                for t in range(q):
-                    row[t] = row[t] / dy[n - 1, t]
-                for l in range(n - 2, -1, -1):
-                    up = 2.0 if l == 0 else 1.0
-                    row, below = out[b, l, j, i0:i0 + q], out[b, l + 1, j, i0:i0 + q]
-                    for t in range(q):
-                        row[t] = (row[t] - -(up * ry[l, t]) * below[t]) / dy[l, t]
+                    upz = 2.0 if l == 1 else 1.0
+                    prev, rz_prev, dz_prev = ob[l - 1, j], RY[l - 1, j], DZ[l - 1, j]
+                    for i in range(n):
+                        v = s[i] - ((T_lo[i] + T_hi[i]) - 2.0 * T0[i]) * r_row[i]
+                        rr = r_row[i]
+                        fact = -(lo * rr) / dz_prev[i]
+                        dz_row[i] = (2.0 * rr + 1.0) - fact * -(upz * rz_prev[i])
+                        row[i] = v - fact * prev[i]
+        # z sweep, back substitution: T^{n+1}, planes n-1 .. 0 in place.
+        for j in range(n):
+            row, d_row = ob[n - 1, j], DZ[n - 1, j]
+            for i in range(n):
+                row[i] = row[i] / d_row[i]
+        for l in range(n - 2, -1, -1):
+            up = 2.0 if l == 0 else 1.0
+            for j in range(n):
+                row, below, r_row, d_row = ob[l, j], ob[l + 1, j], RY[l, j], DZ[l, j]
+                for i in range(n):
+                    row[i] = (row[i] - -(up * r_row[i]) * below[i]) / d_row[i]
     return out
