@@ -1,8 +1,9 @@
 # heat3d at 10^6 states (make bench's --huge case): the heat1d/heat2d physics in a 0.6 m cube on a
 # 100 x 100 x 100 grid, 2 x 2 x 2 Gaussian heaters (one per octant) and 8 sensors at their
 # centres, the face x = L held at 150 F, the other five faces insulated; dt = 1 s, 60 steps
-# (60 s), 100 Monte Carlo runs. Task (heat3d's default cost): the whole cube at 150 +/- 3 F from
-# 37.5 s to the end.
+# (60 s), 50 Monte Carlo runs per controller. Task (heat3d's default cost): the whole cube at
+# 150 +/- 3 F from 37.5 s to the end. The model work is sized for make bench-huge's 10-minute target
+# on 2 cores (docs/scale.md): ~22,000 rollout-steps at ~11 ms each.
 model:
   name: heat3d
   params:
@@ -23,10 +24,14 @@ optimize:
   ensemble_size: 10
   knot_spacing: 20      # 4 knots x 8 heaters = 32 parameters
   seed: 0
+  tol: 0.1              # projected gradient (the cost is ~73 at the optimum): stops at the 4th Jacobian
+                        # instead of trying a step that lowers the cost by < 1e-5 relative
 identify:
   impulse: 0.01
   p: 6
   q: 6
+  max_lag: 15           # TV-ERA reads lags <= p + q - 1 = 11 (the same ROM as with every lag); 4 more check
+                        # it (Markov error); 6,800 impulse-experiment steps instead of 9,700 (auto: lags <= 24)
   order: auto
   rank_tol: 1.0e-8
 design:
@@ -34,6 +39,7 @@ design:
   control_weight: 0.01
   terminal_weight: 0.125
 evaluate:
-  runs: 100
+  runs: 50              # one 50-run block per controller: the open loop's cost std ~33 gives a standard
+                        # error ~4.6 against a closed-loop gain of ~35
   seed: 1
   controllers: [closed_loop, open_loop]
