@@ -244,10 +244,11 @@ class Heat3D:
             x.reshape(B, n, n, n), u, self._K_space, self._column_gx, self._gyz, self._column_order,
             self._column_starts, self.dt / self.dx**2, self.dx**2 / self.dy**2, 1.0 + self.eta * self.dt,
             self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, out,
-            np.empty((n_columns, n, n)), np.empty((n, n, n)), np.empty((n, n, n)), np.empty((3, n, n)),
-            np.empty((3, n, n)),
+            *(self._workspace(shape) for shape in ((n_columns, n, n), (n, n, n), (n, n, n), (3, n, n), (3, n, n))),
         )
         return out.reshape(B, self.n_x)
+
+    _workspace = staticmethod(np.empty)   # the kernel writes every entry before it reads it (tested with nan)
 
     def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """The numpy reference step (its tridiagonal solves by :func:`.tridiag.solve_rows`), on

@@ -442,6 +442,17 @@ def test_compiled_step_bits_do_not_depend_on_the_batch(compiled_only, n, B):
     assert np.array_equal(doubled[B:], whole) and np.array_equal(doubled[:B], whole[::-1])
 
 
+@pytest.mark.parametrize("n, B, params", [(3, 2, {}), (8, 3, dict(heaters_per_side=3)), (17, 2, dict(dt=20.0))])
+def test_compiled_step_writes_its_workspace_before_reading_it(compiled_only, n, B, params):
+    # Workspace filled with nan (or huge numbers) instead of np.empty's leftovers: the same bits.
+    model, x, u = _rough_case(n + 1, n, B, **params)
+    clean = model.step(x, u, 0)
+    for fill in (np.nan, 1e300):
+        model._workspace = lambda shape, fill=fill: np.full(shape, fill)
+        assert np.array_equal(model.step(x, u, 0), clean)
+    assert np.isfinite(clean).all()
+
+
 def test_step_takes_any_memory_layout_and_an_empty_batch():
     model, x, u = _rough_case(5, 6, 4)
     ref = model.step(x, u, 0)
