@@ -71,6 +71,8 @@ class Provenance:
     forced: tuple[str, ...] = ()
     environment: Mapping[str, str] = field(default_factory=dict)
     model_sha256: Mapping[str, str] | None = None
+    # the files the config's sections name (facts.SECTION_FILES): section -> file -> sha256
+    files_sha256: Mapping[str, Mapping[str, str]] | None = None
 
 
 @dataclass
@@ -188,6 +190,9 @@ def build_artifact(kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, A
         fh.attrs["upstream_sha256"] = json.dumps(dict(provenance.upstream_sha256), sort_keys=True)
         if provenance.model_sha256 is not None:
             fh.attrs["model_sha256"] = json.dumps(dict(provenance.model_sha256), sort_keys=True)
+        if provenance.files_sha256:
+            fh.attrs["files_sha256"] = json.dumps({k: dict(v) for k, v in provenance.files_sha256.items()},
+                                                  sort_keys=True)
         if provenance.seed is not None:
             fh.attrs["seed"] = int(provenance.seed)
         if provenance.overrides:
@@ -456,7 +461,8 @@ class Header:
 
     ``overrides``: the command-line overrides it was made with (dotted key -> value);
     ``forced``: the stale upstream artifacts a ``--force`` run accepted; ``model_code``: the
-    model's code it was made with (file -> sha256), None where not recorded.
+    model's code it was made with (file -> sha256), None where not recorded; ``files``: the
+    files its config's sections named (section -> file -> sha256).
     """
 
     path: Path
@@ -482,6 +488,11 @@ class Header:
     @property
     def model_code(self) -> dict[str, str] | None:
         return self.attrs.get("model_sha256")
+
+    @property
+    def files(self) -> dict[str, dict[str, str]]:
+        """The files its config's sections named (section -> file -> sha256); {} where none."""
+        return self.attrs.get("files_sha256", {})
 
     @property
     def seed(self) -> int | None:
@@ -533,6 +544,15 @@ def _attrs(path: Path, kind: str, fh) -> dict[str, Any]:
         if not isinstance(code, dict):
             raise ArtifactError(f"{path}: attribute model_sha256 is not a JSON mapping; rerun `{facts.command}`")
         attrs["model_sha256"] = {str(k): str(v) for k, v in code.items()}
+    if "files_sha256" in attrs:
+        try:
+            files = json.loads(attrs["files_sha256"])
+        except (TypeError, json.JSONDecodeError):
+            files = None
+        if not isinstance(files, dict) or not all(isinstance(v, dict) for v in files.values()):
+            raise ArtifactError(f"{path}: attribute files_sha256 is not a JSON mapping of mappings; "
+                                f"rerun `{facts.command}`")
+        attrs["files_sha256"] = {str(k): {str(n): str(h) for n, h in v.items()} for k, v in files.items()}
     for key in ("config_yaml", "config_sha256"):
         if not isinstance(attrs.get(key), str):
             raise ArtifactError(f"{path}: provenance attribute {key!r} is missing; rerun `{facts.command}`")

@@ -34,7 +34,7 @@ from pydantic import (
 )
 
 from .errors import ConfigError, elide
-from .facts import DEFAULT_MODEL, DEFAULT_MODEL_SOURCE, MODEL_KEYS, STAGE, model_source
+from .facts import DEFAULT_MODEL, DEFAULT_MODEL_SOURCE, MODEL_KEYS, SECTION_FILES, STAGE, model_source
 from .yamlio import dump_yaml, load_yaml_text
 
 __all__ = [
@@ -451,6 +451,33 @@ class Config(_Section):
         """The ``section.key -> value`` overrides applied by :meth:`with_overrides`."""
         return dict(self._overrides)
 
+    def data_file(self, name: str) -> Path:
+        """Where a file a key names is: ``name`` itself if absolute, else beside the config."""
+        return Path(name) if self._base_dir is None or Path(name).is_absolute() else self._base_dir / name
+
+    def section_files(self, section: str) -> dict[str, str]:
+        """The files the section's keys name (:data:`soc_cli.facts.SECTION_FILES`): the name as
+        given -> sha256 of its bytes; {} when no such key names a file.
+
+        Raises
+        ------
+        ConfigError
+            A named file is missing or unreadable (one line naming the key and the file).
+        """
+        out: dict[str, str] = {}
+        for key in SECTION_FILES.get(section, ()):
+            name = getattr(getattr(self, section), key, None)
+            if not isinstance(name, str):
+                continue
+            path = self.data_file(name)
+            if not path.is_file():
+                raise ConfigError(f"{section}.{key}: file {name!r} not found (looked in {path.parent})")
+            try:
+                out[name] = hashlib.sha256(path.read_bytes()).hexdigest()
+            except OSError as err:
+                raise ConfigError(f"{section}.{key}: cannot read file {name!r} ({err.strerror})") from None
+        return out
+
     def resolved(self) -> dict[str, Any]:
         """Plain data of the config, defaults filled in.
 
@@ -528,7 +555,12 @@ def section_hash(cfg: Config, stage: str) -> str:
     sections = list(STAGE[stage].sections)
     if stage == "identify" and cfg.identify.experiment_noise:
         sections.append("noise")      # the experiments draw the config's own noise
-    blob = json.dumps({s: data[s] for s in sections}, sort_keys=True)
+    hashed = {s: data[s] for s in sections}
+    files = {s: cfg.section_files(s) for s in sections if s in SECTION_FILES}
+    files = {s: f for s, f in files.items() if f}
+    if files:   # the contents of the files the sections name (none: the hash is the settings' alone)
+        hashed["section_files"] = files
+    blob = json.dumps(hashed, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 __all__ = ["SCHEMA_VERSION", "Dataset", "Attribute", "StageFacts", "STAGES", "STAGE", "BY_KIND", "ancestors",
            "MODEL_SOURCES", "ModelSource", "model_source", "MODEL_KEYS", "DEFAULT_MODEL_SOURCE", "DEFAULT_MODEL",
-           "SCORING_ONLY", "GUARDS", "EVALUATION_DATASETS", "EVALUATION_GROUP"]
+           "SCORING_ONLY", "GUARDS", "SECTION_FILES", "EVALUATION_DATASETS", "EVALUATION_GROUP"]
 
 SCHEMA_VERSION = 1
 
@@ -79,6 +79,12 @@ SCORING_ONLY: Mapping[str, tuple[str, ...]] = {"cost": ("band",)}
 # the scoring-only keys they stay in the hashes (earlier artifacts stay fresh) and are left out
 # when the freshness check compares recorded settings, for every stage.
 GUARDS: Mapping[str, tuple[str, ...]] = {"evaluate": ("oracle_max_states",)}
+
+# Keys whose value may name a file beside the config (a string) whose contents are part of the
+# section's settings: cost.performance_target's CSV/NPY table. The file's sha256 joins the
+# section's hash for every stage the section feeds (config.section_hash) and is recorded in
+# their artifacts (``task_sha256``), so an edit to the file makes them stale, naming it.
+SECTION_FILES: Mapping[str, tuple[str, ...]] = {"cost": ("performance_target",)}
 
 
 @dataclass(frozen=True)

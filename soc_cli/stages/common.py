@@ -38,7 +38,7 @@ from ..artifacts import (Artifact, Header, Provenance, build_artifact, file_sha2
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor, blas_thread_count, check_executor, open_executor
-from ..facts import BY_KIND, GUARDS, SCORING_ONLY, STAGE, STAGES, StageFacts, ancestors
+from ..facts import BY_KIND, GUARDS, SCORING_ONLY, SECTION_FILES, STAGE, STAGES, StageFacts, ancestors
 from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
 from ..yamlio import load_yaml_text
@@ -218,12 +218,37 @@ def staleness(cfg: Config, run_dir: Path, header: Header, hashes: dict[Path, str
         except ConfigError:
             return f"its command-line overrides {overrides_text(header.overrides)} no longer apply to this config"
     if header.config_sha256 != section_hash(made_from, stage):
+        why = _file_staleness(header, made_from, stage)
+        if why is not None:
+            return why
         changed = _changed_sections(header, made_from, stage)
         if changed:   # else only keys this stage does not read changed (facts.SCORING_ONLY)
             return f"config section{'s' if len(changed) > 1 else ''} {', '.join(changed)} changed since it was made"
     for name, sha in header.upstream.items():
         if _sha(run_dir / name, hashes) != sha:
             return f"it was made from another {name} than the one in {run_dir}"
+    return None
+
+
+def _section_files(cfg: Config, stage: str) -> dict[str, dict[str, str]]:
+    """The files the sections feeding ``stage`` name (facts.SECTION_FILES): section -> file -> sha256."""
+    files = {s: cfg.section_files(s) for s in STAGE[stage].sections if s in SECTION_FILES}
+    return {s: f for s, f in files.items() if f}
+
+
+def _file_staleness(header: Header, cfg: Config, stage: str) -> str | None:
+    """The file a section names whose contents changed since the artifact was made (same name,
+    another sha256), or one it names now that the artifact did not record with the same
+    settings (made before soc recorded the files); None: the settings themselves changed."""
+    recorded, current = header.files, _section_files(cfg, stage)
+    for section, files in current.items():
+        for name, sha in files.items():
+            key = " or ".join(f"{section}.{k}" for k in SECTION_FILES[section])
+            was = recorded.get(section, {}).get(name)
+            if was is not None and was != sha:
+                return f"file {name} ({key}) changed since it was made"
+            if was is None and _changed_sections(header, cfg, stage) == list(STAGE[stage].sections):
+                return f"file {name} ({key}) is not recorded in it (made before soc recorded the files a config names)"
     return None
 
 
@@ -394,6 +419,7 @@ class StageContext:
             forced=tuple(self.forced),
             environment=environment(),
             model_sha256=self.code,
+            files_sha256=_section_files(self.cfg, self.stage) or None,
         )
 
     def seconds(self) -> float:

@@ -121,3 +121,39 @@ def test_performance_target_from_a_csv_table_beside_the_config(tmp_path):
     np.testing.assert_allclose(p.cost.performance.target[:, 0], np.interp(t, [0, 1], [1, 3]))
     np.testing.assert_allclose(p.cost.performance.target[:, 2], np.interp(t, [0, 1], [3, 1]))
     assert p.cost.weights.max() == 0.0      # the task is on z alone: state weight 0
+
+
+def test_an_edit_to_the_reference_file_makes_the_task_stages_stale_naming_it(tmp_path):
+    """cost.performance_target naming a CSV beside the config: its sha256 is in the provenance of
+    the stages the cost feeds (nominal.h5, evaluation.h5), not in the others'; editing it makes
+    the chain stale naming the file; deleting it is one line, exit 2."""
+    import hashlib
+
+    ref = tmp_path / "ref.csv"
+    ref.write_text("0.0, 1, 2, 3\n1.0, 3, 2, 1\n")
+    cfg = _chain_config(tmp_path, {"performance_weight": 1.0, "performance_target": "ref.csv"},
+                        controllers=("closed_loop",))
+    run = tmp_path / "run"
+    res = invoke("run", "--config", cfg, "--run-dir", run, "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    sha = hashlib.sha256(ref.read_bytes()).hexdigest()
+    for name, recorded in [("nominal.h5", True), ("rom.h5", False), ("gains.h5", False), ("evaluation.h5", True)]:
+        with h5py.File(run / name) as f:
+            assert ("files_sha256" in f.attrs) == recorded, name
+            if recorded:
+                assert json.loads(f.attrs["files_sha256"]) == {"cost": {"ref.csv": sha}}
+    # unchanged: every stage is fresh (evaluate reruns without complaint)
+    res = invoke("evaluate", "--config", cfg, "--run-dir", run, "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    ref.write_text("0.0, 1, 2, 3\n1.0, 3, 2, 1.5\n")
+    for stage in ("identify", "evaluate"):
+        res = invoke(stage, "--config", cfg, "--run-dir", run, "--quiet")
+        assert res.exit_code == 2, stage
+        err = stderr_of(res)
+        assert "nominal.h5: stale — file ref.csv (cost.performance_target) changed since it was made" in err
+        assert "rerun `soc optimize`" in err and err.count("\n") == 1 and "Traceback" not in err
+    ref.unlink()
+    res = invoke("evaluate", "--config", cfg, "--run-dir", run, "--quiet")
+    assert res.exit_code == 2
+    err = stderr_of(res)
+    assert "cost.performance_target: file 'ref.csv' not found" in err and err.count("\n") == 1
