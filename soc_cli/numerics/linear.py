@@ -202,6 +202,12 @@ class Gains:
         design's constant ``R``).
     M : ndarray, shape (N, r, n_u), or None
         The LQR's cross weights ``2 da' M du`` (the task on performance outputs with a direct term).
+    L_u : ndarray, shape (N, n_u, n_u), or None
+        With the task's rate weight: the gains on the move applied last,
+        ``du_k = -L_k da_hat_k - L_u,k du_{k-1}`` (:mod:`~soc_cli.numerics.control.rate`).
+    S_u : ndarray, shape (N+1, r + n_u, n_u), or None
+        With the rate weight: the columns of ``du_{k-1}`` of the cost-to-go on ``[da; du_{k-1}]``
+        (``S`` is its ``da`` block).
     """
 
     L: np.ndarray
@@ -211,6 +217,8 @@ class Gains:
     Q: np.ndarray | None = None
     R: np.ndarray | None = None
     M: np.ndarray | None = None
+    L_u: np.ndarray | None = None
+    S_u: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         L = check.array("Gains", "L", self.L, (None, None, None), ("N", "n_u", "r"))
@@ -221,7 +229,10 @@ class Gains:
                    for name, value in (("S", self.S), ("P", self.P), ("Q", self.Q)))
         R = check.optional_array("Gains", "R", self.R, (N, L.shape[1], L.shape[1]), ("N", "n_u", "n_u"))
         M = check.optional_array("Gains", "M", self.M, (N, r, L.shape[1]), ("N", "r", "n_u"))
-        _set(self, L=L, K=K, S=S, P=P, Q=Q, R=R, M=M)
+        n_u = L.shape[1]
+        L_u = check.optional_array("Gains", "L_u", self.L_u, (N, n_u, n_u), ("N", "n_u", "n_u"))
+        S_u = check.optional_array("Gains", "S_u", self.S_u, (N + 1, r + n_u, n_u), ("N+1", "r+n_u", "n_u"))
+        _set(self, L=L, K=K, S=S, P=P, Q=Q, R=R, M=M, L_u=L_u, S_u=S_u)
 
     @property
     def N(self) -> int:

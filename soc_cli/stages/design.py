@@ -10,6 +10,7 @@ from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
+from ..numerics.control.rate import rate_lqr_gains
 from ..numerics.control.weights import performance_weights, pod_state_weight, rom_state_weights
 from ..progress import QUIET, Progress
 from .chance import round_attrs
@@ -67,7 +68,11 @@ def _compute(ctx: StageContext) -> StageOutput:
         # the task on the model's performance outputs: Q, R and the cross term from C_z, D_z
         Q, R, M = performance_weights(Q, problem.R, C_z, rom.D_z, cost.performance.weight, cost.w)
     with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):
-        L, S = lqr_gains(A, B, Q[:-1], R, Q[-1], M)
+        L_u = S_u = None
+        if cost.rate_weight is None:
+            L, S = lqr_gains(A, B, Q[:-1], R, Q[-1], M)
+        else:   # the task's rate weight: the state augmented with the move applied last (rate.py)
+            L, L_u, S, S_u = rate_lqr_gains(A, B, Q[:-1], R, Q[-1], M, cost.rate_weight)
         # The filter sees the sensors only: z is a weight, never a measurement. The process noise
         # enters by B_w where the model has disturbance channels (B W B' otherwise).
         K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, p_0(rom, problem.design_initial_cov))
@@ -80,6 +85,9 @@ def _compute(ctx: StageContext) -> StageOutput:
     if M is not None:   # the task on performance outputs: per-step control weights and the cross term
         datasets["R"] = (R, "time,input,input")
         datasets["M"] = (M, "time,rom,input")
+    if L_u is not None:  # the rate weight: gains on the move applied last, the cost-to-go's columns of it
+        datasets["L_u"] = (L_u, "time,input,input")
+        datasets["S_u"] = (S_u, "time,rom_input,input")
     attrs = {"wall_time_s": float(seconds), "model_time_s": ctx.model_seconds(), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
              "performance_weight": C_z is not None, **round_attrs(problem, "design")}
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"
@@ -87,6 +95,8 @@ def _compute(ctx: StageContext) -> StageOutput:
         weights += f", the task's {C_z.shape[1]} performance outputs (Q, R and the cross term from C_z, D_z)"
     elif C_z is not None:
         weights += f", the field weighed through {C_z.shape[1]} performance outputs"
+    if L_u is not None:
+        weights += ", the rate weight through the move applied last"
     summary = (f"design: LQR and Kalman gains on the order-{r} ROM over {A.shape[0]} steps{weights}, "
                f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {ctx.path}")
     return StageOutput(datasets, attrs, summary)

@@ -24,6 +24,7 @@ from ..linear import ROM, Gains, Nominal, NoiseModel
 from ..simulation.linearize import jacobians, performance_jacobians
 from ..batching import rows_times
 from .lqg import kalman_gains, kalman_step, lqr_gains
+from .rate import rate_lqr_gains
 from .weights import design_state_weights, performance_weights, task_state_weight
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS",
@@ -56,25 +57,37 @@ class OpenLoop:
 
 
 class LQGController:
-    """``du_k = -L_k da_hat_k`` with the Kalman update of docs/design.md (eq. (k_1)).
+    """``du_k = -L_k da_hat_k`` with the Kalman update of docs/design.md (eq. (k_1)); with gains
+    on the move applied last (the task's rate weight, :mod:`.rate`),
+    ``du_k = -L_k da_hat_k - L_u,k du_{k-1}`` (``du_{-1} = 0``; ``du_{k-1}`` is the deviation
+    :meth:`update` was told, the applied one).
 
     Parameters
     ----------
-    A : (N, r, r); B : (N, r, n_u); C : (N+1, n_y, r); L : (N, n_u, r); K : (N+1, r, n_y)
+    A : (N, r, r); B : (N, r, n_u); C : (N+1, n_y, r); L : (N, n_u, r); K : (N+1, r, n_y);
+    L_u : (N, n_u, n_u) or None
     """
 
-    def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, L: np.ndarray, K: np.ndarray) -> None:
-        self.A, self.B, self.C, self.L, self.K = A, B, C, L, K
+    def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, L: np.ndarray, K: np.ndarray,
+                 L_u: np.ndarray | None = None) -> None:
+        self.A, self.B, self.C, self.L, self.K, self.L_u = A, B, C, L, K, L_u
         self.da_hat = np.zeros((0, A.shape[1]))
+        self.du_last = np.zeros((0, L.shape[1]))
 
     def reset(self, runs: int) -> None:
         self.da_hat = np.zeros((runs, self.A.shape[1]))
+        self.du_last = np.zeros((runs, self.L.shape[1]))
 
     def control(self, k: int) -> np.ndarray:
-        return -rows_times(self.da_hat, self.L[k])   # batch-size-invariant bits (batching.rows_times)
+        du = -rows_times(self.da_hat, self.L[k])   # batch-size-invariant bits (batching.rows_times)
+        if self.L_u is not None:
+            du = du - rows_times(self.du_last, self.L_u[k])
+        return du
 
     def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
         self.da_hat = kalman_step(self.da_hat, du, dy_next, self.A[k], self.B[k], self.C[k + 1], self.K[k + 1])
+        if self.L_u is not None:
+            self.du_last = np.array(du, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -123,7 +136,7 @@ class ControllerInputs:
 
 def _rom_lqg(inp: ControllerInputs) -> tuple[Controller, int]:
     r = inp.rom
-    return LQGController(r.A, r.B, r.C, inp.gains.L, inp.gains.K), 0
+    return LQGController(r.A, r.B, r.C, inp.gains.L, inp.gains.K, inp.gains.L_u), 0
 
 
 def _open_loop(inp: ControllerInputs) -> tuple[Controller, int]:
@@ -170,10 +183,15 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
         Qp, R, M = performance_weights(np.concatenate([q[:-1, None, None] * eye, Q_N[None]]), inp.R, C1, D12,
                                        cost.performance.weight, cost.w)
         Q_at = Qp[:-1]
-    L, _ = lqr_gains(A, B, Q_at, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
+    L_u = None
+    if cost.rate_weight is None:
+        L, _ = lqr_gains(A, B, Q_at, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
+    else:   # the task's rate weight: the full state augmented with the move applied last (rate.py)
+        L, L_u, _, _ = rate_lqr_gains(A, B, Q_at, R, Q_N, M, cost.rate_weight, keep=False,
+                                      progress=phase(N + 1, "LQR backward pass"))
     K, _ = kalman_gains(A, G, C, inp.noise.W, inp.noise.V, inp.noise.initial_cov, keep=False,
                         progress=phase(2 * N + 1, "Kalman forward pass"))
-    return LQGController(A, B, C, L, K), steps
+    return LQGController(A, B, C, L, K, L_u), steps
 
 
 def oracle_progress_total(N: int) -> int:
@@ -206,11 +224,12 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
     from .mpc import MPCController
 
     opts = inp.settings.mpc
-    if inp.gains.M is not None:
-        raise ValueError("mpc: the design has a cross term (a task on performance outputs with a direct term "
-                         "D_z); the MPC's condensed QP does not take one yet: drop mpc or the performance weight")
     gains = replace(inp.gains, Q=design_state_weights(inp.rom, inp.gains))
     cost, rom = inp.cost, inp.rom
+    # the design's own weights: per-step R and the cross term M where the task weighs performance
+    # outputs with a direct term (gains.h5's R, M), the rate weight through the move applied last
+    R = gains.R if gains.R is not None else inp.R
+    rate = cost.rate_weight if gains.S_u is not None else None
     if cost.performance is not None and cost.performance.bounded:
         from .mpc import OutputBounds, OutputMPC, prediction_std
 
@@ -219,14 +238,14 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
         outputs = OutputBounds(
             C_z=rom.C_z, D_z=rom.D_z, z_nominal=inp.model.performance(x_nom[:N], u_nom),
             lower=cost.performance.lower, upper=cost.performance.upper,
-            active=np.array([cost.bounds_apply(k) for k in range(N)]), penalty=_output_penalty(rom, gains, inp.R),
+            active=np.array([cost.bounds_apply(k) for k in range(N)]), penalty=_output_penalty(rom, gains, R),
             margin=None if not opts.output_margin else
             opts.output_margin * prediction_std(rom, inp.gains, inp.noise.W, rom.C_z),
         )
-        return OutputMPC(rom, gains, inp.R, inp.deviation_bounds(), opts.horizon, opts.max_iter, opts.tol,
-                         outputs), 0
-    return MPCController(inp.rom, gains, inp.R, inp.deviation_bounds(), horizon=opts.horizon,
-                         max_iter=opts.max_iter, tol=opts.tol), 0
+        return OutputMPC(rom, gains, R, inp.deviation_bounds(), opts.horizon, opts.max_iter, opts.tol,
+                         outputs, rate), 0
+    return MPCController(inp.rom, gains, R, inp.deviation_bounds(), horizon=opts.horizon,
+                         max_iter=opts.max_iter, tol=opts.tol, rate=rate), 0
 
 
 def _output_penalty(rom: ROM, gains: Gains, R: np.ndarray) -> float:

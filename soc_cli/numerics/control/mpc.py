@@ -14,6 +14,13 @@ is the LQR move ``-L_k da_hat_k`` exactly (dynamic programming). Condensed in th
 
 whose Hessian ``H_k`` and linear map ``F_k`` depend on ``k`` only; they are formed once.
 
+The design's whole task enters the same way: its cross term ``2 da_i' M_i du_i`` (a task on
+performance outputs with a direct term, gains.h5's ``M`` and per-step ``R``) in the condensing
+(:func:`condense`), and the task's rate weight ``(du_i - du_{i-1})' R_d (du_i - du_{i-1})``
+through the state augmented with the move applied last (:mod:`~soc_cli.numerics.control.rate`):
+the QP's state is ``[da_hat_k; du_{k-1}]`` and its terminal weight the rate design's augmented
+cost-to-go, so the unconstrained move is again the design's ``-L_k da_hat_k - L_u,k du_{k-1}``.
+
 The box QPs of all runs share ``H_k`` and are solved together by
 :class:`~soc_cli.numerics.control.boxqp.BoxQP`: the
 unconstrained minimizer, then a primal-dual active-set (semismooth Newton) iteration with a
@@ -36,26 +43,28 @@ from ..batching import rows_times
 from ..linear import ROM, Gains
 from .boxqp import BoxQP, BoxQPResult
 from .lqg import kalman_step
+from .rate import augment, augmented_cost_to_go
 
 __all__ = ["condense", "MPCController", "MPCCounters", "OutputBounds", "OutputMPC", "summarize"]
 
 
 def condense(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S_end: np.ndarray
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S_end: np.ndarray, M: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Condensed Hessian and linear map of a horizon's LQ cost, for a stack of horizons.
 
     For ``da_{s+1} = A_s da_s + B_s du_s`` (``s = 0 .. H-1``) and
-    ``J = sum_{s<H} (da_s' Q_s da_s + du_s' R_s du_s) + da_H' S_end da_H``,
+    ``J = sum_{s<H} (da_s' Q_s da_s + du_s' R_s du_s + 2 da_s' M_s du_s) + da_H' S_end da_H``,
     ``J / 2 = 0.5 U' Hess U + (F da_0)' U + const`` in ``U = (du_0, ..., du_{H-1})``.
     With ``P_H = S_end``, ``P_s = Q_s + A_s' P_{s+1} A_s`` (the cost-to-go of the free
-    system), ``V_j = P_{j+1} B_j`` and ``Phi(t, s) = A_{t-1} ... A_s``:
+    system), ``V_j = P_{j+1} B_j``, ``Y_j = A_j' V_j + M_j`` and ``Phi(t, s) = A_{t-1} ... A_s``:
 
-        Hess_ij = R_j delta_ij + B_i' Phi(j+1, i+1)' V_j     (i <= j),
-        F_j     = V_j' Phi(j+1, 0),
+        Hess_jj = R_j + B_j' V_j,
+        Hess_ij = B_i' Phi(j, i+1)' Y_j     (i < j),
+        F_j     = Y_j' Phi(j, 0),
 
-    both from one backward sweep of ``Z_j <- A_s' Z_j``: ``O(H r^3 + H^2 r^2 n_u)`` flops per
-    horizon, no stacked prediction matrices.
+    all from one backward sweep of ``Z_j <- A_s' Z_j``: ``O(H r^3 + H^2 r^2 n_u)`` flops per
+    horizon, no stacked prediction matrices. (``M = 0``: ``Phi(j, i+1)' Y_j = Phi(j+1, i+1)' V_j``.)
 
     Parameters
     ----------
@@ -67,6 +76,8 @@ def condense(
         ``Q[0]`` (a constant of the problem) is not used.
     R : ndarray, shape (H, ..., n_u, n_u)
     S_end : ndarray, shape (..., r, r)
+    M : ndarray, shape (H, ..., r, n_u), or None
+        Cross weights (None: none).
 
     Returns
     -------
@@ -87,13 +98,15 @@ def condense(
             P = Q[s] + T(A[s], -1, -2) @ P @ A[s]
             P = 0.5 * (P + T(P, -1, -2))
     Hess = np.zeros(lead + (n, n))
-    Z = np.zeros(lead + (r, n))     # columns of block j: Phi(j+1, s)' V_j, j >= s
+    Z = np.zeros(lead + (r, n))     # columns of block j after step s: Phi(j, s)' Y_j, j >= s
     for s in range(H - 1, -1, -1):
         blk = slice(s * n_u, (s + 1) * n_u)
         Z[..., blk] = V[s]
         Hess[..., blk, s * n_u:] = T(B[s], -1, -2) @ Z[..., s * n_u:]
         Hess[..., blk, blk] += R[s]
         Z[..., s * n_u:] = T(A[s], -1, -2) @ Z[..., s * n_u:]
+        if M is not None:
+            Z[..., blk] += M[s]
     upper = np.triu(np.ones((n, n), dtype=bool))
     Hess = np.where(upper, Hess, T(Hess, -1, -2))
     return 0.5 * (Hess + T(Hess, -1, -2)), T(Z, -1, -2)
@@ -202,14 +215,16 @@ class MPCController:
         tol: float,
         *,
         warm_start: bool = False,
+        rate: np.ndarray | None = None,
     ) -> None:
         name = "MPCController"
         gains.check_fits(rom, name)
-        gains.require(name, "S", "Q")
+        gains.require(name, "S", "Q", *(("S_u",) if rate is not None else ()))
         A, B, C, K, S = rom.A, rom.B, rom.C, gains.K, gains.S
         N, r, n_u = rom.N, rom.r, rom.n_u
         Q = gains.Q[:N]
         R = check.per_step(name, "R", R, N, (n_u, n_u))
+        M = gains.M
         lower, upper = bounds
         lower = check.per_step(name, "lower", lower, N, (n_u,))
         upper = check.per_step(name, "upper", upper, N, (n_u,))
@@ -225,18 +240,25 @@ class MPCController:
 
         self.A, self.B, self.C, self.K = A, B, C, K
         self.n_u = n_u
+        self.rate = rate is not None
+        if self.rate:
+            # the QP's state [da; du_{k-1}]: the ROM augmented with the move applied last (rate.py)
+            A, B, Q, R, _, M = augment(A, B, Q, R, S[N], M, rate)
+            S = augmented_cost_to_go(S, gains.S_u)
         self.max_iter, self.tol = int(max_iter), float(tol)
         self.warm_start = bool(warm_start)
         # The full horizons in one batched condensing, then the shrinking ones near the end.
         H = min(int(horizon), N)
         full = N - H + 1
-        Hess_full, F_full = condense(*([X[s:s + full] for s in range(H)] for X in (A, B, Q, R)), S[H:])
+        Hess_full, F_full = condense(*([X[s:s + full] for s in range(H)] for X in (A, B, Q, R)), S[H:],
+                                     None if M is None else [M[s:s + full] for s in range(H)])
         self.qp: list[BoxQP] = []
         self.F: list[np.ndarray] = []       # (H_k n_u, r): g = F_k da_hat
         self.lower: list[np.ndarray] = []   # (H_k n_u,) the horizon's bounds, stacked
         self.upper: list[np.ndarray] = []
         for k in range(N):
-            Hess, F = (Hess_full[k], F_full[k]) if k < full else condense(A[k:], B[k:], Q[k:], R[k:], S[N])
+            Hess, F = ((Hess_full[k], F_full[k]) if k < full else
+                       condense(A[k:], B[k:], Q[k:], R[k:], S[N], None if M is None else M[k:]))
             try:
                 self.qp.append(BoxQP(Hess))
             except NumericalError as err:
@@ -249,18 +271,25 @@ class MPCController:
             self.lower.append(lower[k:end].ravel())
             self.upper.append(upper[k:end].ravel())
         self.da_hat = np.zeros((0, r))
+        self.du_last = np.zeros((0, n_u))
         self.plan: np.ndarray | None = None
         self.last: BoxQPResult | None = None
         self.counters = MPCCounters()
 
     def reset(self, runs: int) -> None:
         self.da_hat = np.zeros((runs, self.A.shape[1]))
+        self.du_last = np.zeros((runs, self.n_u))
         self.plan = None
         self.last = None
 
+    def state(self) -> np.ndarray:
+        """The QP's initial state, ``(R, r)`` the estimates (``(R, r + n_u)`` with the rate
+        weight: the estimates and the moves applied last)."""
+        return np.concatenate([self.da_hat, self.du_last], axis=1) if self.rate else self.da_hat
+
     def control(self, k: int) -> np.ndarray:
         """First moves ``du_k (R, n_u)`` of every run's QP, inside the bounds."""
-        g = rows_times(self.da_hat, self.F[k])
+        g = rows_times(self.state(), self.F[k])
         x0 = None
         if self.warm_start and self.plan is not None:
             # The shifted plan, its last move repeated while the horizon does not shrink.
@@ -277,6 +306,8 @@ class MPCController:
 
     def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
         self.da_hat = kalman_step(self.da_hat, du, dy_next, self.A[k], self.B[k], self.C[k + 1], self.K[k + 1])
+        if self.rate:
+            self.du_last = np.array(du, dtype=float)
 
     def report(self) -> dict:
         """The QPs' work and saturation, as totals over every run and step simulated (additive
@@ -366,8 +397,8 @@ class OutputMPC(MPCController):
     """
 
     def __init__(self, rom: ROM, gains: Gains, R: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], horizon: int,
-                 max_iter: int, tol: float, outputs: OutputBounds) -> None:
-        super().__init__(rom, gains, R, bounds, horizon, max_iter, tol)
+                 max_iter: int, tol: float, outputs: OutputBounds, rate: np.ndarray | None = None) -> None:
+        super().__init__(rom, gains, R, bounds, horizon, max_iter, tol, rate=rate)
         A, B = rom.A, rom.B
         N, r, n_u = rom.N, rom.r, rom.n_u
         H = min(int(horizon), N)
@@ -420,6 +451,8 @@ class OutputMPC(MPCController):
                 rows_b.append(side * bound[keep])
                 caps.append(np.full(int(keep.sum()), np.inf))
             Am, Gm, b0, cap = (np.concatenate(x) for x in (rows_A, rows_G, rows_b, caps))
+            if self.rate:   # the outputs do not depend on the move applied last
+                Gm = np.concatenate([Gm, np.zeros((Gm.shape[0], n_u))], axis=1)
             Hinv = self.qp[k].Hinv
             AHi = Am @ Hinv
             M = AHi @ Am.T
@@ -434,8 +467,9 @@ class OutputMPC(MPCController):
         if self.dual[k] is None:
             return super().control(k)
         P, b0, cap, At, _ = self.maps[k]
-        g = rows_times(self.da_hat, self.F[k])
-        c = rows_times(self.da_hat, P) + b0
+        x = self.state()
+        g = rows_times(x, self.F[k])
+        c = rows_times(x, P) + b0
         res = self.dual[k].solve(c, np.zeros_like(cap), cap, max_iter=self.max_iter, tol=self.tol)
         U = -rows_times(g + rows_times(res.x, At), self.qp[k].Hinv)
         U = np.clip(U, self.lower[k], self.upper[k])
