@@ -208,6 +208,8 @@ class Gains:
     S_u : ndarray, shape (N+1, r + n_u, n_u), or None
         With the rate weight: the columns of ``du_{k-1}`` of the cost-to-go on ``[da; du_{k-1}]``
         (``S`` is its ``da`` block).
+    R_d : ndarray, shape (n_u, n_u), or None
+        The rate weight the gains were designed with (with ``L_u`` and ``S_u``).
     """
 
     L: np.ndarray
@@ -219,6 +221,7 @@ class Gains:
     M: np.ndarray | None = None
     L_u: np.ndarray | None = None
     S_u: np.ndarray | None = None
+    R_d: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         L = check.array("Gains", "L", self.L, (None, None, None), ("N", "n_u", "r"))
@@ -232,7 +235,10 @@ class Gains:
         n_u = L.shape[1]
         L_u = check.optional_array("Gains", "L_u", self.L_u, (N, n_u, n_u), ("N", "n_u", "n_u"))
         S_u = check.optional_array("Gains", "S_u", self.S_u, (N + 1, r + n_u, n_u), ("N+1", "r+n_u", "n_u"))
-        _set(self, L=L, K=K, S=S, P=P, Q=Q, R=R, M=M, L_u=L_u, S_u=S_u)
+        R_d = check.optional_array("Gains", "R_d", self.R_d, (n_u, n_u), ("n_u", "n_u"))
+        if (L_u is None) != (R_d is None):
+            raise ValueError("Gains: the gains on the move applied last (L_u) and the rate weight R_d go together")
+        _set(self, L=L, K=K, S=S, P=P, Q=Q, R=R, M=M, L_u=L_u, S_u=S_u, R_d=R_d)
 
     @property
     def N(self) -> int:

@@ -88,6 +88,7 @@ def _compute(ctx: StageContext) -> StageOutput:
     if L_u is not None:  # the rate weight: gains on the move applied last, the cost-to-go's columns of it
         datasets["L_u"] = (L_u, "time,input,input")
         datasets["S_u"] = (S_u, "time,rom_input,input")
+        datasets["R_d"] = (cost.rate_weight, "input,input")
     attrs = {"wall_time_s": float(seconds), "model_time_s": ctx.model_seconds(), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
              "performance_weight": C_z is not None, **round_attrs(problem, "design")}
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"

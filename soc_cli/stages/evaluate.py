@@ -141,10 +141,6 @@ def check(cfg: Config, problem: Problem) -> None:
             if not present(cfg):
                 raise ConfigError(f"evaluate.controllers: {name} {why}, which needs {key} ({example}); "
                                   f"set it or drop {name}")
-    if "mpc" in ev.controllers and problem.cost.on_performance:
-        raise ConfigError("evaluate.controllers: mpc does not take a task weighed on performance outputs yet "
-                          "(cost.performance_weight: the LQR's cross term); drop mpc, or bound the outputs "
-                          "(cost.performance_lower/upper) without weighing them")
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     check_stage(cfg, problem.model, "evaluate")   # memory; a full-order controller against oracle_max_states
 

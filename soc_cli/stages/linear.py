@@ -76,9 +76,10 @@ def gains_from(artifact: Artifact, rom: ROM) -> Gains:
     if "M" in artifact.arrays:
         expect_shapes(artifact, {"M": (N, r, rom.n_u), "R": (N, rom.n_u, rom.n_u)}, "rom.h5 and the model")
     if "L_u" in artifact.arrays:      # the task's rate weight (numerics/control/rate.py)
-        expect_shapes(artifact, {"L_u": (N, rom.n_u, rom.n_u), "S_u": (N + 1, r + rom.n_u, rom.n_u)},
-                      "rom.h5 and the model")
-    return _built(artifact, Gains, **{k: _array(artifact, k) for k in ("L", "K", "S", "P", "Q", "R", "M", "L_u", "S_u")
+        expect_shapes(artifact, {"L_u": (N, rom.n_u, rom.n_u), "S_u": (N + 1, r + rom.n_u, rom.n_u),
+                                 "R_d": (rom.n_u, rom.n_u)}, "rom.h5 and the model")
+    return _built(artifact, Gains, **{k: _array(artifact, k)
+                                      for k in ("L", "K", "S", "P", "Q", "R", "M", "L_u", "S_u", "R_d")
                                       if k in artifact.arrays})
 
 

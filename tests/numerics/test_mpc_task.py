@@ -35,7 +35,7 @@ def _task(seed, N=10, r=4, n_u=2, n_y=2, rate=False):
         (L, S), L_u, S_u = lqr_gains(A, B, Q[:N], R, Q[N], M), None, None
     K, _ = kalman_gains(A, B, C, 0.5 * np.eye(n_u), 0.1 * np.eye(n_y), np.eye(r))
     rom = ROM(A=A, B=B, C=C)
-    gains = Gains(L=L, K=K, S=S, Q=Q, R=R, M=M, L_u=L_u, S_u=S_u)
+    gains = Gains(L=L, K=K, S=S, Q=Q, R=R, M=M, L_u=L_u, S_u=S_u, R_d=R_d)
     return rom, gains, R_d
 
 
@@ -89,8 +89,7 @@ def test_unconstrained_mpc_is_the_designs_move(rate, horizon):
     weight), at every step, the horizon the rest of the run (100) or shorter (3)."""
     rom, gains, R_d = _task(4, rate=rate)
     N, r, n_u = rom.N, rom.r, rom.n_u
-    ctrl = MPCController(rom, gains, gains.R, (np.full(n_u, -np.inf), np.full(n_u, np.inf)), horizon, 50, 1e-10,
-                         rate=R_d)
+    ctrl = MPCController(rom, gains, gains.R, (np.full(n_u, -np.inf), np.full(n_u, np.inf)), horizon, 50, 1e-10)
     ctrl.reset(30)
     rng = np.random.default_rng(5)
     for k in range(N):
@@ -111,7 +110,7 @@ def test_mpc_over_the_rest_of_the_run_is_the_bounded_optimum(rate):
     N, r, n_u = rom.N, rom.r, rom.n_u
     rng = np.random.default_rng(7)
     lower, upper = -rng.uniform(0.1, 0.5, (N, n_u)), rng.uniform(0.1, 0.5, (N, n_u))
-    ctrl = MPCController(rom, gains, gains.R, (lower, upper), N, 500, 1e-12, rate=R_d)
+    ctrl = MPCController(rom, gains, gains.R, (lower, upper), N, 500, 1e-12)
     runs, k = 12, 3
     ctrl.reset(runs)
     ctrl.da_hat = 2.0 * rng.standard_normal((runs, r))
@@ -135,8 +134,7 @@ def test_mpc_feeds_back_the_applied_move():
     """update() keeps the deviation it is told (the applied one) for the next step's rate term."""
     rom, gains, R_d = _task(8, rate=True)
     n_u = rom.n_u
-    ctrl = MPCController(rom, gains, gains.R, (np.full(n_u, -np.inf), np.full(n_u, np.inf)), 4, 50, 1e-10,
-                         rate=R_d)
+    ctrl = MPCController(rom, gains, gains.R, (np.full(n_u, -np.inf), np.full(n_u, np.inf)), 4, 50, 1e-10)
     ctrl.reset(3)
     applied = np.array([[0.1, -0.2], [0.0, 0.3], [1.0, 1.0]])
     ctrl.update(0, applied, np.zeros((3, rom.n_y)))

@@ -31,7 +31,7 @@ def inputs(m, N=N, progress=None):
     return ControllerInputs(
         model=m, nominal=Nominal(u=u, y=m.observe(x), x=x), rom=rom, gains=gains,
         noise=NoiseModel(W=0.05 * np.eye(m.n_u), V=0.02 * np.eye(m.n_y), initial_var=np.full(m.n_x, 0.3)),
-        cost=SimpleNamespace(weights=w, state_weight=None, performance=None), R=0.1 * np.eye(m.n_u),
+        cost=SimpleNamespace(weights=w, state_weight=None, performance=None, rate_weight=None), R=0.1 * np.eye(m.n_u),
         progress=progress,
     )
 

@@ -8,6 +8,7 @@ import json
 import h5py
 import numpy as np
 import pytest
+import yaml
 
 from tests.clirun import invoke, stderr_of, write_yaml
 
@@ -157,3 +158,64 @@ def test_an_edit_to_the_reference_file_makes_the_task_stages_stale_naming_it(tmp
     assert res.exit_code == 2
     err = stderr_of(res)
     assert "cost.performance_target: file 'ref.csv' not found" in err and err.count("\n") == 1
+
+
+def test_mpc_takes_the_cross_term_of_a_task_on_performance_outputs(tmp_path):
+    """z = C1 x + D12 u weighed (the design has a cross term M and per-step R): mpc is no longer
+    refused; without bounds and with the horizon the whole run its moves are the LQR's, so every
+    run's cost is ROM-LQG's."""
+    cfg = _chain_config(tmp_path, {"performance_weight": 1.0, "performance_target": 0.5, "control_weight": 0.01},
+                        controllers=("closed_loop", "mpc"))
+    data = yaml.safe_load(cfg.read_text())
+    data["evaluate"]["mpc"] = {"horizon": 30, "tol": 1e-12}
+    write_yaml(cfg, data)
+    res = invoke("run", "--config", cfg, "--run-dir", tmp_path / "run", "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    with h5py.File(tmp_path / "run" / "gains.h5") as g:
+        assert "M" in g and "L_u" not in g
+    with h5py.File(tmp_path / "run" / "evaluation.h5") as f:
+        lqg, mpc = f["closed_loop/cost"][()], f["mpc/cost"][()]
+    np.testing.assert_allclose(mpc, lqg, rtol=1e-9)
+
+
+def test_the_rate_weight_through_the_cli(tmp_path):
+    """cost.rate_weight: gains.h5 holds the gains on the move applied last; ROM-LQG (which feeds
+    back the applied move) is within 1 % of the full-order oracle (rate-aware as well), mpc
+    without bounds over the whole run is ROM-LQG run by run, and the same LQR designed without
+    the rate weight, on the same noise, costs more and moves the inputs more."""
+    from soc_cli import build_model, load_config
+    from soc_cli.artifacts import read_artifact
+    from soc_cli.numerics.control.controllers import LQGController
+    from soc_cli.numerics.control.lqg import lqr_gains
+    from soc_cli.numerics.simulation.montecarlo import RunPlan, simulate
+    from soc_cli.stages.linear import gains_from, noise_of, nominal_from, rom_from
+    from soc_cli.stages.problem import build_problem
+
+    path = _chain_config(tmp_path, {"rate_weight": [[2.0, 0.5], [0.5, 1.0]], "control_weight": 0.01},
+                         controllers=("closed_loop", "oracle", "mpc"))
+    data = yaml.safe_load(path.read_text())
+    data["evaluate"]["mpc"] = {"horizon": 30, "tol": 1e-12}
+    data["noise"]["process_cov"] = 0.1
+    write_yaml(path, data)
+    run = tmp_path / "run"
+    res = invoke("run", "--config", path, "--run-dir", run, "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    with h5py.File(run / "gains.h5") as g:
+        assert g["L_u"].shape == (30, 2, 2) and g["S_u"].shape[1:] == (g["L"].shape[2] + 2, 2)
+        assert np.all(g["L_u"][0] == 0.0) and np.abs(g["L_u"][5]).max() > 0
+    s = json.loads((run / "summary.json").read_text())["controllers"]
+    assert s["closed_loop"]["expected_cost"] == pytest.approx(s["oracle"]["expected_cost"], rel=1e-2)
+    with h5py.File(run / "evaluation.h5") as f:
+        np.testing.assert_allclose(f["mpc/cost"][()], f["closed_loop/cost"][()], rtol=1e-9)
+        aware = f["closed_loop/cost"][()]
+
+    cfg = load_config(path)
+    p = build_problem(cfg, build_model(cfg.model, base_dir=cfg.base_dir))
+    nom = nominal_from(read_artifact(run / "nominal.h5", "nominal"), p, states=True)
+    rom = rom_from(read_artifact(run / "rom.h5", "rom"), p)
+    g = gains_from(read_artifact(run / "gains.h5", "gains"), rom)
+    L, _ = lqr_gains(rom.A, rom.B, g.Q[:-1], p.R, g.Q[-1])
+    st = simulate(p.model, LQGController(rom.A, rom.B, rom.C, L, g.K), nom, p.cost, noise_of(p),
+                  RunPlan(cfg.evaluate.runs, cfg.evaluate.seed, 500))
+    assert np.mean(st.cost - aware) > 0.0
+    assert np.mean(st.cost) > 1.02 * np.mean(aware)

@@ -229,7 +229,6 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
     # the design's own weights: per-step R and the cross term M where the task weighs performance
     # outputs with a direct term (gains.h5's R, M), the rate weight through the move applied last
     R = gains.R if gains.R is not None else inp.R
-    rate = cost.rate_weight if gains.S_u is not None else None
     if cost.performance is not None and cost.performance.bounded:
         from .mpc import OutputBounds, OutputMPC, prediction_std
 
@@ -243,9 +242,9 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
             opts.output_margin * prediction_std(rom, inp.gains, inp.noise.W, rom.C_z),
         )
         return OutputMPC(rom, gains, R, inp.deviation_bounds(), opts.horizon, opts.max_iter, opts.tol,
-                         outputs, rate), 0
+                         outputs), 0
     return MPCController(inp.rom, gains, R, inp.deviation_bounds(), horizon=opts.horizon,
-                         max_iter=opts.max_iter, tol=opts.tol, rate=rate), 0
+                         max_iter=opts.max_iter, tol=opts.tol), 0
 
 
 def _output_penalty(rom: ROM, gains: Gains, R: np.ndarray) -> float:

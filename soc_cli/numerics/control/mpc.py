@@ -169,7 +169,9 @@ class MPCController:
         ``S (N+1, r, r)`` the LQR cost-to-go (:func:`~soc_cli.numerics.control.lqg.lqr_gains`), the
         terminal weights: with no bound active the move is the LQR move ``-L_k da_hat_k``;
         ``Q (N+1, r, r)`` the LQR design's state weights, ``Q[i]``, ``k < i < k + H``, entering
-        step ``k``'s problem (``Q[N]``, the terminal weight, is ``S[N]``).
+        step ``k``'s problem (``Q[N]``, the terminal weight, is ``S[N]``); ``M`` (with ``R``
+        per step) the design's cross term, where it has one; ``R_d`` and ``S_u`` where it was
+        designed with the task's rate weight (the QP's state is then ``[da_hat_k; du_{k-1}]``).
     R : ndarray, shape (N, n_u, n_u) or (n_u, n_u)
         The LQR design's control weights, positive definite.
     bounds : (lower, upper), each ndarray of shape (N, n_u) or (n_u,)
@@ -215,10 +217,10 @@ class MPCController:
         tol: float,
         *,
         warm_start: bool = False,
-        rate: np.ndarray | None = None,
     ) -> None:
         name = "MPCController"
         gains.check_fits(rom, name)
+        rate = gains.R_d
         gains.require(name, "S", "Q", *(("S_u",) if rate is not None else ()))
         A, B, C, K, S = rom.A, rom.B, rom.C, gains.K, gains.S
         N, r, n_u = rom.N, rom.r, rom.n_u
@@ -397,8 +399,8 @@ class OutputMPC(MPCController):
     """
 
     def __init__(self, rom: ROM, gains: Gains, R: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], horizon: int,
-                 max_iter: int, tol: float, outputs: OutputBounds, rate: np.ndarray | None = None) -> None:
-        super().__init__(rom, gains, R, bounds, horizon, max_iter, tol, rate=rate)
+                 max_iter: int, tol: float, outputs: OutputBounds) -> None:
+        super().__init__(rom, gains, R, bounds, horizon, max_iter, tol)
         A, B = rom.A, rom.B
         N, r, n_u = rom.N, rom.r, rom.n_u
         H = min(int(horizon), N)
