@@ -167,7 +167,8 @@ def run_rounds(cfg: Config, run_dir: Path, progress: Progress, force: bool, prob
         nom = nominal_from(read_artifact(run_dir / STAGE["optimize"].filename, "nominal"), problem, states=True)
         rom = rom_from(read_artifact(run_dir / STAGE["identify"].filename, "rom"), problem)
         gains = gains_from(read_artifact(run_dir / STAGE["design"].filename, "gains"), rom)
-        pred = predict_for(cfg, problem, LQGController(rom.A, rom.B, rom.C, gains.L, gains.K), nom, rom, bounds)
+        ctrl = LQGController(rom.A, rom.B, rom.C, gains.L, gains.K, gains.L_u)
+        pred = predict_for(cfg, problem, ctrl, nom, rom, bounds)
         rec = RoundRecord(offset, pred.in_band_fraction, pred.expected_cost,
                           meets(pred.in_band_fraction, p, pred.cost.size), steps)
         history.append(rec)

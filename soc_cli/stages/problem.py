@@ -155,7 +155,8 @@ def _performance_target(value: Any, n_z: int, N: int, dt: float, base_dir) -> np
     if value is None:
         return np.zeros((N, n_z))
     if isinstance(value, str):
-        path = Path(value) if base_dir is None or Path(value).is_absolute() else Path(base_dir) / value   # as Config.data_file
+        # where Config.data_file looks (its sha256 is in the provenance: Config.section_files)
+        path = Path(value) if base_dir is None or Path(value).is_absolute() else Path(base_dir) / value
         if not path.is_file():
             raise ConfigError(f"{key}: file {value!r} not found (looked in {path.parent})")
         try:
