@@ -52,6 +52,7 @@ NonNegInt = Annotated[int, Field(ge=0, strict=True)]
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+RateLimit = Annotated[float, Field(gt=0)]      # > 0, .inf allowed (no limit), never NaN
 
 
 def _int_or(words: tuple[Any, ...], message: str) -> BeforeValidator:
@@ -168,6 +169,9 @@ class CostSection(_Section):
     performance_target: Finite | list[Finite] | list[list[Finite]] | str | None = None
     control_reference: Finite | list[Finite] | None = None     # u_ref: the control term charges u - u_ref
     rate_weight: MatrixSpec | None = None                      # R_d on u_k - u_{k-1}
+    # The largest |u_k - u_{k-1}| (k >= 1), a number or one per input (.inf: none), held softly by
+    # mpc with an exact penalty, counted by rate_violation_fraction.
+    rate_limit: RateLimit | list[RateLimit] | None = None
     # Bounds on the performance outputs (held softly by mpc with an exact penalty), over the
     # whole horizon or the hold window only.
     performance_lower: Finite | list[Finite] | None = None
@@ -186,6 +190,7 @@ class CostSection(_Section):
     NULL_MEANS_NONE: ClassVar[tuple[str, ...]] = (
         "u_lower", "u_upper", "band", "band_probability", "state_weight", "performance_weight", "performance_target",
         "control_reference", "rate_weight", "performance_lower", "performance_upper", "performance_bounds_window",
+        "rate_limit",
     )
 
 

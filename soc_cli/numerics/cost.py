@@ -100,6 +100,8 @@ class TaskCost:
         ``R_d`` on ``u_k - u_{k-1}``, ``k >= 1``.
     performance : PerformanceTask or None
         The part on the model's performance outputs.
+    rate_limit : (n_u,) array or None
+        The largest ``|u_k - u_{k-1}|``, ``k >= 1`` (``inf``: none), held softly by mpc.
     """
 
     target: np.ndarray
@@ -116,6 +118,7 @@ class TaskCost:
     control_reference: np.ndarray | None = None
     rate_weight: np.ndarray | None = None
     performance: PerformanceTask | None = None
+    rate_limit: np.ndarray | None = None
 
     @classmethod
     def build(
@@ -123,7 +126,7 @@ class TaskCost:
         hold_weight: float, control_weight: float | np.ndarray, covariance_weight: float, band: float | None,
         u_lower: np.ndarray | None, u_upper: np.ndarray | None, state_weight: float | np.ndarray = 1.0,
         control_reference: np.ndarray | None = None, rate_weight: np.ndarray | None = None,
-        performance: PerformanceTask | None = None,
+        performance: PerformanceTask | None = None, rate_limit: np.ndarray | None = None,
     ) -> "TaskCost":
         """The cost from the resolved settings. ``state_weight`` a scalar (folded into the
         schedule) or ``(n_x,)``; ``control_weight`` a scalar or ``(n_u, n_u)``."""
@@ -147,7 +150,7 @@ class TaskCost:
             cw = float(np.mean(np.diag(cw)))
         return cls(np.asarray(target, float), weights, float(cw), float(covariance_weight),
                    None if band is None else float(band), hold, u_lower, u_upper, q, schedule, matrix,
-                   control_reference, rate_weight, performance)
+                   control_reference, rate_weight, performance, rate_limit)
 
     @property
     def N(self) -> int:
@@ -162,7 +165,7 @@ class TaskCost:
     def simple(self) -> bool:
         """Today's task: uniform state weight, ``control_weight ||u||^2``, nothing else."""
         return (self.state_weight is None and self.control_matrix is None and self.control_reference is None
-                and self.rate_weight is None and self.performance is None)
+                and self.rate_weight is None and self.performance is None and self.rate_limit is None)
 
     @property
     def on_performance(self) -> bool:
@@ -228,6 +231,10 @@ class TaskCost:
         if p.upper is not None:
             out |= np.any(z > p.upper + slack, axis=1)
         return out
+
+    def rate_violated(self, u: np.ndarray, u_prev: np.ndarray, slack: float = 0.0) -> np.ndarray:
+        """``(B,)`` bool: a move ``|u - u_prev|`` above the rate limit by more than ``slack``."""
+        return np.any(np.abs(u - u_prev) > self.rate_limit + slack, axis=1)
 
     def clip(self, u: np.ndarray) -> np.ndarray:
         """Project controls onto the bounds (no-op without bounds)."""

@@ -91,6 +91,8 @@ def summary_dict(cfg: Config, stats: dict[str, MonteCarloStats], rom, timing: di
             controllers[name]["constraint_violation_fraction"] = st.constraint_violation_fraction
         if st.tracking_rms_error is not None:              # the task is stated on its performance outputs
             controllers[name]["tracking_rms_error"] = st.tracking_rms_error
+        if st.rate_violation_fraction is not None:         # the task limits the moves' rate
+            controllers[name]["rate_violation_fraction"] = st.rate_violation_fraction
         summarize = CONTROLLERS[name].summarize
         controllers[name].update(summarize(st.extras, st.cost.size) if summarize is not None else st.extras)
     out = {
@@ -141,6 +143,14 @@ def check(cfg: Config, problem: Problem) -> None:
             if not present(cfg):
                 raise ConfigError(f"evaluate.controllers: {name} {why}, which needs {key} ({example}); "
                                   f"set it or drop {name}")
+    if "mpc" in ev.controllers and problem.cost.rate_limit is not None:
+        bounded = problem.cost.performance is not None and problem.cost.performance.bounded
+        other = ("output bounds (cost.performance_lower/upper)" if bounded else
+                 "actuator bounds in force (cost.u_lower/u_upper with evaluate.saturate)"
+                 if saturation_bounds(cfg, problem) is not None else None)
+        if other is not None:
+            raise ConfigError(f"cost.rate_limit: mpc holds a rate limit only on moves without {other}, for now; "
+                              "set evaluate.saturate: false, drop the bounds, or drop mpc")
     batch_limit(ev.batch_size, n_x, "evaluate.batch_size")
     check_stage(cfg, problem.model, "evaluate")   # memory; a full-order controller against oracle_max_states
 
@@ -278,7 +288,9 @@ def _compute(ctx: StageContext) -> StageOutput:
                      + (f", saturated {m['saturated_fraction']:.1%}" if bounds is not None else "")
                      + (f", tracking rms {m['tracking_rms_error']:.3g}" if "tracking_rms_error" in m else "")
                      + (f", output bounds violated {m['constraint_violation_fraction']:.2%} of run-steps"
-                        if "constraint_violation_fraction" in m else ""))
+                        if "constraint_violation_fraction" in m else "")
+                     + (f", rate limit exceeded {m['rate_violation_fraction']:.2%} of moves"
+                        if "rate_violation_fraction" in m else ""))
     for name, m in summary["controllers"].items():
         if m.get("predicted_in_band_fraction") is not None:
             lines.append(f"  {name:<12} predicted in band {m['predicted_in_band_fraction']:.1%} "

@@ -39,7 +39,7 @@ GENERIC_COST: dict[str, Any] = {
 # Keys of the general task (docs/config.md "cost"): in force only where the config or the model's
 # default_cost() sets them, so that a task without them resolves (and records) as before.
 TASK_KEYS = ("state_weight", "performance_weight", "performance_target", "control_reference", "rate_weight",
-             "performance_lower", "performance_upper", "performance_bounds_window")
+             "performance_lower", "performance_upper", "performance_bounds_window", "rate_limit")
 COST_KEYS = tuple(GENERIC_COST) + TASK_KEYS
 NOISE_KEYS = tuple(NoiseSection.model_fields)
 
@@ -123,6 +123,18 @@ def _vector(value: Any, n: int, key: str) -> np.ndarray | None:
     if not np.isfinite(arr).all():
         raise ConfigError(f"{key}: must be finite, got {value!r}")
     return arr
+
+
+def _rate_limit(value: Any, n_u: int) -> np.ndarray | None:
+    """The largest ``|u_k - u_{k-1}|`` per input (n_u,), ``inf`` where none; None when no input
+    has one (the config's type already refused values <= 0 and NaN)."""
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 1 and arr.shape != (n_u,):
+        raise ConfigError(f"cost.rate_limit: expected a number or a list of {n_u}, got a list of {arr.size}")
+    arr = np.broadcast_to(arr, (n_u,)).copy()
+    return None if np.all(np.isinf(arr)) else arr
 
 
 def _state_weight(value: Any, model: CheckedModel, on_performance: bool) -> float | np.ndarray:
@@ -209,6 +221,7 @@ def _task_cost(cfg: Config, model: CheckedModel, merged: dict[str, Any]) -> Task
     ref = _vector(merged.get("control_reference"), model.n_u, "cost.control_reference")
     rate = merged.get("rate_weight")
     rate = None if rate is None else resolve_matrix(rate, model.n_u, "cost.rate_weight", definite="psd")
+    rate_limit = _rate_limit(merged.get("rate_limit"), model.n_u)
     target = merged["target"]
     target_vec = model.initial_state() if isinstance(target, str) else _vector(target, model.n_x, "cost.target")
     lower = _vector(merged["u_lower"], model.n_u, "cost.u_lower")
@@ -223,7 +236,7 @@ def _task_cost(cfg: Config, model: CheckedModel, merged: dict[str, Any]) -> Task
         transient_weight=merged["transient_weight"], hold_weight=merged["hold_weight"],
         control_weight=control, covariance_weight=merged["covariance_weight"],
         band=merged["band"], u_lower=lower, u_upper=upper, state_weight=q,
-        control_reference=ref, rate_weight=rate, performance=perf,
+        control_reference=ref, rate_weight=rate, performance=perf, rate_limit=rate_limit,
     )
 
 

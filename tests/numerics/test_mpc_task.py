@@ -141,3 +141,62 @@ def test_mpc_feeds_back_the_applied_move():
     np.testing.assert_array_equal(ctrl.du_last, applied)
     want = -ctrl.da_hat @ gains.L[1].T - applied @ gains.L_u[1].T
     np.testing.assert_allclose(ctrl.control(1), want, rtol=0, atol=1e-10 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("rate", [False, True])
+def test_rate_limited_mpc_is_the_optimum_under_the_limit(rate):
+    """A rate limit that binds, the horizon the rest of the run from k = 3: every run's plan is
+    the minimizer of the stacked task over |u_i - u_{i-1}| <= limit (the move before the horizon
+    the one applied last), by scipy's BVLS on the stacked problem in the moves' changes; the
+    plan keeps the limit."""
+    from soc_cli.numerics.control.mpc import RateLimitMPC
+
+    rom, gains, R_d = _task(6, rate=rate)
+    N, r, n_u = rom.N, rom.r, rom.n_u
+    rng = np.random.default_rng(9)
+    u_nom = rng.uniform(-0.2, 0.2, (N, n_u))
+    dn = np.diff(u_nom, axis=0, prepend=u_nom[:1])
+    limit = np.array([0.15, np.inf])
+    ctrl = RateLimitMPC(rom, gains, gains.R, N, 500, 1e-12, limit, dn)
+    runs, k = 12, 3
+    ctrl.reset(runs)
+    ctrl.da_hat = 2.0 * rng.standard_normal((runs, r))
+    ctrl.du_last = rng.uniform(-0.1, 0.1, (runs, n_u))
+    du = ctrl.control(k)
+    H = N - k
+    G_UU, G_Ur = _stacked_cost(rom, gains, R_d, k, N, gains.Q[N])
+    # U = T v + E p, v_s = du_{k+s} - du_{k+s-1}
+    T = np.kron(np.tril(np.ones((H, H))), np.eye(n_u))
+    E = np.kron(np.ones((H, 1)), np.eye(n_u))
+    Hv = T.T @ G_UU @ T
+    Mc = cholesky(Hv)
+    lim = np.tile(limit, H)
+    lo, hi = -lim - dn[k:].ravel(), lim - dn[k:].ravel()
+    for i in range(runs):
+        p = ctrl.du_last[i]
+        g = T.T @ (G_Ur @ np.concatenate([ctrl.da_hat[i], p]) + G_UU @ E @ p)
+        res = lsq_linear(Mc, -solve_triangular(Mc, g, trans="T"), bounds=(lo, hi), method="bvls", tol=1e-15,
+                         max_iter=5000)
+        assert res.status > 0
+        U = T @ res.x + E @ p
+        scale = np.abs(U).max()
+        np.testing.assert_allclose(ctrl.plan[i], U, rtol=0, atol=1e-7 * scale)
+        np.testing.assert_allclose(du[i], U[:n_u], rtol=0, atol=1e-7 * scale)
+        moves = np.diff(np.concatenate([p, ctrl.plan[i]]).reshape(-1, n_u), axis=0) + dn[k:]
+        assert np.all(np.abs(moves[:, 0]) <= limit[0] * (1 + 1e-12))
+    assert ctrl.last.constrained.mean() > 0.5
+
+
+def test_a_rate_limit_that_never_binds_leaves_the_designs_move():
+    from soc_cli.numerics.control.mpc import RateLimitMPC
+
+    rom, gains, R_d = _task(4, rate=True)
+    N, r, n_u = rom.N, rom.r, rom.n_u
+    ctrl = RateLimitMPC(rom, gains, gains.R, 4, 50, 1e-10, np.full(n_u, 1e6), np.zeros((N, n_u)))
+    ctrl.reset(20)
+    rng = np.random.default_rng(3)
+    for k in range(N):
+        ctrl.da_hat = rng.standard_normal((20, r))
+        ctrl.du_last = rng.standard_normal((20, n_u))
+        want = -ctrl.da_hat @ gains.L[k].T - ctrl.du_last @ gains.L_u[k].T
+        np.testing.assert_allclose(ctrl.control(k), want, rtol=0, atol=1e-9 * np.abs(want).max())

@@ -219,3 +219,37 @@ def test_the_rate_weight_through_the_cli(tmp_path):
                   RunPlan(cfg.evaluate.runs, cfg.evaluate.seed, 500))
     assert np.mean(st.cost - aware) > 0.0
     assert np.mean(st.cost) > 1.02 * np.mean(aware)
+
+
+def test_mpc_holds_a_rate_limit(tmp_path):
+    """cost.rate_limit on a chain without actuator bounds: mpc's moves keep |u_k - u_{k-1}| within
+    it at every run-step (rate_violation_fraction 0, checked again on the applied commands' mean),
+    ROM-LQG's exceed it; the cost paid is small."""
+    cfg = _chain_config(tmp_path, {"rate_limit": 0.05, "control_weight": 0.01},
+                        controllers=("closed_loop", "open_loop", "mpc"))
+    res = invoke("run", "--config", cfg, "--run-dir", tmp_path / "run", "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())["controllers"]
+    assert s["mpc"]["rate_violation_fraction"] == 0.0
+    assert s["closed_loop"]["rate_violation_fraction"] > 0.3
+    assert s["open_loop"]["rate_violation_fraction"] == 0.0        # the nominal's own moves are within it
+    assert s["mpc"]["expected_cost"] < 1.01 * s["closed_loop"]["expected_cost"]
+    with h5py.File(tmp_path / "run" / "evaluation.h5") as f:
+        u = f["mpc/control_mean"][()]
+    assert np.abs(np.diff(u, axis=0)).max() <= 0.05 * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("cost, extra, needle", [
+    ({"rate_limit": 0.0}, {}, "cost.rate_limit"),
+    ({"rate_limit": [0.1, 0.2, 0.3]}, {}, "cost.rate_limit: expected a number or a list of 2, got a list of 3"),
+    ({"rate_limit": 0.1, "u_lower": -1.0}, {},
+     "cost.rate_limit: mpc holds a rate limit only on moves without actuator bounds in force"),
+    ({"rate_limit": 0.1, "performance_upper": 5.0}, {},
+     "cost.rate_limit: mpc holds a rate limit only on moves without output bounds"),
+])
+def test_a_rate_limit_mpc_cannot_hold_is_one_line(tmp_path, cost, extra, needle):
+    cfg = _chain_config(tmp_path, cost, controllers=("closed_loop", "mpc"), **extra)
+    res = invoke("run", "--config", cfg, "--run-dir", tmp_path / "run")
+    assert res.exit_code == 2
+    err = stderr_of(res)
+    assert needle in err and "Traceback" not in err and err.count("\n") == 1, err

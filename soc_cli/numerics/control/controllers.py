@@ -229,6 +229,14 @@ def _mpc(inp: ControllerInputs) -> tuple[Controller, int]:
     # the design's own weights: per-step R and the cross term M where the task weighs performance
     # outputs with a direct term (gains.h5's R, M), the rate weight through the move applied last
     R = gains.R if gains.R is not None else inp.R
+    if cost.rate_limit is not None:
+        # the rate limit as boxes on the moves' changes (mpc.RateLimitMPC): the moves have no bounds
+        # of their own and the outputs none (evaluate's check refuses the other cases)
+        from .mpc import RateLimitMPC
+
+        u_nom = inp.nominal.u
+        return RateLimitMPC(rom, gains, R, opts.horizon, opts.max_iter, opts.tol, cost.rate_limit,
+                            np.diff(u_nom, axis=0, prepend=u_nom[:1])), 0
     if cost.performance is not None and cost.performance.bounded:
         from .mpc import OutputBounds, OutputMPC, prediction_std
 

@@ -45,7 +45,7 @@ from .boxqp import BoxQP, BoxQPResult
 from .lqg import kalman_step
 from .rate import augment, augmented_cost_to_go
 
-__all__ = ["condense", "MPCController", "MPCCounters", "OutputBounds", "OutputMPC", "summarize"]
+__all__ = ["condense", "MPCController", "MPCCounters", "OutputBounds", "OutputMPC", "RateLimitMPC", "summarize"]
 
 
 def condense(
@@ -479,5 +479,69 @@ class OutputMPC(MPCController):
         self.last = res
         du = U[:, :self.n_u].copy()
         on_bound = (du == self.lower[k][:self.n_u]) | (du == self.upper[k][:self.n_u])
+        self.counters.add(res, np.any(on_bound, axis=1))
+        return du
+
+
+class RateLimitMPC(MPCController):
+    """:class:`MPCController` that also holds the task's rate limit ``|u_i - u_{i-1}| <= limit``
+    (``i >= 1``, ``u_i = u_nominal_i + du_i``; the move before the horizon's first is the one
+    applied last), for moves without bounds of their own.
+
+    The QP is posed in the moves' changes ``v_s = du_{k+s} - du_{k+s-1}`` (``du_{k-1}`` the move
+    applied last, ``p``): ``U = T v + E p`` with ``T`` the block lower-triangular matrix of ones
+    (cumulative sums) and ``E = 1 (x) I``, so the limit is a box on ``v``,
+    ``-limit - dn_i <= v_s <= limit - dn_i`` (``dn_i = u_nominal_i - u_nominal_{i-1}``), and the
+    same batched :class:`BoxQP` solves it exactly (``Hess_v = T' Hess T``,
+    ``g_v = T' (F x + Hess E p)``). The QP's state is ``[da_hat_k; du_{k-1}]``.
+
+    Parameters
+    ----------
+    rom, gains, R, horizon, max_iter, tol : as :class:`MPCController` (no bounds on the moves)
+    limit : (n_u,) the largest ``|u_i - u_{i-1}|`` per input (``inf``: none)
+    du_nominal : (N, n_u) the nominal's own moves (row 0 unused)
+    """
+
+    def __init__(self, rom: ROM, gains: Gains, R: np.ndarray, horizon: int, max_iter: int, tol: float,
+                 limit: np.ndarray, du_nominal: np.ndarray) -> None:
+        N, r, n_u = rom.N, rom.r, rom.n_u
+        free = np.full(n_u, np.inf)
+        super().__init__(rom, gains, R, (-free, free), horizon, max_iter, tol)
+        limit = check.array("RateLimitMPC", "limit", limit, (n_u,))
+        du_nominal = check.array("RateLimitMPC", "du_nominal", du_nominal, (N, n_u))
+        if np.any(np.isnan(limit)) or np.any(limit <= 0):
+            raise ValueError("RateLimitMPC: limit must be > 0 (inf: none)")
+        if not self.rate:   # the move applied last enters the limit only (not the cost): zero columns of F
+            self.rate = True
+            self.F = [np.concatenate([F, np.zeros((F.shape[0], n_u))], axis=1) for F in self.F]
+        for k in range(N):
+            n = self.F[k].shape[0]
+            Hk = n // n_u
+            T = np.kron(np.tril(np.ones((Hk, Hk))), np.eye(n_u))
+            E = np.kron(np.ones((Hk, 1)), np.eye(n_u))
+            Hess = self.qp[k].H
+            F = T.T @ self.F[k]
+            F[:, r:] += T.T @ Hess @ E
+            try:
+                self.qp[k] = BoxQP(T.T @ Hess @ T)
+            except NumericalError as err:
+                raise NumericalError(f"RateLimitMPC: breakdown at k={k}: the Hessian in the moves' changes: {err}") \
+                    from None
+            self.F[k] = np.ascontiguousarray(F)
+            steps = np.arange(k, k + Hk)
+            lim = np.where(steps[:, None] >= 1, limit[None, :], np.inf)
+            self.lower[k] = (-lim - du_nominal[steps]).ravel()
+            self.upper[k] = (lim - du_nominal[steps]).ravel()
+
+    def control(self, k: int) -> np.ndarray:
+        """First moves ``du_k = du_{k-1} + v_0`` of every run's QP, within the rate limit."""
+        x = self.state()
+        g = rows_times(x, self.F[k])
+        res = self.qp[k].solve(g, self.lower[k], self.upper[k], None, max_iter=self.max_iter, tol=self.tol)
+        v = res.x.reshape(res.x.shape[0], -1, self.n_u)
+        self.plan = (np.cumsum(v, axis=1) + self.du_last[:, None, :]).reshape(res.x.shape[0], -1)
+        self.last = res
+        du = self.plan[:, :self.n_u].copy()
+        on_bound = (res.x[:, :self.n_u] == self.lower[k][:self.n_u]) | (res.x[:, :self.n_u] == self.upper[k][:self.n_u])
         self.counters.add(res, np.any(on_bound, axis=1))
         return du

@@ -42,6 +42,9 @@ __all__ = ["RunNoise", "RunPlan", "MonteCarloStats", "MonteCarloCase", "simulate
 # (at t_k, k >= 1) and the control term (of u_k), before and within the hold window; u_k counts
 # as in the hold when t_k is. Their sum is the run's cost up to rounding.
 COST_PARTS = ("state_transient", "state_hold", "control_transient", "control_hold")
+# A move counts as above the task's rate limit when it exceeds it by more than this share of it
+# (mpc holds the limit up to its dual's regularization, a relative 1e-9).
+RATE_SLACK = 1e-6
 
 BLOCK = 50  # runs per statistics block (batch sizes are rounded to a multiple of it)
 assert BLOCK % TILE == 0, "batches must keep every run's position within the LQG's BLAS tiles"
@@ -124,6 +127,9 @@ class MonteCarloStats:
     tracking_rms_error : float or None
         Root mean square over runs, steps ``k < N`` and outputs of ``z_k - r_k`` (None unless the
         task is stated on the performance outputs).
+    rate_violation_fraction : float or None
+        Share of the run-steps ``k >= 1`` with an applied move ``|u_k - u_{k-1}|`` above the
+        task's rate limit by more than :data:`RATE_SLACK` of it (None without a rate limit).
     """
 
     cost: np.ndarray
@@ -141,6 +147,7 @@ class MonteCarloStats:
     in_band_count: np.ndarray | None = None
     constraint_violation_fraction: float | None = None
     tracking_rms_error: float | None = None
+    rate_violation_fraction: float | None = None
 
     @property
     def cost_parts_mean(self) -> dict[str, float] | None:
@@ -249,6 +256,7 @@ class _Chunk:
     violations: int = 0          # run-steps with an output bound violated
     bounded: int = 0             # run-steps where the output bounds hold
     tracking: float = 0.0        # sum of (z_k - r_k)^2 over run-steps and outputs
+    rate_violations: int = 0     # run-steps k >= 1 with a move above the rate limit
 
 
 class _Watch:
@@ -350,6 +358,9 @@ def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan:
     u_mean, u_std = _mean_std(controls.total, controls.squares, runs)
     bounded = sum(c.bounded for c in chunks)
     violation = None if not bounded else sum(c.violations for c in chunks) / bounded
+    rate_violation = None
+    if cost.rate_limit is not None and N > 1:
+        rate_violation = sum(c.rate_violations for c in chunks) / (runs * (N - 1))
     tracking = None
     if cost.on_performance:
         tracking = float(np.sqrt(sum(c.tracking for c in chunks) / (runs * N * cost.performance.n_z)))
@@ -357,7 +368,8 @@ def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan:
                            u_std, sum(c.saturated for c in chunks), sum(c.steps for c in chunks), extras,
                            cost_parts=np.concatenate([c.parts for c in chunks]),
                            in_band_count=None if cost.band is None else sum(c.band_count for c in chunks),
-                           constraint_violation_fraction=violation, tracking_rms_error=tracking)
+                           constraint_violation_fraction=violation, tracking_rms_error=tracking,
+                           rate_violation_fraction=rate_violation)
 
 
 def merge_reports(reports: list[dict]) -> dict:
@@ -411,7 +423,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
     perf = cost.performance is not None
     z_band = band_all is not None and cost.on_performance
     rate = cost.rate_weight is not None
-    violations = bounded = 0
+    limited = cost.rate_limit is not None
+    violations = bounded = rate_violations = 0
     tracking = 0.0
 
     uniform = cost.state_weight is None     # every state weighed alike: the fused sweep (kernels.py)
@@ -474,6 +487,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                     change = cost.rate_term(u, u_prev)
                     J += change
                 parts[:, 3 if cost.hold[k] else 2] += change
+            if limited and k > 0:
+                rate_violations += int(cost.rate_violated(u, u_prev, RATE_SLACK * cost.rate_limit).sum())
             u_prev = u
             w = noise.w[k] if case.disturbance else None       # the model's own disturbance channels
             pushed = u if case.disturbance else u + noise.w[k]
@@ -516,7 +531,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         if progress is not None:
             progress(stop)
     return _Chunk(cost_all, band_all, first, saturated, steps, {}, parts=parts_all, band_count=band_count,
-                  violations=violations, bounded=bounded, tracking=tracking)
+                  violations=violations, bounded=bounded, tracking=tracking, rate_violations=rate_violations)
 
 
 def _in_band(x: np.ndarray, target: np.ndarray, band: float) -> np.ndarray:
