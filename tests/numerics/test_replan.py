@@ -183,3 +183,83 @@ def test_a_controller_declares_what_it_needs_from_the_rom(setup):
                          NoiseModel(W=s["W"], V=s["V"], initial_var=np.zeros(s["m"].n_x)), s["cost"], None)
     with pytest.raises(ValueError, match=r"needs \['sensor_model'\]"):
         ControllerSpec(lambda inp: None, "x", "x", needs={"sensor_model": "why"})
+
+
+def _general_cost(m, rate=True):
+    """The task with a per-state weight, a control matrix and reference and a rate weight."""
+    q = np.linspace(0.2, 2.0, m.n_x)
+    R = np.array([[0.08, 0.02], [0.02, 0.05]])
+    return TaskCost.build(target=np.full(m.n_x, 2.0), N=N, dt=m.dt, hold_start=0.0, transient_weight=1.0,
+                          hold_weight=1.0, control_weight=R, covariance_weight=0.0, band=None,
+                          u_lower=None, u_upper=None, state_weight=q, control_reference=np.array([0.1, -0.2]),
+                          rate_weight=np.array([[0.3, 0.0], [0.0, 0.6]]) if rate else None)
+
+
+@pytest.mark.parametrize("rate", [True, False])
+def test_a_replan_solves_the_general_task_from_the_estimate(setup, rate):
+    """The general task (per-state weight q, control matrix R and reference u_ref, rate weight
+    R_d with the command applied before the replan): one Gauss-Newton step with block = 1 on the
+    linear chain reaches the exact optimum, a least-squares problem stacked here directly."""
+    s = setup
+    m = s["m"]
+    cost = _general_cost(m, rate)
+    rom = ROM(A=s["A"], B=s["B"], C=s["C"], C_z=s["C_z"], pod_basis=s["U"])
+    gains = Gains(L=s["L"], K=s["K"], S=s["S"], P=s["P"])
+    noise = NoiseModel(W=s["W"], V=s["V"], initial_var=np.zeros(m.n_x))
+    ctl = ReplanController(m, Nominal(u=s["u"], y=s["y"], x=s["x"]), rom, gains, noise, cost, None,
+                           ReplanOptions(block=1, iterations=1))
+    ctl.reset(1)
+    t = 12
+    ctl.da_hat[0] = np.linspace(-0.5, 0.4, m.n_x)
+    u_prev = np.array([0.7, -0.1])                      # the command applied at t - 1
+    ctl.u_applied[0] = u_prev
+    ctl._replan(t, np.array([0]))
+    x_hat = s["x"][t] + np.linspace(-0.5, 0.4, m.n_x)
+    steps, n_u = N - t, m.n_u
+
+    def root(M):
+        w, V = np.linalg.eigh(M)
+        return (V * np.sqrt(w)) @ V.T
+
+    rows, rhs = [], []
+    for i in range(1, steps + 1):
+        Gi = np.zeros((m.n_x, steps * n_u))
+        for j in range(i):
+            Gi[:, j * n_u:(j + 1) * n_u] = np.linalg.matrix_power(m.A, i - 1 - j) @ m.B
+        wi = np.sqrt(cost.weights[t + i] / m.n_x * cost.state_weight)[:, None]
+        rows.append(wi * Gi)
+        rhs.append(wi[:, 0] * (cost.target - np.linalg.matrix_power(m.A, i) @ x_hat))
+    Rh = root(cost.control_matrix)
+    rows.append(np.kron(np.eye(steps), Rh))
+    rhs.append(np.tile(Rh @ cost.control_reference, steps))
+    if rate:
+        Dh = root(cost.rate_weight)
+        D = np.kron(np.eye(steps), np.eye(n_u)) - np.kron(np.eye(steps, k=-1), np.eye(n_u))
+        rows.append(np.kron(np.eye(steps), Dh) @ D)
+        rhs.append(np.concatenate([Dh @ u_prev, np.zeros((steps - 1) * n_u)]))
+    best = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0].reshape(steps, n_u)
+    planned = s["u"][t:] + ctl.u_off[0, t:]
+    np.testing.assert_allclose(planned, best, rtol=1e-7, atol=1e-9)
+    # the cost trigger's scale is the new plan's remaining task cost (its rate term included)
+    X, J = ctl._rollout(x_hat[None], planned[None], t, u_prev[None])
+    assert ctl.rest[0, t] == pytest.approx(J[0], rel=1e-12)
+
+
+def test_replan_feeds_back_the_move_applied_last_with_rate_gains(setup):
+    """Gains with L_u (the design's rate weight): the feedback adds -L_u,k du_{k-1}, the last
+    move's deviation from the run's own plan."""
+    s = setup
+    m = s["m"]
+    rom = ROM(A=s["A"], B=s["B"], C=s["C"], C_z=s["C_z"], pod_basis=s["U"])
+    L_u = np.random.default_rng(2).standard_normal((N, m.n_u, m.n_u))
+    L_u[0] = 0.0
+    gains = Gains(L=s["L"], K=s["K"], S=s["S"], P=s["P"], L_u=L_u, S_u=np.zeros((N + 1, m.n_x + m.n_u, m.n_u)),
+                  R_d=np.eye(m.n_u))
+    noise = NoiseModel(W=s["W"], V=s["V"], initial_var=np.zeros(m.n_x))
+    ctl = ReplanController(m, Nominal(u=s["u"], y=s["y"], x=s["x"]), rom, gains, noise, _general_cost(m), None,
+                           ReplanOptions(threshold=1e300))
+    ctl.reset(3)
+    du = np.array([[0.1, -0.2], [0.0, 0.3], [1.0, 1.0]])
+    ctl.update(0, du, np.zeros((3, m.n_y)))
+    want = -ctl.da_hat @ s["L"][1].T - du @ L_u[1].T
+    np.testing.assert_allclose(ctl.control(1), want, rtol=0, atol=1e-12)

@@ -253,3 +253,27 @@ def test_a_rate_limit_mpc_cannot_hold_is_one_line(tmp_path, cost, extra, needle)
     assert res.exit_code == 2
     err = stderr_of(res)
     assert needle in err and "Traceback" not in err and err.count("\n") == 1, err
+
+
+def test_replan_on_a_region_with_a_rate_weight_through_the_cli(tmp_path):
+    """replan takes the general task: on a region with a rate weight (POD outputs), a trigger that
+    never fires is ROM-LQG run by run (the rate gains' feedback included); one that fires replans
+    (on the task's own cost: tests/numerics/test_replan.py has the exact optimum) and stays within
+    0.5 % of ROM-LQG (replanning does not help a nominal that is already the optimum)."""
+    pod = {"p": 10, "q": 10, "performance_outputs": {"kind": "pod", "modes": 8}}
+    cost = {"state_weight": "front", "target": 1.5, "rate_weight": 0.5, "control_weight": [[0.02, 0.0], [0.0, 0.01]]}
+    never = _chain_config(tmp_path, cost, controllers=("closed_loop", "replan"), identify=pod)
+    data = yaml.safe_load(never.read_text())
+    data["evaluate"]["replan"] = {"threshold": 1e300}
+    write_yaml(never, data)
+    res = invoke("run", "--config", never, "--run-dir", tmp_path / "never", "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    with h5py.File(tmp_path / "never" / "evaluation.h5") as f:
+        np.testing.assert_allclose(f["replan/cost"][()], f["closed_loop/cost"][()], rtol=1e-12)
+    data["evaluate"]["replan"] = {"threshold": 1e-3, "min_gap": 5, "block": 2, "iterations": 3}
+    write_yaml(never, data)
+    res = invoke("evaluate", "--config", never, "--run-dir", tmp_path / "never", "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    s = json.loads((tmp_path / "never" / "summary.json").read_text())["controllers"]
+    assert s["replan"]["replans_mean"] > 0
+    assert s["replan"]["expected_cost"] == pytest.approx(s["closed_loop"]["expected_cost"], rel=5e-3)

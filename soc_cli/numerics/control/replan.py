@@ -23,6 +23,14 @@ over the rest of the horizon, and the run's LQG then tracks the new plan:
   steps lowered its cost stops iterating: its next step would be the same one, failing again.
 * **afterwards** the run's filter restarts at ``da_hat = 0`` about its new plan and the ROM's
   gains are reused (the ROM is not identified again around the new plan).
+* **the task** (:class:`~soc_cli.numerics.cost.TaskCost`): the re-solve, its line search and the
+  cost trigger's scale charge the task's own terms: a per-state weight or region ``q`` (through
+  ``G_q = U' diag(q) U`` in the Gauss-Newton matrix, ``U' (q * (x - target))`` in the gradient),
+  the control matrix and reference, and the rate weight (the first move's change from the
+  command applied last). With the design's gains on the move applied last (the rate weight,
+  ``Gains.L_u``) the run's feedback is ``-L_k da_hat_k - L_u,k du_{k-1}``, ``du_{k-1}`` the last
+  move's deviation from the run's own plan. A task on the model's performance outputs cannot
+  reach here: replanning needs POD outputs, which identify does not combine with them yet.
 
 All runs that fire at the same step are replanned in one batch of rollouts; every per-run
 product goes through :func:`~soc_cli.numerics.batching.rows_times`, so a run's bits do not depend on
@@ -43,7 +51,7 @@ from ..cost import bound_arrays
 from ..linear import ROM, Gains, Nominal, NoiseModel
 from ..batching import rows_times, rows_times_at
 from .lqg import kalman_step
-from .weights import task_state_weight
+from .weights import pod_state_weight, task_state_weight
 
 __all__ = ["ReplanController", "ReplanOptions", "summarize"]
 
@@ -116,7 +124,15 @@ class ReplanController:
         self.x_nom, self.u_nom, self.y_nom = x_nom, u_nom, y_nom
         self.A, self.B, self.C, self.C_z, self.U = A, B, C, rom.C_z, rom.pod_basis
         self.L, self.K, self.S = gains.L, gains.K, gains.S
+        self.L_u = gains.L_u
         self.cost = cost
+        if cost.performance is not None and cost.performance.weighted:
+            raise ValueError(f"{name}: does not weigh the model's performance outputs (it needs POD outputs)")
+        # the general task (a per-state weight, a control matrix or reference, a rate weight): its
+        # own terms everywhere below; None: the uniform task, on the paper's expressions
+        general = (cost.state_weight is not None or cost.control_matrix is not None
+                   or cost.control_reference is not None or cost.rate_weight is not None)
+        self.task = _Task.of(cost, rom.pod_basis, u_nom.shape[1]) if general else None
         self.lower, self.upper = bound_arrays(bounds, u_nom.shape[1])
         self.trigger, self.threshold = options.trigger, float(options.threshold)
         self.max_replans, self.min_gap = int(options.max_replans), int(options.min_gap)
@@ -131,10 +147,14 @@ class ReplanController:
             S_y[k + 1] = C[k + 1] @ P_minus @ C[k + 1].T + V
         self.S_y_inv = np.linalg.inv(S_y[1:])
         # Remaining task cost of the shared nominal from step t on (the cost trigger's scale).
-        state = cost.weights[1:] * np.mean((x_nom[1:] - cost.target) ** 2, axis=1)
-        control = cost.control_weight * np.sum(u_nom ** 2, axis=1)
+        if self.task is None:
+            state = cost.weights[1:] * np.mean((x_nom[1:] - cost.target) ** 2, axis=1)
+            control = cost.control_weight * np.sum(u_nom ** 2, axis=1)
+            per_step = state + control
+        else:
+            per_step = self.task.stage_costs(x_nom[None], u_nom[None], 0, None)[0]
         rest = np.zeros(N + 1)
-        rest[:N] = _remaining(state + control)
+        rest[:N] = _remaining(per_step)
         self.rest_nominal = rest
         # t -> the inverse Gauss-Newton matrix (P, P) of a replan at t (the sensitivities G, ten
         # times its size, are rebuilt per replan instead: see _sensitivities)
@@ -156,13 +176,22 @@ class ReplanController:
         self.count = np.zeros(runs, dtype=np.int64)
         self.last = np.full(runs, -self.min_gap, dtype=np.int64)
         self.nis = np.zeros((runs, self.min_gap))
+        self.du_own_last = np.zeros((runs, n_u))    # the last move's deviation from the run's plan
+        self.u_applied = np.zeros((runs, n_u))      # the command applied last (the rate term's)
 
     def control(self, k: int) -> np.ndarray:
-        return self.u_off[:, k] - rows_times(self.da_hat, self.L[k])
+        du = self.u_off[:, k] - rows_times(self.da_hat, self.L[k])
+        if self.L_u is not None:
+            du = du - rows_times(self.du_own_last, self.L_u[k])
+        return du
 
     def update(self, k: int, du: np.ndarray, dy_next: np.ndarray) -> None:
         t = k + 1
         du_own = du - self.u_off[:, k]
+        if self.L_u is not None:
+            self.du_own_last = du_own
+        if self.task is not None:
+            self.u_applied = self.u_nom[k] + du
         dy_own = dy_next - self.y_off[:, t]
         self.da_hat, innov = kalman_step(self.da_hat, du_own, dy_own, self.A[k], self.B[k], self.C[t], self.K[t],
                                          return_innovation=True)
@@ -239,16 +268,28 @@ class ReplanController:
         H = np.zeros((P, P))
         for i in range(steps):
             cols = self._block_columns(i)
-            H += w[t + i + 1] * G[i].T @ G[i]
-            H[cols, cols] += self.cost.control_weight * np.eye(n_u)
+            if self.task is None:
+                H += w[t + i + 1] * G[i].T @ G[i]
+                H[cols, cols] += self.cost.control_weight * np.eye(n_u)
+            else:
+                H += w[t + i + 1] * G[i].T @ (G[i] if self.task.G_q is None else self.task.G_q @ G[i])
+                H[cols, cols] += self.task.R
+                if self.task.R_d is not None:       # d (u_i - u_{i-1}) / d params, u_{t-1} applied
+                    D = np.zeros((n_u, P))
+                    D[:, cols] += np.eye(n_u)
+                    if i > 0:
+                        D[:, self._block_columns(i - 1)] -= np.eye(n_u)
+                    H += D.T @ self.task.R_d @ D
         H += 1e-9 * np.trace(H) / P * np.eye(P)
         factor = cho_factor(H, lower=True)
         H_inv = cho_solve(factor, np.eye(P))
         self._hessians[t] = H_inv
         return H_inv
 
-    def _rollout(self, x0: np.ndarray, u: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
-        """States ``(R, N-t+1, n_x)`` from ``x0`` under ``u (R, N-t, n_u)`` and their true cost."""
+    def _rollout(self, x0: np.ndarray, u: np.ndarray, t: int,
+                 u_prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """States ``(R, N-t+1, n_x)`` from ``x0`` under ``u (R, N-t, n_u)`` and their true cost
+        (``u_prev (R, n_u)``: the command applied before ``u[:, 0]``, for the rate term)."""
         cost = self.cost
         R, steps = u.shape[:2]
         X = np.empty((R, steps + 1, x0.shape[1]))
@@ -259,6 +300,8 @@ class ReplanController:
             x = self.model.step(x, u[:, i], t + i)
             X[:, i + 1] = x
             J += cost.control_term(u[:, i]) + cost.state_term(t + i + 1, x)
+            if cost.rate_weight is not None and t + i >= 1:
+                J += cost.rate_term(u[:, i], u[:, i - 1] if i else u_prev)
         self.model_steps += R * steps
         return X, J
 
@@ -294,16 +337,23 @@ class ReplanController:
         w = task_state_weight(self.cost.weights, self.x_nom.shape[1])
         blocks = np.arange(steps) // self.block
         plan = np.clip(self.u_nom[t:] + self.u_off[rows, t:], self.lower, self.upper)
-        X, J = self._rollout(x_hat, plan, t)
+        task, u_prev = self.task, self.u_applied[rows]
+        X, J = self._rollout(x_hat, plan, t, u_prev)
         going = np.arange(rows.size)                # positions (in rows) of the runs still iterating
         for _ in range(self.iterations):
             # The true cost's gradient through the ROM's Jacobian: sum_i w_i G_i' U'(x_i - target) + c E' u.
             grad = np.zeros((going.size, H_inv.shape[0]))
             for i in range(steps):
-                e = _row_by_row_times(X[going, i + 1] - target, U.T)     # U'(x_i - target)
+                d = X[going, i + 1] - target
+                if task is not None and task.q is not None:
+                    d = d * task.q
+                e = _row_by_row_times(d, U.T)                              # U'(q (x_i - target))
                 grad += w[t + i + 1] * _row_by_row_times(e, G[i].T)
                 b = blocks[i]
-                grad[:, b * n_u:(b + 1) * n_u] += c * plan[going, i]
+                if task is None:
+                    grad[:, b * n_u:(b + 1) * n_u] += c * plan[going, i]
+                else:
+                    task.add_control_gradient(grad, plan[going], u_prev[going], i, t, blocks)
             delta = -_row_by_row_times(grad, H_inv)                       # one inverse for all runs
             step = delta.reshape(going.size, -1, n_u)[:, blocks]           # (runs going, steps, n_u)
             improved = np.zeros(going.size, dtype=bool)
@@ -313,7 +363,7 @@ class ReplanController:
                     break
                 runs = going[todo]
                 trial = np.clip(plan[runs] + alpha * step[todo], self.lower, self.upper)
-                X_t, J_t = self._rollout(x_hat[runs], trial, t)
+                X_t, J_t = self._rollout(x_hat[runs], trial, t, u_prev[runs])
                 better = J_t < J[runs]
                 keep = runs[better]
                 plan[keep], X[keep], J[keep] = trial[better], X_t[better], J_t[better]
@@ -328,9 +378,64 @@ class ReplanController:
         for i in range(steps + 1):
             self.z_off[rows, t + i] = _row_by_row_times(X[:, i] - self.x_nom[t + i], U.T)
         # The cost trigger's scale follows the new plan: its remaining cost from each step on.
-        state = self.cost.weights[t + 1:][None] * np.mean((X[:, 1:] - target) ** 2, axis=2)
-        control = c * np.sum(plan ** 2, axis=2)
-        self.rest[rows, t:N] = _remaining(state + control)   # rest[:, N] stays 0 (no cost after the end)
+        if task is None:
+            state = self.cost.weights[t + 1:][None] * np.mean((X[:, 1:] - target) ** 2, axis=2)
+            control = c * np.sum(plan ** 2, axis=2)
+            per_step = state + control
+        else:
+            per_step = task.stage_costs(X, plan, t, u_prev)
+        self.rest[rows, t:N] = _remaining(per_step)   # rest[:, N] stays 0 (no cost after the end)
+
+
+@dataclass(frozen=True)
+class _Task:
+    """The general task's terms a replan needs (:class:`~soc_cli.numerics.cost.TaskCost`).
+
+    ``q`` the per-state weight (None: uniform) and ``G_q = U' diag(q) U`` in POD coordinates;
+    ``R`` the control matrix, ``u_ref`` its reference (zeros: none), ``R_d`` the rate weight."""
+
+    cost: object
+    q: np.ndarray | None
+    G_q: np.ndarray | None
+    R: np.ndarray
+    u_ref: np.ndarray
+    R_d: np.ndarray | None
+
+    @classmethod
+    def of(cls, cost, U: np.ndarray, n_u: int) -> "_Task":
+        ref = np.zeros(n_u) if cost.control_reference is None else np.asarray(cost.control_reference, float)
+        return cls(cost, cost.state_weight, pod_state_weight(U, cost.state_weight),
+                   cost.control_matrix_or_scalar(n_u), ref, cost.rate_weight)
+
+    def stage_costs(self, X: np.ndarray, u: np.ndarray, t: int, u_prev: np.ndarray | None) -> np.ndarray:
+        """``(R, steps)``: the task's cost of each step ``t + i`` of the trajectories ``X (R,
+        steps+1, n_x)`` under ``u (R, steps, n_u)``: the control term of ``u_i``, the rate term of
+        ``u_i - u_{i-1}`` (``u_prev`` before the first; none at step 0) and the state term of
+        ``x_{i+1}``."""
+        cost = self.cost
+        steps = u.shape[1]
+        out = np.empty(u.shape[:2])
+        for i in range(steps):
+            out[:, i] = cost.control_term(u[:, i]) + cost.state_term(t + i + 1, X[:, i + 1])
+            if self.R_d is not None and t + i >= 1:
+                out[:, i] += cost.rate_term(u[:, i], u[:, i - 1] if i else u_prev)
+        return out
+
+    def add_control_gradient(self, grad: np.ndarray, plan: np.ndarray, u_prev: np.ndarray, i: int, t: int,
+                             blocks: np.ndarray) -> None:
+        """Add step ``i``'s control and rate terms' half-gradient to ``grad (R, P)`` (row by
+        row): ``R (u_i - u_ref)`` on ``u_i``'s block, ``R_d d_i`` on it and ``-R_d d_i`` on
+        ``u_{i-1}``'s, ``d_i = u_i - u_{i-1}``."""
+        n_u = plan.shape[2]
+        b = blocks[i]
+        grad[:, b * n_u:(b + 1) * n_u] += _row_by_row_times(plan[:, i] - self.u_ref, self.R)
+        if self.R_d is None or t + i < 1:
+            return
+        d = _row_by_row_times(plan[:, i] - (plan[:, i - 1] if i else u_prev), self.R_d)
+        grad[:, b * n_u:(b + 1) * n_u] += d
+        if i:
+            a = blocks[i - 1]
+            grad[:, a * n_u:(a + 1) * n_u] -= d
 
 
 def _remaining(per_step: np.ndarray) -> np.ndarray:
