@@ -34,7 +34,7 @@ from pydantic import (
 )
 
 from .errors import ConfigError, elide
-from .facts import DEFAULT_MODEL, DEFAULT_MODEL_SOURCE, MODEL_KEYS, STAGE, model_source
+from .facts import DEFAULT_MODEL, DEFAULT_MODEL_SOURCE, MODEL_KEYS, SECTION_FILES, STAGE, model_source
 from .yamlio import dump_yaml, load_yaml_text
 
 __all__ = [
@@ -52,6 +52,7 @@ NonNegInt = Annotated[int, Field(ge=0, strict=True)]
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+RateLimit = Annotated[float, Field(gt=0)]      # > 0, .inf allowed (no limit), never NaN
 
 
 def _int_or(words: tuple[Any, ...], message: str) -> BeforeValidator:
@@ -168,6 +169,9 @@ class CostSection(_Section):
     performance_target: Finite | list[Finite] | list[list[Finite]] | str | None = None
     control_reference: Finite | list[Finite] | None = None     # u_ref: the control term charges u - u_ref
     rate_weight: MatrixSpec | None = None                      # R_d on u_k - u_{k-1}
+    # The largest |u_k - u_{k-1}| (k >= 1), a number or one per input (.inf: none), held softly by
+    # mpc with an exact penalty, counted by rate_violation_fraction.
+    rate_limit: RateLimit | list[RateLimit] | None = None
     # Bounds on the performance outputs (held softly by mpc with an exact penalty), over the
     # whole horizon or the hold window only.
     performance_lower: Finite | list[Finite] | None = None
@@ -186,6 +190,7 @@ class CostSection(_Section):
     NULL_MEANS_NONE: ClassVar[tuple[str, ...]] = (
         "u_lower", "u_upper", "band", "band_probability", "state_weight", "performance_weight", "performance_target",
         "control_reference", "rate_weight", "performance_lower", "performance_upper", "performance_bounds_window",
+        "rate_limit",
     )
 
 
@@ -451,6 +456,33 @@ class Config(_Section):
         """The ``section.key -> value`` overrides applied by :meth:`with_overrides`."""
         return dict(self._overrides)
 
+    def data_file(self, name: str) -> Path:
+        """Where a file a key names is: ``name`` itself if absolute, else beside the config."""
+        return Path(name) if self._base_dir is None or Path(name).is_absolute() else self._base_dir / name
+
+    def section_files(self, section: str) -> dict[str, str]:
+        """The files the section's keys name (:data:`soc_cli.facts.SECTION_FILES`): the name as
+        given -> sha256 of its bytes; {} when no such key names a file.
+
+        Raises
+        ------
+        ConfigError
+            A named file is missing or unreadable (one line naming the key and the file).
+        """
+        out: dict[str, str] = {}
+        for key in SECTION_FILES.get(section, ()):
+            name = getattr(getattr(self, section), key, None)
+            if not isinstance(name, str):
+                continue
+            path = self.data_file(name)
+            if not path.is_file():
+                raise ConfigError(f"{section}.{key}: file {name!r} not found (looked in {path.parent})")
+            try:
+                out[name] = hashlib.sha256(path.read_bytes()).hexdigest()
+            except OSError as err:
+                raise ConfigError(f"{section}.{key}: cannot read file {name!r} ({err.strerror})") from None
+        return out
+
     def resolved(self) -> dict[str, Any]:
         """Plain data of the config, defaults filled in.
 
@@ -528,7 +560,12 @@ def section_hash(cfg: Config, stage: str) -> str:
     sections = list(STAGE[stage].sections)
     if stage == "identify" and cfg.identify.experiment_noise:
         sections.append("noise")      # the experiments draw the config's own noise
-    blob = json.dumps({s: data[s] for s in sections}, sort_keys=True)
+    hashed = {s: data[s] for s in sections}
+    files = {s: cfg.section_files(s) for s in sections if s in SECTION_FILES}
+    files = {s: f for s, f in files.items() if f}
+    if files:   # the contents of the files the sections name (none: the hash is the settings' alone)
+        hashed["section_files"] = files
+    blob = json.dumps(hashed, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
