@@ -146,3 +146,24 @@ def test_a_stationary_point_on_the_bounds_stops_without_the_exact_gradient():
     assert "projected gradient" in out.message or "vanished" in out.message
     np.testing.assert_array_equal(out.z, z0)
     assert out.iterations == 0
+
+
+def test_normal_equations_overlapped_with_the_model_are_the_inline_bits(monkeypatch):
+    """Step k's products on a second thread while the model takes step k + 1 (belief._Overlap)
+    add in step order: J'J and J'r are bit for bit the inline ones (the truth: the same code
+    with the thread off), and they still equal the explicit least-squares problem's."""
+    from soc_cli.numerics.planning import belief as belief_module
+
+    chain, belief = linear_problem()
+    basis = KnotBasis(N, SPACING)
+    z = np.random.default_rng(3).uniform(-1, 1, (basis.knots.size, 2))
+    obj = NominalObjective(belief, basis, 1e-3)
+    r = obj.residual(z)
+    monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 10**18)
+    inline = obj.normal_equations(z, r)
+    monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 0)
+    monkeypatch.setattr(belief_module.os, "sched_getaffinity", lambda pid: {0, 1})
+    overlapped = obj.normal_equations(z, r)
+    assert np.array_equal(inline[0], overlapped[0]) and np.array_equal(inline[1], overlapped[1])
+    G, _ = explicit_least_squares(chain, belief, basis)
+    np.testing.assert_allclose(overlapped[0], G.T @ G, rtol=1e-6, atol=1e-9)

@@ -7,6 +7,8 @@ norm is the cost) of many candidate control sequences at once, chunked to a batc
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -138,6 +140,47 @@ def _differences_kernel(X, scale, root_q, weighted, out):  # pragma: no cover - 
                 out[p, i] = (X[p + 1, i] - X[0, i]) * s
 
 
+class _Overlap:
+    """One job at a time on a second thread, each started after the previous one ended (so jobs
+    that add into the same arrays add in the order they were given): the caller's next model
+    step runs meanwhile. Inline (no thread) for small jobs (``size`` below :data:`OVERLAP_SIZE`)
+    or on a single CPU."""
+
+    def __init__(self, size: int) -> None:
+        self._pool = None
+        if size >= OVERLAP_SIZE and len(os.sched_getaffinity(0)) > 1:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="soc-normal-equations")
+        self._pending = None
+
+    def run(self, fn: Callable[..., None], *args: Any) -> None:
+        if self._pool is None:
+            fn(*args)
+            return
+        self.wait()
+        self._pending = self._pool.submit(fn, *args)
+
+    def wait(self) -> None:
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
+
+    def __enter__(self) -> "_Overlap":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        try:
+            if exc[0] is None:
+                self.wait()
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+
+
+# Rows x states of the normal equations' differences from which their products overlap the
+# model's steps (heat2d_100: 117 x 10^4; the paper's heat1d: 117 x 100 runs inline).
+OVERLAP_SIZE = 10**5
+
+
 def belief_input_cost(cost: TaskCost, model, U: np.ndarray) -> enkf.StageCost | None:
     """The task's terms on the pairs ``(mu_k, u_k)`` of candidates ``U (C, N, n_u)``: the
     performance outputs ``s_k (z_k - r_k)' W_z (z_k - r_k)``, ``z_k = performance(mu_k, u_k)``,
@@ -231,24 +274,33 @@ class BeliefProblem:
         Jtr = np.zeros(P)
         steps = 0
         active = 1
-        for k in range(N):
-            joining = int(np.searchsorted(start, k, side="right"))
-            if joining > active:
-                X = np.concatenate([X, np.broadcast_to(X[0], (joining - active, n_x))])
-                active = joining
-            if perf is not None and active > 1:
-                # z_k = performance(x_k, u_k) before the step: its rows differ through x and u
-                Z = self.model.performance(X, U[:active, k])
-                Dz = ((Z[1:] - Z[0]) @ G) * (root_s[k] / step[:active - 1, None])
-                JtJ[:active - 1, :active - 1] += Dz @ Dz.T
-                Jtr[:active - 1] += Dz @ r_perf[k]
-            X = in_row_blocks(self.model.step, X, U[:active, k], k, self.max_rollouts)
-            steps += active
-            a = active - 1                   # perturbed rows that differ from the reference
-            if a:
-                Da = D[:a]
-                scaled_differences(X, root_w[k] / step[:a], root_q, Da)
-                JtJ[:a, :a] += Da @ Da.T
-                Jtr[:a] += Da @ r_state[k]
+
+        def accumulate(X: np.ndarray, scale: np.ndarray, r: np.ndarray, a: int) -> None:
+            Da = D[:a]
+            scaled_differences(X, scale, root_q, Da)
+            JtJ[:a, :a] += Da @ Da.T
+            Jtr[:a] += Da @ r
+
+        # Step k's products (a SYRK of P^2 n_x flops at the last steps, a third of the model's
+        # own time at heat2d's 10^4 states) run on a second thread while the model takes step
+        # k + 1: one job at a time, in step order, so the sums are the same bits.
+        with _Overlap(P * n_x) as overlap:
+            for k in range(N):
+                joining = int(np.searchsorted(start, k, side="right"))
+                if joining > active:
+                    X = np.concatenate([X, np.broadcast_to(X[0], (joining - active, n_x))])
+                    active = joining
+                if perf is not None and active > 1:
+                    overlap.wait()           # JtJ's additions in step order
+                    # z_k = performance(x_k, u_k) before the step: its rows differ through x and u
+                    Z = self.model.performance(X, U[:active, k])
+                    Dz = ((Z[1:] - Z[0]) @ G) * (root_s[k] / step[:active - 1, None])
+                    JtJ[:active - 1, :active - 1] += Dz @ Dz.T
+                    Jtr[:active - 1] += Dz @ r_perf[k]
+                X = in_row_blocks(self.model.step, X, U[:active, k], k, self.max_rollouts)
+                steps += active
+                a = active - 1                   # perturbed rows that differ from the reference
+                if a:
+                    overlap.run(accumulate, X, root_w[k] / step[:a], r_state[k], a)
         return JtJ, Jtr, steps
 
