@@ -167,3 +167,27 @@ def test_normal_equations_overlapped_with_the_model_are_the_inline_bits(monkeypa
     assert np.array_equal(inline[0], overlapped[0]) and np.array_equal(inline[1], overlapped[1])
     G, _ = explicit_least_squares(chain, belief, basis)
     np.testing.assert_allclose(overlapped[0], G.T @ G, rtol=1e-6, atol=1e-9)
+
+
+def test_normal_equations_in_row_blocks_are_the_one_batch_bits():
+    """The active rows stepped in blocks of max_rollouts rows (joins filling the last block) give
+    the bits of one batch (the truth: the same problem in one block; heat1d's step is row by row,
+    so a row's bits do not depend on its batch)."""
+    from soc_cli import build_model
+
+    model = build_model({"name": "heat1d", "params": {"n": 30}})
+    n_x, n_u = model.n_x, model.n_u
+    x0 = model.initial_state()
+    cost = TaskCost.build(target=np.full(n_x, 150.0), N=N, dt=model.dt, hold_start=0.5 * N * model.dt,
+                          transient_weight=0.1, hold_weight=1.0, control_weight=0.01, covariance_weight=0.2,
+                          band=None, u_lower=None, u_upper=None)
+    noise = enkf.draw_noise(np.random.default_rng(0), 6, N, np.full(n_x, 0.5), 0.3 * np.eye(n_u),
+                            0.2 * np.eye(model.n_y))
+    basis = KnotBasis(N, SPACING)
+    z = np.random.default_rng(4).uniform(0, 5, (basis.knots.size, n_u))
+    one = NominalObjective(BeliefProblem(model, cost, noise, x0, 10**6), basis, 1e-3)
+    r = one.residual(z)
+    want = one.normal_equations(z, r)
+    for rows in (1, 2, 3, 7):
+        got = NominalObjective(BeliefProblem(model, cost, noise, x0, rows), basis, 1e-3).normal_equations(z, r)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), rows

@@ -3,7 +3,7 @@
 The truths are numpy's own operations: the EnKF's member mean and anomalies ``E.mean(axis=1)``,
 ``E - mean`` (soc_cli/numerics/planning/enkf.py: member_anomalies), the Gauss-Newton normal
 equations' scaled differences ``(X[1:a+1] - X[0]) * scale[:, None] (* root_q)``
-(soc_cli/numerics/planning/belief.py: scaled_differences) and the analysis step's own formula —
+(soc_cli/numerics/planning/belief.py: scaled_differences, here of rows 1..a from row 0) and the analysis step's own formula —
 since a compiled pass must not move any figure of an artifact.
 """
 
@@ -57,7 +57,7 @@ def test_scaled_differences_give_numpys_bits(monkeypatch, compiled, a, n, weight
     if weighted:
         truth *= root_q
     out = np.full((a, n), np.nan)
-    scaled_differences(X, root_w / step, root_q, out)
+    scaled_differences(X[1:a + 1], X[0], root_w / step, root_q, out)
     assert np.array_equal(out, truth)
 
 

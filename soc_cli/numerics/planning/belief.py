@@ -16,7 +16,6 @@ import numpy as np
 
 from . import enkf
 from .. import jit
-from ..batching import in_row_blocks
 from ..cost import TaskCost
 from ..linear import square_root
 
@@ -107,19 +106,20 @@ def performance_residuals(cost: TaskCost, Z: np.ndarray) -> np.ndarray:
     return (np.sqrt(cost.w[:N])[None, :, None] * ((Z - p.target[None]) @ square_root(p.weight))).reshape(C, -1)
 
 
-def scaled_differences(X: np.ndarray, scale: np.ndarray, root_q: np.ndarray | None, out: np.ndarray) -> None:
-    """``out[p] = (X[p + 1] - X[0]) * scale[p]`` (then ``* root_q``, where given) for ``out (a, n_x)``.
+def scaled_differences(X: np.ndarray, x_ref: np.ndarray, scale: np.ndarray, root_q: np.ndarray | None,
+                       out: np.ndarray) -> None:
+    """``out[p] = (X[p] - x_ref) * scale[p]`` (then ``* root_q``, where given) for ``X, out (a, n_x)``.
 
-    numpy's ``(X[1:a+1] - X[0]) * scale[:, None]`` (``*= root_q``) without its temporaries: one
+    numpy's ``(X - x_ref) * scale[:, None]`` (``*= root_q``) without its temporaries: one
     compiled sweep where numba runs (:func:`soc_cli.numerics.jit.enabled`), the same operations
     in the same order (no fastmath), so the same bits; numpy into ``out`` otherwise.
     """
-    a = out.shape[0]
     if jit.enabled() and X.flags.c_contiguous and out.flags.c_contiguous:
         q = _NO_WEIGHT if root_q is None else np.ascontiguousarray(root_q, dtype=np.float64)
-        jit.compiled(_differences_kernel)(X, np.ascontiguousarray(scale, dtype=np.float64), q, root_q is not None, out)
+        jit.compiled(_differences_kernel)(X, np.ascontiguousarray(x_ref, dtype=np.float64),
+                                          np.ascontiguousarray(scale, dtype=np.float64), q, root_q is not None, out)
         return
-    np.subtract(X[1:a + 1], X[0], out=out)
+    np.subtract(X, x_ref, out=out)
     np.multiply(out, scale[:, None], out=out)
     if root_q is not None:
         np.multiply(out, root_q, out=out)
@@ -128,16 +128,34 @@ def scaled_differences(X: np.ndarray, scale: np.ndarray, root_q: np.ndarray | No
 _NO_WEIGHT = np.zeros(0)
 
 
-def _differences_kernel(X, scale, root_q, weighted, out):  # pragma: no cover - compiled by numba
+def _differences_kernel(X, x_ref, scale, root_q, weighted, out):  # pragma: no cover - compiled by numba
     a, n = out.shape
     for p in range(a):
         s = scale[p]
         if weighted:
             for i in range(n):
-                out[p, i] = ((X[p + 1, i] - X[0, i]) * s) * root_q[i]
+                out[p, i] = ((X[p, i] - x_ref[i]) * s) * root_q[i]
         else:
             for i in range(n):
-                out[p, i] = (X[p + 1, i] - X[0, i]) * s
+                out[p, i] = (X[p, i] - x_ref[i]) * s
+
+
+def _join(blocks: list[np.ndarray], n: int, max_rows: int) -> list[np.ndarray]:
+    """``blocks`` (row blocks of at most ``max_rows``, all full but the last) with ``n`` copies of
+    the reference row ``blocks[0][0]`` appended, in the blocks :func:`soc_cli.numerics.batching.in_row_blocks` would
+    cut from the whole."""
+    blocks = list(blocks)
+    row = blocks[0][0]
+    room = max_rows - blocks[-1].shape[0]
+    if room > 0:
+        take = min(room, n)
+        blocks[-1] = np.concatenate([blocks[-1], np.broadcast_to(row, (take, row.size))])
+        n -= take
+    while n > 0:
+        take = min(max_rows, n)
+        blocks.append(np.repeat(row[None], take, axis=0))
+        n -= take
+    return blocks
 
 
 class _Overlap:
@@ -268,16 +286,24 @@ class BeliefProblem:
         if perf is not None:
             G = square_root(perf.weight)
             root_s = np.sqrt(self.cost.w[:N])
-        X = self.x0[None].copy()         # the active rows; the model's result is the next X
+        # The active rows in blocks of at most max_rollouts (in_row_blocks' blocks): each block
+        # the model's own result, never copied into one array (at 10^6 states that copy was a
+        # third of the time outside the model)
+        blocks = [self.x0[None].copy()]
         D = np.empty((P, n_x))           # the scaled differences, one buffer for every step
         JtJ = np.zeros((P, P))
         Jtr = np.zeros(P)
         steps = 0
         active = 1
 
-        def accumulate(X: np.ndarray, scale: np.ndarray, r: np.ndarray, a: int) -> None:
+        def accumulate(blocks: list[np.ndarray], scale: np.ndarray, r: np.ndarray, a: int) -> None:
+            ref, lo = blocks[0][0], 0            # rows lo.. of the blocks are perturbed rows lo - 1..
+            for block in blocks:
+                rows = block[1:] if lo == 0 else block
+                p = max(lo - 1, 0)
+                scaled_differences(rows, ref, scale[p:p + rows.shape[0]], root_q, D[p:p + rows.shape[0]])
+                lo += block.shape[0]
             Da = D[:a]
-            scaled_differences(X, scale, root_q, Da)
             JtJ[:a, :a] += Da @ Da.T
             Jtr[:a] += Da @ r
 
@@ -288,19 +314,24 @@ class BeliefProblem:
             for k in range(N):
                 joining = int(np.searchsorted(start, k, side="right"))
                 if joining > active:
-                    X = np.concatenate([X, np.broadcast_to(X[0], (joining - active, n_x))])
+                    blocks = _join(blocks, joining - active, self.max_rollouts)
                     active = joining
                 if perf is not None and active > 1:
                     overlap.wait()           # JtJ's additions in step order
                     # z_k = performance(x_k, u_k) before the step: its rows differ through x and u
+                    X = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
                     Z = self.model.performance(X, U[:active, k])
                     Dz = ((Z[1:] - Z[0]) @ G) * (root_s[k] / step[:active - 1, None])
                     JtJ[:active - 1, :active - 1] += Dz @ Dz.T
                     Jtr[:active - 1] += Dz @ r_perf[k]
-                X = in_row_blocks(self.model.step, X, U[:active, k], k, self.max_rollouts)
+                stepped, lo = [], 0
+                for block in blocks:
+                    stepped.append(self.model.step(block, U[lo:lo + block.shape[0], k], k))
+                    lo += block.shape[0]
+                blocks = stepped
                 steps += active
                 a = active - 1                   # perturbed rows that differ from the reference
                 if a:
-                    overlap.run(accumulate, X, root_w[k] / step[:a], r_state[k], a)
+                    overlap.run(accumulate, blocks, root_w[k] / step[:a], r_state[k], a)
         return JtJ, Jtr, steps
 
