@@ -71,3 +71,24 @@ def test_a_direct_write_the_file_size_limit_cannot_take_is_refused_before_writin
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
     import errno
     assert proc.stdout.split() == ["refused", str(errno.EFBIG), "False"], proc.stdout + proc.stderr
+
+
+def test_a_direct_write_refused_is_one_line_and_stages_nothing(tmp_path, monkeypatch):
+    """Publication.add_file: the space check's OSError is the one-line ArtifactError of any
+    write failure, and the staging is dropped."""
+    import errno
+
+    import pytest
+
+    from soc_cli import artifacts
+    from soc_cli.errors import ArtifactError
+    from soc_cli.rundir import Publication
+
+    monkeypatch.setattr(artifacts.os, "statvfs", lambda path: os.statvfs_result((4096, 4096, 1, 1, 0, 1, 1, 1, 0, 255)))
+    pub = Publication(tmp_path, "optimize")
+    with pytest.raises(ArtifactError) as err:
+        pub.add_file("nominal.h5", lambda path: artifacts.build_artifact_file(
+            path, "nominal", {"x": (np.zeros((10, 1000)), "time,state")}, {}, artifacts.Provenance("", "", None, {})))
+    assert str(err.value) == (f"{tmp_path / 'nominal.h5'}: cannot be written "
+                              f"({os.strerror(errno.ENOSPC)} (ENOSPC)); nothing was replaced")
+    assert list(tmp_path.iterdir()) == []

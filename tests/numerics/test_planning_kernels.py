@@ -43,6 +43,21 @@ def test_member_anomalies_give_numpys_bits(monkeypatch, compiled, a, m, n, nomin
 
 
 @pytest.mark.parametrize("compiled", [pytest.param(True, marks=needs_numba), False])
+@pytest.mark.parametrize("a, m, n", SHAPES)
+def test_member_anomalies_after_an_update_give_numpys_bits(monkeypatch, compiled, a, m, n):
+    """``add=``: the update added in place (``E + G``), then the mean and anomalies of the sum."""
+    if not compiled:
+        monkeypatch.setenv("SOC_KERNEL", "lapack")
+    E = ensemble(a + m + n, a, m, n, nominal=True)
+    G = np.random.default_rng(n).standard_normal((a, m, n))
+    truth = E + G
+    mean, A = enkf.member_anomalies(E, add=G)
+    assert np.array_equal(E, truth)
+    assert np.array_equal(mean, truth.mean(axis=1))
+    assert np.array_equal(A, truth - truth.mean(axis=1, keepdims=True))
+
+
+@pytest.mark.parametrize("compiled", [pytest.param(True, marks=needs_numba), False])
 @pytest.mark.parametrize("a, n", [(1, 1), (9, 10_000), (117, 333)])
 @pytest.mark.parametrize("weighted", [False, True])
 def test_scaled_differences_give_numpys_bits(monkeypatch, compiled, a, n, weighted):

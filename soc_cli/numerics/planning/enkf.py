@@ -150,21 +150,30 @@ def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str 
     return np.matmul(np.swapaxes(weights, 1, 2), Ax, out=out)
 
 
-def member_anomalies(E: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
+                     add: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The members' mean ``(a, n_x)`` and anomalies ``E - mean`` ``(a, m, n_x)`` of ``E (a, m, n_x)``.
 
     numpy's ``E.mean(axis=1)`` (the members added one after another in order, then divided by
     ``m``) and ``E - mean[:, None]``: where numba runs (:func:`soc_cli.numerics.jit.enabled`) one
     compiled sweep without temporaries and the same operations in the same order (no
     fastmath), so the same bits; ``out`` receives the anomalies (a new array when None).
+    ``add (a, m, n_x)``: first ``E += add`` in place (numpy's ``np.add(E, add, out=E)``), in the
+    same sweep as the mean (the analysis' update and the posterior's statistics in one pass).
     """
     a, m, n_x = E.shape
     if out is None:
         out = np.empty((a, m, n_x))
-    if jit.enabled() and E.strides[2] == E.itemsize and out.flags.c_contiguous:
+    if (jit.enabled() and E.strides[2] == E.itemsize and out.flags.c_contiguous
+            and (add is None or add.strides[2] == add.itemsize)):
         mean = np.empty((a, n_x))
-        jit.compiled(_anomalies_kernel)(E, mean, out)
+        if add is None:
+            jit.compiled(_anomalies_kernel)(E, mean, out)
+        else:
+            jit.compiled(_added_anomalies_kernel)(E, add, mean, out)
         return mean, out
+    if add is not None:
+        np.add(E, add, out=E)
     mean = E.mean(axis=1)
     np.subtract(E, mean[:, None, :], out=out)
     return mean, out
@@ -178,6 +187,25 @@ def _anomalies_kernel(E, mean, out):  # pragma: no cover - compiled by numba
         for j in range(1, m):
             for i in range(n):
                 mean[c, i] += E[c, j, i]
+        for i in range(n):
+            mean[c, i] /= m
+        for j in range(m):
+            for i in range(n):
+                out[c, j, i] = E[c, j, i] - mean[c, i]
+
+
+def _added_anomalies_kernel(E, add, mean, out):  # pragma: no cover - compiled by numba
+    a, m, n = E.shape
+    for c in range(a):
+        for i in range(n):
+            v = E[c, 0, i] + add[c, 0, i]
+            E[c, 0, i] = v
+            mean[c, i] = v
+        for j in range(1, m):
+            for i in range(n):
+                v = E[c, j, i] + add[c, j, i]
+                E[c, j, i] = v
+                mean[c, i] += v
         for i in range(n):
             mean[c, i] /= m
         for j in range(m):
@@ -228,8 +256,9 @@ def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V
 
 
 def _analysis(E, Eo, y, v, V, k, out, work=None):
-    """:func:`enkf_analysis` written into ``out`` (``out`` may be ``E`` itself: in place);
-    ``work``: two ``(a, m, n_x)`` scratch arrays (or None). The same bits either way."""
+    """:func:`enkf_analysis` written into ``out`` (``out`` may be ``E`` itself: in place; None:
+    the update ``E_a - E`` is returned, not added); ``work``: two ``(a, m, n_x)`` scratch arrays
+    (or None). The same bits either way."""
     m = E.shape[1]
     Ax = member_anomalies(E, None if work is None else work[0])[1]     # (a, m, n_x) anomalies
     Ay = Eo - Eo.mean(axis=1, keepdims=True)              # (a, m, n_y)
@@ -243,7 +272,7 @@ def _analysis(E, Eo, y, v, V, k, out, work=None):
             f"EnKF: the innovation covariance cov(h(x)) + V is singular{at} (V must be positive definite)"
         ) from None
     update = member_update(Ax, Ay, gain_in, out=None if work is None else work[1])
-    return np.add(E, update, out=out)
+    return update if out is None else np.add(E, update, out=out)
 
 
 StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -336,9 +365,9 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
             work = (np.empty((active, m, n_x)), np.empty((active, m, n_x)))
         # the members' analysis against the noise-free nominal observation (row m), in place
         post = Xf[:, :m]
-        _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, post, work)
+        update = _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, None, work)
         X = Xf
-        mu, dev = member_anomalies(post, work[0])
+        mu, dev = member_anomalies(post, work[0], add=update)     # post += update, then its statistics
         trace = np.einsum("amn,amn->a", dev, dev) / (m - 1)
         cost[:active] += control_cost(u) + state_cost(k + 1, mu, trace)
         cost_prefix[k + 1] = cost[0]
