@@ -3,7 +3,7 @@
 # centres, the face x = L held at 150 F, the other five faces insulated; dt = 1 s, 60 steps
 # (60 s), 50 Monte Carlo runs per controller. Task (heat3d's default cost): the whole cube at
 # 150 +/- 3 F from 37.5 s to the end. The model work is sized for make bench-huge's 10-minute target
-# on 2 cores (docs/scale.md): ~22,000 rollout-steps at ~11 ms each.
+# on 2 cores (docs/scale.md): 23,593 rollout-steps at ~11-12 ms each (32,621 before).
 model:
   name: heat3d
   params:
@@ -31,7 +31,7 @@ identify:
   p: 6
   q: 6
   max_lag: 15           # TV-ERA reads lags <= p + q - 1 = 11 (the same ROM as with every lag); 4 more check
-                        # it (Markov error); 6,800 impulse-experiment steps instead of 9,700 (auto: lags <= 24)
+                        # it (Markov error); 8,389 model steps instead of 12,088 (auto: lags <= 24)
   order: auto
   rank_tol: 1.0e-8
 design:
@@ -39,7 +39,7 @@ design:
   control_weight: 0.01
   terminal_weight: 0.125
 evaluate:
-  runs: 50              # one 50-run block per controller: the open loop's cost std ~33 gives a standard
-                        # error ~4.6 against a closed-loop gain of ~35
+  runs: 50              # one 50-run block per controller: the open loop's cost std 42.5 gives a standard
+                        # error 6.0 against a closed-loop gain of 42.5 (81.25 vs 123.7, 2026-12-20)
   seed: 1
   controllers: [closed_loop, open_loop]
