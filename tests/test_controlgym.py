@@ -85,8 +85,10 @@ def test_pde_metadata_and_the_environments_task():
     assert np.array_equal(model.coords, env.domain_coordinates)
     assert np.array_equal(model.u_lower, np.full(8, -2.0)) and np.array_equal(model.u_upper, np.full(8, 2.0))
     assert len(model.input_names) == 8 and model.output_names[0] == "sensor@0.000"
+    # the environment's stage cost (x - target)' Q (x - target) + u' R u, Q = R = I: the state term is a
+    # mean over the 200 states, so state_weight = Q n_x
     assert model.default_cost() == {"target": 0.0, "hold_start": 0.0, "transient_weight": 1.0, "hold_weight": 1.0,
-                                    "covariance_weight": 0.0, "control_weight": 1.0 / 200}
+                                    "covariance_weight": 0.0, "state_weight": 200.0, "control_weight": 1.0}
     # the initial pulse is the mean one: its random amplitude and spread have width 0
     assert np.allclose(model.initial_state(), 1.0 / np.cosh((env.domain_coordinates - 0.5) / 0.05))
     wave = gym("wave", n_state=64)
@@ -181,7 +183,7 @@ def test_performance_outputs_are_the_environments_and_weigh_its_reward(env_id):
     u = rng.standard_normal((B, model.n_u))
     z = model.performance(x, u)
     assert z.shape == (B, model.n_z)
-    weight = model.benchmark_cost()["control_weight"]
+    weight = model.default_cost()["control_weight"]
     extra = np.zeros((model.n_u, model.n_u)) if weight == 0.0 else np.asarray(weight, dtype=float)
     zero_w = np.zeros(model.n_w)
     for i in range(B):
@@ -274,7 +276,8 @@ def test_pdes_offer_their_weights_and_target_and_refuse_w():
     assert np.array_equal(inner.Q, env.Q) and np.array_equal(inner.R, env.R) and not inner.S.any()
     assert np.array_equal(inner.target, env.target_state) and inner.n_steps == env.n_steps
     cost = inner.benchmark_cost()
-    assert cost["state_weight"] == env.Q[0, 0] and cost["control_weight"] == env.R[0, 0] and cost["target"] == 0.0
+    assert cost["state_weight"] == env.Q[0, 0] * inner.n_x and cost["control_weight"] == env.R[0, 0]
+    assert cost["target"] == 0.0 and cost == inner.default_cost()
     assert inner.default_noise() == {}
     x = inner.initial_state()[None]
     with pytest.raises(ModelError, match="only on the linear systems"):
@@ -351,3 +354,37 @@ def test_the_benchmark_table_on_a_short_horizon(env_id):
     assert abs(exact["mean"] - exact["analytic"]) <= 4 * exact["se"]
     mean = table.controlgym_lqg(env_id, seeds, N, from_mean=True)
     assert exact["analytic"] <= mean["mean"] + 3 * mean["se"]
+
+
+@needs_controlgym
+@pytest.mark.parametrize("env_id", ["he1", "ac6"])
+def test_empty_cost_and_noise_sections_state_the_benchmark(env_id):
+    """``cost: {}`` and ``noise: {}``: the task is the environment's H2 cost (a run's realized
+    cost is minus the environment's total reward on the same trajectory) and the noise its own
+    statistics."""
+    from soc_cli.stages.problem import build_problem
+
+    cfg = config_from_dict({"model": {"name": "controlgym", "params": {"env": env_id}}, "horizon": {"steps": 30},
+                            "cost": {}, "noise": {}})
+    model = build_model(cfg.model)
+    problem = build_problem(cfg, model)
+    inner = model.inner
+    env = noisy_env(env_id)
+    cost = problem.cost
+    assert cost.performance is not None and cost.on_performance and not np.any(cost.weights)
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((5, inner.n_x))
+    u = rng.standard_normal((5, inner.n_u))
+    mine = np.zeros(5)
+    for k in range(3):
+        mine += cost.performance_term(k, model.performance(x, u)) + cost.control_term(u)
+    zero_w = np.zeros(inner.n_w)
+    for i in range(5):
+        env.state = x[i].copy()
+        reward = env.get_reward(u[i], None, zero_w, None)
+        assert abs(mine[i] + 3 * reward) <= 1e-12 * max(1.0, abs(reward))
+    noise = inner.default_noise()
+    assert np.allclose(problem.W, noise["process_cov"] * np.eye(inner.n_w), rtol=0, atol=0)
+    assert np.array_equal(problem.V, np.asarray(noise["measurement_cov"]))
+    F = inner.initial_spread()
+    assert np.array_equal(problem.initial_factor, F) and problem.n_w == inner.n_w

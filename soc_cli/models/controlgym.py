@@ -409,39 +409,30 @@ class ControlgymModel:
             return {}
         return {"process_cov": self.noise_cov, "measurement_cov": self._V.tolist(), "initial_cov": "model"}
 
-    def benchmark_cost(self) -> dict:
-        """The environment's own stage cost in the cost language with performance outputs.
+    def default_cost(self) -> dict:
+        """The environment's own stage cost in the cost language: what ``cost: {}`` states.
 
-        Linear systems: ``sum_k z_k' z_k + u_k' (R - D12'D12) u_k`` = the environment's H2 cost
-        (``performance_weight`` 1 weighs the sum of squares of z, not its mean). PDEs:
-        ``(x - target)' Q (x - target) + u' R u`` with Q, R multiples of the identity
-        (``state_weight`` and ``control_weight`` weigh sums of squares).
+        Linear systems: ``sum_{k<N} z_k' z_k + u_k' (R - D12'D12) u_k`` = the environment's H2
+        cost, minus its total reward (``performance_weight`` 1 weighs the sum of squares of z, not
+        its mean; no state weight; ``control_weight`` the part of R that ``D12'D12`` lacks: ac1,
+        ac6, ac8). PDEs: ``(x - target)' Q (x - target) + u' R u`` with ``Q = Q_weight I``,
+        ``R = R_weight I``: ``state_weight = Q_weight n_x`` (the state term is a mean over the
+        states), ``control_weight = R_weight``, ``target`` the environment's (soc charges the
+        states ``x_1 .. x_N``, the environment ``x_0 .. x_{N-1}``: the same controls minimize both).
         """
+        common = {"hold_start": 0.0, "transient_weight": 1.0, "hold_weight": 1.0, "covariance_weight": 0.0}
         if self._B1 is not None:
             extra = self.R - self.D12.T @ self.D12
             control = 0.0 if not np.any(np.abs(extra) > 1e-14 * max(np.abs(self.R).max(), 1e-300)) else extra.tolist()
             return {"target": 0.0, "state_weight": 0.0, "performance_weight": 1.0, "performance_target": 0.0,
-                    "control_weight": control, "hold_start": 0.0, "transient_weight": 1.0, "hold_weight": 1.0,
-                    "covariance_weight": 0.0}
+                    "control_weight": control, **common}
         target = self.target
         return {"target": float(target[0]) if np.all(target == target[0]) else target.tolist(),
-                "state_weight": float(self.Q[0, 0]), "control_weight": float(self.R[0, 0]),
-                "hold_start": 0.0, "transient_weight": 1.0, "hold_weight": 1.0, "covariance_weight": 0.0}
+                "state_weight": float(self.Q[0, 0]) * self.n_x, "control_weight": float(self.R[0, 0]), **common}
+
+    benchmark_cost = default_cost   # the name the benchmark table used first
 
     def observe(self, x: np.ndarray) -> np.ndarray:
         """``(B, n_x) -> (B, n_y)``: ``X C'``."""
         return np.asarray(x, dtype=float) @ self.C.T
 
-    def default_cost(self) -> dict:
-        """The environment's own stage cost in soc's terms (module docstring)."""
-        if self.env.category == "linear":
-            return {"target": 0.0}
-        target = np.asarray(self.env.target_state, dtype=float)
-        cost: dict[str, Any] = {
-            "target": float(target[0]) if np.all(target == target[0]) else target.tolist(),
-            "hold_start": 0.0, "transient_weight": 1.0, "hold_weight": 1.0, "covariance_weight": 0.0,
-        }
-        q, r = float(self.env.Q[0, 0]), float(self.env.R[0, 0])
-        if q > 0:
-            cost["control_weight"] = r / (q * self.n_x)
-        return cost

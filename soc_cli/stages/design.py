@@ -10,7 +10,7 @@ from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
-from ..numerics.control.weights import performance_weights, pod_state_weight, rom_state_weights
+from ..numerics.control.weights import degenerate_terminal, performance_weights, pod_state_weight, rom_state_weights
 from ..progress import QUIET, Progress
 from .chance import round_attrs
 from .common import StageContext, StageOutput, StageResult, naming, run_stage
@@ -66,6 +66,11 @@ def _compute(ctx: StageContext) -> StageOutput:
     if rom.D_z is not None and cost.on_performance:
         # the task on the model's performance outputs: Q, R and the cross term from C_z, D_z
         Q, R, M = performance_weights(Q, problem.R, C_z, rom.D_z, cost.performance.weight, cost.w)
+    # a degenerate task (unstable modes of the ROM's last step that no weight sees) or a singular R
+    Q_N, R, degenerate = degenerate_terminal(A, B, Q[-2], R, M, Q[-1])
+    if degenerate is not None:
+        Q = Q.copy()
+        Q[-1] = Q_N
     with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):
         L, S = lqr_gains(A, B, Q[:-1], R, Q[-1], M)
         # The filter sees the sensors only: z is a weight, never a measurement. The process noise
@@ -80,6 +85,8 @@ def _compute(ctx: StageContext) -> StageOutput:
     if M is not None:   # the task on performance outputs: per-step control weights and the cross term
         datasets["R"] = (R, "time,input,input")
         datasets["M"] = (M, "time,rom,input")
+    elif degenerate is not None and R.ndim == 2 and not np.array_equal(R, problem.R):
+        datasets["R"] = (np.repeat(R[None], A.shape[0], axis=0), "time,input,input")   # the floored R
     attrs = {"wall_time_s": float(seconds), "model_time_s": ctx.model_seconds(), "rom_order": int(r), "weight_schedule": ctx.cfg.design.weight_schedule,
              "performance_weight": C_z is not None, **round_attrs(problem, "design")}
     weights = "" if ctx.cfg.design.weight_schedule == "constant" else ", sensor weights on the task's schedule"
@@ -87,8 +94,12 @@ def _compute(ctx: StageContext) -> StageOutput:
         weights += f", the task's {C_z.shape[1]} performance outputs (Q, R and the cross term from C_z, D_z)"
     elif C_z is not None:
         weights += f", the field weighed through {C_z.shape[1]} performance outputs"
+    if degenerate is not None:
+        attrs["degenerate_task"] = degenerate
     summary = (f"design: LQR and Kalman gains on the order-{r} ROM over {A.shape[0]} steps{weights}, "
                f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {ctx.path}")
+    if degenerate is not None:
+        summary += f"\n  {degenerate}"
     return StageOutput(datasets, attrs, summary)
 
 

@@ -26,7 +26,7 @@ from .chance import round_attrs
 from .common import StageContext, StageOutput, StageResult, batch_limit, naming, run_stage
 from .linear import nominal_from
 from .preflight import check_stage
-from .problem import Problem
+from .problem import Problem, noise_settings
 
 __all__ = ["run", "check", "resolve_max_lag", "windows", "read_data"]
 
@@ -73,11 +73,10 @@ def check(cfg: Config, problem: Problem) -> None:
     model = problem.model
     N = cfg.horizon.steps
     perf = ident.performance_outputs
-    if problem.cost.performance is not None and (ident.experiments == "random" or model.n_w is not None
-                                                 or "auto" in (ident.p, ident.q)):
+    if problem.cost.performance is not None and (ident.experiments == "random" or "auto" in (ident.p, ident.q)):
         raise ConfigError(
             "cost.performance_weight: the task's performance outputs are identified by impulse experiments with a "
-            "set Hankel window and no disturbance channels only (identify.experiments: impulse, integer p and q)")
+            "set Hankel window only (identify.experiments: impulse, integer p and q)")
     if perf is not None and problem.cost.performance is not None:
         raise ConfigError(
             "identify.performance_outputs: POD outputs and the task's performance outputs (cost.performance_*) "
@@ -191,15 +190,17 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageOutput:
         exp = pe.outputs
     # the initial spread's image T (initial_cov: model): r_0 more experiments from x0 + impulse F,
     # realized as columns of every Hankel matrix that are always past (tvera's ``initial``)
-    # (only a low-rank factor, r_0 < n_x: a full n_x x n_x initial_cov keeps design.initial_cov, as a
-    # scalar or a list does; random experiments and recorded data carry no such experiments)
+    # (the model's initial_spread() whatever its rank, or a config's low-rank matrix, r_0 < n_x: a full
+    # n_x x n_x initial_cov in the config keeps design.initial_cov, as a scalar or a list does; random
+    # experiments and recorded data carry no such experiments)
     F = ctx.problem.initial_factor if noisy is None else None
-    F = F if F is not None and F.shape[1] < model.n_x else None
+    from_model = isinstance(noise_settings(cfg, model)[0]["initial_cov"], str)   # initial_cov: model
+    F = F if F is not None and (F.shape[1] < model.n_x or from_model) else None
     g_0, g_z, g_scale = None, None, 1.0
     if F is not None:
         note.update(0, f"{F.shape[1]} experiments from the initial spread's directions")
         g_0, g_z, g_steps = initial_experiments(model, model.initial_state(), u, F, ident.impulse, K,
-                                                basis=None if pe is None else pe.pod.U)
+                                                basis=None if pe is None else pe.pod.U, performance=task_z)
         exp = MarkovExperiments(exp.markov, exp.y_nominal, exp.model_steps + g_steps)
         g_scale = _initial_scale(exp.markov, g_0, N, max(p for p, _ in wins), n_u)
     y_scale = float(np.abs(exp.y_nominal).max())
@@ -217,7 +218,7 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageOutput:
 
     def realize(p: int, q: int):
         rom, C, floor, extra_data, extra_attrs = _realize(p, q)
-        if n_w:   # the disturbance's columns apart, back to their own scale
+        if n_w and rom.B_w is None:   # the disturbance's columns apart, back to their own scale
             rom = ROM(A=rom.A, B=np.ascontiguousarray(rom.B[:, :, :n_u]), C=rom.C, order=rom.order,
                       singular_values=rom.singular_values, C_z=rom.C_z, pod_basis=rom.pod_basis,
                       B_w=np.ascontiguousarray(rom.B[:, :, n_u:] / w_scale), initial_factor=rom.initial_factor)
@@ -227,8 +228,11 @@ def _compute(ctx: StageContext, data: Path | None = None) -> StageOutput:
         floor = roundoff_floor(y_scale, impulse, p, q, model.n_y, n_u + n_w, eps=eps) * max(1.0, w_scale)
         with naming(_KEYS):
             if task_z:   # the model's own performance outputs, the task stated on them
-                rom, floor, extra_data, extra_attrs = _task_rom(cfg, model, nominal, exp, exp_z, floor, cap, max_lag,
-                                                                eps)
+                stacking = _Stacking(x_scale=1.0, cap=cap, max_lag=max_lag, eps=eps, n_u=n_u, w_scale=w_scale,
+                                     initial=None if g_0 is None else (g_0 * g_scale, g_z * g_scale))
+                rom, floor, extra_data, extra_attrs = _task_rom(cfg, model, nominal, (exp, exp_z), floor, stacking)
+                if g_0 is not None:   # T back to xi's own scale
+                    rom = dataclasses.replace(rom, initial_factor=rom.initial_factor / g_scale)
                 return rom, rom.C, floor, extra_data, extra_attrs
             if perf is None:
                 if noisy is not None:   # the noise floor where it lies above round-off
@@ -644,34 +648,44 @@ def _split_outputs(exp: MarkovExperiments, n_y: int) -> tuple[MarkovExperiments,
     return y, z
 
 
-def _task_rom(cfg: Config, model, nominal, exp, exp_z, floor_y: float, cap: int | None, max_lag: int | None,
-              eps: float):
+def _task_rom(cfg: Config, model, nominal, experiments: tuple, floor_y: float, stacking: "_Stacking"):
     """TV-ERA on ``[y; z]`` with ``z`` the model's performance outputs (the task is stated on
     them), as the POD path does (:func:`_stacked_rom`): the ROM's ``C``, ``C_z`` and the direct
     term ``D_z`` (from the impulse step itself, :func:`direct_term`), the stacked floor, and
-    rom.h5's extra datasets and attributes."""
+    rom.h5's extra datasets and attributes. ``experiments``: the sensors' and the performance
+    outputs' :class:`MarkovExperiments`; with disturbance channels their columns ``n_u ..`` are
+    realized jointly (scaled by ``stacking.w_scale``) and come back as ``B_w``; with the initial
+    spread's responses (``stacking.initial``, y's and z's) the ROM has its ``initial_factor``."""
+    exp, exp_z = experiments
     ident = cfg.identify
-    N, n_y, n_u = cfg.horizon.steps, exp.y_nominal.shape[1], exp.markov.shape[3]
+    cap, max_lag, eps, n_u, w_scale = stacking.cap, stacking.max_lag, stacking.eps, stacking.n_u, stacking.w_scale
+    N, n_y, n_c = cfg.horizon.steps, exp.y_nominal.shape[1], exp.markov.shape[3]
     n_z = exp_z.markov.shape[2]
     z_scale = max(float(np.abs(exp_z.y_nominal).max()), np.finfo(float).tiny)
-    floor_z = roundoff_floor(z_scale, ident.impulse, ident.p, ident.q, n_z, n_u, eps=eps)
-    if not np.any(exp_z.markov):
-        rz = tvera(exp.markov, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor_y, order=cap)
+    floor_z = roundoff_floor(z_scale, ident.impulse, ident.p, ident.q, n_z, n_c, eps=eps) * max(1.0, w_scale)
+    initial = stacking.initial
+    h_y, h_z = _scaled(exp.markov, n_u, w_scale), _scaled(exp_z.markov, n_u, w_scale)
+    if not np.any(exp_z.markov) and (initial is None or not np.any(initial[1])):
+        rz = tvera(h_y, N, ident.p, ident.q, rank_tol=ident.rank_tol, floor=floor_y, order=cap,
+                   initial=None if initial is None else initial[0])
         C_z, scales, floor = np.zeros((N + 1, n_z, rz.r)), np.array([1.0, 1.0]), floor_y
     else:
-        rz, scales = tvera_stacked([exp.markov, exp_z.markov], N, ident.p, ident.q, rank_tol=ident.rank_tol,
-                                   floors=[floor_y, floor_z], order=cap)
+        rz, scales = tvera_stacked([h_y, h_z], N, ident.p, ident.q, rank_tol=ident.rank_tol,
+                                   floors=[floor_y, floor_z], order=cap, initial=initial)
         C_z = rz.C[:, n_y:]
         floor = float(np.sqrt((floor_y / scales[0]) ** 2 + (floor_z / scales[1]) ** 2))
     D_z = direct_term(model, nominal.states[:N], nominal.u, ident.impulse, central=ident.difference == "central",
                       max_rollouts=batch_limit(ident.batch_size, model.n_x, "identify.batch_size"))
-    rom = ROM(A=rz.A, B=rz.B, C=rz.C[:, :n_y], order=rz.order, singular_values=rz.singular_values,
-              C_z=np.ascontiguousarray(C_z), D_z=D_z)
-    err_z = markov_rel_error(rom.markov(performance=True), exp_z.markov[: N + 1], N, max_lag)
+    B_w = None if n_c == n_u else np.ascontiguousarray(rz.B[:, :, n_u:] / w_scale)
+    rom = ROM(A=rz.A, B=np.ascontiguousarray(rz.B[:, :, :n_u]), C=rz.C[:, :n_y], order=rz.order,
+              singular_values=rz.singular_values, C_z=np.ascontiguousarray(C_z), D_z=D_z, B_w=B_w,
+              initial_factor=rz.initial_factor)
+    markov_z = np.ascontiguousarray(exp_z.markov[: N + 1, :, :, :n_u])
+    err_z = markov_rel_error(rom.markov(performance=True), markov_z, N, max_lag)
     data = {
         "C_z": (rom.C_z, "time,performance,rom"),
         "D_z": (D_z, "time,performance,input"),
-        "markov_z": (np.ascontiguousarray(exp_z.markov[: N + 1]), "time,time,performance,input"),
+        "markov_z": (markov_z, "time,time,performance,input"),
         "z_nominal": (exp_z.y_nominal, "time,performance"),
     }
     attrs = {

@@ -323,7 +323,8 @@ def design_weights(cfg: Config, model: CheckedModel, cost: TaskCost) -> dict[str
         "R": resolve_matrix(task_R if d.control_weight is None else d.control_weight, model.n_u,
                             "design.control_weight" if d.control_weight is not None
                             else f"design.control_weight {follows.format('the task cost.control_weight')}",
-                            definite="pd"),
+                            # a task on performance outputs adds D_z' W_z D_z: the design checks the sum
+                            definite="psd" if d.control_weight is None and cost.on_performance else "pd"),
         "Q_f": resolve_matrix(sensors if d.terminal_weight is None else d.terminal_weight, model.n_y,
                               "design.terminal_weight", definite="psd"),
     }

@@ -24,7 +24,7 @@ from ..linear import ROM, Gains, Nominal, NoiseModel
 from ..simulation.linearize import jacobians, performance_jacobians
 from ..batching import rows_times
 from .lqg import kalman_gains, kalman_step, lqr_gains
-from .weights import design_state_weights, performance_weights, task_state_weight
+from .weights import degenerate_terminal, design_state_weights, performance_weights, task_state_weight
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS",
            "ROM_FEATURES"]
@@ -170,6 +170,8 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
         Qp, R, M = performance_weights(np.concatenate([q[:-1, None, None] * eye, Q_N[None]]), inp.R, C1, D12,
                                        cost.performance.weight, cost.w)
         Q_at = Qp[:-1]
+    # a degenerate task (unstable modes no weight sees) or a singular R: as the design does (weights.py)
+    Q_N, R, _ = degenerate_terminal(A, B, Q_at(N - 1) if callable(Q_at) else Q_at[-1], R, M, Q_N)
     L, _ = lqr_gains(A, B, Q_at, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
     K, _ = kalman_gains(A, G, C, inp.noise.W, inp.noise.V, inp.noise.initial_cov, keep=False,
                         progress=phase(2 * N + 1, "Kalman forward pass"))

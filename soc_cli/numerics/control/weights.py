@@ -103,3 +103,47 @@ def design_state_weights(rom: ROM, gains: Gains) -> np.ndarray:
     Q[-1] = S[-1]
     Q[:-1] = S[:-1] - np.swapaxes(A, 1, 2) @ S[1:] @ (A - B @ L)
     return 0.5 * (Q + np.swapaxes(Q, 1, 2))
+
+
+def degenerate_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, M: np.ndarray | None,
+                        Q_N: np.ndarray):
+    """The terminal weight and control weights that keep a degenerate task's loop bounded.
+
+    The task's last step (``A_{N-1}``, ``B_{N-1}``, its stage weights ``Q_{N-1}``, ``R_{N-1}``,
+    ``M_{N-1}``) is checked by :func:`~.exact_lqg.stabilizing_terminal_weight`: where a strictly
+    unstable mode of ``A - B R^-1 M'`` carries no cost (``Q - M R^-1 M' = 0`` on it) and the
+    terminal weight ``Q_N`` does not see it either, ``Q_N`` becomes ``Q_N +`` the stabilizing
+    Riccati solution; a singular ``R`` gets the stated floor on its null space at every step (for
+    the design only).
+
+    Parameters
+    ----------
+    A : (N, r, r); B : (N, r, n_u); Q : (r, r) the last stage's state weight;
+    R : (N, n_u, n_u) or (n_u, n_u); M : (N, r, n_u), (r, n_u) or None; Q_N : (r, r)
+
+    Returns
+    -------
+    Q_N, R, note : the terminal weight, the control weights (the input's own arrays where
+        nothing was done) and the one line saying what was found (None: nothing, the task's own
+        weights stand)
+    """
+    from .exact_lqg import stabilizing_terminal_weight
+
+    R_last = R[-1] if R.ndim == 3 else R
+    M_last = None if M is None else (M[-1] if M.ndim == 3 else M)
+    found = stabilizing_terminal_weight(A[-1], B[-1], Q, R_last, M_last)
+    if not found.degenerate:
+        return Q_N, R, None
+    if found.R is not R_last and not np.array_equal(found.R, R_last):
+        R = R + (found.R - R_last)
+    if found.modes.size:
+        lam, V = np.linalg.eig(A[-1] - B[-1] @ np.linalg.solve(found.R, (np.zeros_like(B[-1]) if M_last is None
+                                                                          else M_last).T))
+        unseen = np.isin(lam, found.modes)
+        V = V[:, unseen] / np.linalg.norm(V[:, unseen], axis=0)
+        seen = np.linalg.norm(Q_N @ V, axis=0) > 1e-8 * max(np.linalg.norm(Q_N, 2), np.linalg.norm(found.Q_N, 2))
+        if not seen.all():
+            return Q_N + found.Q_N, R, found.reason
+        return Q_N, R, found.reason.replace("terminal weight = the stabilizing Riccati solution",
+                                            "the terminal weight sees them: kept")
+    return Q_N, R, found.reason

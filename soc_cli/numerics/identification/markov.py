@@ -132,14 +132,14 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
         results added here in task order. None: here, one task.
     """
     N, n_u = u.shape
-    n_w = int(getattr(model, "n_w", None) or 0)
-    n_c = n_u + n_w           # the channels of the experiments: the inputs, then the disturbance's
     if K < N:
         raise ValueError(f"impulse_experiments: K = {K} must be >= N = {N}")
     z_controls = None
     if isinstance(model, WithPerformance):   # [y; z]: z at time k with the control applied at k
         model = model.model
         z_controls = np.concatenate([u, np.repeat(u[-1:], K + 1 - N, axis=0)])
+    n_w = int(getattr(model, "n_w", None) or 0)
+    n_c = n_u + n_w           # the channels of the experiments: the inputs, then the disturbance's
     if max_lag is not None and max_lag < 0:
         raise ValueError(f"impulse_experiments: max_lag must be >= 0, found {max_lag}")
     u_ext = np.concatenate([u, np.repeat(u[-1:], K - N, axis=0)])
@@ -203,7 +203,8 @@ def impulse_experiments(model, x0: np.ndarray, u: np.ndarray, eps: float, K: int
 
 
 def initial_experiments(model, x0: np.ndarray, u: np.ndarray, F: np.ndarray, eps: float,
-                        K: int, basis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, int]:
+                        K: int, basis: np.ndarray | None = None,
+                        performance: bool = False) -> tuple[np.ndarray, np.ndarray | None, int]:
     """The outputs' response to the directions of an initial spread ``Sigma_0 = F F'``.
 
     ``r_0`` experiments from ``x0 + eps F[:, i]`` under the nominal control (held at
@@ -223,6 +224,9 @@ def initial_experiments(model, x0: np.ndarray, u: np.ndarray, F: np.ndarray, eps
         Last output time.
     basis : (n_x, n_z) array or None
         Performance outputs ``z = basis' dx`` (the POD basis): their response too.
+    performance : bool
+        The model's own performance outputs ``z_k = performance(x_k, u_k)`` (the nominal control
+        at ``k``, as :class:`WithPerformance`): their response as ``g_z`` (no ``basis`` then).
 
     Returns
     -------
@@ -230,7 +234,8 @@ def initial_experiments(model, x0: np.ndarray, u: np.ndarray, F: np.ndarray, eps
         ``g[k, :, i] = (y_k(x0 + eps F_i) - y_k(x0)) / eps``, ``k = 0 .. K`` (``g[0] = C F``
         to rounding for a linear observation).
     g_z : (K+1, n_z, r_0) array or None
-        ``basis' (x_k(x0 + eps F_i) - x_k(x0)) / eps`` (None without ``basis``).
+        ``basis' (x_k(x0 + eps F_i) - x_k(x0)) / eps``, or with ``performance`` the differences of
+        ``z_k`` over ``eps`` (None without either).
     model_steps : int
     """
     N, n_u = u.shape
@@ -239,12 +244,18 @@ def initial_experiments(model, x0: np.ndarray, u: np.ndarray, F: np.ndarray, eps
     X = np.concatenate([x0[None], x0[None] + eps * F.T])
     g = np.empty((K + 1, model.n_y, r_0))
     g_z = None if basis is None else np.empty((K + 1, basis.shape[1], r_0))
+    if performance:
+        g_z = np.empty((K + 1, model.n_z, r_0))
+        u_z = np.concatenate([u, np.repeat(u[-1:], K + 1 - N, axis=0)])
     for k in range(K + 1):
         if k:
             X = model.step(X, np.repeat(u_ext[k - 1][None], r_0 + 1, axis=0), k - 1)
         Y = model.observe(X)
         g[k] = ((Y[1:] - Y[0]) / eps).T
-        if g_z is not None:
+        if performance:
+            Z = model.performance(X, np.repeat(u_z[k][None], r_0 + 1, axis=0))
+            g_z[k] = ((Z[1:] - Z[0]) / eps).T
+        elif g_z is not None:
             g_z[k] = basis.T @ ((X[1:] - X[0]) / eps).T
     return g, g_z, K * (r_0 + 1)
 
