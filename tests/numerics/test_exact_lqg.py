@@ -138,3 +138,42 @@ def test_terminal_weight_of_a_degenerate_task_is_the_stabilizing_riccati_solutio
     f = stabilizing_terminal_weight(A, B, np.eye(3), R1, np.zeros((3, 2)))
     assert f.degenerate and "R is singular" in f.reason
     assert f.R[0, 0] == 1.0 and f.R[0, 1] == 0.0 and 0 < f.R[1, 1] < 1e-4
+
+
+@pytest.mark.parametrize("observe_first", [True, False])
+def test_the_loop_cost_of_the_exact_loop_is_its_expected_cost(observe_first):
+    """loop_cost (the closed loop's second moments, soc's form of feedback) of the exact LQG's own
+    loop with H = 0 (then F acts on what_{k|k} = 0) is the exact LQG's backward expected cost;
+    without y_0 its first gain is 0 and the cost is higher; Monte Carlo agrees."""
+    from soc_cli.numerics.control.exact_lqg import LinearLoop, loop_cost
+
+    p = {**system(), "H": np.zeros((2, 3)), "m0": np.zeros(4)}   # soc's loop: deviations from the mean
+    N = 80
+    sol = exact_lqg(LQGSystem(**p), N=N, observe_first=observe_first)
+    assert np.any(sol.Kx[0]) == observe_first
+    A, B, C = (np.repeat(p[k][None], T, 0) for k, T in (("A", N), ("B", N), ("C", N + 1)))
+    K = np.concatenate([sol.Kx, np.zeros((1, 4, 2))])
+    got = loop_cost(LQGSystem(**p), LinearLoop(A, B, C, sol.L, K))
+    assert abs(got.stage_cost - sol.stage_cost) <= 1e-9 * sol.stage_cost
+    assert abs(sol.expected_cost - sol.stage_cost) <= 1e-9 * sol.expected_cost   # Q_N = 0
+    cost, _, _ = simulate_exact_lqg(sol, LQGSystem(**p), runs=4000, rng=np.random.default_rng(5))
+    assert abs(cost.mean() - got.stage_cost) <= 4 * cost.std(ddof=1) / np.sqrt(cost.size)
+    if not observe_first:
+        assert sol.stage_cost > exact_lqg(LQGSystem(**p), N=N).stage_cost
+
+
+def test_the_loop_cost_sees_sensor_noise_shared_with_the_disturbance():
+    """With H != 0 the exact LQG's u also acts on what (F); a soc-form loop with the same L, Kx
+    but no F costs more, by loop_cost and by a Monte Carlo of that loop."""
+    from soc_cli.numerics.control.exact_lqg import LinearLoop, loop_cost
+
+    p = {**system(), "m0": np.zeros(4)}
+    N = 60
+    sol = exact_lqg(LQGSystem(**p), N=N)
+    A, B, C = (np.repeat(p[k][None], T, 0) for k, T in (("A", N), ("B", N), ("C", N + 1)))
+    K = np.concatenate([sol.Kx, np.zeros((1, 4, 2))])
+    got = loop_cost(LQGSystem(**p), LinearLoop(A, B, C, sol.L, K))
+    assert got.stage_cost > sol.stage_cost * (1 + 1e-6)
+    no_F = dataclasses.replace(sol, F=np.zeros_like(sol.F), Kw=np.zeros_like(sol.Kw))
+    cost, _, _ = simulate_exact_lqg(no_F, LQGSystem(**p), runs=4000, rng=np.random.default_rng(6))
+    assert abs(cost.mean() - got.stage_cost) <= 4 * cost.std(ddof=1) / np.sqrt(cost.size)

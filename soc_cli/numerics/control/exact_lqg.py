@@ -44,8 +44,8 @@ from soc_cli.errors import NumericalError
 
 from .. import validation as check
 
-__all__ = ["LQGSystem", "ExactLQG", "TerminalWeight", "exact_lqg", "simulate_exact_lqg", "measurement_floor",
-           "stabilizing_terminal_weight", "MEASUREMENT_FLOOR_REL"]
+__all__ = ["LQGSystem", "ExactLQG", "TerminalWeight", "LinearLoop", "LoopCost", "exact_lqg", "simulate_exact_lqg",
+           "loop_cost", "measurement_floor", "stabilizing_terminal_weight", "MEASUREMENT_FLOOR_REL"]
 
 # Sensor-noise floor relative to the largest eigenvalue of the output's one-step noise: 1e-6
 # gives the perfectly measured directions an error standard deviation 1e-3 of that noise (a
@@ -337,7 +337,7 @@ def _chol(M: np.ndarray, what: str, k: int):
                              "noise-free sensors a floor (measurement_floor)") from None
 
 
-def exact_lqg(system: LQGSystem, N: int, Q_N=None) -> ExactLQG:
+def exact_lqg(system: LQGSystem, N: int, Q_N=None, observe_first: bool = True) -> ExactLQG:
     """The exact time-varying LQG over N steps of the system in the module docstring.
 
     Parameters
@@ -346,6 +346,10 @@ def exact_lqg(system: LQGSystem, N: int, Q_N=None) -> ExactLQG:
     N : int
     Q_N : (n_x, n_x), optional
         Terminal weight (zeros when None).
+    observe_first : bool
+        The controller sees ``y_0`` before ``u_0`` (the module docstring). False: the first
+        measurement is ``y_1`` (soc's loop: its filter starts from the prior, ``K[0] = 0``, and
+        ``y_k`` for ``k >= 1`` is seen before ``u_k``); ``Kx[0] = Kw[0] = 0``.
 
     Returns
     -------
@@ -386,8 +390,11 @@ def exact_lqg(system: LQGSystem, N: int, Q_N=None) -> ExactLQG:
         prior[:n_x, :n_x] = Sigma[k]
         PH = prior @ Hb.T
         Ecov[k] = _sym(Hb @ PH + Sigma_v)
-        c = _chol(Ecov[k], "the innovation covariance C Sigma C' + H Sigma_w H' + Sigma_v", k)
-        K = cho_solve(c, PH.T).T
+        if k == 0 and not observe_first:   # no y_0: the posterior is the prior
+            K = np.zeros((n_x + n_w, n_y))
+        else:
+            c = _chol(Ecov[k], "the innovation covariance C Sigma C' + H Sigma_w H' + Sigma_v", k)
+            K = cho_solve(c, PH.T).T
         Kx[k], Kw[k] = K[:n_x], K[n_x:]
         Pi[k] = _sym(prior - K @ PH.T)
         Sigma[k + 1] = _sym(AG @ Pi[k] @ AG.T)
@@ -464,3 +471,97 @@ def simulate_exact_lqg(sol: ExactLQG, system: LQGSystem, runs: int, rng: np.rand
         xh = xf @ A.T + u @ B.T + wf @ G.T
     terminal = np.zeros(runs) if Q_N is None else np.einsum("bi,ij,bj->b", x, np.asarray(Q_N, float), x)
     return cost, terminal, x
+
+
+@dataclass(frozen=True)
+class LinearLoop:
+    """A linear output feedback of soc's form (the ROM-LQG, or the oracle on the full order).
+
+    ``u_k = -L_k ahat_k``; the estimate starts at ``ahat^-_0 = 0`` and, with ``e_k = y_k - C_r,k
+    ahat^-_k``, ``ahat_k = ahat^-_k + K_k e_k``, ``ahat^-_{k+1} = A_r,k ahat_k + B_r,k u_k``
+    (soc's ``kalman_gains`` / ``LQGController``: ``K[0] = 0``, so ``y_0`` is not used). All in
+    deviations from the nominal.
+
+    Attributes
+    ----------
+    A_r : (N, r, r); B_r : (N, r, n_u); C_r : (N+1, n_y, r); L : (N, n_u, r); K : (N+1, r, n_y)
+    """
+
+    A_r: np.ndarray
+    B_r: np.ndarray
+    C_r: np.ndarray
+    L: np.ndarray
+    K: np.ndarray
+
+
+@dataclass(frozen=True)
+class LoopCost:
+    """The exact expected cost of a :class:`LinearLoop` on a known system (:func:`loop_cost`).
+
+    Attributes
+    ----------
+    stage_cost : float
+        ``E sum_{k<N} x'Qx + u'Ru + 2x'Su`` (controlgym's H2 cost for its Q, R, S).
+    stage_costs : (N,)
+    terminal_cost : float
+        ``E x_N' Q_N x_N`` (0 without Q_N).
+    x_second_moment : (n_x, n_x)
+        ``E x_N x_N'``.
+    """
+
+    stage_cost: float
+    stage_costs: np.ndarray
+    terminal_cost: float
+    x_second_moment: np.ndarray
+
+
+def loop_cost(system: LQGSystem, loop: LinearLoop, Q_N=None) -> LoopCost:
+    """The exact expected cost of the loop on the system, by propagating second moments.
+
+    The joint state ``s_k = (x_k, ahat^-_k)`` is linear in ``s_0``, the ``w_k`` and the ``v_k``,
+    all Gaussian and independent (``y_k = C x_k + H w_k + v_k``: the sensors may share ``w_k``
+    with the disturbance that pushes ``x_{k+1}``), so ``E s_k s_k'`` follows
+    ``E s_{k+1} s_{k+1}' = Phi_k E s_k s_k' Phi_k' + Gamma_w Sigma_w Gamma_w' + Gamma_v Sigma_v
+    Gamma_v'`` exactly, and each stage's expected cost is a trace against it (``s_0``: ``x_0 ~
+    N(m0, Sigma0)`` in deviations, ``ahat^-_0 = 0``: with ``m0 != 0`` the loop's estimate starts
+    off the mean). The yardstick of a Monte Carlo mean of the same loop: no sampling error.
+
+    Parameters
+    ----------
+    system : LQGSystem
+        The true system in deviations from the nominal (its ``R`` is the cost's).
+    loop : LinearLoop
+    Q_N : (n_x, n_x), optional
+
+    Returns
+    -------
+    LoopCost
+    """
+    A, B, C, Q, R, S, G, H = system.A, system.B, system.C, system.Q, system.R, system.S, system.G, system.H
+    n_x, n_u, n_w, n_y = system.n_x, system.n_u, system.n_w, system.n_y
+    N, r = loop.A_r.shape[0], loop.A_r.shape[1]
+    for name, M, shape in (("B_r", loop.B_r, (N, r, n_u)), ("C_r", loop.C_r, (N + 1, n_y, r)),
+                           ("L", loop.L, (N, n_u, r)), ("K", loop.K, (N + 1, r, n_y))):
+        if np.shape(M) != shape:
+            raise ValueError(f"loop_cost: {name} must have shape {shape}, found {np.shape(M)}")
+    n_s = n_x + r
+    Ms = np.zeros((n_s, n_s))
+    Ms[:n_x, :n_x] = system.Sigma0 + np.outer(system.m0, system.m0)
+    stage = np.empty(N)
+    for k in range(N):
+        K, L = loop.K[k], loop.L[k]
+        P = np.hstack([K @ C, np.eye(r) - K @ loop.C_r[k]])     # ahat_k = P s_k + K H w_k + K v_k
+        Us, Uw, Uv = -L @ P, -L @ K @ H, -L @ K
+        Xs = np.hstack([np.eye(n_x), np.zeros((n_x, r))])
+        stage[k] = (np.sum(Q * (Xs @ Ms @ Xs.T)) + np.sum(R * (Us @ Ms @ Us.T)) + 2 * np.sum(S * (Xs @ Ms @ Us.T))
+                    + np.sum(R * (Uw @ system.Sigma_w @ Uw.T)) + np.sum(R * (Uv @ system.Sigma_v @ Uv.T)))
+        AL = loop.A_r[k] - loop.B_r[k] @ L
+        Phi = np.vstack([A @ Xs + B @ Us, AL @ P])
+        Gw = np.vstack([G + B @ Uw, AL @ K @ H])
+        Gv = np.vstack([B @ Uv, AL @ K])
+        Ms = _sym(Phi @ Ms @ Phi.T + Gw @ system.Sigma_w @ Gw.T + Gv @ system.Sigma_v @ Gv.T)
+        if not np.all(np.isfinite(Ms)):
+            raise NumericalError(f"loop_cost: the closed loop's second moments overflowed at k = {k + 1}")
+    Mx = Ms[:n_x, :n_x]
+    terminal = 0.0 if Q_N is None else float(np.sum(np.asarray(Q_N, float) * Mx))
+    return LoopCost(float(stage.sum()), stage, terminal, Mx)
