@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import time
 import warnings
@@ -54,7 +55,7 @@ def _env(env_id: str, n_steps: int | None):
         return envs.LinearControlEnv(id=env_id, **({} if n_steps is None else {"n_steps": n_steps}))
 
 
-def problem(env_id: str, correlated: bool = True) -> tuple[dict, object, float]:
+def problem_of(env_id: str, correlated: bool = True) -> tuple[dict, object, float]:
     """The exact LQG's arguments for the environment's problem, the terminal-weight finding, the floor."""
     inner = make_controlgym(env_id)
     Sigma_w = inner.noise_cov * np.eye(inner.n_w)
@@ -71,13 +72,81 @@ def problem(env_id: str, correlated: bool = True) -> tuple[dict, object, float]:
     return p, tw, delta
 
 
-def exact_tvlqg(env_id: str, runs: int, N: int, seed: int = 0, correlated: bool = True) -> dict:
-    """(a): Monte Carlo mean and SE of the H2 cost, and the analytic expected stage cost."""
-    p, tw, delta = problem(env_id, correlated)
-    sol = exact_lqg(LQGSystem(**{**p, "R": tw.R}), N=N, Q_N=tw.Q_N)
+def exact_tvlqg(env_id: str, runs: int, N: int, seed: int = 0, correlated: bool = True,
+                observe_first: bool = True) -> dict:
+    """(a): Monte Carlo mean and SE of the H2 cost (``runs`` > 0), and the analytic expected stage
+    cost; ``observe_first=False``: without y_0 (soc's information pattern)."""
+    p, tw, delta = problem_of(env_id, correlated)
+    sol = exact_lqg(LQGSystem(**{**p, "R": tw.R}), N=N, Q_N=tw.Q_N, observe_first=observe_first)
+    if not runs:
+        return {"analytic": sol.stage_cost, "degenerate": tw.degenerate, "reason": tw.reason,
+                "measurement_floor": delta}
     cost, _, _ = simulate_exact_lqg(sol, LQGSystem(**p), runs=runs, rng=np.random.default_rng(seed), Q_N=tw.Q_N)
     return {"mean": float(cost.mean()), "se": float(cost.std(ddof=1) / np.sqrt(runs)), "runs": runs,
             "analytic": sol.stage_cost, "degenerate": tw.degenerate, "reason": tw.reason, "measurement_floor": delta}
+
+
+def soc_pipeline(env_id: str, config: Path, run_root: Path, runs: int | None = None, steps: int | None = None) -> dict:
+    """(d): soc's whole pipeline (``soc run``) from the black box, ``cost: {}`` and ``noise: {}``.
+
+    The shipped config with ``model.params.env`` set to ``env_id`` (and ``evaluate.runs``,
+    ``horizon.steps`` where given), run in ``run_root/env_id``. Returns each controller's Monte
+    Carlo mean and standard error (summary.json), the ROM-LQG loop's exact expected cost on the
+    true system (:func:`~soc_cli.numerics.control.exact_lqg.loop_cost` of rom.h5's ROM and
+    gains.h5's gains: the same problem, sensor noise drawn apart, y_0 unused), the oracle's (the
+    exact TV-LQG without y_0, which the oracle is: tests/stages/test_benchmark_oracle.py), the
+    stages' times and the ROM's facts.
+    """
+    import yaml
+
+    from soc_cli import build_model, load_artifact, load_config
+    from soc_cli.numerics.control.exact_lqg import LinearLoop, loop_cost
+    from soc_cli.stages.linear import gains_from, rom_from
+    from soc_cli.stages.problem import build_problem
+
+    data = yaml.safe_load(Path(config).read_text())
+    data["model"]["params"]["env"] = env_id
+    if runs is not None:
+        data["evaluate"]["runs"] = runs
+    if steps is not None:
+        data["horizon"]["steps"] = steps
+    run = Path(run_root) / env_id
+    run.mkdir(parents=True, exist_ok=True)
+    cfg_path = run.parent / f"{env_id}.yaml"
+    cfg_path.write_text(yaml.safe_dump(data, sort_keys=False))
+    t0 = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "soc_cli", "run", "--config", str(cfg_path), "--run-dir", str(run),
+                           "--force", "--quiet"], capture_output=True, text=True)
+    code = done.returncode
+    wall = time.perf_counter() - t0
+    out: dict = {"seconds": wall, "exit_code": code}
+    if code or not (run / "summary.json").is_file():
+        out["error"] = f"soc run exited {code}: {done.stderr.strip()[-400:]}"
+        return out
+    summary = json.loads((run / "summary.json").read_text())
+    n_runs = summary["runs"]
+    for name, row in summary["controllers"].items():
+        out[name] = {"mean": row["expected_cost"], "se": row["cost_std"] / np.sqrt(n_runs)}
+    out["timing_s"] = summary["timing_s"]
+    cfg = load_config(cfg_path)
+    model = build_model(cfg.model, base_dir=cfg.base_dir)
+    problem = build_problem(cfg, model)
+    rom_art, gains_art = load_artifact(run / "rom.h5"), load_artifact(run / "gains.h5")
+    rom = rom_from(rom_art, problem)
+    gains = gains_from(gains_art, rom)
+    p, _, _ = problem_of(env_id, correlated=False)
+    system = LQGSystem(**p)
+    with np.errstate(all="ignore"):
+        try:
+            out["closed_loop_analytic"] = loop_cost(system, LinearLoop(rom.A, rom.B, rom.C, gains.L, gains.K)).stage_cost
+        except Exception as err:  # an unbounded loop
+            out["closed_loop_analytic"] = float("nan")
+            out["closed_loop_analytic_error"] = str(err)
+    out["rom_order"] = int(np.max(np.asarray(rom_art["order"])))
+    out["markov_rel_error"] = float(rom_art.attrs["markov_rel_error"])
+    out["degenerate_task"] = gains_art.attrs.get("degenerate_task")
+    out["runs"] = n_runs
+    return out
 
 
 def controlgym_lqg(env_id: str, seeds: int, n_steps: int | None = None, from_mean: bool = False) -> dict:

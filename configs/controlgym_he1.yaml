@@ -21,6 +21,8 @@ optimize:
 identify:
   p: 20
   q: 20
+design:
+  measure_initial: true     # the filters take y_0 before u_0, as the exact TV-LQG does
 evaluate:
   runs: 200
   controllers: [closed_loop, oracle]

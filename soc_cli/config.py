@@ -293,6 +293,17 @@ class DesignSection(_Section):
     # Left out (or null): task where output_weight follows the task and there are no performance
     # outputs, else constant (resolved at load, so the resolved config records it).
     weight_schedule: Literal["constant", "task"] | None = None
+    # The ROM's Kalman filter (and the oracle's) also takes the initial measurement y_0 before
+    # u_0 (K[0] = P_0 C_0' (C_0 P_0 C_0' + V)^-1); false: measurements from k = 1 on (the paper's).
+    measure_initial: StrictBool = False
+
+    @model_serializer(mode="wrap")
+    def _drop_default_measure(self, handler: Any) -> dict[str, Any]:
+        # left at false, the section dumps (and hashes) as before the key existed
+        data = handler(self)
+        if data.get("measure_initial") is False:
+            data.pop("measure_initial", None)
+        return data
 
 
 class MPCSection(_Section):

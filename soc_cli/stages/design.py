@@ -67,15 +67,17 @@ def _compute(ctx: StageContext) -> StageOutput:
         # the task on the model's performance outputs: Q, R and the cross term from C_z, D_z
         Q, R, M = performance_weights(Q, problem.R, C_z, rom.D_z, cost.performance.weight, cost.w)
     # a degenerate task (unstable modes of the ROM's last step that no weight sees) or a singular R
-    Q_N, R, degenerate = degenerate_terminal(A, B, Q[-2], R, M, Q[-1])
+    Q_N, R, degenerate, floor = degenerate_terminal(A, B, Q[-2], R, M, Q[-1])
     if degenerate is not None:
         Q = Q.copy()
         Q[-1] = Q_N
+        Q[:-1] += floor * np.eye(r)
     with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):
         L, S = lqr_gains(A, B, Q[:-1], R, Q[-1], M)
         # The filter sees the sensors only: z is a weight, never a measurement. The process noise
         # enters by B_w where the model has disturbance channels (B W B' otherwise).
-        K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, p_0(rom, problem.design_initial_cov))
+        K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, p_0(rom, problem.design_initial_cov),
+                            measure_first=ctx.cfg.design.measure_initial)
     seconds = ctx.seconds()
     datasets = {
         "L": (L, "time,input,rom"), "K": (K, "time,rom,output"),

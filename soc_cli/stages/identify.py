@@ -604,10 +604,15 @@ def _from_data(ctx: StageContext, path: Path, records, K: int, max_lag: int | No
 
 
 def _initial_scale(markov: np.ndarray, g: np.ndarray, N: int, p: int, n_u: int) -> float:
-    """``||h_u||_F / ||g||_F`` over what TV-ERA reads: the initial spread's columns scaled to the
-    inputs' (as the disturbance's), so that the order selection weighs them alike."""
-    h = np.linalg.norm(markov[: N + p, :N, :, :n_u])
-    gn = np.linalg.norm(g[: N + p])
+    """``||h_u||_F / ||g||_F`` over the first ``2 p`` output times (at most ``N + p``): the
+    initial spread's columns scaled to the inputs' (as the disturbance's) where the initial
+    deviation is news, so that the order selection weighs them alike there. (Over all times, the
+    response of a growing mode, |lambda|^k, would set the scale and bury the early columns under
+    the rank tolerance; where it later outgrows the inputs' columns, tvera caps it,
+    ``INITIAL_DOMINANCE``.)"""
+    W = min(2 * p, N + p)
+    h = np.linalg.norm(markov[:W, :N, :, :n_u])
+    gn = np.linalg.norm(g[:W])
     return float(h / gn) if np.isfinite(h / gn) and h > 0 and gn > 0 else 1.0
 
 

@@ -70,6 +70,15 @@ class LQGController:
     def reset(self, runs: int) -> None:
         self.da_hat = np.zeros((runs, self.A.shape[1]))
 
+    @property
+    def measures_initial(self) -> bool:
+        """Whether the filter takes ``y_0`` (a gain ``K[0] != 0``: ``design.measure_initial``)."""
+        return bool(np.any(self.K[0]))
+
+    def observe_initial(self, dy_0: np.ndarray) -> None:
+        """``da_hat_0 = K[0] dy_0`` (after :meth:`reset`, before ``control(0)``)."""
+        self.da_hat = rows_times(dy_0, self.K[0])
+
     def control(self, k: int) -> np.ndarray:
         return -rows_times(self.da_hat, self.L[k])   # batch-size-invariant bits (batching.rows_times)
 
@@ -171,10 +180,13 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
                                        cost.performance.weight, cost.w)
         Q_at = Qp[:-1]
     # a degenerate task (unstable modes no weight sees) or a singular R: as the design does (weights.py)
-    Q_N, R, _ = degenerate_terminal(A, B, Q_at(N - 1) if callable(Q_at) else Q_at[-1], R, M, Q_N)
+    Q_N, R, _, floor = degenerate_terminal(A, B, Q_at(N - 1) if callable(Q_at) else Q_at[-1], R, M, Q_N)
+    if floor:
+        Q_at = (lambda k, Q_k=Q_at: Q_k(k) + floor * np.eye(n_x)) if callable(Q_at) else Q_at + floor * np.eye(n_x)
     L, _ = lqr_gains(A, B, Q_at, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
     K, _ = kalman_gains(A, G, C, inp.noise.W, inp.noise.V, inp.noise.initial_cov, keep=False,
-                        progress=phase(2 * N + 1, "Kalman forward pass"))
+                        progress=phase(2 * N + 1, "Kalman forward pass"),
+                        measure_first=bool(np.any(inp.gains.K[0])))   # y_0 where the design takes it
     return LQGController(A, B, C, L, K), steps
 
 

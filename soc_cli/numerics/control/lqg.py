@@ -191,6 +191,7 @@ def kalman_gains(
     P_0: np.ndarray,
     keep: bool = True,
     progress: Callable[[int], None] | None = None,
+    measure_first: bool = False,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Time-varying Kalman filter gains and covariances (paper eqs. (k_1)-(k_3), corrected).
 
@@ -222,11 +223,14 @@ def kalman_gains(
         (memory ``O(r^2)`` besides the gains; the gains are the same bits).
     progress : callable ``(steps_done)`` or None
         Called after each step of the recursion (``N`` in all).
+    measure_first : bool
+        ``y_0`` is measured too (before ``u_0``): ``K[0] = P_0 C_0' (C_0 P_0 C_0' + V)^{-1}``,
+        ``P[0] = (I - K[0] C_0) P_0``, and ``da_hat_0 = K[0] dy_0`` (False: ``K[0] = 0``, ``P[0] = P_0``).
 
     Returns
     -------
     K : ndarray, shape (N+1, r, n_y)
-        Filter gains; ``K[0] = 0``.
+        Filter gains; ``K[0] = 0`` unless ``measure_first``.
     P : ndarray, shape (N+1, r, r), or None (``keep=False``)
         Filtered covariances, symmetric PSD.
 
@@ -258,6 +262,16 @@ def kalman_gains(
         P[0] = P_k
     _check_psd(_KF, 0, "P_0", P_k, np.linalg.norm(P_k),
                "the initial covariance P_0 must be positive semi-definite")
+    if measure_first:   # y_0 seen before u_0: the update of the prior P_0
+        CP = C[0] @ P_k
+        S_y = CP @ C[0].T + V
+        factor = _factor_pd(_KF, 0, "innovation covariance C P C' + V", 0.5 * (S_y + S_y.T),
+                            "V must be positive definite")
+        K[0] = cho_solve(factor, CP).T
+        P_k = P_k - K[0] @ CP
+        P_k = 0.5 * (P_k + P_k.T)
+        if keep:
+            P[0] = P_k
     for k in range(N):
         P_minus = A[k] @ P_k @ A[k].T + B[k] @ W @ B[k].T
         P_minus = 0.5 * (P_minus + P_minus.T)

@@ -123,9 +123,12 @@ def degenerate_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarr
 
     Returns
     -------
-    Q_N, R, note : the terminal weight, the control weights (the input's own arrays where
-        nothing was done) and the one line saying what was found (None: nothing, the task's own
-        weights stand)
+    Q_N, R, note, floor : the terminal weight, the control weights (the input's own arrays where
+        nothing was done), the one line saying what was found (None: nothing, the task's own
+        weights stand) and a state-weight floor to add at every step, ``floor I`` (0 unless
+        degenerate: ``1e-6`` of the stabilizing solution's norm, so that the cost-to-go stays
+        positive definite on the modes no weight sees, where round-off alone would make it
+        indefinite over a long horizon; it moves the cost by about 1e-6)
     """
     from .exact_lqg import stabilizing_terminal_weight
 
@@ -133,7 +136,7 @@ def degenerate_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarr
     M_last = None if M is None else (M[-1] if M.ndim == 3 else M)
     found = stabilizing_terminal_weight(A[-1], B[-1], Q, R_last, M_last)
     if not found.degenerate:
-        return Q_N, R, None
+        return Q_N, R, None, 0.0
     if found.R is not R_last and not np.array_equal(found.R, R_last):
         R = R + (found.R - R_last)
     if found.modes.size:
@@ -142,8 +145,14 @@ def degenerate_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarr
         unseen = np.isin(lam, found.modes)
         V = V[:, unseen] / np.linalg.norm(V[:, unseen], axis=0)
         seen = np.linalg.norm(Q_N @ V, axis=0) > 1e-8 * max(np.linalg.norm(Q_N, 2), np.linalg.norm(found.Q_N, 2))
+        floor = _STATE_FLOOR_REL * float(np.linalg.norm(found.Q_N, 2))
+        note = f"{found.reason}; state-weight floor {floor:.3g} I"
         if not seen.all():
-            return Q_N + found.Q_N, R, found.reason
-        return Q_N, R, found.reason.replace("terminal weight = the stabilizing Riccati solution",
-                                            "the terminal weight sees them: kept")
-    return Q_N, R, found.reason
+            return Q_N + found.Q_N, R, note, floor
+        return Q_N, R, note.replace("terminal weight = the stabilizing Riccati solution",
+                                    "the terminal weight sees them: kept"), floor
+    return Q_N, R, found.reason, 0.0
+
+
+# The degenerate task's state-weight floor relative to the stabilizing solution's norm.
+_STATE_FLOOR_REL = 1e-6

@@ -380,11 +380,18 @@ def tvera(
     ks = np.arange(N + 1)
     H = _hankels(h, ks, p, q, shift=0)
     H_shift = _hankels(h, ks[:N], p, q, shift=1)
+    c = None
     if r_0:   # the initial spread's columns after the inputs' (always past: read at every k)
         rows = ks[:, None] + np.arange(p)[None, :]
         G = initial[rows].reshape(N + 1, p * n_y, r_0)
+        c = _initial_weights(H, G)
+        if c is not None:   # the realization of c_k Phi(k, 0) T: H_shift[k] takes c_k too, T is / c_0
+            G_shift = G[1:] * c[:N, None, None]
+            G = G * c[:, None, None]
+        else:
+            G_shift = G[1:]
         H = np.concatenate([H, G], axis=2)
-        H_shift = np.concatenate([H_shift, G[1:]], axis=2)
+        H_shift = np.concatenate([H_shift, G_shift], axis=2)
     U, s, Vt = _svd(H)
 
     n = np.array([select_order(s[k], rank_tol, floor if floors is None else float(floors[k]), order)
@@ -419,7 +426,28 @@ def tvera(
     if r_0:
         T = np.zeros((r, r_0))
         T[: n[0]] = root[0][:, None] * Vt[0, : n[0], q * n_u:]
+        if c is not None:
+            T /= c[0]
     return ROM(A=A, B=B, C=C, order=n, singular_values=s, initial_factor=T)
+
+
+# The initial spread's columns may outweigh the inputs' in a Hankel matrix by at most this factor
+# (Frobenius norms at the same k): the response to x_0 of an unstable system grows like
+# |lambda|^k (ac4: 1.07^1000 ~ 1e29) and would otherwise bury the inputs' columns in its round-off.
+INITIAL_DOMINANCE = 1.0e3
+
+
+def _initial_weights(H: np.ndarray, G: np.ndarray) -> np.ndarray | None:
+    """``c_k = min(1, INITIAL_DOMINANCE ||H_k|| / ||G_k||)`` (N+1,) for the initial spread's
+    columns ``G_k`` beside the inputs' ``H_k`` (1 where either is zero), or None when every
+    ``c_k`` is 1 (the columns as given, bit for bit). Weighting the columns of time k by c_k
+    realizes ``c_k Phi(k, 0) T``: consistent when ``H_shift[k]`` takes ``c_k`` too and ``T`` is
+    divided by ``c_0``."""
+    h = np.linalg.norm(H, axis=(1, 2))
+    g = np.linalg.norm(G, axis=(1, 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.where((h > 0) & (g > 0), np.minimum(1.0, INITIAL_DOMINANCE * h / g), 1.0)
+    return None if np.all(c == 1.0) else c
 
 
 def tvera_stacked(
