@@ -8,7 +8,7 @@ RUN    := runs/$(basename $(notdir $(CONFIG)))
 SMOKE  := configs/heat1d_smoke.yaml
 SMOKE_RUN := runs/heat1d_smoke
 
-.PHONY: run smoke test test-paper bench bench-huge bench-executors install dev clean examples
+.PHONY: run smoke test test-paper bench bench-huge bench-executors bench-controlgym install dev clean examples
 
 # --- environments -------------------------------------------------------------------------
 $(BIN)/python:
@@ -66,6 +66,11 @@ bench-huge: $(VENV)/.installed-dev
 # local vs processes vs dask, 2 workers: a slow plugin's stages, and heat1d's overhead (docs/executors.md)
 bench-executors: $(VENV)/.installed-dev
 	$(BIN)/python bench/executors.py --pod --out runs/bench_executors.json
+
+# controlgym's benchmark systems: controlgym's LQG, the exact TV-LQG and soc's pipeline (docs/models.md
+# "controlgym"; needs controlgym: pip install controlgym==1.0.0 --no-deps gymnasium==0.29.1; ~25 min)
+bench-controlgym: $(VENV)/.installed-dev
+	$(BIN)/python bench/controlgym_table.py --soc --out runs/controlgym_table.json
 
 clean:
 	rm -rf $(VENV) runs/*/ .pytest_cache

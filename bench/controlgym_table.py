@@ -16,11 +16,18 @@ stages) of
   seeds each, the environment's own ``step`` and noise. Costs sum all n_steps stages (controlgym's
   ``run`` leaves out the last stage's reward; the difference is one stage in n_steps).
 
-Every figure with its standard error. Prints a Markdown table and writes JSON
+- (d) with ``--soc``: soc's whole pipeline (``soc run`` on configs/controlgym_he1.yaml with
+  ``model.params.env`` set, ``cost: {}``, ``noise: {}``, ``--runs`` Monte Carlo runs): the
+  ROM-LQG's and the oracle's Monte Carlo mean, and the ROM-LQG loop's exact expected cost on the
+  true system (closed-loop second moments: no sampling error), against the exact TV-LQG of the
+  same problem (soc's noise keys draw the sensor noise apart from the disturbance: (a')).
+
+Every figure with its standard error. Prints Markdown tables and writes JSON
 (``runs/controlgym_table.json``). About 10 minutes for the twelve environments (controlgym's
 environment draws each step's noise with ``multivariate_normal``: ~0.5 s per 1000-step run).
 
-Usage: python bench/controlgym_table.py [--envs he1,he2] [--runs 200] [--seeds 40] [--steps N] [--out FILE]
+Usage: python bench/controlgym_table.py [--envs he1,he2] [--runs 200] [--seeds 40] [--steps N] [--soc]
+       [--config FILE] [--run-root DIR] [--out FILE]      (make bench-controlgym: all of it, ~25 min)
 """
 
 from __future__ import annotations
@@ -183,12 +190,41 @@ def _fmt(m: float, se: float) -> str:
     return f"{m:.{digits}g} ± {se:.2g}"
 
 
+def _soc_table(rows: dict) -> None:
+    """The soc columns: each controller's Monte Carlo mean and the ROM-LQG's exact expected cost
+    against the exact TV-LQG of the same problem (sensor noise drawn apart, y_k before u_k)."""
+    print()
+    print("| env | exact TV-LQG, same problem (analytic) | soc ROM-LQG (MC) | ROM-LQG (analytic) | ROM-LQG / exact "
+          "| oracle (MC) | controlgym LQG, from the mean | controlgym LQG, true x0 | ROM order | soc run (s) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for env_id, r in rows.items():
+        d = r.get("soc")
+        if d is None:
+            continue
+        yard = r["exact_independent_noise"]["analytic"]
+        b, c = r.get("controlgym_true_x0"), r.get("controlgym_from_mean")
+        if "error" in d:
+            print(f"| {env_id} | {yard:.4g} | {d['error']} | | | | | | | {d['seconds']:.0f} |")
+            continue
+        cl, orc, an = d["closed_loop"], d.get("oracle"), d["closed_loop_analytic"]
+        print(f"| {env_id} | {yard:.4g} | {_fmt(cl['mean'], cl['se'])} | {an:.4g} | {an / yard:.4f} "
+              f"| {_fmt(orc['mean'], orc['se']) if orc else ''} | {_fmt(c['mean'], c['se']) if c else ''} "
+              f"| {_fmt(b['mean'], b['se']) if b else ''} | {d['rom_order']} | {d['seconds']:.0f} |")
+    for env_id, r in rows.items():
+        d = r.get("soc")
+        if d and d.get("degenerate_task"):
+            print(f"- {env_id}: {d['degenerate_task']}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", default=",".join(ENVS))
-    ap.add_argument("--runs", type=int, default=200)
-    ap.add_argument("--seeds", type=int, default=40)
+    ap.add_argument("--runs", type=int, default=200, help="Monte Carlo runs of the exact TV-LQG and of soc")
+    ap.add_argument("--seeds", type=int, default=40, help="controlgym LQG seeds (0: skip controlgym's LQG)")
     ap.add_argument("--steps", type=int, default=None, help="horizon (default: the environment's n_steps)")
+    ap.add_argument("--soc", action="store_true", help="also soc's pipeline (soc run) on --config")
+    ap.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "configs" / "controlgym_he1.yaml"))
+    ap.add_argument("--run-root", default="runs/controlgym_soc", help="soc's run directories, one per environment")
     ap.add_argument("--out", default="runs/controlgym_table.json")
     args = ap.parse_args(argv)
     rows = {}
@@ -199,30 +235,38 @@ def main(argv: list[str] | None = None) -> int:
         row = {"n_steps": N,
                "exact": exact_tvlqg(env_id, args.runs, N),
                "exact_independent_noise": exact_tvlqg(env_id, args.runs, N, correlated=False),
-               "controlgym_true_x0": controlgym_lqg(env_id, args.seeds, args.steps),
-               "controlgym_from_mean": controlgym_lqg(env_id, args.seeds, args.steps, from_mean=True)}
+               "exact_independent_no_y0": exact_tvlqg(env_id, 0, N, correlated=False, observe_first=False)}
+        if args.seeds:
+            row["controlgym_true_x0"] = controlgym_lqg(env_id, args.seeds, args.steps)
+            row["controlgym_from_mean"] = controlgym_lqg(env_id, args.seeds, args.steps, from_mean=True)
+        if args.soc:
+            row["soc"] = soc_pipeline(env_id, Path(args.config), Path(args.run_root), args.runs, args.steps)
         row["seconds"] = time.perf_counter() - t0
         rows[env_id] = row
         print(f"{env_id}: {row['seconds']:.1f} s", file=sys.stderr, flush=True)
-    print("| env | controlgym LQG, true x0 | controlgym LQG, from the mean | exact TV-LQG, x0 unknown (MC) "
-          "| analytic | sensor noise drawn apart (MC / analytic) | issue: true x0 / mean / exact |")
-    print("|---|---:|---:|---:|---:|---:|---|")
-    for env_id, r in rows.items():
-        a, ai, b, c = r["exact"], r["exact_independent_noise"], r["controlgym_true_x0"], r["controlgym_from_mean"]
-        issue = ISSUE.get(env_id)
-        print(f"| {env_id} | {_fmt(b['mean'], b['se'])} | {_fmt(c['mean'], c['se'])} | {_fmt(a['mean'], a['se'])} "
-              f"| {a['analytic']:.4g} | {_fmt(ai['mean'], ai['se'])} / {ai['analytic']:.4g} "
-              f"| {' / '.join(f'{v:g}' for v in issue) if issue else ''} |")
-    for env_id, r in rows.items():
-        if r["exact"]["degenerate"]:
-            print(f"- {env_id}: {r['exact']['reason']}")
+    if args.seeds:
+        print("| env | controlgym LQG, true x0 | controlgym LQG, from the mean | exact TV-LQG, x0 unknown (MC) "
+              "| analytic | sensor noise drawn apart (MC / analytic) | issue: true x0 / mean / exact |")
+        print("|---|---:|---:|---:|---:|---:|---|")
+        for env_id, r in rows.items():
+            a, ai, b, c = r["exact"], r["exact_independent_noise"], r["controlgym_true_x0"], r["controlgym_from_mean"]
+            issue = ISSUE.get(env_id)
+            print(f"| {env_id} | {_fmt(b['mean'], b['se'])} | {_fmt(c['mean'], c['se'])} | {_fmt(a['mean'], a['se'])} "
+                  f"| {a['analytic']:.4g} | {_fmt(ai['mean'], ai['se'])} / {ai['analytic']:.4g} "
+                  f"| {' / '.join(f'{v:g}' for v in issue) if issue else ''} |")
+        for env_id, r in rows.items():
+            if r["exact"]["degenerate"]:
+                print(f"- {env_id}: {r['exact']['reason']}")
+    if args.soc:
+        _soc_table(rows)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     for r in rows.values():
         for key in ("controlgym_true_x0", "controlgym_from_mean"):
-            r[key] = {k: v for k, v in r[key].items() if k not in ("costs", "costs_run")}
+            if key in r:
+                r[key] = {k: v for k, v in r[key].items() if k not in ("costs", "costs_run")}
     out.write_text(json.dumps({"envs": rows, "runs": args.runs, "seeds": args.seeds,
-                               "seconds": time.perf_counter() - t_all}, indent=1))
+                               "seconds": time.perf_counter() - t_all}, indent=1, default=float))
     print(f"wrote {out} ({time.perf_counter() - t_all:.0f} s)", file=sys.stderr)
     return 0
 

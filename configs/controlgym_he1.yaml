@@ -17,10 +17,10 @@ cost: {}                    # the environment's own task (default_cost())
 noise: {}                   # the environment's own noise (default_noise())
 optimize:
   max_iter: 0               # the nominal of regulation to init_state = 0 is u = 0
-  ensemble_size: 4
+  ensemble_size: 16         # members of the nominal's EnKF belief (4 collapse on psm: a singular innovation covariance)
 identify:
-  p: 20
-  q: 20
+  p: 40                     # lah (48 states, one sensor) needs 40: its slow modes outlast a 20-step window
+  q: 40
 design:
   measure_initial: true     # the filters take y_0 before u_0, as the exact TV-LQG does
 evaluate:

@@ -98,6 +98,8 @@ def _compute(ctx: StageContext) -> StageOutput:
         weights += f", the field weighed through {C_z.shape[1]} performance outputs"
     if degenerate is not None:
         attrs["degenerate_task"] = degenerate
+    if ctx.cfg.design.measure_initial:
+        weights += ", the filter takes y_0"
     summary = (f"design: LQR and Kalman gains on the order-{r} ROM over {A.shape[0]} steps{weights}, "
                f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {ctx.path}")
     if degenerate is not None:
