@@ -1,7 +1,8 @@
 # controlgym's viscous Burgers equation (nonlinear; the environment's own ETDRK4 scheme, batched
 # over rollouts) as a black box, on 64 states with 8 actuators and 8 point sensors, dt = 0.05 s.
-# Task: the environment's own, regulate the initial pulse to 0 (its stage cost in soc's terms),
-# the whole field within +-0.1 from t = 2.5 s on. Needs the extra: pip install 'soc_cli[controlgym]'.
+# Task: the environment's own (default_cost()), regulate the initial pulse to 0 with its stage
+# cost x' Q x + u' R u, Q = R = I (state_weight = Q n_x = 64, control_weight = R = 1), the whole
+# field within +-0.1 from t = 2.5 s on. Needs the extra: pip install 'soc_cli[controlgym]'.
 model:
   name: controlgym
   params:
@@ -28,9 +29,9 @@ identify:
   p: 8
   q: 8
 design:
-  output_weight: 0.125      # 1/n_y: the task's weight per sensor
-  control_weight: 0.0156    # R / (Q n_x): the task's
-  terminal_weight: 0.125
+  output_weight: 8.0        # Q n_x / n_y: the task's weight per sensor
+  control_weight: 1.0       # R: the task's (the oracle's R too)
+  terminal_weight: 8.0
   weight_schedule: task
 evaluate:
   runs: 500

@@ -1,8 +1,9 @@
 # controlgym's convection-diffusion-reaction PDE (linear, unstable: the reaction outgrows the
 # diffusion at the two lowest wavenumbers) as a black box: 200 states, 8 actuators, 10 point
-# sensors, dt = 0.1 s. Task: the environment's own, regulate the initial pulse to 0 (its
-# stage cost (x' Q x + u' R u) in soc's terms, control_weight = R / (Q n_x)), and keep the whole
-# field within +-0.1 from t = 2 s on. Needs the extra: pip install 'soc_cli[controlgym]'.
+# sensors, dt = 0.1 s. Task: the environment's own (the model's default_cost()), regulate the
+# initial pulse to 0 with its stage cost x' Q x + u' R u, Q = R = I (state_weight = Q n_x = 200:
+# the state term is a mean over the states; control_weight = R = 1), and keep the whole field
+# within +-0.1 from t = 2 s on. Needs the extra: pip install 'soc_cli[controlgym]'.
 model:
   name: controlgym
   params:
@@ -25,9 +26,9 @@ identify:
   p: 10
   q: 10
 design:
-  output_weight: 0.1        # 1/n_y: the task's weight per sensor
-  control_weight: 0.005     # R / (Q n_x): the task's
-  terminal_weight: 0.1
+  output_weight: 20.0       # Q n_x / n_y: the task's weight per sensor
+  control_weight: 1.0       # R: the task's (the oracle's R too)
+  terminal_weight: 20.0
   weight_schedule: task
 evaluate:
   runs: 500

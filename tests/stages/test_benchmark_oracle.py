@@ -28,11 +28,12 @@ N = 120
 RUNS = 400
 
 
-def _run(tmp_path, degenerate: bool):
+def _run(tmp_path, degenerate: bool, measure_initial: bool = False):
     cfg_path = write_yaml(tmp_path / "bench.yaml", {
         "model": {"factory": "tests.plugins.benchmark:make", "params": {"degenerate": degenerate}},
         "horizon": {"steps": N}, "cost": {}, "noise": {},
         "optimize": {"max_iter": 0, "ensemble_size": 4}, "identify": {"p": 8, "q": 8},
+        "design": {"measure_initial": measure_initial},
         "evaluate": {"runs": RUNS, "controllers": ["closed_loop", "oracle"]},
     })
     run = tmp_path / "run"
@@ -57,22 +58,30 @@ def _truth(m):
                      m0=np.zeros(m.n_x), Sigma0=m.spread ** 2 * np.eye(m.n_x))
 
 
-@pytest.mark.parametrize("degenerate", [False, True], ids=["regular", "degenerate"])
-def test_the_oracle_is_the_exact_tvlqg_and_the_rom_lqg_is_within_a_percent(tmp_path, degenerate):
-    run, result, m, rom, gains, oracle = _run(tmp_path, degenerate)
+@pytest.mark.parametrize("degenerate, measure_initial", [(False, False), (True, False), (False, True)],
+                         ids=["regular", "degenerate", "measure_initial"])
+def test_the_oracle_is_the_exact_tvlqg_and_the_rom_lqg_is_within_a_percent(tmp_path, degenerate, measure_initial):
+    run, result, m, rom, gains, oracle = _run(tmp_path, degenerate, measure_initial)
     system = _truth(m)
     found = stabilizing_terminal_weight(system.A, system.B, system.Q, system.R, system.S)
     assert found.degenerate == degenerate
-    exact = exact_lqg(LQGSystem(**{**system.__dict__, "R": found.R}), N, Q_N=found.Q_N, observe_first=False)
-    # the oracle's gains are the exact TV-LQG's (its Riccati recursion, its filter from the prior)
-    assert np.abs(oracle.L - exact.L).max() <= 1e-8 * np.abs(exact.L).max()
+    exact = exact_lqg(LQGSystem(**{**system.__dict__, "R": found.R}), N, Q_N=found.Q_N,
+                      observe_first=measure_initial)
+    # the oracle's gains are the exact TV-LQG's (its Riccati recursion, its filter from the prior,
+    # or from y_0 with design.measure_initial); a degenerate task's with the stated state-weight
+    # floor 1e-6 ||X|| I (docs/design.md "Degenerate tasks")
+    floor = 1e-6 * np.linalg.norm(found.Q_N, 2) if degenerate else 0.0
+    floored = exact_lqg(LQGSystem(**{**system.__dict__, "R": found.R, "Q": system.Q + floor * np.eye(m.n_x)}), N,
+                        Q_N=found.Q_N, observe_first=measure_initial)
+    assert np.abs(oracle.L - floored.L).max() <= 1e-8 * np.abs(floored.L).max()
     assert np.abs(oracle.K[:N] - exact.Kx).max() <= 1e-8 * np.abs(exact.Kx).max()
-    assert not oracle.K[0].any()
+    assert oracle.K[0].any() == measure_initial == gains.K[0].any()
     # its loop's expected cost, by the closed loop's second moments, is the exact one (backward route)
     mine = loop_cost(system, LinearLoop(oracle.A, oracle.B, oracle.C, oracle.L, oracle.K))
-    assert abs(mine.stage_cost - exact.stage_cost) <= 1e-9 * exact.stage_cost
+    assert abs(mine.stage_cost - exact.stage_cost) <= (1e-5 if degenerate else 1e-9) * exact.stage_cost
     # seeing y_0 too is worth a little, never less than nothing
-    assert exact_lqg(LQGSystem(**{**system.__dict__, "R": found.R}), N, Q_N=found.Q_N).stage_cost <= exact.stage_cost
+    other = exact_lqg(LQGSystem(**{**system.__dict__, "R": found.R}), N, Q_N=found.Q_N, observe_first=not measure_initial)
+    assert (other.stage_cost <= exact.stage_cost) != measure_initial
     # the ROM-LQG from the black box alone: within 1 % of the exact cost, and bounded
     rom_loop = loop_cost(system, LinearLoop(rom.A, rom.B, rom.C, gains.L, gains.K))
     assert abs(rom_loop.stage_cost / exact.stage_cost - 1) <= 0.01
