@@ -10,7 +10,8 @@ from ..config import Config
 from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
-from ..numerics.control.weights import degenerate_terminal, performance_weights, pod_state_weight, rom_state_weights
+from ..numerics.control.weights import (degenerate_terminal, performance_weights, pod_state_weight, rom_state_weights,
+                                        with_floor)
 from ..progress import QUIET, Progress
 from .chance import round_attrs
 from .common import StageContext, StageOutput, StageResult, naming, run_stage
@@ -71,9 +72,16 @@ def _compute(ctx: StageContext) -> StageOutput:
     if degenerate is not None:
         Q = Q.copy()
         Q[-1] = Q_N
-        Q[:-1] += floor * np.eye(r)
+    Q_task = Q
+
+    def solve(eps: float):
+        nonlocal Q
+        Q = Q_task.copy() if eps else Q_task
+        Q[:-1] += eps * np.eye(r) if eps else 0.0
+        return lqr_gains(A, B, Q[:-1], R, Q[-1], M)
+
     with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):
-        L, S = lqr_gains(A, B, Q[:-1], R, Q[-1], M)
+        (L, S), degenerate = with_floor(solve, floor, degenerate)
         # The filter sees the sensors only: z is a weight, never a measurement. The process noise
         # enters by B_w where the model has disturbance channels (B W B' otherwise).
         K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, p_0(rom, problem.design_initial_cov),

@@ -68,17 +68,13 @@ def test_the_oracle_is_the_exact_tvlqg_and_the_rom_lqg_is_within_a_percent(tmp_p
     exact = exact_lqg(LQGSystem(**{**system.__dict__, "R": found.R}), N, Q_N=found.Q_N,
                       observe_first=measure_initial)
     # the oracle's gains are the exact TV-LQG's (its Riccati recursion, its filter from the prior,
-    # or from y_0 with design.measure_initial); a degenerate task's with the stated state-weight
-    # floor 1e-6 ||X|| I (docs/design.md "Degenerate tasks")
-    floor = 1e-6 * np.linalg.norm(found.Q_N, 2) if degenerate else 0.0
-    floored = exact_lqg(LQGSystem(**{**system.__dict__, "R": found.R, "Q": system.Q + floor * np.eye(m.n_x)}), N,
-                        Q_N=found.Q_N, observe_first=measure_initial)
-    assert np.abs(oracle.L - floored.L).max() <= 1e-8 * np.abs(floored.L).max()
+    # or from y_0 with design.measure_initial; a degenerate task's with the stabilizing terminal weight)
+    assert np.abs(oracle.L - exact.L).max() <= 1e-8 * np.abs(exact.L).max()
     assert np.abs(oracle.K[:N] - exact.Kx).max() <= 1e-8 * np.abs(exact.Kx).max()
     assert oracle.K[0].any() == measure_initial == gains.K[0].any()
     # its loop's expected cost, by the closed loop's second moments, is the exact one (backward route)
     mine = loop_cost(system, LinearLoop(oracle.A, oracle.B, oracle.C, oracle.L, oracle.K))
-    assert abs(mine.stage_cost - exact.stage_cost) <= (1e-5 if degenerate else 1e-9) * exact.stage_cost
+    assert abs(mine.stage_cost - exact.stage_cost) <= 1e-9 * exact.stage_cost
     # seeing y_0 too is worth a little, never less than nothing
     other = exact_lqg(LQGSystem(**{**system.__dict__, "R": found.R}), N, Q_N=found.Q_N, observe_first=not measure_initial)
     assert (other.stage_cost <= exact.stage_cost) != measure_initial

@@ -24,7 +24,7 @@ from ..linear import ROM, Gains, Nominal, NoiseModel
 from ..simulation.linearize import jacobians, performance_jacobians
 from ..batching import rows_times
 from .lqg import kalman_gains, kalman_step, lqr_gains
-from .weights import degenerate_terminal, design_state_weights, performance_weights, task_state_weight
+from .weights import degenerate_terminal, design_state_weights, performance_weights, task_state_weight, with_floor
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS",
            "ROM_FEATURES"]
@@ -180,10 +180,13 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
                                        cost.performance.weight, cost.w)
         Q_at = Qp[:-1]
     # a degenerate task (unstable modes no weight sees) or a singular R: as the design does (weights.py)
-    Q_N, R, _, floor = degenerate_terminal(A, B, Q_at(N - 1) if callable(Q_at) else Q_at[-1], R, M, Q_N)
-    if floor:
-        Q_at = (lambda k, Q_k=Q_at: Q_k(k) + floor * np.eye(n_x)) if callable(Q_at) else Q_at + floor * np.eye(n_x)
-    L, _ = lqr_gains(A, B, Q_at, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
+    Q_N, R, note, floor = degenerate_terminal(A, B, Q_at(N - 1) if callable(Q_at) else Q_at[-1], R, M, Q_N)
+
+    def solve(eps: float):
+        Q_k = Q_at if not eps else (lambda k: Q_at(k) + eps * np.eye(n_x)) if callable(Q_at) else Q_at + eps * np.eye(n_x)
+        return lqr_gains(A, B, Q_k, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
+
+    (L, _), _ = with_floor(solve, floor, note)
     K, _ = kalman_gains(A, G, C, inp.noise.W, inp.noise.V, inp.noise.initial_cov, keep=False,
                         progress=phase(2 * N + 1, "Kalman forward pass"),
                         measure_first=bool(np.any(inp.gains.K[0])))   # y_0 where the design takes it

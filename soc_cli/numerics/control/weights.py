@@ -125,10 +125,10 @@ def degenerate_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarr
     -------
     Q_N, R, note, floor : the terminal weight, the control weights (the input's own arrays where
         nothing was done), the one line saying what was found (None: nothing, the task's own
-        weights stand) and a state-weight floor to add at every step, ``floor I`` (0 unless
-        degenerate: ``1e-6`` of the stabilizing solution's norm, so that the cost-to-go stays
-        positive definite on the modes no weight sees, where round-off alone would make it
-        indefinite over a long horizon; it moves the cost by about 1e-6)
+        weights stand) and the state-weight floor ``floor I`` for a recursion that breaks down
+        (0 unless degenerate: ``1e-6 max(||Q||, ||M R^-1 M'||)``; on the modes no weight sees the
+        cost-to-go is singular, and over a long horizon round-off can make it indefinite: ac4's
+        ROM at k = 473 of 1000; the callers add it only then, :func:`with_floor`)
     """
     from .exact_lqg import stabilizing_terminal_weight
 
@@ -145,8 +145,8 @@ def degenerate_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarr
         unseen = np.isin(lam, found.modes)
         V = V[:, unseen] / np.linalg.norm(V[:, unseen], axis=0)
         seen = np.linalg.norm(Q_N @ V, axis=0) > 1e-8 * max(np.linalg.norm(Q_N, 2), np.linalg.norm(found.Q_N, 2))
-        floor = _STATE_FLOOR_REL * float(np.linalg.norm(found.Q_N, 2))
-        note = f"{found.reason}; state-weight floor {floor:.3g} I"
+        floor = _STATE_FLOOR_REL * _task_scale(Q, R_last, M_last)
+        note = found.reason
         if not seen.all():
             return Q_N + found.Q_N, R, note, floor
         return Q_N, R, note.replace("terminal weight = the stabilizing Riccati solution",
@@ -154,5 +154,27 @@ def degenerate_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarr
     return Q_N, R, found.reason, 0.0
 
 
-# The degenerate task's state-weight floor relative to the stabilizing solution's norm.
+# The degenerate task's state-weight floor relative to the task's own state weight.
 _STATE_FLOOR_REL = 1e-6
+
+
+def _task_scale(Q: np.ndarray, R: np.ndarray, M: np.ndarray | None) -> float:
+    """``max(||Q||, ||M R^-1 M'||)`` (2-norms), the size of the stage's state weight (1 if 0)."""
+    MRM = 0.0 if M is None else float(np.linalg.norm(M @ np.linalg.solve(R, M.T), 2))
+    return max(float(np.linalg.norm(Q, 2)), MRM) or 1.0
+
+
+def with_floor(solve, floor: float, note: str | None):
+    """``solve(0.0)``, the LQR of a task as given; where that breaks down (``NumericalError``) and
+    the task is degenerate (``floor > 0``, :func:`degenerate_terminal`), ``solve(floor)`` with
+    the state-weight floor ``floor I`` added at every step, and the note says so. Returns
+    ``(solve's result, note)``."""
+    from ...errors import NumericalError
+
+    try:
+        return solve(0.0), note
+    except NumericalError as err:
+        if not floor:
+            raise
+        where = str(err).split(":")[1].strip() if str(err).count(":") >= 2 else "a breakdown"
+        return solve(floor), f"{note}; state-weight floor {floor:.3g} I (without it: {where})"
