@@ -134,11 +134,14 @@ def test_identified_markov_parameters_of_a_linear_environment_are_exact(tmp_path
 
 
 @needs_controlgym
-@pytest.mark.parametrize("name", ["controlgym_cdr.yaml", "controlgym_burgers.yaml"])
+@pytest.mark.parametrize("name", ["controlgym_cdr.yaml", "controlgym_burgers.yaml", "controlgym_he1.yaml"])
 def test_shipped_configs_load_and_build(name):
     cfg = load_config(CONFIGS / name)
     model = build_model(cfg.model, base_dir=cfg.base_dir)
     assert model.inner.env_id in name.replace("cdr", "convection_diffusion_reaction")
+    if name == "controlgym_he1.yaml":   # the benchmark as the environment states it
+        assert cfg.horizon.steps == model.inner.n_steps and cfg.design.measure_initial
+        assert not cfg.cost.model_fields_set and not cfg.noise.model_fields_set
 
 
 @needs_controlgym

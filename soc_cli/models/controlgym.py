@@ -33,9 +33,9 @@ soc can state controlgym's problem itself (the noise language of the framework):
 - ``performance(x, u) = x C1' + u D12'`` (``n_z`` outputs): the environment's reward is
   ``-||z||^2 = -(x'Qx + u'Ru + 2x'Su)`` with its ``Q = C1'C1``, ``R = D12'D12`` (ac1, ac6, ac8:
   ``lambda_max(D12'D12) I``), ``S = C1'D12``, exposed as attributes ``Q``, ``R``, ``S`` (and the
-  environment's ``B1``, ``C1``, ``D11``, ``D12``, ``D21``). :meth:`ControlgymModel.benchmark_cost`
-  states that task in the cost language (``performance_weight`` 1, ``control_weight`` the part of
-  R that ``D12'D12`` lacks, no state weight).
+  environment's ``B1``, ``C1``, ``D11``, ``D12``, ``D21``). :meth:`ControlgymModel.default_cost`
+  (what ``cost: {}`` states) is that task in the cost language (``performance_weight`` 1,
+  ``control_weight`` the part of R that ``D12'D12`` lacks, no state weight).
 - Disturbances: ``n_w`` channels, ``step(x, u, k, w)`` adds ``w B1'`` (w None: none, at no cost).
   controlgym draws ``w_k ~ N(0, noise_cov I)`` and measures ``y_k = C x_k + D21 w_k`` with the
   same w_k; the sensor noise is therefore correlated with the disturbance, ``E[w_k v_k'] =
@@ -62,8 +62,9 @@ PDEs: attributes ``Q``, ``R`` (the environment's ``Q_weight I``, ``R_weight I``)
 Metadata: ``dt = sample_time``; ``coords`` the environment's grid (``wave`` and
 ``schrodinger`` hold two fields on it: ``grid_shape (2, n_state/2)``, coords (field, x));
 bounds ``±action_limit`` when it is finite; ``default_cost()`` the environment's own stage
-cost ``(x - target)' Q (x - target) + u' R u`` written in soc's terms (target = its
-``target_state``, control_weight = R / (Q n_x); linear systems: regulation to 0).
+cost: on the PDEs ``(x - target)' Q (x - target) + u' R u`` in soc's terms (target = its
+``target_state``, ``state_weight = Q n_x``, ``control_weight = R``), on the linear systems the
+H2 cost above.
 
 torch
 -----
@@ -418,7 +419,7 @@ class ControlgymModel:
         ac6, ac8). PDEs: ``(x - target)' Q (x - target) + u' R u`` with ``Q = Q_weight I``,
         ``R = R_weight I``: ``state_weight = Q_weight n_x`` (the state term is a mean over the
         states), ``control_weight = R_weight``, ``target`` the environment's (soc charges the
-        states ``x_1 .. x_N``, the environment ``x_0 .. x_{N-1}``: the same controls minimize both).
+        states ``x_1 .. x_N``, the environment ``x_0 .. x_{N-1}``).
         """
         common = {"hold_start": 0.0, "transient_weight": 1.0, "hold_weight": 1.0, "covariance_weight": 0.0}
         if self._B1 is not None:
