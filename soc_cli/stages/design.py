@@ -11,7 +11,8 @@ from ..errors import ConfigError
 from ..executors import Executor
 from ..numerics.control.lqg import kalman_gains, lqr_gains
 from ..numerics.control.rate import rate_lqr_gains
-from ..numerics.control.weights import performance_weights, pod_state_weight, rom_state_weights
+from ..numerics.control.weights import (degenerate_terminal, performance_weights, pod_state_weight, rom_state_weights,
+                                        with_floor)
 from ..progress import QUIET, Progress
 from .chance import round_attrs
 from .common import StageContext, StageOutput, StageResult, naming, run_stage
@@ -67,15 +68,29 @@ def _compute(ctx: StageContext) -> StageOutput:
     if rom.D_z is not None and cost.on_performance:
         # the task on the model's performance outputs: Q, R and the cross term from C_z, D_z
         Q, R, M = performance_weights(Q, problem.R, C_z, rom.D_z, cost.performance.weight, cost.w)
+    # a degenerate task (unstable modes of the ROM's last step that no weight sees) or a singular R
+    Q_N, R, degenerate, floor = degenerate_terminal(A, B, Q[-2], R, M, Q[-1])
+    if degenerate is not None:
+        Q = Q.copy()
+        Q[-1] = Q_N
+    Q_task = Q
+
+    def solve(eps: float):
+        nonlocal Q
+        Q = Q_task.copy() if eps else Q_task
+        Q[:-1] += eps * np.eye(r) if eps else 0.0
+        return lqr_gains(A, B, Q[:-1], R, Q[-1], M)
+
     with naming({**_KEYS, "R": control_weight_key(ctx.cfg)}):
         L_u = S_u = None
         if cost.rate_weight is None:
-            L, S = lqr_gains(A, B, Q[:-1], R, Q[-1], M)
+            (L, S), degenerate = with_floor(solve, floor, degenerate)
         else:   # the task's rate weight: the state augmented with the move applied last (rate.py)
             L, L_u, S, S_u = rate_lqr_gains(A, B, Q[:-1], R, Q[-1], M, cost.rate_weight)
         # The filter sees the sensors only: z is a weight, never a measurement. The process noise
         # enters by B_w where the model has disturbance channels (B W B' otherwise).
-        K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, p_0(rom, problem.design_initial_cov))
+        K, P = kalman_gains(A, rom.noise_input, C, problem.W, problem.V, p_0(rom, problem.design_initial_cov),
+                            measure_first=ctx.cfg.design.measure_initial)
     seconds = ctx.seconds()
     datasets = {
         "L": (L, "time,input,rom"), "K": (K, "time,rom,output"),
@@ -85,6 +100,8 @@ def _compute(ctx: StageContext) -> StageOutput:
     if M is not None:   # the task on performance outputs: per-step control weights and the cross term
         datasets["R"] = (R, "time,input,input")
         datasets["M"] = (M, "time,rom,input")
+    elif degenerate is not None and R.ndim == 2 and not np.array_equal(R, problem.R):
+        datasets["R"] = (np.repeat(R[None], A.shape[0], axis=0), "time,input,input")   # the floored R
     if L_u is not None:  # the rate weight: gains on the move applied last, the cost-to-go's columns of it
         datasets["L_u"] = (L_u, "time,input,input")
         datasets["S_u"] = (S_u, "time,rom_input,input")
@@ -98,8 +115,14 @@ def _compute(ctx: StageContext) -> StageOutput:
         weights += f", the field weighed through {C_z.shape[1]} performance outputs"
     if L_u is not None:
         weights += ", the rate weight through the move applied last"
+    if degenerate is not None:
+        attrs["degenerate_task"] = degenerate
+    if ctx.cfg.design.measure_initial:
+        weights += ", the filter takes y_0"
     summary = (f"design: LQR and Kalman gains on the order-{r} ROM over {A.shape[0]} steps{weights}, "
                f"max |L| {np.abs(L).max():.3g}, {seconds:.2f} s -> {ctx.path}")
+    if degenerate is not None:
+        summary += f"\n  {degenerate}"
     return StageOutput(datasets, attrs, summary)
 
 

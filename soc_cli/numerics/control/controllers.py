@@ -25,7 +25,7 @@ from ..simulation.linearize import jacobians, performance_jacobians
 from ..batching import rows_times
 from .lqg import kalman_gains, kalman_step, lqr_gains
 from .rate import rate_lqr_gains
-from .weights import design_state_weights, performance_weights, task_state_weight
+from .weights import degenerate_terminal, design_state_weights, performance_weights, task_state_weight, with_floor
 
 __all__ = ["Controller", "OpenLoop", "LQGController", "ControllerInputs", "ControllerSpec", "CONTROLLERS",
            "ROM_FEATURES"]
@@ -77,6 +77,15 @@ class LQGController:
     def reset(self, runs: int) -> None:
         self.da_hat = np.zeros((runs, self.A.shape[1]))
         self.du_last = np.zeros((runs, self.L.shape[1]))
+
+    @property
+    def measures_initial(self) -> bool:
+        """Whether the filter takes ``y_0`` (a gain ``K[0] != 0``: ``design.measure_initial``)."""
+        return bool(np.any(self.K[0]))
+
+    def observe_initial(self, dy_0: np.ndarray) -> None:
+        """``da_hat_0 = K[0] dy_0`` (after :meth:`reset`, before ``control(0)``)."""
+        self.da_hat = rows_times(dy_0, self.K[0])
 
     def control(self, k: int) -> np.ndarray:
         du = -rows_times(self.da_hat, self.L[k])   # batch-size-invariant bits (batching.rows_times)
@@ -183,14 +192,21 @@ def _oracle(inp: ControllerInputs) -> tuple[Controller, int]:
         Qp, R, M = performance_weights(np.concatenate([q[:-1, None, None] * eye, Q_N[None]]), inp.R, C1, D12,
                                        cost.performance.weight, cost.w)
         Q_at = Qp[:-1]
+    # a degenerate task (unstable modes no weight sees) or a singular R: as the design does (weights.py)
+    Q_N, R, note, floor = degenerate_terminal(A, B, Q_at(N - 1) if callable(Q_at) else Q_at[-1], R, M, Q_N)
     L_u = None
     if cost.rate_weight is None:
-        L, _ = lqr_gains(A, B, Q_at, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
+        def solve(eps: float):
+            Q_k = Q_at if not eps else (lambda k: Q_at(k) + eps * np.eye(n_x)) if callable(Q_at) else Q_at + eps * np.eye(n_x)
+            return lqr_gains(A, B, Q_k, R, Q_N, M, keep=False, progress=phase(N + 1, "LQR backward pass"))
+
+        (L, _), _ = with_floor(solve, floor, note)
     else:   # the task's rate weight: the full state augmented with the move applied last (rate.py)
         L, L_u, _, _ = rate_lqr_gains(A, B, Q_at, R, Q_N, M, cost.rate_weight, keep=False,
                                       progress=phase(N + 1, "LQR backward pass"))
     K, _ = kalman_gains(A, G, C, inp.noise.W, inp.noise.V, inp.noise.initial_cov, keep=False,
-                        progress=phase(2 * N + 1, "Kalman forward pass"))
+                        progress=phase(2 * N + 1, "Kalman forward pass"),
+                        measure_first=bool(np.any(inp.gains.K[0])))   # y_0 where the design takes it
     return LQGController(A, B, C, L, K, L_u), steps
 
 
