@@ -8,7 +8,7 @@ RUN    := runs/$(basename $(notdir $(CONFIG)))
 SMOKE  := configs/heat1d_smoke.yaml
 SMOKE_RUN := runs/heat1d_smoke
 
-.PHONY: run smoke test test-heavy test-paper bench bench-huge bench-executors bench-controlgym install dev clean examples
+.PHONY: dev-controlgym run smoke test test-heavy test-paper bench bench-huge bench-executors bench-controlgym install dev clean examples
 
 # --- environments -------------------------------------------------------------------------
 $(BIN)/python:
@@ -25,6 +25,11 @@ $(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
 
 install: $(VENV)/.installed
 dev: $(VENV)/.installed-dev
+
+# controlgym without torch and with this numpy (controlgym 1.0 declares both; the adapter needs
+# neither): its tests then run instead of skipping. CI tries it and goes on without it.
+dev-controlgym: $(VENV)/.installed-dev
+	$(BIN)/python -m pip install --quiet --no-deps controlgym==1.0.0 gymnasium==0.29.1 farama-notifications
 
 # --- the pipeline, as file targets: a stage reruns when its config or upstream artifact changed
 $(RUN)/nominal.h5: $(CONFIG) $(VENV)/.installed
