@@ -66,6 +66,11 @@ CASES = {
     # issue 22's targets (2 cores, alone): 40 s; 5 min and 4 GB peak RSS
     "heat2d_100": ("configs/heat2d_100.yaml", {}, 40.0, None),
     "heat2d_1000": ("configs/heat2d_1000.yaml", {}, 300.0, 4 * 10**9),
+    # heat2d_1000 cut short (40 steps, 3 iterations, 50 runs; ~10 min under load): the memory and
+    # the model's share at 10^6 states without the full case (its state-sized arrays are 2/3 as big)
+    "heat2d_1000_short": ("configs/heat2d_1000.yaml",
+                          {"horizon": {"steps": 40}, "optimize": {"max_iter": 3}, "evaluate": {"runs": 50}},
+                          None, None),
     # heat3d (issue 22): 8,000 states in the normal bench, 10^6 in --huge (<= 10 min, <= 6 GB).
     "heat3d_20": ("configs/heat3d_20.yaml", {}, 120.0, None),
     "heat3d_100": ("configs/heat3d_100.yaml", {}, 600.0, 6 * 10**9),
@@ -109,7 +114,7 @@ def bench_pipeline(name: str) -> dict:
     return {
         "case": f"pipeline.{name}", "config": base, "changes": changes, "wall_seconds": wall,
         "cpu_seconds": cpu,
-        "target_seconds": target_s, "met_time": wall <= target_s, "peak_rss_bytes": peak,
+        "target_seconds": target_s, "met_time": None if target_s is None else wall <= target_s, "peak_rss_bytes": peak,
         "target_rss_bytes": target_rss, "met_rss": None if target_rss is None else peak <= target_rss,
         "stages": stages,
         "controllers": {k: {m: v.get(m) for m in ("expected_cost", "in_band_fraction", "rms_error",
@@ -172,7 +177,8 @@ def table(results: list[dict]) -> str:
         st = {s["stage"]: s for s in r["stages"]}
         cell = lambda s: f"{st[s]['seconds']:.1f} s / {st[s]['model_steps'] / 1e3:,.0f} K"  # noqa: E731
         band = r["controllers"].get("closed_loop", {}).get("in_band_fraction")
-        lines.append(f"| {r['case'][9:]} | {r['wall_seconds']:.1f} ({r['target_seconds']:g}) | {cell('optimize')} | "
+        target = "-" if r["target_seconds"] is None else f"{r['target_seconds']:g}"
+        lines.append(f"| {r['case'][9:]} | {r['wall_seconds']:.1f} ({target}) | {cell('optimize')} | "
                      f"{cell('identify')} | {cell('design')} | {cell('evaluate')} | "
                      f"{r['peak_rss_bytes'] / 2**30:.2f} GiB | {'n/a' if band is None else f'{band:.1%}'} |")
     for r in results:

@@ -162,8 +162,17 @@ def test_normal_equations_overlapped_with_the_model_are_the_inline_bits(monkeypa
     monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 10**18)
     inline = obj.normal_equations(z, r)
     monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 0)
-    monkeypatch.setattr(belief_module.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(belief_module, "_cpus", lambda: 2)
+    threads = []
+
+    class Counted(belief_module.ThreadPoolExecutor):
+        def submit(self, fn, *args):
+            threads.append(fn)
+            return super().submit(fn, *args)
+
+    monkeypatch.setattr(belief_module, "ThreadPoolExecutor", Counted)
     overlapped = obj.normal_equations(z, r)
+    assert len(threads) == N          # every step's products went to the second thread
     assert np.array_equal(inline[0], overlapped[0]) and np.array_equal(inline[1], overlapped[1])
     G, _ = explicit_least_squares(chain, belief, basis)
     np.testing.assert_allclose(overlapped[0], G.T @ G, rtol=1e-6, atol=1e-9)

@@ -166,7 +166,7 @@ class _Overlap:
 
     def __init__(self, size: int) -> None:
         self._pool = None
-        if size >= OVERLAP_SIZE and len(os.sched_getaffinity(0)) > 1:
+        if size >= OVERLAP_SIZE and _cpus() > 1:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="soc-normal-equations")
         self._pending = None
 
@@ -192,6 +192,12 @@ class _Overlap:
         finally:
             if self._pool is not None:
                 self._pool.shutdown(wait=True)
+
+
+def _cpus() -> int:
+    """The CPUs this process may run on (all of them where the OS does not say)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
 
 
 # Rows x states of the normal equations' differences from which their products overlap the
