@@ -282,3 +282,22 @@ def test_replan_on_a_region_with_a_rate_weight_through_the_cli(tmp_path):
     s = json.loads((tmp_path / "never" / "summary.json").read_text())["controllers"]
     assert s["replan"]["replans_mean"] > 0
     assert s["replan"]["expected_cost"] == pytest.approx(s["closed_loop"]["expected_cost"], rel=5e-3)
+
+
+def test_mpc_takes_y0_where_the_design_does(tmp_path):
+    """design.measure_initial on a system with an initial spread (the ROM has coordinates for x_0):
+    the ROM filter's K[0] takes y_0 before u_0, and mpc without bounds over the whole run is
+    ROM-LQG run by run only if it takes y_0 too (replan's filter shares the same step,
+    numerics/control/lqg.py InitialMeasurement)."""
+    path = write_yaml(tmp_path / "b.yaml", {
+        "model": {"factory": "tests.plugins.benchmark:make"}, "horizon": {"steps": 25},
+        "optimize": {"max_iter": 2, "ensemble_size": 8}, "identify": {"p": 6, "q": 6},
+        "design": {"measure_initial": True},
+        "evaluate": {"runs": 100, "controllers": ["closed_loop", "mpc"], "figures": False,
+                     "mpc": {"horizon": 25, "tol": 1e-12}}})
+    res = invoke("run", "--config", path, "--run-dir", tmp_path / "run", "--quiet")
+    assert res.exit_code == 0, stderr_of(res)
+    with h5py.File(tmp_path / "run" / "gains.h5") as g:
+        assert np.abs(g["K"][0]).max() > 0
+    with h5py.File(tmp_path / "run" / "evaluation.h5") as f:
+        np.testing.assert_allclose(f["mpc/cost"][()], f["closed_loop/cost"][()], rtol=1e-9)

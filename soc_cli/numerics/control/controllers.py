@@ -23,7 +23,7 @@ from ..cost import bound_arrays
 from ..linear import ROM, Gains, Nominal, NoiseModel
 from ..simulation.linearize import jacobians, performance_jacobians
 from ..batching import rows_times
-from .lqg import kalman_gains, kalman_step, lqr_gains
+from .lqg import InitialMeasurement, kalman_gains, kalman_step, lqr_gains
 from .rate import rate_lqr_gains
 from .weights import degenerate_terminal, design_state_weights, performance_weights, task_state_weight, with_floor
 
@@ -56,7 +56,7 @@ class OpenLoop:
         pass
 
 
-class LQGController:
+class LQGController(InitialMeasurement):
     """``du_k = -L_k da_hat_k`` with the Kalman update of docs/design.md (eq. (k_1)); with gains
     on the move applied last (the task's rate weight, :mod:`.rate`),
     ``du_k = -L_k da_hat_k - L_u,k du_{k-1}`` (``du_{-1} = 0``; ``du_{k-1}`` is the deviation
@@ -77,15 +77,6 @@ class LQGController:
     def reset(self, runs: int) -> None:
         self.da_hat = np.zeros((runs, self.A.shape[1]))
         self.du_last = np.zeros((runs, self.L.shape[1]))
-
-    @property
-    def measures_initial(self) -> bool:
-        """Whether the filter takes ``y_0`` (a gain ``K[0] != 0``: ``design.measure_initial``)."""
-        return bool(np.any(self.K[0]))
-
-    def observe_initial(self, dy_0: np.ndarray) -> None:
-        """``da_hat_0 = K[0] dy_0`` (after :meth:`reset`, before ``control(0)``)."""
-        self.da_hat = rows_times(dy_0, self.K[0])
 
     def control(self, k: int) -> np.ndarray:
         du = -rows_times(self.da_hat, self.L[k])   # batch-size-invariant bits (batching.rows_times)

@@ -28,7 +28,7 @@ from soc_cli.errors import NumericalError
 from .. import validation as check
 from ..batching import rows_times
 
-__all__ = ["kalman_gains", "kalman_step", "lqr_gains"]
+__all__ = ["InitialMeasurement", "kalman_gains", "kalman_step", "lqr_gains"]
 
 # Relative tolerance on the most negative eigenvalue of a covariance or cost-to-go matrix.
 # The Riccati updates subtract two PSD terms of size ~scale; round-off leaves negative
@@ -348,3 +348,22 @@ def kalman_step(
     innov = dy_next - rows_times(da_minus, C_next)
     da_next = da_minus + rows_times(innov, K_next)
     return (da_next, innov) if return_innovation else da_next
+
+
+class InitialMeasurement:
+    """The ROM filter's take of ``y_0`` before ``u_0`` (``design.measure_initial``: a gain
+    ``K[0] != 0``, docs/design.md "Kalman filter"), for a controller with ``K`` and ``da_hat``:
+    the Monte Carlo calls :meth:`observe_initial` after ``reset`` and before ``control(0)``
+    where :attr:`measures_initial` holds."""
+
+    K: np.ndarray
+    da_hat: np.ndarray
+
+    @property
+    def measures_initial(self) -> bool:
+        """Whether the filter takes ``y_0`` (a gain ``K[0] != 0``)."""
+        return bool(np.any(self.K[0]))
+
+    def observe_initial(self, dy_0: np.ndarray) -> None:
+        """``da_hat_0 = K[0] dy_0`` (``dy_0 (R, n_y)``)."""
+        self.da_hat = rows_times(dy_0, self.K[0])

@@ -42,7 +42,7 @@ from .. import validation as check
 from ..batching import rows_times
 from ..linear import ROM, Gains
 from .boxqp import BoxQP, BoxQPResult
-from .lqg import kalman_step
+from .lqg import InitialMeasurement, kalman_step
 from .rate import augment, augmented_cost_to_go
 
 __all__ = ["condense", "MPCController", "MPCCounters", "OutputBounds", "OutputMPC", "RateLimitMPC", "summarize"]
@@ -149,7 +149,7 @@ class MPCCounters:
         self.unconverged += int((~res.converged).sum())
 
 
-class MPCController:
+class MPCController(InitialMeasurement):
     """Receding-horizon constrained LQ control on the ROM with the Kalman filter of LQG.
 
     Implements the controller protocol of :mod:`soc_cli.numerics.control.controllers`: ``control(k)``

@@ -50,7 +50,7 @@ from .. import validation as check
 from ..cost import bound_arrays
 from ..linear import ROM, Gains, Nominal, NoiseModel
 from ..batching import rows_times, rows_times_at
-from .lqg import kalman_step
+from .lqg import InitialMeasurement, kalman_step
 from .weights import pod_state_weight, task_state_weight
 
 __all__ = ["ReplanController", "ReplanOptions", "summarize"]
@@ -95,7 +95,7 @@ class ReplanOptions:
             check.positive_int("ReplanOptions", name, getattr(self, name))
 
 
-class ReplanController:
+class ReplanController(InitialMeasurement):
     """ROM-LQG whose nominal is re-solved per run when a trigger fires.
 
     Parameters
