@@ -352,7 +352,7 @@ def kalman_step(
 
 class InitialMeasurement:
     """The ROM filter's take of ``y_0`` before ``u_0`` (``design.measure_initial``: a gain
-    ``K[0] != 0``, docs/design.md "Kalman filter"), for a controller with ``K`` and ``da_hat``:
+    ``K[0] != 0``, docs/design.md "Kalman filter (eqs. (k_1)-(k_3))"), for a controller with ``K`` and ``da_hat``:
     the Monte Carlo calls :meth:`observe_initial` after ``reset`` and before ``control(0)``
     where :attr:`measures_initial` holds."""
 
