@@ -490,6 +490,19 @@ def _check_outputs(run_dir: Path, stage: str, force: bool) -> None:
                             f"use that soc, or pass --force to overwrite it")
 
 
+def release_memory() -> None:
+    """Give the memory the process has freed back to the OS (glibc's ``malloc_trim``; nothing
+    elsewhere). glibc keeps freed heap memory, fragmented, so a stage's peak stacked on what the
+    stages before it had freed: heat2d_1000 cut short peaked at 3.8 GiB in one process, 2.7 GiB
+    with this between the stages."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):     # not glibc
+        pass
+
+
 # An artifact whose datasets hold more bytes than this is written straight to disk, not built in
 # memory first (that build held two more copies of the file: its image and the image's bytes).
 DIRECT_BYTES = 256 * 2**20
@@ -546,4 +559,5 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
             if where is not None:
                 progress.note(f"{stage}: {where}")
         path = _publish(ctx, output)
+        release_memory()
         return StageResult(path, output.summary, ctx.seconds())

@@ -18,7 +18,7 @@ from ..numerics.control.controllers import CONTROLLERS, ControllerInputs
 from ..numerics.simulation.montecarlo import COST_PARTS, MonteCarloStats, RunPlan, simulate
 from ..progress import QUIET, Progress
 from . import chance
-from .common import StageContext, StageOutput, StageResult, batch_limit, naming, run_stage
+from .common import StageContext, StageOutput, StageResult, batch_limit, naming, release_memory, run_stage
 from .design import control_weight_key
 from ..numerics.linear import Nominal
 from .linear import gains_from, noise_of, nominal_from, rom_from
@@ -228,6 +228,8 @@ def _compute(ctx: StageContext) -> StageOutput:
         st.model_steps += build_steps
         stats[name] = st
         fields[name] = _state_fields(name, st, x_nom, spill)
+        if spill is not None:
+            release_memory()         # the spilled arrays' heap, before the next controller's
         seconds[name] = time.perf_counter() - t_run
 
     wall = ctx.seconds()
