@@ -13,21 +13,20 @@ then the paired cost difference.
 
 from __future__ import annotations
 
-import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from soc_cli import build_model, load_config
-from soc_cli.artifacts import read_artifact
 from soc_cli.numerics.control.controllers import LQGController
 from soc_cli.numerics.control.lqg import lqr_gains
 from soc_cli.numerics.control.rate import rate_lqr_gains
-from soc_cli.numerics.simulation.montecarlo import RunPlan, simulate
-from soc_cli.stages.evaluate import saturation_bounds
-from soc_cli.stages.linear import gains_from, noise_of, nominal_from, rom_from
-from soc_cli.stages.problem import build_problem
+from soc_cli.numerics.simulation.montecarlo import simulate
+from soc_cli.stages.linear import noise_of
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from finished_run import arguments, read_run  # noqa: E402  (bench/finished_run.py)
 
 
 class Recording:
@@ -58,25 +57,15 @@ class Recording:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("run_dir")
-    ap.add_argument("--config", default="configs/heat1d_rate.yaml")
-    ap.add_argument("--runs", type=int, default=None)
-    args = ap.parse_args()
-    cfg = load_config(args.config)
-    model = build_model(cfg.model, base_dir=cfg.base_dir)
-    problem = build_problem(cfg, model)
-    run = Path(args.run_dir)
-    nom = nominal_from(read_artifact(run / "nominal.h5", "nominal"), problem, states=True)
-    rom = rom_from(read_artifact(run / "rom.h5", "rom"), problem)
-    designed = gains_from(read_artifact(run / "gains.h5", "gains"), rom)
+    args = arguments(__doc__, "configs/heat1d_rate.yaml", None)
+    r = read_run(args)
+    model, problem, nom, rom, designed, plan = r.model, r.problem, r.nominal, r.rom, r.gains, r.plan
     cost = problem.cost
     if cost.rate_weight is None:
         raise SystemExit(f"{args.config}: the task has no cost.rate_weight")
     Q = designed.Q
     R = designed.R if designed.R is not None else problem.R
-    runs = args.runs or cfg.evaluate.runs
-    plan = RunPlan(runs, cfg.evaluate.seed, 500, saturation_bounds(cfg, problem))
+    runs = plan.runs
     rows, costs = {}, []
     for label in ("rate-aware design", "design ignoring the rate weight"):
         if label.startswith("rate-aware"):

@@ -13,38 +13,27 @@ controller the expected cost (± s.e.), replans per run and the replanning's sec
 
 from __future__ import annotations
 
-import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from soc_cli import build_model, load_config
-from soc_cli.artifacts import read_artifact
 from soc_cli.numerics.control.controllers import LQGController
 from soc_cli.numerics.control.replan import ReplanController, ReplanOptions
-from soc_cli.numerics.simulation.montecarlo import RunPlan, simulate
-from soc_cli.stages.evaluate import saturation_bounds
-from soc_cli.stages.linear import gains_from, noise_of, nominal_from, rom_from
-from soc_cli.stages.problem import build_problem
+from soc_cli.numerics.simulation.montecarlo import simulate
+from soc_cli.stages.linear import noise_of
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from finished_run import arguments, read_run  # noqa: E402  (bench/finished_run.py)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("run_dir")
-    ap.add_argument("--config", required=True)
-    ap.add_argument("--runs", type=int, default=200)
-    args = ap.parse_args()
-    cfg = load_config(args.config)
-    model = build_model(cfg.model, base_dir=cfg.base_dir)
-    problem = build_problem(cfg, model)
-    run = Path(args.run_dir)
-    nom = nominal_from(read_artifact(run / "nominal.h5", "nominal"), problem, states=True)
-    rom = rom_from(read_artifact(run / "rom.h5", "rom"), problem)
-    gains = gains_from(read_artifact(run / "gains.h5", "gains"), rom)
-    bounds = saturation_bounds(cfg, problem)
-    plan = RunPlan(args.runs, cfg.evaluate.seed, 500, bounds)
+    args = arguments(__doc__, None, 200)
+    r = read_run(args)
+    cfg, model, problem, nom, rom, gains, plan = r.cfg, r.model, r.problem, r.nominal, r.rom, r.gains, r.plan
+    bounds = plan.bounds
     o = cfg.evaluate.replan
     options = ReplanOptions(trigger=o.trigger, threshold=o.threshold, max_replans=o.max_replans, min_gap=o.min_gap,
                             block=o.block, iterations=o.iterations)
