@@ -430,9 +430,14 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         stop = min(hi, start + case.batch)
         R = stop - start
         block = start // BLOCK
+        # the previous batch's state-sized arrays dropped before this batch's are made (at 10^6
+        # states and 50 runs each is 0.4 GB)
+        x = x_next = None
         noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt,
                               case.initial_factor)
         x = x_nom[0] + noise.x0
+        noise_w, noise_v = noise.w, noise.v
+        del noise                    # its x0 (R, n_x) is spent
         controller.reset(R)
         J = np.zeros(R)
         parts = np.zeros((R, len(COST_PARTS)))
@@ -444,6 +449,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         errors.add(0, e, block)
         if start == 0:
             first[0] = e[0]
+        del e
         u_prev = None       # the command before u_k, for the rate weight (k >= 1)
         for k in range(N):
             du = controller.control(k)
@@ -481,8 +487,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                     J += change
                 parts[:, 3 if cost.hold[k] else 2] += change
             u_prev = u
-            w = noise.w[k] if case.disturbance else None       # the model's own disturbance channels
-            pushed = u if case.disturbance else u + noise.w[k]
+            w = noise_w[k] if case.disturbance else None       # the model's own disturbance channels
+            pushed = u if case.disturbance else u + noise_w[k]
             watch.command(pushed, k)
             try:
                 x_next = model.step(x, pushed, k) if w is None else model.step(x, pushed, k, w)
@@ -490,7 +496,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                 watch.step(model, x, pushed, k, err, w)
             x = x_next
             steps += R
-            y = model.observe(x) + noise.v[k + 1]
+            y = model.observe(x) + noise_v[k + 1]
             controller.update(k, du, y - y_nom[k + 1])
             # the state term, band test and deviation sums in one sweep (kernels.py; cost.state_term's
             # bits) where the task weighs every state alike; a region's or per-state weights: numpy's passes
