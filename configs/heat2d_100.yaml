@@ -37,3 +37,8 @@ evaluate:
   runs: 1000
   seed: 1
   controllers: [closed_loop, open_loop]   # the oracle (10^4 x 10^4 matrices) is refused at this size
+executor:
+  # Both cores: identify's impulse experiments and evaluate's Monte Carlo blocks on a pool of 2
+  # (the same bits as local, docs/executors.md); optimize's lockstep rollouts stay in this process.
+  kind: processes
+  workers: 2
