@@ -4,6 +4,7 @@ finished run directory and a private copy of it."""
 from __future__ import annotations
 
 import shutil
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -47,3 +48,10 @@ def copy_of(finished: tuple[Path, Path], where: Path) -> tuple[Path, Path]:
     shutil.copytree(run, where / "run")
     return cfg, where / "run"
 
+
+def interruptible() -> None:
+    """``preexec_fn`` for a ``soc`` started to be sent SIGINT: the terminal's default action, even
+    where the tests themselves run with SIGINT ignored (a shell's background job, ``nohup``),
+    which the child would otherwise inherit and keep (Python installs its handler only over
+    SIG_DFL)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

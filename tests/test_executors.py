@@ -33,7 +33,7 @@ from soc_cli.models import build_model
 from soc_cli.numerics.simulation.montecarlo import merge_reports
 from soc_cli.stages import run_pipeline
 from soc_cli.stages.pipeline import freshness
-from tests.clirun import invoke, stderr_of, write_yaml
+from tests.clirun import interruptible, invoke, stderr_of, write_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = yaml.safe_load((ROOT / "configs" / "heat1d_smoke.yaml").read_text())
@@ -272,7 +272,7 @@ def test_ctrl_c_stops_the_workers_and_writes_nothing(kind, tmp_path):
     command = "run" if kind == "processes" else "evaluate"
     proc = subprocess.Popen([sys.executable, "-m", "soc_cli", command, "--config", str(config), "--run-dir",
                              str(run)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=interruptible)
     try:
         first = proc.stderr.readline()            # the first chunk is done: the workers are busy
         assert first.startswith("closed_loop: "), first

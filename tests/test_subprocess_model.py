@@ -452,7 +452,7 @@ def test_ctrl_c_stops_soc_and_its_child(tmp_path):
     env = {**os.environ, "SOC_TEST_PID_DIR": str(pids), "SOC_TEST_MISBEHAVE": json.dumps(misbehave("step", "hang", k=2))}
     soc = subprocess.Popen([sys.executable, "-m", "soc_cli", "optimize", "--config", tmp_path / "cfg.yaml",
                             "--run-dir", tmp_path / "run", "--quiet"], env=env, cwd=ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=clirun.interruptible)
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not any(pids.iterdir()):
