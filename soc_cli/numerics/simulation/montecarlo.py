@@ -453,7 +453,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         del noise                    # its x0 (R, n_x) is spent
         controller.reset(R)
         if getattr(controller, "measures_initial", False):   # a filter that takes y_0 before u_0
-            controller.observe_initial(model.observe(x) + noise.v[0] - y_nom[0])
+            controller.observe_initial(model.observe(x) + noise_v[0] - y_nom[0])
         J = np.zeros(R)
         parts = np.zeros((R, len(COST_PARTS)))
         watch = _Watch(start, case.runs, dt)
