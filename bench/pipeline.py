@@ -25,8 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 _PIPELINE = """
 import json, resource, sys, time
 t_start = time.perf_counter()
-from soc_cli import load_config, load_artifact
+from soc_cli import load_config
+from soc_cli.artifacts import read_header
 from soc_cli.stages.pipeline import preflight, stage_module
+KINDS = {"optimize": "nominal", "identify": "rom", "design": "gains", "evaluate": "evaluation"}
 stages, config, run_dir = sys.argv[1].split(","), sys.argv[2], sys.argv[3]
 cfg = load_config(config)
 problem = preflight(cfg)
@@ -38,7 +40,8 @@ for stage in stages:
     result = stage_module(stage).run(cfg, run_dir, problem=problem)
     seconds, cpu_seconds = time.perf_counter() - t0, cpu() - c0
     model_cpu = getattr(problem.model, "model_cpu_seconds", float("nan")) - m0
-    art = load_artifact(result.path)
+    art = read_header(result.path, KINDS[stage])   # the attributes only: at 10^6 states evaluation.h5
+                                                   # is 4.9 GB, and reading it was the peak RSS
     model_s = float(art.attrs.get("model_time_s", float("nan")))
     wall_s = float(art.attrs.get("wall_time_s", seconds))
     print(json.dumps({"stage": stage, "seconds": seconds, "cpu_seconds": cpu_seconds,

@@ -710,11 +710,13 @@ def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int
 
 
 def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None, budget: int | None = None,
-          published: str | None = None, on_disk: Collection[str] = ()) -> tuple[dict[str, Any], dict[str, Any], str]:
+          published: str | None = None, on_disk: Collection[str] = (),
+          hashed: str | None = None) -> tuple[dict[str, Any], dict[str, Any], str]:
     """Root attributes (schema checked, provenance decoded), the datasets' structure checked and,
     with ``data``, the datasets (contents checked) and the hash of the bytes read. The datasets'
     checksums are verified unless the file's hash is ``published`` (the bytes soc published:
-    their datasets are the ones it wrote)."""
+    their datasets are the ones it wrote). ``hashed``: the file's sha256 as its writer in this
+    process just computed it (not hashed again, the datasets not verified)."""
     _check_file(path, kind)
     budget = READ_BUDGET if budget is None else budget
     try:
@@ -722,6 +724,11 @@ def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None, budget: int
             with _h5(path, kind) as fh:
                 attrs, datasets = _read_open(path, kind, fh, False, None, budget)
             return attrs, datasets, ""
+        if hashed is not None:
+            with _h5(path, kind) as fh:
+                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget, verify=False,
+                                             on_disk=on_disk)
+            return attrs, datasets, hashed
         with open(path, "rb") as raw:
             sha = _hash_open(raw)
             with _h5(path, kind, raw) as fh:
@@ -749,7 +756,7 @@ def read_header(path: str | Path, kind: str) -> Header:
 
 
 def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, budget: int | None = None,
-                  published: str | None = None, on_disk: Collection[str] = ()) -> Artifact:
+                  published: str | None = None, on_disk: Collection[str] = (), hashed: str | None = None) -> Artifact:
     """Read and validate an artifact of ``kind``.
 
     ``lazy_bytes``: datasets larger than this stay on disk as :class:`LazyArray` (their
@@ -759,6 +766,9 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, bu
     read have it, the per-dataset checksums (which it covers) are not computed again.
     ``on_disk``: datasets (by path) left on disk as :class:`LazyArray` whatever their size (a
     reader that does not need them: evaluate and nominal.h5's belief at 10^6 states).
+    ``hashed``: the file's sha256 as this process computed it over the bytes it just wrote (a
+    stage's staged artifact, read back for its report): the file is not read to be hashed again
+    and its datasets are not verified against their checksums (at 10^6 states a 4.9 GB read).
 
     Raises
     ------
@@ -768,7 +778,7 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, bu
     """
     path = Path(path)
     attrs, data, sha = _read(path, kind, data=True, lazy_bytes=lazy_bytes, budget=budget, published=published,
-                             on_disk=on_disk)
+                             on_disk=on_disk, hashed=hashed)
     return Artifact(path, kind, data, attrs, sha)
 
 

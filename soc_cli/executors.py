@@ -211,7 +211,10 @@ class _Worker:
         if not self.ready:
             from threadpoolctl import threadpool_limits
 
+            from .models import set_step_threads
+
             threadpool_limits(blas_thread_count(), user_api="blas")  # for the life of the process
+            set_step_threads(1)      # the workers are the parallelism: one thread per model step
             self.ready = True
 
     def model(self, ref: ModelRef):

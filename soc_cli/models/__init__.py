@@ -67,6 +67,7 @@ import numpy as np
 
 from ..errors import ModelError
 from ..facts import DEFAULT_MODEL, MODEL_KEYS, MODEL_SOURCES, model_source
+from ..numerics.threads import set_threads as set_step_threads
 from .checked import CheckedModel
 from .controlgym import make_controlgym
 from .heat1d import Heat1D
@@ -75,7 +76,8 @@ from .heat3d import Heat3D
 from .loading import load_factory
 from .subprocess import SubprocessModel
 
-__all__ = ["Model", "CheckedModel", "build_model", "BUILTIN_MODELS", "MODEL_SOURCES", "SubprocessModel"]
+__all__ = ["Model", "CheckedModel", "build_model", "BUILTIN_MODELS", "MODEL_SOURCES", "SubprocessModel",
+           "set_step_threads"]
 
 
 @runtime_checkable

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..errors import ModelError, NumericalError, elide
 from ..numerics import jit
+from ..numerics import threads
 
 __all__ = ["CheckedModel", "check_step_args", "EXPECTED_DTYPE"]
 
@@ -293,12 +294,12 @@ class CheckedModel:
     def _timed(self, what: str, fn: Callable[..., Any], *args: Any, k: int | None = None,
                inputs: tuple[tuple[str, np.ndarray], ...] = (), step_k: int | None = None) -> Any:
         """:meth:`_call`, its wall seconds added to :attr:`model_seconds`."""
-        t0, c0 = time.perf_counter(), time.thread_time()
+        t0, c0, h0 = time.perf_counter(), time.thread_time(), threads.helper_cpu_seconds()
         try:
             return self._call(what, fn, *args, k=k, inputs=inputs, step_k=step_k)
         finally:
             self._seconds += time.perf_counter() - t0
-            self._cpu_seconds += time.thread_time() - c0
+            self._cpu_seconds += time.thread_time() - c0 + threads.helper_cpu_seconds() - h0
 
     def _check(self, out: Any, shape: tuple[int, ...], what: str, k: int | None, call: str,
                inputs: tuple[np.ndarray, ...] = ()) -> np.ndarray:
@@ -365,8 +366,9 @@ class CheckedModel:
 
     @property
     def model_cpu_seconds(self) -> float:
-        """CPU seconds of this process's calling thread inside ``step`` and ``observe`` (a
-        benchmark's measure on a shared machine, where wall time includes waiting for a core)."""
+        """CPU seconds inside ``step`` and ``observe``: the calling thread's and, for a built-in
+        model's step split over threads (:mod:`.threads`), its helper threads' (a benchmark's
+        measure on a shared machine, where wall time includes waiting for a core)."""
         return self._cpu_seconds
 
     def seconds_since(self, mark: float) -> float:

@@ -13,6 +13,8 @@ depend on the batch. Unconditionally stable for any ``K >= 0`` and ``dt``.
 
 from __future__ import annotations
 
+import functools
+
 from typing import Sequence
 
 import numpy as np
@@ -22,6 +24,7 @@ from ..errors import ModelError
 from ..numerics.batching import in_row_blocks
 from ._physics import set_heat_physics
 from .checked import check_step_args
+from ..numerics import buffers, threads
 from . import tridiag
 
 __all__ = ["Heat1D"]
@@ -196,6 +199,11 @@ class Heat1D:
             return self._STEPS[tridiag.kernel()](self, x, np.concatenate([u, w], axis=1), k, self._profiles)
         return self._STEPS[tridiag.kernel()](self, x, u, k)
 
+    @functools.cached_property
+    def _outputs(self) -> buffers.Recycler:
+        """The compiled step's output arrays, reused once the caller has dropped them."""
+        return buffers.Recycler()
+
     def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int, profile: np.ndarray | None = None) -> np.ndarray:
         """The compiled step: one call of :func:`_sweep_rows` over all rollouts (``profile``: the
         input profiles of ``u``'s columns, default the heaters')."""
@@ -203,12 +211,17 @@ class Heat1D:
         u = np.ascontiguousarray(u, dtype=np.float64)
         profile = self.heater_profile if profile is None else profile
         B, n = x.shape
-        # Workspace of the block of rollouts swept together (see _sweep_rows): O(n), not O(B n).
-        work = np.empty((3 * n + u.shape[1], max(1, min(B, tridiag.lanes_for(n, 3)))))
-        return tridiag.compiled(_sweep_rows)(
-            x, u, self._K_space, profile, self.dt / self.dx**2, 1.0 + self.eta * self.dt,
-            self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, np.empty((B, n)), work,
-        )
+        out = self._outputs.empty((B, n))   # written whole by the kernel (buffers.py)
+        kernel = tridiag.compiled(_sweep_rows)
+
+        def rows(lo: int, hi: int) -> None:
+            # workspace of the block of rollouts swept together (see _sweep_rows): O(n), not O(B n)
+            work = np.empty((3 * n + u.shape[1], max(1, min(hi - lo, tridiag.lanes_for(n, 3)))))
+            kernel(x[lo:hi], u[lo:hi], self._K_space, profile, self.dt / self.dx**2, 1.0 + self.eta * self.dt,
+                   self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, out[lo:hi], work)
+
+        threads.over_rollouts(rows, B, self.n_x)   # split by rows for a large batch: the same bits
+        return out
 
     def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int, profile: np.ndarray | None = None) -> np.ndarray:
         """The numpy/LAPACK reference step.

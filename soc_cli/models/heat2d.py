@@ -59,6 +59,8 @@ rollout's bits do not depend on the batch.
 
 from __future__ import annotations
 
+import functools
+
 from typing import Sequence
 
 import numpy as np
@@ -67,6 +69,7 @@ from ..errors import ModelError
 from ..numerics.batching import in_row_blocks
 from ._physics import set_heat_physics
 from .checked import check_step_args
+from ..numerics import buffers, threads
 from . import tridiag
 
 __all__ = ["Heat2D"]
@@ -255,22 +258,43 @@ class Heat2D:
         check_step_args("heat2d", x, u, self.n_x, self.n_u)
         return self._STEPS[tridiag.kernel()](self, x, u, k)
 
+    @functools.cached_property
+    def _outputs(self) -> buffers.Recycler:
+        """The compiled step's output arrays, reused once the caller has dropped them."""
+        return buffers.Recycler()
+
     def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
-        """The compiled step: one call of :func:`_douglas_rollouts` over all rollouts."""
+        """The compiled step: :func:`_douglas_rollouts` over the rollouts, split by rows over
+        threads for a large batch (:mod:`.threads`: the same bits)."""
         x = np.ascontiguousarray(x, dtype=np.float64)
         u = np.ascontiguousarray(u, dtype=np.float64)
         B, n = x.shape[0], self.n
         lanes, width = self._numba_blocks()
         n_columns = len(self._columns)
-        out = np.empty((B, n, n))
-        tridiag.compiled(_douglas_rollouts)(
-            x.reshape(B, n, n), u, self._K_space, self._column_gx, self._gy, self._column_order,
-            self._column_starts, self.dt / self.dx**2, self.dx**2 / self.dy**2, 1.0 + self.eta * self.dt,
-            self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, out,
-            np.empty((n_columns, n)), np.empty((n_columns, lanes)), np.empty((n, lanes + 2)),
-            np.empty((4, n, lanes)), np.empty((2, n, width)),
-        )
+        out = self._outputs.empty((B, n, n))   # written whole by the kernel (buffers.py)
+        x3 = x.reshape(B, n, n)
+        kernel = tridiag.compiled(_douglas_rollouts)
+
+        def rows(lo: int, hi: int) -> None:   # rollouts lo..hi-1, on a workspace of their own
+            kernel(
+                x3[lo:hi], u[lo:hi], self._K_space, self._column_gx, self._gy, self._column_order,
+                self._column_starts, self.dt / self.dx**2, self.dx**2 / self.dy**2, 1.0 + self.eta * self.dt,
+                self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, out[lo:hi],
+                *(self._workspace(shape) for shape in ((n_columns, n), (n_columns, lanes), (n, lanes + 2),
+                                                       (4, n, lanes), (2, n, width))),
+            )
+
+        threads.over_rollouts(rows, B, self.n_x)
         return out.reshape(B, self.n_x)
+
+    def _workspace(self, shape: tuple[int, ...]) -> np.ndarray:
+        """A scratch array of the kernel's, reused between calls (the kernel writes every entry
+        before it reads it: tested with nan)."""
+        return self._scratch.empty(shape)
+
+    @functools.cached_property
+    def _scratch(self) -> buffers.Workspaces:
+        return buffers.Workspaces()
 
     def _numba_blocks(self) -> tuple[int, int]:
         """Rows per block of the compiled x sweep (lanes) and columns per strip of its y sweep.

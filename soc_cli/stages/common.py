@@ -41,6 +41,7 @@ from ..executors import Executor, blas_thread_count, check_executor, open_execut
 from ..facts import BY_KIND, GUARDS, SCORING_ONLY, SECTION_FILES, STAGE, STAGES, StageFacts, ancestors
 from ..models import CheckedModel, build_model, tridiag
 from ..progress import QUIET, Progress
+from ..numerics import buffers
 from ..yamlio import load_yaml_text
 from .preflight import check_problem
 from ..rundir import MANIFEST, Publication, check_target, published, recover, writer_lock
@@ -82,7 +83,7 @@ class StageOutput:
     summary : the paragraph ``soc`` prints on stdout
     seed : the seed recorded (None: the chain's)
     files : more members of the set, relative path -> bytes (evaluate: ``summary.json``)
-    render : files drawn from the staged artifact (its path) -> relative path -> bytes
+    render : files drawn from the staged artifact (its path and its sha256) -> relative path -> bytes
         (evaluate: ``report.md`` and ``figures/*.png``), or None
     candidates : files an older version of the set may have had (removed when this one has not)
     """
@@ -92,7 +93,7 @@ class StageOutput:
     summary: str
     seed: int | None = None
     files: Any = field(default_factory=dict)
-    render: Callable[[Path], Any] | None = None
+    render: Callable[[Path, str], Any] | None = None
     candidates: tuple[str, ...] = ()
 
 
@@ -520,7 +521,9 @@ def release_memory() -> None:
     """Give the memory the process has freed back to the OS (glibc's ``malloc_trim``; nothing
     elsewhere). glibc keeps freed heap memory, fragmented, so a stage's peak stacked on what the
     stages before it had freed: heat2d_1000 cut short peaked at 3.8 GiB in one process, 2.7 GiB
-    with this between the stages."""
+    with this between the stages), after the models' recycled step outputs that nobody holds
+    (:func:`soc_cli.numerics.buffers.release`)."""
+    buffers.release()
     try:
         import ctypes
 
@@ -549,7 +552,7 @@ def _publish(ctx: StageContext, output: StageOutput) -> Path:
         for rel, blob in dict(output.files).items():
             publication.add(rel, blob)
         if output.render is not None:
-            for rel, blob in dict(output.render(staged)).items():
+            for rel, blob in dict(output.render(staged, publication.members[facts.filename])).items():
                 publication.add(rel, blob)
         gone = publication.publish()
     except BaseException:

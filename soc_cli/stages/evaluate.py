@@ -301,13 +301,14 @@ def _compute(ctx: StageContext) -> StageOutput:
     }
     files = {"summary.json": (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode()}
 
-    def render(staged: Path) -> dict[str, bytes]:
-        """report.md and figures/, drawn from the staged evaluation.h5 (published with it)."""
+    def render(staged: Path, sha256: str) -> dict[str, bytes]:
+        """report.md and figures/, drawn from the staged evaluation.h5 (published with it; its
+        sha256 as the staging computed it: not hashed again)."""
         from ..report.load import LAZY_BYTES, build_run
         from ..report.render import render_files
 
         arts = {"nominal": nominal, "rom": rom, "gains": gains,
-                "evaluation": read_artifact(staged, "evaluation", lazy_bytes=LAZY_BYTES)}
+                "evaluation": read_artifact(staged, "evaluation", lazy_bytes=LAZY_BYTES, hashed=sha256)}
         return render_files(build_run(ctx.run_dir, arts, summary), progress=ctx.progress)
 
     lines = [f"evaluate: {ev.runs} runs per controller, {wall:.1f} s -> {ctx.path}"]

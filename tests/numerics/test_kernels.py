@@ -8,7 +8,7 @@ bit for bit, since the compiled sweep must not move any figure of an artifact.
 import numpy as np
 import pytest
 
-from soc_cli.numerics import jit
+from soc_cli.numerics import jit, threads
 from soc_cli.numerics.cost import TaskCost
 from soc_cli.numerics.simulation import kernels
 
@@ -47,6 +47,29 @@ def test_the_compiled_sweep_gives_numpys_bits(R, n, band):
     assert (got.in_band is None) == (band is None)
     if band is not None:
         assert np.array_equal(got.in_band, ok)
+
+
+@needs_numba
+@pytest.mark.parametrize("count", [2, 3])
+@pytest.mark.parametrize("R, n", [(3, 7), (7, 9), (51, 128), (53, 10_007)])
+def test_the_sweep_on_threads_gives_numpys_bits(monkeypatch, count, R, n):
+    # every batch split (the threshold is for speed only): part i takes columns i of every run
+    # and runs i; a run outside the band only in the last part's columns must come out outside
+    monkeypatch.setattr(threads, "MIN_UPDATES", 1)
+    x, x_ref, target = batch(R + 3 * n, R, n)
+    x[R - 1, n - 1] = target[n - 1] + 10.0
+    x[0, 0] = np.nan
+    for band in (None, 3.0):
+        state, ok, total, squares = numpy_truth(x, x_ref, target, band, 0.37, 4, 50)
+        with threads.use_threads(count):
+            got = kernels._compiled_statistics(x, x_ref, target, band, 0.37, 50)
+        assert np.array_equal(got.state, state, equal_nan=True)
+        assert np.array_equal(got.total, total, equal_nan=True)
+        assert np.array_equal(got.squares, squares, equal_nan=True)
+        if band is None:
+            assert got.in_band is None
+        else:
+            assert np.array_equal(got.in_band, ok) and not ok[R - 1] and not ok[0]
 
 
 @pytest.mark.parametrize("R, n", SIZES[:6])

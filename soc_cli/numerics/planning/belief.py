@@ -15,7 +15,7 @@ from typing import Any, Callable
 import numpy as np
 
 from . import enkf
-from .. import jit
+from .. import buffers, jit
 from ..cost import TaskCost
 from ..linear import square_root
 
@@ -339,5 +339,7 @@ class BeliefProblem:
                 a = active - 1                   # perturbed rows that differ from the reference
                 if a:
                     overlap.run(accumulate, blocks, root_w[k] / step[:a], r_state[k], a)
+        blocks = stepped = None
+        buffers.release()            # the model's last outputs, free now (buffers.py)
         return JtJ, Jtr, steps
 

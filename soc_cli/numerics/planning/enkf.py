@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import jit
+from .. import buffers, jit
 from ...errors import NumericalError
 
 __all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "enkf_analysis", "member_update",
@@ -383,4 +383,6 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         if keep_all:
             means[active:] = means[0]
             traces[active:] = traces[0]
+    X = None
+    buffers.release()    # the model's last outputs, free now (buffers.py)
     return BeliefRollout(cost, steps, mean, std, xs, means, traces)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import jit
+from .. import jit, threads
 
 __all__ = ["StepStatistics", "step_statistics"]
 
@@ -95,13 +95,26 @@ def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistic
     ok = np.empty(R, dtype=np.bool_)
     total = np.zeros((blocks, n))
     squares = np.zeros((blocks, n))
-    stack = np.empty((4, 64), dtype=np.int64)
-    values = np.empty(64)
-    _kernel()(x, np.ascontiguousarray(x_ref, dtype=np.float64),
-                         np.ascontiguousarray(target, dtype=np.float64),
-                         np.inf if band is None else float(band), float(weight), int(block),
-                         (state, ok, total, squares), (stack, values))
-    return StepStatistics(state, None if band is None else ok, total, squares)
+    x_ref = np.ascontiguousarray(x_ref, dtype=np.float64)
+    target = np.ascontiguousarray(target, dtype=np.float64)
+    tested = band is not None
+    band = float(band) if tested else np.inf
+    kernel = _kernel()
+    # on threads (threads.py): part i sweeps the states columns[i] of every run (its block sums
+    # and its own band flags) and the runs rows[i] (their state terms): the same operations in
+    # the same order per state and per run as one sweep, so the same bits
+    parts = threads.parts_for(R, n)
+    columns, rows = threads.ranges(n, parts), threads.ranges(R, parts)
+    flags = [ok] + [np.empty(R, dtype=np.bool_) for _ in range(parts - 1)]
+
+    def part(i: int) -> None:
+        kernel(x, x_ref, target, band, float(weight), int(block), (state, flags[i], total, squares),
+               (np.empty((4, 64), dtype=np.int64), np.empty(64)), columns[i], rows[i])
+
+    threads.in_parts(part, parts)
+    for other in flags[1:]:
+        ok &= other
+    return StepStatistics(state, ok if tested else None, total, squares)
 
 
 def _kernel():
@@ -169,13 +182,17 @@ def _leaf_source(x, r, target, lo, m):  # pragma: no cover - compiled by numba
 _leaf = _leaf_source
 
 
-def _sweep(x, x_ref, target, band, weight, block, out, scratch):  # pragma: no cover - compiled by numba
-    """The compiled sweep: the band test and block sums (one loop over the states of four runs),
-    then per run the pairwise sum of its squared distances to the target. ``out``: the results
-    ``(state, ok, total, squares)``; ``scratch``: the pairwise sum's ``(stack, values)``."""
+def _sweep(x, x_ref, target, band, weight, block, out, scratch, columns, runs):  # pragma: no cover - compiled by numba
+    """The compiled sweep: the band test and block sums of the states ``columns = (c0, c1)`` (one
+    loop over them for four runs at a time), then for the runs ``runs = (r0, r1)`` the pairwise
+    sum of their squared distances to the target. ``out``: the results ``(state, ok, total,
+    squares)`` (``ok``: the band test over these columns only); ``scratch``: the pairwise sum's
+    ``(stack, values)``."""
     state, ok, total, squares = out
     stack, values = scratch
     R, n = x.shape
+    c0, c1 = columns
+    r0, r1 = runs
     # Rows of a block in groups of four: each group adds its rows to the block sums one after
     # another (run order, numpy's sequential sum(axis=0)) with one load and store of the sums.
     g = 0
@@ -184,7 +201,7 @@ def _sweep(x, x_ref, target, band, weight, block, out, scratch):  # pragma: no c
         rows = min(4, R - g, (b + 1) * block - g)
         if rows == 4:
             in0 = in1 = in2 = in3 = True
-            for j in range(n):
+            for j in range(c0, c1):
                 t, xr, xn = total[b, j], x_ref[j], target[j]
                 q = squares[b, j]
                 x0, x1, x2, x3 = x[g, j], x[g + 1, j], x[g + 2, j], x[g + 3, j]
@@ -214,7 +231,7 @@ def _sweep(x, x_ref, target, band, weight, block, out, scratch):  # pragma: no c
         else:
             for r in range(g, g + rows):
                 inside = True
-                for j in range(n):
+                for j in range(c0, c1):
                     xj = x[r, j]
                     d = xj - target[j]
                     inside = inside & (d <= band) & (d >= -band)
@@ -223,7 +240,7 @@ def _sweep(x, x_ref, target, band, weight, block, out, scratch):  # pragma: no c
                     squares[b, j] += e * e
                 ok[r] = inside
         g += rows
-    for r in range(R):
+    for r in range(r0, r1):
         # numpy's recursive pairwise_sum over the row, as an explicit post-order walk:
         # stack rows are (lo, m, phase); values holds a node's finished left half
         top = 0

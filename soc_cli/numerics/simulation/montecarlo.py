@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .. import buffers
 from ..batching import TILE
 from ...errors import NumericalError
 from ..cost import bound_arrays
@@ -446,6 +447,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         # the previous batch's state-sized arrays dropped before this batch's are made (at 10^6
         # states and 50 runs each is 0.4 GB)
         x = x_next = None
+        buffers.release()            # and the model's recycled outputs they leave free (buffers.py)
         noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt,
                               case.initial_factor)
         x = x_nom[0] + noise.x0

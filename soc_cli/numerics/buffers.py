@@ -1,0 +1,111 @@
+"""State-sized output arrays handed out again once their holder has dropped them.
+
+At 10^6 states a model step's output is 8 MB per rollout. glibc maps every allocation above
+32 MB afresh, and the kernel faults in and zeroes a fresh array's pages on first touch: measured
+2-3 ms per rollout-step of heat2d at n = 1000 (14.5 against 17.2 ms on one thread, 7.2 against
+9.4 on two), a sixth of the step. The loops that step a model (the Monte Carlo, the EnKF, the
+normal equations, the identification experiments) drop the state they stepped from as soon as
+they hold the next one, so the array a step returned two calls ago is usually free again.
+
+:class:`Recycler` keeps the arrays it handed out and gives one back when nobody else holds it
+any more (its reference count says so: the recycler's own list is then the only holder; a view
+of the array, anywhere, holds it too). A free array of another shape, or beyond the one reused,
+is let go at once, so at most one free array is held between calls; :func:`release` lets go of
+every free one (the stages call it after each stage, the Monte Carlo at each new batch).
+
+Only for outputs that their kernel writes whole before reading (the built-in models' compiled
+steps, tested with arrays filled with NaN): a recycled array's old values are never seen.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import weakref
+
+import numpy as np
+
+__all__ = ["Recycler", "Workspaces", "release"]
+
+_RECYCLERS: "weakref.WeakSet[Recycler]" = weakref.WeakSet()
+
+
+def _free_count() -> int:
+    """The reference count of an array held only by a list, seen from the scan in
+    :meth:`Recycler.empty` (the list, the loop's name, the call's argument)."""
+    kept = [np.empty(1)]
+    for array in kept:
+        return sys.getrefcount(array)
+    raise AssertionError
+
+
+_FREE = _free_count()
+
+
+class Recycler:
+    """Output arrays of one model's steps (see the module docstring)."""
+
+    def __init__(self, keep: int = 4) -> None:
+        self.keep = keep
+        self._kept: list[np.ndarray] = []
+        self._lock = threading.Lock()
+        _RECYCLERS.add(self)
+
+    def empty(self, shape: tuple[int, ...]) -> np.ndarray:
+        """A float64 array of ``shape`` with arbitrary contents: a free one of this recycler's,
+        else a new one."""
+        shape = tuple(int(s) for s in shape)
+        with self._lock:
+            found = None
+            kept = []
+            for array in self._kept:
+                if sys.getrefcount(array) > _FREE:
+                    kept.append(array)                 # still held: tracked until it is free
+                elif found is None and array.shape == shape:
+                    found = array
+                # else: free, and not the one reused: let go
+            if found is None:
+                found = np.empty(shape)
+            kept.append(found)
+            self._kept = kept[-self.keep:]
+            return found
+
+    def release(self) -> None:
+        """Let go of every free array (the ones still held elsewhere stay tracked)."""
+        with self._lock:
+            kept = []
+            for array in self._kept:
+                if sys.getrefcount(array) > _FREE:
+                    kept.append(array)
+            self._kept = kept
+
+    def __reduce__(self):   # a copied or pickled model gets a recycler of its own
+        return (Recycler, (self.keep,))
+
+
+class Workspaces:
+    """A kernel's scratch arrays of several shapes, one :class:`Recycler` per shape (so that
+    asking for one shape never lets go of another's free array). For a model's fixed
+    workspaces (their shapes depend on the grid only, a few MB each at 10^6 states); the arrays
+    of calls running at once on several threads are held by those calls, so never shared."""
+
+    def __init__(self) -> None:
+        self._by_shape: dict[tuple[int, ...], Recycler] = {}
+        self._lock = threading.Lock()
+
+    def empty(self, shape: tuple[int, ...]) -> np.ndarray:
+        shape = tuple(int(s) for s in shape)
+        with self._lock:
+            recycler = self._by_shape.get(shape)
+            if recycler is None:
+                recycler = self._by_shape[shape] = Recycler()
+        return recycler.empty(shape)
+
+    def __reduce__(self):
+        return (Workspaces, ())
+
+
+def release() -> None:
+    """:meth:`Recycler.release` on every recycler of this process."""
+    for recycler in list(_RECYCLERS):
+        recycler.release()

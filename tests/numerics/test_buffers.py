@@ -1,0 +1,105 @@
+"""Recycled step outputs and workspaces (soc_cli/numerics/buffers.py).
+
+The truths: an array still held anywhere (directly or through a view) is never handed out
+again; a free one is; and the models' compiled steps give the bits of fresh arrays when every
+array they are handed is poisoned with NaN or huge numbers (their kernels write before reading).
+"""
+
+import gc
+import weakref
+
+import numpy as np
+import pytest
+
+from soc_cli.models import build_model, tridiag
+from soc_cli.numerics import buffers
+
+
+def test_an_array_is_handed_out_again_only_once_dropped():
+    rec = buffers.Recycler()
+    a = rec.empty((3, 4))
+    b = rec.empty((3, 4))
+    assert b is not a                      # a is held here
+    view = a[1:]
+    a_id = id(a)
+    del a
+    c = rec.empty((3, 4))
+    assert id(c) != a_id                   # a is still held through its view
+    del view
+    d = rec.empty((3, 4))
+    assert id(d) == a_id                   # now free: the same memory again
+    assert d.shape == (3, 4) and d.dtype == np.float64
+
+
+def test_a_free_array_of_another_shape_is_let_go():
+    rec = buffers.Recycler()
+    a = rec.empty((5,))
+    gone = weakref.ref(a)
+    del a
+    rec.empty((6,))
+    gc.collect()
+    assert gone() is None
+
+
+def test_release_lets_go_of_the_free_arrays_only():
+    rec = buffers.Recycler()
+    held = rec.empty((2, 2))
+    free = rec.empty((2, 2))
+    free_ref = weakref.ref(free)
+    del free
+    buffers.release()
+    gc.collect()
+    assert free_ref() is None
+    assert rec.empty((2, 2)) is not held   # held stays tracked, and is not handed out
+
+
+def test_workspaces_of_different_shapes_do_not_evict_each_other():
+    ws = buffers.Workspaces()
+    a, b = ws.empty((4,)), ws.empty((7,))
+    ids = id(a), id(b)
+    del a, b
+    assert (id(ws.empty((4,))), id(ws.empty((7,)))) == ids
+
+
+def test_a_copied_model_gets_recyclers_of_its_own():
+    import copy
+    import pickle
+
+    rec = buffers.Recycler(keep=3)
+    for clone in (copy.deepcopy(rec), pickle.loads(pickle.dumps(rec))):
+        assert isinstance(clone, buffers.Recycler) and clone is not rec and clone.keep == 3
+
+
+@pytest.mark.skipif("numba" not in tridiag.available(), reason="numba is not installed")
+@pytest.mark.parametrize("name,params", [("heat1d", {"n": 30}), ("heat2d", {"n": 9}), ("heat3d", {"n": 5})])
+@pytest.mark.parametrize("fill", [np.nan, 1e300])
+def test_steps_on_poisoned_recycled_arrays_give_the_fresh_bits(monkeypatch, name, params, fill):
+    rng = np.random.default_rng(3)
+    model = build_model({"name": name, "params": params})
+    x0 = model.initial_state()[None] + rng.normal(0.0, 20.0, (4, model.n_x))
+    u = rng.uniform(0.0, 20.0, (4, model.n_u))
+
+    def trajectory():
+        x, out = x0, []
+        for k in range(5):
+            x = model.step(x, u, k)
+            out.append(x.copy())
+        return np.array(out)
+
+    with tridiag.use_kernel("numba"):
+        monkeypatch.setattr(buffers.Recycler, "empty", lambda self, shape: np.empty(shape))
+        fresh = trajectory()
+        monkeypatch.undo()
+        handed = []
+        original = buffers.Recycler.empty
+
+        def poisoned(self, shape):
+            array = original(self, shape)
+            array.fill(fill)
+            handed.append(id(array))
+            return array
+
+        monkeypatch.setattr(buffers.Recycler, "empty", poisoned)
+        recycled = trajectory()
+    assert np.array_equal(recycled, fresh)
+    assert len(set(handed)) < len(handed)      # arrays were reused, not only made
