@@ -24,10 +24,14 @@ optimize:
   ensemble_size: 10
   knot_spacing: 10      # 7 knots x 4 heaters = 28 parameters
   seed: 0
+  tol: 0.1              # projected gradient (the cost is ~44 at the optimum; 0.017 at the 4th Jacobian):
+                        # stops there instead of trying a step that lowers the cost by 1e-8 relative
 identify:
   impulse: 0.01
   p: 6
   q: 6
+  max_lag: 15           # TV-ERA reads lags <= p + q - 1 = 11 (the same ROM as with every lag); 4 more check
+                        # it (Markov error); fewer model steps than auto's lags <= 24
   order: auto
   rank_tol: 1.0e-8
 design:

@@ -35,10 +35,11 @@ import numpy as np
 from ._version import __version__
 from .errors import ArtifactError
 from .facts import BY_KIND, EVALUATION_DATASETS, EVALUATION_GROUP, SCHEMA_VERSION, Dataset
-from .rundir import TMP_MARK as _TMP_MARK, clean_temporaries, write_bytes_atomic
+from .rundir import TMP_MARK as _TMP_MARK, cause, clean_temporaries, write_bytes_atomic
 
 __all__ = [
     "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "build_artifact_file", "artifact_nbytes", "SpillFile",
+    "discard_spills",
     "write_artifact", "read_artifact",
     "read_header", "load_artifact", "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries",
     "schema_of", "kind_of_schema", "newer_schema", "READ_BUDGET", "verify_artifact", "read_h5_arrays",
@@ -164,9 +165,13 @@ def _nbytes(items: Mapping[str, Any]) -> int:
 def _write_group(group: h5py.Group, items: Mapping[str, Any]) -> None:
     for name, value in items.items():
         if isinstance(value, Mapping):
-            _write_group(group.create_group(name), value)
+            _write_group(group.require_group(name), value)   # a spill file adopted may have it
             continue
         array, dims = value
+        if _in_place(array, group, name):       # an adopted SpillFile's own dataset: written already
+            if array.attrs.get("dims") != dims:
+                raise ValueError(f"dims {dims!r} do not match the spilled dataset {array.name!r}")
+            continue
         if isinstance(array, (h5py.Dataset, LazyArray)) and array.ndim:
             _copy_rows(group, name, array, dims)
             continue
@@ -252,12 +257,57 @@ def build_artifact_file(path: str | Path, kind: str, datasets: Mapping[str, Any]
                         provenance: Provenance) -> Path:
     """:func:`build_artifact` written straight into a new file at ``path`` (a staging path: not
     atomic by itself), never whole in memory: a stage's artifact of several GB costs no more
-    memory than its arrays (the in-memory image and its bytes were two more copies)."""
+    memory than its arrays (the in-memory image and its bytes were two more copies).
+
+    When every dataset on disk is a :class:`SpillFile`'s own, stored under the name it has in
+    the artifact, that file becomes the artifact: the rest is written into it and it is moved to
+    ``path`` (its GBs written once, not spilled and then copied)."""
     path = Path(path)
+    spill = _adoptable(datasets)
+    if spill is not None:
+        _room_for(path, artifact_nbytes(datasets) - spill.nbytes + (1 << 20))
+        _fill(spill.fh, kind, datasets, attrs, provenance)
+        spill.move_to(path)
+        return path
     _room_for(path, artifact_nbytes(datasets) + (1 << 20))
     with h5py.File(path, "w", track_order=True) as fh:
         _fill(fh, kind, datasets, attrs, provenance)
     return path
+
+
+def _on_disk(items: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """``(name in the artifact, dataset)`` of every dataset of ``items`` already on disk."""
+    found = []
+    for name, value in items.items():
+        if isinstance(value, Mapping):
+            found += _on_disk(value, f"{prefix}/{name}")
+        elif isinstance(value[0], (h5py.Dataset, LazyArray)):
+            found.append((f"{prefix}/{name}", value[0]))
+    return found
+
+
+def _adoptable(datasets: Mapping[str, Any]) -> "SpillFile | None":
+    """The SpillFile that can become this artifact: the one every dataset on disk belongs to,
+    each under its own name in the artifact; None when there is no such file."""
+    found = _on_disk(datasets)
+    if not found:
+        return None
+    spill = _SPILLS.get(_file_key(found[0][1]))
+    if spill is None or not all(isinstance(ds, h5py.Dataset) and ds.id.valid and _file_key(ds) == spill.key
+                                and ds.name == name for name, ds in found):
+        return None
+    return spill
+
+
+def _in_place(array: Any, group: h5py.Group, name: str) -> bool:
+    """``array`` is the dataset ``group/name`` of the file being filled (an adopted spill's)."""
+    return (isinstance(array, h5py.Dataset) and array.id.valid and _file_key(array) == _file_key(group)
+            and array.name == f"{group.name.rstrip('/')}/{name}")
+
+
+def _file_key(obj: Any) -> str:
+    """Which HDF5 file an object belongs to (the file's name)."""
+    return obj.file.filename
 
 
 def artifact_nbytes(datasets: Mapping[str, Any]) -> int:
@@ -282,34 +332,96 @@ def _room_for(path: Path, size: int) -> None:
 
 
 class SpillFile:
-    """Arrays parked on disk until an artifact copies them (:func:`build_artifact_file`), so a
-    stage need not hold all its state-sized results at once (evaluate at 10^6 states).
+    """Arrays parked on disk until an artifact is built from them (:func:`build_artifact_file`),
+    so a stage need not hold all its state-sized results at once (evaluate at 10^6 states).
 
-    The file is made in ``directory`` (a run directory: a temporary that a dead writer leaves
-    is cleaned with the others) and unlinked at once: it is gone when the last of its datasets
-    is dropped, or the process dies.
+    The file is made in ``directory`` (the run directory) under a temporary's name: a dead
+    writer's is cleaned with the others, and :func:`discard_spills` removes this process's (the
+    stages call it when they end, published or not). Each dataset is written with its ``dims``
+    and ``sha256`` as the artifact's are: when an artifact's datasets on disk are all this file's,
+    under their own names, the file itself becomes the artifact (:func:`build_artifact_file`).
     """
 
     def __init__(self, directory: str | Path) -> None:
-        fd, name = tempfile.mkstemp(prefix=".spill.h5" + _TMP_MARK, dir=directory)
-        os.close(fd)
+        self.directory = Path(directory)
         try:
-            self._fh = h5py.File(name, "w")
-        finally:
-            os.unlink(name)
+            fd, name = tempfile.mkstemp(prefix=".spill.h5" + _TMP_MARK, dir=directory)
+        except OSError as err:
+            raise self._refused(err) from None
+        os.close(fd)
+        self.path = Path(name)
+        try:
+            self.fh = h5py.File(name, "w", track_order=True)
+        except BaseException:
+            self.path.unlink(missing_ok=True)
+            raise
+        self.key = self.fh.filename
+        self.nbytes = 0
+        _SPILLS[self.key] = self
 
-    def put(self, name: str, array: np.ndarray) -> h5py.Dataset:
-        """``array`` (float64) on disk; the dataset to give :func:`build_artifact_file`."""
-        return self._fh.create_dataset(name, data=_stored(array))
+    def _refused(self, err: OSError) -> ArtifactError:
+        return ArtifactError(f"{self.directory}: cannot hold the stage's state-sized results on disk "
+                             f"({cause(err)}); nothing was replaced")
 
-    def put_sum(self, name: str, a: np.ndarray, b: np.ndarray) -> h5py.Dataset:
+    def _room(self, nbytes: int) -> None:
+        """Refuse (the usual one line) a dataset the disk cannot take, before HDF5 writes any of it."""
+        try:
+            _room_for(self.path, nbytes + (1 << 20))
+        except OSError as err:
+            raise self._refused(err) from None
+
+    def put(self, name: str, array: np.ndarray, dims: str) -> h5py.Dataset:
+        """``array`` (float64) on disk as dataset ``name``; the dataset to give
+        :func:`build_artifact_file`. A disk without room for it is refused (ArtifactError)
+        before HDF5 writes any of it."""
+        array = _stored(array)
+        self._room(array.nbytes)
+        ds = self.fh.create_dataset(name, data=array)
+        ds.attrs["dims"] = dims
+        ds.attrs["sha256"] = _array_sha256(array)
+        self.nbytes += array.nbytes
+        return ds
+
+    def put_sum(self, name: str, a: np.ndarray, b: np.ndarray, dims: str) -> h5py.Dataset:
         """``a + b`` (two float64 arrays of one shape) on disk, made a block of rows at a time
         (the same values as the sum made whole)."""
-        ds = self._fh.create_dataset(name, shape=a.shape, dtype=np.float64)
+        self._room(a.nbytes)
+        ds = self.fh.create_dataset(name, shape=a.shape, dtype=np.float64)
+        digest = hashlib.sha256()
         rows = max(1, _COPY_BYTES // max(1, a[0].nbytes if a.ndim > 1 else 8))
         for lo in range(0, a.shape[0], rows):
-            ds[lo:lo + rows] = a[lo:lo + rows] + b[lo:lo + rows]
+            block = np.ascontiguousarray(a[lo:lo + rows] + b[lo:lo + rows], dtype=np.float64)
+            ds[lo:lo + rows] = block
+            digest.update(block.reshape(-1).view(np.uint8))
+        ds.attrs["dims"] = dims
+        ds.attrs["sha256"] = digest.hexdigest()
+        self.nbytes += a.nbytes
         return ds
+
+    def move_to(self, path: Path) -> None:
+        """Close the file and move it to ``path`` (on the same file system: a staging path in
+        the run directory)."""
+        self.fh.close()
+        os.replace(self.path, path)
+        _SPILLS.pop(self.key, None)
+
+    def discard(self) -> None:
+        """Close and remove the file (nothing if it became an artifact)."""
+        _SPILLS.pop(self.key, None)
+        try:
+            self.fh.close()
+        except Exception:  # noqa: BLE001 - an HDF5 error at close of a file being thrown away
+            pass
+        self.path.unlink(missing_ok=True)
+
+
+_SPILLS: dict[str, SpillFile] = {}   # this process's spill files not yet adopted nor discarded
+
+
+def discard_spills() -> None:
+    """Remove this process's spill files that did not become artifacts."""
+    for spill in list(_SPILLS.values()):
+        spill.discard()
 
 
 def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],

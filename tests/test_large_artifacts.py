@@ -92,3 +92,70 @@ def test_a_direct_write_refused_is_one_line_and_stages_nothing(tmp_path, monkeyp
     assert str(err.value) == (f"{tmp_path / 'nominal.h5'}: cannot be written "
                               f"({os.strerror(errno.ENOSPC)} (ENOSPC)); nothing was replaced")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_spill_file_becomes_the_artifact_without_a_copy(tmp_path, monkeypatch):
+    """Every state-sized dataset is the spill's own, under its artifact name: the spill file is
+    moved into place (no dataset copied row by row), and what it holds is the in-memory path's."""
+    from soc_cli import artifacts
+
+    (tmp_path / "a").mkdir()
+    cfg, run = finished_run(tmp_path / "a", tiny_config())
+    (tmp_path / "b").mkdir()
+    _, other = copy_of((cfg, run), tmp_path / "b")
+    monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
+    monkeypatch.setattr(common, "DIRECT_BYTES", 0)
+
+    def no_copy(*args, **kwargs):
+        raise AssertionError("a spilled dataset was copied")
+
+    monkeypatch.setattr(artifacts, "_copy_rows", no_copy)
+    result = invoke("evaluate", "--config", cfg, "--run-dir", other, "--quiet", "--force")
+    assert result.exit_code == 0, result.output
+    want, got = _datasets(run / "evaluation.h5"), _datasets(other / "evaluation.h5")
+    assert want.keys() == got.keys()
+    for key, (array, sha) in want.items():
+        assert np.array_equal(got[key][0], array) and got[key][1] == sha, key
+    assert not artifacts._SPILLS
+    assert not [p for p in other.rglob("*") if ".tmp." in p.name]
+
+
+def test_a_failed_evaluate_leaves_no_spill_file(tmp_path, monkeypatch):
+    """The first controller's results are spilled, the second diverges: one line, exit 2, the
+    published set untouched and no temporary left in the run directory."""
+    from soc_cli import artifacts
+    from soc_cli.errors import NumericalError
+
+    cfg, run = finished_run(tmp_path, tiny_config())
+    before = (run / "evaluation.h5").read_bytes()
+    monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
+    calls = []
+    real = evaluate.simulate
+
+    def second_diverges(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise NumericalError("the run diverged")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate, "simulate", second_diverges)
+    result = invoke("evaluate", "--config", cfg, "--run-dir", run, "--quiet", "--force")
+    assert result.exit_code == 2 and "diverged" in result.output, result.output
+    assert len(calls) == 2
+    assert (run / "evaluation.h5").read_bytes() == before
+    assert not artifacts._SPILLS
+    assert not [p for p in run.rglob("*") if ".tmp." in p.name]
+
+
+def test_a_spill_the_disk_cannot_take_is_one_line_and_leaves_nothing(tmp_path, monkeypatch):
+    from soc_cli import artifacts
+
+    cfg, run = finished_run(tmp_path, tiny_config())
+    before = (run / "evaluation.h5").read_bytes()
+    monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
+    monkeypatch.setattr(artifacts.os, "statvfs", lambda path: os.statvfs_result((4096, 4096, 1, 1, 0, 1, 1, 1, 0, 255)))
+    result = invoke("evaluate", "--config", cfg, "--run-dir", run, "--quiet", "--force")
+    assert result.exit_code == 2, result.output
+    assert len(result.output.strip().splitlines()) == 1 and "No space left" in result.output, result.output
+    assert (run / "evaluation.h5").read_bytes() == before
+    assert not [p for p in run.rglob("*") if ".tmp." in p.name]

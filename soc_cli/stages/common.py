@@ -34,7 +34,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..artifacts import (Artifact, Header, Provenance, artifact_nbytes, build_artifact, build_artifact_file,
-                         file_sha256, newer_schema, read_artifact, read_header, verify_artifact)
+                         discard_spills, file_sha256, newer_schema, read_artifact, read_header, verify_artifact)
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor, blas_thread_count, check_executor, open_executor
@@ -583,10 +583,17 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
             before = ex.counts()
             ctx = StageContext(stage, cfg, run_dir, problem.model, problem, progress, headers, forced, t0, hashes,
                                ex, code)
-            output = compute(ctx)
+            try:
+                output = compute(ctx)
+            except BaseException:
+                discard_spills()         # the spill files of a stage that failed (artifacts.SpillFile)
+                raise
             where = ex.describe(since=before)
             if where is not None:
                 progress.note(f"{stage}: {where}")
-        path = _publish(ctx, output)
+        try:
+            path = _publish(ctx, output)
+        finally:
+            discard_spills()             # those that did not become the artifact
         release_memory()
         return StageResult(path, output.summary, ctx.seconds())

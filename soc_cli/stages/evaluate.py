@@ -165,12 +165,14 @@ def _state_fields(name: str, st: MonteCarloStats, x_nom: np.ndarray, spill: Spil
     """A controller's state-sized datasets: in memory, or (``spill`` a SpillFile) on disk, the
     statistics' own arrays then dropped (their values are the same either way)."""
     if spill is None:
-        return {"state_mean": x_nom + st.error_mean, "error_mean": st.error_mean, "error_std": st.error_std,
-                "first_run_error": st.first_run_error}
-    out = {"state_mean": spill.put_sum(f"{name}/state_mean", x_nom, st.error_mean),
-           "error_mean": spill.put(f"{name}/error_mean", st.error_mean),
-           "error_std": spill.put(f"{name}/error_std", st.error_std),
-           "first_run_error": spill.put(f"{name}/first_run_error", st.first_run_error)}
+        return {"state_mean": x_nom + st.error_mean, "state_std": st.error_std, "error_mean": st.error_mean,
+                "error_std": st.error_std, "first_run_error": st.first_run_error}
+    # each under its name in evaluation.h5, so that the spill file becomes the artifact (artifacts.py)
+    out = {"state_mean": spill.put_sum(f"{name}/state_mean", x_nom, st.error_mean, "time,state"),
+           "state_std": spill.put(f"{name}/state_std", st.error_std, "time,state"),
+           "error_mean": spill.put(f"{name}/error_mean", st.error_mean, "time,state"),
+           "error_std": spill.put(f"{name}/error_std", st.error_std, "time,state"),
+           "first_run_error": spill.put(f"{name}/first_run_error", st.first_run_error, "time,state")}
     # MonteCarloStats.rms_error reads only the size of error_mean
     st.error_mean, st.error_std, st.first_run_error = out["error_mean"], out["error_std"], out["first_run_error"]
     return out
@@ -247,7 +249,7 @@ def _compute(ctx: StageContext) -> StageOutput:
         state = fields[name]
         group = {
             "state_mean": (state["state_mean"], "time,state"),
-            "state_std": (state["error_std"], "time,state"),
+            "state_std": (state["state_std"], "time,state"),
             "error_mean": (state["error_mean"], "time,state"),
             "error_std": (state["error_std"], "time,state"),
             "first_run_error": (state["first_run_error"], "time,state"),

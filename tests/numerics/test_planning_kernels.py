@@ -10,13 +10,22 @@ since a compiled pass must not move any figure of an artifact.
 import numpy as np
 import pytest
 
-from soc_cli.numerics import jit
+from soc_cli.numerics import jit, threads
 from soc_cli.numerics.planning import enkf
 from soc_cli.numerics.planning.belief import scaled_differences
 
 needs_numba = pytest.mark.skipif(jit.numba_module()[0] is None, reason="numba is not importable here")
 
 SHAPES = [(1, 2, 1), (1, 20, 10_000), (3, 7, 129), (5, 31, 1001)]
+
+
+@pytest.fixture(params=[1, 3], ids=["one thread", "three threads"])
+def thread_count(request, monkeypatch):
+    """The compiled passes on one thread, and split over three (every call split: the threshold
+    is for speed only); the bits must be the same."""
+    monkeypatch.setattr(threads, "MIN_UPDATES", 1)
+    with threads.use_threads(request.param):
+        yield request.param
 
 
 def ensemble(seed, a, m, n, nominal=True):
@@ -30,7 +39,7 @@ def ensemble(seed, a, m, n, nominal=True):
 @pytest.mark.parametrize("compiled", [pytest.param(True, marks=needs_numba), False])
 @pytest.mark.parametrize("a, m, n", SHAPES)
 @pytest.mark.parametrize("nominal", [True, False])
-def test_member_anomalies_give_numpys_bits(monkeypatch, compiled, a, m, n, nominal):
+def test_member_anomalies_give_numpys_bits(monkeypatch, thread_count, compiled, a, m, n, nominal):
     if not compiled:
         monkeypatch.setenv("SOC_KERNEL", "lapack")
     E = ensemble(a * m + n, a, m, n, nominal)
@@ -44,7 +53,7 @@ def test_member_anomalies_give_numpys_bits(monkeypatch, compiled, a, m, n, nomin
 
 @pytest.mark.parametrize("compiled", [pytest.param(True, marks=needs_numba), False])
 @pytest.mark.parametrize("a, m, n", SHAPES)
-def test_member_anomalies_after_an_update_give_numpys_bits(monkeypatch, compiled, a, m, n):
+def test_member_anomalies_after_an_update_give_numpys_bits(monkeypatch, thread_count, compiled, a, m, n):
     """``add=``: the update added in place (``E + G``), then the mean and anomalies of the sum."""
     if not compiled:
         monkeypatch.setenv("SOC_KERNEL", "lapack")
@@ -103,3 +112,29 @@ def test_analysis_in_place_is_the_analysis(via, monkeypatch):
     work = (np.empty((a, m, n)), np.empty((a, m, n)))
     enkf._analysis(E, Eo, y, v, V, None, E, work)      # in place, as propagate runs it
     assert np.array_equal(X[:, :m], truth)
+
+
+@pytest.mark.parametrize("compiled", [pytest.param(True, marks=needs_numba), False])
+@pytest.mark.parametrize("weighted", [False, True])
+def test_cost_residuals_are_numpys_expression(monkeypatch, thread_count, compiled, weighted):
+    """The Gauss-Newton residuals: ``sqrt(w_k / n_x) (mu_k - target)`` (times ``sqrt(q)``), the
+    covariance and control terms after them, as numpy's expression and concatenation give them."""
+    from soc_cli.numerics.cost import TaskCost
+    from soc_cli.numerics.planning.belief import cost_residuals
+
+    if not compiled:
+        monkeypatch.setenv("SOC_KERNEL", "lapack")
+    rng = np.random.default_rng(11)
+    C, N, n_x, n_u = 3, 5, 1001, 2
+    q = rng.uniform(0.0, 2.0, n_x) if weighted else None
+    cost = TaskCost(150.0 + rng.standard_normal(n_x), rng.uniform(0.0, 1.0, N + 1), 0.01, 0.1, 3.0,
+                    np.ones(N + 1, bool), None, None, state_weight=q)
+    means = 150.0 + 3.0 * rng.standard_normal((C, N, n_x))
+    traces = rng.uniform(0.0, 5.0, (C, N))
+    U = rng.uniform(0.0, 20.0, (C, N, n_u))
+    root = np.sqrt(cost.weights[1:] / n_x)[None, :, None]
+    if weighted:
+        root = root * np.sqrt(q)
+    truth = np.concatenate([(root * (means - cost.target)).reshape(C, -1),
+                            np.sqrt(0.1 * traces / n_x), np.sqrt(0.01) * U.reshape(C, -1)], axis=1)
+    assert np.array_equal(cost_residuals(cost, means, traces, U), truth)

@@ -15,7 +15,7 @@ from typing import Any, Callable
 import numpy as np
 
 from . import enkf
-from .. import buffers, jit
+from .. import buffers, jit, threads
 from ..cost import TaskCost
 from ..linear import square_root
 
@@ -72,20 +72,42 @@ def cost_residuals(cost: TaskCost, means: np.ndarray, traces: np.ndarray, U: np.
     ``means (C, N, n_x)`` (k = 1..N), ``traces (C, N)``, ``U (C, N, n_u)``.
     """
     C, N, n_x = means.shape
-    if cost.state_weight is None:
-        state = (np.sqrt(cost.weights[1:] / n_x)[None, :, None] * (means - cost.target)).reshape(C, -1)
-    else:
-        root = np.sqrt(cost.weights[1:] / n_x)[None, :, None] * np.sqrt(cost.state_weight)
-        state = (root * (means - cost.target)).reshape(C, -1)
     cov = np.sqrt(cost.covariance_weight * np.maximum(traces, 0.0) / n_x)
-    parts = [state, cov, control_residuals(cost, U)]
+    parts = [cov, control_residuals(cost, U)]
     if cost.performance is not None:
         mu = np.concatenate([np.broadcast_to(mu_0, (C, 1, n_x)), means[:, :N - 1]], axis=1)
         Z = model.performance(mu.reshape(C * N, n_x), U.reshape(C * N, -1)).reshape(C, N, -1)
         parts.append(performance_residuals(cost, Z))
     if cost.rate_weight is not None:
         parts.append(((U[:, 1:] - U[:, :-1]) @ square_root(cost.rate_weight)).reshape(C, -1))
-    return np.concatenate(parts, axis=1)
+    out = np.empty((C, N * n_x + sum(p.shape[1] for p in parts)))
+    scale = np.sqrt(cost.weights[1:] / n_x)
+    state = out[:, :N * n_x].reshape(C, N, n_x)
+    if cost.state_weight is None and jit.enabled() and means.flags.c_contiguous:
+        # numpy's scale_k * (mu - target) in one compiled pass per candidate and time, straight
+        # into the residual vector (on threads by states: the same operations, so the same bits)
+        target = np.ascontiguousarray(cost.target, dtype=np.float64)
+        spans = threads.ranges(n_x, threads.parts_for(n_x, C * N))
+        kernel = jit.compiled(_state_residuals_kernel)
+        threads.in_parts(lambda p: kernel(means, target, scale, state, *spans[p]), len(spans))
+    elif cost.state_weight is None:
+        np.multiply(scale[None, :, None], means - cost.target, out=state)
+    else:
+        np.multiply(scale[None, :, None] * np.sqrt(cost.state_weight), means - cost.target, out=state)
+    lo = N * n_x
+    for part in parts:
+        out[:, lo:lo + part.shape[1]] = part
+        lo += part.shape[1]
+    return out
+
+
+def _state_residuals_kernel(means, target, scale, out, i0, i1):  # pragma: no cover - compiled by numba
+    C, N, n = means.shape
+    for c in range(C):
+        for k in range(N):
+            s = scale[k]
+            for i in range(i0, i1):
+                out[c, k, i] = s * (means[c, k, i] - target[i])
 
 
 def control_residuals(cost: TaskCost, U: np.ndarray) -> np.ndarray:

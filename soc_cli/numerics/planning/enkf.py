@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import buffers, jit
+from .. import buffers, jit, threads
 from ...errors import NumericalError
 
 __all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "enkf_analysis", "member_update",
@@ -167,10 +167,14 @@ def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
     if (jit.enabled() and E.strides[2] == E.itemsize and out.flags.c_contiguous
             and (add is None or add.strides[2] == add.itemsize)):
         mean = np.empty((a, n_x))
+        # on threads (threads.py), each its own states: every state's operations as in one sweep
+        spans = threads.ranges(n_x, threads.parts_for(n_x, a * m))
         if add is None:
-            jit.compiled(_anomalies_kernel)(E, mean, out)
+            kernel = jit.compiled(_anomalies_kernel)
+            threads.in_parts(lambda p: kernel(E, mean, out, *spans[p]), len(spans))
         else:
-            jit.compiled(_added_anomalies_kernel)(E, add, mean, out)
+            kernel = jit.compiled(_added_anomalies_kernel)
+            threads.in_parts(lambda p: kernel(E, add, mean, out, *spans[p]), len(spans))
         return mean, out
     if add is not None:
         np.add(E, add, out=E)
@@ -179,37 +183,39 @@ def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
     return mean, out
 
 
-def _anomalies_kernel(E, mean, out):  # pragma: no cover - compiled by numba
+def _anomalies_kernel(E, mean, out, i0, i1):  # pragma: no cover - compiled by numba
+    """:func:`member_anomalies` on the states ``i0..i1-1``."""
     a, m, n = E.shape
     for c in range(a):
-        for i in range(n):
+        for i in range(i0, i1):
             mean[c, i] = E[c, 0, i]
         for j in range(1, m):
-            for i in range(n):
+            for i in range(i0, i1):
                 mean[c, i] += E[c, j, i]
-        for i in range(n):
+        for i in range(i0, i1):
             mean[c, i] /= m
         for j in range(m):
-            for i in range(n):
+            for i in range(i0, i1):
                 out[c, j, i] = E[c, j, i] - mean[c, i]
 
 
-def _added_anomalies_kernel(E, add, mean, out):  # pragma: no cover - compiled by numba
+def _added_anomalies_kernel(E, add, mean, out, i0, i1):  # pragma: no cover - compiled by numba
+    """:func:`member_anomalies` with ``add`` on the states ``i0..i1-1``."""
     a, m, n = E.shape
     for c in range(a):
-        for i in range(n):
+        for i in range(i0, i1):
             v = E[c, 0, i] + add[c, 0, i]
             E[c, 0, i] = v
             mean[c, i] = v
         for j in range(1, m):
-            for i in range(n):
+            for i in range(i0, i1):
                 v = E[c, j, i] + add[c, j, i]
                 E[c, j, i] = v
                 mean[c, i] += v
-        for i in range(n):
+        for i in range(i0, i1):
             mean[c, i] /= m
         for j in range(m):
-            for i in range(n):
+            for i in range(i0, i1):
                 out[c, j, i] = E[c, j, i] - mean[c, i]
 
 
