@@ -38,6 +38,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 import signal
 import socket
 import sys
@@ -523,9 +524,26 @@ class Publication:
             write(target)
             digest = hashlib.sha256()
             with open(target, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 22), b""):
-                    digest.update(block)
-                os.fsync(fh.fileno())
+                # the disk's write-back (fsync) on a second thread while the bytes are hashed
+                # from the page cache: at 10^6 states 4.9 GB of each, a few seconds apiece
+                synced: list[BaseException | None] = []
+
+                def sync() -> None:
+                    try:
+                        os.fsync(fh.fileno())
+                        synced.append(None)
+                    except BaseException as err:  # noqa: BLE001 - raised on the calling thread
+                        synced.append(err)
+
+                syncer = threading.Thread(target=sync, name="soc-fsync", daemon=True)
+                syncer.start()
+                try:
+                    for block in iter(lambda: fh.read(1 << 22), b""):
+                        digest.update(block)
+                finally:
+                    syncer.join()
+                if synced and synced[0] is not None:
+                    raise synced[0]
         except OSError as err:
             self.discard()
             raise ArtifactError(f"{self.run_dir / rel}: cannot be written ({cause(err)}); nothing was "
