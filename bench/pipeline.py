@@ -68,6 +68,9 @@ CASES = {
                     30.0, None),
     # issue 22's targets (2 cores, alone): 40 s; 5 min and 4 GB peak RSS
     "heat2d_100": ("configs/heat2d_100.yaml", {}, 40.0, None),
+    # the same on a pool of 2 worker processes (one model thread each), against the shipped
+    # local executor's two model threads in one process
+    "heat2d_100_processes": ("configs/heat2d_100.yaml", {"executor": {"kind": "processes", "workers": 2}}, None, None),
     "heat2d_1000": ("configs/heat2d_1000.yaml", {}, 300.0, 4 * 10**9),
     # heat2d_1000 cut short (40 steps, 3 iterations, 50 runs; ~10 min under load): the memory and
     # the model's share at 10^6 states without the full case (its state-sized arrays are 2/3 as big)

@@ -104,6 +104,33 @@ def bench_heat3d_step(n: int, batch: int, kernel: str) -> dict:
             "peak_bytes": peak, "peak_bytes_per_rollout_state": peak / (batch * model.n_x)}
 
 
+def bench_threads_step(name: str, n: int, batch: int, steps: int = 10) -> dict:
+    """A built-in model's compiled step on one and on two threads (SOC_MODEL_THREADS), as the
+    stages call it: each step stepping the previous one's result (its output array recycled,
+    numerics/buffers.py), after two warm-up steps; wall and CPU (user, system) per rollout-step."""
+    import resource
+
+    from soc_cli.numerics import threads
+
+    model = build_model({"name": name, "params": {"n": n, "dt": 1.0}})
+    x0 = np.random.default_rng(0).uniform(100.0, 150.0, (batch, model.n_x))
+    u = np.full((batch, model.n_u), 5.0)
+    out = {"case": f"{name}.step_threads", "n_x": model.n_x, "batch": batch}
+    for count in (1, 2):
+        with threads.use_threads(count):
+            x = model.step(model.step(x0, u, 0), u, 1)
+            r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+            for k in range(steps):
+                x = model.step(x, u, k)
+            wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
+        per = 1e3 / (steps * batch)
+        out[f"threads_{count}"] = {"ms_per_rollout_step": wall * per,
+                                   "user_ms_per_rollout_step": (r1.ru_utime - r0.ru_utime) * per,
+                                   "sys_ms_per_rollout_step": (r1.ru_stime - r0.ru_stime) * per}
+    out["speedup"] = out["threads_1"]["ms_per_rollout_step"] / out["threads_2"]["ms_per_rollout_step"]
+    return out
+
+
 _FIRST_STEP = """
 import time, numpy as np
 t0 = time.perf_counter()
@@ -189,7 +216,7 @@ def main() -> None:
     parser.add_argument("--out", default="runs/bench.json")
     parser.add_argument("--quick", action="store_true", help="small micro cases only (no pipelines)")
     parser.add_argument("--huge", action="store_true",
-                        help="also the 10^6-state cases (heat2d_1000 pipeline: tens of minutes, ~8 GB)")
+                        help="also the 10^6-state cases (heat2d_1000 and heat3d_100: ~5 min and ~3.3 GB each on 2 cores)")
     args = parser.parse_args()
     steps = [(100, 1), (100, 100), (100, 1000), (100, 10_000), (1000, 1000), (10_000, 51)]
     cases = [
@@ -214,6 +241,8 @@ def main() -> None:
             lambda: pipeline.bench_pipeline("heat3d_20"),
         ]
     if args.huge:
+        cases.append(lambda: bench_threads_step("heat2d", 1000, 20))
+        cases.append(lambda: bench_threads_step("heat3d", 100, 20))
         cases.append(lambda: pipeline.bench_pipeline("heat2d_1000"))
         cases.append(lambda: pipeline.bench_pipeline("heat3d_100"))
     results = []

@@ -37,8 +37,5 @@ evaluate:
   runs: 1000
   seed: 1
   controllers: [closed_loop, open_loop]   # the oracle (10^4 x 10^4 matrices) is refused at this size
-executor:
-  # Both cores: identify's impulse experiments and evaluate's Monte Carlo blocks on a pool of 2
-  # (the same bits as local, docs/executors.md); optimize's lockstep rollouts stay in this process.
-  kind: processes
-  workers: 2
+# executor: local (the default). The models step a large batch on both cores themselves
+# (SOC_MODEL_THREADS, docs/executors.md): 34.8 s here against 36.5 s with a pool of 2 processes.

@@ -61,7 +61,18 @@ def all_finite(a) -> bool:
 
     if not enabled() or a.dtype != np.float64 or not a.flags.c_contiguous:
         return bool(np.isfinite(a).all())
-    return not compiled(_any_nonfinite)(a.reshape(-1).view(np.uint64))
+    from . import threads
+
+    bits = a.reshape(-1).view(np.uint64)
+    kernel = compiled(_any_nonfinite)
+    spans = threads.ranges(bits.size, threads.parts_for(bits.size, 1))   # on threads for a large array
+    bad = [False] * len(spans)
+
+    def part(i: int) -> None:
+        bad[i] = kernel(bits[spans[i][0]:spans[i][1]])
+
+    threads.in_parts(part, len(spans))
+    return not any(bad)
 
 
 def _any_nonfinite(bits):  # pragma: no cover - compiled by numba

@@ -116,3 +116,17 @@ def test_the_thread_count_comes_from_the_environment(monkeypatch):
     monkeypatch.setattr(threads, "_count", None)
     monkeypatch.setenv("SOC_MODEL_THREADS", "auto")
     assert threads.thread_count() == threads._cores()
+
+
+@pytest.mark.parametrize("count", [1, 2, 3])
+def test_the_finiteness_check_on_threads_finds_a_bad_value_anywhere(split_everything, count):
+    from soc_cli.numerics import jit
+
+    a = np.random.default_rng(0).standard_normal((7, 11))
+    with threads.use_threads(count):
+        assert jit.all_finite(a) is True
+        for bad in (np.nan, np.inf, -np.inf):
+            for i in (0, 38, a.size - 1):      # in the first, a middle and the last part
+                b = a.copy()
+                b.flat[i] = bad
+                assert jit.all_finite(b) is bool(np.isfinite(b).all()) is False
