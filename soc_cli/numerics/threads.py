@@ -40,6 +40,7 @@ __all__ = ["MIN_UPDATES", "thread_count", "use_threads", "set_threads", "over_ro
            "helper_cpu_seconds"]
 
 _ENV = "SOC_MODEL_THREADS"
+_PREFIX = "soc-model"
 MIN_UPDATES = 1 << 17          # state updates per thread below which a step is not split
 
 _count: int | None = None      # resolved from the environment at the first split
@@ -106,7 +107,7 @@ def _helpers(count: int) -> ThreadPoolExecutor:
         if _pool is None or _pool[0] != os.getpid() or _pool[1] < count:
             if _pool is not None and _pool[0] == os.getpid():
                 _pool[2].shutdown(wait=False)
-            _pool = (os.getpid(), count, ThreadPoolExecutor(max_workers=count, thread_name_prefix="soc-model"))
+            _pool = (os.getpid(), count, ThreadPoolExecutor(max_workers=count, thread_name_prefix=_PREFIX))
         return _pool[2]
 
 
@@ -133,6 +134,10 @@ def in_parts(call: Callable[[int], None], parts: int) -> None:
     error is raised (the lowest part's)."""
     if parts <= 1:
         call(0)
+        return
+    if threading.current_thread().name.startswith(_PREFIX):   # nested in a helper: never wait on the pool
+        for i in range(parts):
+            call(i)
         return
     pool = _helpers(parts - 1)
     futures = [pool.submit(_timed, call, i) for i in range(1, parts)]

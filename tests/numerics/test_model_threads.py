@@ -130,3 +130,14 @@ def test_the_finiteness_check_on_threads_finds_a_bad_value_anywhere(split_everyt
                 b = a.copy()
                 b.flat[i] = bad
                 assert jit.all_finite(b) is bool(np.isfinite(b).all()) is False
+
+
+def test_a_split_inside_a_helper_runs_inline_instead_of_waiting_on_the_pool(split_everything):
+    seen = []
+
+    def outer(i):
+        threads.in_parts(lambda j: seen.append((i, j)), 2)   # would deadlock a saturated pool
+
+    with threads.use_threads(2):
+        threads.in_parts(outer, 2)
+    assert sorted(seen) == [(0, 0), (0, 1), (1, 0), (1, 1)]
