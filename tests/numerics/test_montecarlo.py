@@ -109,6 +109,27 @@ def test_results_do_not_depend_on_the_batch_size(chain):
     assert 0 < a.in_band.mean() < 1
 
 
+@pytest.mark.parametrize("count", [2, 3])
+def test_results_do_not_depend_on_the_thread_count(chain, monkeypatch, count):
+    """The statistics sweep and the block sums' additions split by states over threads (every
+    split taken: the threshold is for speed only) give the one-thread bits."""
+    from soc_cli.numerics import threads
+
+    m, x, u, y = chain
+    cost = TaskCost.build(target=x[-1], N=N, dt=m.dt, hold_start=(N - 3) * m.dt, transient_weight=1.0,
+                          hold_weight=1.0, control_weight=0.1, covariance_weight=0.0, band=0.4,
+                          u_lower=None, u_upper=None)
+    args = (m, OpenLoop(m.n_u), x, u, y, cost, 2 * BLOCK + 7, 2, np.full(m.n_x, 0.1),
+            0.2 * np.eye(m.n_u), 0.1 * np.eye(m.n_y))
+    with threads.use_threads(1):
+        a = simulate(*args, batch=2 * BLOCK)
+    monkeypatch.setattr(threads, "MIN_UPDATES", 1)
+    with threads.use_threads(count):
+        b = simulate(*args, batch=2 * BLOCK)
+    for name in ("cost", "in_band", "error_mean", "error_std", "first_run_error", "control_mean", "cost_parts"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
 def test_jacobians_of_a_linear_model_are_its_matrices(chain):
     m, x, u, _ = chain
     A, B, C, steps = jacobians(m, x, u)
