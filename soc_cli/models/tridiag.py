@@ -36,14 +36,16 @@ imported, else lapack, silently), ``numba`` or ``lapack``, read at the first sol
 model parameter, so it changes no config hash. :func:`use_kernel` switches for a block of code
 (tests, benchmarks).
 
-Threads: the compiled kernels are serial on purpose (no ``prange``), so there is no thread
-switch to set. Measured 2026-12 with bench/run.py's step benchmark on a 2-core Linux VM,
-``prange`` over blocks of rows reached 2x the serial sweep when the other core was idle (heat1d n = 100, B = 1000: 400 against 190 M state updates/s)
-and half of it when another process held that core (B = 10^4: 93 against 186). Besides,
-numba's default (workqueue) threading layer aborts the process when two Python threads call
-parallel code at once, even with ``set_num_threads(1)`` (numba issues 8563, 9288), and
-parallelism belongs to the executors, one model per process. The kernels release the GIL
-(``nogil``), so a thread-pool executor could still step models concurrently.
+Threads: the compiled kernels are serial on purpose (no ``prange``). numba's default
+(workqueue) threading layer aborts the process when two Python threads call parallel code at
+once, even with ``set_num_threads(1)`` (numba issues 8563, 9288), and the stages call the model
+beside a second thread of their own. The kernels release the GIL (``nogil``) instead, and the
+models split a large batch by rollouts over plain Python threads (:mod:`soc_cli.numerics.threads`,
+``SOC_MODEL_THREADS``), each thread stepping its own rows into one output; an executor's worker
+processes step on one thread. Measured 2026-12 with bench/run.py's step benchmark on a 2-core
+Linux VM before that: ``prange`` over blocks of rows reached 2x the serial sweep when the other
+core was idle (heat1d n = 100, B = 1000: 400 against 190 M state updates/s) and half of it when
+another process held that core (B = 10^4: 93 against 186).
 
 Compilation: numba is imported at the first numba solve, not at import (a process that never
 steps a model does not pay its ~0.25 s). Each kernel compiles at its first call (heat1d's sweep

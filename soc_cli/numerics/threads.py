@@ -12,12 +12,18 @@ positive integer, read at the first split; :func:`use_threads` sets it for a blo
 not a model parameter and changes no config hash. An executor's worker processes step on one
 thread each (the executor's workers are the parallelism there), set by the executor.
 
+The same helper threads run the stages' state-sized passes split by states (:func:`in_parts`
+over :func:`ranges`): evaluate's statistics sweep and block sums, the EnKF's member anomalies,
+the Gauss-Newton state residuals, CheckedModel's finiteness check; each split keeps every
+number's operations in order (tested on one and three threads).
+
 When: a call is split only where each thread gets at least :data:`MIN_UPDATES` state updates
 (about 1 ms of kernel time at ~100 M updates/s), so a small model's many small steps stay on one
 thread, where the hand-off would cost more than it saves. A single rollout is never split.
 
-Measured 2026-12 on a 2-core VM at heat2d n = 1000 (10^6 states): see docs/scale.md. The
-kernels are memory-bound at that size, so two threads gain less than 2x.
+Measured 2026-12-20 with bench/run.py's ``heat2d.step_threads`` (``make bench-huge``) on a
+2-core VM: heat2d at n = 1000 (10^6 states), 20 rollouts, outputs recycled (buffers.py): 11.5 ms
+per rollout-step on one thread, 5.8 ms on two. The kernels are memory-bound at that size.
 
 Why threads and not numba's ``prange``: numba's default (workqueue) threading layer aborts the
 process when two Python threads enter parallel code at once (numba issues 8563, 9288), and the
