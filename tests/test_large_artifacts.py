@@ -29,13 +29,20 @@ def _datasets(path: Path) -> dict[str, tuple[np.ndarray, str]]:
     return out
 
 
-def test_spilled_and_direct_writes_give_the_in_memory_artifacts(tmp_path, monkeypatch):
+def _spilled_copy(tmp_path: Path, monkeypatch) -> tuple[Path, Path, Path]:
+    """A finished run (in memory), a copy of it, and every artifact to be spilled and written
+    straight to disk from now on: ``(config, run, copy)``."""
     (tmp_path / "a").mkdir()
     cfg, run = finished_run(tmp_path / "a", tiny_config())
     (tmp_path / "b").mkdir()
     _, other = copy_of((cfg, run), tmp_path / "b")
     monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
     monkeypatch.setattr(common, "DIRECT_BYTES", 0)
+    return cfg, run, other
+
+
+def test_spilled_and_direct_writes_give_the_in_memory_artifacts(tmp_path, monkeypatch):
+    cfg, run, other = _spilled_copy(tmp_path, monkeypatch)
     result = invoke("run", "--config", cfg, "--run-dir", other, "--quiet", "--force")
     assert result.exit_code == 0, result.output
     for name in ("nominal.h5", "rom.h5", "gains.h5", "evaluation.h5"):
@@ -99,12 +106,7 @@ def test_the_spill_file_becomes_the_artifact_without_a_copy(tmp_path, monkeypatc
     moved into place (no dataset copied row by row), and what it holds is the in-memory path's."""
     from soc_cli import artifacts
 
-    (tmp_path / "a").mkdir()
-    cfg, run = finished_run(tmp_path / "a", tiny_config())
-    (tmp_path / "b").mkdir()
-    _, other = copy_of((cfg, run), tmp_path / "b")
-    monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
-    monkeypatch.setattr(common, "DIRECT_BYTES", 0)
+    cfg, run, other = _spilled_copy(tmp_path, monkeypatch)
 
     def no_copy(*args, **kwargs):
         raise AssertionError("a spilled dataset was copied")

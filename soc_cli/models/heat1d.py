@@ -13,8 +13,6 @@ depend on the batch. Unconditionally stable for any ``K >= 0`` and ``dt``.
 
 from __future__ import annotations
 
-import functools
-
 from typing import Sequence
 
 import numpy as np
@@ -30,7 +28,7 @@ from . import tridiag
 __all__ = ["Heat1D"]
 
 
-class Heat1D:
+class Heat1D(buffers.RecycledArrays):
     """1-D nonlinear heat slab with Gaussian heaters and point sensors.
 
     Parameters
@@ -198,11 +196,6 @@ class Heat1D:
             # the disturbance enters as heaters of its own: one sum over [u, w] and their profiles
             return self._STEPS[tridiag.kernel()](self, x, np.concatenate([u, w], axis=1), k, self._profiles)
         return self._STEPS[tridiag.kernel()](self, x, u, k)
-
-    @functools.cached_property
-    def _outputs(self) -> buffers.Recycler:
-        """The compiled step's output arrays, reused once the caller has dropped them."""
-        return buffers.Recycler()
 
     def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int, profile: np.ndarray | None = None) -> np.ndarray:
         """The compiled step: one call of :func:`_sweep_rows` over all rollouts (``profile``: the

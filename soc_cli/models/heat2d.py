@@ -59,8 +59,6 @@ rollout's bits do not depend on the batch.
 
 from __future__ import annotations
 
-import functools
-
 from typing import Sequence
 
 import numpy as np
@@ -83,7 +81,7 @@ def _solve_rows(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.
     return tridiag.solve_rows(lower, diag, upper, rhs, out=rhs)
 
 
-class Heat2D:
+class Heat2D(buffers.RecycledArrays):
     """2-D nonlinear heat plate with Gaussian heaters and point sensors.
 
     Parameters
@@ -258,11 +256,6 @@ class Heat2D:
         check_step_args("heat2d", x, u, self.n_x, self.n_u)
         return self._STEPS[tridiag.kernel()](self, x, u, k)
 
-    @functools.cached_property
-    def _outputs(self) -> buffers.Recycler:
-        """The compiled step's output arrays, reused once the caller has dropped them."""
-        return buffers.Recycler()
-
     def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """The compiled step: :func:`_douglas_rollouts` over the rollouts, split by rows over
         threads for a large batch (:mod:`.threads`: the same bits)."""
@@ -286,15 +279,6 @@ class Heat2D:
 
         threads.over_rollouts(rows, B, self.n_x)
         return out.reshape(B, self.n_x)
-
-    def _workspace(self, shape: tuple[int, ...]) -> np.ndarray:
-        """A scratch array of the kernel's, reused between calls (the kernel writes every entry
-        before it reads it: tested with nan)."""
-        return self._scratch.empty(shape)
-
-    @functools.cached_property
-    def _scratch(self) -> buffers.Workspaces:
-        return buffers.Workspaces()
 
     def _numba_blocks(self) -> tuple[int, int]:
         """Rows per block of the compiled x sweep (lanes) and columns per strip of its y sweep.

@@ -62,8 +62,6 @@ reference where ``gtsv`` swaps rows. In both, each rollout's bits do not depend 
 
 from __future__ import annotations
 
-import functools
-
 from typing import Sequence
 
 import numpy as np
@@ -78,7 +76,7 @@ from . import tridiag
 __all__ = ["Heat3D"]
 
 
-class Heat3D:
+class Heat3D(buffers.RecycledArrays):
     """3-D nonlinear heat cube with Gaussian heaters and point sensors.
 
     Parameters
@@ -236,11 +234,6 @@ class Heat3D:
         check_step_args("heat3d", x, u, self.n_x, self.n_u)
         return self._STEPS[tridiag.kernel()](self, x, u, k)
 
-    @functools.cached_property
-    def _outputs(self) -> buffers.Recycler:
-        """The compiled step's output arrays, reused once the caller has dropped them."""
-        return buffers.Recycler()
-
     def _step_numba(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """The compiled step: :func:`_douglas3_rollouts` over the rollouts, split by rows over
         threads for a large batch (:mod:`.threads`: the same bits)."""
@@ -262,15 +255,6 @@ class Heat3D:
 
         threads.over_rollouts(rows, B, self.n_x)
         return out.reshape(B, self.n_x)
-
-    def _workspace(self, shape: tuple[int, ...]) -> np.ndarray:
-        """A scratch array of the kernel's, reused between calls (the kernel writes every entry
-        before it reads it: tested with nan)."""
-        return self._scratch.empty(shape)
-
-    @functools.cached_property
-    def _scratch(self) -> buffers.Workspaces:
-        return buffers.Workspaces()
 
     def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:
         """The numpy reference step (its tridiagonal solves by :func:`.tridiag.solve_rows`), on

@@ -19,13 +19,14 @@ steps, tested with arrays filled with NaN): a recycled array's old values are ne
 
 from __future__ import annotations
 
+import functools
 import sys
 import threading
 import weakref
 
 import numpy as np
 
-__all__ = ["Recycler", "Workspaces", "release"]
+__all__ = ["Recycler", "Workspaces", "RecycledArrays", "release"]
 
 _RECYCLERS: "weakref.WeakSet[Recycler]" = weakref.WeakSet()
 
@@ -103,6 +104,23 @@ class Workspaces:
 
     def __reduce__(self):
         return (Workspaces, ())
+
+
+class RecycledArrays:
+    """Mixin of the built-in models: their compiled step's output arrays (``_outputs``) and
+    scratch arrays (``_workspace(shape)``), reused between calls. Only for arrays the kernel
+    writes whole before it reads them (tested with NaN); a copied model gets its own."""
+
+    @functools.cached_property
+    def _outputs(self) -> Recycler:
+        return Recycler()
+
+    @functools.cached_property
+    def _scratch(self) -> Workspaces:
+        return Workspaces()
+
+    def _workspace(self, shape: tuple[int, ...]) -> np.ndarray:
+        return self._scratch.empty(shape)
 
 
 def release() -> None:
