@@ -591,3 +591,17 @@ def test_progress_does_not_hide_the_error(base_run, tmp_path):
     assert result.exit_code == 2, result.output
     lines = [line for line in stderr_of(result).splitlines() if line.strip()]
     assert len(lines) == 1 and "design.control_weight" in lines[0], result.output
+
+
+@pytest.mark.parametrize("value", ["two", "0"])
+def test_a_bad_model_thread_count_is_one_line_before_any_work(tmp_path, monkeypatch, value):
+    from soc_cli.numerics import threads
+
+    monkeypatch.setenv("SOC_MODEL_THREADS", value)
+    monkeypatch.setattr(threads, "_count", None)     # read again from the environment
+    config = write_yaml(tmp_path / "c.yaml", TINY)
+    result = clirun.invoke("run", "--config", config, "--run-dir", tmp_path / "run", "--quiet")
+    assert result.exit_code == 2, result.output
+    err = stderr_of(result).strip()
+    assert err.count("\n") == 0 and f"SOC_MODEL_THREADS={value!r}" in err and "positive integer" in err, err
+    assert not (tmp_path / "run").exists()
