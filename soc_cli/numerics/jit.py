@@ -12,6 +12,8 @@ import functools
 import os
 from typing import Callable
 
+from . import threads
+
 __all__ = ["numba_module", "compiled", "enabled"]
 
 
@@ -61,8 +63,6 @@ def all_finite(a) -> bool:
 
     if not enabled() or a.dtype != np.float64 or not a.flags.c_contiguous:
         return bool(np.isfinite(a).all())
-    from . import threads
-
     bits = a.reshape(-1).view(np.uint64)
     kernel = compiled(_any_nonfinite)
     spans = threads.ranges(bits.size, threads.parts_for(bits.size, 1))   # on threads for a large array
