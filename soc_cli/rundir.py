@@ -38,11 +38,11 @@ import hashlib
 import json
 import os
 import shutil
-import threading
 import signal
 import socket
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping

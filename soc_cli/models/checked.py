@@ -10,8 +10,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ..errors import ModelError, NumericalError, elide
-from ..numerics import jit
-from ..numerics import threads
+from ..numerics import jit, threads
 
 __all__ = ["CheckedModel", "check_step_args", "EXPECTED_DTYPE"]
 

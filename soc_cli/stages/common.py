@@ -521,8 +521,8 @@ def release_memory() -> None:
     """Give the memory the process has freed back to the OS (glibc's ``malloc_trim``; nothing
     elsewhere). glibc keeps freed heap memory, fragmented, so a stage's peak stacked on what the
     stages before it had freed: heat2d_1000 cut short peaked at 3.8 GiB in one process, 2.7 GiB
-    with this between the stages), after the models' recycled step outputs that nobody holds
-    (:func:`soc_cli.numerics.buffers.release`)."""
+    with this between the stages. First the models' recycled step outputs that nobody holds are
+    let go (:func:`soc_cli.numerics.buffers.release`)."""
     buffers.release()
     try:
         import ctypes
