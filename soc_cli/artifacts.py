@@ -39,7 +39,6 @@ from .rundir import TMP_MARK as _TMP_MARK, cause, clean_temporaries, write_bytes
 
 __all__ = [
     "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "build_artifact_file", "artifact_nbytes", "SpillFile",
-    "discard_spills",
     "write_artifact", "read_artifact",
     "read_header", "load_artifact", "file_sha256", "write_text_atomic", "write_bytes_atomic", "clean_temporaries",
     "schema_of", "kind_of_schema", "newer_schema", "READ_BUDGET", "verify_artifact", "read_h5_arrays",
@@ -336,8 +335,8 @@ class SpillFile:
     so a stage need not hold all its state-sized results at once (evaluate at 10^6 states).
 
     The file is made in ``directory`` (the run directory) under a temporary's name: a dead
-    writer's is cleaned with the others, and :func:`discard_spills` removes this process's (the
-    stages call it when they end, published or not). Each dataset is written with its ``dims``
+    writer's is cleaned with the others, and :meth:`discard` removes it (the stage that made it
+    calls that when it ends, published or not: ``StageContext.spill_file``). Each dataset is written with its ``dims``
     and ``sha256`` as the artifact's are: when an artifact's datasets on disk are all this file's,
     under their own names, the file itself becomes the artifact (:func:`build_artifact_file`).
     """
@@ -416,12 +415,6 @@ class SpillFile:
 
 
 _SPILLS: dict[str, SpillFile] = {}   # this process's spill files not yet adopted nor discarded
-
-
-def discard_spills() -> None:
-    """Remove this process's spill files that did not become artifacts."""
-    for spill in list(_SPILLS.values()):
-        spill.discard()
 
 
 def write_artifact(path: str | Path, kind: str, datasets: Mapping[str, Any], attrs: Mapping[str, Any],

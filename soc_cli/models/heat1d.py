@@ -213,7 +213,7 @@ class Heat1D(buffers.RecycledArrays):
             kernel(x[lo:hi], u[lo:hi], self._K_space, profile, self.dt / self.dx**2, 1.0 + self.eta * self.dt,
                    self.K_floor, self.K_T, self.T_ref, self.T_scale, self.dt, self.T_right, out[lo:hi], work)
 
-        threads.over_rollouts(rows, B, self.n_x)   # split by rows for a large batch: the same bits
+        threads.over_ranges(rows, B, self.n_x)   # split by rows for a large batch: the same bits
         return out
 
     def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int, profile: np.ndarray | None = None) -> np.ndarray:

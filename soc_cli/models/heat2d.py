@@ -277,7 +277,7 @@ class Heat2D(buffers.RecycledArrays):
                                                        (4, n, lanes), (2, n, width))),
             )
 
-        threads.over_rollouts(rows, B, self.n_x)
+        threads.over_ranges(rows, B, self.n_x)
         return out.reshape(B, self.n_x)
 
     def _numba_blocks(self) -> tuple[int, int]:

@@ -253,7 +253,7 @@ class Heat3D(buffers.RecycledArrays):
                 *(self._workspace(shape) for shape in ((n_columns, n, n), (n, n, n), (n, n, n), (3, n, n), (3, n, n))),
             )
 
-        threads.over_rollouts(rows, B, self.n_x)
+        threads.over_ranges(rows, B, self.n_x)
         return out.reshape(B, self.n_x)
 
     def _step_lapack(self, x: np.ndarray, u: np.ndarray, k: int) -> np.ndarray:

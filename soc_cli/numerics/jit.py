@@ -65,13 +65,8 @@ def all_finite(a) -> bool:
         return bool(np.isfinite(a).all())
     bits = a.reshape(-1).view(np.uint64)
     kernel = compiled(_any_nonfinite)
-    spans = threads.ranges(bits.size, threads.parts_for(bits.size, 1))   # on threads for a large array
-    bad = [False] * len(spans)
-
-    def part(i: int) -> None:
-        bad[i] = kernel(bits[spans[i][0]:spans[i][1]])
-
-    threads.in_parts(part, len(spans))
+    bad: list[bool] = []     # one flag per range (list.append is atomic)
+    threads.over_ranges(lambda lo, hi: bad.append(kernel(bits[lo:hi])), bits.size, 1)   # on threads when large
     return not any(bad)
 
 

@@ -1,7 +1,7 @@
 """Compiled kernels over several threads: the built-in models' steps, the Monte Carlo's sweep.
 
 A compiled step (:mod:`soc_cli.models.tridiag`'s kernels, heat1d's sweep, heat2d's and heat3d's
-Douglas ADI) is serial and releases the GIL (``nogil``). :func:`over_rollouts` cuts a batch of
+Douglas ADI) is serial and releases the GIL (``nogil``). :func:`over_ranges` cuts a batch of
 ``B`` rollouts into contiguous ranges of rows and runs the kernel on each range in its own
 thread, every thread writing its rows of one output array: no copy, no extra state-sized memory
 (each thread has its own small workspace). A rollout's arithmetic does not depend on the rows it
@@ -12,8 +12,8 @@ positive integer, read at the first split; :func:`use_threads` sets it for a blo
 not a model parameter and changes no config hash. An executor's worker processes step on one
 thread each (the executor's workers are the parallelism there), set by the executor.
 
-The same helper threads run the stages' state-sized passes split by states (:func:`in_parts`
-over :func:`ranges`): evaluate's statistics sweep and block sums, the EnKF's member anomalies,
+The same helper threads run the stages' state-sized passes split by states (:func:`over_ranges` by
+states): evaluate's statistics sweep and block sums, the EnKF's member anomalies,
 the Gauss-Newton state residuals, CheckedModel's finiteness check; each split keeps every
 number's operations in order (tested on one and three threads).
 
@@ -42,7 +42,7 @@ from typing import Callable, Iterator
 
 from ..errors import ConfigError
 
-__all__ = ["MIN_UPDATES", "thread_count", "use_threads", "set_threads", "over_rollouts", "in_parts", "parts_for", "ranges",
+__all__ = ["MIN_UPDATES", "thread_count", "use_threads", "set_threads", "over_ranges", "in_parts", "parts_for", "ranges",
            "helper_cpu_seconds"]
 
 _ENV = "SOC_MODEL_THREADS"
@@ -171,13 +171,14 @@ def ranges(total: int, parts: int) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:]))
 
 
-def over_rollouts(call: Callable[[int, int], None], rollouts: int, n_x: int) -> None:
-    """``call(lo, hi)`` for contiguous ranges ``[lo, hi)`` covering ``range(rollouts)``, on up to
-    :func:`thread_count` threads (this one included) when each gets :data:`MIN_UPDATES` state
-    updates (:func:`parts_for`), else one ``call(0, rollouts)`` here.
+def over_ranges(call: Callable[[int, int], None], count: int, updates_per_item: int) -> None:
+    """``call(lo, hi)`` for contiguous ranges ``[lo, hi)`` covering ``range(count)`` (a model's
+    rollouts, or the states of a pass split by states), on up to :func:`thread_count` threads
+    (this one included) when each gets :data:`MIN_UPDATES` updates (:func:`parts_for`), else one
+    ``call(0, count)`` here.
 
-    ``call`` must write only its own rows and be safe on several threads at once (its own
-    workspace). Every range is waited for before an error is raised (the first in row order).
+    ``call`` must write only its own range's outputs and be safe on several threads at once (its
+    own workspace). Every range is waited for before an error is raised (the first in order).
     """
-    spans = ranges(rollouts, parts_for(rollouts, n_x))
+    spans = ranges(count, parts_for(count, updates_per_item))
     in_parts(lambda i: call(*spans[i]), len(spans))

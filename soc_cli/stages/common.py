@@ -33,8 +33,8 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ..artifacts import (Artifact, Header, Provenance, artifact_nbytes, build_artifact, build_artifact_file,
-                         discard_spills, file_sha256, newer_schema, read_artifact, read_header, verify_artifact)
+from ..artifacts import (Artifact, Header, Provenance, SpillFile, artifact_nbytes, build_artifact,
+                         build_artifact_file, file_sha256, newer_schema, read_artifact, read_header, verify_artifact)
 from ..config import Config, section_hash
 from ..errors import ArtifactError, ConfigError, NumericalError
 from ..executors import Executor, blas_thread_count, check_executor, open_executor
@@ -374,6 +374,19 @@ class StageContext:
     code: dict[str, str] | None = None  # the model's code (file -> sha256), recorded in the provenance
     _read: dict[str, Artifact] = field(default_factory=dict)
     _model_mark: float = 0.0           # the executor's model seconds when the stage began
+    _spills: list[SpillFile] = field(default_factory=list)
+
+    def spill_file(self) -> SpillFile:
+        """A SpillFile in the run directory for this stage's large results: it becomes the
+        artifact, or run_stage removes it when the stage ends (published or not)."""
+        spill = SpillFile(self.run_dir)
+        self._spills.append(spill)
+        return spill
+
+    def discard_spills(self) -> None:
+        """Remove this stage's spill files that did not become its artifact."""
+        while self._spills:
+            self._spills.pop().discard()
 
     def __post_init__(self) -> None:
         self._model_mark = self._model_total()
@@ -586,7 +599,7 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
             try:
                 output = compute(ctx)
             except BaseException:
-                discard_spills()         # the spill files of a stage that failed (artifacts.SpillFile)
+                ctx.discard_spills()     # the spill files of a stage that failed
                 raise
             where = ex.describe(since=before)
             if where is not None:
@@ -594,6 +607,6 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
         try:
             path = _publish(ctx, output)
         finally:
-            discard_spills()             # those that did not become the artifact
+            ctx.discard_spills()         # those that did not become the artifact
         release_memory()
         return StageResult(path, output.summary, ctx.seconds())

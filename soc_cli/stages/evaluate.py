@@ -205,7 +205,7 @@ def _compute(ctx: StageContext) -> StageOutput:
     )
     plan = RunPlan(ev.runs, ev.seed, batch, bounds)
     # each controller's state-sized results, parked on disk when they are large (SPILL_BYTES)
-    spill = SpillFile(ctx.run_dir) if 4 * x_nom.nbytes > SPILL_BYTES else None
+    spill = ctx.spill_file() if 4 * x_nom.nbytes > SPILL_BYTES else None
     fields: dict[str, dict] = {}
     for name in ev.controllers:
         spec = CONTROLLERS[name]

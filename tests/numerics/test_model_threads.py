@@ -4,6 +4,7 @@ The truth is the step of each rollout alone: a one-row call is never split, so e
 must give those rows bit for bit, whatever the thread count and the split's sizes.
 """
 
+import os
 import threading
 import time
 
@@ -53,23 +54,23 @@ def test_ranges_cover_the_rollouts_once_and_in_order(split_everything):
             seen.append((lo, hi))
 
     with threads.use_threads(3):
-        threads.over_rollouts(call, 10, 1)
+        threads.over_ranges(call, 10, 1)
     assert sorted(seen) == [(0, 4), (4, 7), (7, 10)]
     seen.clear()
     with threads.use_threads(4):
-        threads.over_rollouts(call, 2, 1)      # never more parts than rollouts
+        threads.over_ranges(call, 2, 1)      # never more parts than rollouts
     assert sorted(seen) == [(0, 1), (1, 2)]
 
 
 def test_small_batches_stay_on_the_calling_thread():
     callers = []
     with threads.use_threads(2):
-        threads.over_rollouts(lambda lo, hi: callers.append((threading.get_ident(), lo, hi)), 4,
+        threads.over_ranges(lambda lo, hi: callers.append((threading.get_ident(), lo, hi)), 4,
                               threads.MIN_UPDATES // 4)   # 2 x MIN_UPDATES / 2 per part: too small
     assert callers == [(threading.get_ident(), 0, 4)]
     callers.clear()
     with threads.use_threads(2):
-        threads.over_rollouts(lambda lo, hi: callers.append((threading.get_ident(), lo, hi)), 4,
+        threads.over_ranges(lambda lo, hi: callers.append((threading.get_ident(), lo, hi)), 4,
                               threads.MIN_UPDATES // 2)
     assert sorted(c[1:] for c in callers) == [(0, 2), (2, 4)]
     assert len({c[0] for c in callers}) == 2
@@ -85,7 +86,7 @@ def test_an_error_in_a_helper_is_raised_after_every_range_is_done(split_everythi
         finished.append(lo)
 
     with threads.use_threads(2), pytest.raises(FloatingPointError, match="rows 2..4"):
-        threads.over_rollouts(call, 4, 1)
+        threads.over_ranges(call, 4, 1)
     assert finished == [0]
 
 
@@ -97,7 +98,7 @@ def test_helper_threads_cpu_time_is_counted(split_everything):
 
     before = threads.helper_cpu_seconds()
     with threads.use_threads(2):
-        threads.over_rollouts(busy, 2, 1)
+        threads.over_ranges(busy, 2, 1)
     assert threads.helper_cpu_seconds() - before >= 0.015
 
 
@@ -115,7 +116,8 @@ def test_the_thread_count_comes_from_the_environment(monkeypatch):
     assert threads.thread_count() == 3
     monkeypatch.setattr(threads, "_count", None)
     monkeypatch.setenv("SOC_MODEL_THREADS", "auto")
-    assert threads.thread_count() == threads._cores()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert threads.thread_count() == cores
 
 
 @pytest.mark.parametrize("count", [1, 2, 3])

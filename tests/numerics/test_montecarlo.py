@@ -95,11 +95,16 @@ def test_lqg_cost_matches_the_exact_expectation(chain):
     assert np.abs(st.error_mean).max() < 5 * st.error_std.max() / np.sqrt(runs)
 
 
-def test_results_do_not_depend_on_the_batch_size(chain):
-    m, x, u, y = chain
-    cost = TaskCost.build(target=x[-1], N=N, dt=m.dt, hold_start=(N - 3) * m.dt, transient_weight=1.0,
+def hold_cost(m, x):
+    """The chain's task with a band over its last three steps (some runs in it, some out)."""
+    return TaskCost.build(target=x[-1], N=N, dt=m.dt, hold_start=(N - 3) * m.dt, transient_weight=1.0,
                           hold_weight=1.0, control_weight=0.1, covariance_weight=0.0, band=0.4,
                           u_lower=None, u_upper=None)
+
+
+def test_results_do_not_depend_on_the_batch_size(chain):
+    m, x, u, y = chain
+    cost = hold_cost(m, x)
     args = (m, OpenLoop(m.n_u), x, u, y, cost, 3 * BLOCK + 7, 2, np.full(m.n_x, 0.1),
             0.2 * np.eye(m.n_u), 0.1 * np.eye(m.n_y))
     a = simulate(*args, batch=BLOCK)
@@ -116,9 +121,7 @@ def test_results_do_not_depend_on_the_thread_count(chain, monkeypatch, count):
     from soc_cli.numerics import threads
 
     m, x, u, y = chain
-    cost = TaskCost.build(target=x[-1], N=N, dt=m.dt, hold_start=(N - 3) * m.dt, transient_weight=1.0,
-                          hold_weight=1.0, control_weight=0.1, covariance_weight=0.0, band=0.4,
-                          u_lower=None, u_upper=None)
+    cost = hold_cost(m, x)
     args = (m, OpenLoop(m.n_u), x, u, y, cost, 2 * BLOCK + 7, 2, np.full(m.n_x, 0.1),
             0.2 * np.eye(m.n_u), 0.1 * np.eye(m.n_y))
     with threads.use_threads(1):

@@ -87,9 +87,8 @@ def cost_residuals(cost: TaskCost, means: np.ndarray, traces: np.ndarray, U: np.
         # numpy's scale_k * (mu - target) in one compiled pass per candidate and time, straight
         # into the residual vector (on threads by states: the same operations, so the same bits)
         target = np.ascontiguousarray(cost.target, dtype=np.float64)
-        spans = threads.ranges(n_x, threads.parts_for(n_x, C * N))
         kernel = jit.compiled(_state_residuals_kernel)
-        threads.in_parts(lambda p: kernel(means, target, scale, state, *spans[p]), len(spans))
+        threads.over_ranges(lambda lo, hi: kernel(means, target, scale, state, lo, hi), n_x, C * N)
     elif cost.state_weight is None:
         np.multiply(scale[None, :, None], means - cost.target, out=state)
     else:

@@ -168,13 +168,12 @@ def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
             and (add is None or add.strides[2] == add.itemsize)):
         mean = np.empty((a, n_x))
         # on threads (threads.py), each its own states: every state's operations as in one sweep
-        spans = threads.ranges(n_x, threads.parts_for(n_x, a * m))
         if add is None:
             kernel = jit.compiled(_anomalies_kernel)
-            threads.in_parts(lambda p: kernel(E, mean, out, *spans[p]), len(spans))
+            threads.over_ranges(lambda lo, hi: kernel(E, mean, out, lo, hi), n_x, a * m)
         else:
             kernel = jit.compiled(_added_anomalies_kernel)
-            threads.in_parts(lambda p: kernel(E, add, mean, out, *spans[p]), len(spans))
+            threads.over_ranges(lambda lo, hi: kernel(E, add, mean, out, lo, hi), n_x, a * m)
         return mean, out
     if add is not None:
         np.add(E, add, out=E)

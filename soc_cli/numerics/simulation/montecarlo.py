@@ -210,15 +210,12 @@ class _Sums:
     def add_blocks(self, k: int, total: np.ndarray, squares: np.ndarray, block: int) -> None:
         """:meth:`add` of block sums already made (``(blocks, d)``, :mod:`.kernels`); on threads
         by columns for a large ``d`` (numpy's elementwise adds, the GIL released: the same bits)."""
-        spans = threads.ranges(self.total.shape[1], threads.parts_for(self.total.shape[1], 2 * total.shape[0]))
-
-        def part(p: int) -> None:
-            lo, hi = spans[p]
+        def columns(lo: int, hi: int) -> None:
             for j in range(total.shape[0]):
                 np.add(self.total[k, lo:hi], total[j, lo:hi], out=self.total[k, lo:hi])
                 np.add(self.squares[k, lo:hi], squares[j, lo:hi], out=self.squares[k, lo:hi])
 
-        threads.in_parts(part, len(spans))
+        threads.over_ranges(columns, self.total.shape[1], 2 * total.shape[0])
 
     def merge(self, blocks: "_BlockSums") -> None:
         """Add a chunk's block sums in block order: the same additions as :meth:`add` makes."""
