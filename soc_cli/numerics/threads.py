@@ -162,16 +162,20 @@ def in_parts(call: Callable[[int], None], parts: int) -> None:
             raise err
 
 
-def ranges(total: int, parts: int) -> list[tuple[int, int]]:
-    """``parts`` contiguous ranges covering ``range(total)``, their sizes within one."""
+def ranges(total: int, parts: int, align: int = 1) -> list[tuple[int, int]]:
+    """``parts`` contiguous ranges covering ``range(total)``, their sizes within one (``align``:
+    every inner bound a multiple of it, the sizes within ``align``; fewer ranges where some
+    would be empty)."""
     size, extra = divmod(total, parts)
     bounds = [0]
     for i in range(parts):
         bounds.append(bounds[-1] + size + (1 if i < extra else 0))
+    if align > 1:
+        bounds = sorted({0, total, *(b - b % align for b in bounds[1:-1])})
     return list(zip(bounds[:-1], bounds[1:]))
 
 
-def over_ranges(call: Callable[[int, int], None], count: int, updates_per_item: int) -> None:
+def over_ranges(call: Callable[[int, int], None], count: int, updates_per_item: int, align: int = 1) -> None:
     """``call(lo, hi)`` for contiguous ranges ``[lo, hi)`` covering ``range(count)`` (a model's
     rollouts, or the states of a pass split by states), on up to :func:`thread_count` threads
     (this one included) when each gets :data:`MIN_UPDATES` updates (:func:`parts_for`), else one
@@ -179,6 +183,7 @@ def over_ranges(call: Callable[[int, int], None], count: int, updates_per_item: 
 
     ``call`` must write only its own range's outputs and be safe on several threads at once (its
     own workspace). Every range is waited for before an error is raised (the first in order).
+    ``align``: every inner bound a multiple of it (:func:`ranges`).
     """
-    spans = ranges(count, parts_for(count, updates_per_item))
+    spans = ranges(count, parts_for(count, updates_per_item), align)
     in_parts(lambda i: call(*spans[i]), len(spans))

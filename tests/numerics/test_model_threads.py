@@ -60,6 +60,14 @@ def test_ranges_cover_the_rollouts_once_and_in_order(split_everything):
     with threads.use_threads(4):
         threads.over_ranges(call, 2, 1)      # never more parts than rollouts
     assert sorted(seen) == [(0, 1), (1, 2)]
+    seen.clear()
+    with threads.use_threads(3):
+        threads.over_ranges(call, 1000, 1, align=64)     # inner bounds on multiples of 64
+    assert sorted(seen) == [(0, 320), (320, 640), (640, 1000)]
+    seen.clear()
+    with threads.use_threads(3):
+        threads.over_ranges(call, 100, 1, align=64)      # a part that would be empty is dropped
+    assert sorted(seen) == [(0, 64), (64, 100)]
 
 
 def test_small_batches_stay_on_the_calling_thread():

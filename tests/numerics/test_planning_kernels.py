@@ -86,6 +86,25 @@ def test_scaled_differences_give_numpys_bits(monkeypatch, compiled, a, n, weight
 
 
 @pytest.mark.parametrize("via", ["outputs", "members"])
+@pytest.mark.parametrize("a, m, n, n_y", [(1, 20, 1, 9), (2, 20, 63, 9), (3, 7, 200, 2), (2, 20, 10_007, 9),
+                                          (1, 31, 100_003, 12)])
+def test_the_member_update_on_threads_is_one_product(thread_count, via, a, m, n, n_y):
+    """Split by states over the threads, the update is numpy's one batched product, bit for bit
+    (its parts' bounds on multiples of 64 states keep BLAS's register tiles where they were)."""
+    rng = np.random.default_rng(a + m + n)
+    Ax = rng.standard_normal((a, m, n))
+    Ay = rng.standard_normal((a, m, n_y))
+    gain_in = rng.standard_normal((a, n_y, m))
+    if via == "outputs":
+        truth = np.matmul(np.swapaxes(gain_in, 1, 2), np.matmul(np.swapaxes(Ay, 1, 2), Ax) / (m - 1))
+    else:
+        truth = np.matmul(np.swapaxes(Ay @ gain_in / (m - 1), 1, 2), Ax)
+    assert np.array_equal(enkf.member_update(Ax, Ay, gain_in, via), truth)
+    out = np.full((a, m, n), np.nan)
+    assert enkf.member_update(Ax, Ay, gain_in, via, out=out) is out and np.array_equal(out, truth)
+
+
+@pytest.mark.parametrize("via", ["outputs", "members"])
 def test_analysis_in_place_is_the_analysis(via, monkeypatch):
     """The in-place analysis propagate runs (scratch buffers, ``out=`` products) is
     ``E + P^xy (P^y)^-1 innov`` computed the textbook way, bit for bit."""

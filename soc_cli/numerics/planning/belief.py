@@ -101,12 +101,17 @@ def cost_residuals(cost: TaskCost, means: np.ndarray, traces: np.ndarray, U: np.
 
 
 def _state_residuals_kernel(means, target, scale, out, i0, i1):  # pragma: no cover - compiled by numba
+    # loops over 1-D views with one index from 0: LLVM vectorizes them (not 3-D indices)
     C, N, n = means.shape
+    w = i1 - i0
+    t = target[i0:i1]
     for c in range(C):
         for k in range(N):
             s = scale[k]
-            for i in range(i0, i1):
-                out[c, k, i] = s * (means[c, k, i] - target[i])
+            mu = means[c, k, i0:i1]
+            o = out[c, k, i0:i1]
+            for i in range(w):
+                o[i] = s * (mu[i] - t[i])
 
 
 def control_residuals(cost: TaskCost, U: np.ndarray) -> np.ndarray:
@@ -150,15 +155,18 @@ _NO_WEIGHT = np.zeros(0)
 
 
 def _differences_kernel(X, x_ref, scale, root_q, weighted, out):  # pragma: no cover - compiled by numba
+    # loops over 1-D views with one index from 0: LLVM vectorizes them (not 2-D indices)
     a, n = out.shape
     for p in range(a):
         s = scale[p]
+        x = X[p]
+        o = out[p]
         if weighted:
             for i in range(n):
-                out[p, i] = ((X[p, i] - x_ref[i]) * s) * root_q[i]
+                o[i] = ((x[i] - x_ref[i]) * s) * root_q[i]
         else:
             for i in range(n):
-                out[p, i] = (X[p, i] - x_ref[i]) * s
+                o[i] = (x[i] - x_ref[i]) * s
 
 
 def _join(blocks: list[np.ndarray], n: int, max_rows: int) -> list[np.ndarray]:

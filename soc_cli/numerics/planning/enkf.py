@@ -139,15 +139,38 @@ def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str 
         form the ``n_x x n_y`` gain by a transposed product.
     out : (a, m, n_x) array to write the result into (the same bits as without), or None
     """
-    m, n_y = Ay.shape[1], Ay.shape[2]
+    a, m, n_x = Ax.shape
+    n_y = Ay.shape[2]
     if via is None:
         via = "outputs" if 2 * n_y < m else "members"
+    if out is None:
+        out = np.empty((a, m, n_x))
     if via == "outputs":
-        S = np.matmul(np.swapaxes(Ay, 1, 2), Ax)              # (a, n_y, n_x)
-        np.divide(S, m - 1, out=S)
-        return np.matmul(np.swapaxes(gain_in, 1, 2), S, out=out)
-    weights = Ay @ gain_in / (m - 1)                          # (a, m, m)
-    return np.matmul(np.swapaxes(weights, 1, 2), Ax, out=out)
+        left = np.swapaxes(Ay, 1, 2)                           # (a, n_y, m)
+        right = np.swapaxes(gain_in, 1, 2)                     # (a, m, n_y)
+        work = n_y
+    else:
+        weights = Ay @ gain_in / (m - 1)                       # (a, m, m)
+        left = np.swapaxes(weights, 1, 2)
+        work = m
+
+    def states(lo: int, hi: int) -> None:
+        if via == "outputs":
+            S = np.matmul(left, Ax[:, :, lo:hi])               # (a, n_y, hi - lo)
+            np.divide(S, m - 1, out=S)
+            np.matmul(right, S, out=out[:, :, lo:hi])
+        else:
+            np.matmul(left, Ax[:, :, lo:hi], out=out[:, :, lo:hi])
+
+    # On threads by states (threads.py; BLAS itself stays on one thread, stages/common.py): every
+    # state's column is its own dot products, and the inner bounds fall on multiples of 64 states,
+    # so each thread's part of the product is cut into BLAS's register tiles exactly as the whole
+    # is (tested bitwise against one product).
+    threads.over_ranges(states, n_x, a * m * work, align=_TILE_ALIGN)
+    return out
+
+
+_TILE_ALIGN = 64      # states; a multiple of every OpenBLAS dgemm kernel's unroll along them
 
 
 def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
@@ -182,40 +205,56 @@ def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
     return mean, out
 
 
+# The kernels loop over 1-D views with one index from 0 (a row's states): LLVM vectorizes those
+# loops, not the same loops written with 3-D indices (3-4x slower here).
 def _anomalies_kernel(E, mean, out, i0, i1):  # pragma: no cover - compiled by numba
     """:func:`member_anomalies` on the states ``i0..i1-1``."""
     a, m, n = E.shape
+    w = i1 - i0
     for c in range(a):
-        for i in range(i0, i1):
-            mean[c, i] = E[c, 0, i]
+        mc = mean[c, i0:i1]
+        e = E[c, 0, i0:i1]
+        for i in range(w):
+            mc[i] = e[i]
         for j in range(1, m):
-            for i in range(i0, i1):
-                mean[c, i] += E[c, j, i]
-        for i in range(i0, i1):
-            mean[c, i] /= m
+            e = E[c, j, i0:i1]
+            for i in range(w):
+                mc[i] += e[i]
+        for i in range(w):
+            mc[i] /= m
         for j in range(m):
-            for i in range(i0, i1):
-                out[c, j, i] = E[c, j, i] - mean[c, i]
+            e = E[c, j, i0:i1]
+            o = out[c, j, i0:i1]
+            for i in range(w):
+                o[i] = e[i] - mc[i]
 
 
 def _added_anomalies_kernel(E, add, mean, out, i0, i1):  # pragma: no cover - compiled by numba
     """:func:`member_anomalies` with ``add`` on the states ``i0..i1-1``."""
     a, m, n = E.shape
+    w = i1 - i0
     for c in range(a):
-        for i in range(i0, i1):
-            v = E[c, 0, i] + add[c, 0, i]
-            E[c, 0, i] = v
-            mean[c, i] = v
-        for j in range(1, m):
-            for i in range(i0, i1):
-                v = E[c, j, i] + add[c, j, i]
-                E[c, j, i] = v
-                mean[c, i] += v
-        for i in range(i0, i1):
-            mean[c, i] /= m
+        mc = mean[c, i0:i1]
         for j in range(m):
-            for i in range(i0, i1):
-                out[c, j, i] = E[c, j, i] - mean[c, i]
+            e = E[c, j, i0:i1]
+            d = add[c, j, i0:i1]
+            if j == 0:
+                for i in range(w):
+                    v = e[i] + d[i]
+                    e[i] = v
+                    mc[i] = v
+            else:
+                for i in range(w):
+                    v = e[i] + d[i]
+                    e[i] = v
+                    mc[i] += v
+        for i in range(w):
+            mc[i] /= m
+        for j in range(m):
+            e = E[c, j, i0:i1]
+            o = out[c, j, i0:i1]
+            for i in range(w):
+                o[i] = e[i] - mc[i]
 
 
 def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V: np.ndarray,

@@ -8,6 +8,12 @@ arrays and as many temporaries; :func:`step_statistics` makes them one compiled 
 :mod:`soc_cli.models.tridiag`'s steps; the numpy reference when numba is missing or
 ``SOC_KERNEL=lapack``, :func:`soc_cli.numerics.jit.enabled`).
 
+Speed. The sweep reads ``x`` once, four runs at a time, in tiles of whole pairwise-sum leaves
+(~2048 states): a vectorized loop over the tile's states does the band test, the block sums and
+the squares ``(x - target)^2`` (into a tile-sized scratch, in cache), then each run's leaf sums
+are taken from that scratch. Loops over 1-D views with one index, so LLVM vectorizes them; the
+per-element work is then below a read of ``x`` from memory at 10^4 and 10^6 states.
+
 Bits. The compiled sweep runs numpy's own operations in numpy's order, so its results are the
 reference's bits (tested bitwise): the state term is numpy's pairwise sum of the row
 (``pairwise_sum`` of numpy's ``umath/loops_utils.h.src``: blocks of <= 128 elements summed in
@@ -19,6 +25,7 @@ no FMA contraction. A run's results depend on its own row only.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,160 +106,233 @@ def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistic
     target = np.ascontiguousarray(target, dtype=np.float64)
     tested = band is not None
     band = float(band) if tested else np.inf
-    kernel = _kernel()
-    # on threads (threads.py): part i sweeps the states columns[i] of every run (its block sums
-    # and its own band flags) and the runs rows[i] (their state terms): the same operations in
-    # the same order per state and per run as one sweep, so the same bits
-    parts = threads.parts_for(R, n)
-    columns, rows = threads.ranges(n, parts), threads.ranges(R, parts)
-    flags = [ok] + [np.empty(R, dtype=np.bool_) for _ in range(parts - 1)]
+    sweep, combine = _kernels()
+    leaves, tiles = _layout(n)
+    width = int(np.max(leaves[tiles[1:] - 1, 0] + leaves[tiles[1:] - 1, 1] - leaves[tiles[:-1], 0]))
+    partial = np.empty((R, len(leaves)))          # each run's pairwise-sum leaves of (x - target)^2
+    # on threads (threads.py): part i sweeps a range of whole tiles (so of states) of every run,
+    # its block sums and its own band flags: the same operations in the same order per state as
+    # one sweep, so the same bits
+    spans = threads.ranges(len(tiles) - 1, min(len(tiles) - 1, threads.parts_for(R, n)))
+    flags = [ok] + [np.empty(R, dtype=np.bool_) for _ in range(len(spans) - 1)]
 
     def part(i: int) -> None:
-        kernel(x, x_ref, target, band, float(weight), int(block), (state, flags[i], total, squares),
-               (np.empty((4, 64), dtype=np.int64), np.empty(64)), columns[i], rows[i])
+        lo, hi = spans[i]
+        sweep(x, x_ref, target, band, int(block), (flags[i], total, squares, partial), leaves, tiles[lo:hi + 1],
+              np.empty((4, width)))
 
-    threads.in_parts(part, parts)
+    threads.in_parts(part, len(spans))
+    combine(partial, n, float(weight), state, np.empty((3, 64), dtype=np.int64), np.empty(64))
     for other in flags[1:]:
         ok &= other
     return StepStatistics(state, ok if tested else None, total, squares)
 
 
-def _kernel():
-    """The compiled sweep; its leaf compiled first and bound to the name the sweep calls (numba
-    resolves a global at compile time and calls only compiled functions)."""
-    global _leaf
+TILE = 2048          # states per tile of the sweep (whole leaves): four runs' squares stay in L1/L2
+
+
+@functools.lru_cache(maxsize=16)
+def _layout(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The leaves ``(lo, m)`` of numpy's pairwise sum of ``n`` numbers, left to right, and the
+    tiles: ``tiles[t]:tiles[t + 1]`` are the leaves of tile ``t``, about :data:`TILE` states.
+
+    A range of ``m <= 128`` is a leaf; a longer one splits at ``half = m // 2`` rounded down to a
+    multiple of 8 (``pairwise_sum`` of numpy's ``umath/loops_utils.h.src``).
+    """
+    out: list[tuple[int, int]] = []
+    todo = [(0, n)]
+    while todo:
+        lo, m = todo.pop()
+        if m <= 128:
+            out.append((lo, m))
+            continue
+        half = m // 2
+        half -= half % 8
+        todo.append((lo + half, m - half))         # popped after the left half's leaves
+        todo.append((lo, half))
+    leaves = np.array(out, dtype=np.int64).reshape(-1, 2)
+    tiles = [0]
+    for i, (lo, m) in enumerate(out):
+        if lo + m - out[tiles[-1]][0] >= TILE or i == len(out) - 1:
+            tiles.append(i + 1)
+    tiles = np.array(tiles, dtype=np.int64)
+    for a in (leaves, tiles):
+        a.setflags(write=False)
+    return leaves, tiles
+
+
+def _kernels():
+    """The compiled sweep and combine; the helpers compiled first and bound to the names the
+    sweep calls (numba resolves a global at compile time and calls only compiled functions)."""
+    global _rows4, _row1, _leaf
     if _leaf is _leaf_source:
-        _leaf = jit.compiled(_leaf_source)
-    return jit.compiled(_sweep)
+        _rows4, _row1, _leaf = (jit.compiled(f) for f in (_rows4_source, _row1_source, _leaf_source))
+    return jit.compiled(_sweep), jit.compiled(_combine)
 
 
-def _leaf_source(x, r, target, lo, m):  # pragma: no cover - compiled by numba
-    """numpy's pairwise_sum leaf (``m <= 128``) of ``(x[r, i] - target[i])^2``, ``i = lo..lo+m-1``."""
+def _rows4_source(x0, x1, x2, x3, x_ref, target, band, total, squares, sq):  # pragma: no cover - compiled by numba
+    """Four runs' rows (1-D views of one tile's states) added to the block sums in run order, their
+    band tests and their squares ``(x - target)^2`` into ``sq[0:4]``. Returns the band failures as
+    bits 0-3 (NaN fails)."""
+    bad0 = 0
+    bad1 = 0
+    bad2 = 0
+    bad3 = 0
+    for j in range(total.shape[0]):
+        t = total[j]
+        q = squares[j]
+        xr = x_ref[j]
+        xn = target[j]
+        v0 = x0[j]
+        v1 = x1[j]
+        v2 = x2[j]
+        v3 = x3[j]
+        d = v0 - xn
+        bad0 |= not ((d <= band) & (d >= -band))
+        sq[0, j] = d * d
+        d = v1 - xn
+        bad1 |= not ((d <= band) & (d >= -band))
+        sq[1, j] = d * d
+        d = v2 - xn
+        bad2 |= not ((d <= band) & (d >= -band))
+        sq[2, j] = d * d
+        d = v3 - xn
+        bad3 |= not ((d <= band) & (d >= -band))
+        sq[3, j] = d * d
+        e = v0 - xr
+        t += e
+        q += e * e
+        e = v1 - xr
+        t += e
+        q += e * e
+        e = v2 - xr
+        t += e
+        q += e * e
+        e = v3 - xr
+        t += e
+        q += e * e
+        total[j] = t
+        squares[j] = q
+    return bad0 | (bad1 << 1) | (bad2 << 2) | (bad3 << 3)
+
+
+def _row1_source(x0, x_ref, target, band, total, squares, sq):  # pragma: no cover - compiled by numba
+    """:func:`_rows4_source` for one run (a block's last rows): its squares into ``sq[0]``."""
+    bad = 0
+    for j in range(total.shape[0]):
+        v = x0[j]
+        d = v - target[j]
+        bad |= not ((d <= band) & (d >= -band))
+        sq[0, j] = d * d
+        e = v - x_ref[j]
+        total[j] += e
+        squares[j] += e * e
+    return bad
+
+
+def _leaf_source(s, lo, m):  # pragma: no cover - compiled by numba
+    """numpy's pairwise_sum leaf (``m <= 128``) of the squares ``s[lo:lo + m]``: 8 interleaved
+    partial sums when ``m >= 8``, else one."""
     if m < 8:
         res = 0.0
         for i in range(lo, lo + m):
-            d = x[r, i] - target[i]
-            res += d * d
+            res += s[i]
         return res
-    d = x[r, lo] - target[lo]
-    r0 = d * d
-    d = x[r, lo + 1] - target[lo + 1]
-    r1 = d * d
-    d = x[r, lo + 2] - target[lo + 2]
-    r2 = d * d
-    d = x[r, lo + 3] - target[lo + 3]
-    r3 = d * d
-    d = x[r, lo + 4] - target[lo + 4]
-    r4 = d * d
-    d = x[r, lo + 5] - target[lo + 5]
-    r5 = d * d
-    d = x[r, lo + 6] - target[lo + 6]
-    r6 = d * d
-    d = x[r, lo + 7] - target[lo + 7]
-    r7 = d * d
-    i = 8
-    stop = m - m % 8
+    r0 = s[lo]
+    r1 = s[lo + 1]
+    r2 = s[lo + 2]
+    r3 = s[lo + 3]
+    r4 = s[lo + 4]
+    r5 = s[lo + 5]
+    r6 = s[lo + 6]
+    r7 = s[lo + 7]
+    i = lo + 8
+    stop = lo + m - m % 8
     while i < stop:
-        j = lo + i
-        d = x[r, j] - target[j]
-        r0 += d * d
-        d = x[r, j + 1] - target[j + 1]
-        r1 += d * d
-        d = x[r, j + 2] - target[j + 2]
-        r2 += d * d
-        d = x[r, j + 3] - target[j + 3]
-        r3 += d * d
-        d = x[r, j + 4] - target[j + 4]
-        r4 += d * d
-        d = x[r, j + 5] - target[j + 5]
-        r5 += d * d
-        d = x[r, j + 6] - target[j + 6]
-        r6 += d * d
-        d = x[r, j + 7] - target[j + 7]
-        r7 += d * d
+        r0 += s[i]
+        r1 += s[i + 1]
+        r2 += s[i + 2]
+        r3 += s[i + 3]
+        r4 += s[i + 4]
+        r5 += s[i + 5]
+        r6 += s[i + 6]
+        r7 += s[i + 7]
         i += 8
     res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while i < m:
-        d = x[r, lo + i] - target[lo + i]
-        res += d * d
+    while i < lo + m:
+        res += s[i]
         i += 1
     return res
 
 
-_leaf = _leaf_source
+_rows4 = _row1 = _leaf = _leaf_source
 
 
-def _sweep(x, x_ref, target, band, weight, block, out, scratch, columns, runs):  # pragma: no cover - compiled by numba
-    """The compiled sweep: the band test and block sums of the states ``columns = (c0, c1)`` (one
-    loop over them for four runs at a time), then for the runs ``runs = (r0, r1)`` the pairwise
-    sum of their squared distances to the target. ``out``: the results ``(state, ok, total,
-    squares)`` (``ok``: the band test over these columns only); ``scratch``: the pairwise sum's
-    ``(stack, values)``."""
-    state, ok, total, squares = out
-    stack, values = scratch
-    R, n = x.shape
-    c0, c1 = columns
-    r0, r1 = runs
-    # Rows of a block in groups of four: each group adds its rows to the block sums one after
-    # another (run order, numpy's sequential sum(axis=0)) with one load and store of the sums.
-    g = 0
-    while g < R:
-        b = g // block
-        rows = min(4, R - g, (b + 1) * block - g)
-        if rows == 4:
-            in0 = in1 = in2 = in3 = True
-            for j in range(c0, c1):
-                t, xr, xn = total[b, j], x_ref[j], target[j]
-                q = squares[b, j]
-                x0, x1, x2, x3 = x[g, j], x[g + 1, j], x[g + 2, j], x[g + 3, j]
-                d = x0 - xn
-                in0 = in0 & (d <= band) & (d >= -band)
-                d = x1 - xn
-                in1 = in1 & (d <= band) & (d >= -band)
-                d = x2 - xn
-                in2 = in2 & (d <= band) & (d >= -band)
-                d = x3 - xn
-                in3 = in3 & (d <= band) & (d >= -band)
-                e = x0 - xr
-                t += e
-                q += e * e
-                e = x1 - xr
-                t += e
-                q += e * e
-                e = x2 - xr
-                t += e
-                q += e * e
-                e = x3 - xr
-                t += e
-                q += e * e
-                total[b, j] = t
-                squares[b, j] = q
-            ok[g], ok[g + 1], ok[g + 2], ok[g + 3] = in0, in1, in2, in3
-        else:
-            for r in range(g, g + rows):
-                inside = True
-                for j in range(c0, c1):
-                    xj = x[r, j]
-                    d = xj - target[j]
-                    inside = inside & (d <= band) & (d >= -band)
-                    e = xj - x_ref[j]
-                    total[b, j] += e
-                    squares[b, j] += e * e
-                ok[r] = inside
-        g += rows
-    for r in range(r0, r1):
-        # numpy's recursive pairwise_sum over the row, as an explicit post-order walk:
-        # stack rows are (lo, m, phase); values holds a node's finished left half
+def _sweep(x, x_ref, target, band, block, out, leaves, tiles, sq):  # pragma: no cover - compiled by numba
+    """The compiled sweep of the tiles ``tiles[0]:tiles[-1]`` (leaf indices, :func:`_layout`) of
+    every run: per tile and four runs at a time, the band test, block sums and squares of the
+    tile's states, then those runs' leaf sums from the squares. ``out``: ``(ok, total, squares,
+    partial)`` (``ok``: the band test over these states only; ``partial[r, leaf]``: the leaf
+    sums :func:`_combine` adds up); ``sq``: ``(4, tile width)`` scratch."""
+    ok, total, squares, partial = out
+    R = x.shape[0]
+    for r in range(R):
+        ok[r] = True
+    # Tile by tile (its block sums, target and nominal stay in cache while every run's tile is
+    # read once); within a tile, the rows of a block in groups of four: each group adds its rows
+    # to the block sums one after another (run order, numpy's sequential sum(axis=0)).
+    for t in range(tiles.shape[0] - 1):
+        f0 = tiles[t]
+        f1 = tiles[t + 1]
+        c0 = leaves[f0, 0]
+        c1 = leaves[f1 - 1, 0] + leaves[f1 - 1, 1]
+        ref = x_ref[c0:c1]
+        tgt = target[c0:c1]
+        g = 0
+        while g < R:
+            b = g // block
+            rows = min(4, R - g, (b + 1) * block - g)
+            tb = total[b, c0:c1]
+            qb = squares[b, c0:c1]
+            if rows == 4:
+                bad = _rows4(x[g, c0:c1], x[g + 1, c0:c1], x[g + 2, c0:c1], x[g + 3, c0:c1], ref, tgt, band, tb, qb, sq)
+                for f in range(f0, f1):
+                    lo = leaves[f, 0] - c0
+                    m = leaves[f, 1]
+                    partial[g, f] = _leaf(sq[0], lo, m)
+                    partial[g + 1, f] = _leaf(sq[1], lo, m)
+                    partial[g + 2, f] = _leaf(sq[2], lo, m)
+                    partial[g + 3, f] = _leaf(sq[3], lo, m)
+            else:
+                bad = 0
+                for r in range(rows):
+                    bad |= _row1(x[g + r, c0:c1], ref, tgt, band, tb, qb, sq) << r
+                    for f in range(f0, f1):
+                        partial[g + r, f] = _leaf(sq[0], leaves[f, 0] - c0, leaves[f, 1])
+            for r in range(rows):
+                if (bad >> r) & 1:
+                    ok[g + r] = False
+            g += rows
+
+
+def _combine(partial, n, weight, state, stack, values):  # pragma: no cover - compiled by numba
+    """Each run's state term ``weight * sum / n`` from its leaf sums, added up as numpy's
+    recursive pairwise_sum adds them: an explicit post-order walk (leaves come left to right, as
+    :func:`_leaves` lists them); ``stack`` rows are ``(lo, m, phase)``, ``values`` holds a node's
+    finished left half."""
+    for r in range(partial.shape[0]):
         top = 0
         stack[0, 0] = 0
         stack[1, 0] = n
         stack[2, 0] = 0
+        leaf = 0
         ret = 0.0
         while top >= 0:
             lo = stack[0, top]
             m = stack[1, top]
             if m <= 128:
-                ret = _leaf(x, r, target, lo, m)
+                ret = partial[r, leaf]
+                leaf += 1
                 top -= 1
                 continue
             half = m // 2
