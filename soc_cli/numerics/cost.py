@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .simulation.kernels import state_terms
+
 __all__ = ["TaskCost", "PerformanceTask", "bound_arrays"]
 
 
@@ -178,6 +180,10 @@ class TaskCost:
 
     def state_term(self, k: int, mu: np.ndarray) -> np.ndarray:
         """``w_k mean_i q_i (mu_i - target_i)^2`` for a batch ``mu (B, n_x)`` -> ``(B,)``."""
+        if self.state_weight is None:
+            fused = state_terms(mu, self.target, self.weights[k])     # numpy's bits, one pass
+            if fused is not None:
+                return fused
         d2 = (mu - self.target) ** 2
         if self.state_weight is None:
             return self.weights[k] * np.mean(d2, axis=-1)

@@ -26,13 +26,14 @@ def batch(seed, R, n):
 
 
 def numpy_truth(x, x_ref, target, band, w, k, block):
-    cost = TaskCost(target, np.full(k + 1, w), 0.01, 0.0, band, np.ones(k + 1, bool), None, None)
+    weights = np.full(k + 1, w)
     d = x - target
     ok = None if band is None else np.all(np.abs(d) <= band, axis=1)
     e = x - x_ref
     blocks = [e[b:b + block] for b in range(0, x.shape[0], block)]
-    return (cost.state_term(k, x), ok, np.array([b.sum(axis=0) for b in blocks]),
-            np.array([(b * b).sum(axis=0) for b in blocks]))
+    with np.errstate(invalid="ignore"):
+        state = weights[k] * np.mean((x - target) ** 2, axis=-1)    # TaskCost.state_term's numpy expression
+    return (state, ok, np.array([b.sum(axis=0) for b in blocks]), np.array([(b * b).sum(axis=0) for b in blocks]))
 
 
 @needs_numba
@@ -70,6 +71,32 @@ def test_the_sweep_on_threads_gives_numpys_bits(monkeypatch, count, R, n):
             assert got.in_band is None
         else:
             assert np.array_equal(got.in_band, ok) and not ok[R - 1] and not ok[0]
+
+
+@needs_numba
+@pytest.mark.parametrize("count", [1, 3])
+@pytest.mark.parametrize("R, n", SIZES)
+def test_the_state_terms_are_numpys_mean(monkeypatch, count, R, n):
+    """kernels.state_terms, which TaskCost.state_term uses where every state weighs alike, is
+    numpy's ``w_k * mean((x - target)^2, axis=-1)`` bit for bit, on one thread or split by runs."""
+    monkeypatch.setattr(threads, "MIN_UPDATES", 1)
+    x, _, target = batch(R * 5 + n, R, n)
+    x[-1, n // 2] = np.nan
+    w = np.linspace(0.1, 2.0, 5)
+    truth = w[3] * np.mean((x - target) ** 2, axis=-1)
+    with threads.use_threads(count):
+        got = kernels.state_terms(x, target, w[3])
+    assert np.array_equal(got, truth, equal_nan=True) and np.isnan(got[-1])
+    cost = TaskCost(target, w, 0.01, 0.0, None, np.ones(5, bool), None, None)
+    assert np.array_equal(cost.state_term(3, x), truth, equal_nan=True)
+    # where it does not apply (float32, a strided view), state_term is numpy's own expression
+    assert kernels.state_terms(x.astype(np.float32), target, 1.0) is None
+    if n > 1:
+        view = x[:, ::2]
+        assert kernels.state_terms(view, target[::2], 1.0) is None
+        short = TaskCost(target[::2], w, 0.01, 0.0, None, np.ones(5, bool), None, None)
+        assert np.array_equal(short.state_term(3, view), w[3] * np.mean((view - target[::2]) ** 2, axis=-1),
+                              equal_nan=True)
 
 
 @pytest.mark.parametrize("R, n", SIZES[:6])

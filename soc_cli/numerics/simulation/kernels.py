@@ -32,7 +32,7 @@ import numpy as np
 
 from .. import jit, threads
 
-__all__ = ["StepStatistics", "step_statistics"]
+__all__ = ["StepStatistics", "step_statistics", "state_terms"]
 
 
 @dataclass(frozen=True)
@@ -73,6 +73,26 @@ def step_statistics(x: np.ndarray, x_ref: np.ndarray, target: np.ndarray, band: 
     if jit.enabled():
         return _compiled_statistics(x, x_ref, target, band, weight, block)
     return _reference(x, x_ref, target, band, weight, block)
+
+
+def state_terms(x: np.ndarray, target: np.ndarray, weight: float) -> np.ndarray | None:
+    """``weight * mean((x - target)^2, axis=-1)`` of a batch ``x (R, n)`` with numpy's bits, in
+    one compiled read of ``x`` without the two ``(R, n)`` temporaries (TaskCost.state_term at
+    10^6 states: 16 MB of fresh pages per row). None where it does not apply (numba off, or ``x``
+    not a C-contiguous 2-D float64 array): the caller's numpy then."""
+    if (not jit.enabled() or not isinstance(x, np.ndarray) or x.ndim != 2 or x.dtype != np.float64
+            or not x.flags.c_contiguous or x.shape[1] == 0):
+        return None
+    R, n = x.shape
+    target = np.ascontiguousarray(np.broadcast_to(target, (n,)), dtype=np.float64)
+    _, combine = _kernels()
+    leaves = _layout(n)[0]
+    partial = np.empty((R, len(leaves)))
+    kernel = jit.compiled(_leaves_of_rows)
+    threads.over_ranges(lambda lo, hi: kernel(x, target, leaves, partial, lo, hi), R, n)
+    state = np.empty(R)
+    combine(partial, n, float(weight), state, np.empty((3, 64), dtype=np.int64), np.empty(64))
+    return state
 
 
 def _reference(x, x_ref, target, band, weight, block) -> StepStatistics:
@@ -266,6 +286,65 @@ def _leaf_source(s, lo, m):  # pragma: no cover - compiled by numba
 
 
 _rows4 = _row1 = _leaf = _leaf_source
+
+
+def _leaves_of_rows(x, target, leaves, partial, r0, r1):  # pragma: no cover - compiled by numba
+    """Rows ``r0..r1-1``: each leaf of ``(x - target)^2``, as numpy's pairwise_sum leaf (8
+    interleaved partial sums when ``m >= 8``) into ``partial[r, leaf]``."""
+    for r in range(r0, r1):
+        row = x[r]
+        for f in range(leaves.shape[0]):
+            lo = leaves[f, 0]
+            m = leaves[f, 1]
+            if m < 8:
+                res = 0.0
+                for i in range(lo, lo + m):
+                    d = row[i] - target[i]
+                    res += d * d
+                partial[r, f] = res
+                continue
+            d = row[lo] - target[lo]
+            a0 = d * d
+            d = row[lo + 1] - target[lo + 1]
+            a1 = d * d
+            d = row[lo + 2] - target[lo + 2]
+            a2 = d * d
+            d = row[lo + 3] - target[lo + 3]
+            a3 = d * d
+            d = row[lo + 4] - target[lo + 4]
+            a4 = d * d
+            d = row[lo + 5] - target[lo + 5]
+            a5 = d * d
+            d = row[lo + 6] - target[lo + 6]
+            a6 = d * d
+            d = row[lo + 7] - target[lo + 7]
+            a7 = d * d
+            i = lo + 8
+            stop = lo + m - m % 8
+            while i < stop:
+                d = row[i] - target[i]
+                a0 += d * d
+                d = row[i + 1] - target[i + 1]
+                a1 += d * d
+                d = row[i + 2] - target[i + 2]
+                a2 += d * d
+                d = row[i + 3] - target[i + 3]
+                a3 += d * d
+                d = row[i + 4] - target[i + 4]
+                a4 += d * d
+                d = row[i + 5] - target[i + 5]
+                a5 += d * d
+                d = row[i + 6] - target[i + 6]
+                a6 += d * d
+                d = row[i + 7] - target[i + 7]
+                a7 += d * d
+                i += 8
+            res = ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7))
+            while i < lo + m:
+                d = row[i] - target[i]
+                res += d * d
+                i += 1
+            partial[r, f] = res
 
 
 def _sweep(x, x_ref, target, band, block, out, leaves, tiles, sq):  # pragma: no cover - compiled by numba

@@ -464,13 +464,18 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         parts = np.zeros((R, len(COST_PARTS)))
         watch = _Watch(start, case.runs, dt)
         inside = np.ones(R, dtype=bool)
-        if band_count is not None and not z_band:
-            band_count[0] += int(state_ok(x).sum())
-        e = x - x_nom[0]
-        errors.add(0, e, block)
+        if uniform:      # the band test and deviation sums of x_0 in the one sweep (its state term unused)
+            swept = step_statistics(x, x_nom[0], cost.target, cost.band, 0.0, BLOCK)
+            if band_count is not None and not z_band:
+                band_count[0] += int(swept.in_band.sum())
+            errors.add_blocks(0, swept.total, swept.squares, block)
+            del swept
+        else:
+            if band_count is not None and not z_band:
+                band_count[0] += int(state_ok(x).sum())
+            errors.add(0, x - x_nom[0], block)
         if start == 0:
-            first[0] = e[0]
-        del e
+            first[0] = x[0] - x_nom[0]
         u_prev = None       # the command before u_k, for the rate weight (k >= 1)
         for k in range(N):
             du = controller.control(k)
