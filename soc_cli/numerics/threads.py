@@ -13,9 +13,11 @@ not a model parameter and changes no config hash. An executor's worker processes
 thread each (the executor's workers are the parallelism there), set by the executor.
 
 The same helper threads run the stages' state-sized passes split by states (:func:`over_ranges` by
-states): evaluate's statistics sweep and block sums, the EnKF's member anomalies,
-the Gauss-Newton state residuals, CheckedModel's finiteness check; each split keeps every
-number's operations in order (tested on one and three threads).
+states): evaluate's statistics sweep and block sums, the EnKF's member anomalies and member
+update (BLAS products cut on multiples of 64 states, ``align``, so that BLAS's register tiles
+fall where they fall in one product), the Gauss-Newton state residuals, CheckedModel's
+finiteness check, the task's state term by runs; each split keeps every number's operations in
+order (tested on one and three threads).
 
 When: a call is split only where each thread gets at least :data:`MIN_UPDATES` state updates
 (about 1 ms of kernel time at ~100 M updates/s), so a small model's many small steps stay on one

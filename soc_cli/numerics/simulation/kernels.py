@@ -8,11 +8,18 @@ arrays and as many temporaries; :func:`step_statistics` makes them one compiled 
 :mod:`soc_cli.models.tridiag`'s steps; the numpy reference when numba is missing or
 ``SOC_KERNEL=lapack``, :func:`soc_cli.numerics.jit.enabled`).
 
-Speed. The sweep reads ``x`` once, four runs at a time, in tiles of whole pairwise-sum leaves
-(~2048 states): a vectorized loop over the tile's states does the band test, the block sums and
-the squares ``(x - target)^2`` (into a tile-sized scratch, in cache), then each run's leaf sums
-are taken from that scratch. Loops over 1-D views with one index, so LLVM vectorizes them; the
-per-element work is then below a read of ``x`` from memory at 10^4 and 10^6 states.
+:func:`state_terms` is the state term alone, for any batch (TaskCost.state_term uses it where
+every state weighs alike): the same leaves, no ``(R, n_x)`` temporaries.
+
+Speed. The sweep reads ``x`` once, tile by tile (whole pairwise-sum leaves, ~2048 states, whose
+block sums, target and nominal stay in cache) and four runs at a time: a vectorized loop over the
+tile's states does the band test, the block sums and the squares ``(x - target)^2`` (into a
+tile-sized scratch), then each run's leaf sums are taken from that scratch (scalar: the 8
+partial sums are 8 dependency chains, which LLVM's loop vectorizer leaves alone). Inner loops
+run over 1-D views with one index: LLVM vectorizes those, not the same loops on 2-D indices.
+Measured 2026-12-21 (2-core VM, :func:`_compiled_statistics`): 50 runs x 10^6 states, 84-92 ->
+37-56 ms on two threads (the sweep before: two reads of ``x``, scalar); 200 x 10^4, 3.7-4.6 ->
+1.9-2.4 ms. One thread at 10^6 reads ~6 GB/s, a quarter of what ``np.sum`` reads here.
 
 Bits. The compiled sweep runs numpy's own operations in numpy's order, so its results are the
 reference's bits (tested bitwise): the state term is numpy's pairwise sum of the row

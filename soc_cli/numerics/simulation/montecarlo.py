@@ -454,9 +454,11 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         buffers.release()            # and the model's recycled outputs they leave free (buffers.py)
         noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt,
                               case.initial_factor)
-        x = x_nom[0] + noise.x0
+        # x_0 = nominal + deviation, made in the deviation's own array (a new (R, n_x) array is
+        # fresh pages at 10^6 states: 0.4 GB a batch, faulted in page by page)
+        x = np.add(x_nom[0], noise.x0, out=noise.x0)
         noise_w, noise_v = noise.w, noise.v
-        del noise                    # its x0 (R, n_x) is spent
+        del noise                    # its x0 is x now
         controller.reset(R)
         if getattr(controller, "measures_initial", False):   # a filter that takes y_0 before u_0
             controller.observe_initial(model.observe(x) + noise_v[0] - y_nom[0])
