@@ -15,7 +15,7 @@ from soc_cli.numerics.simulation import kernels
 needs_numba = pytest.mark.skipif(jit.numba_module()[0] is None, reason="numba is not importable here")
 
 # sizes across numpy's pairwise-sum cases: < 8, one leaf (<= 128), split halves, deep trees
-SIZES = [(1, 1), (3, 7), (7, 9), (50, 100), (51, 128), (120, 129), (100, 1000), (53, 10_007), (2, 300_001)]
+SIZES = [(1, 1), (3, 7), (8, 5), (7, 9), (50, 100), (51, 128), (120, 129), (100, 1000), (53, 10_007), (2, 300_001)]
 
 
 def batch(seed, R, n):

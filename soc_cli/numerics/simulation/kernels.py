@@ -146,7 +146,7 @@ def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistic
     def part(i: int) -> None:
         lo, hi = spans[i]
         sweep(x, x_ref, target, band, int(block), (flags[i], total, squares, partial), leaves, tiles[lo:hi + 1],
-              np.empty((4, width)))
+              (np.empty(4 * width), np.empty(width), np.empty(32)))
 
     threads.in_parts(part, len(spans))
     combine(partial, n, float(weight), state, np.empty((3, 64), dtype=np.int64), np.empty(64))
@@ -191,16 +191,18 @@ def _layout(n: int) -> tuple[np.ndarray, np.ndarray]:
 def _kernels():
     """The compiled sweep and combine; the helpers compiled first and bound to the names the
     sweep calls (numba resolves a global at compile time and calls only compiled functions)."""
-    global _rows4, _row1, _leaf
+    global _rows4, _row1, _leaf, _leaves4
     if _leaf is _leaf_source:
-        _rows4, _row1, _leaf = (jit.compiled(f) for f in (_rows4_source, _row1_source, _leaf_source))
+        _rows4, _row1, _leaf, _leaves4 = (jit.compiled(f) for f in (_rows4_source, _row1_source, _leaf_source,
+                                                                   _leaves4_source))
     return jit.compiled(_sweep), jit.compiled(_combine)
 
 
 def _rows4_source(x0, x1, x2, x3, x_ref, target, band, total, squares, sq):  # pragma: no cover - compiled by numba
     """Four runs' rows (1-D views of one tile's states) added to the block sums in run order, their
-    band tests and their squares ``(x - target)^2`` into ``sq[0:4]``. Returns the band failures as
-    bits 0-3 (NaN fails)."""
+    band tests and their squares ``(x - target)^2`` into ``sq``, interleaved (``sq[4 j + q]``: run
+    ``q``'s square at state ``j``, so that :func:`_leaves4_source` adds 32 contiguous values at a
+    time). Returns the band failures as bits 0-3 (NaN fails)."""
     bad0 = 0
     bad1 = 0
     bad2 = 0
@@ -216,16 +218,16 @@ def _rows4_source(x0, x1, x2, x3, x_ref, target, band, total, squares, sq):  # p
         v3 = x3[j]
         d = v0 - xn
         bad0 |= not ((d <= band) & (d >= -band))
-        sq[0, j] = d * d
+        sq[4 * j] = d * d
         d = v1 - xn
         bad1 |= not ((d <= band) & (d >= -band))
-        sq[1, j] = d * d
+        sq[4 * j + 1] = d * d
         d = v2 - xn
         bad2 |= not ((d <= band) & (d >= -band))
-        sq[2, j] = d * d
+        sq[4 * j + 2] = d * d
         d = v3 - xn
         bad3 |= not ((d <= band) & (d >= -band))
-        sq[3, j] = d * d
+        sq[4 * j + 3] = d * d
         e = v0 - xr
         t += e
         q += e * e
@@ -244,13 +246,13 @@ def _rows4_source(x0, x1, x2, x3, x_ref, target, band, total, squares, sq):  # p
 
 
 def _row1_source(x0, x_ref, target, band, total, squares, sq):  # pragma: no cover - compiled by numba
-    """:func:`_rows4_source` for one run (a block's last rows): its squares into ``sq[0]``."""
+    """:func:`_rows4_source` for one run (a block's last rows): its squares into ``sq[j]``."""
     bad = 0
     for j in range(total.shape[0]):
         v = x0[j]
         d = v - target[j]
         bad |= not ((d <= band) & (d >= -band))
-        sq[0, j] = d * d
+        sq[j] = d * d
         e = v - x_ref[j]
         total[j] += e
         squares[j] += e * e
@@ -292,7 +294,35 @@ def _leaf_source(s, lo, m):  # pragma: no cover - compiled by numba
     return res
 
 
-_rows4 = _row1 = _leaf = _leaf_source
+def _leaves4_source(sq, lo, m, acc, lanes, partial, g, f):  # pragma: no cover - compiled by numba
+    """:func:`_leaf_source` of four runs at once from interleaved squares (``sq[4 j + q]``,
+    :func:`_rows4_source`), into ``partial[g + q, f]``: ``acc[4 k + q]`` is run ``q``'s partial
+    sum ``k``, so each group of 8 states adds 32 contiguous values to 32 accumulators (a loop
+    LLVM vectorizes; ``lanes`` = 32, passed in so that the loop is not unrolled into scalars).
+    Every partial sum takes its values in the order :func:`_leaf_source` does."""
+    if m < 8:
+        for q in range(4):
+            res = 0.0
+            for i in range(lo, lo + m):
+                res += sq[4 * i + q]
+            partial[g + q, f] = res
+        return
+    base = 4 * lo
+    for t in range(lanes):
+        acc[t] = sq[base + t]
+    stop = m - m % 8
+    for i in range(8, stop, 8):
+        src = sq[base + 4 * i:base + 4 * i + lanes]
+        for t in range(lanes):
+            acc[t] += src[t]
+    for q in range(4):
+        res = ((acc[q] + acc[4 + q]) + (acc[8 + q] + acc[12 + q])) + ((acc[16 + q] + acc[20 + q]) + (acc[24 + q] + acc[28 + q]))
+        for i in range(stop, m):
+            res += sq[base + 4 * i + q]
+        partial[g + q, f] = res
+
+
+_rows4 = _row1 = _leaf = _leaves4 = _leaf_source
 
 
 def _leaves_of_rows(x, target, leaves, partial, r0, r1):  # pragma: no cover - compiled by numba
@@ -354,13 +384,15 @@ def _leaves_of_rows(x, target, leaves, partial, r0, r1):  # pragma: no cover - c
             partial[r, f] = res
 
 
-def _sweep(x, x_ref, target, band, block, out, leaves, tiles, sq):  # pragma: no cover - compiled by numba
+def _sweep(x, x_ref, target, band, block, out, leaves, tiles, scratch):  # pragma: no cover - compiled by numba
     """The compiled sweep of the tiles ``tiles[0]:tiles[-1]`` (leaf indices, :func:`_layout`) of
     every run: per tile and four runs at a time, the band test, block sums and squares of the
     tile's states, then those runs' leaf sums from the squares. ``out``: ``(ok, total, squares,
     partial)`` (``ok``: the band test over these states only; ``partial[r, leaf]``: the leaf
-    sums :func:`_combine` adds up); ``sq``: ``(4, tile width)`` scratch."""
+    sums :func:`_combine` adds up); ``scratch``: ``(sq4 (4 width,), sq1 (width,), acc (32,))``,
+    the squares of four runs interleaved, of one run, and the four runs' partial sums."""
     ok, total, squares, partial = out
+    sq4, sq1, acc = scratch
     R = x.shape[0]
     for r in range(R):
         ok[r] = True
@@ -381,20 +413,15 @@ def _sweep(x, x_ref, target, band, block, out, leaves, tiles, sq):  # pragma: no
             tb = total[b, c0:c1]
             qb = squares[b, c0:c1]
             if rows == 4:
-                bad = _rows4(x[g, c0:c1], x[g + 1, c0:c1], x[g + 2, c0:c1], x[g + 3, c0:c1], ref, tgt, band, tb, qb, sq)
+                bad = _rows4(x[g, c0:c1], x[g + 1, c0:c1], x[g + 2, c0:c1], x[g + 3, c0:c1], ref, tgt, band, tb, qb, sq4)
                 for f in range(f0, f1):
-                    lo = leaves[f, 0] - c0
-                    m = leaves[f, 1]
-                    partial[g, f] = _leaf(sq[0], lo, m)
-                    partial[g + 1, f] = _leaf(sq[1], lo, m)
-                    partial[g + 2, f] = _leaf(sq[2], lo, m)
-                    partial[g + 3, f] = _leaf(sq[3], lo, m)
+                    _leaves4(sq4, leaves[f, 0] - c0, leaves[f, 1], acc, 32, partial, g, f)
             else:
                 bad = 0
                 for r in range(rows):
-                    bad |= _row1(x[g + r, c0:c1], ref, tgt, band, tb, qb, sq) << r
+                    bad |= _row1(x[g + r, c0:c1], ref, tgt, band, tb, qb, sq1) << r
                     for f in range(f0, f1):
-                        partial[g + r, f] = _leaf(sq[0], leaves[f, 0] - c0, leaves[f, 1])
+                        partial[g + r, f] = _leaf(sq1, leaves[f, 0] - c0, leaves[f, 1])
             for r in range(rows):
                 if (bad >> r) & 1:
                     ok[g + r] = False
