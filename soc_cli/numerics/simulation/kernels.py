@@ -327,7 +327,11 @@ _rows4 = _row1 = _leaf = _leaves4 = _leaf_source
 
 def _leaves_of_rows(x, target, leaves, partial, r0, r1):  # pragma: no cover - compiled by numba
     """Rows ``r0..r1-1``: each leaf of ``(x - target)^2``, as numpy's pairwise_sum leaf (8
-    interleaved partial sums when ``m >= 8``) into ``partial[r, leaf]``."""
+    interleaved partial sums when ``m >= 8``) into ``partial[r, leaf]``.
+
+    :func:`_leaf_source`'s pattern on the differences themselves, written out: squares into a
+    scratch first and then :func:`_leaf_source` of them measured 3x slower (2026-12-21, 20 x 10^6:
+    27-31 against 88-107 ms on one thread), the per-leaf loop left scalar."""
     for r in range(r0, r1):
         row = x[r]
         for f in range(leaves.shape[0]):
