@@ -415,8 +415,9 @@ class SpillFile:
         ds = self.fh.create_dataset(name, shape=a.shape, dtype=np.float64)
         digest = hashlib.sha256()
         rows = max(1, _COPY_BYTES // max(1, a[0].nbytes if a.ndim > 1 else 8))
+        buffer = np.empty((min(rows, a.shape[0]),) + a.shape[1:])    # one block's pages, reused
         for lo in range(0, a.shape[0], rows):
-            block = np.ascontiguousarray(a[lo:lo + rows] + b[lo:lo + rows], dtype=np.float64)
+            block = np.add(a[lo:lo + rows], b[lo:lo + rows], out=buffer[:min(rows, a.shape[0] - lo)], dtype=np.float64)
             ds[lo:lo + rows] = block
             digest.update(block.reshape(-1).view(np.uint8))
         ds.attrs["dims"] = dims

@@ -16,6 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from soc_cli import artifacts
 from soc_cli.stages import common, evaluate
 from tests.clirun import copy_of, finished_run, invoke
 from tests.tiny import tiny_config
@@ -38,6 +39,7 @@ def _spilled_copy(tmp_path: Path, monkeypatch) -> tuple[Path, Path, Path]:
     _, other = copy_of((cfg, run), tmp_path / "b")
     monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
     monkeypatch.setattr(common, "DIRECT_BYTES", 0)
+    monkeypatch.setattr(artifacts, "_COPY_BYTES", 1000)    # blocks of a few rows, the last one short
     return cfg, run, other
 
 

@@ -44,10 +44,18 @@ _FREE = _free_count()
 
 
 class Recycler:
-    """Output arrays of one model's steps (see the module docstring)."""
+    """Output arrays of one model's steps (see the module docstring).
 
-    def __init__(self, keep: int = 4) -> None:
+    ``lasting``: a stage's own large result arrays, the same shape again and again within the
+    stage (evaluate's sums over runs per controller, optimize's belief means per residual). Their
+    free arrays are kept through :func:`release` and let go by ``release(lasting=True)``, which
+    the stages call when they end. At 10^6 states each is ~1 GB, and a fresh one is faulted in
+    page by page (0.4-6 GB/s measured on a 2-core VM, 2026-12-21) where a reused one is not.
+    """
+
+    def __init__(self, keep: int = 4, lasting: bool = False) -> None:
         self.keep = keep
+        self.lasting = lasting
         self._kept: list[np.ndarray] = []
         self._lock = threading.Lock()
         _RECYCLERS.add(self)
@@ -80,8 +88,14 @@ class Recycler:
                     kept.append(array)
             self._kept = kept
 
+    def zeros(self, shape: tuple[int, ...]) -> np.ndarray:
+        """:meth:`empty`, filled with zeros (``np.zeros``'s values)."""
+        out = self.empty(shape)
+        out.fill(0.0)
+        return out
+
     def __reduce__(self):   # a copied or pickled model gets a recycler of its own
-        return (Recycler, (self.keep,))
+        return (Recycler, (self.keep, self.lasting))
 
 
 class Workspaces:
@@ -123,7 +137,9 @@ class RecycledArrays:
         return self._scratch.empty(shape)
 
 
-def release() -> None:
-    """:meth:`Recycler.release` on every recycler of this process."""
+def release(lasting: bool = False) -> None:
+    """:meth:`Recycler.release` on every recycler of this process (the ``lasting`` ones too
+    where ``lasting``: at a stage's end)."""
     for recycler in list(_RECYCLERS):
-        recycler.release()
+        if lasting or not recycler.lasting:
+            recycler.release()

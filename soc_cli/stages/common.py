@@ -530,13 +530,14 @@ def _check_outputs(run_dir: Path, stage: str, force: bool) -> None:
                             f"use that soc, or pass --force to overwrite it")
 
 
-def release_memory() -> None:
+def release_memory(lasting: bool = True) -> None:
     """Give the memory the process has freed back to the OS (glibc's ``malloc_trim``; nothing
     elsewhere). glibc keeps freed heap memory, fragmented, so a stage's peak stacked on what the
     stages before it had freed: heat2d_1000 cut short peaked at 3.8 GiB in one process, 2.7 GiB
-    with this between the stages. First the models' recycled step outputs that nobody holds are
-    let go (:func:`soc_cli.numerics.buffers.release`)."""
-    buffers.release()
+    with this between the stages. First the recycled arrays that nobody holds are let go
+    (:func:`soc_cli.numerics.buffers.release`); ``lasting=False`` (within a stage) keeps the
+    stage's own lasting ones."""
+    buffers.release(lasting)
     try:
         import ctypes
 
@@ -600,6 +601,7 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
                 output = compute(ctx)
             except BaseException:
                 ctx.discard_spills()     # the spill files of a stage that failed
+                buffers.release(lasting=True)   # and its lasting arrays (buffers.py)
                 raise
             where = ex.describe(since=before)
             if where is not None:
@@ -608,5 +610,5 @@ def run_stage(stage: str, cfg: Config, run_dir: str | Path, progress: Progress, 
             path = _publish(ctx, output)
         finally:
             ctx.discard_spills()         # those that did not become the artifact
-        release_memory()
+            release_memory()             # published or not, the stage's lasting arrays too
         return StageResult(path, output.summary, ctx.seconds())

@@ -237,7 +237,8 @@ def _compute(ctx: StageContext) -> StageOutput:
         stats[name] = st
         fields[name] = _state_fields(name, st, x_nom, spill)
         if spill is not None:
-            release_memory()         # the spilled arrays' heap, before the next controller's
+            release_memory(lasting=False)    # the spilled arrays' heap, before the next controller's
+                                             # (its sums over runs reuse this one's: buffers.py)
         seconds[name] = time.perf_counter() - t_run
 
     wall = ctx.seconds()

@@ -53,6 +53,26 @@ def test_release_lets_go_of_the_free_arrays_only():
     assert rec.empty((2, 2)) is not held   # held stays tracked, and is not handed out
 
 
+def test_a_lasting_recyclers_free_array_stays_until_the_stage_ends():
+    """Within a stage (release()) a lasting recycler keeps its free array for the next request;
+    release(lasting=True), at the stage's end, lets it go. zeros() gives zeros on a reused one."""
+    rec = buffers.Recycler(keep=1, lasting=True)
+    a = rec.zeros((3, 5))
+    assert not a.any()
+    a[:] = np.nan
+    a_id, a_ref = id(a), weakref.ref(a)
+    del a
+    buffers.release()
+    gc.collect()
+    assert a_ref() is not None                 # kept through a within-stage release
+    b = rec.zeros((3, 5))
+    assert id(b) == a_id and not b.any()       # the same memory, zeroed
+    del b
+    buffers.release(lasting=True)
+    gc.collect()
+    assert a_ref() is None
+
+
 def test_workspaces_of_different_shapes_do_not_evict_each_other():
     ws = buffers.Workspaces()
     a, b = ws.empty((4,)), ws.empty((7,))

@@ -319,6 +319,10 @@ def _analysis(E, Eo, y, v, V, k, out, work=None):
     return update if out is None else np.add(E, update, out=out)
 
 
+# The belief means of a least-squares residual (C N n_x: ~1 GB per candidate at 10^6 states),
+# handed to the next residual of the stage once the last one is dropped (buffers.py: lasting)
+_MEANS = buffers.Recycler(keep=1, lasting=True)
+
 StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -371,7 +375,7 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     mean = np.empty((N + 1, n_x)) if keep_first else None
     std = np.empty((N + 1, n_x)) if keep_first else None
     xs = np.empty((N + 1, n_x)) if keep_first else None
-    means = np.empty((C, N, n_x)) if keep_all else None
+    means = _MEANS.empty((C, N, n_x)) if keep_all else None     # every entry written below
     traces = np.empty((C, N)) if keep_all else None
     if keep_first:
         mean[0] = X[0, :m].mean(axis=0)

@@ -193,13 +193,18 @@ class MonteCarloCase:
     disturbance: bool = False                  # w is step's own (the model's n_w channels)
 
 
+# A controller's state-sized results (its sums over runs, its first run's errors), handed to the
+# next controller once the first's are spilled and dropped (buffers.py: lasting)
+_RESULTS = buffers.Recycler(keep=3, lasting=True)
+
+
 class _Sums:
     """Sums over runs of a per-run array and of its square at each time ``(T, d)``, block after
     block of :data:`BLOCK` runs in run order (in place, as the runs are simulated)."""
 
-    def __init__(self, T: int, d: int) -> None:
-        self.total = np.zeros((T, d))
-        self.squares = np.zeros((T, d))
+    def __init__(self, T: int, d: int, recycler: buffers.Recycler | None = None) -> None:
+        self.total = np.zeros((T, d)) if recycler is None else recycler.zeros((T, d))
+        self.squares = np.zeros((T, d)) if recycler is None else recycler.zeros((T, d))
 
     def add(self, k: int, e: np.ndarray, block: int) -> None:
         for b in range(0, e.shape[0], BLOCK):
@@ -339,7 +344,7 @@ def simulate(model, controller, nominal: Nominal, cost, noise: NoiseModel, plan:
     case = MonteCarloCase(controller, x_nom, u_nom, y_nom, cost, runs, seed, noise.initial_std, noise.W_sqrt,
                           noise.V_sqrt, max(BLOCK, (batch // BLOCK) * BLOCK), bounds,
                           initial_factor=noise.initial_factor, disturbance=noise.disturbance)
-    errors, controls = _Sums(N + 1, n_x), _Sums(N, n_u)
+    errors, controls = _Sums(N + 1, n_x, _RESULTS), _Sums(N, n_u)
     spans = [(0, runs)] if executor is None else executor.split(
         runs, steps=N, multiple=BLOCK, item_bytes=16 * (N + 1) * n_x // BLOCK)
     if len(spans) == 1:
@@ -421,7 +426,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
     n_x = x_nom.shape[1]
     cost_all = np.empty(hi - lo)
     band_all = np.ones(hi - lo, dtype=bool) if cost.band is not None else None
-    first = np.empty((N + 1, n_x)) if lo == 0 else None
+    first = _RESULTS.empty((N + 1, n_x)) if lo == 0 else None     # every row written below
     saturated = np.zeros((N, n_u), dtype=np.int64)
     clip = case.bounds is not None and any(b is not None for b in case.bounds)
     lower, upper = bound_arrays(case.bounds, n_u)
