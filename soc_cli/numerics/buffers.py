@@ -49,8 +49,9 @@ class Recycler:
     ``lasting``: a stage's own large result arrays, the same shape again and again within the
     stage (evaluate's sums over runs per controller, optimize's belief means per residual). Their
     free arrays are kept through :func:`release` and let go by ``release(lasting=True)``, which
-    the stages call when they end. At 10^6 states each is ~1 GB, and a fresh one is faulted in
-    page by page (0.4-6 GB/s measured on a 2-core VM, 2026-12-21) where a reused one is not.
+    the stages call when they end (code that runs the numerics outside a stage calls it itself
+    to give that memory back). At 10^6 states each is ~1 GB, and a fresh one is faulted in page
+    by page (0.4-6 GB/s measured on a 2-core VM, 2026-12-21) where a reused one is not.
     """
 
     def __init__(self, keep: int = 4, lasting: bool = False) -> None:
