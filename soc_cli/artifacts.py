@@ -24,11 +24,10 @@ import hashlib
 import json
 import os
 import tempfile
-import threading
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Collection, Mapping
+from typing import Any, Collection, Mapping
 
 import h5py
 import numpy as np
@@ -36,7 +35,7 @@ import numpy as np
 from ._version import __version__
 from .errors import ArtifactError
 from .facts import BY_KIND, EVALUATION_DATASETS, EVALUATION_GROUP, SCHEMA_VERSION, Dataset
-from .rundir import TMP_MARK as _TMP_MARK, cause, clean_temporaries, write_bytes_atomic
+from .rundir import TMP_MARK as _TMP_MARK, beside, cause, clean_temporaries, write_bytes_atomic
 
 __all__ = [
     "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "build_artifact_file", "artifact_nbytes", "SpillFile",
@@ -141,30 +140,6 @@ def _hash_open(fh) -> str:
 def _array_sha256(array: np.ndarray) -> str:
     flat = np.ascontiguousarray(array).reshape(-1)
     return hashlib.sha256(flat.view(np.uint8) if flat.size else b"").hexdigest()
-
-
-def _beside(here: Callable[[], Any], aside: Callable[[], Any]) -> tuple[Any, Any]:
-    """``(here(), aside())``, ``aside`` on a second thread meanwhile (work that releases the GIL:
-    hashlib's sha256 of a large buffer). Both are waited for; an error is raised after both end,
-    ``here``'s first."""
-    result: list[Any] = []
-
-    def run() -> None:
-        try:
-            result.append((aside(), None))
-        except BaseException as err:  # noqa: BLE001 - raised on the calling thread
-            result.append((None, err))
-
-    helper = threading.Thread(target=run, name="soc-hash", daemon=True)
-    helper.start()
-    try:
-        value = here()
-    finally:
-        helper.join()
-    other, err = result[0]
-    if err is not None:
-        raise err
-    return value, other
 
 
 def _stored(array: Any) -> np.ndarray:
@@ -402,7 +377,7 @@ class SpillFile:
         self._room(array.nbytes)
         # the checksum on a second thread while HDF5 writes the same (unchanging) array: at 10^6
         # states ~0.5 GB a dataset, ~1 s of write and 0.3 s of sha256 apiece
-        ds, digest = _beside(lambda: self.fh.create_dataset(name, data=array), lambda: _array_sha256(array))
+        ds, digest = beside(lambda: self.fh.create_dataset(name, data=array), lambda: _array_sha256(array))
         ds.attrs["dims"] = dims
         ds.attrs["sha256"] = digest
         self.nbytes += array.nbytes

@@ -404,6 +404,30 @@ def _journal(staging: Path) -> dict[str, Any] | None:
     return None
 
 
+def beside(here: Callable[[], Any], aside: Callable[[], Any]) -> tuple[Any, Any]:
+    """``(here(), aside())``, ``aside`` on a second thread meanwhile (work that releases the GIL:
+    an fsync, hashlib's sha256 of a large buffer). Both are waited for; an error is raised once
+    both have ended, ``here``'s first."""
+    result: list[tuple[Any, BaseException | None]] = []
+
+    def run() -> None:
+        try:
+            result.append((aside(), None))
+        except BaseException as err:  # noqa: BLE001 - raised on the calling thread
+            result.append((None, err))
+
+    helper = threading.Thread(target=run, name="soc-beside", daemon=True)
+    helper.start()
+    try:
+        value = here()
+    finally:
+        helper.join()
+    other, err = result[0]
+    if err is not None:
+        raise err
+    return value, other
+
+
 def _safe_member(rel: str) -> str:
     parts = Path(rel).parts
     if not parts or Path(rel).is_absolute() or any(p in ("..", ".") for p in parts) or parts[0].startswith("."):
@@ -524,26 +548,13 @@ class Publication:
             write(target)
             digest = hashlib.sha256()
             with open(target, "rb") as fh:
-                # the disk's write-back (fsync) on a second thread while the bytes are hashed
-                # from the page cache: at 10^6 states 4.9 GB of each, a few seconds apiece
-                synced: list[BaseException | None] = []
-
-                def sync() -> None:
-                    try:
-                        os.fsync(fh.fileno())
-                        synced.append(None)
-                    except BaseException as err:  # noqa: BLE001 - raised on the calling thread
-                        synced.append(err)
-
-                syncer = threading.Thread(target=sync, name="soc-fsync", daemon=True)
-                syncer.start()
-                try:
+                def hash_all() -> None:
                     for block in iter(lambda: fh.read(1 << 22), b""):
                         digest.update(block)
-                finally:
-                    syncer.join()
-                if synced and synced[0] is not None:
-                    raise synced[0]
+
+                # the disk's write-back (fsync) on a second thread while the bytes are hashed
+                # from the page cache: at 10^6 states 4.9 GB of each, a few seconds apiece
+                beside(hash_all, lambda: os.fsync(fh.fileno()))
         except OSError as err:
             self.discard()
             raise ArtifactError(f"{self.run_dir / rel}: cannot be written ({cause(err)}); nothing was "

@@ -173,7 +173,8 @@ def ranges(total: int, parts: int, align: int = 1) -> list[tuple[int, int]]:
     for i in range(parts):
         bounds.append(bounds[-1] + size + (1 if i < extra else 0))
     if align > 1:
-        bounds = sorted({0, total, *(b - b % align for b in bounds[1:-1])})
+        inner = {b - b % align for b in bounds[1:-1]} - {0}
+        bounds = [0, *sorted(inner), total]
     return list(zip(bounds[:-1], bounds[1:]))
 
 

@@ -68,6 +68,7 @@ def test_ranges_cover_the_rollouts_once_and_in_order(split_everything):
     with threads.use_threads(3):
         threads.over_ranges(call, 100, 1, align=64)      # a part that would be empty is dropped
     assert sorted(seen) == [(0, 64), (64, 100)]
+    assert threads.ranges(0, 3, align=64) == [(0, 0)] == threads.ranges(0, 1)   # nothing: one empty call
 
 
 def test_small_batches_stay_on_the_calling_thread():

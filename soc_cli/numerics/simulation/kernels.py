@@ -14,12 +14,11 @@ every state weighs alike): the same leaves, no ``(R, n_x)`` temporaries.
 Speed. The sweep reads ``x`` once, tile by tile (whole pairwise-sum leaves, ~2048 states, whose
 block sums, target and nominal stay in cache) and four runs at a time: a vectorized loop over the
 tile's states does the band test, the block sums and the squares ``(x - target)^2`` (into a
-tile-sized scratch), then each run's leaf sums are taken from that scratch (scalar: the 8
-partial sums are 8 dependency chains, which LLVM's loop vectorizer leaves alone). Inner loops
-run over 1-D views with one index: LLVM vectorizes those, not the same loops on 2-D indices.
-Measured 2026-12-21 (2-core VM, :func:`_compiled_statistics`): 50 runs x 10^6 states, 84-92 ->
-37-56 ms on two threads (the sweep before: two reads of ``x``, scalar); 200 x 10^4, 3.7-4.6 ->
-1.9-2.4 ms. One thread at 10^6 reads ~6 GB/s, a quarter of what ``np.sum`` reads here.
+tile-sized scratch, the four runs interleaved), then the four runs' leaf sums are taken from
+that scratch, their 32 partial sums at once. Inner loops run over 1-D views with one index:
+LLVM vectorizes those, not the same loops on 2-D indices. Measured 2026-12-21 (2-core VM,
+:func:`_compiled_statistics`): 50 runs x 10^6 states, 84-92 -> 33.5 ms on two threads (the
+sweep before: two reads of ``x``, scalar), ~12 GB/s; 200 x 10^4, 3.7-4.6 -> 1.4-2.4 ms.
 
 Bits. The compiled sweep runs numpy's own operations in numpy's order, so its results are the
 reference's bits (tested bitwise): the state term is numpy's pairwise sum of the row
@@ -92,13 +91,18 @@ def state_terms(x: np.ndarray, target: np.ndarray, weight: float) -> np.ndarray 
         return None
     R, n = x.shape
     target = np.ascontiguousarray(np.broadcast_to(target, (n,)), dtype=np.float64)
-    _, combine = _kernels()
+    _kernels()
     leaves = _layout(n)[0]
     partial = np.empty((R, len(leaves)))
     kernel = jit.compiled(_leaves_of_rows)
     threads.over_ranges(lambda lo, hi: kernel(x, target, leaves, partial, lo, hi), R, n)
-    state = np.empty(R)
-    combine(partial, n, float(weight), state, np.empty((3, 64), dtype=np.int64), np.empty(64))
+    return _state_from(partial, n, weight)
+
+
+def _state_from(partial: np.ndarray, n: int, weight: float) -> np.ndarray:
+    """Each run's ``weight * sum / n`` from its leaf sums ``partial (R, leaves)`` (:func:`_combine`)."""
+    state = np.empty(partial.shape[0])
+    jit.compiled(_combine)(partial, n, float(weight), state, np.empty((3, 64), dtype=np.int64), np.empty(64))
     return state
 
 
@@ -125,7 +129,6 @@ def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistic
     x = np.ascontiguousarray(x, dtype=np.float64)
     R, n = x.shape
     blocks = -(-R // block)
-    state = np.empty(R)
     ok = np.empty(R, dtype=np.bool_)
     total = np.zeros((blocks, n))
     squares = np.zeros((blocks, n))
@@ -133,9 +136,8 @@ def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistic
     target = np.ascontiguousarray(target, dtype=np.float64)
     tested = band is not None
     band = float(band) if tested else np.inf
-    sweep, combine = _kernels()
-    leaves, tiles = _layout(n)
-    width = int(np.max(leaves[tiles[1:] - 1, 0] + leaves[tiles[1:] - 1, 1] - leaves[tiles[:-1], 0]))
+    sweep = _kernels()
+    leaves, tiles, width = _layout(n)
     partial = np.empty((R, len(leaves)))          # each run's pairwise-sum leaves of (x - target)^2
     # on threads (threads.py): part i sweeps a range of whole tiles (so of states) of every run,
     # its block sums and its own band flags: the same operations in the same order per state as
@@ -149,19 +151,19 @@ def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistic
               (np.empty(4 * width), np.empty(width), np.empty(32)))
 
     threads.in_parts(part, len(spans))
-    combine(partial, n, float(weight), state, np.empty((3, 64), dtype=np.int64), np.empty(64))
     for other in flags[1:]:
         ok &= other
-    return StepStatistics(state, ok if tested else None, total, squares)
+    return StepStatistics(_state_from(partial, n, weight), ok if tested else None, total, squares)
 
 
 TILE = 2048          # states per tile of the sweep (whole leaves): four runs' squares stay in L1/L2
 
 
 @functools.lru_cache(maxsize=16)
-def _layout(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The leaves ``(lo, m)`` of numpy's pairwise sum of ``n`` numbers, left to right, and the
-    tiles: ``tiles[t]:tiles[t + 1]`` are the leaves of tile ``t``, about :data:`TILE` states.
+def _layout(n: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """The leaves ``(lo, m)`` of numpy's pairwise sum of ``n`` numbers, left to right, the tiles
+    (``tiles[t]:tiles[t + 1]`` are the leaves of tile ``t``, about :data:`TILE` states) and the
+    widest tile's states.
 
     A range of ``m <= 128`` is a leaf; a longer one splits at ``half = m // 2`` rounded down to a
     multiple of 8 (``pairwise_sum`` of numpy's ``umath/loops_utils.h.src``).
@@ -178,24 +180,25 @@ def _layout(n: int) -> tuple[np.ndarray, np.ndarray]:
         todo.append((lo + half, m - half))         # popped after the left half's leaves
         todo.append((lo, half))
     leaves = np.array(out, dtype=np.int64).reshape(-1, 2)
-    tiles = [0]
+    tiles, width = [0], 0
     for i, (lo, m) in enumerate(out):
         if lo + m - out[tiles[-1]][0] >= TILE or i == len(out) - 1:
+            width = max(width, lo + m - out[tiles[-1]][0])
             tiles.append(i + 1)
     tiles = np.array(tiles, dtype=np.int64)
     for a in (leaves, tiles):
         a.setflags(write=False)
-    return leaves, tiles
+    return leaves, tiles, width
 
 
 def _kernels():
-    """The compiled sweep and combine; the helpers compiled first and bound to the names the
-    sweep calls (numba resolves a global at compile time and calls only compiled functions)."""
+    """The compiled sweep; its helpers compiled first and bound to the names the sweep calls
+    (numba resolves a global at compile time and calls only compiled functions)."""
     global _rows4, _row1, _leaf, _leaves4
     if _leaf is _leaf_source:
         _rows4, _row1, _leaf, _leaves4 = (jit.compiled(f) for f in (_rows4_source, _row1_source, _leaf_source,
                                                                    _leaves4_source))
-    return jit.compiled(_sweep), jit.compiled(_combine)
+    return jit.compiled(_sweep)
 
 
 def _rows4_source(x0, x1, x2, x3, x_ref, target, band, total, squares, sq):  # pragma: no cover - compiled by numba
