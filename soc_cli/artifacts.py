@@ -27,7 +27,7 @@ import tempfile
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Collection, Mapping
+from typing import Any, Callable, Collection, Mapping
 
 import h5py
 import numpy as np
@@ -35,7 +35,7 @@ import numpy as np
 from ._version import __version__
 from .errors import ArtifactError
 from .facts import BY_KIND, EVALUATION_DATASETS, EVALUATION_GROUP, SCHEMA_VERSION, Dataset
-from .rundir import TMP_MARK as _TMP_MARK, beside, cause, clean_temporaries, write_bytes_atomic
+from .rundir import TMP_MARK as _TMP_MARK, Aside, beside, cause, clean_temporaries, write_bytes_atomic
 
 __all__ = [
     "Provenance", "Artifact", "Header", "LazyArray", "build_artifact", "build_artifact_file", "artifact_nbytes", "SpillFile",
@@ -135,6 +135,23 @@ def _hash_open(fh) -> str:
         h.update(block)
     fh.seek(0)
     return h.hexdigest()
+
+
+def _hash_fd(fd: int) -> str:
+    """sha256 of an open file's bytes, read with ``os.pread`` (the file's offset untouched)."""
+    h = hashlib.sha256()
+    offset = 0
+    while True:
+        block = os.pread(fd, 1 << 22, offset)
+        if not block:
+            return h.hexdigest()
+        h.update(block)
+        offset += len(block)
+
+
+# An artifact at least this large is hashed on a second thread while its datasets are read
+# (at 10^6 states nominal.h5 is 1.5 GB: ~1 s of sha256 and ~1 s of reading).
+_HASH_ASIDE_BYTES = 64 * 2**20
 
 
 def _array_sha256(array: np.ndarray) -> str:
@@ -604,7 +621,7 @@ def _check_values(path: Path, kind: str, flat: Mapping[str, np.ndarray]) -> None
     """Finite values in the schema's datasets, and values in range where a dataset is an index."""
     for name in BY_KIND[kind].datasets:
         arr = flat.get(name)
-        if isinstance(arr, np.ndarray) and arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        if isinstance(arr, np.ndarray) and arr.dtype.kind == "f" and not _finite(arr):
             raise ArtifactError(f"{path}: dataset {name!r} has non-finite values; {_rerun(kind)}")
     if kind == "rom" and isinstance(flat.get("order"), np.ndarray) and isinstance(flat.get("A"), np.ndarray):
         order, r = flat["order"], flat["A"].shape[1]
@@ -613,6 +630,24 @@ def _check_values(path: Path, kind: str, flat: Mapping[str, np.ndarray]) -> None
         if order.size and (order.min() < 0 or order.max() > r):
             raise ArtifactError(f"{path}: dataset 'order' has values in [{order.min():.6g}, {order.max():.6g}], "
                                 f"outside [0, r = {r}] (the ROM's dimension); {_rerun(kind)}")
+
+
+def _finite(arr: np.ndarray) -> bool:
+    """``np.isfinite(arr).all()``, a large array block by block into one small boolean buffer
+    (the whole array's boolean temporary is fresh pages: at 10^6 states nominal.h5's x alone
+    is 0.5 GB, its temporary 61 MB)."""
+    if arr.size <= _FINITE_BLOCK or not arr.flags.c_contiguous:
+        return bool(np.isfinite(arr).all())
+    flat = arr.reshape(-1)
+    ok = np.empty(_FINITE_BLOCK, dtype=bool)
+    for lo in range(0, flat.size, _FINITE_BLOCK):
+        part = flat[lo:lo + _FINITE_BLOCK]
+        if not np.isfinite(part, out=ok[:part.size]).all():
+            return False
+    return True
+
+
+_FINITE_BLOCK = 1 << 18     # elements
 
 
 def _check_attributes(path: Path, kind: str, attrs: Mapping[str, Any]) -> None:
@@ -785,7 +820,8 @@ def _check_datasets(path: Path, kind: str, fh) -> None:
 
 
 def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int | None,
-               budget: int, verify: bool = True, on_disk: Collection[str] = ()) -> tuple[dict[str, Any], dict[str, Any]]:
+               budget: int, verify: bool | Callable[[], bool] = True,
+               on_disk: Collection[str] = ()) -> tuple[dict[str, Any], dict[str, Any]]:
     attrs = _attrs(path, kind, fh)
     _check_datasets(path, kind, fh)
     found = _survey(path, kind, fh)
@@ -809,6 +845,8 @@ def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int
         array = ds[()]
         flat[name] = array
     _check_values(path, kind, flat)
+    if callable(verify):     # known only now (the file's hash, made meanwhile: _read)
+        verify = verify()
     for name, ds in found.items():
         if verify and name not in lazy:
             _verify(path, kind, ds, name, np.asarray(flat[name]), checksums)
@@ -838,11 +876,23 @@ def _read(path: Path, kind: str, data: bool, lazy_bytes: int | None, budget: int
                                              on_disk=on_disk)
             return attrs, datasets, hashed
         with open(path, "rb") as raw:
-            sha = _hash_open(raw)
-            with _h5(path, kind, raw) as fh:
-                attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget, verify=sha != published,
-                                             on_disk=on_disk)
-        return attrs, datasets, sha
+            if os.fstat(raw.fileno()).st_size < _HASH_ASIDE_BYTES:
+                sha = _hash_open(raw)
+                with _h5(path, kind, raw) as fh:
+                    attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget, verify=sha != published,
+                                                 on_disk=on_disk)
+                return attrs, datasets, sha
+            # a large file's sha256 on a second thread while HDF5 reads its datasets from the
+            # same open file (os.pread: the offset h5py moves is not touched); whether their
+            # checksums are verified waits for it
+            hashing = Aside(lambda: _hash_fd(raw.fileno()))
+            try:
+                with _h5(path, kind, raw) as fh:
+                    attrs, datasets = _read_open(path, kind, fh, True, lazy_bytes, budget,
+                                                 verify=lambda: hashing.result() != published, on_disk=on_disk)
+            finally:
+                hashing.join()
+            return attrs, datasets, hashing.result()
     except ArtifactError:
         raise
     except (OSError, KeyError, ValueError, TypeError, RuntimeError) as err:

@@ -404,28 +404,43 @@ def _journal(staging: Path) -> dict[str, Any] | None:
     return None
 
 
+class Aside:
+    """``fn()`` on a second thread from now (work that releases the GIL: an fsync, a read,
+    hashlib's sha256 of a large buffer); :meth:`result` waits for it and returns its value or
+    raises its error."""
+
+    def __init__(self, fn: Callable[[], Any]) -> None:
+        self._result: list[tuple[Any, BaseException | None]] = []
+
+        def run() -> None:
+            try:
+                self._result.append((fn(), None))
+            except BaseException as err:  # noqa: BLE001 - raised on the calling thread
+                self._result.append((None, err))
+
+        self._helper = threading.Thread(target=run, name="soc-aside", daemon=True)
+        self._helper.start()
+
+    def join(self) -> None:
+        self._helper.join()
+
+    def result(self) -> Any:
+        self._helper.join()
+        value, err = self._result[0]
+        if err is not None:
+            raise err
+        return value
+
+
 def beside(here: Callable[[], Any], aside: Callable[[], Any]) -> tuple[Any, Any]:
-    """``(here(), aside())``, ``aside`` on a second thread meanwhile (work that releases the GIL:
-    an fsync, hashlib's sha256 of a large buffer). Both are waited for; an error is raised once
-    both have ended, ``here``'s first."""
-    result: list[tuple[Any, BaseException | None]] = []
-
-    def run() -> None:
-        try:
-            result.append((aside(), None))
-        except BaseException as err:  # noqa: BLE001 - raised on the calling thread
-            result.append((None, err))
-
-    helper = threading.Thread(target=run, name="soc-beside", daemon=True)
-    helper.start()
+    """``(here(), aside())``, ``aside`` on a second thread meanwhile (:class:`Aside`). Both are
+    waited for; an error is raised once both have ended, ``here``'s first."""
+    helper = Aside(aside)
     try:
         value = here()
     finally:
         helper.join()
-    other, err = result[0]
-    if err is not None:
-        raise err
-    return value, other
+    return value, helper.result()
 
 
 def _safe_member(rel: str) -> str:

@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 import pytest
 
-from soc_cli import __version__
+from soc_cli import __version__, artifacts
 from soc_cli.artifacts import (
     Provenance,
     clean_temporaries,
@@ -100,6 +100,41 @@ def test_file_sha256_is_the_hash_of_the_bytes(tmp_path):
     big = tmp_path / "big.bin"
     big.write_bytes(os.urandom(3 * (1 << 20) + 17))  # several read blocks
     assert file_sha256(big) == hashlib.sha256(big.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("aside", [False, True])
+def test_a_read_gives_the_hash_of_the_bytes_read(tmp_path, monkeypatch, aside):
+    """Small files are hashed before they are read, large ones while (artifacts._HASH_ASIDE_BYTES):
+    the same hash, the same values, and a published hash that differs still verifies the datasets."""
+    path = _write_gains(tmp_path / "gains.h5")
+    if aside:
+        monkeypatch.setattr(artifacts, "_HASH_ASIDE_BYTES", 0)
+    art = read_artifact(path, "gains")
+    assert art.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
+    with h5py.File(path, "r") as fh:
+        np.testing.assert_array_equal(art["L"], fh["L"][()])
+        L = fh["L"][()]
+    with h5py.File(path, "r+") as fh:
+        fh["L"][0, 0, 0] = L[0, 0, 0] + 1.0                 # in place: its checksum no longer holds
+    with pytest.raises(ArtifactError, match="dataset 'L' does not match its checksum"):
+        read_artifact(path, "gains", published="0" * 64)
+    read_artifact(path, "gains", published=file_sha256(path))   # the bytes soc published: not verified
+
+
+@pytest.mark.parametrize("block", [None, 4, 5])
+@pytest.mark.parametrize("where, value", [(0, np.nan), (-1, np.inf), (7, -np.inf)])
+def test_a_non_finite_value_anywhere_is_refused(tmp_path, monkeypatch, block, where, value):
+    """Large datasets are tested block by block (artifacts._FINITE_BLOCK; 4 and 5 here: whole
+    blocks and a short last one): the first element, the last and one inside."""
+    path = _write_gains(tmp_path / "gains.h5")
+    if block is not None:
+        monkeypatch.setattr(artifacts, "_FINITE_BLOCK", block)
+    with h5py.File(path, "r+") as fh:
+        L = fh["L"][()]
+        L.reshape(-1)[where] = value
+        fh["L"][...] = L
+    with pytest.raises(ArtifactError, match="dataset 'L' has non-finite values"):
+        read_artifact(path, "gains")
 
 
 # --- atomicity ----------------------------------------------------------------------------

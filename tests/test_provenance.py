@@ -12,6 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
+from soc_cli import artifacts
 from soc_cli.artifacts import file_sha256, read_artifact
 from soc_cli.rundir import MANIFEST
 from soc_cli.stages.model_code import model_code
@@ -123,8 +124,11 @@ def full_run(tmp_path) -> tuple[Path, Path]:
     return cfg, run
 
 
-def test_a_flipped_value_inside_a_dataset_is_exit_2_naming_file_and_dataset(full_run):
+@pytest.mark.parametrize("aside", [False, True])     # True: hashed on a second thread while read
+def test_a_flipped_value_inside_a_dataset_is_exit_2_naming_file_and_dataset(full_run, monkeypatch, aside):
     cfg, run = full_run
+    if aside:
+        monkeypatch.setattr(artifacts, "_HASH_ASIDE_BYTES", 0)
     with h5py.File(run / "nominal.h5", "r+") as fh:
         fh["u"][7] = 1e6                                       # in place: shapes, dtype and dims unchanged
     before = {p.name: file_sha256(p) for p in run.glob("*.h5")}

@@ -118,6 +118,7 @@ class CheckedModel:
         self._spread: np.ndarray | None = None      # initial_spread(), checked on first use
         self.seeded = self.stochastic and self._takes_seeds(inner.step)
         self._deterministic_checked = False          # the first step is repeated once to check
+        self._pending: tuple | None = None           # (result, call, k) of a step(finite_later=True)
         x0 = self._call("initial_state()", inner.initial_state)
         self._x0 = np.array(self._check(x0, (self.n_x,), "initial_state()", None, "initial_state"))  # soc's own copy
         self._x0.setflags(write=False)
@@ -301,13 +302,14 @@ class CheckedModel:
             self._cpu_seconds += time.thread_time() - c0 + threads.helper_cpu_seconds() - h0
 
     def _check(self, out: Any, shape: tuple[int, ...], what: str, k: int | None, call: str,
-               inputs: tuple[np.ndarray, ...] = ()) -> np.ndarray:
+               inputs: tuple[np.ndarray, ...] = (), finite: bool = True) -> np.ndarray:
         """The model's result as soc uses it: a C-contiguous, writable float64 array of its own.
 
         float32 is accepted and converted; the coarsest float type each call returned is kept
         (:attr:`precision`). Any other dtype is refused. The layout is normalized (a Fortran-
         ordered ``x[:, idx]`` is copied to C order), so results never depend on it; a result
-        that is read-only or shares memory with the model's inputs is copied.
+        that is read-only or shares memory with the model's inputs is copied. ``finite`` False:
+        the finiteness test is the caller's (:meth:`confirm_finite`).
         """
         if not isinstance(out, np.ndarray):
             raise ModelError(f"model {self.label}: {what} must return a numpy array of shape {shape}, got {type(out).__name__}")
@@ -323,13 +325,34 @@ class CheckedModel:
         arr = np.ascontiguousarray(out, dtype=np.float64)     # no copy for a C-ordered float64 result
         if arr is out and (not arr.flags.writeable or any(np.may_share_memory(arr, a) for a in inputs)):
             arr = arr.copy()
-        if not jit.all_finite(arr):      # one compiled pass, no boolean temporary
-            where = f" at k={k}" if k is not None else ""
-            raise NumericalError(
-                f"model {self.label}: {what} returned non-finite values{where} "
-                "(the simulation diverged; try smaller controls, bounds or noise)"
-            )
+        if finite and not jit.all_finite(arr):      # one compiled pass, no boolean temporary
+            raise self._nonfinite(what, k)
         return arr
+
+    def _nonfinite(self, what: str, k: int | None) -> NumericalError:
+        where = f" at k={k}" if k is not None else ""
+        return NumericalError(f"model {self.label}: {what} returned non-finite values{where} "
+                              "(the simulation diverged; try smaller controls, bounds or noise)")
+
+    def confirm_finite(self, out: np.ndarray, proof: Any = None) -> None:
+        """The finiteness test of the last ``step(..., finite_later=True)``'s result ``out``,
+        which that call left to its caller: the same NumericalError as :meth:`step` raises.
+
+        ``proof``: what the caller's own pass over ``out`` showed. True: that pass tested every
+        element (:func:`~soc_cli.numerics.jit.copy_finite`); an array, or a list of arrays: reductions
+        of ``out`` in which every non-finite element shows as a non-finite value (a sum over
+        elements: an infinity stays one or meets its opposite in a NaN; a NaN stays one). A
+        proof that holds shows ``out`` finite with no pass of its own; one that does not (False,
+        a non-finite value, or a sum of finite values that overflowed) calls for the test itself.
+        """
+        pending, self._pending = self._pending, None
+        if pending is None or pending[0] is not out:
+            raise RuntimeError("CheckedModel.confirm_finite: not the result of the last step(..., finite_later=True)")
+        if proof is True or (proof is not None and proof is not False and all(
+                bool(np.isfinite(p).all()) for p in (proof if isinstance(proof, (list, tuple)) else [proof]))):
+            return
+        if not jit.all_finite(out):
+            raise self._nonfinite(pending[1], pending[2])
 
     # -- what the model is: its precision, its determinism, its time ----------------------------
 
@@ -396,9 +419,13 @@ class CheckedModel:
         return self._x0.copy()
 
     def step(self, x: np.ndarray, u: np.ndarray, k: int, w: np.ndarray | None = None,
-             seeds: np.ndarray | None = None) -> np.ndarray:
+             seeds: np.ndarray | None = None, *, finite_later: bool = False) -> np.ndarray:
         """``(B, n_x), (B, n_u) -> (B, n_x)``; checked. The model is given read-only views of
         ``x`` and ``u`` (and ``w``).
+
+        ``finite_later``: every check but the finiteness of the result, which the caller makes
+        with :meth:`confirm_finite` before it uses the result for anything but the pass that
+        gives the proof (evaluate's sweep: at 10^6 states the test is a pass over 0.4 GB a step).
 
         ``w`` ``(B, n_w)``: the disturbance of a model that declares ``n_w`` (None: none; the
         model is then called ``step(x, u, k, None)``). A model without ``n_w`` is called
@@ -435,9 +462,10 @@ class CheckedModel:
             fn = lambda *a: inner_step(*a, seeds=given)  # noqa: E731
         out = self._timed(what, fn, *args, inputs=inputs, step_k=k)
         self._last_k = k + 1  # observe() has no k; name the time of the state it is given
-        out = self._check(out, x.shape, what, k, "step", tuple(a for _, a in inputs))
+        out = self._check(out, x.shape, what, k, "step", tuple(a for _, a in inputs), finite=not finite_later)
         if not self._deterministic_checked and not self.stochastic:
-            self._check_deterministic(out, args, inputs, k, what)
+            self._check_deterministic(out, args, inputs, k, what)    # its repeat is checked whole
+        self._pending = (out, what, k) if finite_later else None
         return out
 
     def stepped_to(self, k: int) -> None:
@@ -453,8 +481,17 @@ class CheckedModel:
         if np.ndim(x) != 2 or np.shape(x)[1] != self.n_x:
             raise ModelError(f"model {self.label}: observe expects x (B, {self.n_x}), got {np.shape(x)}")
         k = self._last_k
-        out = self._timed("observe(x)", self.inner.observe, _frozen(x), k=k, inputs=(("x", x),))
-        return self._check(out, (x.shape[0], self.n_y), "observe(x)", k, "observe", (x,))
+        pending = self._pending
+        try:
+            out = self._timed("observe(x)", self.inner.observe, _frozen(x), k=k, inputs=(("x", x),))
+            return self._check(out, (x.shape[0], self.n_y), "observe(x)", k, "observe", (x,))
+        except (ModelError, NumericalError):
+            # observe given a step's result whose finiteness test is still to come
+            # (step(finite_later=True)): a non-finite state is the step's error, as without the wait
+            if pending is not None and np.may_share_memory(x, pending[0]) and not jit.all_finite(pending[0]):
+                self._pending = None
+                raise self._nonfinite(pending[1], pending[2]) from None
+            raise
 
     def default_cost(self) -> dict | None:
         fn = getattr(self.inner, "default_cost", None)

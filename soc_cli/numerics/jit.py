@@ -14,7 +14,7 @@ from typing import Callable
 
 from . import threads
 
-__all__ = ["numba_module", "compiled", "enabled"]
+__all__ = ["numba_module", "compiled", "enabled", "all_finite", "copy_finite"]
 
 
 @functools.cache
@@ -75,4 +75,31 @@ def _any_nonfinite(bits):  # pragma: no cover - compiled by numba
     bad = 0
     for i in range(bits.size):
         bad |= (bits[i] & mask) == mask
+    return bad != 0
+
+
+def copy_finite(dst, src) -> bool:
+    """``dst[...] = src`` and whether every element is finite, in one pass where numba runs (the
+    copy reads every element anyway: its bits copied as integers, their exponents tested on the
+    way). ``dst`` and ``src``: float64 arrays of one shape, not overlapping."""
+    import numpy as np
+
+    if (not enabled() or dst.dtype != np.float64 or src.dtype != np.float64 or dst.shape != src.shape
+            or not dst.flags.c_contiguous or not src.flags.c_contiguous):
+        dst[...] = src
+        return bool(np.isfinite(dst).all())
+    to, frm = dst.reshape(-1).view(np.uint64), src.reshape(-1).view(np.uint64)
+    kernel = compiled(_copy_any_nonfinite)
+    bad: list[bool] = []
+    threads.over_ranges(lambda lo, hi: bad.append(kernel(to[lo:hi], frm[lo:hi])), frm.size, 1)
+    return not any(bad)
+
+
+def _copy_any_nonfinite(to, frm):  # pragma: no cover - compiled by numba
+    mask = 0x7FF0000000000000
+    bad = 0
+    for i in range(frm.size):
+        v = frm[i]
+        to[i] = v
+        bad |= (v & mask) == mask
     return bad != 0

@@ -39,6 +39,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .. import jit
 from .pod import OVERSAMPLE, SKETCH_KEY, PODBasis, RangeSketch, ritz_pod
 
 __all__ = ["MarkovExperiments", "PerformanceExperiments", "ProjectionPart", "ProjectionParts", "StateProjection",
@@ -333,11 +334,16 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
     the chunk's end)."""
     jj, ii, ss, sign, last, K, eps = plan.jj, plan.ii, plan.ss, plan.sign, plan.last, plan.K, plan.eps
     retire = getattr(on_states, "retire", None)
+    # a checked model's finiteness test of each step's result made by the copy into X
+    later = {"finite_later": True} if callable(getattr(model, "confirm_finite", None)) else {}
     out = []
+    # the chunks' states in one array, the widest chunk's (a new one per chunk is fresh pages
+    # each time: at 10^6 states ~0.2 GB a chunk)
+    room = np.empty((1 + max(sel.size for sel in chunks), plan.x_at[int(jj[chunks[0][0]])].shape[0])) if chunks else None
     for sel in chunks:
         start, stop = jj[sel], last[sel]
         k0, k1 = int(start[0]), int(stop.max())
-        X = np.empty((1 + sel.size, plan.x_at[k0].shape[0]))
+        X = room[:1 + sel.size]
         X[0] = plan.x_at[k0]
         Y0 = np.zeros((K + 1, plan.n_y))
         resp = np.zeros((K + 1, sel.size, plan.n_y))   # y_k of each experiment (valid for j < k <= last)
@@ -365,12 +371,15 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
                 on_u = ch < n_u
                 U[at[on_u], ch[on_u]] += sign[sel[kicked]][on_u] * eps
                 Wd[at[~on_u], ch[~on_u] - n_u] += sign[sel[kicked]][~on_u] * eps
-                Xk = model.step(X[rows], U, k, Wd)
+                Xk = model.step(X[rows], U, k, Wd, **later)
             else:
                 U[1 + kicked - first, ii[sel[kicked]]] += sign[sel[kicked]] * eps
-                Xk = model.step(X[rows], U, k)
+                Xk = model.step(X[rows], U, k, **later)
             steps += Xk.shape[0]
-            X[rows] = Xk
+            if later:      # the copy back tests the result's finiteness on the way (jit.copy_finite)
+                model.confirm_finite(Xk, jit.copy_finite(X[rows], Xk))
+            else:
+                X[rows] = Xk
             Y = _outputs(model, Xk, plan.z_controls, k + 1)
             Y0[k + 1] = Y[0]
             resp[k + 1, first:active] = Y[1:]

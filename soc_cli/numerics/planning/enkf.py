@@ -299,12 +299,13 @@ def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V
     return _analysis(E, Eo, y, v, V, k, E.copy())
 
 
-def _analysis(E, Eo, y, v, V, k, out, work=None):
+def _analysis(E, Eo, y, v, V, k, out, work=None, with_mean=False):
     """:func:`enkf_analysis` written into ``out`` (``out`` may be ``E`` itself: in place; None:
     the update ``E_a - E`` is returned, not added); ``work``: two ``(a, m, n_x)`` scratch arrays
-    (or None). The same bits either way."""
+    (or None). The same bits either way. ``with_mean``: also the forecast's member means
+    ``(a, n_x)`` (a pair is returned)."""
     m = E.shape[1]
-    Ax = member_anomalies(E, None if work is None else work[0])[1]     # (a, m, n_x) anomalies
+    mean, Ax = member_anomalies(E, None if work is None else work[0])     # (a, m, n_x) anomalies
     Ay = Eo - Eo.mean(axis=1, keepdims=True)              # (a, m, n_y)
     Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + V         # (a, n_y, n_y)
     innov = y[:, None, :] - (Eo + v)                      # (a, m, n_y), perturbed observations
@@ -316,7 +317,8 @@ def _analysis(E, Eo, y, v, V, k, out, work=None):
             f"EnKF: the innovation covariance cov(h(x)) + V is singular{at} (V must be positive definite)"
         ) from None
     update = member_update(Ax, Ay, gain_in, out=None if work is None else work[1])
-    return update if out is None else np.add(E, update, out=out)
+    result = update if out is None else np.add(E, update, out=out)
+    return (result, mean) if with_mean else result
 
 
 # The belief means of a least-squares residual (C N n_x: ~1 GB per candidate at 10^6 states),
@@ -359,6 +361,8 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     C, N, n_u = U.shape
     n_x = x0.shape[0]
     m = noise.m
+    # a checked model leaves each step's finiteness test to the analysis' pass (below)
+    later = {"finite_later": True} if callable(getattr(model, "confirm_finite", None)) else {}
     start = np.zeros(C, dtype=int) if start is None else np.asarray(start, dtype=int)
     if start.shape != (C,) or start[0] != 0 or np.any(np.diff(start) < 0) or start[-1] > N:
         raise ValueError("propagate: start must be non-decreasing, start[0] = 0 and start <= N")
@@ -401,11 +405,11 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
             inputs[:] = u[:, None, :]
             w = np.zeros((active, m + 1, noise.w.shape[2]))
             w[:, :m] = noise.w[k]
-            flat = model.step(Xa.reshape(-1, n_x), inputs.reshape(-1, n_u), k, w.reshape(-1, w.shape[2]))
+            flat = model.step(Xa.reshape(-1, n_x), inputs.reshape(-1, n_u), k, w.reshape(-1, w.shape[2]), **later)
         else:
             inputs[:, :m] = u[:, None, :] + noise.w[k]
             inputs[:, m] = u
-            flat = model.step(Xa.reshape(-1, n_x), inputs.reshape(-1, n_u), k)
+            flat = model.step(Xa.reshape(-1, n_x), inputs.reshape(-1, n_u), k, **later)
         steps += flat.shape[0]
         Xf = flat.reshape(active, m + 1, n_x)
         Y = model.observe(flat).reshape(active, m + 1, -1)
@@ -413,7 +417,14 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
             work = (np.empty((active, m, n_x)), np.empty((active, m, n_x)))
         # the members' analysis against the noise-free nominal observation (row m), in place
         post = Xf[:, :m]
-        update = _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, None, work)
+        update, forecast = _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, None, work,
+                                     with_mean=True)
+        if later:
+            # the step's result is finite if the forecast members' means are (a non-finite member
+            # shows in its state's mean) and the nominal rows are: the model's test, made by
+            # the analysis' own pass (CheckedModel.confirm_finite); observe saw the result first
+            nominal = all(jit.all_finite(Xf[c, m]) for c in range(active))
+            model.confirm_finite(flat, forecast if nominal else False)
         X = Xf
         mu, dev = member_anomalies(post, work[0], add=update)     # post += update, then its statistics
         trace = np.einsum("amn,amn->a", dev, dev) / (m - 1)

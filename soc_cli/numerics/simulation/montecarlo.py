@@ -62,10 +62,12 @@ class RunNoise:
 
     @classmethod
     def draw(cls, seed: int, lo: int, hi: int, total: int, N: int, initial_std: np.ndarray,
-             W_sqrt: np.ndarray, V_sqrt: np.ndarray, initial_factor: np.ndarray | None = None) -> "RunNoise":
+             W_sqrt: np.ndarray, V_sqrt: np.ndarray, initial_factor: np.ndarray | None = None,
+             x0: np.ndarray | None = None) -> "RunNoise":
         """Each run's draws from its own child of the seed: ``w``, ``v``, then the initial
         deviation, ``initial_std * z`` (z ~ N(0, I_{n_x})) or ``initial_factor @ xi`` (xi ~
-        N(0, I_r)) for a factor ``F (n_x, r)``.
+        N(0, I_r)) for a factor ``F (n_x, r)``; into ``x0 (hi - lo, n_x)`` when given (any
+        contents: every element is written), else a new array.
 
         Child ``i`` is ``SeedSequence(seed).spawn(total)[i]``, made directly (the seed's
         entropy, spawn key ``(i,)``): ``hi - lo`` children per batch, not ``total``."""
@@ -74,11 +76,14 @@ class RunNoise:
                     for i in range(lo, hi)]
         n_x, n_u, n_y = initial_std.shape[0], W_sqrt.shape[0], V_sqrt.shape[0]
         R = hi - lo
-        x0 = np.zeros((R, n_x))
         w = np.empty((N, R, n_u))
         v = np.empty((N + 1, R, n_y))
         F = initial_factor
         draw_x0 = bool(np.any(initial_std > 0)) if F is None else bool(np.any(F != 0))
+        if x0 is None:
+            x0 = np.zeros((R, n_x))
+        elif not draw_x0:
+            x0.fill(0.0)
         for r, child in enumerate(children):
             g = np.random.default_rng(child)
             w[:, r] = g.standard_normal((N, n_u)) @ W_sqrt.T
@@ -196,6 +201,9 @@ class MonteCarloCase:
 # A controller's state-sized results (its sums over runs, its first run's errors), handed to the
 # next controller once the first's are spilled and dropped (buffers.py: lasting)
 _RESULTS = buffers.Recycler(keep=3, lasting=True)
+# A batch's initial states, made in the previous batch's array (fresh pages of 0.4 GB a batch at
+# 10^6 states otherwise; buffers.py: lasting)
+_STARTS = buffers.Recycler(keep=1, lasting=True)
 
 
 class _Sums:
@@ -444,6 +452,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
     tracking = 0.0
 
     uniform = cost.state_weight is None     # every state weighed alike: the fused sweep (kernels.py)
+    # ... which then also stands in for the checked model's finiteness test of each step's result
+    deferred = uniform and callable(getattr(model, "confirm_finite", None))
 
     def state_ok(x: np.ndarray) -> np.ndarray:
         """(B,) bool: the task's states (its region's, where it weighs one) within the band."""
@@ -458,7 +468,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         x = x_next = None
         buffers.release()            # and the model's recycled outputs they leave free (buffers.py)
         noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt,
-                              case.initial_factor)
+                              case.initial_factor, x0=_STARTS.empty((R, n_x)))
         # x_0 = nominal + deviation, made in the deviation's own array (a new (R, n_x) array is
         # fresh pages at 10^6 states: 0.4 GB a batch, faulted in page by page)
         x = np.add(x_nom[0], noise.x0, out=noise.x0)
@@ -526,16 +536,25 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             pushed = u if case.disturbance else u + noise_w[k]
             watch.command(pushed, k)
             try:
-                x_next = model.step(x, pushed, k) if w is None else model.step(x, pushed, k, w)
+                if deferred:
+                    # the state term, band test and deviation sums in one sweep (kernels.py;
+                    # cost.state_term's bits) where the task weighs every state alike, first thing
+                    # after the step: its state terms are the proof that the step's result is
+                    # finite (CheckedModel.confirm_finite), so no pass of the model's check
+                    x_next = model.step(x, pushed, k, finite_later=True) if w is None else \
+                        model.step(x, pushed, k, w, finite_later=True)
+                    swept = step_statistics(x_next, x_nom[k + 1], cost.target, cost.band, cost.weights[k + 1], BLOCK)
+                    model.confirm_finite(x_next, swept.state)
+                else:
+                    x_next = model.step(x, pushed, k) if w is None else model.step(x, pushed, k, w)
             except NumericalError as err:
                 watch.step(model, x, pushed, k, err, w)
             x = x_next
             steps += R
             y = model.observe(x) + noise_v[k + 1]
             controller.update(k, du, y - y_nom[k + 1])
-            # the state term, band test and deviation sums in one sweep (kernels.py; cost.state_term's
-            # bits) where the task weighs every state alike; a region's or per-state weights: numpy's passes
-            if uniform:
+            # a region's or per-state weights: numpy's passes (below)
+            if uniform and not deferred:
                 swept = step_statistics(x, x_nom[k + 1], cost.target, cost.band, cost.weights[k + 1], BLOCK)
             with np.errstate(over="ignore", invalid="ignore"):     # a diverged run is named just below
                 control = cost.control_term(u)
