@@ -231,6 +231,58 @@ def test_the_first_step_is_repeated_once_only(tmp_path):
     assert calls == [0, 0, 1, 2]
 
 
+class _OwnBuffer:
+    """A model that writes every step into one buffer of its own (soc's copy of it is the
+    result only when the buffer is read-only; here it is not). ``drift``: each call adds a
+    little more, so two identical calls differ."""
+
+    n_x, n_u, n_y, dt = 3, 1, 1, 0.1
+
+    def __init__(self, drift=0.0):
+        self.drift, self.calls, self.buffer = drift, 0, None
+
+    def initial_state(self):
+        return np.zeros(3)
+
+    def step(self, x, u, k):
+        self.calls += 1
+        if self.buffer is None or self.buffer.shape != x.shape:
+            self.buffer = np.empty(x.shape)
+        np.add(x, u, out=self.buffer)
+        self.buffer += self.drift * self.calls
+        return self.buffer
+
+    def observe(self, x):
+        return x[:, :1] * 1.0
+
+
+def test_a_model_that_returns_one_buffer_is_checked_by_its_bits():
+    """The repeat overwrites the first result: the two are compared by their sha256."""
+    from soc_cli.models import CheckedModel
+
+    m = CheckedModel(_OwnBuffer(), "own")
+    out = m.step(np.zeros((2, 3)), np.ones((2, 1)), 0)
+    np.testing.assert_array_equal(out, np.ones((2, 3)))
+    m = CheckedModel(_OwnBuffer(drift=1e-12), "own")
+    with pytest.raises(ModelError, match=r"model own is not deterministic: two identical step\(\) calls at k=0 "
+                                         r"differ \(the model wrote both into one buffer of its own"):
+        m.step(np.zeros((2, 3)), np.ones((2, 1)), 0)
+
+
+def test_a_non_deterministic_model_is_told_by_how_much():
+    from soc_cli.models import CheckedModel
+
+    class Fresh(_OwnBuffer):
+        def step(self, x, u, k):
+            self.calls += 1
+            return x + u + self.drift * self.calls
+
+    m = CheckedModel(Fresh(drift=1e-9), "fresh")
+    with pytest.raises(ModelError, match=r"differ by up to 1e-09 \(relative 1e-09\)"):
+        m.step(np.zeros((2, 3)), np.ones((2, 1)), 0)
+    CheckedModel(Fresh(), "fresh").step(np.zeros((2, 3)), np.ones((2, 1)), 0)     # no drift: accepted
+
+
 # -- the model's seconds -----------------------------------------------------------------------------
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import hashlib
 import inspect
 import time
 from typing import Any, Callable, Mapping
@@ -31,6 +32,18 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     view = np.asarray(a).view()
     view.flags.writeable = False
     return view
+
+
+def _sha256_of(a: np.ndarray) -> str:
+    """sha256 of a C-contiguous array's bytes (hashlib releases the GIL on large buffers)."""
+    return hashlib.sha256(a.reshape(-1).view(np.uint8)).hexdigest()
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray, block: int = 1 << 18) -> bool:
+    """Whether two C-contiguous float64 arrays of one shape hold the same bits (NaN included),
+    block by block (no boolean temporary of the whole)."""
+    x, y = a.reshape(-1).view(np.uint64), b.reshape(-1).view(np.uint64)
+    return all(np.array_equal(x[lo:lo + block], y[lo:lo + block]) for lo in range(0, x.size, block))
 
 
 class CheckedModel:
@@ -402,18 +415,29 @@ class CheckedModel:
         (it draws noise of its own, or keeps a state between calls) is refused unless it
         declares ``stochastic = True``."""
         self._deterministic_checked = True
-        first = out.copy()    # a model that returns one buffer of its own would overwrite it
+        # The first result's bits kept as a hash, not a copy (at 10^6 states a copy is 0.4 GB
+        # more at the stage's first step, its peak): the repeat is compared with the first
+        # result itself, or with the hash when the model returned one buffer of its own for both
+        digest = _sha256_of(out)
         again = self._timed(what, self.inner.step, *args, inputs=inputs, step_k=k)
         again = self._check(again, out.shape, what, k, "step", tuple(a for _, a in inputs))
-        if not np.array_equal(first.view(np.uint64), again.view(np.uint64)):
-            diff = float(np.max(np.abs(first - again)))
-            scale = float(np.max(np.abs(first)))
+        if np.may_share_memory(again, out):
+            if _sha256_of(again) != digest:
+                raise self._not_deterministic(k, "(the model wrote both into one buffer of its own: by how much "
+                                                 "is not known)")
+            return
+        if not _same_bits(out, again):
+            diff = float(np.max(np.abs(out - again)))
+            scale = float(np.max(np.abs(out)))
             rel = f" (relative {diff / scale:.2g})" if scale > 0 else ""
-            raise ModelError(
-                f"model {self.label} is not deterministic: two identical step() calls at k={k} differ by "
-                f"up to {diff:.3g}{rel}; soc needs step(x, u, k) to be a function of its arguments; "
-                "declare stochastic = True if it draws its own noise"
-            )
+            raise self._not_deterministic(k, f"by up to {diff:.3g}{rel}")
+
+    def _not_deterministic(self, k: int, how: str) -> ModelError:
+        return ModelError(
+            f"model {self.label} is not deterministic: two identical step() calls at k={k} differ {how}; "
+            "soc needs step(x, u, k) to be a function of its arguments; declare stochastic = True if it "
+            "draws its own noise"
+        )
 
     def initial_state(self) -> np.ndarray:
         return self._x0.copy()

@@ -26,7 +26,30 @@ import weakref
 
 import numpy as np
 
-__all__ = ["Recycler", "Workspaces", "RecycledArrays", "release"]
+from . import threads
+
+__all__ = ["Recycler", "Workspaces", "RecycledArrays", "release", "fresh"]
+
+# A new array at least this large has its pages faulted in by every thread at once (:func:`fresh`).
+FAULT_BYTES = 16 * 2**20
+
+
+def fresh(shape: tuple[int, ...]) -> np.ndarray:
+    """A new float64 array of ``shape``, its pages faulted in on the threads of :mod:`.threads`
+    when it is large (zeros written; the contents are arbitrary to the caller).
+
+    A new large array is mapped afresh and each of its pages is faulted in and zeroed on first
+    touch; on a virtual machine that gives freed memory back to its host, a page the guest has
+    not used lately costs the host's fault as well. One thread faulted 0.8 GB in 0.5-1.4 s,
+    two threads in 0.3-0.5 s (2-core VM, 2026-12-21); the loop that then writes the array
+    runs on pages already there.
+    """
+    out = np.empty(shape)
+    if out.nbytes >= FAULT_BYTES:
+        flat = out.reshape(-1)
+        # np.copyto releases the GIL: the threads fault their own ranges at once
+        threads.over_ranges(lambda lo, hi: np.copyto(flat[lo:hi], 0.0), flat.size, 1, align=512)
+    return out
 
 _RECYCLERS: "weakref.WeakSet[Recycler]" = weakref.WeakSet()
 
@@ -75,7 +98,7 @@ class Recycler:
                     found = array
                 # else: free, and not the one reused: let go
             if found is None:
-                found = np.empty(shape)
+                found = fresh(shape)
             kept.append(found)
             self._kept = kept[-self.keep:]
             return found

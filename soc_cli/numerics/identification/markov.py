@@ -39,7 +39,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .. import jit
+from .. import buffers, jit
 from .pod import OVERSAMPLE, SKETCH_KEY, PODBasis, RangeSketch, ritz_pod
 
 __all__ = ["MarkovExperiments", "PerformanceExperiments", "ProjectionPart", "ProjectionParts", "StateProjection",
@@ -339,7 +339,8 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
     out = []
     # the chunks' states in one array, the widest chunk's (a new one per chunk is fresh pages
     # each time: at 10^6 states ~0.2 GB a chunk)
-    room = np.empty((1 + max(sel.size for sel in chunks), plan.x_at[int(jj[chunks[0][0]])].shape[0])) if chunks else None
+    room = buffers.fresh((1 + max(sel.size for sel in chunks), plan.x_at[int(jj[chunks[0][0]])].shape[0])) \
+        if chunks else None
     for sel in chunks:
         start, stop = jj[sel], last[sel]
         k0, k1 = int(start[0]), int(stop.max())

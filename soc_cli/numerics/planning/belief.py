@@ -80,7 +80,7 @@ def cost_residuals(cost: TaskCost, means: np.ndarray, traces: np.ndarray, U: np.
         parts.append(performance_residuals(cost, Z))
     if cost.rate_weight is not None:
         parts.append(((U[:, 1:] - U[:, :-1]) @ square_root(cost.rate_weight)).reshape(C, -1))
-    out = np.empty((C, N * n_x + sum(p.shape[1] for p in parts)))
+    out = buffers.fresh((C, N * n_x + sum(p.shape[1] for p in parts)))      # (~1 GB per candidate at 10^6 states)
     scale = np.sqrt(cost.weights[1:] / n_x)
     state = out[:, :N * n_x].reshape(C, N, n_x)
     if cost.state_weight is None and jit.enabled() and means.flags.c_contiguous:

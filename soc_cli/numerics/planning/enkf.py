@@ -324,6 +324,9 @@ def _analysis(E, Eo, y, v, V, k, out, work=None, with_mean=False):
 # The belief means of a least-squares residual (C N n_x: ~1 GB per candidate at 10^6 states),
 # handed to the next residual of the stage once the last one is dropped (buffers.py: lasting)
 _MEANS = buffers.Recycler(keep=1, lasting=True)
+# The analysis' two scratch arrays (a, m, n_x), the same shapes in every propagation of a stage
+# (at 10^6 states 0.3 GB each for two candidates of 20 members)
+_WORK = buffers.Recycler(keep=2, lasting=True)
 
 StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
@@ -370,15 +373,15 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     # Members and the noise-free nominal of each active candidate ride in one batch:
     # (active, m + 1, n_x), row m is the nominal. The model's result becomes the next batch
     # (no copy); a joining candidate copies candidate 0's state.
-    X = np.empty((1, m + 1, n_x))
-    X[0, :m] = x0 + noise.x0
+    X = buffers.fresh((1, m + 1, n_x))
+    np.add(x0, noise.x0, out=X[0, :m])
     X[0, m] = x0
     cost = np.zeros(C)
     cost_prefix = np.zeros(N + 1)  # cost of candidate 0 accumulated up to each k
     steps = 0
-    mean = np.empty((N + 1, n_x)) if keep_first else None
-    std = np.empty((N + 1, n_x)) if keep_first else None
-    xs = np.empty((N + 1, n_x)) if keep_first else None
+    mean = buffers.fresh((N + 1, n_x)) if keep_first else None      # (fresh: buffers.py)
+    std = buffers.fresh((N + 1, n_x)) if keep_first else None
+    xs = buffers.fresh((N + 1, n_x)) if keep_first else None
     means = _MEANS.empty((C, N, n_x)) if keep_all else None     # every entry written below
     traces = np.empty((C, N)) if keep_all else None
     if keep_first:
@@ -414,7 +417,7 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
         Xf = flat.reshape(active, m + 1, n_x)
         Y = model.observe(flat).reshape(active, m + 1, -1)
         if work is None or work[0].shape[0] != active:     # scratch for the analysis, per batch size
-            work = (np.empty((active, m, n_x)), np.empty((active, m, n_x)))
+            work = (_WORK.empty((active, m, n_x)), _WORK.empty((active, m, n_x)))   # written whole
         # the members' analysis against the noise-free nominal observation (row m), in place
         post = Xf[:, :m]
         update, forecast = _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, None, work,
