@@ -137,6 +137,23 @@ def _hash_open(fh) -> str:
     return h.hexdigest()
 
 
+def _read_dataset(ds: h5py.Dataset) -> np.ndarray:
+    """``ds[()]``; a large float64 dataset read into an array whose pages are first faulted in
+    on two threads (the read itself is one thread's: at 10^6 states nominal.h5's x is 0.5 GB of
+    fresh pages, faulted at 0.5-1.5 GB/s by one thread on this 2-core VM, twice that by two)."""
+    if ds.dtype != np.float64 or ds.size == 0 or ds.size * 8 < _FAULT_ASIDE_BYTES or ds.chunks is not None:
+        return ds[()]
+    out = np.empty(ds.shape)
+    pages = out.reshape(-1)
+    half = pages.size // 2
+    beside(lambda: np.copyto(pages[:half], 0.0), lambda: np.copyto(pages[half:], 0.0))   # copyto frees the GIL
+    ds.read_direct(out)
+    return out
+
+
+_FAULT_ASIDE_BYTES = 64 * 2**20
+
+
 def _hash_fd(fd: int) -> str:
     """sha256 of an open file's bytes, read with ``os.pread`` (the file's offset untouched)."""
     h = hashlib.sha256()
@@ -842,8 +859,7 @@ def _read_open(path: Path, kind: str, fh: h5py.File, data: bool, lazy_bytes: int
         if name in lazy:
             flat[name] = LazyArray(path, "/" + name, ds.shape, ds.dtype)
             continue
-        array = ds[()]
-        flat[name] = array
+        flat[name] = _read_dataset(ds)
     _check_values(path, kind, flat)
     if callable(verify):     # known only now (the file's hash, made meanwhile: _read)
         verify = verify()

@@ -104,15 +104,19 @@ def test_file_sha256_is_the_hash_of_the_bytes(tmp_path):
 
 @pytest.mark.parametrize("aside", [False, True])
 def test_a_read_gives_the_hash_of_the_bytes_read(tmp_path, monkeypatch, aside):
-    """Small files are hashed before they are read, large ones while (artifacts._HASH_ASIDE_BYTES):
-    the same hash, the same values, and a published hash that differs still verifies the datasets."""
+    """Small files are hashed before they are read, large ones while (artifacts._HASH_ASIDE_BYTES),
+    and large datasets read into arrays faulted in first (_FAULT_ASIDE_BYTES): the same hash, the
+    same values, and a published hash that differs still verifies the datasets."""
     path = _write_gains(tmp_path / "gains.h5")
     if aside:
         monkeypatch.setattr(artifacts, "_HASH_ASIDE_BYTES", 0)
+        monkeypatch.setattr(artifacts, "_FAULT_ASIDE_BYTES", 0)
     art = read_artifact(path, "gains")
     assert art.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
     with h5py.File(path, "r") as fh:
-        np.testing.assert_array_equal(art["L"], fh["L"][()])
+        for name in ("L", "K"):
+            np.testing.assert_array_equal(art[name], fh[name][()])
+            assert art[name].dtype == fh[name].dtype and art[name].shape == fh[name].shape
         L = fh["L"][()]
     with h5py.File(path, "r+") as fh:
         fh["L"][0, 0, 0] = L[0, 0, 0] + 1.0                 # in place: its checksum no longer holds

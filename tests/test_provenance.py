@@ -129,6 +129,7 @@ def test_a_flipped_value_inside_a_dataset_is_exit_2_naming_file_and_dataset(full
     cfg, run = full_run
     if aside:
         monkeypatch.setattr(artifacts, "_HASH_ASIDE_BYTES", 0)
+        monkeypatch.setattr(artifacts, "_FAULT_ASIDE_BYTES", 0)
     with h5py.File(run / "nominal.h5", "r+") as fh:
         fh["u"][7] = 1e6                                       # in place: shapes, dtype and dims unchanged
     before = {p.name: file_sha256(p) for p in run.glob("*.h5")}
