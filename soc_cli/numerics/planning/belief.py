@@ -178,11 +178,17 @@ def _join(blocks: list[np.ndarray], n: int, max_rows: int) -> list[np.ndarray]:
     room = max_rows - blocks[-1].shape[0]
     if room > 0:
         take = min(room, n)
-        blocks[-1] = np.concatenate([blocks[-1], np.broadcast_to(row, (take, row.size))])
+        last = blocks[-1]
+        grown = buffers.fresh((last.shape[0] + take, row.size))     # (faulted on the threads: buffers.py)
+        grown[:last.shape[0]] = last
+        grown[last.shape[0]:] = row
+        blocks[-1] = grown
         n -= take
     while n > 0:
         take = min(max_rows, n)
-        blocks.append(np.repeat(row[None], take, axis=0))
+        block = buffers.fresh((take, row.size))
+        block[:] = row
+        blocks.append(block)
         n -= take
     return blocks
 

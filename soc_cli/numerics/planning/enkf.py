@@ -393,7 +393,10 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
     for k in range(N):
         joining = int(np.searchsorted(start, k, side="right"))
         if joining > active:
-            X = np.concatenate([X, np.broadcast_to(X[0], (joining - active, m + 1, n_x))])
+            grown = buffers.fresh((joining, m + 1, n_x))      # (faulted on the threads: buffers.py)
+            grown[:active] = X
+            grown[active:] = X[0]
+            X = grown
             cost[active:joining] = cost_prefix[k]
             if keep_all:  # the shared prefix
                 means[active:joining, :k] = means[0, :k]
