@@ -13,7 +13,7 @@ from ..errors import ConfigError, NumericalError
 from ..executors import Executor
 from ..numerics.cost import TaskCost
 from ..numerics.planning import enkf
-from ..numerics.planning.belief import BeliefProblem, belief_input_cost, belief_state_cost
+from ..numerics.planning.belief import BeliefProblem, belief_input_cost, belief_state_cost, release_residuals
 from ..numerics.planning.optimize import (MEMORY_BUDGET, OPTIMIZERS, KnotBasis, Settings, n_parameters,
                                  select_method)
 from ..progress import QUIET, Progress
@@ -223,6 +223,7 @@ def _compute(ctx: StageContext) -> StageOutput:
 
     with naming(_KEYS):
         result = spec.run(obj, z0, Settings(opt.max_iter, opt.tol, opt.step_size), report)
+    release_residuals()      # the GBs the residuals handed on: the final propagation has no use for them
     # the last accepted iterate (a method may stop without reporting it), and how it stopped
     task.update(result.iterations, f"cost {result.cost:.6g}, "
                 + ("converged" if result.converged else result.message))

@@ -19,7 +19,7 @@ from .. import buffers, jit, threads
 from ..cost import TaskCost
 from ..linear import square_root
 
-__all__ = ["make_evaluator", "scaled_differences", "cost_residuals", "belief_state_cost", "belief_input_cost", "control_residuals",
+__all__ = ["make_evaluator", "scaled_differences", "cost_residuals", "release_residuals", "belief_state_cost", "belief_input_cost", "control_residuals",
            "performance_residuals", "BeliefProblem"]
 
 Evaluator = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
@@ -80,7 +80,7 @@ def cost_residuals(cost: TaskCost, means: np.ndarray, traces: np.ndarray, U: np.
         parts.append(performance_residuals(cost, Z))
     if cost.rate_weight is not None:
         parts.append(((U[:, 1:] - U[:, :-1]) @ square_root(cost.rate_weight)).reshape(C, -1))
-    out = buffers.fresh((C, N * n_x + sum(p.shape[1] for p in parts)))      # (~1 GB per candidate at 10^6 states)
+    out = _RESIDUALS.empty((C, N * n_x + sum(p.shape[1] for p in parts)))   # written whole below
     scale = np.sqrt(cost.weights[1:] / n_x)
     state = out[:, :N * n_x].reshape(C, N, n_x)
     if cost.state_weight is None and jit.enabled() and means.flags.c_contiguous:
@@ -98,6 +98,19 @@ def cost_residuals(cost: TaskCost, means: np.ndarray, traces: np.ndarray, U: np.
         out[:, lo:lo + part.shape[1]] = part
         lo += part.shape[1]
     return out
+
+
+# The residual vectors (~1 GB per candidate at 10^6 states): a least-squares loop holds its
+# current one and a trial's, and hands the older back (buffers.py: lasting); let go by
+# release_residuals when the loop ends, or with the stage's lasting arrays
+_RESIDUALS = buffers.Recycler(keep=2, lasting=True)
+
+
+def release_residuals() -> None:
+    """Let go of the free residual vectors and belief means kept for the next residual (a loop
+    over residuals that has ended: what follows it should not hold their GBs)."""
+    _RESIDUALS.release()
+    enkf.release_means()
 
 
 def _state_residuals_kernel(means, target, scale, out, i0, i1):  # pragma: no cover - compiled by numba

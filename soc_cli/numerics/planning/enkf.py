@@ -324,6 +324,12 @@ def _analysis(E, Eo, y, v, V, k, out, work=None, with_mean=False):
 # The belief means of a least-squares residual (C N n_x: ~1 GB per candidate at 10^6 states),
 # handed to the next residual of the stage once the last one is dropped (buffers.py: lasting)
 _MEANS = buffers.Recycler(keep=1, lasting=True)
+
+
+def release_means() -> None:
+    """Let go of the free belief means kept for the next residual (belief.release_residuals)."""
+    _MEANS.release()
+
 # The analysis' two scratch arrays (a, m, n_x), the same shapes in every propagation of a stage
 # (at 10^6 states 0.3 GB each for two candidates of 20 members)
 _WORK = buffers.Recycler(keep=2, lasting=True)
