@@ -201,9 +201,6 @@ class MonteCarloCase:
 # A controller's state-sized results (its sums over runs, its first run's errors), handed to the
 # next controller once the first's are spilled and dropped (buffers.py: lasting)
 _RESULTS = buffers.Recycler(keep=3, lasting=True)
-# A batch's initial states, made in the previous batch's array (fresh pages of 0.4 GB a batch at
-# 10^6 states otherwise; buffers.py: lasting)
-_STARTS = buffers.Recycler(keep=1, lasting=True)
 
 
 class _Sums:
@@ -468,7 +465,7 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         x = x_next = None
         buffers.release()            # and the model's recycled outputs they leave free (buffers.py)
         noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt,
-                              case.initial_factor, x0=_STARTS.empty((R, n_x)))
+                              case.initial_factor, x0=buffers.fresh((R, n_x)))   # (0.4 GB at 10^6 states)
         # x_0 = nominal + deviation, made in the deviation's own array (a new (R, n_x) array is
         # fresh pages at 10^6 states: 0.4 GB a batch, faulted in page by page)
         x = np.add(x_nom[0], noise.x0, out=noise.x0)
