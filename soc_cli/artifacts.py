@@ -424,11 +424,23 @@ class SpillFile:
         ds = self.fh.create_dataset(name, shape=a.shape, dtype=np.float64)
         digest = hashlib.sha256()
         rows = max(1, _COPY_BYTES // max(1, a[0].nbytes if a.ndim > 1 else 8))
-        buffer = np.empty((min(rows, a.shape[0]),) + a.shape[1:])    # one block's pages, reused
-        for lo in range(0, a.shape[0], rows):
-            block = np.add(a[lo:lo + rows], b[lo:lo + rows], out=buffer[:min(rows, a.shape[0] - lo)], dtype=np.float64)
-            ds[lo:lo + rows] = block
-            digest.update(block.reshape(-1).view(np.uint8))
+        # two blocks' pages, used in turn: a block is hashed on a second thread while HDF5
+        # writes it, and the next is made in the other buffer meanwhile
+        buffers = [np.empty((min(rows, a.shape[0]),) + a.shape[1:]) for _ in range(2 if a.shape[0] > rows else 1)]
+        hashing = None
+        for i, lo in enumerate(range(0, a.shape[0], rows)):
+            out = buffers[i % len(buffers)][:min(rows, a.shape[0] - lo)]
+            block = np.add(a[lo:lo + rows], b[lo:lo + rows], out=out, dtype=np.float64)
+            if hashing is not None:
+                hashing.result()            # the blocks' hashes in order (and that buffer free again)
+            hashing = Aside(lambda block=block: digest.update(block.reshape(-1).view(np.uint8)))
+            try:
+                ds[lo:lo + rows] = block
+            except BaseException:
+                hashing.join()
+                raise
+        if hashing is not None:
+            hashing.result()
         ds.attrs["dims"] = dims
         ds.attrs["sha256"] = digest.hexdigest()
         self.nbytes += a.nbytes
