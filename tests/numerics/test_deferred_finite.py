@@ -186,13 +186,6 @@ def _propagate(model, m=5, C=2):
                      lambda u: np.zeros(u.shape[0]), keep_first=True)
 
 
-@pytest.mark.parametrize("row", [None, 2, 5, 11])   # rows of (C=2) x (m + 1 = 6): 5 and 11 are nominals
-def test_optimize_names_the_step_of_a_non_finite_state(row):
-    model = CheckedModel(Poisoned(bad_k=3, row=row), "poisoned")
-    with pytest.raises(NumericalError, match=r"step\(x, u, k=3\) returned non-finite values at k=3"):
-        _propagate(model)
-
-
 def test_optimize_of_a_finite_model_gives_the_same_belief():
     a = _propagate(CheckedModel(Poisoned(), "fine"))
     b = _propagate(Poisoned())
@@ -206,11 +199,13 @@ def _identify(model):
     return impulse_experiments(model, np.ones(8), u, 0.01, N, max_rollouts=4)
 
 
-@pytest.mark.parametrize("row", [None, 0, 2])     # row 0 is the chunk's reference
-def test_identify_names_the_step_of_a_non_finite_state(row):
-    model = CheckedModel(Poisoned(bad_k=5, row=row), "poisoned")
-    with pytest.raises(NumericalError, match=r"step\(x, u, k=5\) returned non-finite values at k=5"):
-        _identify(model)
+# optimize: rows of (C=2) x (m + 1 = 6), 5 and 11 the nominals; identify: row 0 the chunk's reference
+@pytest.mark.parametrize("run, bad_k, row", [(_propagate, 3, r) for r in (None, 2, 5, 11)]
+                         + [(_identify, 5, r) for r in (None, 0, 2)])
+def test_optimize_and_identify_name_the_step_of_a_non_finite_state(run, bad_k, row):
+    model = CheckedModel(Poisoned(bad_k=bad_k, row=row), "poisoned")
+    with pytest.raises(NumericalError, match=rf"step\(x, u, k={bad_k}\) returned non-finite values at k={bad_k}"):
+        run(model)
 
 
 def test_identify_of_a_finite_model_gives_the_same_markov_parameters():
