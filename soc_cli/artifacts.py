@@ -140,7 +140,8 @@ def _hash_open(fh) -> str:
 def _read_dataset(ds: h5py.Dataset) -> np.ndarray:
     """``ds[()]``; a large float64 dataset read into an array whose pages are first faulted in
     on two threads (the read itself is one thread's: at 10^6 states nominal.h5's x is 0.5 GB of
-    fresh pages, faulted at 0.5-1.5 GB/s by one thread on this 2-core VM, twice that by two)."""
+    fresh pages, faulted at 0.5-1.5 GB/s by one thread on this 2-core VM, twice that by two).
+    numerics.buffers.fresh does the same on the numerics' threads; artifacts sits below them."""
     if ds.dtype != np.float64 or ds.size == 0 or ds.size * 8 < _FAULT_ASIDE_BYTES or ds.chunks is not None:
         return ds[()]
     out = np.empty(ds.shape)

@@ -94,6 +94,16 @@ def test_a_proof_that_holds_is_taken_and_a_false_one_is_tested():
     model.confirm_finite(out, [out.sum(axis=1), out.sum(axis=0)])
     out = model.step(x, u, 2, finite_later=True)
     model.confirm_finite(out, False)                     # the pass could not tell: tested, finite
+    # a proof is taken at its word (True: the caller's pass tested every element), False is not
+    bad = _checked(Poisoned(bad_k=2), "bad")
+    out = bad.step(x, u, 2, finite_later=True)
+    bad.confirm_finite(out, True)
+    out = bad.step(x, u, 2, finite_later=True)
+    with pytest.raises(NumericalError, match=r"step\(x, u, k=2\) returned non-finite values at k=2"):
+        bad.confirm_finite(out, False)
+    out = bad.step(x, u, 2, finite_later=True)
+    with pytest.raises(NumericalError, match="non-finite"):
+        bad.confirm_finite(out, [np.zeros(3), np.array([0.0, np.nan])])     # one of the reductions fails
     # an overflowed sum of finite values is no proof of anything wrong
     big = _checked(Poisoned(bad_k=1, value=1e300), "big")
     out = big.step(x, u, 1, finite_later=True)
