@@ -44,12 +44,18 @@ def fresh(shape: tuple[int, ...]) -> np.ndarray:
     two threads in 0.3-0.5 s (2-core VM, 2026-12-21); the loop that then writes the array
     runs on pages already there.
     """
+    return _fresh(shape)[0]
+
+
+def _fresh(shape: tuple[int, ...]) -> tuple[np.ndarray, bool]:
+    """:func:`fresh`, and whether its contents are zeros (a large one's are: faulting it in wrote them)."""
     out = np.empty(shape)
-    if out.nbytes >= FAULT_BYTES:
-        flat = out.reshape(-1)
-        # np.copyto releases the GIL: the threads fault their own ranges at once
-        threads.over_ranges(lambda lo, hi: np.copyto(flat[lo:hi], 0.0), flat.size, 1, align=512)
-    return out
+    if out.nbytes < FAULT_BYTES:
+        return out, False
+    flat = out.reshape(-1)
+    # np.copyto releases the GIL: the threads fault their own ranges at once
+    threads.over_ranges(lambda lo, hi: np.copyto(flat[lo:hi], 0.0), flat.size, 1, align=512)
+    return out, True
 
 _RECYCLERS: "weakref.WeakSet[Recycler]" = weakref.WeakSet()
 
@@ -87,7 +93,12 @@ class Recycler:
     def empty(self, shape: tuple[int, ...]) -> np.ndarray:
         """A float64 array of ``shape`` with arbitrary contents: a free one of this recycler's,
         else a new one."""
+        return self._take(shape)[0]
+
+    def _take(self, shape: tuple[int, ...]) -> tuple[np.ndarray, bool]:
+        """:meth:`empty`, and whether the array is known to hold zeros (a new large one)."""
         shape = tuple(int(s) for s in shape)
+        zeroed = False
         with self._lock:
             found = None
             kept = []
@@ -98,10 +109,10 @@ class Recycler:
                     found = array
                 # else: free, and not the one reused: let go
             if found is None:
-                found = fresh(shape)
+                found, zeroed = _fresh(shape)
             kept.append(found)
             self._kept = kept[-self.keep:]
-            return found
+            return found, zeroed
 
     def release(self) -> None:
         """Let go of every free array (the ones still held elsewhere stay tracked)."""
@@ -113,9 +124,11 @@ class Recycler:
             self._kept = kept
 
     def zeros(self, shape: tuple[int, ...]) -> np.ndarray:
-        """:meth:`empty`, filled with zeros (``np.zeros``'s values)."""
-        out = self.empty(shape)
-        out.fill(0.0)
+        """:meth:`empty`, filled with zeros (``np.zeros``'s values; a new large array holds them
+        already)."""
+        out, zeroed = self._take(shape)
+        if not zeroed:
+            out.fill(0.0)
         return out
 
     def __reduce__(self):   # a copied or pickled model gets a recycler of its own

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from soc_cli.models import build_model, tridiag
-from soc_cli.numerics import buffers
+from soc_cli.numerics import buffers, threads
 
 
 def test_an_array_is_handed_out_again_only_once_dropped():
@@ -123,3 +123,25 @@ def test_steps_on_poisoned_recycled_arrays_give_the_fresh_bits(monkeypatch, name
         recycled = trajectory()
     assert np.array_equal(recycled, fresh)
     assert len(set(handed)) < len(handed)      # arrays were reused, not only made
+
+
+@pytest.mark.parametrize("fault_bytes", [0, 1 << 40])      # every array faulted in (zeros written), or none
+@pytest.mark.parametrize("count", [1, 3])
+def test_zeros_are_zeros_whether_new_faulted_or_reused(monkeypatch, fault_bytes, count):
+    """A new array's memory poisoned with NaN (np.empty's contents are arbitrary): a recycler's
+    zeros() is zeros when new (faulted in on the threads, or not) and when reused."""
+    real_empty = np.empty
+    monkeypatch.setattr(buffers.np, "empty", lambda shape, *a, **k: real_empty(shape, *a, **k) * np.nan
+                        if not a and not k else real_empty(shape, *a, **k))
+    monkeypatch.setattr(buffers, "FAULT_BYTES", fault_bytes)
+    recycler = buffers.Recycler(keep=2)
+    with threads.use_threads(count):
+        first = recycler.zeros((300, 1001))
+        assert first.shape == (300, 1001) and first.dtype == np.float64
+        assert not np.any(first)
+        first.fill(np.nan)
+        del first
+        again = recycler.zeros((300, 1001))           # the same array, handed out again
+        assert not np.any(again)
+        fresh = buffers.fresh((7, 5))
+        assert fresh.shape == (7, 5) and fresh.dtype == np.float64 and fresh.flags.c_contiguous
