@@ -361,9 +361,12 @@ class CheckedModel:
         pending, self._pending = self._pending, None
         if pending is None or pending[0] is not out:
             raise RuntimeError("CheckedModel.confirm_finite: not the result of the last step(..., finite_later=True)")
-        if proof is True or (proof is not None and proof is not False and all(
-                bool(np.isfinite(p).all()) for p in (proof if isinstance(proof, (list, tuple)) else [proof]))):
+        if proof is True:
             return
+        if proof is not None and proof is not False:
+            parts = proof if isinstance(proof, (list, tuple)) else [proof]
+            if all(bool(np.isfinite(p).all()) for p in parts):
+                return
         if not jit.all_finite(out):
             raise self._nonfinite(pending[1], pending[2])
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from . import threads
 
-__all__ = ["Recycler", "Workspaces", "RecycledArrays", "release", "fresh"]
+__all__ = ["Recycler", "Workspaces", "RecycledArrays", "release", "fresh", "zeros"]
 
 # A new array at least this large has its pages faulted in by every thread at once (:func:`fresh`).
 FAULT_BYTES = 16 * 2**20
@@ -45,6 +45,14 @@ def fresh(shape: tuple[int, ...]) -> np.ndarray:
     runs on pages already there.
     """
     return _fresh(shape)[0]
+
+
+def zeros(shape: tuple[int, ...]) -> np.ndarray:
+    """``np.zeros(shape)``, a large one faulted in on the threads (:func:`fresh`)."""
+    out, zeroed = _fresh(shape)
+    if not zeroed:
+        out.fill(0.0)
+    return out
 
 
 def _fresh(shape: tuple[int, ...]) -> tuple[np.ndarray, bool]:

@@ -339,8 +339,8 @@ def _run_chunks(model, plan: _Plan, chunks: list, on_states) -> list:
     out = []
     # the chunks' states in one array, the widest chunk's (a new one per chunk is fresh pages
     # each time: at 10^6 states ~0.2 GB a chunk)
-    room = buffers.fresh((1 + max(sel.size for sel in chunks), plan.x_at[int(jj[chunks[0][0]])].shape[0])) \
-        if chunks else None
+    n_x = next(iter(plan.x_at.values())).shape[0]
+    room = buffers.fresh((1 + max(sel.size for sel in chunks), n_x)) if chunks else None
     for sel in chunks:
         start, stop = jj[sel], last[sel]
         k0, k1 = int(start[0]), int(stop.max())

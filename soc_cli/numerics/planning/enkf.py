@@ -296,14 +296,13 @@ def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V
     NumericalError
         ``P^y`` is singular.
     """
-    return _analysis(E, Eo, y, v, V, k, E.copy())
+    return _analysis(E, Eo, y, v, V, k, E.copy())[0]
 
 
-def _analysis(E, Eo, y, v, V, k, out, work=None, with_mean=False):
+def _analysis(E, Eo, y, v, V, k, out, work=None):
     """:func:`enkf_analysis` written into ``out`` (``out`` may be ``E`` itself: in place; None:
-    the update ``E_a - E`` is returned, not added); ``work``: two ``(a, m, n_x)`` scratch arrays
-    (or None). The same bits either way. ``with_mean``: also the forecast's member means
-    ``(a, n_x)`` (a pair is returned)."""
+    the update ``E_a - E`` is returned, not added), and the forecast's member means ``(a, n_x)``;
+    ``work``: two ``(a, m, n_x)`` scratch arrays (or None). The same bits either way."""
     m = E.shape[1]
     mean, Ax = member_anomalies(E, None if work is None else work[0])     # (a, m, n_x) anomalies
     Ay = Eo - Eo.mean(axis=1, keepdims=True)              # (a, m, n_y)
@@ -317,8 +316,7 @@ def _analysis(E, Eo, y, v, V, k, out, work=None, with_mean=False):
             f"EnKF: the innovation covariance cov(h(x)) + V is singular{at} (V must be positive definite)"
         ) from None
     update = member_update(Ax, Ay, gain_in, out=None if work is None else work[1])
-    result = update if out is None else np.add(E, update, out=out)
-    return (result, mean) if with_mean else result
+    return (update if out is None else np.add(E, update, out=out)), mean
 
 
 # The belief means of a least-squares residual (C N n_x: ~1 GB per candidate at 10^6 states),
@@ -330,9 +328,11 @@ def release_means() -> None:
     """Let go of the free belief means kept for the next residual (belief.release_residuals)."""
     _MEANS.release()
 
+
 # The analysis' two scratch arrays (a, m, n_x), the same shapes in every propagation of a stage
 # (at 10^6 states 0.3 GB each for two candidates of 20 members)
 _WORK = buffers.Recycler(keep=2, lasting=True)
+
 
 StageCost = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
@@ -429,8 +429,7 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
             work = (_WORK.empty((active, m, n_x)), _WORK.empty((active, m, n_x)))   # written whole
         # the members' analysis against the noise-free nominal observation (row m), in place
         post = Xf[:, :m]
-        update, forecast = _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, None, work,
-                                     with_mean=True)
+        update, forecast = _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, None, work)
         if later:
             # the step's result is finite if the forecast members' means are (a non-finite member
             # shows in its state's mean) and the nominal rows are: the model's test, made by

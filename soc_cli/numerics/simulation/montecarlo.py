@@ -62,12 +62,11 @@ class RunNoise:
 
     @classmethod
     def draw(cls, seed: int, lo: int, hi: int, total: int, N: int, initial_std: np.ndarray,
-             W_sqrt: np.ndarray, V_sqrt: np.ndarray, initial_factor: np.ndarray | None = None,
-             x0: np.ndarray | None = None) -> "RunNoise":
+             W_sqrt: np.ndarray, V_sqrt: np.ndarray, initial_factor: np.ndarray | None = None) -> "RunNoise":
         """Each run's draws from its own child of the seed: ``w``, ``v``, then the initial
         deviation, ``initial_std * z`` (z ~ N(0, I_{n_x})) or ``initial_factor @ xi`` (xi ~
-        N(0, I_r)) for a factor ``F (n_x, r)``; into ``x0 (hi - lo, n_x)`` when given (any
-        contents: every element is written), else a new array.
+        N(0, I_r)) for a factor ``F (n_x, r)`` (into a new array faulted in on the threads:
+        0.4 GB a batch at 10^6 states, buffers.zeros).
 
         Child ``i`` is ``SeedSequence(seed).spawn(total)[i]``, made directly (the seed's
         entropy, spawn key ``(i,)``): ``hi - lo`` children per batch, not ``total``."""
@@ -80,10 +79,7 @@ class RunNoise:
         v = np.empty((N + 1, R, n_y))
         F = initial_factor
         draw_x0 = bool(np.any(initial_std > 0)) if F is None else bool(np.any(F != 0))
-        if x0 is None:
-            x0 = np.zeros((R, n_x))
-        elif not draw_x0:
-            x0.fill(0.0)
+        x0 = buffers.zeros((R, n_x))
         for r, child in enumerate(children):
             g = np.random.default_rng(child)
             w[:, r] = g.standard_normal((N, n_u)) @ W_sqrt.T
@@ -465,9 +461,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         x = x_next = None
         buffers.release()            # and the model's recycled outputs they leave free (buffers.py)
         noise = RunNoise.draw(case.seed, start, stop, case.runs, N, case.initial_std, case.W_sqrt, case.V_sqrt,
-                              case.initial_factor, x0=buffers.fresh((R, n_x)))   # (0.4 GB at 10^6 states)
-        # x_0 = nominal + deviation, made in the deviation's own array (a new (R, n_x) array is
-        # fresh pages at 10^6 states: 0.4 GB a batch, faulted in page by page)
+                              case.initial_factor)
+        # x_0 = nominal + deviation, made in the deviation's own array (no second 0.4 GB at 10^6)
         x = np.add(x_nom[0], noise.x0, out=noise.x0)
         noise_w, noise_v = noise.w, noise.v
         del noise                    # its x0 is x now
@@ -550,7 +545,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             steps += R
             y = model.observe(x) + noise_v[k + 1]
             controller.update(k, du, y - y_nom[k + 1])
-            # a region's or per-state weights: numpy's passes (below)
+            # the sweep here for a model that tests its own results (no confirm_finite); a
+            # region's or per-state weights: numpy's passes (below)
             if uniform and not deferred:
                 swept = step_statistics(x, x_nom[k + 1], cost.target, cost.band, cost.weights[k + 1], BLOCK)
             with np.errstate(over="ignore", invalid="ignore"):     # a diverged run is named just below
