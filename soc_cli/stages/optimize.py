@@ -211,7 +211,8 @@ def _compute(ctx: StageContext) -> StageOutput:
     # every rollout of the black box goes through the executor: step calls big enough to pay for
     # it are split by rows over its workers (the rows are independent: the same bits)
     black_box = ctx.executor.spread()
-    belief = BeliefProblem(black_box, cost, noise, x0, p.max_rollouts)
+    # (a deterministic model's residuals keep their rollout: the optimum's is the final one below)
+    belief = BeliefProblem(black_box, cost, noise, x0, p.max_rollouts, remember=not model.stochastic)
     obj = spec.objective.from_belief(belief, p.basis, opt.fd_step)
     z0 = cost.clip(np.broadcast_to(p.u_init, (p.basis.knots.size, model.n_u)).copy())
 
@@ -235,11 +236,14 @@ def _compute(ctx: StageContext) -> StageOutput:
         )
 
     U = obj.controls(result.z)
-    with naming(_KEYS):
-        final = enkf.propagate(black_box, U[None], x0, noise, belief_state_cost(cost, model.n_x),
-                               cost.control_term, keep_first=True,
-                               input_cost=belief_input_cost(cost, black_box, U[None]))
-    model_steps = obj.model_steps + final.model_steps
+    final = belief.kept(U)      # the optimum's rollout, where a residual already ran it
+    model_steps = obj.model_steps
+    if final is None:
+        with naming(_KEYS):
+            final = enkf.propagate(black_box, U[None], x0, noise, belief_state_cost(cost, model.n_x),
+                                   cost.control_term, keep_first=True,
+                                   input_cost=belief_input_cost(cost, black_box, U[None]))
+        model_steps += final.model_steps
     y = model.observe(final.x)
     datasets = {
         "u": (U, "time,input"),

@@ -200,3 +200,46 @@ def test_normal_equations_in_row_blocks_are_the_one_batch_bits():
     for rows in (1, 2, 3, 7):
         got = NominalObjective(BeliefProblem(model, cost, noise, x0, rows), basis, 1e-3).normal_equations(z, r)
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), rows
+
+
+def test_times_of_weight_zero_add_nothing_and_are_skipped(monkeypatch):
+    """With no transient weight the state residuals before the hold are zero: their products
+    are not formed (one job per weighted time), J'J and J'r still equal the explicit least-squares
+    problem's, and adding a product of zeros (+0 or -0, what such a time gave) leaves a sum's
+    bits as they are, so skipping it is the same bits."""
+    from soc_cli.numerics.planning import belief as belief_module
+
+    chain = LinearChain(n=6, n_u=2, n_y=2)
+    model = CheckedModel(chain, "chain")
+    cost = TaskCost.build(target=np.full(6, 3.0), N=N, dt=chain.dt, hold_start=0.5, transient_weight=0.0,
+                          hold_weight=1.0, control_weight=0.01, covariance_weight=0.2, band=None,
+                          u_lower=None, u_upper=None)
+    noise = enkf.draw_noise(np.random.default_rng(0), 6, N, np.full(6, 0.5), 0.3 * np.eye(2), 0.2 * np.eye(2))
+    belief = BeliefProblem(model, cost, noise, chain.initial_state(), 10**6)
+    weighted = int(np.count_nonzero(cost.weights[1:]))
+    assert 0 < weighted < N
+    basis = KnotBasis(N, SPACING)
+    z = np.random.default_rng(5).uniform(-1, 1, (basis.knots.size, 2))
+    obj = NominalObjective(belief, basis, 1e-3)
+    r = obj.residual(z)
+    monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 0)
+    monkeypatch.setattr(belief_module, "_cpus", lambda: 2)
+    jobs = []
+
+    class Counted(belief_module.ThreadPoolExecutor):
+        def submit(self, fn, *args):
+            jobs.append(fn)
+            return super().submit(fn, *args)
+
+    monkeypatch.setattr(belief_module, "ThreadPoolExecutor", Counted)
+    JtJ, Jtr = obj.normal_equations(z, r)
+    assert len(jobs) == weighted
+    G, t = explicit_least_squares(chain, belief, basis)
+    np.testing.assert_allclose(JtJ, G.T @ G, rtol=1e-6, atol=1e-9)
+    # the invariant behind the skip: S + Z Z' and S + Z r are S itself for zeros of either sign
+    rng = np.random.default_rng(6)
+    Z = np.where(rng.random((5, 40)) < 0.5, -0.0, 0.0)
+    S = rng.standard_normal((5, 5))
+    S[0, 0] = 0.0
+    assert (S + Z @ Z.T).tobytes() == S.tobytes()
+    assert (S[0] + Z @ rng.standard_normal(40)).tobytes() == S[0].tobytes()

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -26,21 +26,27 @@ Evaluator = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]]
 
 
 def make_evaluator(model, cost: TaskCost, noise: enkf.EnsembleNoise, x0: np.ndarray, max_rollouts: int,
-                   residuals: bool = False) -> Evaluator:
+                   residuals: bool = False, keep: Callable[[np.ndarray, enkf.BeliefRollout], None] | None = None
+                   ) -> Evaluator:
     """``(U (C, N, n_u), start (C,)) -> (cost (C,), model_steps)``, chunked over candidates.
 
     With ``residuals=True`` it returns the residual vectors ``(C, n_r)`` whose squared norm is
     the cost (:func:`cost_residuals`) instead. Every chunk carries candidate 0 along (its
     prefix is what the others copy), so a chunk of ``c`` candidates runs ``c + 1`` belief
-    rollouts of ``m + 1`` trajectories each.
+    rollouts of ``m + 1`` trajectories each. ``keep``: called ``keep(U, rollout)`` after a run of
+    one candidate, the rollout with its belief and noise-free trajectory
+    (``propagate(..., keep_first=True)``).
     """
     per_candidate = noise.m + 1
     chunk = max(1, max_rollouts // per_candidate - 1)
     state_cost = belief_state_cost(cost, model.n_x)
 
     def run(U: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
-        res = enkf.propagate(model, U, x0, noise, state_cost, cost.control_term, start, keep_all=residuals,
-                             input_cost=belief_input_cost(cost, model, U))
+        first = keep is not None and U.shape[0] == 1
+        res = enkf.propagate(model, U, x0, noise, state_cost, cost.control_term, start, keep_first=first,
+                             keep_all=residuals, input_cost=belief_input_cost(cost, model, U))
+        if first:
+            keep(U[0], res)
         if not residuals:
             return res.cost, res.model_steps
         mu_0 = (x0 + noise.x0).mean(axis=0)
@@ -248,6 +254,12 @@ def _cpus() -> int:
     return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
 
 
+# The largest belief (mean, std and noise-free trajectory of one candidate, 3 (N + 1) n_x
+# numbers) a residual keeps for the stage's final propagation: heat2d_100's 29 MB (a sixth of
+# its optimize's model steps saved), not 10^6 states' 2.9 GB
+KEEP_BYTES = 64 * 2**20
+
+
 # Rows x states of the normal equations' differences from which their products overlap the
 # model's steps (heat2d_100: 117 x 10^4; the paper's heat1d: 117 x 100 runs inline).
 OVERLAP_SIZE = 10**5
@@ -294,6 +306,8 @@ class BeliefProblem:
     noise: enkf.EnsembleNoise
     x0: np.ndarray
     max_rollouts: int
+    remember: bool = False
+    _kept: dict = field(default_factory=dict, compare=False, repr=False)
 
     def evaluator(self, residuals: bool = False) -> Evaluator:
         """The batched cost (or residual) function of candidate controls (:func:`make_evaluator`)."""
@@ -301,9 +315,36 @@ class BeliefProblem:
 
     def residual(self, U: np.ndarray) -> tuple[np.ndarray, int]:
         """Residuals ``r (N n_x + N + N n_u,)`` of one control sequence ``U (N, n_u)`` by the
-        exact EnKF, and the model steps it took."""
-        r, steps = self.evaluator(residuals=True)(U[None], np.zeros(1, dtype=int))
+        exact EnKF, and the model steps it took.
+
+        With ``remember`` (a deterministic model) and a belief small enough to keep
+        (:data:`KEEP_BYTES`), the rollout of the lowest cost so far is kept, and that of the
+        latest call: :meth:`kept` hands it to the stage, whose final propagation of the optimum
+        it is (the optimizers end on their best accepted point, a residual already run).
+        """
+        N, n_x = U.shape[0], self.x0.shape[0]
+        keep = self._keep if self.remember and 3 * (N + 1) * n_x * 8 <= KEEP_BYTES else None
+        r, steps = make_evaluator(self.model, self.cost, self.noise, self.x0, self.max_rollouts, True,
+                                  keep)(U[None], np.zeros(1, dtype=int))
         return r[0], steps
+
+    def _keep(self, U: np.ndarray, rollout: enkf.BeliefRollout) -> None:
+        entry = (U.copy(), rollout)
+        best = self._kept.get("best")
+        if best is None or not rollout.cost[0] >= best[1].cost[0]:
+            self._kept["best"] = entry
+        self._kept["latest"] = entry
+
+    def kept(self, U: np.ndarray) -> enkf.BeliefRollout | None:
+        """The rollout of ``U (N, n_u)`` that :meth:`residual` kept (the same bits as
+        ``propagate(model, U[None], x0, noise, ..., keep_first=True)`` with the task's costs), or
+        None; every kept rollout is let go."""
+        found = None
+        for V, rollout in self._kept.values():
+            if V.dtype == U.dtype and V.shape == U.shape and V.tobytes() == np.ascontiguousarray(U).tobytes():
+                found = rollout
+        self._kept.clear()
+        return found
 
     def nominal_normal_equations(self, U: np.ndarray, start: np.ndarray, step: np.ndarray,
                                  r_state: np.ndarray, r_perf: np.ndarray | None = None
@@ -385,7 +426,9 @@ class BeliefProblem:
                 blocks = stepped
                 steps += active
                 a = active - 1                   # perturbed rows that differ from the reference
-                if a:
+                # a time of weight 0 adds (0 x finite) products: zeros, which leave every sum's
+                # bits as they are (x + 0 = x; +0 + -0 = +0, and the sums start at +0)
+                if a and root_w[k] != 0:
                     overlap.run(accumulate, blocks, root_w[k] / step[:a], r_state[k], a)
         blocks = stepped = None
         buffers.release()            # the model's last outputs, free now (buffers.py)
