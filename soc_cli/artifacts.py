@@ -956,6 +956,8 @@ def read_artifact(path: str | Path, kind: str, lazy_bytes: int | None = None, bu
     ``hashed``: the file's sha256 as this process computed it over the bytes it just wrote (a
     stage's staged artifact, read back for its report): the file is not read to be hashed again
     and its datasets are not verified against their checksums (at 10^6 states a 4.9 GB read).
+    ``""``: the same, its hash still being made beside the read (``Artifact.sha256`` is then "",
+    unknown).
 
     Raises
     ------

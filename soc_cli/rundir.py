@@ -432,6 +432,29 @@ class Aside:
         return value
 
 
+# The blocks a staged file is hashed in: large, so that a hash running beside a thread that
+# holds the GIL (the report's drawing) waits for it twice a block at most (~5 ms each, the
+# interpreter's switch interval) against ~45 ms of sha256 a block
+_HASH_BLOCK = 64 * 2**20
+
+
+def _file_sha256(fd: int, stop: threading.Event | None = None) -> str:
+    """sha256 of an open file's bytes (``os.preadv`` into one reused buffer: no fresh pages per
+    block); "" once ``stop`` is set (checked between blocks)."""
+    h = hashlib.sha256()
+    buf = bytearray(_HASH_BLOCK)
+    view = memoryview(buf)
+    offset = 0
+    while True:
+        if stop is not None and stop.is_set():
+            return ""
+        n = os.preadv(fd, [buf], offset)
+        if n == 0:
+            return h.hexdigest()
+        h.update(view[:n])
+        offset += n
+
+
 def beside(here: Callable[[], Any], aside: Callable[[], Any]) -> tuple[Any, Any]:
     """``(here(), aside())``, ``aside`` on a second thread meanwhile (:class:`Aside`). Both are
     waited for; an error is raised once both have ended, ``here``'s first."""
@@ -526,6 +549,8 @@ class Publication:
     members: dict[str, str] = field(default_factory=dict)
     staging: Path | None = None
     journaled: bool = False
+    # add_file's files whose fsync and sha256 are still running (settle waits for them)
+    _unsettled: dict[str, tuple[Any, "Aside", "Aside", threading.Event]] = field(default_factory=dict, repr=False)
 
     def _dir(self) -> Path:
         if self.staging is None:
@@ -552,34 +577,69 @@ class Publication:
         self.members[rel] = hashlib.sha256(data).hexdigest()
         return target
 
-    def add_file(self, rel: str, write: Callable[[Path], Any]) -> Path:
+    def add_file(self, rel: str, write: Callable[[Path], Any], settle_later: bool = False) -> Path:
         """Stage member ``rel`` as the file ``write(path)`` makes at the staging path (an artifact
-        too large to build in memory); fsynced and hashed from the file. Its path."""
+        too large to build in memory); fsynced and hashed from the file. Its path.
+
+        The fsync (the disk's write-back) and the sha256 (from the page cache) run on two helper
+        threads: at 10^6 states evaluation.h5 is 4.9 GB, ~4 s of hashing. ``settle_later``: the
+        call returns while they run (the caller draws the report from the file meanwhile) and
+        :meth:`settle` waits for them, as :meth:`publish` does; until then ``members`` has no
+        entry for ``rel``. Otherwise this call waits for them itself.
+        """
         rel = _safe_member(rel)
         check_target(self.run_dir / rel, self.run_dir)
         target = self._dir() / rel
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
             write(target)
-            digest = hashlib.sha256()
-            with open(target, "rb") as fh:
-                def hash_all() -> None:
-                    for block in iter(lambda: fh.read(1 << 22), b""):
-                        digest.update(block)
-
-                # the disk's write-back (fsync) on a second thread while the bytes are hashed
-                # from the page cache: at 10^6 states 4.9 GB of each, a few seconds apiece
-                beside(hash_all, lambda: os.fsync(fh.fileno()))
+            fh = open(target, "rb")
         except OSError as err:
             self.discard()
             raise ArtifactError(f"{self.run_dir / rel}: cannot be written ({cause(err)}); nothing was "
                                 "replaced") from None
-        self.members[rel] = digest.hexdigest()
+        stop = threading.Event()
+        self._unsettled[rel] = (fh, Aside(lambda: _file_sha256(fh.fileno(), stop)),
+                                Aside(lambda: os.fsync(fh.fileno())), stop)
+        if not settle_later:
+            self.settle()
         return target
+
+    def settle(self) -> None:
+        """Wait for the fsync and sha256 of the files :meth:`add_file` staged: their hashes into
+        ``members``. A failed write-back or read is the one-line ArtifactError, the staging
+        dropped."""
+        failed = None
+        for rel, (fh, hashing, syncing, _) in list(self._unsettled.items()):
+            del self._unsettled[rel]
+            try:
+                hashing.join()
+                syncing.join()
+                self.members[rel] = hashing.result()
+                syncing.result()
+            except OSError as err:
+                failed = failed or (rel, err)
+            finally:
+                fh.close()
+        if failed is not None:
+            self.discard()
+            raise ArtifactError(f"{self.run_dir / failed[0]}: cannot be written ({cause(failed[1])}); nothing "
+                                "was replaced") from None
+
+    def _drop_unsettled(self) -> None:
+        """Stop the hashes still running (at their next block), wait for them and the fsyncs, and
+        close their files: no helper thread outlives a discarded publication."""
+        for fh, hashing, syncing, stop in self._unsettled.values():
+            stop.set()
+            hashing.join()
+            syncing.join()
+            fh.close()
+        self._unsettled.clear()
 
     def discard(self) -> None:
         """Drop what was staged (nothing published); once the journal is written the staging
         stays for the next writer to finish."""
+        self._drop_unsettled()
         if self.staging is not None and not self.journaled:
             shutil.rmtree(self.staging, ignore_errors=True)
             self.staging = None
@@ -587,6 +647,7 @@ class Publication:
     def publish(self) -> list[str]:
         """Publish the staged members as the set (all or none); the members of the set's
         previous version that it no longer has are removed. Returns those removed."""
+        self.settle()
         staging = self._dir()
         journaled = False
         try:

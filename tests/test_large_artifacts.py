@@ -163,3 +163,105 @@ def test_a_spill_the_disk_cannot_take_is_one_line_and_leaves_nothing(tmp_path, m
     assert len(result.output.strip().splitlines()) == 1 and "No space left" in result.output, result.output
     assert (run / "evaluation.h5").read_bytes() == before
     assert not [p for p in run.rglob("*") if ".tmp." in p.name]
+
+
+def _aside_threads() -> list[str]:
+    import threading
+
+    return [t.name for t in threading.enumerate() if t.name == "soc-aside"]
+
+
+def test_a_large_artifact_is_hashed_while_its_report_is_drawn(tmp_path, monkeypatch):
+    """evaluation.h5 written straight to disk: the report is drawn from it while its sha256 and
+    fsync run (render sees no hash yet), and the manifest then records the file's own sha256
+    (the truth: hashlib over the published bytes), hashed in blocks with a short last one."""
+    import hashlib
+
+    from soc_cli import rundir
+    from soc_cli.rundir import published
+
+    (tmp_path / "a").mkdir()
+    cfg, run = finished_run(tmp_path / "a", tiny_config(evaluate={"figures": True}))
+    monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
+    monkeypatch.setattr(common, "DIRECT_BYTES", 0)
+    monkeypatch.setattr(rundir, "_HASH_BLOCK", 1000)
+    seen = []
+    real = evaluate.read_artifact
+
+    def recording(path, kind, **kwargs):
+        if kind == "evaluation":
+            seen.append(kwargs.get("hashed"))
+        return real(path, kind, **kwargs)
+
+    monkeypatch.setattr(evaluate, "read_artifact", recording)
+    result = invoke("evaluate", "--config", cfg, "--run-dir", run, "--quiet", "--force")
+    assert result.exit_code == 0, result.output
+    assert seen == [""]                       # drawn before the hash was known
+    data = (run / "evaluation.h5").read_bytes()
+    assert len(data) % 1000 != 0
+    assert published(run)["evaluation.h5"] == hashlib.sha256(data).hexdigest()
+    assert (run / "report.md").is_file() and list((run / "figures").glob("*.png"))
+    assert _aside_threads() == []
+    report = invoke("report", run)             # the recorded hash holds: the report reads it back
+    assert report.exit_code == 0, report.output
+
+
+def test_a_write_back_that_fails_while_the_report_is_drawn_is_one_line_and_publishes_nothing(tmp_path, monkeypatch):
+    import errno
+
+    from soc_cli import rundir
+
+    (tmp_path / "a").mkdir()
+    cfg, run = finished_run(tmp_path / "a", tiny_config(evaluate={"figures": True}))
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
+    monkeypatch.setattr(common, "DIRECT_BYTES", 0)
+    real = os.fsync
+
+    def failing(fd):
+        if os.readlink(f"/proc/self/fd/{fd}").endswith("evaluation.h5"):
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        return real(fd)
+
+    monkeypatch.setattr(rundir.os, "fsync", failing)
+    result = invoke("evaluate", "--config", cfg, "--run-dir", run, "--quiet", "--force")
+    assert result.exit_code == 2
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and "evaluation.h5: cannot be written" in lines[0] and "EIO" in lines[0], result.output
+    assert "nothing was replaced" in lines[0]
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+    assert not [p for p in run.iterdir() if p.name.startswith(rundir._STAGING)]     # no staging left
+    assert _aside_threads() == []
+
+
+def test_a_publication_dropped_while_hashing_leaves_no_thread_and_no_staging(tmp_path, monkeypatch):
+    from soc_cli import rundir
+    from soc_cli.rundir import Publication
+
+    monkeypatch.setattr(rundir, "_HASH_BLOCK", 1 << 12)
+    pub = Publication(tmp_path, "optimize")
+    staged = pub.add_file("nominal.h5", lambda path: path.write_bytes(os.urandom(1 << 22)), settle_later=True)
+    assert staged.is_file() and "nominal.h5" not in pub.members
+    pub.discard()
+    assert _aside_threads() == [] and list(tmp_path.iterdir()) == []
+
+
+def test_the_file_hash_in_blocks_is_hashlibs_and_stops_when_told(tmp_path, monkeypatch):
+    import hashlib
+    import threading
+
+    from soc_cli import rundir
+
+    monkeypatch.setattr(rundir, "_HASH_BLOCK", 4096)
+    for size in (0, 1, 4095, 4096, 4097, 3 * 4096 + 17):
+        data = os.urandom(size)
+        path = tmp_path / f"f{size}"
+        path.write_bytes(data)
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            assert rundir._file_sha256(fd) == hashlib.sha256(data).hexdigest(), size
+            stop = threading.Event()
+            stop.set()
+            assert rundir._file_sha256(fd, stop) == ""
+        finally:
+            os.close(fd)

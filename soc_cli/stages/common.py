@@ -561,12 +561,15 @@ def _publish(ctx: StageContext, output: StageOutput) -> Path:
             staged = publication.add(facts.filename, build_artifact(facts.kind, output.datasets, output.attrs,
                                                                     provenance))
         else:   # written straight into the staging directory: no in-memory image (and its bytes) of GBs
+            # (its fsync and sha256 run while the report is drawn from it: Publication.settle)
             staged = publication.add_file(facts.filename, lambda path: build_artifact_file(
-                path, facts.kind, output.datasets, output.attrs, provenance))
+                path, facts.kind, output.datasets, output.attrs, provenance), settle_later=output.render is not None)
         for rel, blob in dict(output.files).items():
             publication.add(rel, blob)
         if output.render is not None:
-            for rel, blob in dict(output.render(staged, publication.members[facts.filename])).items():
+            # the artifact's sha256, or "" while it is still being made (render reads the file as
+            # this process's own: not hashed, not verified)
+            for rel, blob in dict(output.render(staged, publication.members.get(facts.filename, ""))).items():
                 publication.add(rel, blob)
         gone = publication.publish()
     except BaseException:

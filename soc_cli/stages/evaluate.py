@@ -306,7 +306,8 @@ def _compute(ctx: StageContext) -> StageOutput:
 
     def render(staged: Path, sha256: str) -> dict[str, bytes]:
         """report.md and figures/, drawn from the staged evaluation.h5 (published with it; its
-        sha256 as the staging computed it: not hashed again)."""
+        sha256 as the staging computed it, or "" while a large one's is still being made beside
+        the drawing: not hashed again)."""
         from ..report.load import LAZY_BYTES, build_run
         from ..report.render import render_files
 

@@ -130,3 +130,35 @@ def test_nan_is_outside_the_band_and_the_state_term_is_nan():
 def test_soc_kernel_lapack_keeps_the_numerics_off_numba(monkeypatch):
     monkeypatch.setenv("SOC_KERNEL", "lapack")
     assert not jit.enabled()
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("count", [1, 2, 3])
+@pytest.mark.parametrize("R, n", [(3, 7), (7, 9), (120, 129), (101, 1000), (53, 10_007)])
+def test_block_sums_added_into_the_callers_rows_are_numpys_additions(monkeypatch, compiled, count, R, n):
+    """``into``: the sweep adds its block sums into the caller's rows, block after block, tile by
+    tile. The truth: numpy's ``row += block_sum_j`` for j = 0, 1, ... onto rows that already hold
+    sums (as evaluate's do after its first batch), with -0.0, NaN and inf among them."""
+    if compiled and jit.numba_module()[0] is None:
+        pytest.skip("numba is not importable here")
+    monkeypatch.setattr(threads, "MIN_UPDATES", 1)
+    if not compiled:
+        monkeypatch.setenv("SOC_KERNEL", "lapack")
+    x, x_ref, target = batch(R * 5 + n, R, n)
+    x[R - 1, 0] = x_ref[0]                    # e = +0.0 for one run
+    rng = np.random.default_rng(n)
+    before = (rng.standard_normal(n), rng.uniform(0, 5, n))
+    before[0][:3] = (-0.0, np.inf, np.nan)[:min(3, n)]
+    state, ok, total, squares = numpy_truth(x, x_ref, target, 3.0, 0.37, 4, 50)
+    want = [b.copy() for b in before]
+    for j in range(total.shape[0]):
+        want[0] += total[j]
+        want[1] += squares[j]
+    rows = [b.copy() for b in before]
+    with threads.use_threads(count):
+        got = kernels.step_statistics(x, x_ref, target, 3.0, 0.37, 50, into=(rows[0], rows[1]))
+    assert got.total is None and got.squares is None
+    assert rows[0].tobytes() == want[0].tobytes() and rows[1].tobytes() == want[1].tobytes()
+    assert np.array_equal(got.state, state) and np.array_equal(got.in_band, ok)
+    with pytest.raises(ValueError, match="into"):
+        kernels.step_statistics(x, x_ref, target, 3.0, 0.37, 50, into=(rows[0][:-1] if n > 1 else np.zeros(2), rows[1]))

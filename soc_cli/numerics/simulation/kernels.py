@@ -49,17 +49,18 @@ class StepStatistics:
     ----------
     state : (R,) ``w_k mean_i (x_i - target_i)^2``
     in_band : (R,) bool, every state within ``target +/- band`` (NaN is outside), or None
-    total, squares : (blocks, n_x) sums over each block of runs of ``e`` and ``e * e``
+    total, squares : (blocks, n_x) sums over each block of runs of ``e`` and ``e * e`` (None
+        where :func:`step_statistics` added them into the caller's arrays)
     """
 
     state: np.ndarray
     in_band: np.ndarray | None
-    total: np.ndarray
-    squares: np.ndarray
+    total: np.ndarray | None
+    squares: np.ndarray | None
 
 
 def step_statistics(x: np.ndarray, x_ref: np.ndarray, target: np.ndarray, band: float | None, weight: float,
-                    block: int) -> StepStatistics:
+                    block: int, into: tuple[np.ndarray, np.ndarray] | None = None) -> StepStatistics:
     """The state term, band test and deviation block sums of a batch of states in one sweep.
 
     Parameters
@@ -70,15 +71,31 @@ def step_statistics(x: np.ndarray, x_ref: np.ndarray, target: np.ndarray, band: 
     band : float or None (no band test)
     weight : float, the state weight ``w_k`` of this time
     block : int, runs per block of the sums (the last block may be short)
+    into : ``(total, squares)``, two ``(n_x,)`` C-contiguous float64 arrays, or None: the block
+        sums are added into them, block after block (``total += total_j``, j = 0, 1, ...: the
+        bits of adding the returned sums one by one), tile by tile while they are in cache,
+        and not returned (``StepStatistics.total`` and ``squares`` are then None)
 
     Returns
     -------
     StepStatistics
         The reference's bits (:func:`_reference`), whichever implementation runs.
     """
+    if into is not None:
+        n = np.shape(x)[-1]
+        for a in into:
+            if a.shape != (n,) or a.dtype != np.float64 or not a.flags.c_contiguous or not a.flags.writeable:
+                raise ValueError(f"step_statistics: into must be two writable C-contiguous float64 ({n},) arrays")
     if jit.enabled():
-        return _compiled_statistics(x, x_ref, target, band, weight, block)
-    return _reference(x, x_ref, target, band, weight, block)
+        return _compiled_statistics(x, x_ref, target, band, weight, block, into)
+    swept = _reference(x, x_ref, target, band, weight, block)
+    if into is None:
+        return swept
+    with np.errstate(over="ignore", invalid="ignore"):
+        for j in range(swept.total.shape[0]):
+            np.add(into[0], swept.total[j], out=into[0])
+            np.add(into[1], swept.squares[j], out=into[1])
+    return StepStatistics(swept.state, swept.in_band, None, None)
 
 
 def state_terms(x: np.ndarray, target: np.ndarray, weight: float) -> np.ndarray | None:
@@ -125,13 +142,17 @@ def _reference(x, x_ref, target, band, weight, block) -> StepStatistics:
     return StepStatistics(state, ok, total, squares)
 
 
-def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistics:
+def _compiled_statistics(x, x_ref, target, band, weight, block, into=None) -> StepStatistics:
     x = np.ascontiguousarray(x, dtype=np.float64)
     R, n = x.shape
     blocks = -(-R // block)
     ok = np.empty(R, dtype=np.bool_)
-    total = np.zeros((blocks, n))
-    squares = np.zeros((blocks, n))
+    adding = into is not None
+    if adding:       # the caller's rows (step_statistics checked them), as (1, n) views
+        total, squares = into[0][None], into[1][None]
+    else:            # every element written by the sweep (each tile's block sums copied in)
+        total = np.empty((blocks, n))
+        squares = np.empty((blocks, n))
     x_ref = np.ascontiguousarray(x_ref, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
     tested = band is not None
@@ -148,12 +169,14 @@ def _compiled_statistics(x, x_ref, target, band, weight, block) -> StepStatistic
     def part(i: int) -> None:
         lo, hi = spans[i]
         sweep(x, x_ref, target, band, int(block), (flags[i], total, squares, partial), leaves, tiles[lo:hi + 1],
-              (np.empty(4 * width), np.empty(width), np.empty(32)))
+              (np.empty(4 * width), np.empty(width), np.empty(32), np.empty((blocks, width)),
+               np.empty((blocks, width))), adding)
 
     threads.in_parts(part, len(spans))
     for other in flags[1:]:
         ok &= other
-    return StepStatistics(_state_from(partial, n, weight), ok if tested else None, total, squares)
+    state = _state_from(partial, n, weight)
+    return StepStatistics(state, ok if tested else None, None if adding else total, None if adding else squares)
 
 
 TILE = 2048          # states per tile of the sweep (whole leaves): four runs' squares stay in L1/L2
@@ -391,15 +414,18 @@ def _leaves_of_rows(x, target, leaves, partial, r0, r1):  # pragma: no cover - c
             partial[r, f] = res
 
 
-def _sweep(x, x_ref, target, band, block, out, leaves, tiles, scratch):  # pragma: no cover - compiled by numba
+def _sweep(x, x_ref, target, band, block, out, leaves, tiles, scratch, adding):  # pragma: no cover - compiled by numba
     """The compiled sweep of the tiles ``tiles[0]:tiles[-1]`` (leaf indices, :func:`_layout`) of
     every run: per tile and four runs at a time, the band test, block sums and squares of the
     tile's states, then those runs' leaf sums from the squares. ``out``: ``(ok, total, squares,
     partial)`` (``ok``: the band test over these states only; ``partial[r, leaf]``: the leaf
-    sums :func:`_combine` adds up); ``scratch``: ``(sq4 (4 width,), sq1 (width,), acc (32,))``,
-    the squares of four runs interleaved, of one run, and the four runs' partial sums."""
+    sums :func:`_combine` adds up); ``scratch``: ``(sq4 (4 width,), sq1 (width,), acc (32,),
+    ts (blocks, width), qs (blocks, width))``, the squares of four runs interleaved, of one run,
+    the four runs' partial sums and the tile's block sums (from 0, as numpy's sum). At the
+    tile's end its block sums are copied into ``total[b]``, ``squares[b]`` or, ``adding``, added
+    into ``total[0]``, ``squares[0]`` block after block."""
     ok, total, squares, partial = out
-    sq4, sq1, acc = scratch
+    sq4, sq1, acc, ts, qs = scratch
     R = x.shape[0]
     for r in range(R):
         ok[r] = True
@@ -413,12 +439,19 @@ def _sweep(x, x_ref, target, band, block, out, leaves, tiles, scratch):  # pragm
         c1 = leaves[f1 - 1, 0] + leaves[f1 - 1, 1]
         ref = x_ref[c0:c1]
         tgt = target[c0:c1]
+        w = c1 - c0
+        for b in range(ts.shape[0]):
+            tz = ts[b]
+            qz = qs[b]
+            for i in range(w):
+                tz[i] = 0.0
+                qz[i] = 0.0
         g = 0
         while g < R:
             b = g // block
             rows = min(4, R - g, (b + 1) * block - g)
-            tb = total[b, c0:c1]
-            qb = squares[b, c0:c1]
+            tb = ts[b, 0:w]
+            qb = qs[b, 0:w]
             if rows == 4:
                 bad = _rows4(x[g, c0:c1], x[g + 1, c0:c1], x[g + 2, c0:c1], x[g + 3, c0:c1], ref, tgt, band, tb, qb, sq4)
                 for f in range(f0, f1):
@@ -433,6 +466,21 @@ def _sweep(x, x_ref, target, band, block, out, leaves, tiles, scratch):  # pragm
                 if (bad >> r) & 1:
                     ok[g + r] = False
             g += rows
+        for b in range(ts.shape[0]):
+            tb = ts[b, 0:w]
+            qb = qs[b, 0:w]
+            if adding:
+                to = total[0, c0:c1]
+                qo = squares[0, c0:c1]
+                for i in range(w):
+                    to[i] += tb[i]
+                    qo[i] += qb[i]
+            else:
+                to = total[b, c0:c1]
+                qo = squares[b, c0:c1]
+                for i in range(w):
+                    to[i] = tb[i]
+                    qo[i] = qb[i]
 
 
 def _combine(partial, n, weight, state, stack, values):  # pragma: no cover - compiled by numba

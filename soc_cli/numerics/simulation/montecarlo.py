@@ -223,6 +223,11 @@ class _Sums:
 
         threads.over_ranges(columns, self.total.shape[1], 2 * total.shape[0])
 
+    def rows(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The sums at time ``k``, for the sweep to add a batch's block sums into (kernels.py
+        ``into``: the additions :meth:`add_blocks` makes)."""
+        return self.total[k], self.squares[k]
+
     def merge(self, blocks: "_BlockSums") -> None:
         """Add a chunk's block sums in block order: the same additions as :meth:`add` makes."""
         for j in range(blocks.total.shape[0]):
@@ -248,6 +253,10 @@ class _BlockSums:
     def add_blocks(self, k: int, total: np.ndarray, squares: np.ndarray, block: int) -> None:
         self.total[block - self.first:block - self.first + total.shape[0], k] = total
         self.squares[block - self.first:block - self.first + total.shape[0], k] = squares
+
+    def rows(self, k: int) -> None:
+        """None: the blocks are kept apart here (the sweep returns them, :meth:`add_blocks`)."""
+        return None
 
 
 # Relative distance to a bound within which a clipped command counts as on it, not beyond it
@@ -474,10 +483,12 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
         watch = _Watch(start, case.runs, dt)
         inside = np.ones(R, dtype=bool)
         if uniform:      # the band test and deviation sums of x_0 in the one sweep (its state term unused)
-            swept = step_statistics(x, x_nom[0], cost.target, cost.band, 0.0, BLOCK)
+            into = errors.rows(0)    # the sums the sweep adds into (None: it returns its block sums)
+            swept = step_statistics(x, x_nom[0], cost.target, cost.band, 0.0, BLOCK, into)
             if band_count is not None and not z_band:
                 band_count[0] += int(swept.in_band.sum())
-            errors.add_blocks(0, swept.total, swept.squares, block)
+            if into is None:
+                errors.add_blocks(0, swept.total, swept.squares, block)
             del swept
         else:
             if band_count is not None and not z_band:
@@ -535,7 +546,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                     # finite (CheckedModel.confirm_finite), so no pass of the model's check
                     x_next = model.step(x, pushed, k, finite_later=True) if w is None else \
                         model.step(x, pushed, k, w, finite_later=True)
-                    swept = step_statistics(x_next, x_nom[k + 1], cost.target, cost.band, cost.weights[k + 1], BLOCK)
+                    swept = step_statistics(x_next, x_nom[k + 1], cost.target, cost.band, cost.weights[k + 1], BLOCK,
+                                            errors.rows(k + 1))
                     model.confirm_finite(x_next, swept.state)
                 else:
                     x_next = model.step(x, pushed, k) if w is None else model.step(x, pushed, k, w)
@@ -548,7 +560,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
             # the sweep here for a model that tests its own results (no confirm_finite); a
             # region's or per-state weights: numpy's passes (below)
             if uniform and not deferred:
-                swept = step_statistics(x, x_nom[k + 1], cost.target, cost.band, cost.weights[k + 1], BLOCK)
+                swept = step_statistics(x, x_nom[k + 1], cost.target, cost.band, cost.weights[k + 1], BLOCK,
+                                        errors.rows(k + 1))
             with np.errstate(over="ignore", invalid="ignore"):     # a diverged run is named just below
                 control = cost.control_term(u)
                 state = swept.state if uniform else cost.state_term(k + 1, x)
@@ -562,7 +575,8 @@ def _simulate_runs(model, case: MonteCarloCase, controller, lo: int, hi: int, er
                 if cost.hold[k + 1]:
                     inside &= ok
             if uniform:
-                errors.add_blocks(k + 1, swept.total, swept.squares, block)
+                if swept.total is not None:      # (else the sweep added them into errors.rows)
+                    errors.add_blocks(k + 1, swept.total, swept.squares, block)
             else:
                 errors.add(k + 1, x - x_nom[k + 1], block)
             controls.add(k, u, block)
