@@ -212,9 +212,14 @@ def _write_group(group: h5py.Group, items: Mapping[str, Any]) -> None:
         array = _stored(array)
         if len(dims.split(",")) != array.ndim:
             raise ValueError(f"dims {dims!r} do not match the {array.ndim}-d dataset {name!r}")
-        ds = group.create_dataset(name, data=array)
+        if array.nbytes >= _HASH_ASIDE_BYTES:
+            # the checksum on a second thread while HDF5 writes the same (unchanging) array, as
+            # SpillFile.put does: at 10^6 states nominal.h5's three 0.5 GB datasets, ~1 s of sha256
+            ds, digest = beside(lambda: group.create_dataset(name, data=array), lambda: _array_sha256(array))
+        else:
+            ds, digest = group.create_dataset(name, data=array), _array_sha256(array)
         ds.attrs["dims"] = dims
-        ds.attrs["sha256"] = _array_sha256(array)
+        ds.attrs["sha256"] = digest
 
 
 # Bytes per block when a dataset already on disk (a SpillFile's) is copied into an artifact.

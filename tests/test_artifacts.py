@@ -125,6 +125,29 @@ def test_a_read_gives_the_hash_of_the_bytes_read(tmp_path, monkeypatch, aside):
     read_artifact(path, "gains", published=file_sha256(path))   # the bytes soc published: not verified
 
 
+@pytest.mark.parametrize("direct", [False, True])
+@pytest.mark.parametrize("aside", [False, True])
+def test_a_write_records_each_datasets_own_sha256(tmp_path, monkeypatch, direct, aside):
+    """Large datasets are hashed on a second thread while HDF5 writes them (_HASH_ASIDE_BYTES;
+    0 here: every one), in memory and straight to a file: each dataset's ``sha256`` is hashlib's
+    of its stored bytes (the truth: the values read back), and the artifact reads back whole."""
+    if aside:
+        monkeypatch.setattr(artifacts, "_HASH_ASIDE_BYTES", 0)
+    path = tmp_path / "gains.h5"
+    if direct:
+        artifacts.build_artifact_file(path, "gains", _gains(1), {"marker": "x", "order": 3}, PROV)
+    else:
+        path.write_bytes(artifacts.build_artifact("gains", _gains(1), {"marker": "x", "order": 3}, PROV))
+    with h5py.File(path, "r") as fh:
+        names = []
+        fh.visititems(lambda k, v: names.append(k) if isinstance(v, h5py.Dataset) else None)
+        assert names
+        for name in names:
+            stored = np.ascontiguousarray(fh[name][()])
+            assert fh[name].attrs["sha256"] == hashlib.sha256(stored.tobytes()).hexdigest(), name
+    read_artifact(path, "gains", published="0" * 64)      # every checksum verified
+
+
 @pytest.mark.parametrize("block", [None, 4, 5])
 @pytest.mark.parametrize("where, value", [(0, np.nan), (-1, np.inf), (7, -np.inf)])
 def test_a_non_finite_value_anywhere_is_refused(tmp_path, monkeypatch, block, where, value):

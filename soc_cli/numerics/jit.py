@@ -66,7 +66,8 @@ def all_finite(a) -> bool:
     bits = a.reshape(-1).view(np.uint64)
     kernel = compiled(_any_nonfinite)
     bad: list[bool] = []     # one flag per range (list.append is atomic)
-    threads.over_ranges(lambda lo, hi: bad.append(kernel(bits[lo:hi])), bits.size, 1)   # on threads when large
+    threads.over_ranges(lambda lo, hi: bad.append(kernel(bits[lo:hi])), bits.size, 1,   # on threads when very large
+                        minimum=threads.READ_UPDATES)
     return not any(bad)
 
 
@@ -91,7 +92,8 @@ def copy_finite(dst, src) -> bool:
     to, frm = dst.reshape(-1).view(np.uint64), src.reshape(-1).view(np.uint64)
     kernel = compiled(_copy_any_nonfinite)
     bad: list[bool] = []
-    threads.over_ranges(lambda lo, hi: bad.append(kernel(to[lo:hi], frm[lo:hi])), frm.size, 1)
+    threads.over_ranges(lambda lo, hi: bad.append(kernel(to[lo:hi], frm[lo:hi])), frm.size, 1,
+                        minimum=threads.COPY_UPDATES)
     return not any(bad)
 
 

@@ -44,12 +44,22 @@ from typing import Callable, Iterator
 
 from ..errors import ConfigError
 
-__all__ = ["MIN_UPDATES", "thread_count", "use_threads", "set_threads", "over_ranges", "in_parts", "parts_for", "ranges",
+__all__ = ["MIN_UPDATES", "READ_UPDATES", "COPY_UPDATES", "PRODUCT_UPDATES", "thread_count", "use_threads", "set_threads", "over_ranges", "in_parts", "parts_for", "ranges",
            "helper_cpu_seconds"]
 
 _ENV = "SOC_MODEL_THREADS"
 _PREFIX = "soc-model"
 MIN_UPDATES = 1 << 17          # state updates per thread below which a step is not split
+# Handing a part to a helper thread costs ~0.1 ms on this 2-core VM (a trivial in_parts of two
+# parts: 104 us; the sleeping helper's core is woken through the hypervisor), so a pass of a
+# few hundred microseconds gains nothing from it. Measured 2026-12-21, one thread against two:
+# jit.all_finite 0.17 / 0.42 ms at 1.2 M elements, 3.3 / 4.0 ms at 10^7 and 15.4 / 14.9 ms at
+# 5 x 10^7 (one core's reads already take the memory bandwidth); the EnKF's member update
+# 0.26 / 0.58 ms at 10^4 states (20 members, 9 outputs), 3.7 / 3.5 ms at 10^5 and 59 / 48 ms
+# at 10^6; jit.copy_finite 0.12 / 0.17 ms at 5 x 10^5 elements and 0.49 / 0.39 ms at 1.2 x 10^6.
+READ_UPDATES = 1 << 24         # per thread, for a pass that only reads (jit.all_finite)
+COPY_UPDATES = 1 << 19         # per thread, for a copy (jit.copy_finite)
+PRODUCT_UPDATES = 1 << 23      # per thread, for the EnKF's BLAS products by states (multiply-adds)
 
 _count: int | None = None      # resolved from the environment at the first split
 _pool: tuple[int, int, ThreadPoolExecutor] | None = None   # (pid, helpers, pool)
@@ -130,10 +140,12 @@ def _timed(call: Callable[[int], None], i: int) -> None:
             _helper_cpu += spent
 
 
-def parts_for(rows: int, updates_per_row: int) -> int:
+def parts_for(rows: int, updates_per_row: int, minimum: int | None = None) -> int:
     """How many threads a pass over ``rows`` rows of ``updates_per_row`` updates each is split
-    over: at most :func:`thread_count` and ``rows``, each with :data:`MIN_UPDATES`."""
-    return max(1, min(thread_count(), rows, rows * updates_per_row // MIN_UPDATES))
+    over: at most :func:`thread_count` and ``rows``, each with ``minimum`` updates (default
+    :data:`MIN_UPDATES`)."""
+    least = MIN_UPDATES if minimum is None else minimum
+    return max(1, min(thread_count(), rows, rows * updates_per_row // least))
 
 
 def in_parts(call: Callable[[int], None], parts: int) -> None:
@@ -178,15 +190,18 @@ def ranges(total: int, parts: int, align: int = 1) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:]))
 
 
-def over_ranges(call: Callable[[int, int], None], count: int, updates_per_item: int, align: int = 1) -> None:
+def over_ranges(call: Callable[[int, int], None], count: int, updates_per_item: int, align: int = 1,
+                minimum: int | None = None) -> None:
     """``call(lo, hi)`` for contiguous ranges ``[lo, hi)`` covering ``range(count)`` (a model's
     rollouts, or the states of a pass split by states), on up to :func:`thread_count` threads
-    (this one included) when each gets :data:`MIN_UPDATES` updates (:func:`parts_for`), else one
-    ``call(0, count)`` here.
+    (this one included) when each gets ``minimum`` updates (default :data:`MIN_UPDATES`,
+    :func:`parts_for`), else one ``call(0, count)`` here.
 
     ``call`` must write only its own range's outputs and be safe on several threads at once (its
     own workspace). Every range is waited for before an error is raised (the first in order).
-    ``align``: every inner bound a multiple of it (:func:`ranges`).
+    ``align``: every inner bound a multiple of it (:func:`ranges`). ``minimum``: a pass whose
+    second thread pays later than a model step's does (a read-only pass that one core's memory
+    bandwidth already feeds, a BLAS product on few states) states its own.
     """
-    spans = ranges(count, parts_for(count, updates_per_item), align)
+    spans = ranges(count, parts_for(count, updates_per_item, minimum), align)
     in_parts(lambda i: call(*spans[i]), len(spans))

@@ -18,8 +18,9 @@ from soc_cli.numerics import threads
 
 @pytest.fixture
 def split_everything(monkeypatch):
-    """Split any batch of two or more rollouts (the threshold is for speed only)."""
-    monkeypatch.setattr(threads, "MIN_UPDATES", 1)
+    """Split any batch of two or more rollouts, and every pass (the thresholds are for speed only)."""
+    for name in ("MIN_UPDATES", "READ_UPDATES", "COPY_UPDATES", "PRODUCT_UPDATES"):
+        monkeypatch.setattr(threads, name, 1)
 
 
 MODELS = [
@@ -152,3 +153,29 @@ def test_a_split_inside_a_helper_runs_inline_instead_of_waiting_on_the_pool(spli
     with threads.use_threads(2):
         threads.in_parts(outer, 2)
     assert sorted(seen) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+
+
+def test_each_pass_is_split_only_above_its_own_threshold(monkeypatch):
+    """A read-only pass (jit.all_finite), a copy (jit.copy_finite) and the EnKF's products split
+    where each thread gets their own minimum (threads.READ_UPDATES, COPY_UPDATES,
+    PRODUCT_UPDATES), not MIN_UPDATES: at heat2d_100's sizes they stay on one thread, where the
+    hand-off cost more than it saved."""
+    from soc_cli.numerics import jit
+    from soc_cli.numerics.planning import enkf
+
+    splits = []
+    real = threads.in_parts
+    monkeypatch.setattr(threads, "in_parts", lambda call, parts: (splits.append(parts), real(call, parts))[1])
+    with threads.use_threads(2):
+        x = np.ones((118, 10_000))
+        assert jit.all_finite(x) and jit.copy_finite(np.empty((50, 10_000)), x[:50])
+        Ax, Ay, gain_in = np.ones((1, 20, 10_000)), np.ones((1, 20, 9)), np.ones((1, 9, 20))
+        enkf.member_update(Ax, Ay, gain_in)
+        assert splits == [1, 1, 1]
+        splits.clear()
+        assert jit.copy_finite(np.empty((250, 10_000)), np.ones((250, 10_000)))      # 2.5 M: split
+        monkeypatch.setattr(threads, "READ_UPDATES", 1 << 19)
+        assert jit.all_finite(x)                                                     # 1.18 M: now split
+        monkeypatch.setattr(threads, "PRODUCT_UPDATES", 1 << 19)
+        enkf.member_update(Ax, Ay, gain_in)
+        assert splits == [2, 2, 2]

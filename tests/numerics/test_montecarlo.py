@@ -126,7 +126,8 @@ def test_results_do_not_depend_on_the_thread_count(chain, monkeypatch, count):
             0.2 * np.eye(m.n_u), 0.1 * np.eye(m.n_y))
     with threads.use_threads(1):
         a = simulate(*args, batch=2 * BLOCK)
-    monkeypatch.setattr(threads, "MIN_UPDATES", 1)
+    for name in ("MIN_UPDATES", "READ_UPDATES", "COPY_UPDATES", "PRODUCT_UPDATES"):
+        monkeypatch.setattr(threads, name, 1)
     with threads.use_threads(count):
         b = simulate(*args, batch=2 * BLOCK)
     for name in ("cost", "in_band", "error_mean", "error_std", "first_run_error", "control_mean", "cost_parts"):

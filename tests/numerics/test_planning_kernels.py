@@ -23,7 +23,8 @@ SHAPES = [(1, 2, 1), (1, 20, 10_000), (3, 7, 129), (5, 31, 1001)]
 def thread_count(request, monkeypatch):
     """The compiled passes on one thread, and split over three (every call split: the threshold
     is for speed only); the bits must be the same."""
-    monkeypatch.setattr(threads, "MIN_UPDATES", 1)
+    for name in ("MIN_UPDATES", "READ_UPDATES", "COPY_UPDATES", "PRODUCT_UPDATES"):
+        monkeypatch.setattr(threads, name, 1)
     with threads.use_threads(request.param):
         yield request.param
 

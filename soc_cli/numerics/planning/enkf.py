@@ -166,7 +166,7 @@ def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str 
     # state's column is its own dot products, and the inner bounds fall on multiples of 64 states,
     # so each thread's part of the product is cut into BLAS's register tiles exactly as the whole
     # is (tested bitwise against one product).
-    threads.over_ranges(states, n_x, a * m * work, align=_TILE_ALIGN)
+    threads.over_ranges(states, n_x, a * m * work, align=_TILE_ALIGN, minimum=threads.PRODUCT_UPDATES)
     return out
 
 
