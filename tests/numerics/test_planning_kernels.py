@@ -158,3 +158,33 @@ def test_cost_residuals_are_numpys_expression(monkeypatch, thread_count, compile
     truth = np.concatenate([(root * (means - cost.target)).reshape(C, -1),
                             np.sqrt(0.1 * traces / n_x), np.sqrt(0.01) * U.reshape(C, -1)], axis=1)
     assert np.array_equal(cost_residuals(cost, means, traces, U), truth)
+
+
+@pytest.mark.parametrize("compiled", [pytest.param(True, marks=needs_numba), False])
+@pytest.mark.parametrize("fuse_bytes", [None, 1])        # the default tiles, and tiles of 64 states
+@pytest.mark.parametrize("via", ["outputs", "members"])
+@pytest.mark.parametrize("a, m, n, n_y", [(1, 20, 10_000, 9), (2, 10, 4_097, 4), (3, 7, 200, 2), (1, 50, 1_000, 5),
+                                          (1, 11, 70_001, 4)])
+def test_anomalies_and_update_tile_by_tile_are_the_two_passes_bits(monkeypatch, thread_count, compiled, fuse_bytes,
+                                                                    via, a, m, n, n_y):
+    """enkf.anomalies_update (the forecast's anomalies made a tile of states at a time and read by
+    the update's products in cache) against its truth, numpy's E.mean(axis=1) and one batched
+    product of the update's formula on the whole anomalies: bit for bit, in every tiling (a short
+    last tile included) and on one or three threads; the E given as propagate's strided view."""
+    if not compiled:
+        monkeypatch.setenv("SOC_KERNEL", "lapack")
+    if fuse_bytes is not None:
+        monkeypatch.setattr(enkf, "_FUSE_BYTES", fuse_bytes)
+    E = ensemble(a + m + n, a, m, n, nominal=True)
+    rng = np.random.default_rng(n_y)
+    Ay = rng.standard_normal((a, m, n_y))
+    gain_in = rng.standard_normal((a, n_y, m))
+    Ax = E - E.mean(axis=1, keepdims=True)
+    if via == "outputs":
+        truth = np.matmul(np.swapaxes(gain_in, 1, 2), np.matmul(np.swapaxes(Ay, 1, 2), Ax) / (m - 1))
+    else:
+        truth = np.matmul(np.swapaxes(Ay @ gain_in / (m - 1), 1, 2), Ax)
+    out = np.full((a, m, n), np.nan)
+    mean, update = enkf.anomalies_update(E, Ay, gain_in, via, out=out)
+    assert update is out
+    assert np.array_equal(mean, E.mean(axis=1)) and np.array_equal(update, truth)

@@ -30,7 +30,7 @@ from .. import buffers, jit, threads
 from ...errors import NumericalError
 
 __all__ = ["EnsembleNoise", "draw_noise", "BeliefRollout", "propagate", "enkf_analysis", "member_update",
-           "member_anomalies"]
+           "member_anomalies", "anomalies_update"]
 
 
 @dataclass(frozen=True)
@@ -172,6 +172,87 @@ def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str 
 
 _TILE_ALIGN = 64      # states; a multiple of every OpenBLAS dgemm kernel's unroll along them
 
+# The forecast's anomalies of one tile of states, all members and candidates (bytes): they stay
+# in the core's cache (1 MB of L2 here) from the pass that makes them to the products that read
+# them
+_FUSE_BYTES = 512 * 2**10
+
+
+def anomalies_update(E: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str | None = None,
+                     out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``mean, Ax = member_anomalies(E)``, then ``member_update(Ax, Ay, gain_in, via, out)``: the
+    forecast's member means ``(a, n_x)`` and the update ``(a, m, n_x)``, the same bits.
+
+    Where numba runs, tile by tile of states (:data:`_FUSE_BYTES` of anomalies, its bounds on
+    multiples of :data:`_TILE_ALIGN`, the tiles shared out over the threads): each tile's
+    anomalies are made into a scratch that stays in cache and the products read them there, so
+    the ``(a, m, n_x)`` anomalies are never written out and read back (at 10^6 states and 10
+    members, 80 MB each way a step, the step's passes being bound by memory). The products of a
+    tile are BLAS's on its columns, as those of a thread's range are (:func:`member_update`).
+    """
+    a, m, n_x = E.shape
+    n_y = Ay.shape[2]
+    if via is None:
+        via = "outputs" if 2 * n_y < m else "members"
+    if not (jit.enabled() and E.strides[2] == E.itemsize) or n_x == 0:
+        mean, Ax = member_anomalies(E)
+        return mean, member_update(Ax, Ay, gain_in, via, out)
+    if out is None:
+        out = np.empty((a, m, n_x))
+    if via == "outputs":
+        left = np.swapaxes(Ay, 1, 2)                           # (a, n_y, m)
+        right = np.swapaxes(gain_in, 1, 2)                     # (a, m, n_y)
+        work = n_y
+    else:
+        left = np.swapaxes(Ay @ gain_in / (m - 1), 1, 2)       # (a, m, m)
+        work = m
+    width = max(_TILE_ALIGN, _FUSE_BYTES // (8 * a * m) // _TILE_ALIGN * _TILE_ALIGN)
+    # the last tile takes the rest (up to 2 widths): never a sliver of a few states, which numpy
+    # would hand to another BLAS routine than the product's (a single column: gemv, not gemm)
+    tiles = max(1, n_x // width)
+    mean = np.empty((a, n_x))
+    kernel = jit.compiled(_anomalies_tile_kernel)
+
+    def some_tiles(t_lo: int, t_hi: int) -> None:
+        scratch = np.empty(a * m * min(n_x, 2 * width))
+        for t in range(t_lo, t_hi):
+            lo, hi = t * width, (n_x if t == tiles - 1 else (t + 1) * width)
+            Ax = scratch[:a * m * (hi - lo)].reshape(a, m, hi - lo)
+            kernel(E, mean, Ax, lo, hi)
+            if via == "outputs":
+                S = np.matmul(left, Ax)                        # (a, n_y, hi - lo)
+                np.divide(S, m - 1, out=S)
+                np.matmul(right, S, out=out[:, :, lo:hi])
+            else:
+                np.matmul(left, Ax, out=out[:, :, lo:hi])
+
+    # on threads by whole tiles: a tile's bounds do not depend on the thread count
+    threads.over_ranges(some_tiles, tiles, a * m * (work + 1) * width, minimum=threads.PRODUCT_UPDATES)
+    return mean, out
+
+
+def _anomalies_tile_kernel(E, mean, Ax, i0, i1):  # pragma: no cover - compiled by numba
+    """:func:`_anomalies_kernel` on the states ``i0..i1-1``, the anomalies into ``Ax (a, m,
+    i1 - i0)`` (a tile's scratch): the same operations."""
+    a, m, n = E.shape
+    w = i1 - i0
+    for c in range(a):
+        mc = mean[c, i0:i1]
+        e = E[c, 0, i0:i1]
+        for i in range(w):
+            mc[i] = e[i]
+        for j in range(1, m):
+            e = E[c, j, i0:i1]
+            for i in range(w):
+                mc[i] += e[i]
+        for i in range(w):
+            mc[i] /= m
+        for j in range(m):
+            e = E[c, j, i0:i1]
+            o = Ax[c, j]
+            for i in range(w):
+                o[i] = e[i] - mc[i]
+
 
 def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
                      add: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -304,7 +385,6 @@ def _analysis(E, Eo, y, v, V, k, out, work=None):
     the update ``E_a - E`` is returned, not added), and the forecast's member means ``(a, n_x)``;
     ``work``: two ``(a, m, n_x)`` scratch arrays (or None). The same bits either way."""
     m = E.shape[1]
-    mean, Ax = member_anomalies(E, None if work is None else work[0])     # (a, m, n_x) anomalies
     Ay = Eo - Eo.mean(axis=1, keepdims=True)              # (a, m, n_y)
     Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + V         # (a, n_y, n_y)
     innov = y[:, None, :] - (Eo + v)                      # (a, m, n_y), perturbed observations
@@ -315,7 +395,8 @@ def _analysis(E, Eo, y, v, V, k, out, work=None):
         raise NumericalError(
             f"EnKF: the innovation covariance cov(h(x)) + V is singular{at} (V must be positive definite)"
         ) from None
-    update = member_update(Ax, Ay, gain_in, out=None if work is None else work[1])
+    # the forecast's anomalies and the update in one pass over the states (anomalies_update)
+    mean, update = anomalies_update(E, Ay, gain_in, out=None if work is None else work[1])
     return (update if out is None else np.add(E, update, out=out)), mean
 
 
