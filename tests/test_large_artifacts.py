@@ -15,6 +15,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 from soc_cli import artifacts
 from soc_cli.stages import common, evaluate
@@ -165,13 +166,20 @@ def test_a_spill_the_disk_cannot_take_is_one_line_and_leaves_nothing(tmp_path, m
     assert not [p for p in run.rglob("*") if ".tmp." in p.name]
 
 
+@pytest.fixture(scope="module")
+def drawn_run(tmp_path_factory):
+    """A finished run of the tiny config with its report drawn (shared, read only: copy it)."""
+    root = tmp_path_factory.mktemp("drawn")
+    return finished_run(root, tiny_config(evaluate={"figures": True}))
+
+
 def _aside_threads() -> list[str]:
     import threading
 
     return [t.name for t in threading.enumerate() if t.name == "soc-aside"]
 
 
-def test_a_large_artifact_is_hashed_while_its_report_is_drawn(tmp_path, monkeypatch):
+def test_a_large_artifact_is_hashed_while_its_report_is_drawn(tmp_path, monkeypatch, drawn_run):
     """evaluation.h5 written straight to disk: the report is drawn from it while its sha256 and
     fsync run (render sees no hash yet), and the manifest then records the file's own sha256
     (the truth: hashlib over the published bytes), hashed in blocks with a short last one."""
@@ -180,8 +188,7 @@ def test_a_large_artifact_is_hashed_while_its_report_is_drawn(tmp_path, monkeypa
     from soc_cli import rundir
     from soc_cli.rundir import published
 
-    (tmp_path / "a").mkdir()
-    cfg, run = finished_run(tmp_path / "a", tiny_config(evaluate={"figures": True}))
+    cfg, run = copy_of(drawn_run, tmp_path)
     monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
     monkeypatch.setattr(common, "DIRECT_BYTES", 0)
     monkeypatch.setattr(rundir, "_HASH_BLOCK", 1000)
@@ -206,13 +213,13 @@ def test_a_large_artifact_is_hashed_while_its_report_is_drawn(tmp_path, monkeypa
     assert report.exit_code == 0, report.output
 
 
-def test_a_write_back_that_fails_while_the_report_is_drawn_is_one_line_and_publishes_nothing(tmp_path, monkeypatch):
+def test_a_write_back_that_fails_while_the_report_is_drawn_is_one_line_and_publishes_nothing(tmp_path, monkeypatch,
+                                                                                           drawn_run):
     import errno
 
     from soc_cli import rundir
 
-    (tmp_path / "a").mkdir()
-    cfg, run = finished_run(tmp_path / "a", tiny_config(evaluate={"figures": True}))
+    cfg, run = copy_of(drawn_run, tmp_path)
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
     monkeypatch.setattr(evaluate, "SPILL_BYTES", 0)
     monkeypatch.setattr(common, "DIRECT_BYTES", 0)

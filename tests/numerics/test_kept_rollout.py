@@ -10,27 +10,18 @@ import numpy as np
 import pytest
 
 from soc_cli import load_config
-from soc_cli.models import CheckedModel
-from soc_cli.numerics.cost import TaskCost
 from soc_cli.numerics.planning import belief as belief_module
 from soc_cli.numerics.planning import enkf
-from soc_cli.numerics.planning.belief import BeliefProblem, belief_input_cost, belief_state_cost
+from soc_cli.numerics.planning.belief import belief_input_cost, belief_state_cost
 from soc_cli.numerics.planning.optimize import KnotBasis, NominalObjective, nominal_gauss_newton
 from soc_cli.stages import optimize as optimize_stage
-from tests.plugins.linear import LinearChain
+from tests.numerics.test_nominal_gn import N, SPACING, linear_problem
 from tests.tiny import tiny_config
-
-N, SPACING = 14, 3
 
 
 def chain_problem(remember=True):
-    chain = LinearChain(n=6, n_u=2, n_y=2)
-    model = CheckedModel(chain, "chain")
-    cost = TaskCost.build(target=np.full(6, 3.0), N=N, dt=chain.dt, hold_start=0.5, transient_weight=0.1,
-                          hold_weight=1.0, control_weight=0.01, covariance_weight=0.2, band=None,
-                          u_lower=None, u_upper=None)
-    noise = enkf.draw_noise(np.random.default_rng(0), 6, N, np.full(6, 0.5), 0.3 * np.eye(2), 0.2 * np.eye(2))
-    return model, BeliefProblem(model, cost, noise, chain.initial_state(), 10**6, remember=remember)
+    _, belief = linear_problem(remember=remember)      # a linear chain, its task and noise
+    return belief.model, belief
 
 
 def propagated(belief, U):

@@ -21,15 +21,15 @@ from tests.plugins.linear import LinearChain
 N, SPACING = 14, 3
 
 
-def linear_problem(lower=None, upper=None, m=6, initial_std=0.5, seed=0):
+def linear_problem(lower=None, upper=None, m=6, initial_std=0.5, seed=0, transient_weight=0.1, remember=False):
     chain = LinearChain(n=6, n_u=2, n_y=2)
     model = CheckedModel(chain, "chain")
-    cost = TaskCost.build(target=np.full(6, 3.0), N=N, dt=chain.dt, hold_start=0.5, transient_weight=0.1,
+    cost = TaskCost.build(target=np.full(6, 3.0), N=N, dt=chain.dt, hold_start=0.5, transient_weight=transient_weight,
                           hold_weight=1.0, control_weight=0.01, covariance_weight=0.2, band=None,
                           u_lower=lower, u_upper=upper)
     noise = enkf.draw_noise(np.random.default_rng(seed), m, N, np.full(6, initial_std),
                             0.3 * np.eye(2), 0.2 * np.eye(2))
-    return chain, BeliefProblem(model, cost, noise, chain.initial_state(), 10**6)
+    return chain, BeliefProblem(model, cost, noise, chain.initial_state(), 10**6, remember=remember)
 
 
 def explicit_least_squares(chain, belief, basis):
@@ -148,6 +148,24 @@ def test_a_stationary_point_on_the_bounds_stops_without_the_exact_gradient():
     assert out.iterations == 0
 
 
+def overlapped_jobs(monkeypatch) -> list:
+    """The normal equations' products on a second thread from now on, whatever their size: the
+    list every job handed to it is appended to."""
+    from soc_cli.numerics.planning import belief as belief_module
+
+    monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 0)
+    monkeypatch.setattr(belief_module, "_cpus", lambda: 2)
+    jobs = []
+
+    class Counted(belief_module.ThreadPoolExecutor):
+        def submit(self, fn, *args):
+            jobs.append(fn)
+            return super().submit(fn, *args)
+
+    monkeypatch.setattr(belief_module, "ThreadPoolExecutor", Counted)
+    return jobs
+
+
 def test_normal_equations_overlapped_with_the_model_are_the_inline_bits(monkeypatch):
     """Step k's products on a second thread while the model takes step k + 1 (belief._Overlap)
     add in step order: J'J and J'r are bit for bit the inline ones (the truth: the same code
@@ -161,16 +179,7 @@ def test_normal_equations_overlapped_with_the_model_are_the_inline_bits(monkeypa
     r = obj.residual(z)
     monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 10**18)
     inline = obj.normal_equations(z, r)
-    monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 0)
-    monkeypatch.setattr(belief_module, "_cpus", lambda: 2)
-    threads = []
-
-    class Counted(belief_module.ThreadPoolExecutor):
-        def submit(self, fn, *args):
-            threads.append(fn)
-            return super().submit(fn, *args)
-
-    monkeypatch.setattr(belief_module, "ThreadPoolExecutor", Counted)
+    threads = overlapped_jobs(monkeypatch)
     overlapped = obj.normal_equations(z, r)
     assert len(threads) == N          # every step's products went to the second thread
     assert np.array_equal(inline[0], overlapped[0]) and np.array_equal(inline[1], overlapped[1])
@@ -207,31 +216,15 @@ def test_times_of_weight_zero_add_nothing_and_are_skipped(monkeypatch):
     are not formed (one job per weighted time), J'J and J'r still equal the explicit least-squares
     problem's, and adding a product of zeros (+0 or -0, what such a time gave) leaves a sum's
     bits as they are, so skipping it is the same bits."""
-    from soc_cli.numerics.planning import belief as belief_module
-
-    chain = LinearChain(n=6, n_u=2, n_y=2)
-    model = CheckedModel(chain, "chain")
-    cost = TaskCost.build(target=np.full(6, 3.0), N=N, dt=chain.dt, hold_start=0.5, transient_weight=0.0,
-                          hold_weight=1.0, control_weight=0.01, covariance_weight=0.2, band=None,
-                          u_lower=None, u_upper=None)
-    noise = enkf.draw_noise(np.random.default_rng(0), 6, N, np.full(6, 0.5), 0.3 * np.eye(2), 0.2 * np.eye(2))
-    belief = BeliefProblem(model, cost, noise, chain.initial_state(), 10**6)
+    chain, belief = linear_problem(transient_weight=0.0)
+    cost = belief.cost
     weighted = int(np.count_nonzero(cost.weights[1:]))
     assert 0 < weighted < N
     basis = KnotBasis(N, SPACING)
     z = np.random.default_rng(5).uniform(-1, 1, (basis.knots.size, 2))
     obj = NominalObjective(belief, basis, 1e-3)
     r = obj.residual(z)
-    monkeypatch.setattr(belief_module, "OVERLAP_SIZE", 0)
-    monkeypatch.setattr(belief_module, "_cpus", lambda: 2)
-    jobs = []
-
-    class Counted(belief_module.ThreadPoolExecutor):
-        def submit(self, fn, *args):
-            jobs.append(fn)
-            return super().submit(fn, *args)
-
-    monkeypatch.setattr(belief_module, "ThreadPoolExecutor", Counted)
+    jobs = overlapped_jobs(monkeypatch)
     JtJ, Jtr = obj.normal_equations(z, r)
     assert len(jobs) == weighted
     G, t = explicit_least_squares(chain, belief, basis)

@@ -140,27 +140,12 @@ def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str 
     out : (a, m, n_x) array to write the result into (the same bits as without), or None
     """
     a, m, n_x = Ax.shape
-    n_y = Ay.shape[2]
-    if via is None:
-        via = "outputs" if 2 * n_y < m else "members"
     if out is None:
         out = np.empty((a, m, n_x))
-    if via == "outputs":
-        left = np.swapaxes(Ay, 1, 2)                           # (a, n_y, m)
-        right = np.swapaxes(gain_in, 1, 2)                     # (a, m, n_y)
-        work = n_y
-    else:
-        weights = Ay @ gain_in / (m - 1)                       # (a, m, m)
-        left = np.swapaxes(weights, 1, 2)
-        work = m
+    product, work = _update_product(Ay, gain_in, via)
 
     def states(lo: int, hi: int) -> None:
-        if via == "outputs":
-            S = np.matmul(left, Ax[:, :, lo:hi])               # (a, n_y, hi - lo)
-            np.divide(S, m - 1, out=S)
-            np.matmul(right, S, out=out[:, :, lo:hi])
-        else:
-            np.matmul(left, Ax[:, :, lo:hi], out=out[:, :, lo:hi])
+        product(Ax[:, :, lo:hi], out[:, :, lo:hi])
 
     # On threads by states (threads.py; BLAS itself stays on one thread, stages/common.py): every
     # state's column is its own dot products, and the inner bounds fall on multiples of 64 states,
@@ -168,6 +153,31 @@ def member_update(Ax: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: str 
     # is (tested bitwise against one product).
     threads.over_ranges(states, n_x, a * m * work, align=_TILE_ALIGN, minimum=threads.PRODUCT_UPDATES)
     return out
+
+
+def _update_product(Ay: np.ndarray, gain_in: np.ndarray, via: str | None):
+    """The member update's products on a range of states, ``product(Ax_part, out_part)``
+    (:func:`member_update`'s formula, ``via`` chosen there), and the multiply-adds per state
+    and member of the second product (the threads' measure)."""
+    m, n_y = Ay.shape[1], Ay.shape[2]
+    if via is None:
+        via = "outputs" if 2 * n_y < m else "members"
+    if via == "outputs":
+        left = np.swapaxes(Ay, 1, 2)                           # (a, n_y, m)
+        right = np.swapaxes(gain_in, 1, 2)                     # (a, m, n_y)
+
+        def product(Ax: np.ndarray, out: np.ndarray) -> None:
+            S = np.matmul(left, Ax)                            # (a, n_y, states)
+            np.divide(S, m - 1, out=S)
+            np.matmul(right, S, out=out)
+
+        return product, n_y
+    weights = np.swapaxes(Ay @ gain_in / (m - 1), 1, 2)        # (a, m, m)
+
+    def product(Ax: np.ndarray, out: np.ndarray) -> None:
+        np.matmul(weights, Ax, out=out)
+
+    return product, m
 
 
 _TILE_ALIGN = 64      # states; a multiple of every OpenBLAS dgemm kernel's unroll along them
@@ -191,67 +201,30 @@ def anomalies_update(E: np.ndarray, Ay: np.ndarray, gain_in: np.ndarray, via: st
     tile are BLAS's on its columns, as those of a thread's range are (:func:`member_update`).
     """
     a, m, n_x = E.shape
-    n_y = Ay.shape[2]
-    if via is None:
-        via = "outputs" if 2 * n_y < m else "members"
     if not (jit.enabled() and E.strides[2] == E.itemsize) or n_x == 0:
         mean, Ax = member_anomalies(E)
         return mean, member_update(Ax, Ay, gain_in, via, out)
     if out is None:
         out = np.empty((a, m, n_x))
-    if via == "outputs":
-        left = np.swapaxes(Ay, 1, 2)                           # (a, n_y, m)
-        right = np.swapaxes(gain_in, 1, 2)                     # (a, m, n_y)
-        work = n_y
-    else:
-        left = np.swapaxes(Ay @ gain_in / (m - 1), 1, 2)       # (a, m, m)
-        work = m
+    product, work = _update_product(Ay, gain_in, via)
     width = max(_TILE_ALIGN, _FUSE_BYTES // (8 * a * m) // _TILE_ALIGN * _TILE_ALIGN)
     # the last tile takes the rest (up to 2 widths): never a sliver of a few states, which numpy
     # would hand to another BLAS routine than the product's (a single column: gemv, not gemm)
     tiles = max(1, n_x // width)
     mean = np.empty((a, n_x))
-    kernel = jit.compiled(_anomalies_tile_kernel)
+    kernel = jit.compiled(_anomalies_kernel)
 
     def some_tiles(t_lo: int, t_hi: int) -> None:
         scratch = np.empty(a * m * min(n_x, 2 * width))
         for t in range(t_lo, t_hi):
             lo, hi = t * width, (n_x if t == tiles - 1 else (t + 1) * width)
             Ax = scratch[:a * m * (hi - lo)].reshape(a, m, hi - lo)
-            kernel(E, mean, Ax, lo, hi)
-            if via == "outputs":
-                S = np.matmul(left, Ax)                        # (a, n_y, hi - lo)
-                np.divide(S, m - 1, out=S)
-                np.matmul(right, S, out=out[:, :, lo:hi])
-            else:
-                np.matmul(left, Ax, out=out[:, :, lo:hi])
+            kernel(E, mean, Ax, lo, hi, 0)              # the anomalies into the tile's scratch
+            product(Ax, out[:, :, lo:hi])
 
     # on threads by whole tiles: a tile's bounds do not depend on the thread count
     threads.over_ranges(some_tiles, tiles, a * m * (work + 1) * width, minimum=threads.PRODUCT_UPDATES)
     return mean, out
-
-
-def _anomalies_tile_kernel(E, mean, Ax, i0, i1):  # pragma: no cover - compiled by numba
-    """:func:`_anomalies_kernel` on the states ``i0..i1-1``, the anomalies into ``Ax (a, m,
-    i1 - i0)`` (a tile's scratch): the same operations."""
-    a, m, n = E.shape
-    w = i1 - i0
-    for c in range(a):
-        mc = mean[c, i0:i1]
-        e = E[c, 0, i0:i1]
-        for i in range(w):
-            mc[i] = e[i]
-        for j in range(1, m):
-            e = E[c, j, i0:i1]
-            for i in range(w):
-                mc[i] += e[i]
-        for i in range(w):
-            mc[i] /= m
-        for j in range(m):
-            e = E[c, j, i0:i1]
-            o = Ax[c, j]
-            for i in range(w):
-                o[i] = e[i] - mc[i]
 
 
 def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
@@ -274,7 +247,7 @@ def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
         # on threads (threads.py), each its own states: every state's operations as in one sweep
         if add is None:
             kernel = jit.compiled(_anomalies_kernel)
-            threads.over_ranges(lambda lo, hi: kernel(E, mean, out, lo, hi), n_x, a * m)
+            threads.over_ranges(lambda lo, hi: kernel(E, mean, out, lo, hi, lo), n_x, a * m)
         else:
             kernel = jit.compiled(_added_anomalies_kernel)
             threads.over_ranges(lambda lo, hi: kernel(E, add, mean, out, lo, hi), n_x, a * m)
@@ -288,8 +261,9 @@ def member_anomalies(E: np.ndarray, out: np.ndarray | None = None,
 
 # The kernels loop over 1-D views with one index from 0 (a row's states): LLVM vectorizes those
 # loops, not the same loops written with 3-D indices (3-4x slower here).
-def _anomalies_kernel(E, mean, out, i0, i1):  # pragma: no cover - compiled by numba
-    """:func:`member_anomalies` on the states ``i0..i1-1``."""
+def _anomalies_kernel(E, mean, out, i0, i1, o0):  # pragma: no cover - compiled by numba
+    """:func:`member_anomalies` on the states ``i0..i1-1``, their anomalies into ``out[:, :, o0:o0 +
+    i1 - i0]`` (``o0 = i0``: the whole array's; 0: a tile's scratch, :func:`anomalies_update`)."""
     a, m, n = E.shape
     w = i1 - i0
     for c in range(a):
@@ -305,7 +279,7 @@ def _anomalies_kernel(E, mean, out, i0, i1):  # pragma: no cover - compiled by n
             mc[i] /= m
         for j in range(m):
             e = E[c, j, i0:i1]
-            o = out[c, j, i0:i1]
+            o = out[c, j, o0:o0 + w]
             for i in range(w):
                 o[i] = e[i] - mc[i]
 
