@@ -50,9 +50,10 @@ __all__ = ["MIN_UPDATES", "READ_UPDATES", "COPY_UPDATES", "PRODUCT_UPDATES", "th
 _ENV = "SOC_MODEL_THREADS"
 _PREFIX = "soc-model"
 MIN_UPDATES = 1 << 17          # state updates per thread below which a step is not split
-# Handing a part to a helper thread costs ~0.1 ms on this 2-core VM (a trivial in_parts of two
-# parts: 104 us; the sleeping helper's core is woken through the hypervisor), so a pass of a
-# few hundred microseconds gains nothing from it. Measured 2026-12-21, one thread against two:
+# Handing a part to a helper thread cost ~0.1 ms on the 2-core VM of the benches (a trivial
+# in_parts of two parts: 104 us; the sleeping helper's core is woken through the hypervisor),
+# so a pass of a few hundred microseconds gains nothing from it. Measured there 2026-12-21
+# (docs/scale.md), one thread against two:
 # jit.all_finite 0.17 / 0.42 ms at 1.2 M elements, 3.3 / 4.0 ms at 10^7 and 15.4 / 14.9 ms at
 # 5 x 10^7 (one core's reads already take the memory bandwidth); the EnKF's member update
 # 0.26 / 0.58 ms at 10^4 states (20 members, 9 outputs), 3.7 / 3.5 ms at 10^5 and 59 / 48 ms

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -329,7 +329,8 @@ class BeliefProblem:
         return r[0], steps
 
     def _keep(self, U: np.ndarray, rollout: enkf.BeliefRollout) -> None:
-        entry = (U.copy(), rollout)
+        # not its means and traces: the residuals' recycled arrays, free again for the next one
+        entry = (U.copy(), replace(rollout, means=None, traces=None))
         best = self._kept.get("best")
         if best is None or not rollout.cost[0] >= best[1].cost[0]:
             self._kept["best"] = entry

@@ -183,8 +183,8 @@ def _update_product(Ay: np.ndarray, gain_in: np.ndarray, via: str | None):
 _TILE_ALIGN = 64      # states; a multiple of every OpenBLAS dgemm kernel's unroll along them
 
 # The forecast's anomalies of one tile of states, all members and candidates (bytes): they stay
-# in the core's cache (1 MB of L2 here) from the pass that makes them to the products that read
-# them
+# in the core's cache (1 MB of L2 on the benches' VM) from the pass that makes them to the
+# products that read them
 _FUSE_BYTES = 512 * 2**10
 
 
