@@ -115,3 +115,22 @@ def test_the_stage_writes_the_same_nominal_with_fewer_model_steps(tmp_path, monk
         assert same_bits(np.asarray(kept[k]), np.asarray(prop[k])), k
     steps = cfg.horizon.steps
     assert prop_steps - kept_steps == steps * (cfg.optimize.ensemble_size + 1)
+
+
+def test_a_non_finite_cost_never_displaces_the_best():
+    """The best is kept by its cost: a later NaN (a diverged trial) leaves it, a later lower cost
+    takes its place, and a best whose cost is not finite gives way to any."""
+    _, belief = chain_problem()
+    U = [np.full((N, 2), float(i)) for i in range(4)]
+
+    def rollout(cost):
+        return enkf.BeliefRollout(np.array([cost]), 1, x=np.full((N + 1, 6), cost))
+
+    belief._keep(U[0], rollout(5.0))
+    belief._keep(U[1], rollout(np.nan))
+    belief._keep(U[2], rollout(7.0))
+    assert belief.kept(U[0]) is not None          # the best survived the NaN and a worse one
+    belief._keep(U[1], rollout(np.nan))
+    belief._keep(U[3], rollout(9.0))
+    belief._keep(U[2], rollout(np.nan))           # the latest: not the one looked for
+    assert belief.kept(U[3]) is not None          # a NaN best gave way to 9.0, and a NaN did not take it back

@@ -129,8 +129,7 @@ def test_analysis_in_place_is_the_analysis(via, monkeypatch):
         upd = np.swapaxes(Ay @ gain_in / (m - 1), 1, 2) @ Ax
     truth = E + upd
     assert np.array_equal(enkf.enkf_analysis(E, Eo, y, v, V), truth)
-    work = (np.empty((a, m, n)), np.empty((a, m, n)))
-    enkf._analysis(E, Eo, y, v, V, None, E, work)      # in place, as propagate runs it
+    enkf._analysis(E, Eo, y, v, V, None, E, np.empty((a, m, n)))      # in place, as propagate runs it
     assert np.array_equal(X[:, :m], truth)
 
 

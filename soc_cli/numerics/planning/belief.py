@@ -309,9 +309,10 @@ class BeliefProblem:
     remember: bool = False
     _kept: dict = field(default_factory=dict, compare=False, repr=False)
 
-    def evaluator(self, residuals: bool = False) -> Evaluator:
+    def evaluator(self, residuals: bool = False, keep: Callable[[np.ndarray, enkf.BeliefRollout], None] | None = None
+                  ) -> Evaluator:
         """The batched cost (or residual) function of candidate controls (:func:`make_evaluator`)."""
-        return make_evaluator(self.model, self.cost, self.noise, self.x0, self.max_rollouts, residuals)
+        return make_evaluator(self.model, self.cost, self.noise, self.x0, self.max_rollouts, residuals, keep)
 
     def residual(self, U: np.ndarray) -> tuple[np.ndarray, int]:
         """Residuals ``r (N n_x + N + N n_u,)`` of one control sequence ``U (N, n_u)`` by the
@@ -324,15 +325,15 @@ class BeliefProblem:
         """
         N, n_x = U.shape[0], self.x0.shape[0]
         keep = self._keep if self.remember and 3 * (N + 1) * n_x * 8 <= KEEP_BYTES else None
-        r, steps = make_evaluator(self.model, self.cost, self.noise, self.x0, self.max_rollouts, True,
-                                  keep)(U[None], np.zeros(1, dtype=int))
+        r, steps = self.evaluator(residuals=True, keep=keep)(U[None], np.zeros(1, dtype=int))
         return r[0], steps
 
     def _keep(self, U: np.ndarray, rollout: enkf.BeliefRollout) -> None:
         # not its means and traces: the residuals' recycled arrays, free again for the next one
         entry = (U.copy(), replace(rollout, means=None, traces=None))
         best = self._kept.get("best")
-        if best is None or not rollout.cost[0] >= best[1].cost[0]:
+        # a lower cost, or any over a best that is not finite (a NaN cost never displaces one)
+        if best is None or rollout.cost[0] < best[1].cost[0] or not np.isfinite(best[1].cost[0]):
             self._kept["best"] = entry
         self._kept["latest"] = entry
 

@@ -354,10 +354,10 @@ def enkf_analysis(E: np.ndarray, Eo: np.ndarray, y: np.ndarray, v: np.ndarray, V
     return _analysis(E, Eo, y, v, V, k, E.copy())[0]
 
 
-def _analysis(E, Eo, y, v, V, k, out, work=None):
+def _analysis(E, Eo, y, v, V, k, out, scratch=None):
     """:func:`enkf_analysis` written into ``out`` (``out`` may be ``E`` itself: in place; None:
     the update ``E_a - E`` is returned, not added), and the forecast's member means ``(a, n_x)``;
-    ``work``: two ``(a, m, n_x)`` scratch arrays (or None). The same bits either way."""
+    ``scratch``: an ``(a, m, n_x)`` array the update is made in (or None). The same bits either way."""
     m = E.shape[1]
     Ay = Eo - Eo.mean(axis=1, keepdims=True)              # (a, m, n_y)
     Py = np.swapaxes(Ay, 1, 2) @ Ay / (m - 1) + V         # (a, n_y, n_y)
@@ -370,7 +370,7 @@ def _analysis(E, Eo, y, v, V, k, out, work=None):
             f"EnKF: the innovation covariance cov(h(x)) + V is singular{at} (V must be positive definite)"
         ) from None
     # the forecast's anomalies and the update in one pass over the states (anomalies_update)
-    mean, update = anomalies_update(E, Ay, gain_in, out=None if work is None else work[1])
+    mean, update = anomalies_update(E, Ay, gain_in, out=scratch)
     return (update if out is None else np.add(E, update, out=out)), mean
 
 
@@ -484,7 +484,7 @@ def propagate(model, U: np.ndarray, x0: np.ndarray, noise: EnsembleNoise, state_
             work = (_WORK.empty((active, m, n_x)), _WORK.empty((active, m, n_x)))   # written whole
         # the members' analysis against the noise-free nominal observation (row m), in place
         post = Xf[:, :m]
-        update, forecast = _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, None, work)
+        update, forecast = _analysis(post, Y[:, :m], Y[:, m], noise.v[k + 1], noise.V, k + 1, None, work[1])
         if later:
             # the step's result is finite if the forecast members' means are (a non-finite member
             # shows in its state's mean) and the nominal rows are: the model's test, made by

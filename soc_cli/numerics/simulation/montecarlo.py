@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .. import buffers, threads
+from .. import buffers
 from ..batching import TILE
 from ...errors import NumericalError
 from ..cost import bound_arrays
@@ -213,19 +213,9 @@ class _Sums:
             self.total[k] += blk.sum(axis=0)
             self.squares[k] += (blk * blk).sum(axis=0)
 
-    def add_blocks(self, k: int, total: np.ndarray, squares: np.ndarray, block: int) -> None:
-        """:meth:`add` of block sums already made (``(blocks, d)``, :mod:`.kernels`); on threads
-        by columns for a large ``d`` (numpy's elementwise adds, the GIL released: the same bits)."""
-        def columns(lo: int, hi: int) -> None:
-            for j in range(total.shape[0]):
-                np.add(self.total[k, lo:hi], total[j, lo:hi], out=self.total[k, lo:hi])
-                np.add(self.squares[k, lo:hi], squares[j, lo:hi], out=self.squares[k, lo:hi])
-
-        threads.over_ranges(columns, self.total.shape[1], 2 * total.shape[0])
-
     def rows(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The sums at time ``k``, for the sweep to add a batch's block sums into (kernels.py
-        ``into``: the additions :meth:`add_blocks` makes)."""
+        """The sums at time ``k``, for the sweep to add a batch's block sums into, block after
+        block (kernels.py ``into``: the additions :meth:`add` makes)."""
         return self.total[k], self.squares[k]
 
     def merge(self, blocks: "_BlockSums") -> None:
